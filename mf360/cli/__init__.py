@@ -1,0 +1,53 @@
+"""The `mf360` command line.
+
+Each sub-command lives in its own module under `mf360/cli/` and is imported only when it runs,
+so `mf360 --help` stays fast (no torch, no open3d at start-up). To add a command, write
+`mf360/cli/<name>.py` with a click command called `command` and list it in `COMMANDS`.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+from mf360 import __version__
+
+# name -> (module under mf360.cli, one-line help shown by `mf360 --help`)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "project": ("project", "Project one LiDAR scan to range / intensity / height panoramas."),
+}
+
+
+class LazyGroup(click.Group):
+    """A click group that imports a sub-command's module only when that command is used."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS:
+            return None
+        module = importlib.import_module(f"mf360.cli.{COMMANDS[cmd_name][0]}")
+        return module.command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # Short help from the registry, so listing commands imports none of them.
+        rows = [(name, help_text) for name, (_, help_text) in COMMANDS.items()]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="mf360")
+def main() -> None:
+    """mf360: KITTI-360 -> LiDAR panoramas + fish-eye crops -> Parquet shards -> MaskedFusion360.
+
+    \b
+    Typical run:
+      mf360 synth world/                 # or use a real KITTI-360 root
+      mf360 convert world/ shards/
+      mf360 train shards/ --out run/
+      mf360 evaluate run/checkpoint.pt shards/
+      mf360 visualize shards/ --out png/
+    """

@@ -1,0 +1,232 @@
+"""The KITTI-360 folder tree: sequences, frames paired by (sequence, frame id), timestamps.
+
+```
+ROOT/
+  calibration/                      calib_cam_to_pose.txt, calib_cam_to_velo.txt, image_0{2,3}.yaml, ...
+  data_3d_raw/<seq>/velodyne_points/data/0000000000.bin   + velodyne_points/timestamps.txt
+  data_2d_raw/<seq>/image_02/data_rgb/0000000000.png      + image_02/timestamps.txt
+  data_2d_raw/<seq>/image_03/data_rgb/0000000000.png      + image_03/timestamps.txt
+  data_poses/<seq>/poses.txt                              (optional)
+```
+
+`<seq>` is `2013_05_28_drive_%04d_sync`. Frames are paired by their 10-digit id, never by the
+position of a file in a sorted listing: a scan without its images (or the reverse) is reported.
+Line i of a `timestamps.txt` belongs to frame i.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+SEQUENCE_PATTERN = re.compile(r"^2013_05_28_drive_(\d{4})_sync$")
+FRAME_PATTERN = re.compile(r"^(\d{10})\.(bin|png)$")
+# KITTI-360's official split of the sequences with raw data.
+TRAIN_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (0, 2, 3, 4, 5, 6, 7, 9, 10))
+TEST_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (8, 18))
+FISHEYE_NAMES = ("image_02", "image_03")
+
+
+class DatasetError(ValueError):
+    """The dataset as a whole cannot be used (no calibration, no sequences, ...); names the path."""
+
+
+def sequence_name(number: int) -> str:
+    """`2013_05_28_drive_%04d_sync` for a sequence number."""
+    return f"2013_05_28_drive_{number:04d}_sync"
+
+
+def scan_dir(root: Path, sequence: str) -> Path:
+    return root / "data_3d_raw" / sequence / "velodyne_points"
+
+
+def image_dir(root: Path, sequence: str, camera: str) -> Path:
+    return root / "data_2d_raw" / sequence / camera
+
+
+@dataclass(frozen=True)
+class Timestamps:
+    """One `timestamps.txt`: `ns[i]` is frame i's time in ns since the Unix epoch (UTC), -1 if unknown.
+
+    `problems` lists the malformed lines (file:line: reason); missing lines at the end simply make
+    `ns` shorter than the number of frames.
+    """
+
+    path: Path
+    ns: np.ndarray
+    problems: tuple[str, ...] = ()
+
+    def get(self, frame: int) -> int:
+        """Frame `frame`'s timestamp in ns, or -1 when the file has no valid line for it."""
+        return int(self.ns[frame]) if 0 <= frame < self.ns.size else -1
+
+
+def parse_timestamp_ns(text: str) -> int:
+    """`2013-05-28 09:57:31.995970538` -> integer ns since the Unix epoch (read as UTC).
+
+    Parsed by hand because datetime keeps only microseconds and KITTI-360 stores nanoseconds.
+    """
+    date_part, _, frac = text.strip().partition(".")
+    base = datetime.strptime(date_part, "%Y-%m-%d %H:%M:%S").replace(tzinfo=timezone.utc)
+    if frac and (not frac.isdigit() or len(frac) > 9):
+        raise ValueError(f"bad fractional seconds {frac!r}")
+    return int(base.timestamp()) * 1_000_000_000 + int(frac.ljust(9, "0") or 0)
+
+
+def format_timestamp_ns(ns: int) -> str:
+    """Inverse of `parse_timestamp_ns`: ns since the epoch -> `YYYY-MM-DD HH:MM:SS.fffffffff`."""
+    seconds, frac = divmod(int(ns), 1_000_000_000)
+    base = datetime.fromtimestamp(seconds, tz=timezone.utc)
+    return f"{base:%Y-%m-%d %H:%M:%S}.{frac:09d}"
+
+
+def read_timestamps(path: str | Path) -> Timestamps:
+    """Read a KITTI-360 `timestamps.txt`; a missing file gives an empty table with one problem."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        return Timestamps(path, np.zeros(0, dtype=np.int64), (f"{path}: file not found",))
+    except (OSError, UnicodeDecodeError) as err:
+        return Timestamps(path, np.zeros(0, dtype=np.int64), (f"{path}: unreadable: {err}",))
+    # Trailing empty lines are no frames; inner empty lines are frames without a time.
+    while lines and not lines[-1].strip():
+        lines.pop()
+    ns = np.full(len(lines), -1, dtype=np.int64)
+    problems = []
+    for i, line in enumerate(lines):
+        try:
+            ns[i] = parse_timestamp_ns(line)
+        except ValueError:
+            problems.append(f"{path}:{i + 1}: malformed timestamp {line.strip()[:40]!r}")
+    return Timestamps(path, ns, tuple(problems))
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One paired frame: where its files are and when it was taken."""
+
+    sequence: str
+    frame: int
+    scan_path: Path
+    image_02_path: Path
+    image_03_path: Path
+    timestamp_ns: int  # from the scan's timestamps.txt, -1 when that line is missing
+
+    @property
+    def key(self) -> str:
+        return f"{self.sequence}:{self.frame:010d}"
+
+
+@dataclass(frozen=True)
+class UnpairedFrame:
+    """A frame id that some sensor has and another lacks."""
+
+    sequence: str
+    frame: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class SequencePairing:
+    """Result of pairing one sequence: complete frames, and every frame id missing a sensor."""
+
+    sequence: str
+    frames: tuple[FrameRef, ...]
+    unpaired: tuple[UnpairedFrame, ...]
+    timestamp_problems: tuple[str, ...] = field(default=())
+
+
+def _frame_files(directory: Path, suffix: str) -> dict[int, Path]:
+    """{frame id: path} of `%010d.<suffix>` files; other names are ignored."""
+    if not directory.is_dir():
+        return {}
+    out = {}
+    for entry in directory.iterdir():
+        match = FRAME_PATTERN.match(entry.name)
+        if match and match.group(2) == suffix:
+            out[int(match.group(1))] = entry
+    return out
+
+
+@dataclass(frozen=True)
+class Kitti360Root:
+    """A KITTI-360 dataset root on disk (possibly partial: any subset of the sequences)."""
+
+    root: Path
+
+    @property
+    def calibration_dir(self) -> Path:
+        return self.root / "calibration"
+
+    def sequences(self) -> list[str]:
+        """Sequences with raw scans or fish-eye images, sorted by name."""
+        found: set[str] = set()
+        for parent in (self.root / "data_3d_raw", self.root / "data_2d_raw"):
+            if parent.is_dir():
+                found.update(
+                    p.name
+                    for p in parent.iterdir()
+                    if p.is_dir() and SEQUENCE_PATTERN.match(p.name)
+                )
+        return sorted(found)
+
+    def pair_frames(self, sequence: str) -> SequencePairing:
+        """Pair the scan and both fish-eye images of every frame id of `sequence`."""
+        scans = _frame_files(scan_dir(self.root, sequence) / "data", "bin")
+        images = {
+            cam: _frame_files(image_dir(self.root, sequence, cam) / "data_rgb", "png")
+            for cam in FISHEYE_NAMES
+        }
+        stamps = read_timestamps(scan_dir(self.root, sequence) / "timestamps.txt")
+        frames: list[FrameRef] = []
+        unpaired: list[UnpairedFrame] = []
+        for frame in sorted(set(scans) | set(images["image_02"]) | set(images["image_03"])):
+            have = {
+                "velodyne": frame in scans,
+                **{cam: frame in images[cam] for cam in FISHEYE_NAMES},
+            }
+            if all(have.values()):
+                frames.append(
+                    FrameRef(
+                        sequence=sequence,
+                        frame=frame,
+                        scan_path=scans[frame],
+                        image_02_path=images["image_02"][frame],
+                        image_03_path=images["image_03"][frame],
+                        timestamp_ns=stamps.get(frame),
+                    )
+                )
+            else:
+                missing = ", ".join(name for name, ok in have.items() if not ok)
+                present = ", ".join(name for name, ok in have.items() if ok)
+                unpaired.append(
+                    UnpairedFrame(sequence, frame, f"missing {missing} (present: {present})")
+                )
+        return SequencePairing(sequence, tuple(frames), tuple(unpaired), stamps.problems)
+
+
+def open_root(root: str | Path) -> Kitti360Root:
+    """Check that `root` looks like a KITTI-360 root and return it.
+
+    Raises:
+        DatasetError: `root` does not exist, has no `calibration/`, or no sequences.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: KITTI-360 root not found")
+    dataset = Kitti360Root(root)
+    if not dataset.calibration_dir.is_dir():
+        raise DatasetError(
+            f"{dataset.calibration_dir}: no calibration directory (unzip calibration.zip into the root)"
+        )
+    if not dataset.sequences():
+        raise DatasetError(
+            f"{root}: no sequences found under data_3d_raw/ or data_2d_raw/ "
+            "(expected folders named 2013_05_28_drive_XXXX_sync)"
+        )
+    return dataset

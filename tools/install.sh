@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Install mf360 and everything it needs into the current Python environment.
+#   bash tools/install.sh          # the toolkit
+#   bash tools/install.sh --dev    # plus pytest, ruff, pandas, duckdb for the tests
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# open3d's native library links against libusb; as root on Debian/Ubuntu we install it.
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    apt-get update -qq && apt-get install -y -qq libusb-1.0-0 >/dev/null
+  else
+    echo "note: install the system package libusb-1.0-0 (needed by open3d), e.g. sudo apt-get install libusb-1.0-0" >&2
+  fi
+fi
+
+# torch first and pinned: a looser requirement resolved later can pull a multi-GB CUDA build.
+python -m pip install -q --disable-pip-version-check torch==2.13.0
+extra=""
+[ "${1:-}" = "--dev" ] && extra="[dev]"
+python -m pip install -q --disable-pip-version-check -e ".${extra}"
