@@ -1,0 +1,121 @@
+"""`mf360 project SCAN --out DIR`: one scan to panorama.npz and false-colour PNGs of its channels."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+import click
+import numpy as np
+
+from mf360._io import atomic_path
+
+CHANNELS = ("range_m", "intensity", "height_m")
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member dates: the same panorama gives the same bytes
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write arrays as a deflated `.npz` (what np.savez_compressed writes, but with fixed dates), atomically."""
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, array in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.ascontiguousarray(array), allow_pickle=False)
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
+    import cv2
+
+    with atomic_path(path) as tmp:
+        # An explicit zlib level: OpenCV's default writes these panoramas about 4x larger.
+        if not cv2.imwrite(
+            str(tmp), np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6]
+        ):
+            raise click.ClickException(f"{path}: cv2 could not write the PNG")
+
+
+@click.command()
+@click.argument("scan", type=click.Path(path_type=Path, dir_okay=False, exists=True))
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(path_type=Path, file_okay=False),
+    help="Output folder (created).",
+)
+@click.option("--height", default=64, show_default=True, help="Panorama rows.")
+@click.option("--width", default=1024, show_default=True, help="Panorama columns.")
+@click.option(
+    "--fov-up-deg", default=3.0, show_default=True, help="Elevation of the top edge of row 0."
+)
+@click.option(
+    "--fov-down-deg",
+    default=-25.0,
+    show_default=True,
+    help="Elevation of the bottom edge of the last row.",
+)
+@click.option(
+    "--rows",
+    type=click.Choice(["elevation", "ring"]),
+    default="elevation",
+    show_default=True,
+    help="Rows from elevation, or from the laser ring in scan order (falls back to elevation).",
+)
+@click.option(
+    "--row-scale",
+    default=4,
+    show_default=True,
+    type=click.IntRange(min=1),
+    help="PNG rows repeated this often (nearest neighbour).",
+)
+def command(
+    scan: Path,
+    out_dir: Path,
+    height: int,
+    width: int,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    rows: str,
+    row_scale: int,
+) -> None:
+    """Project one LiDAR scan (.bin, .pcd, .ply) to range / intensity / height panoramas.
+
+    Writes OUT/panorama.npz (range_m, intensity, height_m float32, index int32 with -1 empty,
+    valid bool; all H x W, physical units) and OUT/range_m.png, intensity.png, height_m.png
+    (viridis, limits at the 1st / 99th percentile, empty pixels grey). Each PNG row is repeated
+    --row-scale times (nearest neighbour) so that a 64-row panorama is legible. Column W/2 looks
+    forward, W/4 left, 3W/4 right, column 0 backwards; row 0 is the highest elevation.
+
+    \b
+    Example:
+      mf360 project velodyne_points/data/0000003000.bin --out pano/ --width 2048
+    """
+    from mf360.kitti360.scan import ScanError, read_scan
+    from mf360.projection import SphericalProjection
+    from mf360.viz.colormap import colorize
+
+    try:
+        projection = SphericalProjection(height, width, fov_up_deg, fov_down_deg, rows)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+    try:
+        points = read_scan(scan)
+    except ScanError as err:
+        raise click.ClickException(str(err)) from None
+    pano = projection.project(points)
+
+    arrays = {name: getattr(pano, name) for name in (*CHANNELS, "index", "valid")}
+    write_npz(out_dir / "panorama.npz", arrays)
+    for name in CHANNELS:
+        rgb = colorize(getattr(pano, name), pano.valid)
+        write_png(out_dir / f"{name}.png", np.repeat(rgb, row_scale, axis=0))
+
+    note = f" ({pano.note})" if pano.note else ""
+    click.echo(
+        f"{scan.name}: {int(pano.valid.sum()):,} of {height * width:,} pixels valid from "
+        f"{pano.num_points:,} points; dropped {pano.num_dropped_fov:,} outside the FOV, "
+        f"{pano.num_dropped_origin:,} at the origin, {pano.num_dropped_nonfinite:,} not finite; "
+        f"rows: {pano.row_mode}{note} -> {out_dir}"
+    )

@@ -1,0 +1,250 @@
+"""Spherical projection of a LiDAR scan to range / intensity / height panoramas (docs/conventions.md).
+
+Rows come from the elevation (`rows="elevation"`, the formula of record) or from the laser ring the
+scan order reveals (`rows="ring"`, scan unfolding); columns always come from the azimuth. Points
+outside the vertical FOV, at the origin or not finite are dropped and counted, never clamped. The
+nearest point wins a pixel; among equal ranges, the lower point index.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from mf360.projection.pixels import column_of_yaw, pixel_ids, yaw_rad
+from mf360.projection.rings import unfold_rings
+
+RowMode = Literal["elevation", "ring"]
+_EMPTY_KEY = np.iinfo(np.uint64).max
+
+
+@dataclass(frozen=True, eq=False)
+class Panorama:
+    """One scan as H x W panoramas in physical units; row 0 is the highest elevation.
+
+    Attributes:
+        range_m: (H, W) float32 3-D range of the winning point in metres, 0 where empty.
+        intensity: (H, W) float32 intensity of the winning point as recorded, 0 where empty.
+        height_m: (H, W) float32 z of the winning point in metres (Velodyne frame), 0 where empty.
+        index: (H, W) int32 index of the winning point in the input scan, -1 where empty.
+        valid: (H, W) bool, True where a point landed.
+        num_points: number of input points.
+        num_dropped_fov: points outside the vertical FOV (elevation rows only; 0 in ring mode).
+        num_dropped_origin: points at the origin (r == 0).
+        num_dropped_nonfinite: points with a NaN or infinite value (or a range beyond float32).
+        row_mode: rows actually used, "elevation" or "ring".
+        note: why ring rows fell back to elevation rows; empty otherwise.
+    """
+
+    range_m: np.ndarray
+    intensity: np.ndarray
+    height_m: np.ndarray
+    index: np.ndarray
+    valid: np.ndarray
+    num_points: int
+    num_dropped_fov: int
+    num_dropped_origin: int
+    num_dropped_nonfinite: int
+    row_mode: RowMode
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        shape = self.valid.shape
+        for name in ("range_m", "intensity", "height_m", "index"):
+            if getattr(self, name).shape != shape:
+                raise ValueError(
+                    f"Panorama.{name} has shape {getattr(self, name).shape}, valid has {shape}"
+                )
+
+    @property
+    def num_dropped(self) -> int:
+        """Points dropped for any reason (FOV + origin + non-finite); occluded points are not dropped."""
+        return self.num_dropped_fov + self.num_dropped_origin + self.num_dropped_nonfinite
+
+
+@dataclass(frozen=True)
+class SphericalProjection:
+    """Projection of a scan to an H x W panorama.
+
+    Attributes:
+        height: panorama rows H.
+        width: panorama columns W; column W / 2 looks forward (+x), column 0 straight back.
+        fov_up_deg: elevation of the top edge of row 0, in degrees.
+        fov_down_deg: elevation of the bottom edge of row H - 1, in degrees.
+        rows: "elevation" (row from pitch) or "ring" (row from the laser ring in scan order, falling
+            back to elevation rows when the scan does not show exactly `height` rings).
+    """
+
+    height: int = 64
+    width: int = 1024
+    fov_up_deg: float = 3.0
+    fov_down_deg: float = -25.0
+    rows: RowMode = "elevation"
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.height * self.width > np.iinfo(np.int32).max:
+            raise ValueError(f"{self.height} x {self.width} pixels do not fit int32 pixel ids")
+        up, down = self.fov_up_deg, self.fov_down_deg
+        if not (math.isfinite(up) and math.isfinite(down) and -90.0 <= down < up <= 90.0):
+            raise ValueError(
+                f"need -90 <= fov_down_deg < fov_up_deg <= 90, got fov_up_deg={up!r}, fov_down_deg={down!r}"
+            )
+        if self.rows not in ("elevation", "ring"):
+            raise ValueError(f"rows must be 'elevation' or 'ring', got {self.rows!r}")
+
+    @property
+    def fov_up_rad(self) -> float:
+        return math.radians(self.fov_up_deg)
+
+    @property
+    def fov_down_rad(self) -> float:
+        return math.radians(self.fov_down_deg)
+
+    def project(self, points: np.ndarray) -> Panorama:
+        """Project a scan; the result equals the float64 formula exactly (see `pixels.pixel_ids`).
+
+        Args:
+            points: (N, 4) float32 x, y, z, intensity in the Velodyne frame (other real dtypes are
+                cast to float32 first), in the order the scan stores them (ring mode needs it).
+        Returns:
+            The panorama; `index` maps each pixel back to its point.
+        """
+        points = _as_points(points)
+        n, h, w = points.shape[0], self.height, self.width
+        x, y, z, intensity = points.T  # (N,) strided views
+        range_m = _range_m(x, y, z)
+        if n and range_m.min() > 0 and range_m.max() < np.inf and np.isfinite(intensity).all():
+            num_nonfinite = num_origin = 0  # the common case: no copies
+            point_index = np.arange(n, dtype=np.uint64)
+        else:  # min() / max() are NaN if any value is
+            finite = np.isfinite(range_m) & np.isfinite(intensity)
+            num_nonfinite = n - int(np.count_nonzero(finite))
+            num_origin = int(np.count_nonzero(range_m == 0))
+            kept = np.flatnonzero(finite & (range_m != 0))
+            x, y, z, range_m = (np.take(a, kept) for a in (x, y, z, range_m))
+            point_index = kept.astype(np.uint64)
+
+        pix, row_mode, note = None, "elevation", ""
+        if self.rows == "ring":
+            pix, note = self._ring_pixels(x, y, z, range_m)
+            row_mode = "ring" if pix is not None else "elevation"
+        if pix is None:
+            pix = pixel_ids(x, y, z, range_m, h, w, self.fov_up_rad, self.fov_down_rad)
+        num_fov = int(np.count_nonzero(pix < 0))
+
+        # Nearest wins, ties to the lower index: minimise (float32 range bits, index) packed in a
+        # uint64 (bits of a positive float32 sort like the value). The last slot collects pix == -1.
+        key = range_m.view(np.uint32).astype(np.uint64)
+        key <<= 32
+        key |= point_index
+        best = np.full(h * w + 1, _EMPTY_KEY, dtype=np.uint64)
+        np.minimum.at(best, pix, key)
+        best = best[:-1].reshape(h, w)
+        empty = best == _EMPTY_KEY
+        index = (best & 0xFFFFFFFF).astype(np.uint32).view(np.int32)  # empty -> 0xFFFFFFFF = -1
+        channels = [(best >> 32).astype(np.uint32).view(np.float32)]
+        if n:
+            # index -1 reads the last point; overwritten below. np.take: fast 1-D gathers.
+            channels += [np.take(intensity, index), np.take(points[:, 2], index)]
+        else:
+            channels += [np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)]
+        for channel in channels:
+            channel[empty] = 0.0
+        return Panorama(
+            range_m=channels[0],
+            intensity=channels[1],
+            height_m=channels[2],
+            index=index,
+            valid=~empty,
+            num_points=n,
+            num_dropped_fov=num_fov,
+            num_dropped_origin=num_origin,
+            num_dropped_nonfinite=num_nonfinite,
+            row_mode=row_mode,
+            note=note,
+        )
+
+    def _ring_pixels(
+        self, x: np.ndarray, y: np.ndarray, z: np.ndarray, range_m: np.ndarray
+    ) -> tuple[np.ndarray | None, str]:
+        """Pixel ids with row = laser ring (row 0 the highest), or (None, why not)."""
+        yaw = yaw_rad(x, y)
+        sin_pitch = z.astype(np.float64) / range_m
+        ring, reason = unfold_rings(yaw, sin_pitch, self.height)
+        if ring is not None and ring[-1] + 1 != self.height:
+            ring, reason = None, f"found {ring[-1] + 1} rings, expected {self.height}"
+        if ring is None:
+            return None, f"ring rows unavailable: {reason}; rows from elevation"
+        mean_sin_pitch = np.bincount(ring, weights=sin_pitch) / np.bincount(ring)
+        if mean_sin_pitch[0] < mean_sin_pitch[-1]:  # scan stored bottom laser first
+            ring = self.height - 1 - ring
+        return (ring * self.width + column_of_yaw(yaw, self.width)).astype(np.int32), ""
+
+    def unproject(self, panorama: Panorama) -> np.ndarray:
+        """Points back from an elevation-row panorama: stored range along each pixel centre's direction.
+
+        This is what a reconstructed panorama (no point indices) allows. The pixel centre is
+        yaw = pi * (2 (col + 0.5) / W - 1), pitch = fov_up - (row + 0.5) * fov / H, so a point is
+        recovered within range * (pi / W + fov / (2 H)) of where it was; `height_m` is not used.
+
+        Args:
+            panorama: a panorama of this projection's size with `row_mode == "elevation"`.
+        Returns:
+            (M, 4) float32 x, y, z, intensity in the Velodyne frame, valid pixels in row-major order.
+        """
+        if panorama.row_mode != "elevation":
+            raise ValueError(
+                "unproject needs elevation rows; a ring-row panorama has no fixed pitch per row"
+            )
+        if panorama.valid.shape != (self.height, self.width):
+            raise ValueError(
+                f"panorama is {panorama.valid.shape}, this projection is {(self.height, self.width)}"
+            )
+        row, col = np.nonzero(panorama.valid)
+        r = panorama.range_m[row, col].astype(np.float64)
+        yaw = np.pi * (2.0 * (col + 0.5) / self.width - 1.0)
+        fov = self.fov_up_rad - self.fov_down_rad
+        pitch = self.fov_up_rad - (row + 0.5) * fov / self.height
+        out = np.empty((row.size, 4), dtype=np.float32)
+        out[:, 0] = r * np.cos(pitch) * np.cos(yaw)
+        out[:, 1] = -r * np.cos(pitch) * np.sin(yaw)  # yaw = -atan2(y, x)
+        out[:, 2] = r * np.sin(pitch)
+        out[:, 3] = panorama.intensity[row, col]
+        return out
+
+
+def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N,) float32 3-D range: float32(sqrt(x^2 + y^2 + z^2)) evaluated in float64.
+
+    Squares of float32 values are exact in float64 and cannot overflow; a range beyond float32
+    becomes inf and the point counts as non-finite.
+    """
+    acc = x.astype(np.float64)
+    acc *= acc
+    for c in (y, z):
+        c64 = c.astype(np.float64)
+        c64 *= c64
+        acc += c64
+    np.sqrt(acc, out=acc)
+    with np.errstate(over="ignore"):
+        return acc.astype(np.float32)
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    """Check a scan's shape and dtype; returns (N, 4) float32."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise ValueError(f"points must be (N, 4) x, y, z, intensity, got shape {points.shape}")
+    if points.dtype.kind not in "fiu":
+        raise ValueError(f"points must be real numbers, got dtype {points.dtype}")
+    if points.shape[0] > np.iinfo(np.int32).max:
+        raise ValueError(f"{points.shape[0]} points exceed int32 point indices")
+    return points.astype(np.float32, copy=False)
