@@ -16,6 +16,11 @@ from mf360 import __version__
 # name -> (module under mf360.cli, one-line help shown by `mf360 --help`)
 COMMANDS: dict[str, tuple[str, str]] = {
     "project": ("project", "Project one LiDAR scan to range / intensity / height panoramas."),
+    "convert": ("convert", "Convert a KITTI-360 root into Parquet shards (parallel, resumable)."),
+    "inspect": ("inspect", "Summarise a converted dataset from its manifest."),
+    "merge": ("merge", "Join datasets converted in sequence partitions."),
+    "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
+    "evaluate": ("evaluate", "MS-SSIM with / without camera features and errors in metres."),
 }
 
 

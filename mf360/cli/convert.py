@@ -1,0 +1,171 @@
+"""`mf360 convert KITTI360_ROOT OUT_DIR`."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+
+def _csv(value: str | None) -> tuple[str, ...]:
+    if not value:
+        return ()
+    return tuple(_sequence_name(v.strip()) for v in value.split(",") if v.strip())
+
+
+def _sequence_name(value: str) -> str:
+    # Accept "3", "0003" or the full folder name.
+    from mf360.kitti360.layout import sequence_name
+
+    return sequence_name(int(value)) if value.isdigit() else value
+
+
+@click.command(context_settings={"show_default": True})
+@click.argument("root", type=click.Path(path_type=Path, file_okay=False))
+@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--height", default=64, help="Panorama rows.")
+@click.option("--width", default=1024, help="Panorama columns.")
+@click.option("--fov-up-deg", default=3.0, help="Elevation of the panorama's top edge.")
+@click.option("--fov-down-deg", default=-25.0, help="Elevation of the panorama's bottom edge.")
+@click.option(
+    "--rows",
+    type=click.Choice(["elevation", "ring"]),
+    default="elevation",
+    help="Row from elevation, or one row per laser ring.",
+)
+@click.option(
+    "--camera-mode",
+    type=click.Choice(["crop", "panorama"]),
+    default="crop",
+    help="crop: FOV-matched fish-eye bands side by side; panorama: fish-eyes resampled onto the panorama grid.",
+)
+@click.option(
+    "--camera-scale",
+    default=1,
+    help="Camera resolution as a multiple of the panorama's (panorama mode).",
+)
+@click.option(
+    "--assumed-depth-m",
+    default=10.0,
+    help="Fixed depth used to place panorama rays in the cameras (never the scan).",
+)
+@click.option(
+    "--ego-masks",
+    "ego_mask_dir",
+    type=click.Path(path_type=Path, file_okay=False, exists=True),
+    default=None,
+    help="Folder with image_02/image_03 ego-car masks (.png or .npy, non-zero = car body).",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["paper", "sequences"]),
+    default="paper",
+    help="paper: val drawn at random from training sequences, test = KITTI-360 test sequences; sequences: explicit lists.",
+)
+@click.option(
+    "--val-fraction",
+    default=6 / 76,
+    help="Share of training-sequence frames drawn into val (paper split).",
+)
+@click.option(
+    "--train",
+    "train_seqs",
+    default=None,
+    help="Comma-separated train sequences (with --split sequences), e.g. 0,2,3.",
+)
+@click.option(
+    "--val",
+    "val_seqs",
+    default=None,
+    help="Comma-separated val sequences (with --split sequences).",
+)
+@click.option(
+    "--test",
+    "test_seqs",
+    default=None,
+    help="Comma-separated test sequences (with --split sequences).",
+)
+@click.option(
+    "--sequences",
+    "only",
+    default=None,
+    help="Convert only these sequences (to partition a big job; join with `mf360 merge`).",
+)
+@click.option("--seed", default=0, help="Seed of the val draw.")
+@click.option("--rows-per-shard", default=256, help="Frames per shard (~150 MB at 64 x 1024).")
+@click.option(
+    "--row-group-size",
+    default=16,
+    help="Frames per Parquet row group (the unit of streaming and sharding).",
+)
+@click.option(
+    "--workers",
+    default=os.cpu_count() or 1,
+    show_default="all cores",
+    help="Parallel worker processes; the output does not depend on it.",
+)
+@click.option("--strict", is_flag=True, help="Exit non-zero when any frame was skipped.")
+@click.option(
+    "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."
+)
+def command(
+    root: Path,
+    out_dir: Path,
+    train_seqs: str | None,
+    val_seqs: str | None,
+    test_seqs: str | None,
+    only: str | None,
+    **options: object,
+) -> None:
+    """Convert a KITTI-360 root into Parquet shards of panoramas and matched camera images.
+
+    Writes OUT_DIR/<split>/shard-NNNNN.parquet and OUT_DIR/manifest.json. Interrupt it at any time:
+    running the same command again keeps the finished shards and does the rest.
+
+    \b
+    Examples:
+      mf360 convert /data/KITTI-360 shards/
+      mf360 convert world/ shards/ --camera-mode panorama --camera-scale 2 --workers 8
+      mf360 convert /data/KITTI-360 part0/ --sequences 0,2    # one partition of a big job
+    """
+    from tqdm import tqdm
+
+    from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion
+
+    config = ConvertConfig(
+        root=root,
+        out_dir=out_dir,
+        train_sequences=_csv(train_seqs),
+        val_sequences=_csv(val_seqs),
+        test_sequences=_csv(test_seqs),
+        sequences=_csv(only),
+        **options,  # type: ignore[arg-type]
+    )
+    if config.split == "sequences" and not (
+        config.train_sequences or config.val_sequences or config.test_sequences
+    ):
+        raise click.UsageError("--split sequences needs at least one of --train, --val, --test")
+    bars: list[tqdm] = []
+
+    def on_plan(todo: int, done: int) -> None:
+        if done:
+            click.echo(f"resuming: {done} frames are already in finished shards", err=True)
+        bars.append(tqdm(total=todo, unit="frame", desc="convert", dynamic_ncols=True))
+
+    try:
+        result = run_conversion(config, on_frame=lambda: bars[0].update(1), on_plan=on_plan)
+    except ConvertError as err:
+        raise click.ClickException(str(err)) from None
+    finally:
+        for bar in bars:
+            bar.close()
+    from mf360.cli.inspect import summary_table
+
+    click.echo(summary_table(result.manifest, out_dir))
+    if result.skipped:
+        click.echo(
+            f"{len(result.skipped)} frame(s) skipped; reasons are in {out_dir / 'manifest.json'} under 'skipped'."
+        )
+        if config.strict:
+            raise SystemExit(1)

@@ -1,0 +1,541 @@
+"""`mf360 convert`: a KITTI-360 root -> Parquet shards + manifest.json (parallel, resumable, deterministic).
+
+How it stays deterministic and resumable:
+- The plan (which frame goes to which split and shard) is a pure function of the dataset listing and
+  the options. A frame's split is drawn from a hash of (seed, sequence, frame), so converting
+  sequences in separate jobs gives the same split as one job.
+- Workers only compute rows; the parent writes them in plan order, so bytes do not depend on
+  `--workers`. Each shard is written under a temporary name and renamed when complete.
+- After every shard, `manifest.json` (with `"complete": false`) records it with its checksum, its
+  skipped frames and its statistics sums. A rerun keeps every recorded shard whose file still has
+  that checksum and redoes the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import multiprocessing as mp
+import os
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mf360 import __version__
+from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
+from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root, open_root
+from mf360.shards.manifest import (
+    MANIFEST_NAME,
+    SPLITS,
+    ChannelSums,
+    read_manifest,
+    stats_from_sums,
+    write_manifest,
+)
+from mf360.shards.record import (
+    LIDAR_CHANNELS,
+    SCHEMA_VERSION,
+    FrameRecord,
+    TensorSpec,
+    tensor_specs,
+)
+from mf360.shards.writer import ShardWriter, sha256_file
+
+# Options that change no byte of the output, so a resumed job may use other values.
+_RUNTIME_OPTIONS = ("workers", "strict", "overwrite")
+
+
+class ConvertError(RuntimeError):
+    """The conversion cannot start or continue (bad root, changed options, ...); names the path."""
+
+
+@dataclass(frozen=True)
+class ConvertConfig:
+    """Every option of a conversion. All but `workers`, `strict`, `overwrite` are recorded and checked on resume."""
+
+    root: Path
+    out_dir: Path
+    height: int = 64
+    width: int = 1024
+    fov_up_deg: float = 3.0
+    fov_down_deg: float = -25.0
+    rows: str = "elevation"
+    camera_mode: str = "crop"
+    camera_scale: int = 1
+    assumed_depth_m: float = 10.0
+    ego_mask_dir: Path | None = None
+    split: str = "paper"
+    val_fraction: float = 6 / 76
+    train_sequences: tuple[str, ...] = ()
+    val_sequences: tuple[str, ...] = ()
+    test_sequences: tuple[str, ...] = ()
+    sequences: tuple[str, ...] = ()  # convert only these (a partition of a bigger job); empty = all
+    seed: int = 0
+    rows_per_shard: int = 256
+    row_group_size: int = 16
+    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    strict: bool = False
+    overwrite: bool = False
+
+    def recorded_options(self) -> dict[str, Any]:
+        """The options that define the output, as JSON-able values."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            if f.name in _RUNTIME_OPTIONS or f.name in ("root", "out_dir"):
+                continue
+            value = getattr(self, f.name)
+            out[f.name] = (
+                list(value)
+                if isinstance(value, tuple)
+                else (str(value) if isinstance(value, Path) else value)
+            )
+        return out
+
+
+@dataclass(frozen=True)
+class Skip:
+    """A frame that was not converted, and why."""
+
+    sequence: str
+    frame: int
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"sequence": self.sequence, "frame": self.frame, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class PlannedShard:
+    split: str
+    index: int
+    frames: tuple[FrameRef, ...]
+
+    @property
+    def file(self) -> str:
+        return f"{self.split}/shard-{self.index:05d}.parquet"
+
+
+@dataclass(frozen=True)
+class Plan:
+    shards: tuple[PlannedShard, ...]
+    skipped: tuple[Skip, ...]  # dataset-listing problems: unpaired frames, missing timestamps
+    num_frames: int
+
+
+def val_draw(seed: int, sequence: str, frame: int) -> float:
+    """A uniform number in [0, 1) fixed by (seed, sequence, frame), independent of any other frame."""
+    digest = hashlib.blake2b(f"{seed}/{sequence}/{frame}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") / 2**64
+
+
+def assign_split(config: ConvertConfig, sequence: str, frame: int) -> str | None:
+    """The split of one frame; None when an explicit `--split sequences` list leaves it out."""
+    if config.split == "paper":
+        if sequence in TEST_SEQUENCES:
+            return "test"
+        return "val" if val_draw(config.seed, sequence, frame) < config.val_fraction else "train"
+    for name, members in (
+        ("train", config.train_sequences),
+        ("val", config.val_sequences),
+        ("test", config.test_sequences),
+    ):
+        if sequence in members:
+            return name
+    return None
+
+
+def make_plan(config: ConvertConfig, dataset: Kitti360Root) -> Plan:
+    """Pair every frame, give it a split, and cut each split into shards of `rows_per_shard` frames."""
+    sequences = dataset.sequences()
+    if config.sequences:
+        unknown = sorted(set(config.sequences) - set(sequences))
+        if unknown:
+            raise ConvertError(f"{dataset.root}: sequence(s) not found: {', '.join(unknown)}")
+        sequences = [s for s in sequences if s in config.sequences]
+    by_split: dict[str, list[FrameRef]] = {s: [] for s in SPLITS}
+    skipped: list[Skip] = []
+    for sequence in sequences:
+        pairing = dataset.pair_frames(sequence)
+        skipped.extend(Skip(u.sequence, u.frame, u.reason) for u in pairing.unpaired)
+        for ref in pairing.frames:
+            split = assign_split(config, sequence, ref.frame)
+            if split is None:
+                continue
+            if ref.timestamp_ns < 0:
+                stamps = ref.scan_path.parent.parent / "timestamps.txt"
+                skipped.append(
+                    Skip(
+                        sequence,
+                        ref.frame,
+                        f"no timestamp for this frame in {stamps} (line {ref.frame + 1})",
+                    )
+                )
+                continue
+            by_split[split].append(ref)
+    shards = []
+    for split in SPLITS:
+        refs = by_split[split]
+        for i in range(0, len(refs), config.rows_per_shard):
+            shards.append(
+                PlannedShard(
+                    split, i // config.rows_per_shard, tuple(refs[i : i + config.rows_per_shard])
+                )
+            )
+    return Plan(tuple(shards), tuple(skipped), sum(len(v) for v in by_split.values()))
+
+
+# --- per-frame work (runs in the worker processes) -------------------------------------------
+
+
+class FrameConverter:
+    """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once per worker process."""
+
+    def __init__(self, config: ConvertConfig, calib: Calibration) -> None:
+        from mf360.fisheye.matching import build_matcher
+        from mf360.projection.spherical import SphericalProjection
+
+        self.config = config
+        self.calib = calib
+        self.projection = SphericalProjection(
+            height=config.height,
+            width=config.width,
+            fov_up_deg=config.fov_up_deg,
+            fov_down_deg=config.fov_down_deg,
+            rows=config.rows,
+        )
+        self.matcher = build_matcher(
+            config.camera_mode,
+            calib,
+            height=config.height,
+            width=config.width,
+            fov_up_deg=config.fov_up_deg,
+            fov_down_deg=config.fov_down_deg,
+            scale=config.camera_scale,
+            ego_masks=load_ego_masks(config.ego_mask_dir, calib),
+            assumed_depth_m=config.assumed_depth_m,
+        )
+        self.image_sizes = {k: (calib.fisheye[k].height, calib.fisheye[k].width) for k in (2, 3)}
+
+    def camera_shape(self) -> tuple[int, int]:
+        blank = {k: np.zeros((*self.image_sizes[k], 3), np.uint8) for k in (2, 3)}
+        camera, _ = self.matcher.apply(blank[2], blank[3])
+        return camera.shape[0], camera.shape[1]
+
+    def _read_image(self, path: Path, k: int) -> np.ndarray:
+        import cv2
+
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FrameError(f"{path}: cannot decode the image (missing, empty or corrupt PNG)")
+        if image.shape[:2] != self.image_sizes[k]:
+            raise FrameError(
+                f"{path}: image is {image.shape[1]}x{image.shape[0]}, calibration image_{k:02d}.yaml says {self.image_sizes[k][1]}x{self.image_sizes[k][0]}"
+            )
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
+        from mf360.kitti360.scan import ScanError, read_scan
+
+        try:
+            points = read_scan(ref.scan_path)
+            if points.shape[0] == 0:
+                raise FrameError(f"{ref.scan_path}: the scan is empty")
+            pano = self.projection.project(points)
+            if not pano.valid.any():
+                raise FrameError(
+                    f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
+                )
+            camera, camera_valid = self.matcher.apply(
+                self._read_image(ref.image_02_path, 2), self._read_image(ref.image_03_path, 3)
+            )
+        except (ScanError, FrameError) as err:
+            return Skip(ref.sequence, ref.frame, str(err))
+        root = self.config.root
+        return FrameRecord(
+            sequence=ref.sequence,
+            frame=ref.frame,
+            timestamp_ns=ref.timestamp_ns,
+            split=split,
+            range_m=pano.range_m,
+            intensity=pano.intensity,
+            height_m=pano.height_m,
+            num_valid=int(pano.valid.sum()),
+            num_points=int(pano.num_points),
+            num_dropped=int(pano.num_dropped),
+            camera=camera,
+            camera_valid=camera_valid.astype(np.uint8),
+            scan_file=ref.scan_path.relative_to(root).as_posix(),
+            image_02_file=ref.image_02_path.relative_to(root).as_posix(),
+            image_03_file=ref.image_03_path.relative_to(root).as_posix(),
+        )
+
+
+class FrameError(ValueError):
+    """A frame-level problem: the frame is skipped and the reason recorded."""
+
+
+def load_ego_masks(mask_dir: Path | None, calib: Calibration) -> dict[int, np.ndarray] | None:
+    """Optional ego-car masks `image_02.png|npy`, `image_03.png|npy` (True/non-zero = car body)."""
+    if mask_dir is None:
+        return None
+    import cv2
+
+    masks = {}
+    for k in (2, 3):
+        candidates = [
+            mask_dir / f"{stem}{ext}"
+            for stem in (f"image_{k:02d}", f"ego_mask_image_{k:02d}")
+            for ext in (".npy", ".png")
+        ]
+        path = next((p for p in candidates if p.is_file()), None)
+        if path is None:
+            raise ConvertError(
+                f"{mask_dir}: no ego mask for image_{k:02d} (expected image_{k:02d}.png or .npy)"
+            )
+        mask = (
+            np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        )
+        if mask is None:
+            raise ConvertError(f"{path}: cannot read the ego mask")
+        intr = calib.fisheye[k]
+        if mask.shape != (intr.height, intr.width):
+            raise ConvertError(
+                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {intr.width}x{intr.height}"
+            )
+        masks[k] = mask.astype(bool)
+    return masks
+
+
+_WORKER: FrameConverter | None = None
+
+
+def _init_worker(converter: FrameConverter) -> None:
+    global _WORKER
+    _WORKER = converter
+
+
+def _work(task: tuple[FrameRef, str]) -> FrameRecord | Skip:
+    assert _WORKER is not None
+    return _WORKER(*task)
+
+
+# --- the driver ---------------------------------------------------------------------------------
+
+
+@dataclass
+class ConvertResult:
+    manifest: dict[str, Any]
+    shards_written: int
+    shards_kept: int
+    skipped: list[Skip]
+
+
+def _bounded(tasks: list[Any], window: threading.Semaphore) -> Iterator[Any]:
+    # Pool.imap reads its input eagerly; the semaphore keeps only `window` frames in flight, so
+    # memory stays bounded however many frames the dataset has.
+    for task in tasks:
+        window.acquire()
+        yield task
+
+
+def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
+    lidar = ChannelSums.zeros(len(LIDAR_CHANNELS))
+    valid = record.range_m > 0
+    lidar.add(np.stack([getattr(record, c) for c in LIDAR_CHANNELS]), valid)
+    camera = ChannelSums.zeros(3)
+    camera.add(np.moveaxis(record.camera, -1, 0), record.camera_valid.astype(bool))
+    return lidar, camera
+
+
+def _reusable(out_dir: Path, previous: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """Shards recorded by an earlier run whose files are intact (checksum verified)."""
+    if previous is None:
+        return {}
+    keep = {}
+    for split in previous.get("splits", {}).values():
+        for entry in split["shards"]:
+            path = out_dir / entry["file"]
+            if (
+                path.is_file()
+                and path.stat().st_size == entry["bytes"]
+                and sha256_file(path) == entry["sha256"]
+            ):
+                keep[entry["file"]] = entry
+    return keep
+
+
+def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | None:
+    if not (out_dir / MANIFEST_NAME).exists():
+        return None
+    try:
+        previous = read_manifest(out_dir)
+    except ValueError as err:
+        if config.overwrite:
+            return None
+        raise ConvertError(f"{err}; pass --overwrite to replace the dataset") from None
+    if config.overwrite:
+        return None
+    old, new = previous.get("options", {}), config.recorded_options()
+    changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    if changed or previous.get("source_root") != str(config.root.resolve()):
+        what = (
+            ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
+            or "the source root"
+        )
+        raise ConvertError(
+            f"{out_dir} holds a conversion made with other options ({what}); pass --overwrite to replace it"
+        )
+    return previous
+
+
+def run_conversion(
+    config: ConvertConfig,
+    on_frame: Callable[[], None] | None = None,
+    on_plan: Callable[[int, int], None] | None = None,
+) -> ConvertResult:
+    """Convert `config.root` into `config.out_dir`; resumes an interrupted run of the same options.
+
+    Args:
+        config: every option.
+        on_frame: called once per frame finished (converted or skipped), for progress bars.
+        on_plan: called once with (frames to do now, frames already done in kept shards).
+    """
+    try:
+        dataset = open_root(config.root)
+        calib = load_calibration(dataset.calibration_dir)
+    except (CalibrationError, ValueError) as err:
+        raise ConvertError(str(err)) from None
+    out_dir = config.out_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    previous = _check_previous(config, out_dir)
+    for stale in out_dir.glob("*/.shard-*.parquet.partial"):
+        stale.unlink()  # leftovers of a killed run; never valid
+    plan = make_plan(config, dataset)
+    if plan.num_frames == 0:
+        raise ConvertError(
+            f"{config.root}: no convertible frames (all unpaired, or no sequence in the chosen splits)"
+        )
+    keep = _reusable(out_dir, previous)
+    if config.overwrite:
+        planned_files = {s.file for s in plan.shards}
+        for old in out_dir.glob("*/shard-*.parquet"):
+            if old.relative_to(out_dir).as_posix() not in planned_files:
+                old.unlink()
+
+    probe = FrameConverter(config, calib)
+    cam_h, cam_w = probe.camera_shape()
+    specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    entries: dict[str, dict[str, Any]] = {
+        s.file: keep[s.file] for s in plan.shards if s.file in keep
+    }
+    todo = [s for s in plan.shards if s.file not in entries]
+    if on_plan:
+        on_plan(
+            sum(len(s.frames) for s in todo),
+            sum(len(s.frames) for s in plan.shards) - sum(len(s.frames) for s in todo),
+        )
+
+    def manifest(complete: bool) -> dict[str, Any]:
+        return _build_manifest(config, plan, specs, entries, complete)
+
+    write_manifest(out_dir, manifest(complete=False))
+    tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
+    window = threading.Semaphore(max(4, 4 * config.workers))
+    if config.workers > 1:
+        # The converter is built once here and sent to the workers: its camera matcher costs seconds.
+        pool = mp.get_context("spawn" if os.name == "nt" else "forkserver").Pool(
+            config.workers, _init_worker, (probe,)
+        )
+        results: Iterator[FrameRecord | Skip] = pool.imap(
+            _work, _bounded(tasks, window), chunksize=1
+        )
+    else:
+        pool = None
+        results = (probe(ref, split) for ref, split in _bounded(tasks, window))
+    # Shards carry the options that define their content; the partition (`sequences`) is left out
+    # so that partitioned jobs write the same bytes as one job.
+    content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
+    metadata = {"options": content_options, "mf360_version": __version__}
+    try:
+        for shard in todo:
+            writer = ShardWriter(out_dir / shard.file, specs, config.row_group_size, metadata)
+            lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+            skipped: list[Skip] = []
+            try:
+                for _ in shard.frames:
+                    result = next(results)
+                    window.release()
+                    if isinstance(result, Skip):
+                        skipped.append(result)
+                    else:
+                        writer.add(result)
+                        frame_lidar, frame_camera = _frame_sums(result)
+                        lidar, camera = lidar.merge(frame_lidar), camera.merge(frame_camera)
+                    if on_frame:
+                        on_frame()
+            except BaseException:
+                writer.abort()
+                raise
+            if writer.num_rows == 0:
+                writer.abort()
+                info = None
+            else:
+                info = writer.close(relative_to=out_dir).to_json()
+            entries[shard.file] = {
+                **(
+                    info
+                    or {"file": shard.file, "rows": 0, "row_groups": 0, "bytes": 0, "sha256": ""}
+                ),
+                "skipped": [s.to_json() for s in skipped],
+                "lidar_sums": lidar.to_json(),
+                "camera_sums": camera.to_json(),
+            }
+            write_manifest(out_dir, manifest(complete=False))
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    final = manifest(complete=True)
+    write_manifest(out_dir, final)
+    return ConvertResult(
+        final, len(todo), len(plan.shards) - len(todo), [Skip(**s) for s in final["skipped"]]
+    )
+
+
+def _build_manifest(
+    config: ConvertConfig,
+    plan: Plan,
+    specs: dict[str, TensorSpec],
+    entries: dict[str, dict[str, Any]],
+    complete: bool,
+) -> dict[str, Any]:
+    splits: dict[str, Any] = {}
+    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    skipped = [s.to_json() for s in plan.skipped]
+    for split in SPLITS:
+        shards = [entries[s.file] for s in plan.shards if s.split == split and s.file in entries]
+        for entry in shards:
+            skipped.extend(entry["skipped"])
+            if split == "train":
+                lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
+                camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
+        written = [e for e in shards if e["rows"] > 0]
+        splits[split] = {"frames": sum(e["rows"] for e in written), "shards": written}
+    skipped.sort(key=lambda s: (s["sequence"], s["frame"]))
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "mf360_version": __version__,
+        "source_root": str(config.root.resolve()),
+        "options": config.recorded_options(),
+        "tensors": {
+            name: {"shape": list(spec.shape), "dtype": spec.dtype} for name, spec in specs.items()
+        },
+        "splits": splits,
+        "stats": stats_from_sums(lidar, camera),
+        "skipped": skipped,
+        "complete": complete,
+    }

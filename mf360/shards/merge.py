@@ -1,0 +1,99 @@
+"""Join conversions of disjoint sequence partitions (`mf360 convert --sequences ...`) into one dataset.
+
+Each part must be complete and made with the same options apart from `sequences`. Shards are
+hard-linked (copied across file systems) into `OUT/<split>/shard-NNNNN.parquet`, numbered in the
+order of the parts' first sequence; their bytes and checksums are unchanged, and the normalisation
+statistics are recombined exactly from the per-shard sums.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from mf360.shards.manifest import (
+    SPLITS,
+    ChannelSums,
+    read_manifest,
+    stats_from_sums,
+    write_manifest,
+)
+from mf360.shards.record import LIDAR_CHANNELS
+
+
+class MergeError(ValueError):
+    """The parts cannot be joined; the message names the part."""
+
+
+def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
+    """Merge the converted datasets in `parts` into `out_dir`; returns the merged manifest."""
+    if not parts:
+        raise MergeError("nothing to merge: give at least one converted folder")
+    manifests = [(part, read_manifest(part)) for part in parts]
+    for part, manifest in manifests:
+        if not manifest.get("complete"):
+            raise MergeError(
+                f"{part}: conversion is incomplete; run its convert command again first"
+            )
+    base_part, base = manifests[0]
+    base_opts = {k: v for k, v in base["options"].items() if k != "sequences"}
+    seen: dict[str, Path] = {}
+    for part, manifest in manifests:
+        opts = {k: v for k, v in manifest["options"].items() if k != "sequences"}
+        if opts != base_opts or manifest["tensors"] != base["tensors"]:
+            diff = sorted(k for k in set(opts) | set(base_opts) if opts.get(k) != base_opts.get(k))
+            raise MergeError(
+                f"{part}: made with other options than {base_part} ({', '.join(diff) or 'tensor shapes'})"
+            )
+        for seq in _sequences(manifest):
+            if seq in seen:
+                raise MergeError(f"{part}: sequence {seq} is also in {seen[seq]}")
+            seen[seq] = part
+
+    manifests.sort(key=lambda pm: min(_sequences(pm[1]), default=""))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    splits: dict[str, Any] = {}
+    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    for split in SPLITS:
+        shards = []
+        for part, manifest in manifests:
+            for entry in manifest["splits"].get(split, {"shards": []})["shards"]:
+                name = f"{split}/shard-{len(shards):05d}.parquet"
+                _link(part / entry["file"], out_dir / name)
+                shards.append({**entry, "file": name})
+                if split == "train":
+                    lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
+                    camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
+        splits[split] = {"frames": sum(s["rows"] for s in shards), "shards": shards}
+    merged = {
+        **base,
+        "source_root": sorted({m["source_root"] for _, m in manifests})[0],
+        "options": {**base["options"], "sequences": sorted(seen)},
+        "merged_from": [str(p) for p, _ in manifests],
+        "splits": splits,
+        "stats": stats_from_sums(lidar, camera),
+        "skipped": sorted(
+            (s for _, m in manifests for s in m["skipped"]),
+            key=lambda s: (s["sequence"], s["frame"]),
+        ),
+        "complete": True,
+    }
+    write_manifest(out_dir, merged)
+    return merged
+
+
+def _sequences(manifest: dict[str, Any]) -> set[str]:
+    return set(manifest["options"].get("sequences") or []) or {"<all>"}
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.partial")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)

@@ -1,0 +1,119 @@
+"""Writing one Parquet shard atomically, row group by row group (bounded memory)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from mf360.shards.record import TENSOR_FIELDS, FrameRecord, TensorSpec, schema, to_table
+
+# Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
+# levels at a fraction of the write time; tensors skip dictionary encoding and min/max statistics,
+# which only cost space for multi-kB binary values.
+COMPRESSION = "zstd"
+COMPRESSION_LEVEL = 3
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """A finished shard as the manifest records it."""
+
+    file: str  # relative to the dataset folder
+    rows: int
+    row_groups: int
+    bytes: int
+    sha256: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "rows": self.rows,
+            "row_groups": self.row_groups,
+            "bytes": self.bytes,
+            "sha256": self.sha256,
+        }
+
+
+def sha256_file(path: str | os.PathLike[str], chunk_bytes: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk_bytes):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class ShardWriter:
+    """Append rows to `path` in row groups of `row_group_size`; the file appears only on `close()`.
+
+    Until then it lives under a temporary name beside `path`, so a reader (or a resumed job) never
+    sees a partial shard; `abort()` removes it.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        specs: dict[str, TensorSpec],
+        row_group_size: int,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.path = path
+        self.specs = specs
+        self.row_group_size = row_group_size
+        self.schema = schema(specs, metadata)
+        self.rows = 0
+        self.row_groups = 0
+        self._pending: list[FrameRecord] = []
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = path.with_name(f".{path.name}.partial")
+        self._writer = pq.ParquetWriter(
+            self._tmp,
+            self.schema,
+            compression=COMPRESSION,
+            compression_level=COMPRESSION_LEVEL,
+            use_dictionary=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
+            write_statistics=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
+        )
+
+    @property
+    def num_rows(self) -> int:
+        """Rows added so far, flushed or not."""
+        return self.rows + len(self._pending)
+
+    def add(self, record: FrameRecord) -> None:
+        self._pending.append(record)
+        if len(self._pending) >= self.row_group_size:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        table: pa.Table = to_table(self._pending, self.specs, self.schema)
+        self._writer.write_table(table, row_group_size=len(self._pending))
+        self.rows += len(self._pending)
+        self.row_groups += 1
+        self._pending = []
+
+    def close(self, relative_to: Path) -> ShardInfo:
+        """Finish the file, fsync it, rename it into place, and describe it."""
+        self._flush()
+        self._writer.close()
+        with open(self._tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        digest = sha256_file(self._tmp)
+        size = self._tmp.stat().st_size
+        os.replace(self._tmp, self.path)
+        return ShardInfo(
+            self.path.relative_to(relative_to).as_posix(), self.rows, self.row_groups, size, digest
+        )
+
+    def abort(self) -> None:
+        try:
+            self._writer.close()
+        finally:
+            self._tmp.unlink(missing_ok=True)
