@@ -315,6 +315,10 @@ _WORKER: FrameConverter | None = None
 
 def _init_worker(converter: FrameConverter) -> None:
     global _WORKER
+    import cv2
+
+    # One thread per worker process: the workers already use every core.
+    cv2.setNumThreads(1)
     _WORKER = converter
 
 
