@@ -1,0 +1,23 @@
+"""Training and evaluation of MaskedFusion360 on converted shards (torch).
+
+`config.TrainConfig` describes a run, `loop.train` runs it (DDP under torchrun, exact resume),
+`checkpoint` saves and checks weights-only checkpoints, `evaluate` scores a checkpoint with and
+without camera features, `metrics` holds MS-SSIM, physical errors and metrics.csv.
+"""
+
+from mf360.train.config import TrainConfig
+from mf360.train.distributed import DistContext
+from mf360.train.evaluate import EvalReport, evaluate_checkpoint
+from mf360.train.loop import StepLog, TrainError, TrainHooks, TrainResult, train
+
+__all__ = [
+    "DistContext",
+    "EvalReport",
+    "StepLog",
+    "TrainConfig",
+    "TrainError",
+    "TrainHooks",
+    "TrainResult",
+    "evaluate_checkpoint",
+    "train",
+]

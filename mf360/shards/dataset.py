@@ -1,0 +1,422 @@
+"""Streaming one split of converted shards as batches of tensors (a torch `IterableDataset`).
+
+Sample ids number the rows of a split 0 .. N-1 in manifest shard order. The unit of sharding is
+the Parquet row group:
+
+- Per epoch, the split's row groups are permuted by `default_rng([seed, epoch])` (the same in every
+  process) and dealt to S = world_size x max(num_workers, 1) streams, each to the stream with the
+  fewest rows so far, so every row group is read by exactly one DataLoader worker of one rank.
+- A stream reads its row groups in that order through a bounded shuffle buffer of `shuffle_buffer`
+  rows (`default_rng([seed, epoch, stream])`) and cuts the result into batches. With `drop_last`
+  every stream yields the same number of batches, the minimum over streams, so every DDP rank
+  takes the same number of steps (uneven ranks hang DDP); the few rows left over change per epoch.
+- A DataLoader visits its workers round-robin, so a rank's batch t comes from worker t % W. The
+  order of ids is computed first (no I/O); resuming after k batches of an epoch rotates the
+  workers and skips ids without reading row groups that hold only skipped rows.
+
+The whole stream is a pure function of (seed, epoch, world_size, num_workers, batch_size,
+shuffle_buffer) and the shards. Tensor columns go from Arrow buffers to numpy without Python
+per-row decoding (`column_to_numpy`), are copied once into a slot pool (the shuffle buffer) and
+gathered once into each batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from mf360.shards.manifest import manifest_specs, read_manifest, shard_paths
+from mf360.shards.record import LIDAR_CHANNELS, TensorSpec, column_to_numpy, read_specs
+
+TENSOR_COLUMNS = (*LIDAR_CHANNELS, "camera", "camera_valid")
+KEY_COLUMNS = ("sequence", "frame")
+
+
+class DataError(ValueError):
+    """A split cannot be streamed as asked (missing or inconsistent shards, too few rows); names the file."""
+
+
+@dataclass(frozen=True)
+class RowGroup:
+    """One Parquet row group of a split.
+
+    Attributes:
+        shard: index into `ShardDataset.paths`.
+        index: row group number within the shard.
+        rows: rows it holds.
+        first_id: sample id of its first row.
+    """
+
+    shard: int
+    index: int
+    rows: int
+    first_id: int
+
+
+def scan_row_groups(
+    root: str | Path, manifest: dict[str, Any], split: str
+) -> tuple[list[Path], list[RowGroup]]:
+    """Shard paths of `split` and their row groups, from the Parquet footers (no data read).
+
+    Each shard's schema must hold the manifest's tensor shapes and its row count must match the
+    manifest's entry.
+    """
+    paths = shard_paths(root, manifest, split)
+    entries = manifest["splits"][split]["shards"]
+    specs = manifest_specs(manifest)
+    groups: list[RowGroup] = []
+    first_id = 0
+    for shard, (path, entry) in enumerate(zip(paths, entries, strict=True)):
+        try:
+            meta = pq.read_metadata(path)
+            file_specs = read_specs(pq.read_schema(path))
+        except FileNotFoundError:
+            raise DataError(f"{path}: shard listed in the manifest is missing") from None
+        except OSError as err:
+            raise DataError(f"{path}: unreadable shard: {err}") from None
+        for name in TENSOR_COLUMNS:
+            if file_specs.get(name) != specs.get(name):
+                raise DataError(
+                    f"{path}: column {name} is {file_specs.get(name)}, the manifest says {specs.get(name)}"
+                )
+        if meta.num_rows != entry["rows"]:
+            raise DataError(f"{path}: {meta.num_rows} rows, the manifest says {entry['rows']}")
+        for index in range(meta.num_row_groups):
+            rows = meta.row_group(index).num_rows
+            if rows:
+                groups.append(RowGroup(shard, index, rows, first_id))
+                first_id += rows
+    return paths, groups
+
+
+def assign_row_groups(rows: np.ndarray, order: np.ndarray, streams: int) -> list[list[int]]:
+    """Deal row groups, taken in `order`, each to the stream with the fewest rows (ties: lowest).
+
+    Args:
+        rows: (G,) rows per row group.
+        order: (G,) permutation of row-group indices.
+        streams: number of streams S.
+
+    Returns:
+        S lists of row-group indices, each in reading order.
+    """
+    load = np.zeros(streams, dtype=np.int64)
+    out: list[list[int]] = [[] for _ in range(streams)]
+    for g in order.tolist():
+        s = int(np.argmin(load))
+        out[s].append(g)
+        load[s] += rows[g]
+    return out
+
+
+def shuffle_buffer_order(
+    id_blocks: list[np.ndarray], buffer_rows: int, rng: np.random.Generator
+) -> np.ndarray:
+    """The order in which a bounded shuffle buffer emits samples.
+
+    Blocks (a row group's ids each) enter the buffer in order; whenever it holds more than
+    `buffer_rows` ids, random ones leave it until it holds `buffer_rows`; at the end the rest leave
+    in random order. With `buffer_rows` = 0 each block is only permuted within itself.
+
+    Returns:
+        (sum of block sizes,) int64 ids.
+    """
+    out: list[np.ndarray] = []
+    buf = np.empty(0, dtype=np.int64)
+    for block in id_blocks:
+        buf = np.concatenate([buf, block])
+        excess = len(buf) - buffer_rows
+        if excess > 0:
+            pick = rng.choice(
+                len(buf), size=excess, replace=False
+            )  # random positions, random order
+            out.append(buf[pick])
+            buf = np.delete(buf, pick)
+    out.append(rng.permutation(buf))
+    return np.concatenate(out)
+
+
+class _SlotPool:
+    """Preallocated rows for loaded samples; grows by doubling when full (bounded by the buffer)."""
+
+    def __init__(self, specs: dict[str, TensorSpec], capacity: int) -> None:
+        self.specs = specs
+        self.capacity = 0
+        self.arrays: dict[str, np.ndarray] = {}
+        self.frames = np.zeros(0, dtype=np.int64)
+        self.sequences: list[str] = []
+        self.free: list[int] = []
+        self._grow(max(capacity, 1))
+
+    def _grow(self, capacity: int) -> None:
+        pano = self.specs[LIDAR_CHANNELS[0]]
+        shapes = {
+            "lidar": ((len(LIDAR_CHANNELS), *pano.shape), pano.dtype),
+            "camera": (self.specs["camera"].shape, self.specs["camera"].dtype),
+            "camera_valid": (self.specs["camera_valid"].shape, self.specs["camera_valid"].dtype),
+        }
+        for name, (shape, dtype) in shapes.items():
+            new = np.empty((capacity, *shape), dtype=dtype)
+            if name in self.arrays:
+                new[: self.capacity] = self.arrays[name]
+            self.arrays[name] = new
+        self.frames = np.concatenate(
+            [self.frames, np.zeros(capacity - self.capacity, dtype=np.int64)]
+        )
+        self.sequences.extend([""] * (capacity - self.capacity))
+        # Pop from the end: lowest slots first.
+        self.free = list(range(capacity - 1, self.capacity - 1, -1)) + self.free
+        self.capacity = capacity
+
+    def take(self, count: int) -> np.ndarray:
+        if count > len(self.free):
+            self._grow(max(2 * self.capacity, self.capacity + count))
+        slots = [self.free.pop() for _ in range(count)]
+        return np.asarray(slots, dtype=np.int64)
+
+    def release(self, slots: np.ndarray) -> None:
+        self.free.extend(reversed(slots.tolist()))
+
+
+class ShardDataset(IterableDataset):
+    """Batches of one split, for `DataLoader(dataset, batch_size=None, num_workers=num_workers)`.
+
+    Each item is a dict:
+        lidar: (B, 3, H, W) float32 range_m, intensity, height_m in physical units (0 = empty).
+        camera: (B, Hc, Wc, 3) uint8 RGB.
+        camera_valid: (B, Hc, Wc) uint8, 1 where a camera saw the pixel.
+        sample_id: (B,) int64 row of the split (manifest shard order).
+        frame: (B,) int64 frame id; sequence: list of B sequence names.
+
+    Normalise on the training device with `mf360.shards.normalize` (the uint8 camera stays small
+    in transit).
+
+    Args:
+        root: dataset folder (manifest.json + shards).
+        split: "train", "val" or "test".
+        batch_size: samples per batch B.
+        seed: seeds row-group order and shuffle buffer (with the epoch).
+        shuffle: permute row groups and shuffle through the buffer; off: shard order.
+        shuffle_buffer: rows the shuffle buffer holds (memory: about 1 MB per row at 64 x 1024).
+        drop_last: only full batches, the same count for every stream (training); off: every row
+            once, the last batch of a stream possibly smaller (evaluation).
+        rank, world_size: this process's DDP rank and the number of ranks.
+        num_workers: DataLoader workers this dataset will be iterated with (0: in-process).
+        manifest: the parsed manifest, if already read.
+        use_threads: let Arrow decompress with its thread pool (off: one core per stream).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        shuffle: bool = True,
+        shuffle_buffer: int = 64,
+        drop_last: bool = True,
+        rank: int = 0,
+        world_size: int = 1,
+        num_workers: int = 0,
+        manifest: dict[str, Any] | None = None,
+        use_threads: bool = False,
+    ) -> None:
+        super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
+        if shuffle_buffer < 0 or num_workers < 0:
+            raise ValueError("shuffle_buffer and num_workers must be >= 0")
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root) if manifest is None else manifest
+        self.split = split
+        self.specs = manifest_specs(self.manifest)
+        missing = [c for c in TENSOR_COLUMNS if c not in self.specs]
+        if missing:
+            raise DataError(f"{self.root}: manifest lists no tensor column(s) {missing}")
+        self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split)
+        self.batch_size = batch_size
+        self.seed = seed
+        self.shuffle = shuffle
+        self.shuffle_buffer = shuffle_buffer
+        self.drop_last = drop_last
+        self.rank = rank
+        self.world_size = world_size
+        self.num_workers = num_workers
+        self.use_threads = use_threads
+        self.epoch = 0
+        self.skip_batches = 0
+        self._rows = np.array([g.rows for g in self.row_groups], dtype=np.int64)
+        self._group_of_id = np.repeat(np.arange(len(self.row_groups)), self._rows)
+        if drop_last:
+            self.batches_in_epoch(0)  # fail early with a clear message
+
+    # -- the plan (no I/O) ------------------------------------------------------------------
+
+    @property
+    def num_samples(self) -> int:
+        """Rows in the split."""
+        return int(self._rows.sum())
+
+    @property
+    def streams_per_rank(self) -> int:
+        return max(self.num_workers, 1)
+
+    def set_epoch(self, epoch: int, skip_batches: int = 0) -> None:
+        """Select the epoch to stream next, resuming after `skip_batches` batches of this rank."""
+        if skip_batches < 0:
+            raise ValueError(f"skip_batches must be >= 0, got {skip_batches}")
+        self.epoch = int(epoch)
+        self.skip_batches = int(skip_batches)
+
+    def stream_groups(self, epoch: int) -> list[list[int]]:
+        """Row groups (indices into `row_groups`) of every stream s = rank * W + worker, in reading order."""
+        count = len(self.row_groups)
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, epoch]).permutation(count)
+        else:
+            order = np.arange(count)
+        return assign_row_groups(self._rows, order, self.world_size * self.streams_per_rank)
+
+    def _stream_ids(self, epoch: int, stream: int, groups: list[int]) -> np.ndarray:
+        blocks = [self.row_groups[g].first_id + np.arange(self.row_groups[g].rows) for g in groups]
+        if not blocks:
+            return np.zeros(0, dtype=np.int64)
+        if not self.shuffle:
+            return np.concatenate(blocks)
+        rng = np.random.default_rng([self.seed, epoch, stream])
+        return shuffle_buffer_order(blocks, self.shuffle_buffer, rng)
+
+    def batches_per_stream(self, epoch: int) -> int:
+        """With `drop_last`: batches every stream yields in `epoch`."""
+        groups = self.stream_groups(epoch)
+        return int(min(self._rows[g].sum() for g in groups) // self.batch_size)
+
+    def batches_in_epoch(self, epoch: int) -> int:
+        """Batches this rank yields in `epoch` (with `drop_last`, the same on every rank)."""
+        if not self.drop_last:
+            groups = self.stream_groups(epoch)
+            base = self.rank * self.streams_per_rank
+            return sum(
+                -(-int(self._rows[groups[s]].sum()) // self.batch_size)
+                for s in range(base, base + self.streams_per_rank)
+            )
+        per_stream = self.batches_per_stream(epoch)
+        if per_stream == 0:
+            streams = self.world_size * self.streams_per_rank
+            raise DataError(
+                f"{self.root}: split {self.split!r} has {self.num_samples} rows in {len(self.row_groups)} row "
+                f"group(s); dealt to {streams} stream(s) (world_size x workers) some stream gets fewer than "
+                f"batch_size={self.batch_size} rows. Use fewer workers or ranks, a smaller batch, or "
+                f"convert with smaller row groups."
+            )
+        return per_stream * self.streams_per_rank
+
+    def stream_batches(self, epoch: int, stream: int) -> tuple[list[int], list[np.ndarray]]:
+        """Row groups and batches (arrays of sample ids) of one stream in `epoch`."""
+        groups = self.stream_groups(epoch)[stream]
+        ids = self._stream_ids(epoch, stream, groups)
+        if self.drop_last:
+            count = self.batches_per_stream(epoch)
+            batches = list(ids[: count * self.batch_size].reshape(count, self.batch_size))
+        else:
+            batches = [ids[i : i + self.batch_size] for i in range(0, len(ids), self.batch_size)]
+        return groups, batches
+
+    # -- iteration ---------------------------------------------------------------------------
+
+    def _worker(self) -> int:
+        info = get_worker_info()
+        if info is None:
+            if self.num_workers > 1:
+                raise RuntimeError(
+                    f"this dataset was built for {self.num_workers} DataLoader workers but is iterated in-process"
+                )
+            return 0
+        if info.num_workers != self.streams_per_rank:
+            raise RuntimeError(
+                f"this dataset was built for num_workers={self.num_workers}, the DataLoader has {info.num_workers}"
+            )
+        return info.id
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        workers = self.streams_per_rank
+        k = self.skip_batches
+        # Batch t of the rank comes from worker t % W; after k batches worker w continues
+        # stream (w + k) % W so that the DataLoader's round-robin keeps the original order.
+        logical = (self._worker() + k) % workers
+        skip = (k - logical + workers - 1) // workers if k > logical else 0
+        groups, batches = self.stream_batches(self.epoch, self.rank * workers + logical)
+        yield from self._decode(groups, batches[skip:])
+
+    def _decode(self, groups: list[int], batches: list[np.ndarray]) -> Iterator[dict[str, Any]]:
+        if not batches:
+            return
+        total = self.num_samples
+        needed = np.zeros(total, dtype=bool)
+        needed[np.concatenate(batches)] = True
+        position = np.full(len(self.row_groups), -1, dtype=np.int64)
+        position[np.asarray(groups, dtype=np.int64)] = np.arange(len(groups))
+        slot_of_id = np.full(total, -1, dtype=np.int64)
+        pool = _SlotPool(self.specs, self.shuffle_buffer + self.batch_size + int(self._rows.max()))
+        files: dict[int, pq.ParquetFile] = {}
+        columns = [*TENSOR_COLUMNS, *KEY_COLUMNS]
+        next_pos = 0
+        try:
+            for batch in batches:
+                last = int(position[self._group_of_id[batch]].max())
+                while next_pos <= last:
+                    group = self.row_groups[groups[next_pos]]
+                    next_pos += 1
+                    ids = group.first_id + np.arange(group.rows)
+                    keep = needed[ids]
+                    if not keep.any():
+                        continue  # only skipped or dropped rows: never read
+                    if group.shard not in files:
+                        files[group.shard] = pq.ParquetFile(
+                            self.paths[group.shard], memory_map=True
+                        )
+                    table = files[group.shard].read_row_group(
+                        group.index, columns=columns, use_threads=self.use_threads
+                    )
+                    slots = pool.take(int(keep.sum()))
+                    rows = slice(None) if keep.all() else np.flatnonzero(keep)
+                    for c, name in enumerate(LIDAR_CHANNELS):
+                        pool.arrays["lidar"][slots, c] = column_to_numpy(
+                            table.column(name), self.specs[name]
+                        )[rows]
+                    for name in ("camera", "camera_valid"):
+                        pool.arrays[name][slots] = column_to_numpy(
+                            table.column(name), self.specs[name]
+                        )[rows]
+                    pool.frames[slots] = table.column("frame").to_numpy()[rows]
+                    sequences = table.column("sequence").to_pylist()
+                    for slot, row in zip(
+                        slots.tolist(), np.flatnonzero(keep).tolist(), strict=True
+                    ):
+                        pool.sequences[slot] = sequences[row]
+                    slot_of_id[ids[keep]] = slots
+                slots = slot_of_id[batch]
+                out = {
+                    # Fancy indexing copies: the batch owns its memory and the slots can be reused.
+                    "lidar": torch.from_numpy(pool.arrays["lidar"][slots]),
+                    "camera": torch.from_numpy(pool.arrays["camera"][slots]),
+                    "camera_valid": torch.from_numpy(pool.arrays["camera_valid"][slots]),
+                    "sample_id": torch.from_numpy(batch.astype(np.int64)),
+                    "frame": torch.from_numpy(pool.frames[slots]),
+                    "sequence": [pool.sequences[s] for s in slots.tolist()],
+                }
+                slot_of_id[batch] = -1
+                pool.release(slots)
+                yield out
+        finally:
+            files.clear()

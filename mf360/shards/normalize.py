@@ -1,0 +1,140 @@
+"""Normalisation of shard tensors for the model, and the inverse back to physical units (torch).
+
+LiDAR: ``(x - mean) / std`` per channel (`LIDAR_CHANNELS` order: range_m, intensity, height_m) with
+the manifest's statistics over the valid pixels of the train split; empty pixels (``range_m == 0``)
+become 0 after normalising and are reported by a validity mask. Camera: ``(x - mean) / std`` per RGB
+channel in 0..255 units; pixels no camera saw (``camera_valid == 0``) become 0. Every function works
+on batches and on whatever device its inputs live on (normalise on the GPU, not in the loader).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from mf360.shards.record import LIDAR_CHANNELS
+
+# A channel whose spread is (almost) zero is left unscaled rather than blown up.
+MIN_STD = 1e-6
+
+
+def _safe_std(value: float) -> float:
+    return float(value) if math.isfinite(value) and value > MIN_STD else 1.0
+
+
+@dataclass(frozen=True)
+class NormStats:
+    """Per-channel mean and standard deviation, in physical units.
+
+    Attributes:
+        lidar_mean, lidar_std: 3 floats each, in `LIDAR_CHANNELS` order (metres, as recorded, metres).
+        camera_mean, camera_std: 3 floats each, R, G, B in 0..255.
+    """
+
+    lidar_mean: tuple[float, float, float]
+    lidar_std: tuple[float, float, float]
+    camera_mean: tuple[float, float, float]
+    camera_std: tuple[float, float, float]
+
+    @classmethod
+    def from_manifest(cls, manifest: dict[str, Any]) -> NormStats:
+        """The `stats` block of a manifest (see mf360/shards/manifest.py)."""
+        try:
+            stats = manifest["stats"]
+            lidar_mean = tuple(float(stats[name]["mean"]) for name in LIDAR_CHANNELS)
+            lidar_std = tuple(_safe_std(stats[name]["std"]) for name in LIDAR_CHANNELS)
+            camera_mean = tuple(float(v) for v in stats["camera"]["mean"])
+            camera_std = tuple(_safe_std(v) for v in stats["camera"]["std"])
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"manifest has no usable 'stats' block ({err!r})") from None
+        if len(camera_mean) != 3 or len(camera_std) != 3:
+            raise ValueError("manifest camera stats must hold 3 means and 3 stds (R, G, B)")
+        return cls(lidar_mean, lidar_std, camera_mean, camera_std)  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {
+            "lidar_mean": list(self.lidar_mean),
+            "lidar_std": list(self.lidar_std),
+            "camera_mean": list(self.camera_mean),
+            "camera_std": list(self.camera_std),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> NormStats:
+        return cls(
+            *(
+                tuple(float(v) for v in data[k])
+                for k in ("lidar_mean", "lidar_std", "camera_mean", "camera_std")
+            )
+        )  # type: ignore[arg-type]
+
+
+def _per_channel(values: tuple[float, ...], like: Tensor) -> Tensor:
+    return torch.tensor(values, dtype=torch.float32, device=like.device).view(1, -1, 1, 1)
+
+
+def lidar_valid(lidar: Tensor) -> Tensor:
+    """(N, 3, H, W) panorama in physical units -> (N, 1, H, W) bool, True where a point landed."""
+    return lidar[:, :1] > 0
+
+
+def normalize_lidar(lidar: Tensor, stats: NormStats) -> tuple[Tensor, Tensor]:
+    """Physical panorama -> model input.
+
+    Args:
+        lidar: (N, 3, H, W) float range_m, intensity, height_m; range 0 marks an empty pixel.
+        stats: the train split's statistics.
+
+    Returns:
+        (N, 3, H, W) float32 normalised, 0 at empty pixels; (N, 1, H, W) bool validity mask.
+    """
+    valid = lidar_valid(lidar)
+    # One new tensor, then in place: the input is never modified.
+    x = lidar.float().sub(_per_channel(stats.lidar_mean, lidar))
+    x.div_(_per_channel(stats.lidar_std, lidar)).mul_(valid)
+    return x, valid
+
+
+def denormalize_lidar(x: Tensor, stats: NormStats, valid: Tensor | None = None) -> Tensor:
+    """Model output -> physical units (the inverse of `normalize_lidar` on valid pixels).
+
+    Args:
+        x: (N, 3, H, W) normalised panorama (a prediction or a normalised input).
+        stats: the statistics it was normalised with.
+        valid: optional (N, 1, H, W) bool; pixels outside it become 0 (empty) in every channel.
+
+    Returns:
+        (N, 3, H, W) float32 range in metres, intensity as recorded, height in metres.
+    """
+    out = x.float() * _per_channel(stats.lidar_std, x) + _per_channel(stats.lidar_mean, x)
+    return out if valid is None else out * valid
+
+
+def normalize_camera(camera: Tensor, camera_valid: Tensor | None, stats: NormStats) -> Tensor:
+    """Shard camera image -> model input.
+
+    Args:
+        camera: (N, Hc, Wc, 3) uint8 RGB (the shard layout).
+        camera_valid: (N, Hc, Wc) uint8/bool, 0 where no camera saw the pixel; None = all seen.
+        stats: the train split's statistics.
+
+    Returns:
+        (N, 3, Hc, Wc) float32, channel-first, 0 where not seen.
+    """
+    # Channel-last while scaling (contiguous, in place), one transposing copy at the end.
+    x = camera.float()
+    x.sub_(_per_channel(stats.camera_mean, x).view(1, 1, 1, 3))
+    x.div_(_per_channel(stats.camera_std, x).view(1, 1, 1, 3))
+    if camera_valid is not None:
+        x.mul_((camera_valid != 0).unsqueeze(-1))
+    return x.permute(0, 3, 1, 2).contiguous()  # [N, 3, Hc, Wc]
+
+
+def denormalize_camera(x: Tensor, stats: NormStats) -> Tensor:
+    """(N, 3, Hc, Wc) normalised camera -> (N, Hc, Wc, 3) float32 RGB in 0..255 (not clipped)."""
+    out = x.float() * _per_channel(stats.camera_std, x) + _per_channel(stats.camera_mean, x)
+    return out.permute(0, 2, 3, 1)

@@ -1,0 +1,252 @@
+"""Loader throughput on one core: mf360's shard stream vs the authors' per-sample decoding.
+
+Baseline (the authors' approach, written here): per sample read the raw Velodyne `.bin`, project it
+to a 64 x 1024 range / intensity / height image in numpy (LaserNet-style, farthest-first writes),
+decode the two 1400 x 1400 fish-eye PNGs with OpenCV, crop rows 670:977 of both, put them side by
+side and resize to 1024 x 64, min-max scale each sample, stack batches. Inputs: the real KITTI-360
+scan and fish-eye image in ../shared/kitti360-real (copied per sample; the scan rotated by a random
+yaw so no two are equal), or synthetic stand-ins when that folder is absent.
+
+mf360: the same frames converted to shards (64 x 1024 panoramas, 64 x 1024 camera, zstd, row
+groups of 16), streamed by `ShardDataset` with shuffling (buffer 64) and normalised per batch.
+
+    python tools/bench_loader.py [--frames 128] [--baseline-frames 24] [--batch-size 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+REAL = Path(os.environ.get("MF360_REAL_DIR", REPO.parent / "shared" / "kitti360-real"))
+H, W = 64, 1024
+FOV_UP_DEG, FOV_DOWN_DEG = 3.0, -25.0
+
+
+def one_core() -> None:
+    import cv2
+    import pyarrow as pa
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    pa.set_cpu_count(1)
+    pa.set_io_thread_count(1)
+
+
+def source_scan_and_image(rng: np.random.Generator) -> tuple[np.ndarray, Path | None]:
+    scan_path = REAL / "samples" / "velodyne_0000003000.bin"
+    image_path = REAL / "samples" / "fisheye_image_02.png"
+    if scan_path.is_file() and image_path.is_file():
+        return np.fromfile(scan_path, dtype=np.float32).reshape(-1, 4), image_path
+    print(f"note: {REAL} not found; using a synthetic scan and image", file=sys.stderr)
+    n = 110_000
+    az, el = rng.uniform(-np.pi, np.pi, n), np.deg2rad(rng.uniform(-24, 2, n))
+    r = rng.uniform(2, 60, n)
+    pts = np.stack(
+        [r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el), rng.random(n)], 1
+    )
+    return pts.astype(np.float32), None
+
+
+def rotated(scan: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    a = rng.uniform(-np.pi, np.pi)
+    c, s = np.cos(a), np.sin(a)
+    out = scan.copy()
+    out[:, 0], out[:, 1] = c * scan[:, 0] - s * scan[:, 1], s * scan[:, 0] + c * scan[:, 1]
+    out[:, 3] = np.clip(scan[:, 3] + rng.normal(0, 0.01, len(scan)), 0, 1)
+    return out
+
+
+# -- the authors' approach ----------------------------------------------------------------------
+
+
+def authors_sample(bin_path: Path, image_02: Path, image_03: Path) -> tuple[np.ndarray, np.ndarray]:
+    """One sample as the authors' loader makes it: (3, 64, 1024) float32, (3, 64, 1024) float32."""
+    import cv2
+
+    scan = np.fromfile(bin_path, dtype=np.float32).reshape(-1, 4)
+    points, remission = scan[:, :3], scan[:, 3]
+    fov_up, fov_down = math.radians(FOV_UP_DEG), math.radians(FOV_DOWN_DEG)
+    fov = abs(fov_down) + abs(fov_up)
+    depth = np.linalg.norm(points, 2, axis=1)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    yaw = -np.arctan2(y, x)
+    pitch = np.arcsin(z / depth)
+    proj_x = np.clip(np.floor(0.5 * (yaw / np.pi + 1.0) * W), 0, W - 1).astype(np.int32)
+    proj_y = np.clip(np.floor((1.0 - (pitch + abs(fov_down)) / fov) * H), 0, H - 1).astype(np.int32)
+    order = np.argsort(depth)[::-1]
+    image = np.zeros((3, H, W), dtype=np.float32)
+    image[0, proj_y[order], proj_x[order]] = depth[order]
+    image[1, proj_y[order], proj_x[order]] = remission[order]
+    image[2, proj_y[order], proj_x[order]] = z[order]
+    lo, hi = image.min(axis=(1, 2), keepdims=True), image.max(axis=(1, 2), keepdims=True)
+    image = (image - lo) / np.maximum(hi - lo, 1e-6)
+    left, right = cv2.imread(str(image_02)), cv2.imread(str(image_03))
+    camera = cv2.resize(np.hstack([left[670:977], right[670:977]]), (W, H)).astype(np.float32)
+    lo, hi = camera.min(), camera.max()
+    camera = np.moveaxis((camera - lo) / max(hi - lo, 1e-6), -1, 0)
+    return image, camera
+
+
+def bench_authors(
+    work: Path, scans: list[np.ndarray], image: Path | None, batch_size: int
+) -> float:
+    import cv2
+    import torch
+
+    files = []
+    for i, scan in enumerate(scans):
+        b, p2, p3 = work / f"{i:010d}.bin", work / f"{i:010d}_02.png", work / f"{i:010d}_03.png"
+        scan.tofile(b)
+        if image is not None:
+            shutil.copyfile(image, p2)
+            shutil.copyfile(image, p3)
+        else:
+            noise = np.random.default_rng(i).integers(0, 255, (1400, 1400, 3), dtype=np.uint8)
+            cv2.imwrite(str(p2), noise)
+            shutil.copyfile(p2, p3)
+        files.append((b, p2, p3))
+    start = time.perf_counter()
+    for i in range(0, len(files) - batch_size + 1, batch_size):
+        samples = [authors_sample(*f) for f in files[i : i + batch_size]]
+        torch.stack([torch.from_numpy(s[0]) for s in samples])
+        torch.stack([torch.from_numpy(s[1]) for s in samples])
+    done = (len(files) // batch_size) * batch_size
+    return done / (time.perf_counter() - start)
+
+
+# -- mf360 -----------------------------------------------------------------------------------
+
+
+def make_shards(
+    out: Path, scans: list[np.ndarray], image: Path | None, rng: np.random.Generator
+) -> None:
+    import cv2
+
+    from mf360.projection.spherical import SphericalProjection
+    from mf360.shards.manifest import ChannelSums, stats_from_sums, write_manifest
+    from mf360.shards.record import SCHEMA_VERSION, FrameRecord, tensor_specs
+    from mf360.shards.writer import ShardWriter
+
+    proj = SphericalProjection(H, W, FOV_UP_DEG, FOV_DOWN_DEG)
+    fisheye = (
+        cv2.cvtColor(cv2.imread(str(image)), cv2.COLOR_BGR2RGB)
+        if image is not None
+        else rng.integers(0, 255, (1400, 1400, 3), dtype=np.uint8)
+    )
+    specs = tensor_specs(H, W, H, W)
+    writer = ShardWriter(out / "train" / "shard-00000.parquet", specs, 16)
+    lidar_sums, cam_sums = ChannelSums.zeros(3), ChannelSums.zeros(3)
+    for i, scan in enumerate(scans):
+        pano = proj.project(scan)
+        shift = int(rng.integers(-40, 40))
+        band = fisheye[670 + shift : 977 + shift]
+        camera = np.ascontiguousarray(cv2.resize(np.hstack([band, band[:, ::-1]]), (W, H)))
+        valid = np.ones((H, W), np.uint8)
+        lidar = np.stack([pano.range_m, pano.intensity, pano.height_m])
+        lidar_sums.add(lidar, pano.valid)
+        cam_sums.add(np.moveaxis(camera, -1, 0), valid > 0)
+        writer.add(
+            FrameRecord(
+                sequence="2013_05_28_drive_0000_sync", frame=i, timestamp_ns=i, split="train",
+                range_m=pano.range_m, intensity=pano.intensity, height_m=pano.height_m,
+                num_valid=int(pano.valid.sum()), num_points=pano.num_points, num_dropped=pano.num_dropped,
+                camera=camera, camera_valid=valid, scan_file="", image_02_file="", image_03_file="",
+            )
+        )  # fmt: skip
+    info = writer.close(out)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "mf360_version": "bench",
+        "source_root": "bench",
+        "options": {
+            "height": H,
+            "width": W,
+            "fov_up_deg": FOV_UP_DEG,
+            "fov_down_deg": FOV_DOWN_DEG,
+            "rows": "elevation",
+        },
+        "tensors": {k: {"shape": list(v.shape), "dtype": v.dtype} for k, v in specs.items()},
+        "splits": {"train": {"frames": len(scans), "shards": [info.to_json()]}},
+        "stats": stats_from_sums(lidar_sums, cam_sums),
+        "skipped": [],
+        "complete": True,
+    }
+    write_manifest(out, manifest)
+
+
+def bench_mf360(root: Path, batch_size: int, epochs: int) -> tuple[float, float]:
+    """(samples/s with shuffling + normalisation, MB/s of panorama + camera tensors delivered)."""
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
+
+    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64)
+    stats = NormStats.from_manifest(ds.manifest)
+    samples, nbytes = 0, 0
+    start = time.perf_counter()
+    for epoch in range(epochs):
+        ds.set_epoch(epoch)
+        for batch in ds:
+            normalize_lidar(batch["lidar"], stats)
+            normalize_camera(batch["camera"], batch["camera_valid"], stats)
+            samples += len(batch["sample_id"])
+            nbytes += (
+                batch["lidar"].numel() * 4 + batch["camera"].numel() + batch["camera_valid"].numel()
+            )
+    elapsed = time.perf_counter() - start
+    return samples / elapsed, nbytes / elapsed / 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--frames", type=int, default=128, help="frames in the benchmark shards")
+    parser.add_argument(
+        "--baseline-frames", type=int, default=24, help="samples the baseline decodes"
+    )
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=3, help="passes of the mf360 loader")
+    args = parser.parse_args()
+    sys.path.insert(0, str(REPO))
+    one_core()
+    rng = np.random.default_rng(0)
+    scan, image = source_scan_and_image(rng)
+    with tempfile.TemporaryDirectory(prefix="mf360-bench-loader-") as tmp:
+        work = Path(tmp)
+        (work / "raw").mkdir()
+        baseline = bench_authors(
+            work / "raw",
+            [rotated(scan, rng) for _ in range(args.baseline_frames)],
+            image,
+            args.batch_size,
+        )
+        make_shards(work / "shards", [rotated(scan, rng) for _ in range(args.frames)], image, rng)
+        size_mb = sum(p.stat().st_size for p in (work / "shards").rglob("*.parquet")) / 1e6
+        ours, mbps = bench_mf360(work / "shards", args.batch_size, args.epochs)
+    print(
+        f"\nLoader, one core, batch {args.batch_size}, 64 x 1024 panorama + 64 x 1024 camera ({'real' if image else 'synthetic'} KITTI-360 inputs)\n"
+    )
+    print("| loader | samples/s | vs authors |")
+    print("|---|---:|---:|")
+    print(f"| authors: .bin + 2 PNG decode + numpy projection per sample | {baseline:.1f} | 1.0x |")
+    print(
+        f"| mf360 ShardDataset (zstd Parquet, shuffle buffer 64, normalised) | {ours:.1f} | {ours / baseline:.1f}x |"
+    )
+    print(
+        f"\nmf360 delivers {mbps:.0f} MB/s of tensors; shards hold {size_mb / args.frames:.2f} MB per frame on disk."
+    )
+
+
+if __name__ == "__main__":
+    main()

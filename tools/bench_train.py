@@ -1,0 +1,130 @@
+"""Training throughput of a preset on CPU (default: tiny, 2 threads, 64 x 1024), and whether it waits for data.
+
+Three measurements in one run, on shards made from the real KITTI-360 scan and fish-eye image
+(see tools/bench_loader.py):
+
+- step only: forward + backward + AdamW on one batch already in memory (the ceiling);
+- `mf360.train.train` with the loader in the training process (`--num-workers 0`);
+- `mf360.train.train` with one DataLoader worker (`--num-workers 1`, the default).
+
+Samples/s of the loop runs exclude the first `--warmup` steps; "waiting" is the share of time the
+loop spent blocked on the loader.
+
+    python tools/bench_train.py [--preset tiny] [--threads 2] [--batch-size 8] [--steps 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def step_only(root: Path, preset: str, batch_size: int, steps: int, warmup: int) -> float:
+    import torch
+
+    from mf360.model import build_model
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
+
+    ds = ShardDataset(root, "train", batch_size, shuffle=False)
+    stats = NormStats.from_manifest(ds.manifest)
+    batch = next(iter(ds))
+    lidar, valid = normalize_lidar(batch["lidar"], stats)
+    camera = normalize_camera(batch["camera"], batch["camera_valid"], stats)
+    torch.manual_seed(0)
+    model = build_model(
+        preset, lidar_size=tuple(lidar.shape[-2:]), camera_size=tuple(camera.shape[-2:])
+    )
+    opt = torch.optim.AdamW(model.param_groups(0.05), lr=1e-4)
+    times = []
+    for _ in range(warmup + steps):
+        t0 = time.perf_counter()
+        out = model(lidar, valid, camera)
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return batch_size / statistics.median(times[warmup:])
+
+
+def loop(
+    root: Path, out: Path, preset: str, batch_size: int, steps: int, warmup: int, workers: int
+) -> tuple[float, float]:
+    from mf360.train.config import TrainConfig
+    from mf360.train.loop import StepLog, TrainHooks, train
+
+    class Timer(TrainHooks):
+        """Per-report throughput after the warm-up."""
+
+        def __init__(self) -> None:
+            self.rates: list[float] = []
+            self.waits: list[float] = []
+
+        def on_step(self, log: StepLog) -> None:
+            if log.step > warmup:
+                self.rates.append(log.samples_per_s)
+                self.waits.append(log.data_wait_frac)
+
+    timer = Timer()
+    config = TrainConfig(
+        shards_dir=str(root), out_dir=str(out), preset=preset, epochs=100, max_steps=warmup + steps,
+        batch_size=batch_size, device="cpu", num_workers=workers, val_split=None, log_every=1, overwrite=True,
+    )  # fmt: skip
+    train(config, hooks=timer)
+    return statistics.median(timer.rates), statistics.mean(timer.waits)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=16, help="timed steps per measurement")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=64)
+    args = parser.parse_args()
+    sys.path.insert(0, str(REPO))
+    import bench_loader
+    import torch
+
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    scan, image = bench_loader.source_scan_and_image(rng)
+    with tempfile.TemporaryDirectory(prefix="mf360-bench-train-") as tmp:
+        root = Path(tmp) / "shards"
+        bench_loader.make_shards(
+            root, [bench_loader.rotated(scan, rng) for _ in range(args.frames)], image, rng
+        )
+        ceiling = step_only(root, args.preset, args.batch_size, args.steps, args.warmup)
+        in_process = loop(
+            root, Path(tmp) / "run0", args.preset, args.batch_size, args.steps, args.warmup, 0
+        )
+        worker = loop(
+            root, Path(tmp) / "run1", args.preset, args.batch_size, args.steps, args.warmup, 1
+        )
+    print(
+        f"\nTraining, preset {args.preset}, batch {args.batch_size}, 64 x 1024, CPU with {args.threads} torch threads\n"
+    )
+    print("| run | samples/s | vs step only | waiting for data |")
+    print("|---|---:|---:|---:|")
+    print(f"| step only (batch in memory) | {ceiling:.2f} | 1.00x | - |")
+    print(
+        f"| train loop, loader in process | {in_process[0]:.2f} | {in_process[0] / ceiling:.2f}x | {100 * in_process[1]:.1f} % |"
+    )
+    print(
+        f"| train loop, 1 loader worker | {worker[0]:.2f} | {worker[0] / ceiling:.2f}x | {100 * worker[1]:.1f} % |"
+    )
+
+
+if __name__ == "__main__":
+    main()
