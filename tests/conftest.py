@@ -19,3 +19,24 @@ def real_dir() -> Path:
             f"real KITTI-360 samples not found at {REAL_DIR} (set MF360_REAL_DIR to point elsewhere)"
         )
     return REAL_DIR
+
+
+@pytest.fixture(scope="session")
+def synth_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic KITTI-360 world (0000 = train, 0008 = test), made once per test session.
+
+    Tests that damage it must copy it first (`copy_world`).
+    """
+    from mf360.synthetic.world import SynthConfig, generate_world
+
+    root = tmp_path_factory.mktemp("world") / "kitti360"
+    generate_world(root, SynthConfig(sequences=2, frames=4, image_size=350, seed=0, workers=2))
+    return root
+
+
+def copy_world(src: Path, dst: Path) -> Path:
+    """A private copy of a synthetic world to damage."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst

@@ -1,0 +1,115 @@
+"""`mf360 synth ROOT`: write a small synthetic KITTI-360 world."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import click
+
+
+@click.command(context_settings={"show_default": True})
+@click.argument("root", type=click.Path(path_type=Path, file_okay=False))
+@click.option(
+    "--sequences", default=2, help="Number of sequences (training ones first, then test ones)."
+)
+@click.option("--frames", default=40, help="Frames per sequence (10 Hz).")
+@click.option(
+    "--image-size",
+    default=1400,
+    help="Fish-eye image side in pixels (1400 = native; smaller scales the intrinsics).",
+)
+@click.option("--seed", default=0, help="Seed of the world; the same seed gives the same bytes.")
+@click.option(
+    "--test-sequences",
+    type=int,
+    default=None,
+    show_default="1 if --sequences >= 2, else 0",
+    help="How many sequences are KITTI-360 test sequences (0008, 0018).",
+)
+@click.option(
+    "--debug",
+    is_flag=True,
+    help="Also write per-point and per-pixel surface ids and depth under ROOT/debug/.",
+)
+@click.option(
+    "--workers",
+    default=os.cpu_count() or 1,
+    show_default="all cores",
+    help="Parallel worker processes; the output does not depend on it.",
+)
+@click.option("--overwrite", is_flag=True, help="Replace a synthetic world already in ROOT.")
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Keep the finished frames of an interrupted run with the same options.",
+)
+def command(
+    root: Path,
+    sequences: int,
+    frames: int,
+    image_size: int,
+    seed: int,
+    test_sequences: int | None,
+    debug: bool,
+    workers: int,
+    overwrite: bool,
+    resume: bool,
+) -> None:
+    """Write a synthetic KITTI-360 world to ROOT (the exact on-disk layout).
+
+    One procedural street per sequence, seen by a ray-cast Velodyne HDL-64E and the two MEI
+    fish-eye cameras with the real KITTI-360 calibration. The default two sequences are 0000
+    (training) and 0008 (test), so the paper split of `mf360 convert` finds train, val and test.
+
+    \b
+    Examples:
+      mf360 synth world/
+      mf360 synth world/ --sequences 3 --frames 60 --image-size 700
+      mf360 synth /tmp/tiny --sequences 1 --frames 2 --image-size 350 --debug
+    """
+    from tqdm import tqdm
+
+    from mf360.synthetic.world import SynthConfig, SynthError, generate_world
+
+    if overwrite and resume:
+        raise click.UsageError("--overwrite and --resume exclude each other")
+    config = SynthConfig(
+        sequences=sequences,
+        frames=frames,
+        image_size=image_size,
+        seed=seed,
+        test_sequences=test_sequences,
+        debug=debug,
+        workers=workers,
+    )
+    bar: tqdm | None = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, unit="frame", desc="synth", dynamic_ncols=True)
+        bar.n = done
+        bar.refresh()
+
+    start = time.perf_counter()
+    try:
+        summary = generate_world(
+            root, config, progress=progress, overwrite=overwrite, resume=resume
+        )
+    except SynthError as err:
+        raise click.ClickException(str(err)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    seconds = time.perf_counter() - start
+    points = summary.points_per_scan
+    click.echo(
+        f"wrote {len(summary.sequences)} sequence(s) x {summary.frames} frames to {root} "
+        f"in {seconds:.1f} s ({summary.workers} worker(s), {summary.rendered} frame(s) rendered)"
+    )
+    for name in summary.sequences:
+        click.echo(f"  {name}")
+    if points:
+        click.echo(f"points per scan: {min(points)} .. {max(points)}")

@@ -1,0 +1,276 @@
+"""`mf360 convert` end to end on synthetic worlds: content, determinism, resume, bad input, merge."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from mf360.cli import main
+from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion, val_draw
+from mf360.shards.manifest import read_manifest
+from mf360.shards.record import column_to_numpy, read_specs
+from tests.conftest import copy_world
+
+SEQ_TRAIN = "2013_05_28_drive_0000_sync"
+SEQ_TEST = "2013_05_28_drive_0008_sync"
+
+
+def _convert(root: Path, out: Path, **options) -> dict:
+    options.setdefault("workers", 1)
+    options.setdefault("rows_per_shard", 3)
+    options.setdefault("row_group_size", 2)
+    options.setdefault("width", 512)
+    return run_conversion(ConvertConfig(root=root, out_dir=out, **options)).manifest
+
+
+def _checksums(out: Path) -> dict[str, str]:
+    import hashlib
+
+    return {
+        p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.glob("*/shard-*.parquet"))
+    }
+
+
+@pytest.fixture(scope="module")
+def converted(synth_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("converted")
+    return out, _convert(synth_world, out, val_fraction=0.3)
+
+
+def test_rows_match_independent_projection_and_images(
+    synth_world: Path, converted: tuple[Path, dict]
+) -> None:
+    from mf360.fisheye.matching import build_matcher
+    from mf360.kitti360.calibration import load_calibration
+    from mf360.projection.spherical import SphericalProjection
+
+    out, manifest = converted
+    assert manifest["complete"] and manifest["skipped"] == []
+    counts = {split: info["frames"] for split, info in manifest["splits"].items()}
+    assert counts["test"] == 4 and counts["train"] + counts["val"] == 4
+    # The val draw is the documented hash rule, frame by frame.
+    expected_val = sum(val_draw(0, SEQ_TRAIN, f) < 0.3 for f in range(4))
+    assert counts["val"] == expected_val
+
+    calib = load_calibration(synth_world / "calibration")
+    matcher = build_matcher("crop", calib, 64, 512, 3.0, -25.0)
+    projection = SphericalProjection(width=512)
+    table = pq.read_table(out / manifest["splits"]["test"]["shards"][0]["file"])
+    specs = read_specs(table.schema)
+    for i in range(table.num_rows):
+        row = {
+            name: table[name][i].as_py()
+            for name in (
+                "sequence",
+                "frame",
+                "scan_file",
+                "image_02_file",
+                "image_03_file",
+                "timestamp_ns",
+            )
+        }
+        assert row["sequence"] == SEQ_TEST and row["scan_file"].endswith(f"{row['frame']:010d}.bin")
+        points = np.fromfile(synth_world / row["scan_file"], dtype=np.float32).reshape(-1, 4)
+        pano = projection.project(points)
+        np.testing.assert_array_equal(
+            column_to_numpy(table["range_m"], specs["range_m"])[i], pano.range_m
+        )
+        np.testing.assert_array_equal(
+            column_to_numpy(table["intensity"], specs["intensity"])[i], pano.intensity
+        )
+        images = [
+            cv2.imread(str(synth_world / row[f"image_0{k}_file"]))[:, :, ::-1] for k in (2, 3)
+        ]
+        camera, valid = matcher.apply(*images)
+        np.testing.assert_array_equal(column_to_numpy(table["camera"], specs["camera"])[i], camera)
+        np.testing.assert_array_equal(
+            column_to_numpy(table["camera_valid"], specs["camera_valid"])[i], valid.astype(np.uint8)
+        )
+        stamp_line = (
+            (synth_world / "data_3d_raw" / SEQ_TEST / "velodyne_points" / "timestamps.txt")
+            .read_text()
+            .splitlines()[row["frame"]]
+        )
+        seconds = np.datetime64(stamp_line.replace(" ", "T"), "ns").astype(np.int64)
+        assert row["timestamp_ns"] == seconds
+
+
+def test_stats_are_over_valid_train_pixels(converted: tuple[Path, dict]) -> None:
+    out, manifest = converted
+    values = {c: [] for c in ("range_m", "intensity", "height_m")}
+    for shard in manifest["splits"]["train"]["shards"]:
+        table = pq.read_table(out / shard["file"])
+        specs = read_specs(table.schema)
+        rng = column_to_numpy(table["range_m"], specs["range_m"])
+        for c in values:
+            values[c].append(column_to_numpy(table[c], specs[c])[rng > 0])
+    for c, parts in values.items():
+        v = np.concatenate(parts).astype(np.float64)
+        assert manifest["stats"][c]["mean"] == pytest.approx(v.mean(), rel=1e-9)
+        assert manifest["stats"][c]["std"] == pytest.approx(v.std(), rel=1e-6)
+
+
+def test_plain_readers(converted: tuple[Path, dict]) -> None:
+    import duckdb
+    import pandas as pd
+
+    out, manifest = converted
+    frame = pd.read_parquet(out / "test", columns=["sequence", "frame", "num_valid"])
+    assert list(frame["frame"]) == [0, 1, 2, 3]
+    rows = duckdb.sql(
+        f"SELECT split, count(*) FROM '{out}/*/shard-*.parquet' GROUP BY split ORDER BY split"
+    ).fetchall()
+    assert dict(rows) == {s: i["frames"] for s, i in manifest["splits"].items() if i["frames"]}
+    field = pq.read_schema(out / "test" / "shard-00000.parquet").field("range_m")
+    assert (
+        json.loads(field.metadata[b"shape"]) == [64, 512] and field.metadata[b"dtype"] == b"float32"
+    )
+    assert (
+        pq.ParquetFile(out / "test" / "shard-00000.parquet").metadata.num_row_groups == 2
+    )  # 3 rows, groups of 2
+
+
+def test_bytes_do_not_depend_on_workers(
+    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path
+) -> None:
+    out, manifest = converted
+    again = _convert(synth_world, tmp_path / "w2", val_fraction=0.3, workers=2)
+    assert _checksums(tmp_path / "w2") == _checksums(out)
+    assert again["stats"] == manifest["stats"]
+
+
+def test_kill_and_resume_gives_identical_dataset(synth_world: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), str(out), "--workers", "1",
+           "--rows-per-shard", "1", "--row-group-size", "1", "--width", "512", "--val-fraction", "0.3"]  # fmt: skip
+    # Reference with the same shard size, uninterrupted.
+    ref = tmp_path / "ref"
+    subprocess.run([*cmd[:5], str(ref), *cmd[6:]], check=True, capture_output=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.glob("*/shard-*.parquet"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = json.loads((out / "manifest.json").read_text())
+    assert not partial["complete"]
+    done_before = len(list(out.glob("*/shard-*.parquet")))
+    assert 2 <= done_before < 8
+    # Damage one finished shard: the checksum must catch it and the shard be redone.
+    victim = sorted(out.glob("*/shard-*.parquet"))[0]
+    victim.write_bytes(victim.read_bytes()[:-10] + b"0123456789")
+    result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    assert "resuming" in result.stderr
+    assert read_manifest(out)["complete"]
+    assert _checksums(out) == _checksums(ref)
+    assert (
+        json.loads((out / "manifest.json").read_text())["splits"]
+        == json.loads((ref / "manifest.json").read_text())["splits"]
+    )
+
+
+def test_changed_options_refused_unless_overwrite(synth_world: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    _convert(synth_world, out)
+    with pytest.raises(ConvertError, match=r"other options \(width: 512 -> 256\).*--overwrite"):
+        _convert(synth_world, out, width=256)
+    manifest = _convert(synth_world, out, width=256, overwrite=True)
+    assert manifest["tensors"]["range_m"]["shape"] == [64, 256]
+    # Same options again: nothing to redo, same files.
+    before = _checksums(out)
+    _convert(synth_world, out, width=256)
+    assert _checksums(out) == before
+
+
+def _damage(world: Path) -> None:
+    velo = world / "data_3d_raw" / SEQ_TRAIN / "velodyne_points"
+    scan = velo / "data" / "0000000000.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])  # truncated: not a multiple of 16 bytes
+    (velo / "data" / "0000000001.bin").write_bytes(b"")  # empty scan
+    png = world / "data_2d_raw" / SEQ_TRAIN / "image_02" / "data_rgb" / "0000000002.png"
+    png.write_bytes(png.read_bytes()[:200])  # corrupt PNG
+    (
+        world / "data_2d_raw" / SEQ_TEST / "image_03" / "data_rgb" / "0000000001.png"
+    ).unlink()  # one sensor only
+    stamps = world / "data_3d_raw" / SEQ_TEST / "velodyne_points" / "timestamps.txt"
+    stamps.write_text("\n".join(stamps.read_text().splitlines()[:3]) + "\n")  # frame 3 has no line
+
+
+def test_bad_frames_are_skipped_with_reasons(synth_world: Path, tmp_path: Path) -> None:
+    world = copy_world(synth_world, tmp_path / "world")
+    _damage(world)
+    manifest = _convert(world, tmp_path / "out")
+    reasons = {(s["sequence"], s["frame"]): s["reason"] for s in manifest["skipped"]}
+    assert set(reasons) == {
+        (SEQ_TRAIN, 0),
+        (SEQ_TRAIN, 1),
+        (SEQ_TRAIN, 2),
+        (SEQ_TEST, 1),
+        (SEQ_TEST, 3),
+    }
+    assert "0000000000.bin" in reasons[SEQ_TRAIN, 0] and "multiple of 16" in reasons[SEQ_TRAIN, 0]
+    assert "empty" in reasons[SEQ_TRAIN, 1]
+    assert "0000000002.png" in reasons[SEQ_TRAIN, 2] and "cannot decode" in reasons[SEQ_TRAIN, 2]
+    assert "missing image_03" in reasons[SEQ_TEST, 1]
+    assert "timestamps.txt" in reasons[SEQ_TEST, 3]
+    assert sum(i["frames"] for i in manifest["splits"].values()) == 3
+    # CLI: a summary, exit 0 normally and 1 under --strict.
+    runner = CliRunner()
+    args = ["convert", str(world), str(tmp_path / "cli"), "--workers", "1", "--width", "512"]
+    ok = runner.invoke(main, args)
+    assert ok.exit_code == 0, ok.output
+    assert "5 frame(s) skipped" in ok.output
+    strict = runner.invoke(main, [*args, "--strict"])
+    assert strict.exit_code == 1
+
+
+def test_dataset_level_errors_name_the_path(synth_world: Path, tmp_path: Path) -> None:
+    world = copy_world(synth_world, tmp_path / "world")
+    (world / "calibration" / "image_02.yaml").write_text("%YAML:1.0\nmodel_type: MEI\n")
+    with pytest.raises(ConvertError, match=r"image_02\.yaml: missing key"):
+        _convert(world, tmp_path / "o1")
+    runner = CliRunner()
+    result = runner.invoke(main, ["convert", str(tmp_path / "absent"), str(tmp_path / "o2")])
+    assert result.exit_code != 0 and "absent" in result.output and "not found" in result.output
+    assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
+
+
+def test_partitions_merge_into_the_full_dataset(
+    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path
+) -> None:
+    from mf360.shards.merge import merge_datasets
+
+    out_full, full = converted
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    _convert(synth_world, a, val_fraction=0.3, sequences=(SEQ_TRAIN,))
+    _convert(synth_world, b, val_fraction=0.3, sequences=(SEQ_TEST,))
+    merged = merge_datasets([b, a], tmp_path / "merged")
+    assert _checksums(tmp_path / "merged") == _checksums(out_full)
+    assert merged["stats"] == full["stats"]
+    assert {s: i["frames"] for s, i in merged["splits"].items()} == {
+        s: i["frames"] for s, i in full["splits"].items()
+    }
+
+
+def test_inspect_prints_summary(converted: tuple[Path, dict]) -> None:
+    out, manifest = converted
+    result = CliRunner().invoke(main, ["inspect", str(out)])
+    assert result.exit_code == 0
+    assert (
+        "range_m" in result.output
+        and f"{manifest['stats']['range_m']['mean']:.4f}" in result.output
+    )
+    assert os.fspath(out) in result.output
