@@ -1,0 +1,119 @@
+"""The training curve of the paper's figure: validation MS-SSIM with / without camera features per epoch.
+
+Reads the columns of `RUN_DIR/metrics.csv` (`mf360.train.metrics.METRICS_COLUMNS`); the paper's own
+CSV (`epoch, ssim_full_input, ssim_no_cam`) works too, then without the loss panel.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mf360.viz.figures import FONT_SIZE, new_figure
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+SSIM_SERIES = (
+    ("ssim_full_input", "with camera features", "#1f77b4", "o"),
+    ("ssim_no_cam", "without camera features (camera input zeros)", "#d62728", "s"),
+)
+LOSS_SERIES = (
+    ("train_loss", "train loss", "#2ca02c", "o"),
+    ("val_loss", "validation loss with camera", "#1f77b4", "^"),
+    ("val_loss_no_cam", "validation loss without camera", "#d62728", "v"),
+)
+
+
+def training_curves(columns: Mapping[str, np.ndarray], title: str = "") -> np.ndarray:
+    """Validation MS-SSIM against epoch (left) and the losses (right, if any loss column is present).
+
+    Args:
+        columns: column name -> (E,) float array (NaN for blank cells); needs "epoch" and at least
+            one of "ssim_full_input", "ssim_no_cam".
+        title: figure title (e.g. the run folder).
+    Returns:
+        (H, W, 3) uint8 RGB image.
+    """
+    if "epoch" not in columns:
+        raise ValueError("metrics need an 'epoch' column")
+    epoch = np.asarray(columns["epoch"], dtype=np.float64)
+    has_ssim = [k for k, *_ in SSIM_SERIES if _has_values(columns, k)]
+    has_loss = [k for k, *_ in LOSS_SERIES if _has_values(columns, k)]
+    if not has_ssim and not has_loss:
+        raise ValueError(
+            "metrics hold no values in ssim_full_input / ssim_no_cam / train_loss / val_loss "
+            "(was validation switched off?)"
+        )
+    panels = int(bool(has_ssim)) + int(bool(has_loss))
+    width_px, height_px = 560 * panels + 40, 440
+    canvas, fig = new_figure(width_px, height_px)
+    axes = fig.subplots(1, panels, squeeze=False)[0]
+    i = 0
+    if has_ssim:
+        ax = axes[i]
+        i += 1
+        for (key, label, color, marker), dy in zip(SSIM_SERIES, (6, -14), strict=True):
+            if key in has_ssim:
+                _plot(ax, epoch, np.asarray(columns[key], float), label, color, marker)
+                last = _last(epoch, np.asarray(columns[key], float))
+                if last is not None:
+                    ax.annotate(
+                        f"{last[1]:.4f}",
+                        last,
+                        textcoords="offset points",
+                        xytext=(4, dy),
+                        fontsize=FONT_SIZE - 2,
+                        color=color,
+                    )
+        ax.set_ylabel("validation MS-SSIM")
+        ax.set_title("validation MS-SSIM (higher is better)", fontsize=FONT_SIZE + 1)
+        low = np.nanmin([np.nanmin(np.asarray(columns[k], float)) for k in has_ssim])
+        ax.set_ylim(max(0.0, min(low - 0.05, 0.5)), 1.0)
+    if has_loss:
+        ax = axes[i]
+        for key, label, color, marker in LOSS_SERIES:
+            if key in has_loss:
+                _plot(ax, epoch, np.asarray(columns[key], float), label, color, marker)
+        ax.set_ylabel("MSE loss (normalised units)")
+        ax.set_title("loss on masked patches (lower is better)", fontsize=FONT_SIZE + 1)
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes:
+        ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(True, linewidth=0.4, alpha=0.6)
+        ax.legend(fontsize=FONT_SIZE - 1, loc="best")
+        ax.tick_params(labelsize=FONT_SIZE - 1)
+    if title:
+        fig.suptitle(title, fontsize=FONT_SIZE + 1, x=0.01, ha="left")
+    fig.tight_layout(rect=(0, 0, 1, 0.96) if title else None)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _has_values(columns: Mapping[str, np.ndarray], key: str) -> bool:
+    return key in columns and bool(np.isfinite(np.asarray(columns[key], float)).any())
+
+
+def _plot(
+    ax: Axes, epoch: np.ndarray, values: np.ndarray, label: str, color: str, marker: str
+) -> None:
+    ok = np.isfinite(epoch) & np.isfinite(values)
+    # Markers show single epochs in short runs; over many epochs they would hide the line.
+    ax.plot(
+        epoch[ok],
+        values[ok],
+        label=label,
+        color=color,
+        marker=marker if ok.sum() <= 30 else None,
+        markersize=4,
+        linewidth=1.5,
+    )
+
+
+def _last(epoch: np.ndarray, values: np.ndarray) -> tuple[float, float] | None:
+    ok = np.flatnonzero(np.isfinite(epoch) & np.isfinite(values))
+    return (float(epoch[ok[-1]]), float(values[ok[-1]])) if ok.size else None

@@ -1,0 +1,149 @@
+"""Random access to single frames of converted shards (for pictures and point-cloud exports).
+
+Frames are addressed like the streaming loader and `mf360 evaluate` address them: `index` is the
+row of the split counted over its shards in manifest order, so index I here is sample id I there
+(and gets the same evaluation mask).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mf360.shards.manifest import ManifestError, shard_paths
+from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
+
+_KEYS = ("sequence", "frame", "timestamp_ns")
+_TENSORS = (*LIDAR_CHANNELS, "camera", "camera_valid")
+
+
+@dataclass(frozen=True, eq=False)
+class ShardFrame:
+    """One converted frame.
+
+    Attributes:
+        split, index: the split and the row within it (manifest shard order).
+        sequence, frame, timestamp_ns: its keys.
+        range_m, intensity, height_m: (H, W) float32 panorama channels in physical units, 0 = empty.
+        camera: (Hc, Wc, 3) uint8 RGB camera image matched to the panorama's FOV.
+        camera_valid: (Hc, Wc) uint8, 1 where a camera saw the pixel.
+    """
+
+    split: str
+    index: int
+    sequence: str
+    frame: int
+    timestamp_ns: int
+    range_m: np.ndarray
+    intensity: np.ndarray
+    height_m: np.ndarray
+    camera: np.ndarray
+    camera_valid: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(H, W) bool, True where a point landed (range > 0)."""
+        return self.range_m > 0
+
+    @property
+    def lidar(self) -> np.ndarray:
+        """(3, H, W) float32 range_m, intensity, height_m (the model's channel order)."""
+        return np.stack([self.range_m, self.intensity, self.height_m])
+
+    @property
+    def key(self) -> str:
+        """`SEQUENCE:FRAME` with the 10-digit frame id."""
+        return f"{self.sequence}:{self.frame:010d}"
+
+    @property
+    def stem(self) -> str:
+        """File-name stem `IIII_SEQUENCE_FFFFFFFFFF`: a sorted listing follows the split's order."""
+        return f"{self.index:04d}_{self.sequence}_{self.frame:010d}"
+
+
+def split_size(manifest: dict[str, Any], split: str) -> int:
+    """Rows of `split` (0 if the manifest lists it without shards)."""
+    if split not in manifest.get("splits", {}):
+        raise ManifestError(f"no split {split!r}; have {', '.join(manifest.get('splits', {}))}")
+    return sum(int(s["rows"]) for s in manifest["splits"][split]["shards"])
+
+
+def spread_indices(size: int, count: int) -> list[int]:
+    """`count` row indices spread evenly over a split of `size` rows, first and last included."""
+    if size <= 0 or count <= 0:
+        return []
+    if count >= size:
+        return list(range(size))
+    return sorted({round(float(x)) for x in np.linspace(0, size - 1, count)})
+
+
+def read_frames(
+    shards_dir: str | Path, manifest: dict[str, Any], split: str, indices: list[int]
+) -> list[ShardFrame]:
+    """Read rows `indices` of `split`, each from the one row group that holds it.
+
+    Raises:
+        ManifestError: no such split; IndexError: an index outside the split (the message says
+            how many rows it has); OSError from pyarrow for unreadable shards.
+    """
+    import pyarrow.parquet as pq
+
+    size = split_size(manifest, split)
+    bad = [i for i in indices if not 0 <= i < size]
+    if bad and size == 0:
+        raise IndexError(f"{shards_dir}: split {split!r} has no frames; choose another --split")
+    if bad:
+        raise IndexError(
+            f"{shards_dir}: split {split!r} has {size} frames (indices 0..{size - 1}), asked for {bad}"
+        )
+    paths = shard_paths(shards_dir, manifest, split)
+    starts = np.cumsum([0] + [int(s["rows"]) for s in manifest["splits"][split]["shards"]])
+    out = []
+    files: dict[int, Any] = {}
+    for index in indices:
+        shard = int(np.searchsorted(starts, index, side="right") - 1)
+        row = index - int(starts[shard])
+        if shard not in files:
+            files[shard] = pq.ParquetFile(paths[shard])
+        pf = files[shard]
+        specs = read_specs(pf.schema_arrow)
+        group, first = 0, 0
+        while first + pf.metadata.row_group(group).num_rows <= row:
+            first += pf.metadata.row_group(group).num_rows
+            group += 1
+        table = pf.read_row_group(group, columns=[*_KEYS, *_TENSORS]).slice(row - first, 1)
+        arrays = {
+            name: column_to_numpy(table.column(name), specs[name])[0].copy() for name in _TENSORS
+        }
+        out.append(
+            ShardFrame(
+                split=split,
+                index=index,
+                sequence=str(table.column("sequence")[0].as_py()),
+                frame=int(table.column("frame")[0].as_py()),
+                timestamp_ns=int(table.column("timestamp_ns")[0].as_py()),
+                **arrays,
+            )
+        )
+    return out
+
+
+def find_frame(
+    shards_dir: str | Path, manifest: dict[str, Any], split: str, sequence: str, frame: int
+) -> int | None:
+    """The row index of (`sequence`, `frame`) in `split`, or None (reads only the key columns)."""
+    import pyarrow.parquet as pq
+
+    first = 0
+    for path in shard_paths(shards_dir, manifest, split):
+        keys = pq.read_table(path, columns=["sequence", "frame"])
+        seqs = keys.column("sequence").to_numpy(zero_copy_only=False)
+        frames = keys.column("frame").to_numpy()
+        hit = np.flatnonzero((seqs == sequence) & (frames == frame))
+        if hit.size:
+            return first + int(hit[0])
+        first += keys.num_rows
+    return None

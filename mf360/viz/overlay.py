@@ -1,0 +1,130 @@
+"""A scan's points drawn into a fish-eye image, coloured by range: the picture that checks calibration.
+
+The points go through exactly what `mf360 convert` uses: `Calibration.velo_to_cam(k)` (via
+`mf360.fisheye.matching.velo_to_camera_points`) and `MEICamera(calib.fisheye[k]).project`. If the
+calibration (or the camera model) were wrong, poles, façades and the kerb would not sit on
+their points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mf360.fisheye.matching import velo_to_camera_points
+from mf360.fisheye.mei import MEICamera
+from mf360.kitti360.calibration import Calibration
+from mf360.viz.colormap import colorize
+from mf360.viz.figures import ColorBar, Figure, Panel, compose, robust_limits
+
+
+@dataclass(frozen=True, eq=False)
+class FisheyePoints:
+    """The points of a scan that land in one fish-eye image.
+
+    Attributes:
+        camera: 2 (image_02, left) or 3 (image_03, right).
+        uv: (M, 2) float64 pixel coordinates (OpenCV convention: pixel (i, j) centred at (i, j)).
+        range_m: (M,) float32 3-D range from the LiDAR, metres.
+        index: (M,) int64 index of each point in the scan.
+        num_points: points in the scan.
+    """
+
+    camera: int
+    uv: np.ndarray
+    range_m: np.ndarray
+    index: np.ndarray
+    num_points: int
+
+
+def fisheye_points(points: np.ndarray, calib: Calibration, k: int) -> FisheyePoints:
+    """Project a scan into fish-eye camera `k` (2 or 3) and keep the points that land in the image.
+
+    Args:
+        points: (N, 4) float32 x, y, z, intensity in the Velodyne frame.
+        calib: the rig; camera k's MEI intrinsics must match the image the points are drawn into.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, 4) x, y, z, intensity, got shape {points.shape}")
+    xyz = points[:, :3].astype(np.float64)
+    uv, valid = MEICamera(calib.fisheye[k]).project(velo_to_camera_points(calib, k, xyz))
+    index = np.flatnonzero(valid)
+    range_m = np.linalg.norm(xyz[index], axis=1).astype(np.float32)
+    return FisheyePoints(k, uv[index], range_m, index.astype(np.int64), int(points.shape[0]))
+
+
+def draw_points(
+    image: np.ndarray,
+    uv: np.ndarray,
+    values: np.ndarray,
+    limits: tuple[float, float],
+    radius: int = 1,
+    cmap: str = "viridis",
+) -> np.ndarray:
+    """Paint points as discs; where discs overlap the smallest value (the nearest point) wins.
+
+    Args:
+        image: (H, W, 3) uint8 RGB (not modified).
+        uv: (M, 2) float pixel coordinates; a point covers the pixels within `radius` of its nearest pixel.
+        values: (M,) colour values (e.g. range in metres), mapped by `cmap` over `limits`.
+        radius: disc radius in pixels (0: one pixel per point).
+    Returns:
+        (H, W, 3) uint8 RGB copy with the points drawn.
+    """
+    out = np.array(image, dtype=np.uint8, copy=True)
+    h, w = out.shape[:2]
+    values = np.asarray(values, dtype=np.float64)
+    col = np.floor(np.asarray(uv)[:, 0] + 0.5).astype(np.int64)
+    row = np.floor(np.asarray(uv)[:, 1] + 0.5).astype(np.int64)
+    dy, dx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    disc = dy**2 + dx**2 <= radius * radius + radius  # a round disc at small radii
+    dy, dx = dy[disc], dx[disc]
+    rows = (row[:, None] + dy[None, :]).ravel()
+    cols = (col[:, None] + dx[None, :]).ravel()
+    point = np.repeat(np.arange(values.size), dy.size)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    flat, point = rows[inside] * w + cols[inside], point[inside]
+    # Per pixel the covering point with the smallest value, ties to the lower point index.
+    order = np.lexsort((point, values[point], flat))
+    flat, point = flat[order], point[order]
+    first = np.ones(flat.size, dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    colours = colorize(values[None, :], np.ones((1, values.size), bool), *limits, cmap=cmap)[0]
+    out.reshape(-1, 3)[flat[first]] = colours[point[first]]
+    return out
+
+
+def point_radius(image_width: int) -> int:
+    """Disc radius that keeps points visible but the image between the rings: 0 below 700 px, else 1."""
+    return 0 if image_width < 700 else 1
+
+
+def overlay_figure(
+    image: np.ndarray,
+    points: FisheyePoints,
+    caption: str = "",
+    limits: tuple[float, float] | None = None,
+    cmap: str = "turbo",
+) -> Figure:
+    """The fish-eye image at full resolution with the points drawn, and a range colour bar.
+
+    Args:
+        image: (H, W, 3) uint8 RGB fish-eye image of camera `points.camera`.
+        points: the scan's points in that image (`fisheye_points`).
+        limits: colour limits in metres; default the 1st / 99th percentile of the drawn ranges.
+        cmap: turbo by default: over a photograph it keeps more contrast than viridis.
+    """
+    if limits is None:
+        limits = robust_limits([points.range_m], [np.ones(points.range_m.shape, bool)])
+    drawn = draw_points(
+        image, points.uv, points.range_m, limits, point_radius(image.shape[1]), cmap=cmap
+    )
+    side = "left" if points.camera == 2 else "right"
+    title = (
+        f"image_{points.camera:02d} ({side} camera): {points.uv.shape[0]:,} of "
+        f"{points.num_points:,} points, coloured by range (nearest on top)"
+    )
+    panel = Panel(drawn, title=title, colorbar=ColorBar(*limits, "range [m]", cmap))
+    return compose([panel], caption=caption)

@@ -1,0 +1,248 @@
+"""The picture kinds of `mf360 visualize`, as RGB arrays: channels, camera, overview, reconstruction.
+
+All take arrays (or a `ShardFrame`) and return a `Figure` (an (H, W, 3) uint8 RGB image and where
+each panel's pixels lie in it); nothing here writes files. Panoramas are shown pixel for pixel with
+every row repeated `View.row_scale` times (a 64-row panorama is unreadable at 1:1); the camera
+image is shown at the same display size, so columns line up in the overview.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mf360.shards.record import LIDAR_CHANNELS
+from mf360.viz.colormap import colorize
+from mf360.viz.figures import (
+    EMPTY_RGB,
+    MASKED_RGB,
+    ColorBar,
+    Elevation,
+    Figure,
+    Panel,
+    compose,
+    fit_image,
+    robust_limits,
+    upscale_rows,
+)
+from mf360.viz.frames import ShardFrame
+
+# Colour-bar labels (with units) and a one-line description per LiDAR channel.
+UNITS = {"range_m": "range [m]", "intensity": "intensity", "height_m": "height [m]"}
+DESCRIPTIONS = {
+    "range_m": "range: 3-D distance of the nearest point, metres",
+    "intensity": "intensity: reflectance as recorded by the sensor (0..1)",
+    "height_m": "height: z of the point in the Velodyne frame, metres (sensor at 0)",
+}
+
+
+@dataclass(frozen=True)
+class View:
+    """How panoramas of one dataset are drawn.
+
+    Attributes:
+        row_scale: every panorama row is repeated this often.
+        elevation: vertical FOV for the elevation ticks (None: no ticks, e.g. ring rows).
+        camera_mode: "crop" (image_02 | image_03 side by side) or "panorama" (pixel-aligned).
+        cmap: matplotlib colour map of the LiDAR channels.
+    """
+
+    row_scale: int = 4
+    elevation: Elevation | None = None
+    camera_mode: str = "crop"
+    cmap: str = "viridis"
+
+    @classmethod
+    def from_manifest(cls, manifest: Mapping[str, Any], row_scale: int = 4) -> View:
+        """The geometry recorded by `mf360 convert` (`options.fov_up_deg`, `rows`, `camera_mode`)."""
+        options = manifest.get("options", {})
+        elevation = None
+        if options.get("rows", "elevation") == "elevation" and "fov_up_deg" in options:
+            elevation = Elevation(float(options["fov_up_deg"]), float(options["fov_down_deg"]))
+        return cls(row_scale, elevation, str(options.get("camera_mode", "crop")))
+
+
+def frame_caption(frame: ShardFrame, extra: str = "") -> str:
+    """`#0003 (val)  2013_05_28_drive_0000_sync : frame 0000000012` plus an optional second line."""
+    line = f"#{frame.index:04d} ({frame.split})   {frame.sequence} : frame {frame.frame:010d}"
+    return line + (f"\n{extra}" if extra else "")
+
+
+def channel_panel(
+    values: np.ndarray,
+    valid: np.ndarray,
+    name: str,
+    limits: tuple[float, float],
+    view: View,
+    title: str = "",
+    masked: np.ndarray | None = None,
+) -> Panel:
+    """A LiDAR channel pseudo-coloured, empty pixels in `EMPTY_RGB`, with its colour bar.
+
+    Args:
+        values: (H, W) float channel in physical units.
+        valid: (H, W) bool, True where a point landed.
+        name: a `LIDAR_CHANNELS` name (sets the colour-bar unit).
+        limits: (vmin, vmax) of the colour map.
+        masked: optional (H, W) bool, pixels painted `MASKED_RGB` (hidden from the model).
+    """
+    rgb = colorize(values, valid, *limits, cmap=view.cmap, empty_rgb=EMPTY_RGB)
+    if masked is not None:
+        rgb[masked] = MASKED_RGB
+    return Panel(
+        upscale_rows(rgb, view.row_scale),
+        title=title,
+        colorbar=ColorBar(*limits, UNITS.get(name, name), view.cmap),
+        xaxis="azimuth",
+        elevation=view.elevation,
+    )
+
+
+def camera_panel(
+    camera: np.ndarray, camera_valid: np.ndarray, size: tuple[int, int], view: View, title: str = ""
+) -> Panel:
+    """The FOV-matched camera image at display `size` (h, w); unseen pixels in `EMPTY_RGB`.
+
+    Args:
+        camera: (Hc, Wc, 3) uint8 RGB.
+        camera_valid: (Hc, Wc) uint8 / bool, 0 where no camera saw the pixel.
+        size: display (height, width), normally the panorama's (H * row_scale, W).
+    """
+    rgb = np.array(camera, dtype=np.uint8, copy=True)
+    rgb[np.asarray(camera_valid) == 0] = EMPTY_RGB
+    return Panel(
+        fit_image(rgb, *size),
+        title=title,
+        xaxis="azimuth" if view.camera_mode == "panorama" else "cameras",
+        elevation=view.elevation if view.camera_mode == "panorama" else None,
+    )
+
+
+def frame_limits(frame: ShardFrame) -> dict[str, tuple[float, float]]:
+    """Robust colour limits per channel of one frame (1st / 99th percentile of valid pixels)."""
+    return {name: robust_limits([getattr(frame, name)], [frame.valid]) for name in LIDAR_CHANNELS}
+
+
+def _display_size(frame: ShardFrame, view: View) -> tuple[int, int]:
+    h, w = frame.range_m.shape
+    return h * view.row_scale, w
+
+
+def _camera_title(view: View) -> str:
+    if view.camera_mode == "panorama":
+        return "camera image resampled onto the panorama grid"
+    return "camera image: crops of both fish-eyes matched to the LiDAR's vertical FOV"
+
+
+def channel_figure(frame: ShardFrame, name: str, view: View) -> Figure:
+    """One LiDAR channel of a frame (robust per-frame limits)."""
+    limits = frame_limits(frame)[name]
+    panel = channel_panel(
+        getattr(frame, name),
+        frame.valid,
+        name,
+        limits,
+        view,
+        title=f"{DESCRIPTIONS[name]}   (no return: dark grey)",
+    )
+    return compose([panel], caption=frame_caption(frame))
+
+
+def camera_figure(frame: ShardFrame, view: View) -> Figure:
+    """The frame's camera image at the panorama's display size."""
+    panel = camera_panel(
+        frame.camera, frame.camera_valid, _display_size(frame, view), view, _camera_title(view)
+    )
+    return compose([panel], caption=frame_caption(frame))
+
+
+def overview_figure(frame: ShardFrame, view: View) -> Figure:
+    """Camera above the three LiDAR channels, columns aligned."""
+    limits = frame_limits(frame)
+    panels = [
+        camera_panel(
+            frame.camera, frame.camera_valid, _display_size(frame, view), view, _camera_title(view)
+        )
+    ]
+    panels += [
+        channel_panel(getattr(frame, n), frame.valid, n, limits[n], view, title=DESCRIPTIONS[n])
+        for n in LIDAR_CHANNELS
+    ]
+    valid = int(frame.valid.sum())
+    extra = (
+        f"{valid:,} of {frame.valid.size:,} pixels hold a point; no return / not seen: dark grey"
+    )
+    return compose(panels, caption=frame_caption(frame, extra))
+
+
+def reconstruction_figure(
+    frame: ShardFrame,
+    name: str,
+    masked: np.ndarray,
+    with_camera: np.ndarray,
+    without_camera: np.ndarray,
+    ms_ssim: Mapping[str, float],
+    view: View,
+    note: str = "",
+) -> Figure:
+    """The paper's Figure 2/3 panel for one channel: camera, masked input, both reconstructions, target.
+
+    One set of colour limits (robust, from the target) for the four LiDAR panels.
+
+    Args:
+        frame: the target frame.
+        name: the channel.
+        masked: (H, W) bool, pixels of masked patches (the model saw the others).
+        with_camera, without_camera: (H, W) float reconstructions of the channel, physical units.
+        ms_ssim: "with_camera" / "without_camera" -> the frame's MS-SSIM (all three channels).
+        note: extra caption text (checkpoint, seed).
+    """
+    target, valid = getattr(frame, name), frame.valid
+    limits = robust_limits([target], [valid])
+    share = f"{100.0 * masked.mean():.0f} %"
+    panels = [
+        camera_panel(
+            frame.camera,
+            frame.camera_valid,
+            _display_size(frame, view),
+            view,
+            "camera input",
+        ),
+        channel_panel(
+            target,
+            valid,
+            name,
+            limits,
+            view,
+            title=f"masked input: {share} of the patches hidden (light grey)",
+            masked=masked,
+        ),
+        channel_panel(
+            with_camera,
+            valid,
+            name,
+            limits,
+            view,
+            title=f"reconstruction with camera features: MS-SSIM {ms_ssim['with_camera']:.4f}",
+        ),
+        channel_panel(
+            without_camera,
+            valid,
+            name,
+            limits,
+            view,
+            title="reconstruction without camera features (camera input zeros, same mask): "
+            f"MS-SSIM {ms_ssim['without_camera']:.4f}",
+        ),
+        channel_panel(target, valid, name, limits, view, title="target"),
+    ]
+    extra = (
+        f"{DESCRIPTIONS[name]}\nMS-SSIM of the frame (all 3 channels): with camera "
+        f"{ms_ssim['with_camera']:.4f}, without {ms_ssim['without_camera']:.4f}"
+    )
+    if note:
+        extra += f"\n{note}"
+    return compose(panels, caption=frame_caption(frame, extra))

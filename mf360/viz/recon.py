@@ -1,0 +1,122 @@
+"""Reconstructions of single frames for pictures, done exactly as `mf360 evaluate` scores them (torch).
+
+Each frame gets the evaluation mask (`mf360.train.evaluate.sample_noise` of (seed, split row)), the
+model runs with the camera image and again with the camera input replaced by zeros and the same
+mask, and the shown panorama is `mf360.model.reconstruct`: input in visible patches, prediction in
+masked ones, mapped back to physical units with the checkpoint's statistics. MS-SSIM is
+`mf360.train.metrics.ms_ssim` on the normalised images, so a frame's number here equals its term
+in `mf360 evaluate` with the same `--seed`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mf360.viz.frames import ShardFrame
+
+PASSES = ("with_camera", "without_camera")
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction:
+    """One frame reconstructed with and without camera features (the same mask).
+
+    Attributes:
+        masked: (H, W) bool, pixels of the masked (predicted) patches.
+        valid: (H, W) bool, pixels with a LiDAR return (the others are never scored).
+        panoramas: pass -> (3, H, W) float32 range_m, intensity, height_m in physical units,
+            0 where not `valid`.
+        ms_ssim: pass -> the frame's MS-SSIM (normalised units, all three channels).
+        range_mae_m: pass -> mean |range error| in metres over masked valid pixels (NaN if none).
+    """
+
+    masked: np.ndarray
+    valid: np.ndarray
+    panoramas: dict[str, np.ndarray]
+    ms_ssim: dict[str, float]
+    range_mae_m: dict[str, float]
+
+
+def reconstruct_frames(
+    model: Any,
+    stats: Any,
+    frames: Sequence[ShardFrame],
+    *,
+    seed: int = 0,
+    device: Any = None,
+) -> list[Reconstruction]:
+    """Reconstruct frames with the evaluation masks of (seed, `frame.index`).
+
+    Args:
+        model: a `mf360.model.MaskedFusion360` (e.g. from `mf360.train.evaluate.load_model`).
+        stats: the `NormStats` the model was trained with (the checkpoint's `stats`).
+        frames: frames of one split (their `index` is the sample id of `mf360 evaluate`).
+        seed: the mask seed (`mf360 evaluate --seed`).
+        device: torch device (default CPU).
+    """
+    import torch
+
+    from mf360.model import MAEOutput, reconstruct
+    from mf360.shards.normalize import denormalize_lidar, normalize_camera, normalize_lidar
+    from mf360.train.evaluate import _unnormalise_patches, sample_noise
+    from mf360.train.metrics import abs_error_sums, mask_to_pixels, ms_ssim
+
+    if not frames:
+        return []
+    device = torch.device("cpu") if device is None else device
+    cfg = model.config
+    lidar_phys = torch.from_numpy(np.stack([f.lidar for f in frames])).to(device)  # [N, 3, H, W]
+    camera_u8 = torch.from_numpy(np.stack([f.camera for f in frames])).to(device)
+    camera_ok = torch.from_numpy(np.stack([f.camera_valid for f in frames])).to(device)
+    lidar, valid = normalize_lidar(lidar_phys, stats)
+    camera = normalize_camera(camera_u8, camera_ok, stats)
+    ids = torch.tensor([f.index for f in frames], dtype=torch.int64)
+    noise = sample_noise(ids, model.num_patches, seed).to(device)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            outputs = {
+                "with_camera": model(lidar, valid, camera, mask_ratio=cfg.mask_ratio, noise=noise)
+            }
+            if cfg.fusion == "none":
+                outputs["without_camera"] = outputs["with_camera"]
+            else:
+                outputs["without_camera"] = model(
+                    lidar,
+                    valid,
+                    torch.zeros_like(camera),
+                    mask_ratio=cfg.mask_ratio,
+                    noise=outputs["with_camera"].noise,
+                )
+            masked = mask_to_pixels(outputs["with_camera"].mask, model.grid_size, cfg.patch_size)
+            panoramas, scores, maes = {}, {}, {}
+            for name, out in outputs.items():
+                pred = out.pred.float()
+                if cfg.norm_pix_loss:
+                    pred = _unnormalise_patches(pred, lidar, valid, model)
+                recon = reconstruct(MAEOutput(out.loss, pred, out.mask, out.noise), lidar)
+                scores[name] = ms_ssim(recon, lidar, valid).double().cpu().numpy()
+                recon_phys = denormalize_lidar(recon, stats, valid)
+                err, count = abs_error_sums(recon_phys, lidar_phys, masked & valid)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    maes[name] = (err[:, 0] / count).cpu().numpy()
+                panoramas[name] = recon_phys.float().cpu().numpy()
+    finally:
+        model.train(was_training)
+    masked_np = masked[:, 0].cpu().numpy()
+    valid_np = valid[:, 0].cpu().numpy()
+    return [
+        Reconstruction(
+            masked=masked_np[i],
+            valid=valid_np[i],
+            panoramas={p: panoramas[p][i] for p in PASSES},
+            ms_ssim={p: float(scores[p][i]) for p in PASSES},
+            range_mae_m={p: float(maes[p][i]) for p in PASSES},
+        )
+        for i in range(len(frames))
+    ]
