@@ -78,7 +78,45 @@ def unnormalise_patches(pred: Tensor, lidar: Tensor, valid: Tensor, model: Any) 
     return (pred.float().reshape(t.shape) * (var + 1e-6).sqrt() + mean).reshape(shape)
 
 
-_unnormalise_patches = unnormalise_patches  # the name mf360/viz/recon.py imports
+def reconstruct_passes(
+    model: Any, lidar: Tensor, valid: Tensor, camera: Tensor, noise: Tensor, *, amp: bool = False
+) -> dict[str, tuple[Any, Tensor]]:
+    """The with-camera pass and the paper's no-camera pass (camera zeroed, the same mask).
+
+    Args:
+        model: a `MaskedFusion360`; lidar (N, C, H, W) and camera (N, 3, Hc, Wc) normalised;
+            valid (N, 1, H, W) bool; noise (N, L) the masking noise of both passes.
+        amp: bf16 autocast (CUDA only).
+
+    Returns:
+        {"with_camera" | "without_camera": (MAEOutput, (N, C, H, W) float32 reconstruction in
+        normalised units: visible patches from the input, masked ones predicted)}.
+    """
+    from mf360.model import MAEOutput, reconstruct
+
+    cfg = model.config
+    outputs = {}
+    with torch.autocast(
+        lidar.device.type, dtype=torch.bfloat16, enabled=amp and lidar.device.type == "cuda"
+    ):
+        outputs["with_camera"] = model(lidar, valid, camera, mask_ratio=cfg.mask_ratio, noise=noise)
+        if cfg.fusion == "none":
+            outputs["without_camera"] = outputs["with_camera"]
+        else:
+            outputs["without_camera"] = model(
+                lidar,
+                valid,
+                torch.zeros_like(camera),
+                mask_ratio=cfg.mask_ratio,
+                noise=outputs["with_camera"].noise,
+            )
+    result = {}
+    for name, out in outputs.items():
+        pred = out.pred.float()
+        if cfg.norm_pix_loss:
+            pred = unnormalise_patches(pred, lidar, valid, model)
+        result[name] = (out, reconstruct(MAEOutput(out.loss, pred, out.mask, out.noise), lidar))
+    return result
 
 
 @dataclass(frozen=True)
@@ -189,8 +227,6 @@ def evaluate_batches(
         amp: bf16 autocast (CUDA only).
         sums: accumulate into these (e.g. over several loaders).
     """
-    from mf360.model import MAEOutput, reconstruct
-
     sums = EvalSums() if sums is None else sums
     was_training = model.training
     model.eval()
@@ -207,30 +243,9 @@ def evaluate_batches(
             noise = sample_noise(batch["sample_id"], model.num_patches, seed).to(device)
             n = lidar.shape[0]
             sums.frames += n
-            outputs = {}
-            with torch.autocast(
-                device.type, dtype=torch.bfloat16, enabled=amp and device.type == "cuda"
-            ):
-                outputs["with_camera"] = model(
-                    lidar, valid, camera, mask_ratio=cfg.mask_ratio, noise=noise
-                )
-                if cfg.fusion == "none":
-                    outputs["without_camera"] = outputs["with_camera"]
-                else:
-                    # The paper's ablation: camera input zeroed, the same mask.
-                    zeros = torch.zeros_like(camera)
-                    outputs["without_camera"] = model(
-                        lidar,
-                        valid,
-                        zeros,
-                        noise=outputs["with_camera"].noise,
-                        mask_ratio=cfg.mask_ratio,
-                    )
-            for name, out in outputs.items():
-                pred = out.pred.float()
-                if cfg.norm_pix_loss:
-                    pred = unnormalise_patches(pred, lidar, valid, model)
-                recon = reconstruct(MAEOutput(out.loss, pred, out.mask, out.noise), lidar)
+            for name, (out, recon) in reconstruct_passes(
+                model, lidar, valid, camera, noise, amp=amp
+            ).items():
                 s = sums.sums[name]
                 s["loss"] += float(out.loss) * n
                 s["ssim"] += float(ms_ssim(recon, lidar, valid).double().sum())

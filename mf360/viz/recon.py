@@ -60,9 +60,8 @@ def reconstruct_frames(
     """
     import torch
 
-    from mf360.model import MAEOutput, reconstruct
     from mf360.shards.normalize import denormalize_lidar, normalize_camera, normalize_lidar
-    from mf360.train.evaluate import _unnormalise_patches, sample_noise
+    from mf360.train.evaluate import reconstruct_passes, sample_noise
     from mf360.train.metrics import abs_error_sums, mask_to_pixels, ms_ssim
 
     if not frames:
@@ -80,26 +79,10 @@ def reconstruct_frames(
     model.eval()
     try:
         with torch.no_grad():
-            outputs = {
-                "with_camera": model(lidar, valid, camera, mask_ratio=cfg.mask_ratio, noise=noise)
-            }
-            if cfg.fusion == "none":
-                outputs["without_camera"] = outputs["with_camera"]
-            else:
-                outputs["without_camera"] = model(
-                    lidar,
-                    valid,
-                    torch.zeros_like(camera),
-                    mask_ratio=cfg.mask_ratio,
-                    noise=outputs["with_camera"].noise,
-                )
-            masked = mask_to_pixels(outputs["with_camera"].mask, model.grid_size, cfg.patch_size)
+            passes = reconstruct_passes(model, lidar, valid, camera, noise)
+            masked = mask_to_pixels(passes["with_camera"][0].mask, model.grid_size, cfg.patch_size)
             panoramas, scores, maes = {}, {}, {}
-            for name, out in outputs.items():
-                pred = out.pred.float()
-                if cfg.norm_pix_loss:
-                    pred = _unnormalise_patches(pred, lidar, valid, model)
-                recon = reconstruct(MAEOutput(out.loss, pred, out.mask, out.noise), lidar)
+            for name, (_, recon) in passes.items():
                 scores[name] = ms_ssim(recon, lidar, valid).double().cpu().numpy()
                 recon_phys = denormalize_lidar(recon, stats, valid)
                 err, count = abs_error_sums(recon_phys, lidar_phys, masked & valid)

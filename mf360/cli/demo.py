@@ -1,0 +1,101 @@
+"""`mf360 demo`: the whole MaskedFusion360 experiment on the embedded synthetic world."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """Sizes of one demo run; `FULL` fits 15 minutes on 2 cores, `QUICK` about 3."""
+
+    sequences: int
+    frames: int
+    image_size: int
+    width: int
+    epochs: int
+    batch_size: int
+
+
+# 64 x 512 panoramas and the pixel-aligned `panorama` camera mode: on two CPU cores this is what
+# lets the tiny model learn to use the camera within minutes (docs/benchmarks.md compares `crop`).
+FULL = DemoPlan(sequences=3, frames=40, image_size=700, width=512, epochs=60, batch_size=8)
+QUICK = DemoPlan(sequences=2, frames=12, image_size=350, width=512, epochs=2, batch_size=4)
+
+
+def _run(stage: str, args: list[str]) -> float:
+    """Run one mf360 command in-process (same progress bars and errors as on the command line)."""
+    from mf360.cli import main
+
+    click.secho(f"\n== {stage}: mf360 {' '.join(args)}", bold=True)
+    start = time.perf_counter()
+    main.main(args=args, prog_name="mf360", standalone_mode=False)
+    return time.perf_counter() - start
+
+
+@click.command()
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=Path("demo"),
+    show_default=True,
+    help="Folder for the world, shards, run and PNGs.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="A smaller world and a shorter training (about 3 minutes; for CI).",
+)
+@click.option(
+    "--workers",
+    default=os.cpu_count() or 1,
+    show_default="all cores",
+    help="Processes for synth and convert.",
+)
+def command(out_dir: Path, quick: bool, workers: int) -> None:
+    """Synthesise a world, convert it, train the tiny model, evaluate it, and draw the pictures.
+
+    Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
+    world and the shards when they are complete and trains afresh.
+
+    \b
+    Examples:
+      mf360 demo                 # about 10 minutes on 2 cores
+      mf360 demo --quick --out /tmp/demo
+    """
+    plan = QUICK if quick else FULL
+    world, shards, run, png = (
+        out_dir / "world",
+        out_dir / "shards",
+        out_dir / "run",
+        out_dir / "png",
+    )
+    times: dict[str, float] = {}
+    synth_args = ["synth", str(world), "--sequences", str(plan.sequences), "--frames", str(plan.frames), "--image-size", str(plan.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
+    if (world / "synthetic.json").exists():
+        synth_args.append("--resume")
+    times["synth"] = _run("1/5 synthetic KITTI-360 world", synth_args)
+    times["convert"] = _run("2/5 convert to Parquet shards", ["convert", str(world), str(shards), "--width", str(plan.width), "--camera-mode", "panorama", "--workers", str(workers), "--val-fraction", "0.15"])  # fmt: skip
+    train_args = ["train", str(shards), "--out", str(run), "--preset", "tiny", "--epochs", str(plan.epochs), "--batch-size", str(plan.batch_size), "--lr", "2e-3", "--warmup-steps", "20", "--overwrite", "--device", "cpu"]  # fmt: skip
+    times["train"] = _run("3/5 train MaskedFusion360 (tiny preset)", train_args)
+    checkpoint = run / "checkpoint.pt"
+    times["evaluate"] = _run("4/5 evaluate with / without camera features", ["evaluate", str(checkpoint), str(shards), "--device", "cpu"])  # fmt: skip
+    start = time.perf_counter()
+    _run("5/5 pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
+    _run("5/5 pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
+    times["visualize"] = time.perf_counter() - start
+
+    click.secho("\n== done", bold=True)
+    click.echo("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
+    click.echo(f"table (CSV / JSON):  {run / 'eval.csv'}  {run / 'eval.json'}")
+    click.echo(f"training curve:      {run / 'metrics.csv'}")
+    click.echo(f"pictures:            {png}/  ({len(list(png.glob('*.png')))} PNG files)")
+    eval_csv = run / "eval.csv"
+    if eval_csv.exists():
+        click.echo("\n" + eval_csv.read_text())

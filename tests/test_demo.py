@@ -1,0 +1,39 @@
+"""The README's first command in its --quick form: every stage runs and leaves its outputs."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def test_demo_quick_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = subprocess.run(
+        [sys.executable, "-m", "mf360", "demo", "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    for stage in ("1/5", "2/5", "3/5", "4/5", "5/5"):
+        assert f"== {stage}" in result.stdout
+    # The table: MS-SSIM with and without camera features, a column per split, values in [0, 1].
+    with open(out / "run" / "eval.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim"]
+    assert len(rows) == 2
+    for row in rows:
+        scores = [float(row[s]) for s in ("train", "test")]
+        assert all(0.0 < v <= 1.0 for v in scores), row
+    pngs = sorted((out / "png").glob("*.png"))
+    assert any("recon" in p.name for p in pngs) and any("overview" in p.name for p in pngs)
+    assert (out / "png" / "training_curves.png") in pngs
+    for png in pngs:
+        image = cv2.imread(str(png))
+        assert image is not None and image.shape[0] > 100 and image.shape[1] > 300
+        assert float(np.var(image)) > 10.0, png.name
+    assert str(out / "png") in result.stdout
