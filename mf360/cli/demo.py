@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -96,6 +97,22 @@ def command(out_dir: Path, quick: bool, workers: int) -> None:
     click.echo(f"table (CSV / JSON):  {run / 'eval.csv'}  {run / 'eval.json'}")
     click.echo(f"training curve:      {run / 'metrics.csv'}")
     click.echo(f"pictures:            {png}/  ({len(list(png.glob('*.png')))} PNG files)")
-    eval_csv = run / "eval.csv"
-    if eval_csv.exists():
-        click.echo("\n" + eval_csv.read_text())
+    eval_json = run / "eval.json"
+    if eval_json.exists():
+        click.echo("\n" + result_table(json.loads(eval_json.read_text())))
+
+
+def result_table(report: dict) -> str:
+    """The paper's table from `eval.json`: MS-SSIM and range error, with / without camera features."""
+    results = report["results"]
+    splits = list(results)
+    lines = [f"| {'metric':<26} | {'input':<16} | " + " | ".join(f"{s:>6}" for s in splits) + " |"]
+    lines.append("|" + "|".join("-" * (w + 2) for w in (26, 16, *(6 for _ in splits))) + "|")
+    for metric, label in (
+        ("ms_ssim", "MS-SSIM (higher is better)"),
+        ("range_mae_m", "range MAE, masked px [m]"),
+    ):
+        for name, text in (("with_camera", "with camera"), ("without_camera", "without camera")):
+            cells = " | ".join(f"{results[s][name][metric]:>6.3f}" for s in splits)
+            lines.append(f"| {label:<26} | {text:<16} | {cells} |")
+    return "\n".join(lines)

@@ -46,7 +46,7 @@ class _ProgressHooks:
     def on_step(self, log: Any) -> None:
         self.bar.update(log.step - self.bar.n)
         self.bar.set_postfix(
-            epoch=log.epoch,
+            epoch=log.epoch + 1,  # 1-based, like the epoch rows of metrics.csv
             loss=f"{log.loss:.4f}",
             lr=f"{log.lr:.2e}",
             samples_s=f"{log.samples_per_s:.1f}",
