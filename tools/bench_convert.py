@@ -86,7 +86,6 @@ def main() -> None:
             wall, _ = run_convert(small, tmp_path / f"out-{workers}", workers)
             steady = (wall - startup[workers]) / (n - 1)
             rows.append((workers, wall, steady))
-        disk_mb = sum(p.stat().st_size for p in (tmp_path / "out-1").glob("*/shard-*.parquet")) / 1e6
         _, rss_small = run_convert(small, tmp_path / "rss-small", 2)
         _, rss_big = run_convert(big, tmp_path / "rss-big", 2)
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.machine())
@@ -98,7 +97,6 @@ def main() -> None:
         per_worker = steady * workers
         print(f"| {workers} | {wall:.1f} | {startup[workers]:.1f} | {1e3 * per_worker:.1f} | {1 / steady:.1f} | {per_worker / floor:.2f}x |")
     print(f"\nscaling 1 -> 2 workers: {rows[0][2] / rows[1][2]:.2f}x")
-    print(f"shards on disk: {disk_mb / n:.2f} MB per frame")
     print(f"peak RSS of one process: {rss_small:.0f} MB for {n} frames, {rss_big:.0f} MB for {2 * n} frames")
 
 

@@ -42,7 +42,7 @@ class ModelConfig:
 
     Attributes:
         lidar_size: (H, W) of the LiDAR panorama in pixels, multiples of ``patch_size``.
-        lidar_channels: panorama channels C (intensity, range, height).
+        lidar_channels: panorama channels C (range_m, intensity, height_m).
         patch_size: LiDAR patch side in pixels.
         camera_size: (H, W) of the camera image in pixels, multiples of ``camera_patch_size``.
         camera_channels: camera channels.
