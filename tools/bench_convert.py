@@ -37,7 +37,9 @@ def build_tree(root: Path, frames: int) -> None:
     (velo / "data").mkdir(parents=True)
     for f in range(frames):
         os.link(REAL / "samples" / "velodyne_0000003000.bin", velo / "data" / f"{f:010d}.bin")
-    (velo / "timestamps.txt").write_text("".join(f"2013-05-28 10:00:00.{f:09d}\n" for f in range(frames)))
+    (velo / "timestamps.txt").write_text(
+        "".join(f"2013-05-28 10:00:00.{f:09d}\n" for f in range(frames))
+    )
     for cam in ("image_02", "image_03"):
         d = root / "data_2d_raw" / SEQ / cam / "data_rgb"
         d.mkdir(parents=True)
@@ -57,7 +59,17 @@ def floor_per_frame(root: Path, frames: int) -> float:
 
 def run_convert(root: Path, out: Path, workers: int) -> tuple[float, float]:
     """Wall seconds and peak RSS (MB, largest single process of the tree) of one conversion."""
-    cmd = [sys.executable, "-m", "mf360", "convert", str(root), str(out), "--workers", str(workers), "--overwrite"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mf360",
+        "convert",
+        str(root),
+        str(out),
+        "--workers",
+        str(workers),
+        "--overwrite",
+    ]
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     start = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True)
@@ -67,7 +79,9 @@ def run_convert(root: Path, out: Path, workers: int) -> tuple[float, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--frames", type=int, default=48)
     args = parser.parse_args()
     n = args.frames
@@ -88,16 +102,33 @@ def main() -> None:
             rows.append((workers, wall, steady))
         _, rss_small = run_convert(small, tmp_path / "rss-small", 2)
         _, rss_big = run_convert(big, tmp_path / "rss-big", 2)
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.machine())
-    print(f"machine: {cpu}, {os.cpu_count()} cores; {n} frames of 1400 x 1400 fish-eyes, 64 x 1024 crop\n")
-    print(f"floor (read scan + decode 2 PNGs): {1e3 * floor:.1f} ms/frame = {1 / floor:.1f} frames/s\n")
-    print("| workers | wall s | start-up s | steady ms/frame/worker | frames/s | vs floor (per worker) |")
+    cpu = next(
+        (
+            ln.split(":", 1)[1].strip()
+            for ln in open("/proc/cpuinfo")
+            if ln.startswith("model name")
+        ),
+        platform.machine(),
+    )
+    print(
+        f"machine: {cpu}, {os.cpu_count()} cores; {n} frames of 1400 x 1400 fish-eyes, 64 x 1024 crop\n"
+    )
+    print(
+        f"floor (read scan + decode 2 PNGs): {1e3 * floor:.1f} ms/frame = {1 / floor:.1f} frames/s\n"
+    )
+    print(
+        "| workers | wall s | start-up s | steady ms/frame/worker | frames/s | vs floor (per worker) |"
+    )
     print("| ---: | ---: | ---: | ---: | ---: | ---: |")
     for workers, wall, steady in rows:
         per_worker = steady * workers
-        print(f"| {workers} | {wall:.1f} | {startup[workers]:.1f} | {1e3 * per_worker:.1f} | {1 / steady:.1f} | {per_worker / floor:.2f}x |")
+        print(
+            f"| {workers} | {wall:.1f} | {startup[workers]:.1f} | {1e3 * per_worker:.1f} | {1 / steady:.1f} | {per_worker / floor:.2f}x |"
+        )
     print(f"\nscaling 1 -> 2 workers: {rows[0][2] / rows[1][2]:.2f}x")
-    print(f"peak RSS of one process: {rss_small:.0f} MB for {n} frames, {rss_big:.0f} MB for {2 * n} frames")
+    print(
+        f"peak RSS of one process: {rss_small:.0f} MB for {n} frames, {rss_big:.0f} MB for {2 * n} frames"
+    )
 
 
 if __name__ == "__main__":

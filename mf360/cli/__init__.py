@@ -15,7 +15,10 @@ from mf360 import __version__
 
 # name -> (module under mf360.cli, one-line help shown by `mf360 --help`)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("demo", "The whole experiment on a synthetic world: synth, convert, train, evaluate, visualize."),
+    "demo": (
+        "demo",
+        "The whole experiment on a synthetic world: synth, convert, train, evaluate, visualize.",
+    ),
     "synth": ("synth", "Write a small synthetic KITTI-360 world (exact on-disk layout)."),
     "project": ("project", "Project one LiDAR scan to range / intensity / height panoramas."),
     "convert": ("convert", "Convert a KITTI-360 root into Parquet shards (parallel, resumable)."),
@@ -23,8 +26,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "merge": ("merge", "Join datasets converted in sequence partitions."),
     "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
     "evaluate": ("evaluate", "MS-SSIM with / without camera features and errors in metres."),
-    "visualize": ("visualize", "PNG panoramas, reconstructions, calibration overlays and training curves."),
-    "export-points": ("export_points", "Write a panorama (original or reconstructed) as a coloured .ply point cloud."),
+    "visualize": (
+        "visualize",
+        "PNG panoramas, reconstructions, calibration overlays and training curves.",
+    ),
+    "export-points": (
+        "export_points",
+        "Write a panorama (original or reconstructed) as a coloured .ply point cloud.",
+    ),
 }
 
 
