@@ -44,14 +44,13 @@ def _run(stage: str, args: list[str]) -> float:
     "--out",
     "out_dir",
     type=click.Path(path_type=Path, file_okay=False),
-    default=Path("demo"),
-    show_default=True,
-    help="Folder for the world, shards, run and PNGs.",
+    default=None,
+    help="Folder for the world, shards, run and PNGs.  [default: demo/, or demo-quick/ with --quick]",
 )
 @click.option(
     "--quick",
     is_flag=True,
-    help="A smaller world and a shorter training (about 3 minutes; for CI).",
+    help="A smaller world and a shorter training (about 2 minutes; for CI).",
 )
 @click.option(
     "--workers",
@@ -59,7 +58,7 @@ def _run(stage: str, args: list[str]) -> float:
     show_default="all cores",
     help="Processes for synth and convert.",
 )
-def command(out_dir: Path, quick: bool, workers: int) -> None:
+def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     """Synthesise a world, convert it, train the tiny model, evaluate it, and draw the pictures.
 
     Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
@@ -71,6 +70,7 @@ def command(out_dir: Path, quick: bool, workers: int) -> None:
       mf360 demo --quick --out /tmp/demo
     """
     plan = QUICK if quick else FULL
+    out_dir = out_dir or Path("demo-quick" if quick else "demo")
     world, shards, run, png = (
         out_dir / "world",
         out_dir / "shards",
