@@ -13,7 +13,7 @@ import click
 
 @dataclass(frozen=True)
 class DemoPlan:
-    """Sizes of one demo run; `FULL` fits 15 minutes on 2 cores, `QUICK` about 3."""
+    """Sizes of one demo run: `FULL` takes about 6 minutes on 2 cores, `QUICK` about 30 s."""
 
     sequences: int
     frames: int
@@ -50,7 +50,7 @@ def _run(stage: str, args: list[str]) -> float:
 @click.option(
     "--quick",
     is_flag=True,
-    help="A smaller world and a shorter training (about 2 minutes; for CI).",
+    help="A smaller world and a shorter training (about 30 seconds on 2 cores; for CI).",
 )
 @click.option(
     "--workers",
@@ -66,7 +66,7 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
 
     \b
     Examples:
-      mf360 demo                 # about 10 minutes on 2 cores
+      mf360 demo                 # about 6 minutes on 2 cores
       mf360 demo --quick --out /tmp/demo
     """
     plan = QUICK if quick else FULL
