@@ -274,3 +274,19 @@ def test_inspect_prints_summary(converted: tuple[Path, dict]) -> None:
         and f"{manifest['stats']['range_m']['mean']:.4f}" in result.output
     )
     assert os.fspath(out) in result.output
+
+
+def test_resume_redoes_shards_whose_frames_changed(synth_world: Path, tmp_path: Path) -> None:
+    world = copy_world(synth_world, tmp_path / "world")
+    out = tmp_path / "out"
+    _convert(world, out)
+    kept = (out / "train" / "shard-00000.parquet").read_bytes()
+    # A frame of the test sequence loses its right image: every later test frame moves up a slot.
+    (world / "data_2d_raw" / SEQ_TEST / "image_03" / "data_rgb" / "0000000000.png").unlink()
+    manifest = _convert(world, out)
+    frames = pq.read_table(out / "test" / "shard-00000.parquet", columns=["frame"])["frame"]
+    assert frames.to_pylist() == [1, 2, 3]
+    assert not (out / "test" / "shard-00001.parquet").exists()  # its frame moved into shard 0
+    assert manifest["splits"]["test"]["frames"] == 3
+    assert [s["frame"] for s in manifest["skipped"]] == [0]
+    assert (out / "train" / "shard-00000.parquet").read_bytes() == kept

@@ -118,6 +118,12 @@ class PlannedShard:
     def file(self) -> str:
         return f"{self.split}/shard-{self.index:05d}.parquet"
 
+    @property
+    def frames_digest(self) -> str:
+        """Fingerprint of the frames planned into this shard: a kept shard must hold the same ones."""
+        keys = "\n".join(ref.key for ref in self.frames)
+        return hashlib.blake2b(keys.encode(), digest_size=16).hexdigest()
+
 
 @dataclass(frozen=True)
 class Plan:
@@ -355,16 +361,20 @@ def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
     return lidar, camera
 
 
-def _reusable(out_dir: Path, previous: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
-    """Shards recorded by an earlier run whose files are intact (checksum verified)."""
+def _reusable(
+    out_dir: Path, previous: dict[str, Any] | None, plan: Plan
+) -> dict[str, dict[str, Any]]:
+    """Shards of an earlier run that hold the frames planned now and are intact (checksum)."""
     if previous is None:
         return {}
+    planned = {s.file: s.frames_digest for s in plan.shards}
     keep = {}
     for split in previous.get("splits", {}).values():
         for entry in split["shards"]:
             path = out_dir / entry["file"]
             if (
-                path.is_file()
+                planned.get(entry["file"]) == entry.get("frames_digest")
+                and path.is_file()
                 and path.stat().st_size == entry["bytes"]
                 and sha256_file(path) == entry["sha256"]
             ):
@@ -423,12 +433,13 @@ def run_conversion(
         raise ConvertError(
             f"{config.root}: no convertible frames (all unpaired, or no sequence in the chosen splits)"
         )
-    keep = _reusable(out_dir, previous)
-    if config.overwrite:
-        planned_files = {s.file for s in plan.shards}
-        for old in out_dir.glob("*/shard-*.parquet"):
-            if old.relative_to(out_dir).as_posix() not in planned_files:
-                old.unlink()
+    keep = _reusable(out_dir, previous, plan)
+    # Shards that the current plan no longer has (frames came or went, or --overwrite changed the
+    # options) must go: readers glob `*/shard-*.parquet`.
+    planned_files = {s.file for s in plan.shards}
+    for old in out_dir.glob("*/shard-*.parquet"):
+        if old.relative_to(out_dir).as_posix() not in planned_files:
+            old.unlink()
 
     probe = FrameConverter(config, calib)
     cam_h, cam_w = probe.camera_shape()
@@ -494,6 +505,7 @@ def run_conversion(
                     info
                     or {"file": shard.file, "rows": 0, "row_groups": 0, "bytes": 0, "sha256": ""}
                 ),
+                "frames_digest": shard.frames_digest,
                 "skipped": [s.to_json() for s in skipped],
                 "lidar_sums": lidar.to_json(),
                 "camera_sums": camera.to_json(),
