@@ -419,3 +419,13 @@ def test_cli_project_reports_bad_scans(tmp_path):
         main, ["project", str(bad), "--out", str(tmp_path), "--fov-up-deg", "-30"]
     )
     assert result.exit_code == 2 and "fov_up_deg" in result.output
+
+
+def test_a_point_is_dropped_for_one_reason_only() -> None:
+    # The origin with a NaN intensity is non-finite, not also "at the origin".
+    points = np.array(
+        [[0, 0, 0, np.nan], [1, 0, 0, 1], [np.nan, 0, 0, 1], [0, 0, 0, 0.5]], np.float32
+    )
+    pano = SphericalProjection().project(points)
+    assert (pano.num_dropped_nonfinite, pano.num_dropped_origin) == (2, 1)
+    assert pano.num_dropped == 3 and int(pano.valid.sum()) == 1

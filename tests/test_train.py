@@ -179,6 +179,9 @@ def test_refusals(data_dir: Path, tmp_path: Path) -> None:
         train(_config(data_dir, run, fusion="cls", resume=True))
     with pytest.raises(CheckpointError, match="batch_size"):
         train(_config(data_dir, run, batch_size=4, resume=True))
+    # The restored optimiser and scheduler would not follow a new schedule.
+    with pytest.raises(CheckpointError, match=r"lr: 0\.0001 -> 0\.002"):
+        train(_config(data_dir, run, max_steps=1, val_split=None, lr=2e-3, resume=True))
     with pytest.raises(TrainError, match="nothing to resume"):
         train(_config(data_dir, tmp_path / "empty", resume=True))
 

@@ -24,8 +24,8 @@ def _sequence_name(value: str) -> str:
 @click.command(context_settings={"show_default": True})
 @click.argument("root", type=click.Path(path_type=Path, file_okay=False))
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
-@click.option("--height", default=64, help="Panorama rows.")
-@click.option("--width", default=1024, help="Panorama columns.")
+@click.option("--height", type=click.IntRange(min=1), default=64, help="Panorama rows.")
+@click.option("--width", type=click.IntRange(min=1), default=1024, help="Panorama columns.")
 @click.option("--fov-up-deg", default=3.0, help="Elevation of the panorama's top edge.")
 @click.option("--fov-down-deg", default=-25.0, help="Elevation of the panorama's bottom edge.")
 @click.option(
@@ -42,8 +42,9 @@ def _sequence_name(value: str) -> str:
 )
 @click.option(
     "--camera-scale",
+    type=click.IntRange(min=1),
     default=1,
-    help="Camera resolution as a multiple of the panorama's (panorama mode).",
+    help="Camera resolution as a multiple of the panorama's.",
 )
 @click.option(
     "--assumed-depth-m",
@@ -65,6 +66,7 @@ def _sequence_name(value: str) -> str:
 )
 @click.option(
     "--val-fraction",
+    type=click.FloatRange(0.0, 1.0),
     default=6 / 76,
     help="Share of training-sequence frames drawn into val (paper split).",
 )
@@ -93,14 +95,21 @@ def _sequence_name(value: str) -> str:
     help="Convert only these sequences (to partition a big job; join with `mf360 merge`).",
 )
 @click.option("--seed", default=0, help="Seed of the val draw.")
-@click.option("--rows-per-shard", default=256, help="Frames per shard (~150 MB at 64 x 1024).")
+@click.option(
+    "--rows-per-shard",
+    type=click.IntRange(min=1),
+    default=256,
+    help="Frames per shard (~150 MB at 64 x 1024).",
+)
 @click.option(
     "--row-group-size",
+    type=click.IntRange(min=1),
     default=16,
     help="Frames per Parquet row group (the unit of streaming and sharding).",
 )
 @click.option(
     "--workers",
+    type=click.IntRange(min=1),
     default=os.cpu_count() or 1,
     show_default="all cores",
     help="Parallel worker processes; the output does not depend on it.",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -43,8 +44,11 @@ def summary_table(manifest: dict[str, Any], out_dir: Path) -> str:
 
 
 def _reason_kind(reason: str) -> str:
-    # "path: what went wrong" -> "what went wrong", so equal problems group together.
-    return reason.split(": ", 1)[-1][:80]
+    # "path: what went wrong" -> "what went wrong", so equal problems group together; frame-specific
+    # details (paths inside the message, line numbers) are cut off too.
+    head, sep, rest = reason.partition(": ")
+    text = rest if sep and "/" in head else reason
+    return re.sub(r"\S*/\S*|\(line \d+\)", "...", text)[:80]
 
 
 @click.command()

@@ -127,7 +127,7 @@ class SphericalProjection:
         else:  # min() / max() are NaN if any value is
             finite = np.isfinite(range_m) & np.isfinite(intensity)
             num_nonfinite = n - int(np.count_nonzero(finite))
-            num_origin = int(np.count_nonzero(range_m == 0))
+            num_origin = int(np.count_nonzero(finite & (range_m == 0)))  # not counted twice
             kept = np.flatnonzero(finite & (range_m != 0))
             x, y, z, range_m = (np.take(a, kept) for a in (x, y, z, range_m))
             point_index = kept.astype(np.uint64)

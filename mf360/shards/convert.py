@@ -321,7 +321,13 @@ _WORKER: FrameConverter | None = None
 
 def _init_worker(converter: FrameConverter) -> None:
     global _WORKER
+    import signal
+
     import cv2
+
+    # Ctrl-C reaches the whole process group; only the parent handles it (it terminates the pool).
+    # A worker interrupted mid-task would lose that task and leave the parent waiting for it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     # One thread per worker process: the workers already use every core.
     cv2.setNumThreads(1)
@@ -344,12 +350,31 @@ class ConvertResult:
     skipped: list[Skip]
 
 
-def _bounded(tasks: list[Any], window: threading.Semaphore) -> Iterator[Any]:
-    # Pool.imap reads its input eagerly; the semaphore keeps only `window` frames in flight, so
-    # memory stays bounded however many frames the dataset has.
-    for task in tasks:
-        window.acquire()
-        yield task
+class _Window:
+    """Keeps at most `size` frames in flight between the task feeder and the writer.
+
+    Pool.imap reads its input eagerly from a thread; blocking that thread on a semaphore bounds
+    memory however many frames the dataset has. `stop()` wakes it so that terminating the pool on
+    an error or Ctrl-C never waits on a blocked feeder.
+    """
+
+    def __init__(self, size: int) -> None:
+        self._slots = threading.Semaphore(size)
+        self._stopped = False
+
+    def feed(self, tasks: list[Any]) -> Iterator[Any]:
+        for task in tasks:
+            self._slots.acquire()
+            if self._stopped:
+                return
+            yield task
+
+    def release(self) -> None:
+        self._slots.release()
+
+    def stop(self) -> None:
+        self._stopped = True
+        self._slots.release()
 
 
 def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
@@ -434,14 +459,21 @@ def run_conversion(
             f"{config.root}: no convertible frames (all unpaired, or no sequence in the chosen splits)"
         )
     keep = _reusable(out_dir, previous, plan)
-    # Shards that the current plan no longer has (frames came or went, or --overwrite changed the
-    # options) must go: readers glob `*/shard-*.parquet`.
-    planned_files = {s.file for s in plan.shards}
-    for old in out_dir.glob("*/shard-*.parquet"):
-        if old.relative_to(out_dir).as_posix() not in planned_files:
-            old.unlink()
+    if previous is not None or config.overwrite:
+        # Shards of an earlier run that the current plan no longer has (frames came or went, or
+        # --overwrite changed the options) are removed, so that a glob over the folder sees only
+        # the shards the manifest lists.
+        planned_files = {s.file for s in plan.shards}
+        for old in out_dir.glob("*/shard-*.parquet"):
+            if old.relative_to(out_dir).as_posix() not in planned_files:
+                old.unlink()
 
-    probe = FrameConverter(config, calib)
+    try:
+        probe = FrameConverter(config, calib)
+    except ValueError as err:  # e.g. a FOV that a camera does not see, an impossible size
+        raise ConvertError(
+            f"{calib.source}: cannot set up the projection or camera matching: {err}"
+        ) from None
     cam_h, cam_w = probe.camera_shape()
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
     entries: dict[str, dict[str, Any]] = {
@@ -459,18 +491,16 @@ def run_conversion(
 
     write_manifest(out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
-    window = threading.Semaphore(max(4, 4 * config.workers))
+    window = _Window(max(4, 4 * config.workers))
     if config.workers > 1:
         # The converter is built once here and sent to the workers: its camera matcher costs seconds.
         pool = mp.get_context("spawn" if os.name == "nt" else "forkserver").Pool(
             config.workers, _init_worker, (probe,)
         )
-        results: Iterator[FrameRecord | Skip] = pool.imap(
-            _work, _bounded(tasks, window), chunksize=1
-        )
+        results: Iterator[FrameRecord | Skip] = pool.imap(_work, window.feed(tasks), chunksize=1)
     else:
         pool = None
-        results = (probe(ref, split) for ref, split in _bounded(tasks, window))
+        results = (probe(ref, split) for ref, split in window.feed(tasks))
     # Shards carry the options that define their content; the partition (`sequences`) is left out
     # so that partitioned jobs write the same bytes as one job.
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
@@ -512,6 +542,7 @@ def run_conversion(
             }
             write_manifest(out_dir, manifest(complete=False))
     finally:
+        window.stop()
         if pool is not None:
             pool.terminate()
             pool.join()

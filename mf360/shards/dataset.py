@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
@@ -79,7 +80,7 @@ def scan_row_groups(
             file_specs = read_specs(pq.read_schema(path))
         except FileNotFoundError:
             raise DataError(f"{path}: shard listed in the manifest is missing") from None
-        except OSError as err:
+        except (OSError, pa.ArrowException) as err:  # ArrowInvalid: truncated or not Parquet
             raise DataError(f"{path}: unreadable shard: {err}") from None
         for name in TENSOR_COLUMNS:
             if file_specs.get(name) != specs.get(name):
@@ -385,9 +386,15 @@ class ShardDataset(IterableDataset):
                         files[group.shard] = pq.ParquetFile(
                             self.paths[group.shard], memory_map=True
                         )
-                    table = files[group.shard].read_row_group(
-                        group.index, columns=columns, use_threads=self.use_threads
-                    )
+                    try:
+                        table = files[group.shard].read_row_group(
+                            group.index, columns=columns, use_threads=self.use_threads
+                        )
+                    except (OSError, pa.ArrowException) as err:
+                        path = self.paths[group.shard]
+                        raise DataError(
+                            f"{path}: row group {group.index} unreadable: {err}"
+                        ) from None
                     slots = pool.take(int(keep.sum()))
                     rows = slice(None) if keep.all() else np.flatnonzero(keep)
                     for c, name in enumerate(LIDAR_CHANNELS):

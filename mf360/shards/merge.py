@@ -31,6 +31,9 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
     """Merge the converted datasets in `parts` into `out_dir`; returns the merged manifest."""
     if not parts:
         raise MergeError("nothing to merge: give at least one converted folder")
+    for part in parts:
+        if part.resolve() == out_dir.resolve():
+            raise MergeError(f"{out_dir}: the output folder must not be one of the parts")
     manifests = [(part, read_manifest(part)) for part in parts]
     for part, manifest in manifests:
         if not manifest.get("complete"):
@@ -46,6 +49,10 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
             diff = sorted(k for k in set(opts) | set(base_opts) if opts.get(k) != base_opts.get(k))
             raise MergeError(
                 f"{part}: made with other options than {base_part} ({', '.join(diff) or 'tensor shapes'})"
+            )
+        if not manifest["options"].get("sequences") and len(manifests) > 1:
+            raise MergeError(
+                f"{part}: converted without --sequences, so it holds every sequence; nothing can be merged into it"
             )
         for seq in _sequences(manifest):
             if seq in seen:
@@ -67,6 +74,10 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
                     lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
                     camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
         splits[split] = {"frames": sum(s["rows"] for s in shards), "shards": shards}
+    listed = {s["file"] for split in splits.values() for s in split["shards"]}
+    for stale in out_dir.glob("*/shard-*.parquet"):
+        if stale.relative_to(out_dir).as_posix() not in listed:
+            stale.unlink()  # left by an earlier, larger merge into the same folder
     merged = {
         **base,
         "source_root": sorted({m["source_root"] for _, m in manifests})[0],
@@ -85,7 +96,7 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
 
 
 def _sequences(manifest: dict[str, Any]) -> set[str]:
-    return set(manifest["options"].get("sequences") or []) or {"<all>"}
+    return set(manifest["options"].get("sequences") or [])
 
 
 def _link(src: Path, dst: Path) -> None:

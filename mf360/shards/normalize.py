@@ -126,7 +126,7 @@ def normalize_camera(camera: Tensor, camera_valid: Tensor | None, stats: NormSta
         (N, 3, Hc, Wc) float32, channel-first, 0 where not seen.
     """
     # Channel-last while scaling (contiguous, in place), one transposing copy at the end.
-    x = camera.float()
+    x = camera.to(torch.float32, copy=True)  # never scale the caller's tensor in place
     x.sub_(_per_channel(stats.camera_mean, x).view(1, 1, 1, 3))
     x.div_(_per_channel(stats.camera_std, x).view(1, 1, 1, 3))
     if camera_valid is not None:

@@ -114,7 +114,7 @@ def check_resume(
     """A resumed run must be the same run: preset, network, data stream, world size and data.
 
     Args:
-        stream: this run's values of `mf360.train.config.STREAM_KEYS`.
+        stream: this run's values of `mf360.train.config.RESUME_KEYS` (data stream and schedule).
     """
     if state["preset"] != preset:
         raise CheckpointError(
@@ -133,7 +133,8 @@ def check_resume(
     diff = [f"{k}: {stored.get(k)!r} -> {v!r}" for k, v in stream.items() if stored.get(k) != v]
     if diff:
         raise CheckpointError(
-            f"{path}: resuming exactly needs the same data stream; changed {'; '.join(diff)}"
+            f"{path}: resuming exactly needs the same data stream and schedule; changed {'; '.join(diff)}"
+            " (start a new run with another --out to change them)"
         )
     if state["world_size"] != world_size:
         raise CheckpointError(

@@ -11,6 +11,10 @@ DeviceKind = Literal["auto", "cpu", "cuda"]
 # Options that fix the data stream and the masks: a resumed run must use the same values, or it
 # would not continue the interrupted run exactly.
 STREAM_KEYS = ("seed", "batch_size", "shuffle_buffer", "num_workers", "train_split", "mask_ratio")
+# The optimiser and scheduler states come back from the checkpoint, so a resumed run must not
+# change what they were built from (the lr would jump along the cosine).
+SCHEDULE_KEYS = ("epochs", "max_steps", "lr", "min_lr", "weight_decay", "warmup_steps")
+RESUME_KEYS = STREAM_KEYS + SCHEDULE_KEYS
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,7 @@ from mf360.train.checkpoint import (
     manifest_digest,
     save_checkpoint,
 )
-from mf360.train.config import STREAM_KEYS, TrainConfig
+from mf360.train.config import RESUME_KEYS, TrainConfig
 from mf360.train.distributed import (
     DistContext,
     all_reduce_sum,
@@ -55,7 +55,7 @@ from mf360.train.distributed import (
     resolve_device,
 )
 from mf360.train.evaluate import EvalSums, evaluate_batches
-from mf360.train.metrics import write_metrics_csv
+from mf360.train.metrics import check_ssim_size, write_metrics_csv
 
 
 class TrainError(ValueError):
@@ -70,7 +70,7 @@ class StepLog:
         step: optimiser steps done; total_steps: planned.
         epoch: 0-based epoch; batch, batches: position in it.
         loss: mean train loss of this rank since the last report.
-        lr: learning rate of the last step.
+        lr: learning rate of the next step (read after the scheduler stepped).
         samples_per_s: over all ranks, since the last report.
         data_wait_frac: share of the interval spent waiting for the loader.
     """
@@ -236,6 +236,15 @@ class _Run:
                 world_size=ctx.world_size,
                 manifest=self.manifest,
             )
+        if self.val_ds is not None:
+            # Fail now, not after the first epoch, where MS-SSIM cannot score these panoramas.
+            h, w = self.manifest["tensors"]["range_m"]["shape"]
+            try:
+                check_ssim_size(h, w)
+            except ValueError as err:
+                raise TrainError(
+                    f"{cfg.shards_dir}: {err}; pass --val-split '' to train without validation"
+                ) from None
         self.steps_per_epoch = [self.train_ds.batches_in_epoch(e) for e in range(cfg.epochs)]
         total = sum(self.steps_per_epoch)
         self.total_steps = total if cfg.max_steps is None else min(total, cfg.max_steps)
@@ -274,7 +283,7 @@ class _Run:
             state,
             self.cfg.preset,
             self.model_config.to_dict(),
-            {k: getattr(self.cfg, k) for k in STREAM_KEYS},
+            {k: getattr(self.cfg, k) for k in RESUME_KEYS},
             self.ctx.world_size,
             self.manifest,
             self.ckpt_path,
