@@ -216,6 +216,23 @@ def mask_to_noise(mask: Tensor) -> tuple[Tensor, float]:
     return mask.to(torch.float32), float(counts[0]) / mask.shape[1]
 
 
+def patch_stats(target: Tensor, weight: Tensor, channels: int) -> tuple[Tensor, Tensor]:
+    """Mean and sqrt(var + 1e-6) of each patch and channel over its valid pixels (norm_pix_loss).
+
+    Args:
+        target: (N, L, p*p*C) patchified panorama; weight: the same shape, 1 where valid.
+
+    Returns:
+        (mean, std), each (N, L, 1, C) float; the unbiased variance, as MAE's norm_pix_loss.
+    """
+    t = target.float().reshape(*target.shape[:2], -1, channels)  # [N, L, p*p, C]
+    w = weight.reshape(t.shape)
+    count = w.sum(dim=2, keepdim=True)
+    mean = (t * w).sum(dim=2, keepdim=True) / count.clamp(min=1.0)
+    var = ((t - mean) ** 2 * w).sum(dim=2, keepdim=True) / (count - 1).clamp(min=1.0)
+    return mean, (var + 1e-6).sqrt()
+
+
 def reconstruct(output: MAEOutput, lidar: Tensor) -> Tensor:
     """The reconstructed panorama: predictions in masked patches, the input in visible ones.
 
@@ -480,13 +497,9 @@ class MaskedFusion360(nn.Module):
     @staticmethod
     def _normalise_patches(target: Tensor, weight: Tensor, channels: int) -> Tensor:
         """Per patch and channel: (t - mean) / sqrt(var + 1e-6) over the valid pixels."""
-        shape = target.shape
-        t = target.reshape(*shape[:2], -1, channels)  # [N, L, p*p, C]
-        w = weight.reshape(t.shape)
-        count = w.sum(dim=2, keepdim=True)
-        mean = (t * w).sum(dim=2, keepdim=True) / count.clamp(min=1.0)
-        var = ((t - mean) ** 2 * w).sum(dim=2, keepdim=True) / (count - 1).clamp(min=1.0)
-        return ((t - mean) / (var + 1e-6).sqrt()).reshape(shape)
+        mean, std = patch_stats(target, weight, channels)
+        t = target.reshape(*target.shape[:2], -1, channels)  # [N, L, p*p, C]
+        return ((t - mean) / std).reshape(target.shape)
 
     # -- whole model ---------------------------------------------------------------------------
 

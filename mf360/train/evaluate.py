@@ -67,15 +67,13 @@ def unnormalise_patches(pred: Tensor, lidar: Tensor, valid: Tensor, model: Any) 
     Returns:
         (N, L, p*p*C) float32: pred * sqrt(var + 1e-6) + mean over each patch's valid pixels.
     """
+    from mf360.model.mae import patch_stats
+
     c = lidar.shape[1]
-    target = model.patchify(lidar).float()
+    target = model.patchify(lidar)
     weight = model.patchify(valid.float().expand(-1, c, -1, -1))
-    shape = target.shape
-    t, w = target.reshape(*shape[:2], -1, c), weight.reshape(*shape[:2], -1, c)
-    count = w.sum(dim=2, keepdim=True)
-    mean = (t * w).sum(dim=2, keepdim=True) / count.clamp(min=1.0)
-    var = ((t - mean) ** 2 * w).sum(dim=2, keepdim=True) / (count - 1).clamp(min=1.0)
-    return (pred.float().reshape(t.shape) * (var + 1e-6).sqrt() + mean).reshape(shape)
+    mean, std = patch_stats(target, weight, c)
+    return (pred.float().reshape(*pred.shape[:2], -1, c) * std + mean).reshape(pred.shape)
 
 
 def reconstruct_passes(
