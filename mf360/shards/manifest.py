@@ -140,3 +140,16 @@ def shard_paths(out_dir: str | Path, manifest: dict[str, Any], split: str) -> li
     if split not in manifest["splits"]:
         raise ManifestError(f"{out_dir}: no split {split!r}; have {', '.join(manifest['splits'])}")
     return [Path(out_dir) / s["file"] for s in manifest["splits"][split]["shards"]]
+
+
+def manifest_projection(manifest: dict[str, Any]) -> Any:
+    """The `SphericalProjection` a dataset was converted with; None for ring rows (no fixed pitch)."""
+    from mf360.projection.spherical import SphericalProjection
+
+    options = manifest.get("options", {})
+    if options.get("rows", "elevation") != "elevation" or "fov_up_deg" not in options:
+        return None
+    height, width = manifest["tensors"]["range_m"]["shape"]
+    return SphericalProjection(
+        int(height), int(width), float(options["fov_up_deg"]), float(options["fov_down_deg"])
+    )

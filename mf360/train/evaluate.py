@@ -130,17 +130,10 @@ class Unprojection:
     @classmethod
     def from_manifest(cls, manifest: dict[str, Any]) -> Unprojection | None:
         """None where rows are not elevation bins (`rows: ring`) or the FOV is not recorded."""
-        from mf360.projection.spherical import SphericalProjection
+        from mf360.shards.manifest import manifest_projection
 
-        options = manifest.get("options", {})
-        if options.get("rows", "elevation") != "elevation" or "fov_up_deg" not in options:
-            return None
-        height, width = manifest["tensors"]["range_m"]["shape"]
-        return cls(
-            SphericalProjection(
-                height, width, float(options["fov_up_deg"]), float(options["fov_down_deg"])
-            )
-        )
+        projection = manifest_projection(manifest)
+        return None if projection is None else cls(projection)
 
     def points(self, range_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
         """(H, W) range in metres (negative clipped to 0), (H, W) bool -> (K, 3) float64 points of those pixels."""

@@ -39,19 +39,15 @@ class ColoredPoints:
 
 def projection_from_manifest(manifest: Mapping[str, Any]) -> SphericalProjection:
     """The projection a dataset was converted with; raises ValueError for ring rows (no fixed pitch)."""
-    options = manifest.get("options", {})
-    if options.get("rows", "elevation") != "elevation":
+    from mf360.shards.manifest import manifest_projection
+
+    projection = manifest_projection(dict(manifest))
+    if projection is None:
         raise ValueError(
             "this dataset was converted with --rows ring: its rows have no fixed elevation, "
             "so pixels cannot be unprojected to points"
         )
-    height, width = manifest["tensors"]["range_m"]["shape"]
-    return SphericalProjection(
-        int(height),
-        int(width),
-        float(options.get("fov_up_deg", 3.0)),
-        float(options.get("fov_down_deg", -25.0)),
-    )
+    return projection
 
 
 def panorama_points(
