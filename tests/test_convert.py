@@ -290,3 +290,66 @@ def test_resume_redoes_shards_whose_frames_changed(synth_world: Path, tmp_path: 
     assert manifest["splits"]["test"]["frames"] == 3
     assert [s["frame"] for s in manifest["skipped"]] == [0]
     assert (out / "train" / "shard-00000.parquet").read_bytes() == kept
+
+
+def _real_tree(real_dir: Path, root: Path, frames: int) -> Path:
+    """A KITTI-360 tree of `frames` copies (hard links) of the real 1400 x 1400 sample."""
+    import shutil
+
+    shutil.copytree(real_dir / "calibration", root / "calibration")
+    velo = root / "data_3d_raw" / SEQ_TRAIN / "velodyne_points"
+    (velo / "data").mkdir(parents=True)
+    (velo / "timestamps.txt").write_text(
+        "".join(f"2013-05-28 10:00:00.{f:09d}\n" for f in range(frames))
+    )
+    for f in range(frames):
+        os.link(real_dir / "samples" / "velodyne_0000003000.bin", velo / "data" / f"{f:010d}.bin")
+    for cam in ("image_02", "image_03"):
+        (root / "data_2d_raw" / SEQ_TRAIN / cam / "data_rgb").mkdir(parents=True)
+        for f in range(frames):
+            os.link(
+                real_dir / "samples" / "fisheye_image_02.png",
+                root / "data_2d_raw" / SEQ_TRAIN / cam / "data_rgb" / f"{f:010d}.png",
+            )
+    return root
+
+
+def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path: Path) -> None:
+    root = _real_tree(real_dir, tmp_path / "kitti360", 96)
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "mf360",
+        "convert",
+        str(root),
+        str(out),
+        "--workers",
+        "2",
+        "--rows-per-shard",
+        "8",
+    ]
+    # Interrupt at three moments (a hang depended on where the workers were): after 1, 4 and 8 shards.
+    for shards_before in (1, 4, 8):
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
+        deadline = time.time() + 120
+        while time.time() < deadline and len(list(out.glob("*/shard-*.parquet"))) < shards_before:
+            time.sleep(0.05)
+        os.killpg(
+            proc.pid, signal.SIGINT
+        )  # what Ctrl-C in a terminal sends: the whole process group
+        try:
+            code = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail(
+                f"convert --workers 2 did not stop within 20 s of Ctrl-C (after {shards_before} shards)"
+            )
+        assert code != 0
+        assert not read_manifest(out)["complete"]
+    result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    assert "resuming" in result.stderr
+    manifest = read_manifest(out)
+    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 96
