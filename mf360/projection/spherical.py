@@ -204,21 +204,35 @@ class SphericalProjection:
             raise ValueError(
                 "unproject needs elevation rows; a ring-row panorama has no fixed pitch per row"
             )
-        if panorama.valid.shape != (self.height, self.width):
+        xyz = self.unproject_pixels(panorama.range_m, panorama.valid)
+        out = np.empty((xyz.shape[0], 4), dtype=np.float32)
+        out[:, :3] = xyz
+        out[:, 3] = panorama.intensity[panorama.valid]
+        return out
+
+    def unproject_pixels(self, range_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+        """(H, W) range in metres, (H, W) bool -> (M, 3) float64 x, y, z of those pixels (row-major).
+
+        Each point lies at `range_m` along its pixel centre's direction (see `unproject`); this is
+        the form a reconstruction, which has no `Panorama`, needs.
+        """
+        if pixels.shape != (self.height, self.width) or range_m.shape != pixels.shape:
             raise ValueError(
-                f"panorama is {panorama.valid.shape}, this projection is {(self.height, self.width)}"
+                f"arrays are {range_m.shape} / {pixels.shape}, this projection is {(self.height, self.width)}"
             )
-        row, col = np.nonzero(panorama.valid)
-        r = panorama.range_m[row, col].astype(np.float64)
+        row, col = np.nonzero(pixels)
+        r = range_m[row, col].astype(np.float64)
         yaw = np.pi * (2.0 * (col + 0.5) / self.width - 1.0)
         fov = self.fov_up_rad - self.fov_down_rad
         pitch = self.fov_up_rad - (row + 0.5) * fov / self.height
-        out = np.empty((row.size, 4), dtype=np.float32)
-        out[:, 0] = r * np.cos(pitch) * np.cos(yaw)
-        out[:, 1] = -r * np.cos(pitch) * np.sin(yaw)  # yaw = -atan2(y, x)
-        out[:, 2] = r * np.sin(pitch)
-        out[:, 3] = panorama.intensity[row, col]
-        return out
+        return np.stack(
+            [
+                r * np.cos(pitch) * np.cos(yaw),
+                -r * np.cos(pitch) * np.sin(yaw),  # yaw = -atan2(y, x)
+                r * np.sin(pitch),
+            ],
+            axis=1,
+        )
 
 
 def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -137,22 +137,7 @@ class Unprojection:
 
     def points(self, range_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
         """(H, W) range in metres (negative clipped to 0), (H, W) bool -> (K, 3) float64 points of those pixels."""
-        from mf360.projection.spherical import Panorama
-
-        zeros = np.zeros(range_m.shape, dtype=np.float32)
-        pano = Panorama(
-            range_m=np.clip(range_m, 0.0, None).astype(np.float32),
-            intensity=zeros,
-            height_m=zeros,
-            index=np.full(range_m.shape, -1, dtype=np.int32),
-            valid=pixels,
-            num_points=0,
-            num_dropped_fov=0,
-            num_dropped_origin=0,
-            num_dropped_nonfinite=0,
-            row_mode="elevation",
-        )
-        return self.projection.unproject(pano)[:, :3].astype(np.float64)
+        return self.projection.unproject_pixels(np.clip(range_m, 0.0, None), pixels)
 
 
 class EvalSums:

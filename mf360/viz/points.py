@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from mf360.projection.spherical import Panorama, SphericalProjection
+from mf360.projection.spherical import SphericalProjection
 from mf360.viz.colormap import colorize
 from mf360.viz.figures import robust_limits
 
@@ -72,20 +72,7 @@ def panorama_points(
         raise ValueError(f"color_by must be one of {COLOR_CHANNELS}, got {color_by!r}")
     range_m = np.asarray(channels["range_m"], dtype=np.float32)
     keep = np.asarray(valid, bool) & np.isfinite(range_m) & (range_m > 0)
-    zeros = np.zeros(range_m.shape, np.float32)
-    pano = Panorama(
-        range_m=np.where(keep, range_m, 0).astype(np.float32),
-        intensity=np.asarray(channels.get("intensity", zeros), dtype=np.float32),
-        height_m=np.asarray(channels.get("height_m", zeros), dtype=np.float32),
-        index=np.full(range_m.shape, -1, dtype=np.int32),
-        valid=keep,
-        num_points=0,
-        num_dropped_fov=0,
-        num_dropped_origin=0,
-        num_dropped_nonfinite=0,
-        row_mode="elevation",
-    )
-    xyz = projection.unproject(pano)[:, :3]
+    xyz = projection.unproject_pixels(range_m, keep)
     rows, cols = np.nonzero(keep)  # the row-major order unproject uses
     values = np.asarray(channels[color_by], dtype=np.float32)[rows, cols]
     if limits is None:
