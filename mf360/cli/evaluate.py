@@ -1,4 +1,8 @@
-"""`mf360 evaluate CHECKPOINT SHARDS_DIR`: the paper's table, MS-SSIM with / without camera features."""
+"""`mf360 evaluate CHECKPOINT SHARDS_DIR`: the camera input beside its controls and baselines.
+
+Tables: one per metric (rows = inputs, columns = splits, mean +- std over mask seeds) and the
+"camera benefit" lines. See docs/evaluation.md.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,15 @@ from typing import Any
 
 import click
 
-ERROR_METRICS = ("range_mae_m", "intensity_mae", "height_mae_m", "chamfer_m")
+TABLE_METRICS = (
+    ("ms_ssim_masked", "MS-SSIM over masked valid pixels (higher is better)"),
+    ("range_mae_masked_m", "range MAE over masked valid pixels [m]"),
+    ("intensity_mae_masked", "intensity MAE over masked valid pixels"),
+    ("height_mae_masked_m", "height MAE over masked valid pixels [m]"),
+    ("chamfer_masked_m", "Chamfer distance of the masked points [m]"),
+    ("ms_ssim_full_image", "MS-SSIM over all valid pixels, visible patches copied from the input"),
+    ("ms_ssim_authors", "MS-SSIM on the masked-patch matrix (the authors' protocol)"),
+)
 
 
 def _cell(value: Any) -> str:
@@ -19,10 +31,65 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
+def mean_pm(mean: float, std: float, digits: int = 4) -> str:
+    """'0.8123 ± 0.0040', or 'n/a'."""
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if not math.isnan(std) else f"{mean:.{digits}f}"
+
+
 def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
     lines += ["| " + " | ".join(_cell(r.get(c, "")) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def metric_table(report: Any, metric: str) -> str:
+    """Rows = inputs (in `INPUTS` order), columns = splits, cells mean ± std over mask seeds."""
+    from mf360.train.evaluate import INPUTS
+
+    results, std = report.results, report.std
+    splits = list(results)
+    names = [n for n in INPUTS if any(n in results[s] for s in splits)]
+    rows = []
+    for name in names:
+        row = {"input": name}
+        for s in splits:
+            r = results[s].get(name)
+            row[s] = "" if r is None else mean_pm(r[metric], std[s][name][metric])
+        rows.append(row)
+    return markdown_table(rows, ["input", *splits])
+
+
+def benefit_lines(report: Any) -> list[str]:
+    """The camera-benefit lines: camera - other per split and metric, mean ± std over seeds."""
+    lines = []
+    for r in report.camera_benefit():
+        better = r["diff_mean"] < 0 if "mae" in r["metric"] else r["diff_mean"] > 0
+        lines.append(
+            f"{r['split']:>5}  {r['metric']:<19} camera {r['input_mean']:.4f} vs {r['other']:<15} "
+            f"{r['other_mean']:.4f}: difference {mean_pm(r['diff_mean'], r['diff_std'])}"
+            f" ({100 * r['relative']:+.1f} %, {'camera better' if better else 'camera NOT better'})"
+        )
+    return lines
+
+
+def report_text(report: Any) -> str:
+    """The whole printed report: header, one table per metric, camera benefit."""
+    out = [
+        f"{report.checkpoint} (preset {report.preset}, fusion {report.fusion!r}, step {report.step})"
+        f" on {report.shards_dir}",
+        f"mask seeds {', '.join(map(str, report.seeds))}: mean ± sample std over seeds; every input "
+        "and baseline is scored on the same masks",
+    ]
+    if report.lidar_only_checkpoint:
+        out.append(f"lidar_only: {report.lidar_only_checkpoint}")
+    for metric, label in TABLE_METRICS:
+        out += ["", f"{metric}: {label}", "", metric_table(report, metric)]
+    lines = benefit_lines(report)
+    out += ["", "camera benefit (camera minus the other input, per mask seed)", ""]
+    out += lines or ["(needs inputs camera and camera_shuffled / lidar_only)"]
+    return "\n".join(out)
 
 
 @click.command(context_settings={"show_default": True})
@@ -42,9 +109,17 @@ def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     help="Score at most this many frames per split (whole row groups drawn at random, seeded).",
 )
 @click.option(
-    "--seed",
-    default=0,
-    help="Seeds the masks (each frame's mask follows from (seed, frame index)).",
+    "--mask-seeds",
+    default="0,1,2",
+    help="Comma-separated mask seeds (each frame's mask follows from (seed, frame index)); "
+    "tables give mean ± std over them.",
+)
+@click.option(
+    "--lidar-only",
+    "lidar_only",
+    type=click.Path(path_type=Path, exists=True),
+    default=None,
+    help="A LiDAR-only checkpoint (fusion none, same data) to score as input lidar_only.",
 )
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
 @click.option(
@@ -66,24 +141,27 @@ def command(
     splits: tuple[str, ...],
     batch_size: int,
     max_frames: int | None,
-    seed: int,
+    mask_seeds: str,
+    lidar_only: Path | None,
     device: str,
     chamfer: bool,
     out_dir: Path | None,
     threads: int | None,
 ) -> None:
-    """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR.
+    """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR beside controls and baselines.
 
-    Each frame is masked once; the model reconstructs it with its camera image and again with the
-    camera input replaced by zeros and the same mask (the paper's "without camera features").
-    MS-SSIM is computed on the reconstructed panorama (visible input patches + predicted masked
-    patches) against the input; range / intensity / height errors and the Chamfer distance on the
-    masked valid pixels, in physical units. Writes eval.csv (metric, input, one column per split)
-    and eval.json.
+    For every mask seed each frame is masked once and reconstructed, on that same mask, with its
+    own camera (camera), another frame's camera (camera_shuffled), zeros (camera_zeros), a black
+    image (camera_black), zeroed camera tokens (camera_tokens_zero), by a LiDAR-only checkpoint
+    (lidar_only, with --lidar-only) and by two no-model baselines (copy_baseline,
+    interp_baseline). Metrics are computed on the valid pixels of masked patches (see
+    docs/evaluation.md). Writes eval.csv (metric, input, split, value, std, seeds) and eval.json
+    (results[split][input][metric], std, per_seed, camera_benefit).
 
     \b
     Examples:
       mf360 evaluate run/ shards/
+      mf360 evaluate run/ shards/ --lidar-only run-lidar/ --mask-seeds 0,1,2,3,4
       mf360 evaluate run/checkpoint.pt shards/ --split test --max-frames 500
     """
     import torch
@@ -96,6 +174,14 @@ def command(
     from mf360.train.distributed import DistContext, resolve_device
     from mf360.train.evaluate import evaluate_checkpoint
 
+    try:
+        seeds = tuple(int(v) for v in mask_seeds.split(",") if v.strip())
+    except ValueError:
+        raise click.BadParameter(
+            f"{mask_seeds!r} is not a comma-separated list of integers", param_hint="--mask-seeds"
+        ) from None
+    if not seeds:
+        raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     if threads:
         torch.set_num_threads(threads)
     path = resolve_checkpoint(checkpoint)
@@ -114,7 +200,8 @@ def command(
             splits or None,
             batch_size=batch_size,
             max_frames=max_frames,
-            seed=seed,
+            seeds=seeds,
+            lidar_only=lidar_only,
             device=dev,
             chamfer=chamfer,
             on_batch=on_batch,
@@ -124,25 +211,15 @@ def command(
         raise click.ClickException(str(err)) from None
     bar.close()
 
-    split_names = list(report.results)
-    click.echo(f"\n{path} (preset {report.preset}, step {report.step}) on {shards_dir}\n")
-    click.echo("MS-SSIM\n")
-    click.echo(markdown_table(report.table_rows("ms_ssim"), ["input", *split_names]))
-    for metric in ERROR_METRICS:
-        click.echo(f"\n{metric} (masked valid pixels)\n")
-        click.echo(markdown_table(report.table_rows(metric), ["input", *split_names]))
-    rows = [
-        r
-        for metric in ("ms_ssim", "loss", *ERROR_METRICS, "frames")
-        for r in report.table_rows(metric)
-    ]
+    click.echo("\n" + report_text(report))
+    columns = ["metric", "input", "split", "value", "std", "seeds"]
     with (
         atomic_path(out_dir / "eval.csv") as tmp,
         open(tmp, "w", newline="", encoding="utf-8") as fh,
     ):
-        writer = csv.DictWriter(fh, fieldnames=["metric", "input", *split_names])
+        writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
-        for r in rows:
+        for r in report.csv_rows():
             writer.writerow(
                 {k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
             )

@@ -512,6 +512,7 @@ class MaskedFusion360(nn.Module):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
         mask: Tensor | None = None,
+        zero_camera_tokens: bool = False,
     ) -> MAEOutput:
         """Mask, encode, fuse, decode, score.
 
@@ -528,6 +529,10 @@ class MaskedFusion360(nn.Module):
             generator: source of fresh noise, for reproducible masks.
             mask: (N, L) explicit mask, 1 = masked (same count per sample); overrides
                 ``mask_ratio`` and ``noise``.
+            zero_camera_tokens: the control ``camera_tokens_zero``: the fusion receives zero
+                vectors as camera tokens (N, L_cam, D_cam) instead of the camera encoder's output,
+                so no camera information reaches the decoder; ``camera`` is not used (may be
+                ``None``). No effect with ``fusion="none"``.
 
         Returns:
             :class:`MAEOutput`.
@@ -538,7 +543,10 @@ class MaskedFusion360(nn.Module):
             mask_ratio = self.config.mask_ratio
         latent, mask, ids_restore, noise = self.forward_encoder(lidar, mask_ratio, noise, generator)
         camera_tokens = None
-        if self.fusion is not None:
+        if self.fusion is not None and zero_camera_tokens:
+            rows, cols = self.config.camera_grid
+            camera_tokens = latent.new_zeros(lidar.shape[0], rows * cols, self.config.camera_dim)
+        elif self.fusion is not None:
             if camera is None:
                 raise ValueError(f"fusion={self.config.fusion!r} needs a camera image")
             if camera.shape[0] != lidar.shape[0]:

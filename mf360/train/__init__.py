@@ -1,8 +1,9 @@
 """Training and evaluation of MaskedFusion360 on converted shards (torch).
 
 `config.TrainConfig` describes a run, `loop.train` runs it (DDP under torchrun, exact resume),
-`checkpoint` saves and checks weights-only checkpoints, `evaluate` scores a checkpoint with and
-without camera features, `metrics` holds MS-SSIM, physical errors and metrics.csv.
+`checkpoint` saves and checks weights-only checkpoints, `evaluate` scores a checkpoint with its
+camera beside camera controls, a LiDAR-only model and no-model `baselines`, `metrics` holds the
+masked MS-SSIM, physical errors and metrics.csv.
 """
 
 from mf360.train.config import TrainConfig

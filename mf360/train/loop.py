@@ -14,7 +14,9 @@ metrics.csv has one row per epoch (columns `mf360.train.metrics.METRICS_COLUMNS`
 finished epochs (1 after the first); a fractional value marks the partial epoch a `max_steps`
 stop ended. `train_loss` is the mean step loss over all ranks; `val_loss`, `ssim_full_input`,
 `ssim_no_cam` score the validation split with camera features and without (camera zeroed, same
-masks), as `mf360 evaluate` does (without the Chamfer distance). The rows live in the
+masks), as `mf360 evaluate` does for inputs `camera` and `camera_zeros` (without the Chamfer
+distance). The two SSIM columns keep the paper's names but hold `ms_ssim_masked` (MS-SSIM over the
+valid pixels of masked patches only) and `val_range_mae_m` is `range_mae_masked_m`. The rows live in the
 checkpoint too, so a resumed run rewrites the same file.
 """
 
@@ -394,26 +396,30 @@ class _Run:
             return {}
         unprojection = None  # Chamfer is for `mf360 evaluate`; per-epoch validation stays fast.
         loader = DataLoader(self.val_ds, batch_size=None, num_workers=0)
+        # The paper's two columns, now the masked metric (docs/evaluation.md): the frame's own
+        # camera and zeros after normalisation, on the same masks.
+        inputs = ("camera",) if self.model.config.fusion == "none" else ("camera", "camera_zeros")
         sums = evaluate_batches(
             self.model,
             loader,
             self.stats,
             self.device,
+            inputs=inputs,
             seed=self.cfg.seed,
             max_batches=self.cfg.val_max_batches,
             unprojection=unprojection,
             amp=self.amp,
         )
         summary = EvalSums.from_values(
-            all_reduce_sum(sums.values(), self.ctx, self.device)
+            all_reduce_sum(sums.values(), self.ctx, self.device), inputs
         ).summary()
-        full, none = summary["with_camera"], summary["without_camera"]
+        full, none = summary["camera"], summary[inputs[-1]]
         return {
             "val_loss": full["loss"],
             "val_loss_no_cam": none["loss"],
-            "ssim_full_input": full["ms_ssim"],
-            "ssim_no_cam": none["ms_ssim"],
-            "val_range_mae_m": full["range_mae_m"],
+            "ssim_full_input": full["ms_ssim_masked"],
+            "ssim_no_cam": none["ms_ssim_masked"],
+            "val_range_mae_m": full["range_mae_masked_m"],
         }
 
     def _epoch_row(

@@ -1,19 +1,42 @@
-"""Reconstruction metrics: MS-SSIM on panoramas, errors in physical units, Chamfer distance.
+"""Reconstruction metrics: masked MS-SSIM on panoramas, errors in physical units, Chamfer distance.
 
-MS-SSIM (torchmetrics) is computed on whole images (N, 3, H, W), never on matrices of patches:
+Three MS-SSIM variants are computed; docs/evaluation.md explains them and why the first is the
+one to trust:
 
-- Units: the normalised channels (per channel (x - mean) / std over the train split's valid
-  pixels), clipped to +-`SSIM_SPAN_STD` and mapped to [0, 1] by (x + 3) / 6, `data_range` = 1. This
-  is the same as each channel in physical units rescaled by the fixed span mean +- 3 std (e.g.
-  range in metres over [mean - 3 std, mean + 3 std]): one fixed data range for every image, unlike
-  the authors' per-sample min-max scaling.
-- Window and scales: a 64-row panorama is too small for the defaults (5 scales need > 160 rows).
-  We keep the standard Gaussian window (sigma 1.5, 11 x 11, Wang et al. 2003) and the three finest
-  scales (64, 32, 16 rows), with the first three standard weights (0.0448, 0.2856, 0.3001)
-  renormalised to sum to 1. Images need H and W > 40. `normalize="relu"` clips negative
-  contrast terms so that a poor reconstruction scores low instead of NaN.
-- Empty pixels (no LiDAR return) are never trained; they are set to the target's value before
-  scoring, so they neither help nor hurt a prediction beyond being equal.
+- `ms_ssim_masked` (the headline): SSIM / contrast-structure maps of each scale averaged over the
+  pixels that are in masked patches **and** have a LiDAR return in the target. Implemented here
+  (`masked_ms_ssim`), not with torchmetrics:
+
+  - Units: the normalised channels clipped to +-`SSIM_SPAN_STD` and mapped to [0, 1] by
+    (x + 3) / 6, `data_range` = 1 (one fixed span for every image: mean +- 3 std of the train split).
+  - Window: the standard Gaussian (sigma 1.5, 11 x 11, Wang et al. 2003), K1 = 0.01, K2 = 0.03.
+    Window statistics (means, variances, covariance) are taken over the target's valid pixels
+    only (normalised convolution: each tap weighs Gaussian x validity), so an empty pixel's value,
+    in the target or the reconstruction, never enters a score and nothing is filled in.
+  - Borders: rows are reflect-padded by 5 pixels, columns wrap around (a 360-degree panorama), at
+    every scale, so every pixel is the centre of a window at every scale and the maps have the
+    image's size. (torchmetrics instead crops its contrast maps to the interior but averages the
+    last scale's SSIM map over the reflect-padded border too; that inconsistency is avoided.)
+  - Scales: three (64, 32, 16 rows for a 64-row panorama) with the first three standard weights
+    (0.0448, 0.2856, 0.3001) renormalised to sum to 1; contrast-structure at the first two, full
+    SSIM at the last; each scale's mean clipped at 0 (`relu`) before the weighted product.
+  - Downsampling (2 x 2 average, as MS-SSIM does), with the pixel weights pooled the same way:
+    validity `v` and score weight `m` become their 2 x 2 averages (fractions in [0, 1]) and the
+    image becomes the validity-weighted average of its valid source pixels. A coarse pixel thus
+    counts with the fraction of its four source pixels that counted: the total score weight halves
+    per axis at each scale, so every scored pixel carries the same weight at every scale.
+  - Channels: range, intensity and height are averaged at each scale before the product
+    (torchmetrics' order), with equal weight.
+  With all pixels valid and scored this is plain MS-SSIM with the above padding (tested against
+  pytorch-msssim's per-scale `_ssim`).
+- `ms_ssim_full_image`: the same computation with every valid pixel of the panorama scored; the
+  visible half is copied from the input, so it mixes copying with reconstruction (the number
+  mf360 used to report, without the old filling of empty pixels with the target's values).
+- `ms_ssim_authors`: KIT-MRT/masked-fusion-360's protocol: torchmetrics' default MS-SSIM (5
+  scales, data range from the min-max of the data) on the matrix of masked patches, rows = masked
+  patches in masking order, columns = the p*p*C values of a patch. Here per frame (the authors
+  stacked the batch as channels, which makes the score depend on the batch size); NaN where the
+  matrix is too small for 5 scales.
 """
 
 from __future__ import annotations
@@ -26,6 +49,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from mf360._io import atomic_path
@@ -53,15 +77,18 @@ METRICS_COLUMNS = (
 
 
 def check_ssim_size(height: int, width: int) -> None:
-    """Raise a clear error where the MS-SSIM configuration cannot score an image this size."""
+    """Raise a clear error where the masked MS-SSIM cannot score an image this size.
+
+    The coarsest scale (each side divided by 2 ** (scales - 1)) must be larger than the window's
+    half-width, which is reflect-padded (rows) or wrapped (columns) at every scale.
+    """
     scales = len(SSIM_BETAS)
-    need = (SSIM_KERNEL - 1) * (scales - 1) ** 2
-    if (
-        height // (scales - 1) ** 2 <= SSIM_KERNEL - 1
-        or width // (scales - 1) ** 2 <= SSIM_KERNEL - 1
-    ):
+    half = SSIM_KERNEL // 2
+    factor = 2 ** (scales - 1)
+    if height // factor <= half or width // factor <= half:
+        need = factor * (half + 1)
         raise ValueError(
-            f"MS-SSIM with {scales} scales and an {SSIM_KERNEL}-pixel window needs images larger than {need} x {need}, got {height} x {width}"
+            f"MS-SSIM with {scales} scales and an {SSIM_KERNEL}-pixel window needs images of at least {need} x {need}, got {height} x {width}"
         )
 
 
@@ -70,32 +97,130 @@ def to_unit_range(x: Tensor) -> Tensor:
     return ((x.float() + SSIM_SPAN_STD) / (2 * SSIM_SPAN_STD)).clamp(0.0, 1.0)
 
 
-def ms_ssim(recon: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
-    """Per-image MS-SSIM between normalised panoramas.
+def _gaussian_taps(dtype: torch.dtype, device: torch.device) -> Tensor:
+    taps = torch.arange(SSIM_KERNEL, dtype=torch.float64) - SSIM_KERNEL // 2
+    g = torch.exp(-(taps**2) / (2 * SSIM_SIGMA**2))
+    return (g / g.sum()).to(dtype=dtype, device=device)
+
+
+def _pad(x: Tensor) -> Tensor:
+    """Columns wrap around (360 degrees), rows are reflected, by the window's half-width."""
+    half = SSIM_KERNEL // 2
+    x = F.pad(x, (half, half, 0, 0), mode="circular")
+    return F.pad(x, (0, 0, half, half), mode="reflect")
+
+
+def _blur(x: Tensor, taps: Tensor) -> Tensor:
+    """Separable Gaussian of a padded (N, C, H + 10, W + 10) tensor -> (N, C, H, W)."""
+    c = x.shape[1]
+    x = F.conv2d(x, taps.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+    return F.conv2d(x, taps.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+
+
+def ssim_maps(x: Tensor, y: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """SSIM and contrast-structure maps with window statistics over valid pixels only.
 
     Args:
-        recon, target: (N, 3, H, W) normalised (model units).
-        valid: optional (N, 1, H, W) bool; elsewhere `recon` is replaced by `target`.
+        x, y: (N, C, H, W) float in [0, 1] (data range 1).
+        valid: (N, 1, H, W) float weights in [0, 1] (1 = valid pixel; fractions at coarse scales).
 
     Returns:
-        (N,) float32 in [0, 1].
+        ssim, cs: (N, C, H, W) maps; a window's statistics weigh each pixel by Gaussian x `valid`,
+        so where `valid` is 1 everywhere they are Wang et al.'s. Positions whose window holds no
+        valid pixel get cs = ssim = 1 (and must carry no score weight).
+    """
+    c1, c2 = 0.01**2, 0.03**2
+    taps = _gaussian_taps(x.dtype, x.device)
+    v = valid.to(x.dtype).expand_as(x)
+    stack = _pad(torch.cat([v, v * x, v * y, v * x * x, v * y * y, v * x * y], dim=1))
+    w, sx, sy, sxx, syy, sxy = _blur(stack, taps).chunk(6, dim=1)
+    w = w.clamp(min=1e-12)
+    mx, my = sx / w, sy / w
+    vx = (sxx / w - mx * mx).clamp(min=0)
+    vy = (syy / w - my * my).clamp(min=0)
+    cov = sxy / w - mx * my
+    cs = (2 * cov + c2) / (vx + vy + c2)
+    lum = (2 * mx * my + c1) / (mx * mx + my * my + c1)
+    return lum * cs, cs
+
+
+def _pool(x: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    """2 x 2 downsampling: the weight-averaged image and the averaged weight."""
+    w = F.avg_pool2d(weight, 2)
+    return F.avg_pool2d(x * weight, 2) / w.clamp(min=1e-12), w
+
+
+def masked_ms_ssim(recon: Tensor, target: Tensor, valid: Tensor, score: Tensor) -> Tensor:
+    """Per-image MS-SSIM averaged over the `score` pixels (see the module docstring).
+
+    Args:
+        recon, target: (N, C, H, W) normalised (model units).
+        valid: (N, 1, H, W) bool, the target's pixels with a LiDAR return.
+        score: (N, 1, H, W) bool, the pixels whose windows are averaged (must be within `valid`).
+
+    Returns:
+        (N,) float32 in [0, 1]; NaN for an image without a scored pixel.
+    """
+    check_ssim_size(*target.shape[-2:])
+    x, y = to_unit_range(recon), to_unit_range(target)
+    v = valid.to(x.dtype)
+    m = (score & valid).to(x.dtype)
+    scored = m.sum(dim=(1, 2, 3)) > 0
+    terms = []
+    for scale in range(len(SSIM_BETAS)):
+        ssim, cs = ssim_maps(x, y, v)
+        chosen = ssim if scale == len(SSIM_BETAS) - 1 else cs
+        mean = (chosen * m).sum(dim=(1, 2, 3)) / (m.sum(dim=(1, 2, 3)) * x.shape[1]).clamp(
+            min=1e-12
+        )
+        terms.append(mean.clamp(min=0))
+        if scale < len(SSIM_BETAS) - 1:
+            x, _ = _pool(x, v)
+            y, v_next = _pool(y, v)
+            m, v = F.avg_pool2d(m, 2), v_next
+    betas = torch.tensor(SSIM_BETAS, dtype=x.dtype, device=x.device)[:, None]
+    out = torch.prod(torch.stack(terms) ** betas, dim=0)
+    return torch.where(scored, out, torch.full_like(out, math.nan)).float()
+
+
+def ms_ssim_masked(recon: Tensor, target: Tensor, valid: Tensor, masked: Tensor) -> Tensor:
+    """`ms_ssim_masked`: MS-SSIM over the valid pixels of masked patches, (N,) float32 (NaN if none).
+
+    Args:
+        recon: (N, C, H, W) reconstruction (normalised units), e.g. `mf360.model.reconstruct`.
+        target: (N, C, H, W) the normalised panorama; valid (N, 1, H, W) bool its returns.
+        masked: (N, 1, H, W) bool pixels of masked patches (`mask_to_pixels`).
+    """
+    return masked_ms_ssim(recon, target, valid, masked & valid)
+
+
+def ms_ssim_full_image(recon: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """`ms_ssim_full_image`: the same over every valid pixel (visible ones are the input's copy)."""
+    return masked_ms_ssim(recon, target, valid, valid)
+
+
+def ms_ssim_authors(pred_masked: Tensor, target_masked: Tensor) -> Tensor:
+    """`ms_ssim_authors`: torchmetrics' default MS-SSIM of masked-patch matrices, per frame.
+
+    Args:
+        pred_masked, target_masked: (N, L_masked, p*p*C) predicted and true masked patches in
+            masking order (normalised units, empty pixels as they are).
+
+    Returns:
+        (N,) float32; NaN where L_masked or p*p*C is too small for 5 scales (<= 160).
     """
     from torchmetrics.functional.image import multiscale_structural_similarity_index_measure
 
-    check_ssim_size(*target.shape[-2:])
-    if valid is not None:
-        recon = torch.where(valid, recon.float(), target.float())
-    return multiscale_structural_similarity_index_measure(
-        to_unit_range(recon),
-        to_unit_range(target),
-        gaussian_kernel=True,
-        sigma=SSIM_SIGMA,
-        kernel_size=SSIM_KERNEL,
-        reduction="none",
-        data_range=1.0,
-        betas=SSIM_BETAS,
-        normalize="relu",
-    )
+    n, rows, cols = target_masked.shape
+    if min(rows, cols) // 16 <= SSIM_KERNEL - 1:
+        return torch.full((n,), math.nan)
+    scores = [
+        multiscale_structural_similarity_index_measure(
+            target_masked[i][None, None].float(), pred_masked[i][None, None].float()
+        )
+        for i in range(n)
+    ]
+    return torch.stack(scores).float()
 
 
 def mask_to_pixels(mask: Tensor, grid_size: tuple[int, int], patch_size: int) -> Tensor:

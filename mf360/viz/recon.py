@@ -4,7 +4,7 @@ Each frame gets the evaluation mask (`mf360.train.evaluate.sample_noise` of (see
 model runs with the camera image and again with the camera input replaced by zeros and the same
 mask, and the shown panorama is `mf360.model.reconstruct`: input in visible patches, prediction in
 masked ones, mapped back to physical units with the checkpoint's statistics. MS-SSIM is
-`mf360.train.metrics.ms_ssim` on the normalised images, so a frame's number here equals its term
+`mf360.train.metrics.ms_ssim_masked` on the normalised images (inputs `camera` / `camera_zeros`), so a frame's number here equals its term
 in `mf360 evaluate` with the same `--seed`.
 """
 
@@ -30,7 +30,7 @@ class Reconstruction:
         valid: (H, W) bool, pixels with a LiDAR return (the others are never scored).
         panoramas: pass -> (3, H, W) float32 range_m, intensity, height_m in physical units,
             0 where not `valid`.
-        ms_ssim: pass -> the frame's MS-SSIM (normalised units, all three channels).
+        ms_ssim: pass -> the frame's `ms_ssim_masked` (normalised units, all three channels).
         range_mae_m: pass -> mean |range error| in metres over masked valid pixels (NaN if none).
     """
 
@@ -62,7 +62,7 @@ def reconstruct_frames(
 
     from mf360.shards.normalize import denormalize_lidar, normalize_camera, normalize_lidar
     from mf360.train.evaluate import reconstruct_passes, sample_noise
-    from mf360.train.metrics import abs_error_sums, mask_to_pixels, ms_ssim
+    from mf360.train.metrics import abs_error_sums, mask_to_pixels, ms_ssim_masked
 
     if not frames:
         return []
@@ -83,7 +83,7 @@ def reconstruct_frames(
             masked = mask_to_pixels(passes["with_camera"][0].mask, model.grid_size, cfg.patch_size)
             panoramas, scores, maes = {}, {}, {}
             for name, (_, recon) in passes.items():
-                scores[name] = ms_ssim(recon, lidar, valid).double().cpu().numpy()
+                scores[name] = ms_ssim_masked(recon, lidar, valid, masked).double().cpu().numpy()
                 recon_phys = denormalize_lidar(recon, stats, valid)
                 err, count = abs_error_sums(recon_phys, lidar_phys, masked & valid)
                 with np.errstate(invalid="ignore", divide="ignore"):
