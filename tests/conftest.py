@@ -9,6 +9,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DIR = Path(os.environ.get("MF360_REAL_DIR", REPO.parent / "shared" / "kitti360-real"))
+SEMANTICKITTI_DIR = Path(
+    os.environ.get("MF360_SEMANTICKITTI_DIR", REPO.parent / "shared" / "semantickitti-real")
+)
 
 
 @pytest.fixture(scope="session")
@@ -19,6 +22,20 @@ def real_dir() -> Path:
             f"real KITTI-360 samples not found at {REAL_DIR} (set MF360_REAL_DIR to point elsewhere)"
         )
     return REAL_DIR
+
+
+@pytest.fixture(scope="session")
+def semantickitti_dir() -> Path:
+    """The folder of the real SemanticKITTI frame (000000.bin + 000000.label); skips when absent."""
+    if not (
+        (SEMANTICKITTI_DIR / "000000.bin").is_file()
+        and (SEMANTICKITTI_DIR / "000000.label").is_file()
+    ):
+        pytest.skip(
+            f"real SemanticKITTI frame not found at {SEMANTICKITTI_DIR} "
+            "(set MF360_SEMANTICKITTI_DIR to point elsewhere)"
+        )
+    return SEMANTICKITTI_DIR
 
 
 @pytest.fixture(scope="session")

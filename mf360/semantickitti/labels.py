@@ -1,0 +1,148 @@
+"""SemanticKITTI point labels and the official map from raw ids to the 19 training classes.
+
+A `.label` file holds one little-endian uint32 per point of the scan of the same name, in the
+scan's order: the lower 16 bits are the semantic id (`labels` of the class table: 10 car, 40 road,
+252 moving-car, ...), the upper 16 bits the instance id. Training uses the 19 classes of the
+official `learning_map` plus 0 = unlabelled / ignore (outlier, other-structure, other-object and
+unlabeled all map to 0; moving classes to their static class).
+
+The class table is `mf360/data/semantic_kitti.json`, the tables of `config/semantic-kitti.yaml` of
+PRBonn/semantic-kitti-api (MIT licence, `mf360/data/semantic_kitti.LICENSE`), read once.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+_LABEL_BYTES = 4  # one uint32 per point
+_SEMANTIC_IDS = 1 << 16  # raw semantic ids are the lower 16 bits
+
+
+class LabelError(ValueError):
+    """A label file that cannot be used for its scan; the message names the file."""
+
+
+@dataclass(frozen=True, eq=False)
+class ClassMap:
+    """The official SemanticKITTI class table.
+
+    Attributes:
+        raw_names: {raw semantic id: name}, e.g. 10 -> "car", 252 -> "moving-car".
+        learning_map: {raw semantic id: training id in 0..19}, 0 = ignore.
+        names: (20,) training class names, index = training id; names[0] = "unlabeled".
+        colors_rgb: (20, 3) uint8 colour of each training class (the source stores BGR).
+        split: {"train": sequence numbers, "valid": ..., "test": ...} of the official split.
+        source: where the tables come from (repository, path, commit, licence).
+    """
+
+    raw_names: dict[int, str]
+    learning_map: dict[int, int]
+    names: tuple[str, ...]
+    colors_rgb: np.ndarray
+    split: dict[str, tuple[int, ...]]
+    source: dict[str, str]
+
+    @property
+    def num_classes(self) -> int:
+        """Training ids 0..K-1 including the ignore class 0 (20 for SemanticKITTI)."""
+        return len(self.names)
+
+    @functools.cached_property
+    def lookup(self) -> np.ndarray:
+        """(65536,) uint8: training id of every raw semantic id; ids not in the table give 0."""
+        table = np.zeros(_SEMANTIC_IDS, dtype=np.uint8)
+        for raw, train_id in self.learning_map.items():
+            table[raw] = train_id
+        table.setflags(write=False)
+        return table
+
+    def to_training(self, semantic: np.ndarray) -> np.ndarray:
+        """(N,) uint16 raw semantic ids -> (N,) uint8 training ids (0 = ignore)."""
+        semantic = np.asarray(semantic)
+        if semantic.dtype.kind not in "iu" or (
+            semantic.size and (semantic.min() < 0 or semantic.max() >= _SEMANTIC_IDS)
+        ):
+            raise ValueError("raw semantic ids must be integers in 0..65535")
+        return np.take(self.lookup, semantic.astype(np.intp, copy=False))
+
+    def unknown_ids(self, semantic: np.ndarray) -> list[int]:
+        """Raw ids present in `semantic` that the class table does not know (they map to 0)."""
+        present = np.unique(np.asarray(semantic))
+        return [int(v) for v in present if int(v) not in self.learning_map]
+
+
+@functools.lru_cache(maxsize=1)
+def load_class_map() -> ClassMap:
+    """The class table shipped in `mf360/data/semantic_kitti.json` (read once)."""
+    text = resources.files("mf360").joinpath("data/semantic_kitti.json").read_text("utf-8")
+    data = json.loads(text)
+    learning_map = {int(k): int(v) for k, v in data["learning_map"].items()}
+    inverse = {int(k): int(v) for k, v in data["learning_map_inv"].items()}
+    raw_names = {int(k): str(v) for k, v in data["labels"].items()}
+    bgr = {int(k): v for k, v in data["color_map_bgr"].items()}
+    num = max(inverse) + 1
+    if sorted(inverse) != list(range(num)):
+        raise ValueError("semantic_kitti.json: learning_map_inv must cover 0..K-1")
+    names = tuple(raw_names[inverse[i]] for i in range(num))
+    colors = np.array([bgr[inverse[i]][::-1] for i in range(num)], dtype=np.uint8)
+    colors.setflags(write=False)
+    return ClassMap(
+        raw_names=raw_names,
+        learning_map=learning_map,
+        names=names,
+        colors_rgb=colors,
+        split={k: tuple(int(s) for s in v) for k, v in data["split"].items()},
+        source=dict(data["source"]),
+    )
+
+
+def read_labels(path: str | os.PathLike[str], num_points: int | None = None) -> np.ndarray:
+    """Read a SemanticKITTI `.label` file.
+
+    Args:
+        path: the label file.
+        num_points: points of the scan it belongs to; checked when given.
+    Returns:
+        (N,) uint32 raw labels: `& 0xFFFF` semantic id, `>> 16` instance id (see `split_label`).
+    Raises:
+        LabelError: unreadable file, a size that is not a multiple of 4 bytes, or a count that
+            differs from `num_points` (the message names the file and both counts).
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size % _LABEL_BYTES:
+            raise LabelError(
+                f"{path}: size {size} bytes is not a multiple of {_LABEL_BYTES} "
+                "(one uint32 per point); the file is truncated or not a SemanticKITTI label file"
+            )
+        labels = np.fromfile(path, dtype="<u4").astype(np.uint32, copy=False)
+    except OSError as err:
+        raise LabelError(f"{path}: cannot read labels: {err.strerror or err}") from err
+    if num_points is not None and labels.size != num_points:
+        raise LabelError(
+            f"{path}: {labels.size} labels for a scan of {num_points} points "
+            "(a label file must hold one label per point, in the scan's order)"
+        )
+    return labels
+
+
+def split_label(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) uint32 raw labels -> ((N,) uint16 semantic id, (N,) uint16 instance id)."""
+    labels = np.asarray(labels, dtype=np.uint32)
+    return (labels & 0xFFFF).astype(np.uint16), (labels >> 16).astype(np.uint16)
+
+
+def read_training_labels(
+    path: str | os.PathLike[str], num_points: int, class_map: ClassMap | None = None
+) -> np.ndarray:
+    """A label file straight to (N,) uint8 training ids (0 = ignore) for a scan of `num_points`."""
+    semantic, _ = split_label(read_labels(path, num_points))
+    return (class_map or load_class_map()).to_training(semantic)

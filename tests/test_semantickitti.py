@@ -1,0 +1,335 @@
+"""SemanticKITTI: class map, labels, layout, calibration, dataset detection, and the label gather.
+
+The gather is checked on the real frame against a brute force written here: for every pixel, the
+nearest point that falls in it (float64 formula of record, float32 ranges, ties to the lower
+index) and that point's learning-mapped label, the map read straight from the JSON data file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mf360.detect import detect_dataset
+from mf360.kitti360.calibration import CalibrationError
+from mf360.kitti360.layout import DatasetError
+from mf360.kitti360.scan import read_scan
+from mf360.labels import carry_to_points, gather_labels, point_pixels
+from mf360.projection import SphericalProjection
+from mf360.semantickitti import (
+    LabelError,
+    load_class_map,
+    official_split,
+    open_root,
+    read_calib,
+    read_labels,
+    read_poses,
+    read_times,
+    read_training_labels,
+    split_label,
+)
+
+# From the semantic-kitti-api README / yaml, written out by hand: (raw id, training id, name).
+KNOWN_MAP = [
+    (0, 0, "unlabeled"),
+    (1, 0, "outlier"),
+    (10, 1, "car"),
+    (13, 5, "bus"),
+    (40, 9, "road"),
+    (44, 10, "parking"),
+    (52, 0, "other-structure"),
+    (60, 9, "lane-marking"),
+    (81, 19, "traffic-sign"),
+    (99, 0, "other-object"),
+    (252, 1, "moving-car"),
+    (255, 8, "moving-motorcyclist"),
+]
+TRAINING_NAMES = (
+    "unlabeled car bicycle motorcycle truck other-vehicle person bicyclist motorcyclist road "
+    "parking sidewalk other-ground building fence vegetation trunk terrain pole traffic-sign"
+).split()
+
+
+def _json_learning_map() -> dict[int, int]:
+    """The learning map read directly from the data file (independent of ClassMap's lookup table)."""
+    text = resources.files("mf360").joinpath("data/semantic_kitti.json").read_text()
+    return {int(k): v for k, v in json.loads(text)["learning_map"].items()}
+
+
+# -- class map ---------------------------------------------------------------------------------
+
+
+def test_class_map_matches_the_official_table() -> None:
+    cm = load_class_map()
+    assert cm.names == tuple(TRAINING_NAMES)
+    assert cm.num_classes == 20
+    for raw, train_id, name in KNOWN_MAP:
+        assert cm.raw_names[raw] == name
+        assert cm.learning_map[raw] == train_id
+    assert cm.to_training(np.array([r for r, _, _ in KNOWN_MAP], np.uint16)).tolist() == [
+        t for _, t, _ in KNOWN_MAP
+    ]
+    # Car is BGR [245, 150, 100] in the source; we expose RGB.
+    assert cm.colors_rgb[1].tolist() == [100, 150, 245]
+    assert cm.unknown_ids(np.array([10, 7, 300], np.uint16)) == [7, 300]
+    assert cm.to_training(np.array([7], np.uint16)).tolist() == [0]
+    assert "semantic-kitti-api" in cm.source["repository"] and cm.source["licence"] == "MIT"
+    assert (resources.files("mf360") / "data" / "semantic_kitti.LICENSE").is_file()
+
+
+def test_official_split() -> None:
+    expected = {n: "train" for n in (0, 1, 2, 3, 4, 5, 6, 7, 9, 10)}
+    expected[8] = "val"
+    expected.update({n: "test" for n in range(11, 22)})
+    for n in range(0, 25):
+        assert official_split(f"{n:02d}") == expected.get(n), n
+
+
+# -- labels --------------------------------------------------------------------------------------
+
+
+def test_real_labels(semantickitti_dir: Path) -> None:
+    scan = read_scan(semantickitti_dir / "000000.bin")
+    raw = read_labels(semantickitti_dir / "000000.label", scan.shape[0])
+    assert raw.shape == (124_668,) and raw.dtype == np.uint32
+    semantic, instance = split_label(raw)
+    readme_ids = [0, 1, 10, 40, 44, 48, 50, 51, 52, 60, 70, 71, 72, 80, 81, 99, 255]
+    assert np.unique(semantic).tolist() == readme_ids
+    assert np.array_equal(instance.astype(np.uint32) * 65536 + semantic, raw)
+    mapping = _json_learning_map()
+    train = read_training_labels(semantickitti_dir / "000000.label", scan.shape[0])
+    assert np.array_equal(train, [mapping[int(s)] for s in semantic])
+
+
+def test_label_count_and_size_errors_name_the_file(semantickitti_dir: Path, tmp_path: Path) -> None:
+    src = (semantickitti_dir / "000000.label").read_bytes()
+    short = tmp_path / "short.label"
+    short.write_bytes(src[:-4])
+    with pytest.raises(LabelError, match=r"short\.label: 124667 labels for a scan of 124668"):
+        read_labels(short, 124_668)
+    odd = tmp_path / "odd.label"
+    odd.write_bytes(src[:-2])
+    with pytest.raises(LabelError, match=r"odd\.label: size .* not a multiple of 4"):
+        read_labels(odd)
+    with pytest.raises(LabelError, match=r"missing\.label"):
+        read_labels(tmp_path / "missing.label")
+
+
+# -- layout --------------------------------------------------------------------------------------
+
+
+def _write_scan(path: Path, n: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(n)
+    rng.normal(size=(n, 4)).astype("<f4").tofile(path)
+
+
+def _write_label(path: Path, n: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.full(n, 40, "<u4").tofile(path)
+
+
+def _semantickitti_tree(root: Path) -> Path:
+    seq = root / "sequences" / "00"
+    for frame, n in ((0, 5), (1, 6), (2, 7), (3, 8)):
+        _write_scan(seq / "velodyne" / f"{frame:06d}.bin", n)
+    _write_label(seq / "labels" / "000000.label", 5)
+    _write_label(seq / "labels" / "000001.label", 5)  # one short: does not fit its scan
+    _write_label(seq / "labels" / "000003.label", 8)
+    _write_label(seq / "labels" / "000009.label", 3)  # no scan
+    (seq / "image_2").mkdir()
+    (seq / "image_2" / "000000.png").write_bytes(b"")
+    (seq / "times.txt").write_text("0.0\n1.036e-01\nbad\n")
+    (seq / "velodyne" / "notes.txt").write_text("ignored")
+    _write_scan(root / "sequences" / "11" / "velodyne" / "000000.bin", 4)
+    (root / "sequences" / "12").mkdir()  # no velodyne: not a sequence
+    return root
+
+
+def test_pairing_reports_every_skipped_frame(tmp_path: Path) -> None:
+    dataset = open_root(_semantickitti_tree(tmp_path / "sk"))
+    assert dataset.sequences() == ["00", "11"]
+    seq = dataset.pair_frames("00")
+    assert seq.has_labels
+    assert [(f.frame, f.label_path.name) for f in seq.frames] == [
+        (0, "000000.label"),
+        (3, "000003.label"),
+    ]
+    assert seq.frames[0].image_path.name == "000000.png" and seq.frames[1].image_path is None
+    assert seq.frames[0].time_s == 0.0 and math.isnan(seq.frames[1].time_s)
+    assert seq.frames[0].key == "00:000000"
+    reasons = {s.frame: s.reason for s in seq.skipped}
+    assert set(reasons) == {1, 2, 9}
+    assert "000001.label: 5 labels for a scan of 6 points" in reasons[1]
+    assert "000002.bin: no label file" in reasons[2]
+    assert "000009.label: label file without a scan" in reasons[9]
+    assert seq.problems and "times.txt:3: malformed time" in seq.problems[0]
+
+    with_image = dataset.pair_frames("00", need_image=True)
+    assert [f.frame for f in with_image.frames] == [0]
+    assert "no image image_2/000003.png" in {s.frame: s.reason for s in with_image.skipped}[3]
+
+    test_seq = dataset.pair_frames("11")
+    assert not test_seq.has_labels and test_seq.frames[0].label_path is None
+    assert not dataset.pair_frames("11", need_labels=True).frames
+
+
+def test_open_root_errors(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="not found"):
+        open_root(tmp_path / "none")
+    root = _semantickitti_tree(tmp_path / "sk")
+    with pytest.raises(DatasetError, match="not at a sequence"):
+        open_root(root / "sequences")
+
+
+def test_times_and_poses(tmp_path: Path) -> None:
+    times = tmp_path / "times.txt"
+    times.write_text("0.000000e+00\n1.036594e-01\n\n")
+    values, problems = read_times(times)
+    assert values.tolist() == [0.0, 0.1036594] and problems == ()
+    assert read_times(tmp_path / "absent.txt")[0].size == 0
+
+    poses = tmp_path / "poses.txt"
+    second = [1, 0, 0, 0.5, 0, 1, 0, -0.25, 0, 0, 1, 2.0]
+    poses.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" + " ".join(map(str, second)) + "\n")
+    out = read_poses(poses)
+    assert out.shape == (2, 4, 4)
+    assert np.array_equal(out[1][:3].ravel(), second) and np.array_equal(out[1][3], [0, 0, 0, 1])
+    poses.write_text("1 0 0 0 0 1 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match=r"poses.txt:1: expected 12"):
+        read_poses(poses)
+
+
+# -- calibration ---------------------------------------------------------------------------------
+
+# KITTI odometry sequence 00's calib.txt values (public), as a test input.
+P2 = [718.856, 0, 607.1928, 45.38225, 0, 718.856, 185.2157, -0.1130887, 0, 0, 1, 0.003779761]
+TR = [
+    4.276802385584e-04,
+    -9.999672484946e-01,
+    -8.084491683471e-03,
+    -1.198459927713e-02,
+    -7.210626507497e-03,
+    8.081198471645e-03,
+    -9.999413164504e-01,
+    -5.403984729748e-02,
+    9.999738645903e-01,
+    4.859485810390e-04,
+    -7.206933692422e-03,
+    -2.921968648686e-01,
+]
+
+
+def _calib_text(skip: str = "") -> str:
+    lines = []
+    for key in ("P0", "P1", "P2", "P3", "Tr"):
+        if key != skip:
+            values = TR if key == "Tr" else P2
+            lines.append(f"{key}: " + " ".join(f"{v:.12e}" for v in values))
+    return "\n".join(lines) + "\n"
+
+
+def test_calib(tmp_path: Path) -> None:
+    path = tmp_path / "calib.txt"
+    path.write_text(_calib_text())
+    calib = read_calib(path)
+    np.testing.assert_array_equal(calib.projections["P2"], np.reshape(P2, (3, 4)))
+    np.testing.assert_array_equal(calib.velo_to_cam0[:3].ravel(), TR)
+    # A point 10 m ahead of the Velodyne lands near the image centre, in front of the camera.
+    u, v, w = calib.velo_to_image("P2") @ np.array([10.0, 0.0, 0.0, 1.0])
+    assert w > 0 and 550 < u / w < 650 and 150 < v / w < 250
+    path.write_text(_calib_text(skip="Tr"))
+    with pytest.raises(CalibrationError, match=r"calib\.txt: missing line 'Tr:'"):
+        read_calib(path)
+
+
+# -- detection -----------------------------------------------------------------------------------
+
+
+def test_detect_dataset(tmp_path: Path) -> None:
+    sk = _semantickitti_tree(tmp_path / "sk")
+    assert detect_dataset(sk) == "semantickitti"
+    kitti = tmp_path / "k360"
+    (kitti / "data_3d_raw" / "2013_05_28_drive_0000_sync").mkdir(parents=True)
+    assert detect_dataset(kitti) == "kitti360"
+    with pytest.raises(DatasetError, match="not a known dataset layout"):
+        detect_dataset(tmp_path / "sk" / "sequences")
+    shutil.copytree(sk / "sequences", kitti / "sequences")
+    with pytest.raises(DatasetError, match="--dataset"):
+        detect_dataset(kitti)
+
+
+# -- label gather on the real frame ----------------------------------------------------------------
+
+
+def _brute_force_winners(points: np.ndarray, h: int, w: int, up_deg: float, down_deg: float):
+    """(H*W,) winning point per pixel (-1 empty) and (N,) pixel per point (-1 dropped)."""
+    x, y, z = (points[:, k].astype(np.float64) for k in range(3))
+    r = np.sqrt(x * x + y * y + z * z)
+    range32 = r.astype(np.float32)
+    up, down = math.radians(up_deg), math.radians(down_deg)
+    row = np.floor((1 - (np.arcsin(z / r) - down) / (up - down)) * h)
+    col = np.floor(0.5 * (1 + -np.arctan2(y, x) / math.pi) * w) % w
+    inside = (row >= 0) & (row < h)
+    pix = np.where(inside, row * w + col, -1).astype(np.int64)
+    order = np.lexsort((np.arange(len(points)), range32, pix))  # by pixel, then range, then index
+    first = np.ones(order.size, bool)
+    first[1:] = pix[order][1:] != pix[order][:-1]
+    winners = np.full(h * w, -1, np.int64)
+    chosen = order[first & (pix[order] >= 0)]
+    winners[pix[chosen]] = chosen
+    return winners, pix
+
+
+def test_gather_labels_real_frame_against_brute_force(semantickitti_dir: Path) -> None:
+    points = read_scan(semantickitti_dir / "000000.bin")
+    semantic, _ = split_label(read_labels(semantickitti_dir / "000000.label", len(points)))
+    train = load_class_map().to_training(semantic)
+    projection = SphericalProjection(64, 1024, 3.0, -25.0)
+    pano = projection.project(points)
+    out = gather_labels(pano, train)
+
+    winners, pix = _brute_force_winners(points, 64, 1024, 3.0, -25.0)
+    mapping = _json_learning_map()
+    expected = np.array(
+        [mapping[int(semantic[i])] if i >= 0 else 0 for i in winners], np.uint8
+    ).reshape(64, 1024)
+    assert out.label.dtype == np.uint8 and out.index.dtype == np.int32
+    assert np.array_equal(out.index.ravel(), winners)
+    assert np.array_equal(out.label, expected)
+    # The frame has several labelled classes and empty pixels stay 0.
+    assert len(np.unique(out.label[pano.valid])) >= 10
+    assert not out.label[~pano.valid].any()
+
+    # Every point's pixel (occluded ones too) and carrying the labels back.
+    pixels = point_pixels(projection, points)
+    assert np.array_equal(pixels, pix)
+    assert int((pixels < 0).sum()) == pano.num_dropped
+    back = carry_to_points(out.label, pixels)
+    won = winners[winners >= 0]
+    assert np.array_equal(back[won], train[won])  # a winning point gets its own label back
+    assert not back[pixels < 0].any()
+
+
+def test_gather_labels_rejects_wrong_counts() -> None:
+    projection = SphericalProjection(4, 8)
+    pano = projection.project(np.array([[5.0, 0.0, -0.5, 0.3]], np.float32))
+    with pytest.raises(ValueError, match=r"need one per point"):
+        gather_labels(pano, np.array([1, 2], np.uint8))
+    with pytest.raises(ValueError, match="unsigned"):
+        gather_labels(pano, np.array([1], np.int64))
+
+
+def test_carry_to_points_by_hand() -> None:
+    pred = np.array([[1, 2], [3, 4]], np.uint8)
+    pixels = np.array([3, -1, 0, 0, 2], np.int32)
+    assert carry_to_points(pred, pixels).tolist() == [4, 0, 1, 1, 3]
+    assert carry_to_points(pred, pixels, fill=255).tolist() == [4, 255, 1, 1, 3]
+    with pytest.raises(ValueError, match="pixel ids"):
+        carry_to_points(pred, np.array([4], np.int32))
