@@ -1,0 +1,53 @@
+"""Segmentation fine-tuning of a MaskedFusion360 LiDAR encoder: network, loss, loop, scores."""
+
+from mf360.finetune.encoder import LidarEncoder, encoder_state
+from mf360.finetune.evaluate import PointScorer, evaluate_pixels, predict_batches
+from mf360.finetune.fraction import select_label_fraction
+from mf360.finetune.head import (
+    SegmentationNet,
+    SegNetConfig,
+    parameter_count,
+    predict,
+)
+from mf360.finetune.init import InitResult, from_checkpoint, from_scratch
+from mf360.finetune.loop import (
+    FinetuneConfig,
+    FinetuneError,
+    FinetuneHooks,
+    FinetuneResult,
+    finetune,
+    load_finetune_checkpoint,
+    load_segmentation_net,
+    segmentation_loss,
+)
+from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
+from mf360.finetune.optim import layer_id, param_groups
+
+__all__ = [
+    "FinetuneConfig",
+    "FinetuneError",
+    "FinetuneHooks",
+    "FinetuneResult",
+    "InitResult",
+    "LidarEncoder",
+    "PointScorer",
+    "SegNetConfig",
+    "SegScores",
+    "SegmentationNet",
+    "confusion_matrix",
+    "encoder_state",
+    "evaluate_pixels",
+    "finetune",
+    "from_checkpoint",
+    "from_scratch",
+    "layer_id",
+    "load_finetune_checkpoint",
+    "load_segmentation_net",
+    "param_groups",
+    "parameter_count",
+    "predict",
+    "predict_batches",
+    "scores_from_confusion",
+    "segmentation_loss",
+    "select_label_fraction",
+]

@@ -1,0 +1,364 @@
+"""Segmentation fine-tuning: encoder in patch order, loss, IoU, label fraction, freezing, lr decay, resume."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mf360.finetune import (
+    FinetuneConfig,
+    FinetuneError,
+    FinetuneHooks,
+    LidarEncoder,
+    PointScorer,
+    SegmentationNet,
+    SegNetConfig,
+    confusion_matrix,
+    evaluate_pixels,
+    finetune,
+    from_checkpoint,
+    from_scratch,
+    load_segmentation_net,
+    param_groups,
+    predict,
+    scores_from_confusion,
+    segmentation_loss,
+    select_label_fraction,
+)
+from mf360.model import MaskedFusion360, get_config
+from mf360.shards.record import SCHEMA_VERSION
+from mf360.train.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
+
+SIZE = (16, 64)
+K = 5
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small convolutions run many times slower with 2 threads on a loaded 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _config(**overrides):
+    return get_config("tiny", lidar_size=SIZE, camera_size=SIZE, **overrides)
+
+
+def _batches(epoch: int, n_batches: int = 2, batch: int = 2, seed: int = 0):
+    """A learnable toy task: the class follows the signs of the first two channels (4 classes)."""
+    gen = torch.Generator().manual_seed(seed * 1000 + epoch)
+    out = []
+    for _ in range(n_batches):
+        lidar = torch.randn(batch, 3, *SIZE, generator=gen)
+        valid = torch.rand(batch, *SIZE, generator=gen) > 0.2
+        label = 1 + (lidar[:, 0] > 0).long() + 2 * (lidar[:, 1] > 0).long()
+        label[~valid] = 0
+        out.append({"lidar": lidar, "valid": valid, "label": label})
+    return out
+
+
+# -- encoder --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fusion", ["token", "none"])
+def test_encoder_equals_mae_encoder_in_patch_order(fusion: str) -> None:
+    torch.manual_seed(0)
+    mae = MaskedFusion360(_config(fusion=fusion)).eval()
+    encoder = LidarEncoder(mae.config).eval()
+    encoder.load_mae_state(mae.state_dict())
+    lidar = torch.randn(2, 3, *SIZE)
+    with torch.no_grad():
+        tokens = encoder(lidar)
+        n, length = 2, mae.num_patches
+        # Increasing noise keeps every patch in place: forward_encoder's tokens in patch order.
+        ordered = torch.arange(length, dtype=torch.float32).expand(n, -1)
+        latent, mask, _, _ = mae.forward_encoder(lidar, 0.0, noise=ordered)
+        assert not mask.any()
+        assert torch.equal(tokens, latent[:, 1:])
+        # Random noise: forward_encoder's order is shuffled; ours is that order undone.
+        latent, _, ids_restore, _ = mae.forward_encoder(
+            lidar, 0.0, generator=torch.Generator().manual_seed(1)
+        )
+        unshuffled = torch.gather(
+            latent[:, 1:], 1, ids_restore[..., None].expand(-1, -1, tokens.shape[2])
+        )
+        assert not torch.allclose(latent[:, 1:], tokens, atol=1e-3)
+        torch.testing.assert_close(unshuffled, tokens, atol=1e-5, rtol=1e-5)
+
+
+def test_encoder_rejects_another_size() -> None:
+    small = MaskedFusion360(get_config("small", lidar_size=SIZE, camera_size=SIZE))
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        LidarEncoder(_config()).load_mae_state(small.state_dict())
+    with pytest.raises(ValueError, match="missing"):
+        LidarEncoder(_config()).load_mae_state({"decoder_embed.weight": torch.zeros(1)})
+
+
+def test_init_from_checkpoint_takes_the_encoder_only(tmp_path: Path) -> None:
+    for fusion in ("token", "none"):
+        torch.manual_seed(3)
+        mae = MaskedFusion360(_config(fusion=fusion))
+        path = save_checkpoint(
+            tmp_path / f"{fusion}.pt",
+            {
+                "format": CHECKPOINT_FORMAT,
+                "checkpoint_version": CHECKPOINT_VERSION,
+                "schema_version": SCHEMA_VERSION,
+                "model_config": mae.config.to_dict(),
+                "model": mae.state_dict(),
+                "step": 7,
+                "stats": {"marker": 1.5},
+            },
+        )
+        result = from_checkpoint(path, num_classes=K, seed=0)
+        mae_state = mae.state_dict()
+        for name, value in result.net.encoder.state_dict().items():
+            assert torch.equal(value, mae_state[name]), name
+        assert result.stats == {"marker": 1.5}
+        assert f"fusion={fusion}, step 7" in result.source
+        # The head starts the same as from scratch with the same seed (only the encoder differs).
+        scratch = from_scratch(_config(fusion=fusion), K, seed=0)
+        for name, value in result.net.head.state_dict().items():
+            assert torch.equal(value, scratch.net.head.state_dict()[name]), name
+        assert scratch.source == "scratch" and scratch.stats is None
+
+
+# -- heads and loss --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("head", ["linear", "conv"])
+def test_heads_give_full_resolution_logits(head: str) -> None:
+    net = SegmentationNet(SegNetConfig(_config(), K, head))
+    logits = net(torch.randn(2, 3, *SIZE), torch.ones(2, *SIZE, dtype=torch.bool))
+    assert logits.shape == (2, K, *SIZE)
+    pred = predict(logits)
+    assert pred.min() >= 1 and pred.max() < K  # class 0 is never predicted
+    if head == "linear":  # (D + 1) * p^2 * K, the formula of the docs
+        assert sum(p.numel() for p in net.head.parameters()) == (64 + 1) * 64 * K
+
+
+def test_conv_head_wraps_in_azimuth() -> None:
+    """Rolling the panorama's columns by a patch rolls the logits the same way."""
+    torch.manual_seed(0)
+    net = SegmentationNet(SegNetConfig(_config(), K, "conv")).eval()
+    net.encoder.pos_embed.zero_()  # positions are the only thing not equivariant to the roll
+    lidar, valid = torch.randn(1, 3, *SIZE), torch.ones(1, *SIZE, dtype=torch.bool)
+    with torch.no_grad():
+        base = net(lidar, valid)
+        rolled = net(lidar.roll(8, dims=3), valid)
+    torch.testing.assert_close(rolled, base.roll(8, dims=3), atol=1e-5, rtol=1e-4)
+
+
+def test_loss_ignores_class_zero() -> None:
+    torch.manual_seed(0)
+    logits = torch.randn(2, K, 4, 4, requires_grad=True)
+    label = torch.randint(0, K, (2, 4, 4))
+    label[0, 0, 0] = 0
+    loss = segmentation_loss(logits, label)
+    logp = F.log_softmax(logits.detach(), dim=1)
+    keep = label != 0
+    manual = -logp.permute(0, 2, 3, 1)[keep].gather(1, label[keep][:, None]).mean()
+    torch.testing.assert_close(loss.detach(), manual)
+    loss.backward()
+    assert torch.equal(logits.grad.permute(0, 2, 3, 1)[~keep], torch.zeros(int((~keep).sum()), K))
+    empty = torch.zeros_like(label)
+    zero = segmentation_loss(logits, empty)
+    assert float(zero.detach()) == 0.0
+    zero.backward()  # still differentiable
+
+
+# -- metrics -------------------------------------------------------------------------------------
+
+
+def test_iou_against_a_hand_computed_confusion_matrix() -> None:
+    target = torch.tensor([0, 1, 1, 2, 2, 2, 3, 0, 1, 1])
+    pred = torch.tensor([1, 1, 2, 2, 2, 1, 3, 3, 1, 0])
+    conf = confusion_matrix(target, pred, 5)
+    # Truth 0 is not counted; the last labelled pixel, predicted 0, is a miss of class 1.
+    expected = [
+        [0, 0, 0, 0, 0],
+        [1, 2, 1, 0, 0],
+        [0, 1, 2, 0, 0],
+        [0, 0, 0, 1, 0],
+        [0, 0, 0, 0, 0],
+    ]
+    assert conf.tolist() == expected
+    scores = scores_from_confusion(conf)
+    # class 1: TP 2, FP 1 (a 2 called 1), FN 2 -> 2/5; class 2: TP 2, FP 1, FN 1 -> 1/2;
+    # class 3: 1/1; class 4 never occurs -> NaN, out of the mean.
+    assert scores.iou[1:4].tolist() == [2 / 5, 1 / 2, 1.0]
+    assert math.isnan(scores.iou[0]) and math.isnan(scores.iou[4])
+    assert scores.miou == pytest.approx((2 / 5 + 1 / 2 + 1) / 3)
+    assert scores.accuracy == pytest.approx(5 / 8) and scores.labelled == 8
+    report = scores.to_dict(("ignore", "a", "b", "c", "d"))
+    assert report["iou"] == {"a": 0.4, "b": 0.5, "c": 1.0, "d": None}
+
+
+def test_point_scorer_carries_pixel_predictions_to_every_point() -> None:
+    pixel_pred = np.array([[1, 2], [3, 1]], np.uint8)
+    pixels = np.array([0, 0, 1, 3, -1, 2], np.int32)  # points 0 and 1 share a pixel (occlusion)
+    labels = np.array([1, 2, 2, 0, 3, 3], np.uint8)
+    scorer = PointScorer(4)
+    scorer.add(pixel_pred, pixels, labels)
+    # Points: 1->1 hit, 2->1 miss (occluded, takes the pixel's 1), 2->2 hit, ignored, 3 dropped
+    # (predicted 0: a miss), 3->3 hit.
+    expected = np.zeros((4, 4), np.int64)
+    for t, p in ((1, 1), (2, 1), (2, 2), (3, 0), (3, 3)):
+        expected[t, p] += 1
+    assert np.array_equal(scorer.confusion.numpy(), expected)
+    assert scorer.dropped_labelled == 1
+    assert scorer.scores().iou[1] == pytest.approx(1 / 2)
+
+
+def test_evaluate_pixels_matches_a_direct_count() -> None:
+    torch.manual_seed(0)
+    net = SegmentationNet(SegNetConfig(_config(), K, "linear"))
+    batches = _batches(0)
+    scores = evaluate_pixels(net, batches, K)
+    with torch.no_grad():
+        pairs = [(b["label"], predict(net(b["lidar"], b["valid"]))) for b in batches]
+    expected = np.zeros((K, K), np.int64)
+    for label, pred in pairs:
+        for t, p in zip(label.reshape(-1).tolist(), pred.reshape(-1).tolist(), strict=True):
+            if t:
+                expected[t, p] += 1
+    assert np.array_equal(scores.confusion, expected)
+
+
+# -- label fraction ------------------------------------------------------------------------------
+
+
+def test_label_fraction_is_seeded_reproducible_and_nested() -> None:
+    keys = [f"00:{i:06d}" for i in range(200)]
+    tenth = select_label_fraction(keys, 0.1, seed=4)
+    assert len(tenth) == 20 and len(set(tenth)) == 20 and set(tenth) <= set(keys)
+    assert select_label_fraction(keys, 0.1, seed=4) == tenth
+    assert select_label_fraction(keys[::-1], 0.1, seed=4) == tenth[::-1]  # order of keys only
+    assert set(tenth) <= set(select_label_fraction(keys, 0.3, seed=4))
+    assert set(select_label_fraction(keys, 0.1, seed=5)) != set(tenth)
+    assert select_label_fraction(keys, 1.0, seed=4) == keys
+    assert len(select_label_fraction(keys[:3], 0.01, seed=0)) == 1
+    with pytest.raises(ValueError, match="fraction"):
+        select_label_fraction(keys, 0.0, seed=0)
+
+
+# -- optimisation --------------------------------------------------------------------------------
+
+
+def test_layer_decay_groups() -> None:
+    net = SegmentationNet(SegNetConfig(_config(), K, "conv"))  # tiny: depth 2
+    groups = param_groups(net, lr=1.0, weight_decay=0.05, layer_decay=0.5)
+    lr_of = {id(p): g["lr"] for g in groups for p in g["params"]}
+    decay_of = {id(p): g["weight_decay"] for g in groups for p in g["params"]}
+    named = dict(net.named_parameters())
+    assert lr_of[id(named["encoder.patch_embed.proj.weight"])] == 0.125
+    assert lr_of[id(named["encoder.cls_token"])] == 0.125
+    assert lr_of[id(named["encoder.blocks.0.attn.qkv.weight"])] == 0.25
+    assert lr_of[id(named["encoder.blocks.1.mlp.fc1.weight"])] == 0.5
+    assert lr_of[id(named["encoder.norm.weight"])] == 1.0
+    assert all(lr_of[id(p)] == 1.0 for n, p in named.items() if n.startswith("head."))
+    assert decay_of[id(named["encoder.blocks.0.attn.qkv.bias"])] == 0.0
+    assert decay_of[id(named["encoder.cls_token"])] == 0.0
+    assert decay_of[id(named["encoder.blocks.0.attn.qkv.weight"])] == 0.05
+    assert sum(len(g["params"]) for g in groups) == len(named)
+
+
+def test_freeze_encoder_really_freezes(tmp_path: Path) -> None:
+    init = from_scratch(_config(), K, seed=0)
+    encoder_before = {k: v.clone() for k, v in init.net.encoder.state_dict().items()}
+    head_before = {k: v.clone() for k, v in init.net.head.state_dict().items()}
+    cfg = FinetuneConfig(str(tmp_path / "run"), total_steps=3, lr=1e-2, freeze_encoder=True)
+    result = finetune(init.net, _batches, cfg)
+    for name, value in result.net.encoder.state_dict().items():
+        assert torch.equal(value, encoder_before[name]), name
+    assert all(p.grad is None and not p.requires_grad for p in result.net.encoder.parameters())
+    assert any(not torch.equal(v, head_before[k]) for k, v in result.net.head.state_dict().items())
+    # Not frozen: the encoder moves.
+    init = from_scratch(_config(), K, seed=0)
+    result = finetune(
+        init.net, _batches, FinetuneConfig(str(tmp_path / "b"), total_steps=3, lr=1e-2)
+    )
+    assert any(
+        not torch.equal(v, encoder_before[k]) for k, v in result.net.encoder.state_dict().items()
+    )
+
+
+def test_training_learns_the_toy_task(tmp_path: Path) -> None:
+    init = from_scratch(_config(), K, seed=0)
+    before = evaluate_pixels(init.net, _batches(99, seed=1), K).miou
+    cfg = FinetuneConfig(str(tmp_path / "run"), total_steps=60, lr=3e-3, log_every=20)
+    result = finetune(init.net, _batches, cfg)
+    after = evaluate_pixels(result.net, _batches(99, seed=1), K).miou
+    assert after > before + 0.2, (before, after)
+    assert [row["step"] for row in result.history] == [20, 40, 60]
+    assert result.history[-1]["loss"] < result.history[0]["loss"]
+    assert result.history[-1]["lr"] == pytest.approx(cfg.min_lr)  # cosine ends at its floor
+
+
+# -- resume --------------------------------------------------------------------------------------
+
+
+class _Interrupt(FinetuneHooks):
+    def __init__(self, at: int):
+        self.at = at
+
+    def on_step(self, step: int, loss: float) -> None:
+        if step == self.at:
+            raise KeyboardInterrupt
+
+
+def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path: Path) -> None:
+    def run(out: Path, **kw):
+        init = from_scratch(_config(), K, seed=0)
+        cfg = FinetuneConfig(
+            str(out), total_steps=7, lr=3e-3, warmup_steps=2, layer_decay=0.7, log_every=1, **kw
+        )
+        return init, cfg
+
+    init, cfg = run(tmp_path / "whole")
+    whole = finetune(init.net, _batches, cfg, extra={"fraction": 0.1})
+
+    init, cfg = run(tmp_path / "cut", checkpoint_every=3)
+    with pytest.raises(KeyboardInterrupt):
+        finetune(init.net, _batches, cfg, hooks=_Interrupt(at=4))  # checkpoint at 3, mid-epoch 1
+    init, cfg = run(tmp_path / "cut", checkpoint_every=3, resume=True)
+    resumed = finetune(init.net, _batches, cfg, extra={"fraction": 0.1})
+
+    assert resumed.step == whole.step == 7
+    for name, value in whole.net.state_dict().items():
+        assert torch.equal(value, resumed.net.state_dict()[name]), name
+    assert resumed.history == whole.history
+
+    net, extra = load_segmentation_net(tmp_path / "cut")
+    assert extra == {"fraction": 0.1}
+    x = _batches(0)[0]
+    with torch.no_grad():
+        assert torch.equal(net(x["lidar"], x["valid"]), whole.net.eval()(x["lidar"], x["valid"]))
+
+
+def test_resume_refuses_another_schedule_and_overwrite_rules(tmp_path: Path) -> None:
+    init = from_scratch(_config(), K, seed=0)
+    finetune(init.net, _batches, FinetuneConfig(str(tmp_path), total_steps=2))
+    with pytest.raises(FinetuneError, match="already holds"):
+        finetune(init.net, _batches, FinetuneConfig(str(tmp_path), total_steps=2))
+    fresh = from_scratch(_config(), K, seed=0)
+    with pytest.raises(FinetuneError, match=r"lr: 0\.0005 -> 0\.001"):
+        finetune(
+            fresh.net, _batches, FinetuneConfig(str(tmp_path), total_steps=2, lr=1e-3, resume=True)
+        )
+    other = from_scratch(_config(), K, head="linear", seed=0)
+    with pytest.raises(FinetuneError, match="another network"):
+        finetune(other.net, _batches, FinetuneConfig(str(tmp_path), total_steps=2, resume=True))
+    with pytest.raises(FinetuneError, match="nothing to resume"):
+        finetune(
+            fresh.net, _batches, FinetuneConfig(str(tmp_path / "x"), total_steps=2, resume=True)
+        )
+    with pytest.raises(FinetuneError, match="no batches"):
+        finetune(fresh.net, lambda epoch: [], FinetuneConfig(str(tmp_path / "y"), total_steps=2))
