@@ -362,3 +362,46 @@ def test_resume_refuses_another_schedule_and_overwrite_rules(tmp_path: Path) -> 
         )
     with pytest.raises(FinetuneError, match="no batches"):
         finetune(fresh.net, lambda epoch: [], FinetuneConfig(str(tmp_path / "y"), total_steps=2))
+
+
+# -- the real SemanticKITTI frame, end to end through one forward pass ------------------------------
+
+
+def test_real_frame_pixel_and_point_scores_agree(semantickitti_dir: Path) -> None:
+    """On the winning points, point-level scoring must equal pixel-level scoring exactly."""
+    from mf360.kitti360.scan import read_scan
+    from mf360.labels import gather_labels, point_pixels
+    from mf360.projection import SphericalProjection
+    from mf360.semantickitti import load_class_map, read_training_labels
+
+    points = read_scan(semantickitti_dir / "000000.bin")
+    train = read_training_labels(semantickitti_dir / "000000.label", len(points))
+    projection = SphericalProjection(64, 1024, 3.0, -25.0)
+    pano = projection.project(points)
+    labels = gather_labels(pano, train)
+    lidar = torch.from_numpy(np.stack([pano.range_m, pano.intensity, pano.height_m]))[None]
+    valid = torch.from_numpy(pano.valid)[None]
+    v = valid[:, None].expand_as(lidar)
+    mean = torch.stack([c[m].mean() for c, m in zip(lidar[0], v[0], strict=True)]).view(1, 3, 1, 1)
+    std = torch.stack([c[m].std() for c, m in zip(lidar[0], v[0], strict=True)]).view(1, 3, 1, 1)
+    lidar = ((lidar - mean) / std) * v
+
+    num_classes = load_class_map().num_classes
+    torch.manual_seed(0)
+    net = SegmentationNet(SegNetConfig(get_config("tiny"), num_classes, "conv"))
+    label = torch.from_numpy(labels.label.astype(np.int64))[None]
+    pixel = evaluate_pixels(net, [{"lidar": lidar, "valid": valid, "label": label}], num_classes)
+    with torch.no_grad():
+        pred = predict(net.eval()(lidar, valid))[0].numpy()
+
+    pixels = point_pixels(projection, points)
+    won = labels.index[labels.index >= 0]
+    winners = PointScorer(num_classes)
+    winners.add(pred, pixels[won], train[won])
+    assert np.array_equal(winners.confusion.numpy(), pixel.confusion)
+
+    every = PointScorer(num_classes)
+    every.add(pred, pixels, train)
+    assert every.scores().labelled == int(np.count_nonzero(train))  # occluded points included
+    assert every.dropped_labelled == int(np.count_nonzero((pixels < 0) & (train != 0)))
+    assert every.scores().labelled > 2 * pixel.labelled  # most labelled points are occluded
