@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from mf360.finetune import (
+    EpochBatches,
     FinetuneConfig,
     FinetuneError,
     FinetuneHooks,
@@ -405,3 +406,24 @@ def test_real_frame_pixel_and_point_scores_agree(semantickitti_dir: Path) -> Non
     assert every.scores().labelled == int(np.count_nonzero(train))  # occluded points included
     assert every.dropped_labelled == int(np.count_nonzero((pixels < 0) & (train != 0)))
     assert every.scores().labelled > 2 * pixel.labelled  # most labelled points are occluded
+
+
+def test_epoch_batches_are_a_seeded_function_of_the_epoch() -> None:
+    frames = [
+        {
+            "lidar": torch.full((3, *SIZE), float(i)),
+            "valid": torch.ones(SIZE, dtype=torch.bool),
+            "label": torch.full(SIZE, i % K),
+        }
+        for i in range(7)
+    ]
+    batches = EpochBatches(frames, batch_size=3, seed=2)
+    first = batches(0)
+    assert len(first) == 2 and first[0]["lidar"].shape == (3, 3, *SIZE)
+    ids = [int(v) for b in first for v in b["lidar"][:, 0, 0, 0]]
+    assert ids == batches.order(0)[:6] and len(set(ids)) == 6
+    again = batches(0)
+    assert all(torch.equal(a["lidar"], b["lidar"]) for a, b in zip(first, again, strict=True))
+    assert batches.order(1) != batches.order(0) and sorted(batches.order(1)) == list(range(7))
+    assert EpochBatches(frames, 3, seed=3).order(0) != batches.order(0)
+    assert len(EpochBatches(frames, 3, seed=2, drop_last=False)(0)) == 3

@@ -28,6 +28,7 @@ from mf360.semantickitti import (
     official_split,
     open_root,
     read_calib,
+    read_frame,
     read_labels,
     read_poses,
     read_times,
@@ -333,3 +334,26 @@ def test_carry_to_points_by_hand() -> None:
     assert carry_to_points(pred, pixels, fill=255).tolist() == [4, 255, 1, 1, 3]
     with pytest.raises(ValueError, match="pixel ids"):
         carry_to_points(pred, np.array([4], np.int32))
+
+
+def test_read_frame_from_a_tree_of_the_real_frame(semantickitti_dir: Path, tmp_path: Path) -> None:
+    seq = tmp_path / "sk" / "sequences" / "08"
+    (seq / "velodyne").mkdir(parents=True)
+    (seq / "labels").mkdir()
+    shutil.copy(semantickitti_dir / "000000.bin", seq / "velodyne" / "000000.bin")
+    shutil.copy(semantickitti_dir / "000000.label", seq / "labels" / "000000.label")
+    frames = open_root(tmp_path / "sk").pair_frames("08")
+    assert [f.frame for f in frames.frames] == [0] and not frames.skipped
+    scan = read_frame(frames.frames[0])
+    semantic = (np.fromfile(semantickitti_dir / "000000.label", "<u4") & 0xFFFF).tolist()
+    mapping = _json_learning_map()
+    assert scan.points.shape == (124_668, 4)
+    assert np.array_equal(scan.labels, [mapping[s] for s in semantic])
+    assert scan.unknown_ids == ()
+    # A label file cut short after pairing (sizes are checked then) is refused when read.
+    (seq / "labels" / "000000.label").write_bytes(
+        (semantickitti_dir / "000000.label").read_bytes()[:-8]
+    )
+    with pytest.raises(LabelError, match="124666 labels for a scan of 124668"):
+        read_frame(frames.frames[0])
+    assert "124666 labels" in open_root(tmp_path / "sk").pair_frames("08").skipped[0].reason

@@ -1,5 +1,6 @@
 """Segmentation fine-tuning of a MaskedFusion360 LiDAR encoder: network, loss, loop, scores."""
 
+from mf360.finetune.data import EpochBatches
 from mf360.finetune.encoder import LidarEncoder, encoder_state
 from mf360.finetune.evaluate import PointScorer, evaluate_pixels, predict_batches
 from mf360.finetune.fraction import select_label_fraction
@@ -24,6 +25,7 @@ from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_conf
 from mf360.finetune.optim import layer_id, param_groups
 
 __all__ = [
+    "EpochBatches",
     "FinetuneConfig",
     "FinetuneError",
     "FinetuneHooks",

@@ -1,6 +1,7 @@
 """Reading SemanticKITTI: the folder layout, point labels, the official class map and split, calibration."""
 
 from mf360.semantickitti.calibration import OdometryCalibration, read_calib
+from mf360.semantickitti.frames import LabelledScan, read_frame
 from mf360.semantickitti.labels import (
     ClassMap,
     LabelError,
@@ -24,6 +25,7 @@ from mf360.semantickitti.layout import (
 __all__ = [
     "ClassMap",
     "LabelError",
+    "LabelledScan",
     "OdometryCalibration",
     "SemanticKittiFrame",
     "SemanticKittiRoot",
@@ -34,6 +36,7 @@ __all__ = [
     "official_split",
     "open_root",
     "read_calib",
+    "read_frame",
     "read_labels",
     "read_poses",
     "read_times",
