@@ -30,6 +30,7 @@ from mf360.finetune import (
     scores_from_confusion,
     segmentation_loss,
     select_label_fraction,
+    write_seg_eval,
 )
 from mf360.model import MaskedFusion360, get_config
 from mf360.shards.record import SCHEMA_VERSION
@@ -427,3 +428,90 @@ def test_epoch_batches_are_a_seeded_function_of_the_epoch() -> None:
     assert batches.order(1) != batches.order(0) and sorted(batches.order(1)) == list(range(7))
     assert EpochBatches(frames, 3, seed=3).order(0) != batches.order(0)
     assert len(EpochBatches(frames, 3, seed=2, drop_last=False)(0)) == 3
+
+
+# -- reports and pictures ------------------------------------------------------------------------
+
+
+def _hand_scores():
+    target = torch.tensor([0, 1, 1, 2, 2, 2, 3, 0, 1, 1])
+    pred = torch.tensor([1, 1, 2, 2, 2, 1, 3, 3, 1, 0])
+    return scores_from_confusion(confusion_matrix(target, pred, 5))
+
+
+def test_seg_eval_files(tmp_path: Path) -> None:
+    import csv
+    import json
+
+    names = ("ignore", "a", "b", "c", "d")
+    pixel = _hand_scores()
+    json_path, csv_path = write_seg_eval(tmp_path / "eval", names, pixel, pixel, {"split": "val"})
+    report = json.loads(json_path.read_text())
+    assert report["meta"] == {"split": "val"} and report["classes"] == list(names)
+    assert report["pixel"]["miou"] == pytest.approx((0.4 + 0.5 + 1.0) / 3)
+    assert report["point"]["iou"] == {"a": 0.4, "b": 0.5, "c": 1.0, "d": None}
+    assert report["pixel"]["confusion"][1] == [1, 2, 1, 0, 0]
+    rows = list(csv.reader(csv_path.read_text().splitlines()))
+    assert rows[0] == ["class", "pixel_iou", "point_iou"]
+    assert rows[1] == ["a", "0.400000", "0.400000"] and rows[4] == ["d", "", ""]
+    assert rows[-1][0] == "mIoU" and float(rows[-1][1]) == pytest.approx(report["pixel"]["miou"])
+
+
+def test_segmentation_figure_shows_prediction_truth_and_errors() -> None:
+    from mf360.semantickitti import load_class_map
+    from mf360.viz.figures import EMPTY_RGB, MASKED_RGB
+    from mf360.viz.segmentation import (
+        CORRECT_RGB,
+        WRONG_RGB,
+        class_image,
+        confusion_image,
+        segmentation_figure,
+    )
+
+    cm = load_class_map()
+    rng = np.random.default_rng(0)
+    valid = rng.random(SIZE) > 0.1
+    label = rng.integers(0, cm.num_classes, SIZE)
+    pred = np.where(rng.random(SIZE) > 0.3, label, rng.integers(1, cm.num_classes, SIZE))
+    pred[label == 0] = 1
+    range_m = rng.uniform(2, 50, SIZE).astype(np.float32) * valid
+    fig = segmentation_figure(range_m, valid, pred, label, cm.names, cm.colors_rgb, row_scale=2)
+    boxes = fig.boxes
+    assert len(boxes) == 5
+
+    def panel(i):
+        b = boxes[i]
+        return fig.image[b.top : b.top + b.height, b.left : b.left + b.width]
+
+    expected_pred = np.repeat(cm.colors_rgb[pred], 2, axis=0)
+    expected_pred[np.repeat(~valid, 2, axis=0)] = EMPTY_RGB
+    assert np.array_equal(panel(1), expected_pred)
+    assert np.array_equal(panel(2), np.repeat(class_image(label, valid, cm.colors_rgb), 2, axis=0))
+    errors = panel(3)[::2]
+    r, c = np.argwhere(valid & (label != 0) & (pred == label))[0]
+    assert tuple(errors[r, c]) == CORRECT_RGB
+    r, c = np.argwhere(valid & (label != 0) & (pred != label))[0]
+    assert tuple(errors[r, c]) == WRONG_RGB
+    r, c = np.argwhere(valid & (label == 0))[0]
+    assert tuple(errors[r, c]) == MASKED_RGB
+    legend = panel(4)
+    assert legend.shape[1] == SIZE[1] and (legend != 255).any()
+
+    perfect = np.diag([0, 5, 5, 5, 5]).astype(np.int64)
+    swapped = np.array(
+        [[0] * 5, [0, 0, 5, 0, 0], [0, 5, 0, 0, 0], [0, 0, 0, 0, 5], [0, 0, 0, 5, 0]]
+    )
+    a = confusion_image(perfect, ("i", "a", "b", "c", "d"))
+    b = confusion_image(swapped, ("i", "a", "b", "c", "d"))
+    assert a.dtype == np.uint8 and a.shape == b.shape and not np.array_equal(a, b)
+    # Cell (i, j) centre: the axes start 50 px from the top and 120 px from the left, 22 px cells.
+    from matplotlib import colormaps
+
+    def cell(image, i, j):
+        return image[50 + 22 * i + 11, 120 + 22 * j + 11].astype(int)
+
+    high = np.round(np.array(colormaps["viridis"](1.0)[:3]) * 255)
+    low = np.round(np.array(colormaps["viridis"](0.0)[:3]) * 255)
+    assert np.abs(cell(a, 0, 0) - high).max() <= 1 and np.abs(cell(a, 0, 1) - low).max() <= 1
+    assert np.abs(cell(b, 0, 1) - high).max() <= 1 and np.abs(cell(b, 0, 0) - low).max() <= 1
+    assert np.abs(cell(b, 3, 2) - high).max() <= 1

@@ -6,7 +6,8 @@ pixel level and point level (every point, occluded ones included, takes its pixe
 Training and testing on one frame only shows that the path works and can fit real labels; it
 says nothing about generalisation or about pre-training.
 
-    python tools/seg_smoke.py [--dir ../shared/semantickitti-real] [--steps 150] [--seeds 0 1 2]
+    python tools/seg_smoke.py [--dir ../shared/semantickitti-real] [--steps 200] [--seeds 0 1 2]
+        [--out DIR]   # panel + confusion PNGs and seg_eval.json / .csv of the last seed
 """
 
 from __future__ import annotations
@@ -59,12 +60,15 @@ def frame_batch(directory: Path, projection: SphericalProjection):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=Path("../shared/semantickitti-real"))
-    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--head", choices=("conv", "linear"), default="conv")
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--out", type=Path, help="write pictures and seg_eval files of the last seed"
+    )
     args = parser.parse_args()
     if not (args.dir / "000000.bin").is_file():
         sys.exit(f"{args.dir}: no 000000.bin (pass --dir)")
@@ -107,6 +111,41 @@ def main() -> None:
             if not np.isnan(pixel.iou[c])
         )
         print(f"      IoU pixel/point: {per_class}")
+    if args.out is not None:
+        write_outputs(args.out, batch, pred, pixel, point, class_map, seed, args)
+
+
+def write_outputs(out: Path, batch, pred, pixel, point, class_map, seed, args) -> None:
+    from mf360.cli.project import write_png
+    from mf360.finetune import write_seg_eval
+    from mf360.viz.figures import Elevation
+    from mf360.viz.segmentation import confusion_image, segmentation_figure
+
+    # Range in metres for the picture: undo the per-frame standardisation is not needed, read it again.
+    pano = SphericalProjection(64, 1024, 3.0, -25.0).project(read_scan(args.dir / "000000.bin"))
+    label = batch["label"][0].numpy()
+    caption = (
+        f"SemanticKITTI 00:000000, trained and scored on this one frame ({args.steps} steps, "
+        f"{args.preset}, {args.head} head, seed {seed}): pixel mIoU {pixel.miou:.3f}, "
+        f"point mIoU {point.miou:.3f}"
+    )
+    fig = segmentation_figure(
+        pano.range_m,
+        pano.valid,
+        pred,
+        label,
+        class_map.names,
+        class_map.colors_rgb,
+        elevation=Elevation(3.0, -25.0),
+        caption=caption,
+    )
+    write_png(out / "seg_panel.png", fig.image)
+    write_png(
+        out / "seg_confusion.png", confusion_image(pixel.confusion, class_map.names, "pixels")
+    )
+    meta = {"frame": "00:000000", "steps": args.steps, "seed": seed, "preset": args.preset}
+    write_seg_eval(out, class_map.names, pixel, point, meta)
+    print(f"wrote {out}/seg_panel.png, seg_confusion.png, seg_eval.json, seg_eval.csv")
 
 
 if __name__ == "__main__":

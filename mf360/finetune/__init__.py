@@ -23,6 +23,7 @@ from mf360.finetune.loop import (
 )
 from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
 from mf360.finetune.optim import layer_id, param_groups
+from mf360.finetune.report import seg_report, seg_table, write_seg_eval
 
 __all__ = [
     "EpochBatches",
@@ -50,6 +51,9 @@ __all__ = [
     "predict",
     "predict_batches",
     "scores_from_confusion",
+    "seg_report",
+    "seg_table",
     "segmentation_loss",
     "select_label_fraction",
+    "write_seg_eval",
 ]
