@@ -348,44 +348,73 @@ def test_tiny_model_overfits_one_batch() -> None:
     assert last < first / 5, (first, last)
 
 
-def block_params(d: int, r: float = 4.0) -> int:
-    h = int(d * r)
-    return 2 * 2 * d + (3 * d * d + 3 * d) + (d * d + d) + (d * h + h) + (h * d + d)
+def block_params(d: int, h: int, a: int) -> int:
+    """Pre-norm block: 2 LayerNorms, qkv (d -> 3a, bias), proj (a -> d), MLP d -> h -> d."""
+    return 2 * 2 * d + (3 * d * a + 3 * a) + (a * d + d) + (d * h + h) + (h * d + d)
 
 
-def cross_block_params(d: int, dc: int, da: int, r: float = 4.0) -> int:
-    h = int(d * r)
-    return (
-        2 * d
-        + 2 * dc
-        + (d * da + da)
-        + (dc * 2 * da + 2 * da)
-        + (da * d + d)
-        + 2 * d
-        + (d * h + h)
-        + (h * d + d)
-    )
+def cross_block_params(d: int, dc: int, da: int, h: int) -> int:
+    """Cross block: LayerNorms of queries and context, q, kv, proj; MLP (with its LayerNorm) if h."""
+    attn = 2 * d + 2 * dc + (d * da + da) + (dc * 2 * da + 2 * da) + (da * d + d)
+    return attn + (2 * d + (d * h + h) + (h * d + d) if h else 0)
 
 
 def params_formula(cfg: ModelConfig) -> int:
     p, c = cfg.patch_size, cfg.lidar_channels
     de, dc, df, dd = cfg.encoder_dim, cfg.camera_dim, cfg.fusion_dim, cfg.decoder_dim
-    total = (p * p * c * de + de) + de + cfg.encoder_depth * block_params(de) + 2 * de
-    total += (de * dd + dd) + dd + cfg.decoder_depth * block_params(dd) + 2 * dd
+
+    def hidden(explicit: int | None, width: int) -> int:
+        return int(width * cfg.mlp_ratio) if explicit is None else explicit
+
+    def attn(heads: int, head_dim: int | None, width: int) -> int:
+        return width if head_dim is None else heads * head_dim
+
+    he, ae = hidden(cfg.encoder_mlp_dim, de), attn(cfg.encoder_heads, cfg.encoder_head_dim, de)
+    hd, ad = hidden(cfg.decoder_mlp_dim, dd), attn(cfg.decoder_heads, cfg.decoder_head_dim, dd)
+    total = (p * p * c * de + de) + de + cfg.encoder_depth * block_params(de, he, ae) + 2 * de
+    total += (de * dd + dd) + dd + cfg.decoder_depth * block_params(dd, hd, ad) + 2 * dd
     total += dd * p * p * c + p * p * c
     if cfg.fusion == "none":
         return total
+    hc, ac = hidden(cfg.camera_mlp_dim, dc), attn(cfg.camera_heads, cfg.camera_head_dim, dc)
+    af = attn(cfg.fusion_heads, cfg.fusion_head_dim, df)
     pc, cc = cfg.camera_patch_size, cfg.camera_channels
-    total += (pc * pc * cc * dc + dc) + cfg.camera_depth * block_params(dc) + 2 * dc
+    total += (pc * pc * cc * dc + dc) + cfg.camera_depth * block_params(dc, hc, ac) + 2 * dc
     total += dc * df + df  # camera projection to the fusion width
     if cfg.fusion == "token":
-        total += cfg.fusion_depth * cross_block_params(dd, df, df)
+        hf = hidden(cfg.fusion_mlp_dim, dd)
+        total += cfg.fusion_depth * cross_block_params(dd, df, af, hf)
     else:
-        total += (dd * df + df) + cfg.fusion_depth * cross_block_params(df, df, df) + (df * dd + dd)
+        hf = hidden(cfg.fusion_mlp_dim, df)
+        total += (dd * df + df) + cfg.fusion_depth * cross_block_params(df, df, af, hf)
+        total += df * dd + dd
     return total
 
 
-def test_paper_preset_parameter_count_matches_formula() -> None:
+def authors_params(depth: int = 8) -> int:
+    """KIT-MRT/masked-fusion-360's FusionMAE at the paper's sizes, counted from vit-pytorch
+    1.5.3's modules: ViT(dim 2048, heads 8, dim_head 64, mlp_dim 2048, 1000 classes) for LiDAR
+    and camera, a decoder Transformer(1024, heads 8, dim_head 64, mlp_dim 4096), a
+    CrossTransformer(1024, 1024, depth 2, heads 8, dim_head 128), learned positions."""
+
+    def vit_block(d: int, heads: int, dh: int, mlp: int) -> int:
+        inner = heads * dh
+        return (2 * d + d * 3 * inner + inner * d + d) + (2 * d + d * mlp + mlp + mlp * d + d)
+
+    def vit(d: int) -> int:
+        patch = 2 * 192 + (192 * d + d) + 2 * d  # LayerNorm, Linear, LayerNorm
+        blocks = depth * vit_block(d, 8, 64, 2048) + 2 * d
+        return patch + 1025 * d + d + blocks + (d * 1000 + 1000)  # positions, cls, head
+
+    cross_attn = 2 * 1024 + 1024 * 1024 + 1024 * 2048 + (1024 * 1024 + 1024)  # q, kv no bias
+    decoder = depth * vit_block(1024, 8, 64, 4096) + 2 * 1024
+    # enc_to_dec twice, mask token, decoder positions (an Embedding of the encoder's 1 + L
+    # positions), to_pixels.
+    extra = 2 * (2048 * 1024 + 1024) + 1024 + 1025 * 1024 + (1024 * 192 + 192)
+    return 2 * vit(2048) + decoder + 2 * 2 * cross_attn + extra
+
+
+def test_paper_preset_is_the_authors_network() -> None:
     cfg = PRESETS["paper"]
     assert (cfg.encoder_dim, cfg.encoder_depth, cfg.camera_dim, cfg.camera_depth) == (
         2048,
@@ -393,17 +422,47 @@ def test_paper_preset_parameter_count_matches_formula() -> None:
         2048,
         8,
     )
-    assert (cfg.fusion_dim, cfg.fusion_depth, cfg.decoder_dim, cfg.decoder_depth) == (
+    assert (cfg.fusion, cfg.fusion_dim, cfg.fusion_depth, cfg.decoder_dim, cfg.decoder_depth) == (
+        "cls",
         1024,
         2,
         1024,
         8,
     )
+    assert (cfg.encoder_mlp_dim, cfg.camera_mlp_dim, cfg.decoder_mlp_dim) == (2048, 2048, 4096)
+    assert cfg.attn_dim("encoder") == cfg.attn_dim("decoder") == 8 * 64
+    assert cfg.attn_dim("fusion") == 8 * 128
     assert cfg.lidar_grid == (8, 128) and cfg.camera_grid == (8, 128)
     with torch.device("meta"):
         model = build_model("paper")
     assert sum(p.numel() for p in model.parameters()) == params_formula(cfg)
     assert count_parameters("paper") == params_formula(cfg)
+    # 316.9 M in the authors' network; mf360 has no classification heads, no camera-side cross
+    # attention and fixed positions (docs/model.md derives the difference).
+    assert authors_params() == 316_867_472
+    assert abs(count_parameters("paper") / authors_params() - 1) < 0.05
+    assert count_parameters("large") == params_formula(PRESETS["large"]) > 900e6
+
+
+def test_mlp_and_head_widths_are_validated_and_used() -> None:
+    cfg = get_config("tiny", **SMALL, encoder_mlp_dim=40, decoder_head_dim=8, fusion_mlp_dim=0)
+    assert count_parameters(cfg) == params_formula(cfg)
+    model = MaskedFusion360(cfg)
+    assert model.blocks[0].mlp.fc1.out_features == 40
+    assert model.decoder_blocks[0].attn.qkv.out_features == 3 * cfg.decoder_heads * 8
+    assert model.fusion.blocks[0].mlp is None
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert "encoder_mlp_dim" not in get_config("tiny").to_dict()  # old checkpoints compare equal
+    for bad, match in (
+        ({"encoder_mlp_dim": 0}, "encoder_mlp_dim"),
+        ({"fusion_mlp_dim": -1}, "fusion_mlp_dim"),
+        ({"camera_head_dim": 0}, "camera_head_dim"),
+        ({"mlp_ratio": 0.0}, "mlp_ratio"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            get_config("tiny", **bad)
+    # With head_dim set, the width need not divide by the heads.
+    assert get_config("tiny", encoder_heads=3, encoder_head_dim=16).attn_dim("encoder") == 48
 
 
 @pytest.mark.parametrize("fusion", ["token", "cls", "none"])

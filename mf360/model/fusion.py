@@ -31,8 +31,9 @@ class TokenFusion(nn.Module):
         camera_dim: camera encoder token width.
         fusion_dim: width the camera tokens are projected to and the attention works in.
         depth: number of cross-attention blocks.
-        num_heads: attention heads, dividing ``fusion_dim``.
-        mlp_ratio: MLP hidden width over ``decoder_dim``.
+        num_heads: attention heads.
+        mlp_dim: MLP hidden width (over ``decoder_dim`` tokens); 0 = no MLP.
+        attn_dim: attention width (``num_heads`` x head width); ``None``: ``fusion_dim``.
     """
 
     def __init__(
@@ -42,12 +43,14 @@ class TokenFusion(nn.Module):
         fusion_dim: int,
         depth: int,
         num_heads: int,
-        mlp_ratio: float = 4.0,
+        mlp_dim: int,
+        attn_dim: int | None = None,
     ):
         super().__init__()
         self.camera_proj = nn.Linear(camera_dim, fusion_dim)
+        attn_dim = fusion_dim if attn_dim is None else attn_dim
         self.blocks = nn.ModuleList(
-            CrossBlock(decoder_dim, fusion_dim, num_heads, mlp_ratio, attn_dim=fusion_dim)
+            CrossBlock(decoder_dim, fusion_dim, num_heads, mlp_dim, attn_dim=attn_dim)
             for _ in range(depth)
         )
 
@@ -71,8 +74,9 @@ class ClassTokenFusion(nn.Module):
         camera_dim: camera encoder token width.
         fusion_dim: width of the fusion stage.
         depth: number of cross-attention blocks.
-        num_heads: attention heads, dividing ``fusion_dim``.
-        mlp_ratio: MLP hidden width over ``fusion_dim``.
+        num_heads: attention heads.
+        mlp_dim: MLP hidden width (over ``fusion_dim``); 0 = no MLP, as in CrossViT.
+        attn_dim: attention width (``num_heads`` x head width); ``None``: ``fusion_dim``.
     """
 
     def __init__(
@@ -82,13 +86,14 @@ class ClassTokenFusion(nn.Module):
         fusion_dim: int,
         depth: int,
         num_heads: int,
-        mlp_ratio: float = 4.0,
+        mlp_dim: int,
+        attn_dim: int | None = None,
     ):
         super().__init__()
         self.camera_proj = nn.Linear(camera_dim, fusion_dim)
         self.cls_proj = nn.Linear(decoder_dim, fusion_dim)
         self.blocks = nn.ModuleList(
-            CrossBlock(fusion_dim, fusion_dim, num_heads, mlp_ratio) for _ in range(depth)
+            CrossBlock(fusion_dim, fusion_dim, num_heads, mlp_dim, attn_dim) for _ in range(depth)
         )
         self.cls_revert = nn.Linear(fusion_dim, decoder_dim)
 

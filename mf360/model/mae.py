@@ -54,7 +54,16 @@ class ModelConfig:
             encoder).
         fusion_dim, fusion_depth, fusion_heads: fusion stage.
         decoder_dim, decoder_depth, decoder_heads: MAE decoder.
-        mlp_ratio: MLP hidden width over token width, everywhere.
+        mlp_ratio: MLP hidden width over token width, for every stage without its own
+            ``*_mlp_dim`` (the fusion's MLP works on decoder tokens with ``"token"``, on
+            ``fusion_dim`` tokens with ``"cls"``).
+        encoder_mlp_dim, camera_mlp_dim, fusion_mlp_dim, decoder_mlp_dim: MLP hidden width of
+            that stage (vit-pytorch's ``mlp_dim``); ``None``: from ``mlp_ratio``. ``fusion_mlp_dim
+            = 0``: cross-attention blocks without MLP (CrossViT).
+        encoder_head_dim, camera_head_dim, fusion_head_dim, decoder_head_dim: width of one
+            attention head of that stage (vit-pytorch's ``dim_head``); the attention works in
+            heads x head_dim channels, projected back to the token width. ``None``: token width
+            / heads (the fusion's: ``fusion_dim`` / heads).
         mask_ratio: default fraction of LiDAR patches masked.
         norm_pix_loss: regress per-patch, per-channel normalised targets (MAE option).
     """
@@ -81,6 +90,14 @@ class ModelConfig:
     mlp_ratio: float = 4.0
     mask_ratio: float = 0.5
     norm_pix_loss: bool = False
+    encoder_mlp_dim: int | None = None
+    camera_mlp_dim: int | None = None
+    fusion_mlp_dim: int | None = None
+    decoder_mlp_dim: int | None = None
+    encoder_head_dim: int | None = None
+    camera_head_dim: int | None = None
+    fusion_head_dim: int | None = None
+    decoder_head_dim: int | None = None
 
     def __post_init__(self) -> None:
         # Tuples even when built from JSON lists, so configs compare and hash.
@@ -99,9 +116,21 @@ class ModelConfig:
             stages.append(("camera", self.camera_dim, self.camera_heads, self.camera_depth))
             stages.append(("fusion", self.fusion_dim, self.fusion_heads, self.fusion_depth))
         for name, dim, heads, depth in stages:
-            if dim <= 0 or heads <= 0 or dim % heads:
+            head_dim = getattr(self, f"{name}_head_dim")
+            if head_dim is not None:
+                if head_dim <= 0 or heads <= 0 or dim <= 0:
+                    problems.append(
+                        f"{name}_dim={dim}, {name}_heads={heads}, {name}_head_dim={head_dim} must be positive"
+                    )
+            elif dim <= 0 or heads <= 0 or dim % heads:
                 problems.append(
                     f"{name}_dim={dim} must be a positive multiple of {name}_heads={heads}"
+                )
+            mlp_dim = getattr(self, f"{name}_mlp_dim")
+            if mlp_dim is not None and (mlp_dim < 0 or (mlp_dim == 0 and name != "fusion")):
+                problems.append(
+                    f"{name}_mlp_dim={mlp_dim} must be positive"
+                    + (" (or 0: no MLP)" if name == "fusion" else "")
                 )
             if name != "fusion" and dim % 4:
                 problems.append(f"{name}_dim={dim} must be a multiple of 4 (2-D sin-cos positions)")
@@ -113,10 +142,27 @@ class ModelConfig:
             # The class token is dropped before the head: without decoder self-attention the
             # camera would reach no patch.
             problems.append("fusion='cls' needs decoder_depth >= 1")
+        if self.mlp_ratio <= 0:
+            problems.append(f"mlp_ratio={self.mlp_ratio} must be positive")
         if not 0.0 <= self.mask_ratio < 1.0:
             problems.append(f"mask_ratio={self.mask_ratio} must be in [0, 1)")
         if problems:
             raise ValueError("invalid ModelConfig: " + "; ".join(problems))
+
+    def mlp_dim(self, stage: str) -> int:
+        """MLP hidden width of ``stage`` ("encoder", "camera", "fusion", "decoder")."""
+        explicit = getattr(self, f"{stage}_mlp_dim")
+        if explicit is not None:
+            return explicit
+        width = self.decoder_dim if stage == "fusion" and self.fusion == "token" else None
+        width = width or getattr(self, f"{stage}_dim")
+        return int(width * self.mlp_ratio)
+
+    def attn_dim(self, stage: str) -> int:
+        """Attention width (heads x head width) of ``stage``."""
+        head_dim = getattr(self, f"{stage}_head_dim")
+        dim, heads = getattr(self, f"{stage}_dim"), getattr(self, f"{stage}_heads")
+        return dim if head_dim is None else heads * head_dim
 
     @property
     def lidar_grid(self) -> tuple[int, int]:
@@ -137,9 +183,12 @@ class ModelConfig:
         return self.lidar_grid[0] * self.lidar_grid[1]
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (tuples become lists)."""
+        """Plain JSON-able dict (tuples become lists); unset (None) ``*_mlp_dim`` / ``*_head_dim``
+        are left out, so configs saved before those fields existed compare equal."""
         return {
-            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(self).items()
+            if not (v is None and (k.endswith("_mlp_dim") or k.endswith("_head_dim")))
         }
 
     @classmethod
@@ -282,7 +331,7 @@ class MaskedFusion360(nn.Module):
         # Fixed positions, recomputed from the config, so not part of the state dict.
         self.register_buffer("pos_embed", self._pos_embed(cfg.encoder_dim), persistent=False)
         self.blocks = nn.ModuleList(
-            Block(cfg.encoder_dim, cfg.encoder_heads, cfg.mlp_ratio)
+            Block(cfg.encoder_dim, cfg.encoder_heads, cfg.mlp_dim("encoder"), cfg.encoder_head_dim)
             for _ in range(cfg.encoder_depth)
         )
         self.norm = nn.LayerNorm(cfg.encoder_dim, eps=LAYER_NORM_EPS)
@@ -298,7 +347,8 @@ class MaskedFusion360(nn.Module):
                 cfg.camera_dim,
                 cfg.camera_depth,
                 cfg.camera_heads,
-                cfg.mlp_ratio,
+                cfg.mlp_dim("camera"),
+                cfg.camera_head_dim,
             )
             self.fusion = FUSIONS[cfg.fusion](
                 cfg.decoder_dim,
@@ -306,7 +356,8 @@ class MaskedFusion360(nn.Module):
                 cfg.fusion_dim,
                 cfg.fusion_depth,
                 cfg.fusion_heads,
-                cfg.mlp_ratio,
+                cfg.mlp_dim("fusion"),
+                cfg.attn_dim("fusion"),
             )
 
         # Decoder.
@@ -316,7 +367,7 @@ class MaskedFusion360(nn.Module):
             "decoder_pos_embed", self._pos_embed(cfg.decoder_dim), persistent=False
         )
         self.decoder_blocks = nn.ModuleList(
-            Block(cfg.decoder_dim, cfg.decoder_heads, cfg.mlp_ratio)
+            Block(cfg.decoder_dim, cfg.decoder_heads, cfg.mlp_dim("decoder"), cfg.decoder_head_dim)
             for _ in range(cfg.decoder_depth)
         )
         self.decoder_norm = nn.LayerNorm(cfg.decoder_dim, eps=LAYER_NORM_EPS)

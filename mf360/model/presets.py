@@ -56,8 +56,37 @@ PRESETS: dict[str, ModelConfig] = {
         decoder_depth=8,
         decoder_heads=16,
     ),
-    # MaskedFusion360 as in the paper (ICLR 2023 Tiny Papers) and the authors' code: 8 heads.
+    # MaskedFusion360 as in the paper (ICLR 2023 Tiny Papers) and KIT-MRT/masked-fusion-360's
+    # code (vit-pytorch 1.5.3): 2048-wide encoders with MLP width 2048 and attention 8 heads x 64,
+    # a 1024-wide decoder with MLP 4096 and 8 heads x 64, and the appendix's class-token fusion
+    # with 8 cross-attention heads x 128 and no MLP (CrossViT). Depths 8 / 8 / 2 / 8, mask ratio
+    # 0.5 (the authors' training script). Parameter count derived in docs/model.md.
     "paper": ModelConfig(
+        encoder_dim=2048,
+        encoder_depth=8,
+        encoder_heads=8,
+        encoder_head_dim=64,
+        encoder_mlp_dim=2048,
+        camera_dim=2048,
+        camera_depth=8,
+        camera_heads=8,
+        camera_head_dim=64,
+        camera_mlp_dim=2048,
+        fusion="cls",
+        fusion_dim=1024,
+        fusion_depth=2,
+        fusion_heads=8,
+        fusion_head_dim=128,
+        fusion_mlp_dim=0,
+        decoder_dim=1024,
+        decoder_depth=8,
+        decoder_heads=8,
+        decoder_head_dim=64,
+        decoder_mlp_dim=4096,
+    ),
+    # The paper's widths and depths with full-width attention, MLP ratio 4 everywhere and token
+    # fusion (what mf360 called "paper" before; about 3x the authors' parameter count).
+    "large": ModelConfig(
         encoder_dim=2048,
         encoder_depth=8,
         encoder_heads=8,

@@ -126,17 +126,23 @@ class Attention(nn.Module):
     """Multi-head self-attention.
 
     Args:
-        dim: token width D, divisible by ``num_heads``.
+        dim: token width D.
         num_heads: number of heads.
+        head_dim: width of one head; ``None``: ``dim // num_heads`` (``dim`` must divide). The
+            attention works in ``num_heads * head_dim`` channels (vit-pytorch's ``dim_head``),
+            projected back to ``dim``.
     """
 
-    def __init__(self, dim: int, num_heads: int):
+    def __init__(self, dim: int, num_heads: int, head_dim: int | None = None):
         super().__init__()
-        if dim % num_heads:
-            raise ValueError(f"width {dim} is not divisible by {num_heads} heads")
+        if head_dim is None:
+            if dim % num_heads:
+                raise ValueError(f"width {dim} is not divisible by {num_heads} heads")
+            head_dim = dim // num_heads
         self.num_heads = num_heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
+        inner = num_heads * head_dim
+        self.qkv = nn.Linear(dim, 3 * inner)
+        self.proj = nn.Linear(inner, dim)
 
     def forward(self, x: Tensor) -> Tensor:
         """(N, L, D) -> (N, L, D)."""
@@ -176,14 +182,20 @@ class CrossAttention(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``."""
+    """Pre-norm transformer block: ``x + attn(norm(x))``, then ``x + mlp(norm(x))``.
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0):
+    Args:
+        dim: token width; num_heads: attention heads.
+        mlp_dim: MLP hidden width.
+        head_dim: width of one attention head (``None``: ``dim // num_heads``).
+    """
+
+    def __init__(self, dim: int, num_heads: int, mlp_dim: int, head_dim: int | None = None):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
-        self.attn = Attention(dim, num_heads)
+        self.attn = Attention(dim, num_heads, head_dim)
         self.norm2 = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.mlp = Mlp(dim, mlp_dim)
 
     def forward(self, x: Tensor) -> Tensor:
         """(N, L, D) -> (N, L, D)."""
@@ -198,7 +210,7 @@ class CrossBlock(nn.Module):
         dim: query token width (the residual stream).
         context_dim: key/value token width.
         num_heads: number of heads.
-        mlp_ratio: MLP hidden width over ``dim``.
+        mlp_dim: MLP hidden width; 0 = no MLP (CrossViT's cross-attention layers have none).
         attn_dim: width of the attention; defaults to ``dim``.
     """
 
@@ -207,20 +219,20 @@ class CrossBlock(nn.Module):
         dim: int,
         context_dim: int,
         num_heads: int,
-        mlp_ratio: float = 4.0,
+        mlp_dim: int,
         attn_dim: int | None = None,
     ):
         super().__init__()
         self.norm_q = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
         self.norm_kv = nn.LayerNorm(context_dim, eps=LAYER_NORM_EPS)
         self.attn = CrossAttention(dim, context_dim, num_heads, attn_dim)
-        self.norm2 = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.norm2 = nn.LayerNorm(dim, eps=LAYER_NORM_EPS) if mlp_dim else None
+        self.mlp = Mlp(dim, mlp_dim) if mlp_dim else None
 
     def forward(self, x: Tensor, context: Tensor) -> Tensor:
         """x (N, Lq, dim), context (N, Lk, context_dim) -> (N, Lq, dim)."""
         x = x + self.attn(self.norm_q(x), self.norm_kv(context))
-        return x + self.mlp(self.norm2(x))
+        return x if self.mlp is None else x + self.mlp(self.norm2(x))
 
 
 class ViT(nn.Module):
@@ -233,10 +245,11 @@ class ViT(nn.Module):
         img_size: (H, W) in pixels.
         patch_size: patch side in pixels.
         in_chans: input channels.
-        embed_dim: token width D, a multiple of 4 and of ``num_heads``.
+        embed_dim: token width D, a multiple of 4.
         depth: number of blocks.
         num_heads: attention heads.
-        mlp_ratio: MLP hidden width over D.
+        mlp_dim: MLP hidden width.
+        head_dim: width of one head (``None``: D / heads).
     """
 
     def __init__(
@@ -247,7 +260,8 @@ class ViT(nn.Module):
         embed_dim: int,
         depth: int,
         num_heads: int,
-        mlp_ratio: float = 4.0,
+        mlp_dim: int,
+        head_dim: int | None = None,
     ):
         super().__init__()
         self.patch_embed = PatchEmbed(img_size, patch_size, in_chans, embed_dim)
@@ -255,7 +269,9 @@ class ViT(nn.Module):
         pos = sincos_pos_embed_2d(embed_dim, self.grid_size)[None]  # [1, L, D]
         # Recomputed from the config, so not part of the state dict.
         self.register_buffer("pos_embed", pos, persistent=False)
-        self.blocks = nn.ModuleList(Block(embed_dim, num_heads, mlp_ratio) for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            Block(embed_dim, num_heads, mlp_dim, head_dim) for _ in range(depth)
+        )
         self.norm = nn.LayerNorm(embed_dim, eps=LAYER_NORM_EPS)
 
     def forward(self, x: Tensor) -> Tensor:
