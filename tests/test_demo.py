@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mf360.train.evaluate import INPUTS
+
 
 def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "demo"
@@ -20,15 +22,21 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
         timeout=900,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    for stage in ("1/5", "2/5", "3/5", "4/5", "5/5"):
-        assert f"== {stage}" in result.stdout
-    # The table: MS-SSIM with and without camera features, a column per split, values in [0, 1].
+    for stage in range(1, 7):
+        assert f"== {stage}/6" in result.stdout
+    assert "fusion none" in result.stdout  # the LiDAR-only model trained with the same settings
+    # The table: every input and baseline, per split, over three mask seeds.
     with open(out / "run" / "eval.csv") as fh:
-        rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim"]
-    assert len(rows) == 2
+        rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim_masked"]
+    assert {r["input"] for r in rows} == set(INPUTS)
+    assert {r["split"] for r in rows} == {"test"}
     for row in rows:
-        scores = [float(row[s]) for s in ("train", "test")]
-        assert all(0.0 < v <= 1.0 for v in scores), row
+        assert 0.0 < float(row["value"]) <= 1.0 and row["seeds"] == "3", row
+    table = result.stdout[result.stdout.index("camera benefit:") - 3000 :]
+    for name in INPUTS:
+        assert f"| {name} |" in table
+    assert "camera_shuffled" in table.split("camera benefit:")[1]
+    assert "lidar_only" in table.split("camera benefit:")[1]
     pngs = sorted((out / "png").glob("*.png"))
     assert any("recon" in p.name for p in pngs) and any("overview" in p.name for p in pngs)
     assert (out / "png" / "training_curves.png") in pngs

@@ -1,4 +1,10 @@
-"""`mf360 demo`: the whole MaskedFusion360 experiment on the embedded synthetic world."""
+"""`mf360 demo`: the whole MaskedFusion360 experiment on the embedded synthetic world.
+
+Synthesise a world, convert it, train the fusion model and a LiDAR-only model (`fusion="none"`)
+with the same settings, evaluate both with every camera control and no-model baseline over three
+mask seeds, draw the pictures, and print one table (mean ± std over mask seeds) with the camera
+benefit. Every setting lives in a `DemoPlan` (`FULL`, `QUICK`).
+"""
 
 from __future__ import annotations
 
@@ -13,7 +19,20 @@ import click
 
 @dataclass(frozen=True)
 class DemoPlan:
-    """Sizes of one demo run: `FULL` takes about 6 minutes on 2 cores, `QUICK` about 30 s."""
+    """Every setting of one demo run, in one place; both models train with the same ones.
+
+    Attributes:
+        sequences, frames, image_size: the synthetic world (`mf360 synth`).
+        width, camera_mode, val_fraction: the shards (`mf360 convert`).
+        preset, fusion: the fusion model; the LiDAR-only model is the same preset with
+            `fusion="none"`.
+        epochs, batch_size, lr, warmup_steps, mask_ratio: training (`mf360 train`), both models.
+        train_extra: further `mf360 train` arguments, both models.
+        mask_seeds: evaluation mask seeds (`mf360 evaluate --mask-seeds`).
+        eval_splits: the splits evaluated (the train split is the largest and the least telling;
+            leaving it out keeps the evaluation of 8 inputs x 3 seeds within the budget).
+        chamfer: also compute the Chamfer distance in the evaluation (open3d, per frame and input).
+    """
 
     sequences: int
     frames: int
@@ -21,12 +40,49 @@ class DemoPlan:
     width: int
     epochs: int
     batch_size: int
+    camera_mode: str = "panorama"
+    val_fraction: float = 0.15
+    preset: str = "tiny"
+    fusion: str = "token"
+    lr: float = 2e-3
+    warmup_steps: int = 20
+    mask_ratio: float = 0.5
+    train_extra: tuple[str, ...] = ()
+    mask_seeds: tuple[int, ...] = (0, 1, 2)
+    eval_splits: tuple[str, ...] = ("val", "test")
+    chamfer: bool = True
+
+    def synth_args(self, world: Path, workers: int) -> list[str]:
+        return ["synth", str(world), "--sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
+
+    def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
+        return ["convert", str(world), str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
+
+    def train_args(self, shards: Path, run: Path, fusion: str) -> list[str]:
+        return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--overwrite", "--device", "cpu", *self.train_extra]  # fmt: skip
+
+    def evaluate_args(self, run: Path, lidar_run: Path, shards: Path) -> list[str]:
+        seeds = ",".join(str(s) for s in self.mask_seeds)
+        splits = [a for s in self.eval_splits for a in ("--split", s)]
+        chamfer = "--chamfer" if self.chamfer else "--no-chamfer"
+        return ["evaluate", str(run / "checkpoint.pt"), str(shards), "--lidar-only", str(lidar_run / "checkpoint.pt"), "--mask-seeds", seeds, "--device", "cpu", chamfer, *splits]  # fmt: skip
 
 
 # 64 x 512 panoramas and the pixel-aligned `panorama` camera mode: on two CPU cores this is what
 # lets the tiny model learn to use the camera within minutes (docs/benchmarks.md compares `crop`).
 FULL = DemoPlan(sequences=3, frames=40, image_size=700, width=512, epochs=60, batch_size=8)
-QUICK = DemoPlan(sequences=2, frames=12, image_size=350, width=512, epochs=2, batch_size=4)
+# The quick world has no val split; one split keeps the CI smoke run short.
+QUICK = DemoPlan(
+    sequences=2,
+    frames=12,
+    image_size=350,
+    width=512,
+    epochs=2,
+    batch_size=4,
+    eval_splits=("test",),
+)
+
+STAGES = 6
 
 
 def _run(stage: str, args: list[str]) -> float:
@@ -45,12 +101,12 @@ def _run(stage: str, args: list[str]) -> float:
     "out_dir",
     type=click.Path(path_type=Path, file_okay=False),
     default=None,
-    help="Folder for the world, shards, run and PNGs.  [default: demo/, or demo-quick/ with --quick]",
+    help="Folder for the world, shards, runs and PNGs.  [default: demo/, or demo-quick/ with --quick]",
 )
 @click.option(
     "--quick",
     is_flag=True,
-    help="A smaller world and a shorter training (about 30 seconds on 2 cores; for CI).",
+    help="A smaller world and a shorter training (for CI; too short to learn anything).",
 )
 @click.option(
     "--workers",
@@ -59,43 +115,45 @@ def _run(stage: str, args: list[str]) -> float:
     help="Processes for synth and convert.",
 )
 def command(out_dir: Path | None, quick: bool, workers: int) -> None:
-    """Synthesise a world, convert it, train the tiny model, evaluate it, and draw the pictures.
+    """Synthesise a world, convert it, train a fusion and a LiDAR-only model, evaluate, draw.
 
     Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
     world and the shards when they are complete and trains afresh.
 
     \b
     Examples:
-      mf360 demo                 # about 6 minutes on 2 cores
+      mf360 demo
       mf360 demo --quick --out /tmp/demo
     """
     plan = QUICK if quick else FULL
     out_dir = out_dir or Path("demo-quick" if quick else "demo")
-    world, shards, run, png = (
+    world, shards, run, lidar_run, png = (
         out_dir / "world",
         out_dir / "shards",
         out_dir / "run",
+        out_dir / "run-lidar-only",
         out_dir / "png",
     )
     times: dict[str, float] = {}
-    synth_args = ["synth", str(world), "--sequences", str(plan.sequences), "--frames", str(plan.frames), "--image-size", str(plan.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
+    synth_args = plan.synth_args(world, workers)
     if (world / "synthetic.json").exists():
         synth_args.append("--resume")
-    times["synth"] = _run("1/5 synthetic KITTI-360 world", synth_args)
-    times["convert"] = _run("2/5 convert to Parquet shards", ["convert", str(world), str(shards), "--width", str(plan.width), "--camera-mode", "panorama", "--workers", str(workers), "--val-fraction", "0.15"])  # fmt: skip
-    train_args = ["train", str(shards), "--out", str(run), "--preset", "tiny", "--epochs", str(plan.epochs), "--batch-size", str(plan.batch_size), "--lr", "2e-3", "--warmup-steps", "20", "--overwrite", "--device", "cpu"]  # fmt: skip
-    times["train"] = _run("3/5 train MaskedFusion360 (tiny preset)", train_args)
+    n = STAGES
+    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", synth_args)
+    times["convert"] = _run(f"2/{n} convert to Parquet shards", plan.convert_args(world, shards, workers))  # fmt: skip
+    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", plan.train_args(shards, run, plan.fusion))  # fmt: skip
+    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", plan.train_args(shards, lidar_run, "none"))  # fmt: skip
+    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", plan.evaluate_args(run, lidar_run, shards))  # fmt: skip
     checkpoint = run / "checkpoint.pt"
-    times["evaluate"] = _run("4/5 evaluate with / without camera features", ["evaluate", str(checkpoint), str(shards), "--device", "cpu"])  # fmt: skip
     start = time.perf_counter()
-    _run("5/5 pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
-    _run("5/5 pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
+    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
+    _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
     times["visualize"] = time.perf_counter() - start
 
     click.secho("\n== done", bold=True)
     click.echo("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
     click.echo(f"table (CSV / JSON):  {run / 'eval.csv'}  {run / 'eval.json'}")
-    click.echo(f"training curve:      {run / 'metrics.csv'}")
+    click.echo(f"training curves:     {run / 'metrics.csv'}  {lidar_run / 'metrics.csv'}")
     click.echo(f"pictures:            {png}/  ({len(list(png.glob('*.png')))} PNG files)")
     eval_json = run / "eval.json"
     if eval_json.exists():
@@ -103,16 +161,15 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
 
 
 def result_table(report: dict) -> str:
-    """The paper's table from `eval.json`: MS-SSIM and range error, with / without camera features."""
-    results = report["results"]
-    splits = list(results)
-    lines = [f"| {'metric':<26} | {'input':<16} | " + " | ".join(f"{s:>6}" for s in splits) + " |"]
-    lines.append("|" + "|".join("-" * (w + 2) for w in (26, 16, *(6 for _ in splits))) + "|")
-    for metric, label in (
-        ("ms_ssim", "MS-SSIM (higher is better)"),
-        ("range_mae_m", "range MAE, masked px [m]"),
-    ):
-        for name, text in (("with_camera", "with camera"), ("without_camera", "without camera")):
-            cells = " | ".join(f"{results[s][name][metric]:>6.3f}" for s in splits)
-            lines.append(f"| {label:<26} | {text:<16} | {cells} |")
-    return "\n".join(lines)
+    """The demo's table from `eval.json`: every input and baseline on the two headline metrics
+    (mean ± std over mask seeds), then the camera-benefit lines."""
+    from mf360.cli.evaluate import benefit_lines, summary_table
+    from mf360.train.evaluate import EvalReport
+
+    rep = EvalReport.from_json(report)
+    head = (
+        f"fusion {rep.fusion!r} ({rep.preset}) vs LiDAR-only, mask seeds "
+        f"{', '.join(map(str, rep.seeds))} (mean ± std); metrics over masked valid pixels"
+    )
+    lines = benefit_lines(rep)
+    return "\n".join([head, "", summary_table(rep), "", "camera benefit:", *lines])

@@ -44,21 +44,24 @@ def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
-def metric_table(report: Any, metric: str) -> str:
-    """Rows = inputs (in `INPUTS` order), columns = splits, cells mean ± std over mask seeds."""
+def summary_table(
+    report: Any, metrics: tuple[str, ...] = ("ms_ssim_masked", "range_mae_masked_m")
+) -> str:
+    """One table: a row per (metric, input), a column per split, cells mean ± std over seeds."""
     from mf360.train.evaluate import INPUTS
 
     results, std = report.results, report.std
     splits = list(results)
     names = [n for n in INPUTS if any(n in results[s] for s in splits)]
     rows = []
-    for name in names:
-        row = {"input": name}
-        for s in splits:
-            r = results[s].get(name)
-            row[s] = "" if r is None else mean_pm(r[metric], std[s][name][metric])
-        rows.append(row)
-    return markdown_table(rows, ["input", *splits])
+    for metric in metrics:
+        for name in names:
+            row = {"metric": metric, "input": name}
+            for s in splits:
+                r = results[s].get(name)
+                row[s] = "" if r is None else mean_pm(r[metric], std[s][name][metric])
+            rows.append(row)
+    return markdown_table(rows, ["metric", "input", *splits])
 
 
 def benefit_lines(report: Any) -> list[str]:
@@ -85,7 +88,7 @@ def report_text(report: Any) -> str:
     if report.lidar_only_checkpoint:
         out.append(f"lidar_only: {report.lidar_only_checkpoint}")
     for metric, label in TABLE_METRICS:
-        out += ["", f"{metric}: {label}", "", metric_table(report, metric)]
+        out += ["", f"{metric}: {label}", "", summary_table(report, (metric,))]
     lines = benefit_lines(report)
     out += ["", "camera benefit (camera minus the other input, per mask seed)", ""]
     out += lines or ["(needs inputs camera and camera_shuffled / lidar_only)"]

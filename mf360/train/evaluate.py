@@ -45,9 +45,8 @@ from mf360.train.metrics import (
     abs_error_sums,
     chamfer_m,
     mask_to_pixels,
+    masked_ms_ssim,
     ms_ssim_authors,
-    ms_ssim_full_image,
-    ms_ssim_masked,
 )
 
 CAMERA_INPUTS = (
@@ -330,8 +329,9 @@ def score_reconstruction(
     from mf360.model import patchify
 
     pixels = masked & valid
-    _add_finite(s, "ssim_masked", ms_ssim_masked(recon, lidar, valid, masked))
-    _add_finite(s, "ssim_full", ms_ssim_full_image(recon, lidar, valid))
+    ssim_masked, ssim_full = masked_ms_ssim(recon, lidar, valid, masked, valid)
+    _add_finite(s, "ssim_masked", ssim_masked)
+    _add_finite(s, "ssim_full", ssim_full)
     _add_finite(
         s,
         "ssim_authors",
@@ -553,6 +553,32 @@ class EvalReport:
                         }
                     )
         return rows
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EvalReport:
+        """Inverse of :meth:`to_json` (None back to NaN)."""
+
+        def nan(v: Any) -> Any:
+            return [math.nan if x is None else x for x in v]
+
+        per_seed = {
+            split: {
+                name: {m: nan(v) for m, v in metrics.items()} for name, metrics in inputs.items()
+            }
+            for split, inputs in data["per_seed"].items()
+        }
+        return cls(
+            per_seed,
+            data["checkpoint"],
+            data["shards_dir"],
+            data["step"],
+            data["epoch"],
+            data["preset"],
+            tuple(data["mask_seeds"]),
+            data["fusion"],
+            data.get("lidar_only_checkpoint"),
+            data.get("camera_shuffled_offset", {}),
+        )
 
     def to_json(self) -> dict[str, Any]:
         return _clean(

@@ -150,37 +150,44 @@ def _pool(x: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
     return F.avg_pool2d(x * weight, 2) / w.clamp(min=1e-12), w
 
 
-def masked_ms_ssim(recon: Tensor, target: Tensor, valid: Tensor, score: Tensor) -> Tensor:
-    """Per-image MS-SSIM averaged over the `score` pixels (see the module docstring).
+def masked_ms_ssim(recon: Tensor, target: Tensor, valid: Tensor, *scores: Tensor) -> list[Tensor]:
+    """Per-image MS-SSIM averaged over each set of `scores` pixels (see the module docstring).
+
+    The maps are computed once; each score set only changes the averaging weights.
 
     Args:
         recon, target: (N, C, H, W) normalised (model units).
         valid: (N, 1, H, W) bool, the target's pixels with a LiDAR return.
-        score: (N, 1, H, W) bool, the pixels whose windows are averaged (must be within `valid`).
+        *scores: (N, 1, H, W) bool each, the pixels whose windows are averaged (and-ed with
+            `valid`).
 
     Returns:
-        (N,) float32 in [0, 1]; NaN for an image without a scored pixel.
+        one (N,) float32 tensor in [0, 1] per score set; NaN for an image without a scored pixel.
     """
     check_ssim_size(*target.shape[-2:])
     x, y = to_unit_range(recon), to_unit_range(target)
     v = valid.to(x.dtype)
-    m = (score & valid).to(x.dtype)
-    scored = m.sum(dim=(1, 2, 3)) > 0
-    terms = []
+    ms = [(score & valid).to(x.dtype) for score in scores]
+    scored = [m.sum(dim=(1, 2, 3)) > 0 for m in ms]
+    terms: list[list[Tensor]] = [[] for _ in ms]
+    last = len(SSIM_BETAS) - 1
     for scale in range(len(SSIM_BETAS)):
         ssim, cs = ssim_maps(x, y, v)
-        chosen = ssim if scale == len(SSIM_BETAS) - 1 else cs
-        mean = (chosen * m).sum(dim=(1, 2, 3)) / (m.sum(dim=(1, 2, 3)) * x.shape[1]).clamp(
-            min=1e-12
-        )
-        terms.append(mean.clamp(min=0))
-        if scale < len(SSIM_BETAS) - 1:
+        chosen = ssim if scale == last else cs
+        for m, t in zip(ms, terms, strict=True):
+            weight = (m.sum(dim=(1, 2, 3)) * x.shape[1]).clamp(min=1e-12)
+            t.append(((chosen * m).sum(dim=(1, 2, 3)) / weight).clamp(min=0))
+        if scale < last:
             x, _ = _pool(x, v)
             y, v_next = _pool(y, v)
-            m, v = F.avg_pool2d(m, 2), v_next
+            ms = [F.avg_pool2d(m, 2) for m in ms]
+            v = v_next
     betas = torch.tensor(SSIM_BETAS, dtype=x.dtype, device=x.device)[:, None]
-    out = torch.prod(torch.stack(terms) ** betas, dim=0)
-    return torch.where(scored, out, torch.full_like(out, math.nan)).float()
+    out = []
+    for t, ok in zip(terms, scored, strict=True):
+        value = torch.prod(torch.stack(t) ** betas, dim=0)
+        out.append(torch.where(ok, value, torch.full_like(value, math.nan)).float())
+    return out
 
 
 def ms_ssim_masked(recon: Tensor, target: Tensor, valid: Tensor, masked: Tensor) -> Tensor:
@@ -191,12 +198,12 @@ def ms_ssim_masked(recon: Tensor, target: Tensor, valid: Tensor, masked: Tensor)
         target: (N, C, H, W) the normalised panorama; valid (N, 1, H, W) bool its returns.
         masked: (N, 1, H, W) bool pixels of masked patches (`mask_to_pixels`).
     """
-    return masked_ms_ssim(recon, target, valid, masked & valid)
+    return masked_ms_ssim(recon, target, valid, masked)[0]
 
 
 def ms_ssim_full_image(recon: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     """`ms_ssim_full_image`: the same over every valid pixel (visible ones are the input's copy)."""
-    return masked_ms_ssim(recon, target, valid, valid)
+    return masked_ms_ssim(recon, target, valid, valid)[0]
 
 
 def ms_ssim_authors(pred_masked: Tensor, target_masked: Tensor) -> Tensor:
