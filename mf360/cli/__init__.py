@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("inspect", "Summarise a converted dataset from its manifest."),
     "merge": ("merge", "Join datasets converted in sequence partitions."),
     "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
-    "evaluate": ("evaluate", "MS-SSIM with / without camera features and errors in metres."),
+    "evaluate": ("evaluate", "Masked metrics: camera, controls, LiDAR-only, baselines."),
     "visualize": (
         "visualize",
         "PNG panoramas, reconstructions, calibration overlays and training curves.",

@@ -319,12 +319,14 @@ def score_reconstruction(
     stats: NormStats,
     patch_size: int,
     unprojection: Unprojection | None,
+    authors: bool = True,
 ) -> None:
     """Add one batch's scores of `recon` to the sums `s` of one input.
 
     Args:
         recon, lidar: (N, C, H, W) reconstruction and target, normalised; lidar_phys the target
             in physical units; valid, masked: (N, 1, H, W) bool; mask, noise: (N, L) the mask.
+        authors: also compute `ms_ssim_authors` (else it stays NaN).
     """
     from mf360.model import patchify
 
@@ -332,14 +334,15 @@ def score_reconstruction(
     ssim_masked, ssim_full = masked_ms_ssim(recon, lidar, valid, masked, valid)
     _add_finite(s, "ssim_masked", ssim_masked)
     _add_finite(s, "ssim_full", ssim_full)
-    _add_finite(
-        s,
-        "ssim_authors",
-        ms_ssim_authors(
-            masked_patch_matrix(patchify(recon, patch_size), noise, mask),
-            masked_patch_matrix(patchify(lidar.float(), patch_size), noise, mask),
-        ),
-    )
+    if authors:
+        _add_finite(
+            s,
+            "ssim_authors",
+            ms_ssim_authors(
+                masked_patch_matrix(patchify(recon, patch_size), noise, mask),
+                masked_patch_matrix(patchify(lidar.float(), patch_size), noise, mask),
+            ),
+        )
     sq = ((recon.double() - lidar.double()) ** 2) * pixels
     s["sq_err"] += float(sq.sum())
     s["sq_count"] += float(pixels.sum()) * lidar.shape[1]
@@ -378,6 +381,7 @@ def evaluate_batches(
     sums: EvalSums | None = None,
     lidar_only: torch.nn.Module | None = None,
     num_patches: int | None = None,
+    authors: bool = True,
 ) -> EvalSums:
     """Score `inputs` (names of `INPUTS`) on `batches` from a `ShardDataset`, all on the same masks.
 
@@ -393,6 +397,7 @@ def evaluate_batches(
         sums: accumulate into these (e.g. over several loaders).
         lidar_only: the LiDAR-only model for input `lidar_only`.
         num_patches: L, when no model is given (baselines only).
+        authors: also compute `ms_ssim_authors` (per-epoch validation skips it).
     """
     inputs = tuple(inputs)
     unknown = [n for n in inputs if n not in INPUTS]
@@ -453,7 +458,7 @@ def evaluate_batches(
                     s["loss_frames"] += lidar.shape[0]
                 score_reconstruction(
                     s, recon, lidar, lidar_phys, valid, masked, mask, noise, stats,
-                    cfg.patch_size, unprojection,
+                    cfg.patch_size, unprojection, authors,
                 )  # fmt: skip
     finally:
         for m, t in zip(models, was_training, strict=True):

@@ -409,6 +409,7 @@ class _Run:
             max_batches=self.cfg.val_max_batches,
             unprojection=unprojection,
             amp=self.amp,
+            authors=False,  # the authors' patch-matrix MS-SSIM is for `mf360 evaluate`
         )
         summary = EvalSums.from_values(
             all_reduce_sum(sums.values(), self.ctx, self.device), inputs
