@@ -58,7 +58,9 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     is_flag=True,
     help="With CKPT: only the points of masked patches (the ones the model predicted).",
 )
-@click.option("--seed", default=0, help="With CKPT: mask seed (as `mf360 evaluate --seed`).")
+@click.option(
+    "--seed", default=0, help="With CKPT: mask seed (one of `mf360 evaluate --mask-seeds`)."
+)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
 def command(
     sources: tuple[Path, ...],

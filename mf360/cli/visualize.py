@@ -223,7 +223,7 @@ class _Reconstructor:
         self.seed = seed
         self.note = (
             f"checkpoint {path} (preset {state['preset']}, step {state['step']}); mask seed {seed}, "
-            f"the mask `mf360 evaluate --seed {seed}` uses for this frame"
+            f"the mask `mf360 evaluate --mask-seeds {seed}` uses for this frame"
         )
 
     def write(self, frame: ShardFrame, view: View, out_dir: Path, written: list[Path]) -> None:
@@ -283,7 +283,9 @@ class _Reconstructor:
     help="A checkpoint or RUN_DIR: also write reconstruction panels with / without camera features.",
 )
 @click.option(
-    "--seed", default=0, help="Mask seed of the reconstructions (as `mf360 evaluate --seed`)."
+    "--seed",
+    default=0,
+    help="Mask seed of the reconstructions (one of `mf360 evaluate --mask-seeds`).",
 )
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
 @click.option(

@@ -55,7 +55,7 @@ def reconstruct_frames(
         model: a `mf360.model.MaskedFusion360` (e.g. from `mf360.train.evaluate.load_model`).
         stats: the `NormStats` the model was trained with (the checkpoint's `stats`).
         frames: frames of one split (their `index` is the sample id of `mf360 evaluate`).
-        seed: the mask seed (`mf360 evaluate --seed`).
+        seed: the mask seed (one of `mf360 evaluate --mask-seeds`).
         device: torch device (default CPU).
     """
     import torch
