@@ -44,7 +44,8 @@ class LidarEncoder(nn.Module):
         pos = torch.cat([torch.zeros_like(grid[:1]), grid], dim=0)[None]  # [1, 1 + L, D]
         self.register_buffer("pos_embed", pos, persistent=False)
         self.blocks = nn.ModuleList(
-            Block(dim, cfg.encoder_heads, cfg.mlp_ratio) for _ in range(cfg.encoder_depth)
+            Block(dim, cfg.encoder_heads, cfg.mlp_dim("encoder"), cfg.encoder_head_dim)
+            for _ in range(cfg.encoder_depth)
         )
         self.norm = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
         self.apply(init_weights)
