@@ -34,7 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360.cameras.model import angle_off_axis_deg, as_points, in_image, unit_sphere
 from mf360.kitti360.calibration import FisheyeIntrinsics, read_fisheye_yaml
+
+__all__ = ["MEICamera", "angle_off_axis_deg"]
 
 # Undistortion: Newton steps are bounded; each stops early once every point has converged.
 _MAX_NEWTON_STEPS = 30
@@ -128,14 +131,14 @@ class MEICamera:
                 finite for defined points outside the image.
             valid: (N,) bool, True where the projection is defined and lands in the image.
         """
-        points = _as_points(points_cam, 3, "points_cam")
+        points = as_points(points_cam, 3, "points_cam")
         uv, defined = self._project_defined(points)
         return uv, defined & self.in_image(uv)
 
     def _project_defined(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) float64 -> uv (N,2) NaN where undefined, defined (N,) bool (image bounds ignored)."""
         intr = self.intrinsics
-        sphere, defined = _unit_sphere(points)
+        sphere, defined = unit_sphere(points)
         # Strictly inside the fold-back cone; this also keeps s_z + xi > 0.
         defined &= sphere[:, 2] > math.cos(self._fold[0])
         denom = np.where(defined, sphere[:, 2] + intr.xi, 1.0)
@@ -163,10 +166,7 @@ class MEICamera:
 
     def in_image(self, uv: np.ndarray) -> np.ndarray:
         """(N, 2) pixel coordinates -> (N,) bool: the nearest pixel lies inside the image."""
-        col = np.floor(uv[:, 0] + 0.5)
-        row = np.floor(uv[:, 1] + 0.5)
-        with np.errstate(invalid="ignore"):
-            return (col >= 0) & (col < self.width) & (row >= 0) & (row < self.height)
+        return in_image(uv, self.width, self.height)
 
     # ------------------------------------------------------------------ back-projection
 
@@ -187,7 +187,7 @@ class MEICamera:
             valid: (N,) bool, True where the pixel is in the image and inside the fold-back circle,
                 i.e. exactly where `project(rays)` is valid and maps back to `uv`.
         """
-        uv = _as_points(uv, 2, "uv")
+        uv = as_points(uv, 2, "uv")
         intr = self.intrinsics
         xd = (uv[:, 0] - intr.u0) / intr.gamma1
         yd = (uv[:, 1] - intr.v0) / intr.gamma2
@@ -273,33 +273,6 @@ class MEICamera:
         return valid.reshape(self.height, self.width)
 
 
-def angle_off_axis_deg(points_cam: np.ndarray) -> np.ndarray:
-    """Angle between each point's direction and the optical axis (+z).
-
-    Args:
-        points_cam: (N, 3) float points in a camera frame.
-
-    Returns:
-        (N,) float64 degrees in [0, 180]; NaN for the origin and non-finite points.
-    """
-    sphere, ok = _unit_sphere(_as_points(points_cam, 3, "points_cam"))
-    # atan2 of (lateral, axial) is accurate at every angle, unlike acos near 0 and 180 deg.
-    angle = np.degrees(np.arctan2(np.hypot(sphere[:, 0], sphere[:, 1]), sphere[:, 2]))
-    angle[~ok] = np.nan
-    return angle
-
-
-def _unit_sphere(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) float64 -> unit vectors (N, 3) (zeros where not ok), ok (N,): finite and non-zero."""
-    ok = np.isfinite(points).all(axis=1)
-    # Divide by the largest component first so that huge coordinates cannot overflow the norm.
-    peak = np.where(ok, np.abs(np.where(ok[:, None], points, 0.0)).max(axis=1), 0.0)
-    ok &= peak > 0
-    scaled = np.where(ok[:, None], points, 0.0) / np.where(ok, peak, 1.0)[:, None]
-    norm = np.linalg.norm(scaled, axis=1)
-    return scaled / np.where(ok, norm, 1.0)[:, None], ok
-
-
 def _lift(xu: np.ndarray, yu: np.ndarray, xi: float) -> tuple[np.ndarray, np.ndarray]:
     """Closed-form MEI lift of undistorted plane points to the unit sphere.
 
@@ -316,13 +289,3 @@ def _lift(xu: np.ndarray, yu: np.ndarray, xi: float) -> tuple[np.ndarray, np.nda
     rays = np.stack([f * xu, f * yu, f - xi], axis=1)
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     return rays, ok
-
-
-def _as_points(array: np.ndarray, dim: int, name: str) -> np.ndarray:
-    """Check an (N, dim) array and return it as float64 (a clear error instead of a numpy one)."""
-    out = np.asarray(array)
-    if out.ndim != 2 or out.shape[1] != dim:
-        raise ValueError(f"{name} must have shape (N, {dim}), got {out.shape}")
-    if not (np.issubdtype(out.dtype, np.floating) or np.issubdtype(out.dtype, np.integer)):
-        raise ValueError(f"{name} must be a float array, got dtype {out.dtype}")
-    return out.astype(np.float64, copy=False)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 FISHEYE_CAMERAS = (2, 3)
+PERSPECTIVE_CAMERAS = (0, 1)
 ALL_CAMERAS = (0, 1, 2, 3)
 
 
@@ -299,21 +300,41 @@ def read_single_transform(path: str | Path) -> np.ndarray:
     return _rigid(path, lineno, _parse_numbers(path, lineno, text, 12))
 
 
+@dataclass(frozen=True, eq=False)
+class PinholeIntrinsics:
+    """One rectified perspective camera of `perspective.txt` (`S_rect_0k`, `R_rect_0k`, `P_rect_0k`).
+
+    Attributes:
+        camera_name: `image_00` or `image_01`.
+        width, height: rectified image size in pixels (`S_rect_0k`).
+        rect: (3, 3) float64 `R_rect_0k`, unrectified camera k frame -> rectified frame.
+        projection: (3, 4) float64 `P_rect_0k`, rectified frame -> homogeneous pixels.
+    """
+
+    camera_name: str
+    width: int
+    height: int
+    rect: np.ndarray
+    projection: np.ndarray
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """The KITTI-360 rig: camera -> pose, camera 0 -> Velodyne, and the two fish-eye models.
+    """The KITTI-360 rig: camera -> pose, camera 0 -> Velodyne, the fish-eye and perspective models.
 
     Attributes:
         cam_to_pose: camera k in 0..3 -> (4,4) float64 transform camera k -> GPS/IMU pose frame.
         cam0_to_velo: (4,4) float64 transform unrectified camera 0 -> Velodyne.
         fisheye: k in {2, 3} -> intrinsics of the fish-eye camera `image_0k`.
         source: the calibration directory these were read from.
+        perspective: k in {0, 1} -> rectified pinhole of `image_0k` (empty without `perspective.txt`).
     """
 
     cam_to_pose: dict[int, np.ndarray]
     cam0_to_velo: np.ndarray
     fisheye: dict[int, FisheyeIntrinsics]
     source: Path | None = None
+    perspective: dict[int, PinholeIntrinsics] = dataclasses.field(default_factory=dict)
 
     def velo_to_cam(self, k: int) -> np.ndarray:
         """(4,4) float64: Velodyne frame -> camera k frame.
@@ -349,14 +370,17 @@ def load_calibration(calib_dir: str | Path) -> Calibration:
     missing = [name for name in REQUIRED_FILES if not (calib_dir / name).is_file()]
     if missing:
         raise CalibrationError(f"{calib_dir}: missing calibration file(s): {', '.join(missing)}")
+    perspective_path = calib_dir / PERSPECTIVE_FILE
     return Calibration(
         cam_to_pose=read_cam_to_pose(calib_dir / "calib_cam_to_pose.txt"),
         cam0_to_velo=read_single_transform(calib_dir / "calib_cam_to_velo.txt"),
         fisheye={k: read_fisheye_yaml(calib_dir / f"image_{k:02d}.yaml") for k in FISHEYE_CAMERAS},
         source=calib_dir,
+        perspective=read_pinhole_cameras(perspective_path) if perspective_path.is_file() else {},
     )
 
 
+PERSPECTIVE_FILE = "perspective.txt"
 _PERSPECTIVE_KEY = re.compile(r"^[A-Z]+(_rect)?_\d{2}$")
 
 
@@ -367,4 +391,44 @@ def read_perspective(path: str | Path) -> dict[str, np.ndarray]:
     for key, (text, lineno) in read_keyed_lines(path).items():
         if _PERSPECTIVE_KEY.match(key):
             out[key] = _parse_numbers(path, lineno, text, None)
+    return out
+
+
+def read_pinhole_cameras(path: str | Path) -> dict[int, PinholeIntrinsics]:
+    """`perspective.txt` -> {k: rectified pinhole of `image_0k`} for k = 0, 1.
+
+    Needs `S_rect_0k` (width height), `R_rect_0k` (9 numbers, a rotation) and `P_rect_0k` (12) of
+    both cameras; every error names the file (and the key).
+    """
+    path = Path(path)
+    values = read_perspective(path)
+    out: dict[int, PinholeIntrinsics] = {}
+    for k in PERSPECTIVE_CAMERAS:
+        wanted = {f"S_rect_{k:02d}": 2, f"R_rect_{k:02d}": 9, f"P_rect_{k:02d}": 12}
+        for key, count in wanted.items():
+            if key not in values:
+                raise CalibrationError(f"{path}: missing key '{key}'")
+            if values[key].size != count:
+                raise CalibrationError(
+                    f"{path}: '{key}' has {values[key].size} numbers, expected {count}"
+                )
+        size = values[f"S_rect_{k:02d}"]
+        if np.any(size <= 0) or np.any(size != np.round(size)):
+            raise CalibrationError(f"{path}: 'S_rect_{k:02d}' must be two positive integers")
+        rect = values[f"R_rect_{k:02d}"].reshape(3, 3)
+        # perspective.txt rounds to 6 decimals: a rotation up to ~1e-5.
+        if not np.allclose(rect @ rect.T, np.eye(3), atol=1e-4) or np.linalg.det(rect) < 0:
+            raise CalibrationError(f"{path}: 'R_rect_{k:02d}' is not a rotation matrix")
+        projection = values[f"P_rect_{k:02d}"].reshape(3, 4)
+        if projection[0, 0] <= 0 or projection[1, 1] <= 0 or projection[2, 2] <= 0:
+            raise CalibrationError(
+                f"{path}: 'P_rect_{k:02d}' needs positive focal lengths and P[2, 2] > 0"
+            )
+        out[k] = PinholeIntrinsics(
+            camera_name=f"image_{k:02d}",
+            width=int(size[0]),
+            height=int(size[1]),
+            rect=rect,
+            projection=projection,
+        )
     return out
