@@ -24,6 +24,7 @@ from mf360.kitti360.calibration import (
     Calibration,
     CalibrationError,
 )
+from mf360.kitti360.layout import FISHEYE_NAMES, IMAGE_FOLDERS
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,7 @@ for _k in PERSPECTIVE_CAMERAS:
         CameraSpec(
             name=f"image_{_k:02d}",
             kind="pinhole",
-            folder="data_rect",
+            folder=IMAGE_FOLDERS[f"image_{_k:02d}"],
             build=_perspective(_k),
             doc=f"rectified perspective camera {'left' if _k == 0 else 'right'}, looking forward",
         )
@@ -141,11 +142,11 @@ for _k in FISHEYE_CAMERAS:
         CameraSpec(
             name=f"image_{_k:02d}",
             kind="fisheye",
-            folder="data_rgb",
+            folder=IMAGE_FOLDERS[f"image_{_k:02d}"],
             build=_fisheye(_k),
             doc=f"MEI fish-eye looking {'left' if _k == 2 else 'right'}",
         )
     )
 
 # What `mf360 convert` uses without --cameras: the two fish-eyes, as the paper.
-DEFAULT_CAMERAS: tuple[str, ...] = tuple(f"image_{k:02d}" for k in FISHEYE_CAMERAS)
+DEFAULT_CAMERAS: tuple[str, ...] = FISHEYE_NAMES

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from mf360.cameras.registry import DEFAULT_CAMERAS
+
 
 def _csv(value: str | None) -> tuple[str, ...]:
     if not value:
@@ -38,7 +40,14 @@ def _sequence_name(value: str) -> str:
     "--camera-mode",
     type=click.Choice(["crop", "panorama"]),
     default="crop",
-    help="crop: FOV-matched fish-eye bands side by side; panorama: fish-eyes resampled onto the panorama grid.",
+    help="crop: FOV-matched camera crops side by side; panorama: cameras resampled onto the panorama grid.",
+)
+@click.option(
+    "--cameras",
+    "camera_list",
+    default=",".join(DEFAULT_CAMERAS),
+    help="Comma-separated cameras: the fish-eyes image_02,image_03, or the forward perspective "
+    "image_00 (and image_01); each is a crop side by side, or shares the panorama grid.",
 )
 @click.option(
     "--camera-scale",
@@ -49,7 +58,8 @@ def _sequence_name(value: str) -> str:
 @click.option(
     "--assumed-depth-m",
     default=10.0,
-    help="Fixed depth used to place panorama rays in the cameras (never the scan).",
+    help="Depth at which panorama rays are looked up in the cameras (fish-eyes: every pixel; "
+    "perspective cameras in panorama mode: pixels without a LiDAR point).",
 )
 @click.option(
     "--ego-masks",
@@ -125,6 +135,7 @@ def command(
     val_seqs: str | None,
     test_seqs: str | None,
     only: str | None,
+    camera_list: str,
     **options: object,
 ) -> None:
     """Convert a KITTI-360 root into Parquet shards of panoramas and matched camera images.
@@ -137,10 +148,17 @@ def command(
       mf360 convert /data/KITTI-360 shards/
       mf360 convert world/ shards/ --camera-mode panorama --camera-scale 2 --workers 8
       mf360 convert /data/KITTI-360 part0/ --sequences 0,2    # one partition of a big job
+      mf360 convert /data/KITTI-360 shards/ --cameras image_00 --camera-mode panorama
     """
     from tqdm import tqdm
 
+    from mf360.cameras.registry import parse_camera_list
     from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion
+
+    try:
+        cameras = parse_camera_list(camera_list)
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint="--cameras") from None
 
     config = ConvertConfig(
         root=root,
@@ -149,6 +167,7 @@ def command(
         val_sequences=_csv(val_seqs),
         test_sequences=_csv(test_seqs),
         sequences=_csv(only),
+        cameras=cameras,
         **options,  # type: ignore[arg-type]
     )
     if config.split == "sequences" and not (

@@ -6,29 +6,41 @@ ROOT/
   data_3d_raw/<seq>/velodyne_points/data/0000000000.bin   + velodyne_points/timestamps.txt
   data_2d_raw/<seq>/image_02/data_rgb/0000000000.png      + image_02/timestamps.txt
   data_2d_raw/<seq>/image_03/data_rgb/0000000000.png      + image_03/timestamps.txt
+  data_2d_raw/<seq>/image_00/data_rect/0000000000.png     (rectified perspective, image_01 alike)
   data_poses/<seq>/poses.txt                              (optional)
 ```
 
 `<seq>` is `2013_05_28_drive_%04d_sync`. Frames are paired by their 10-digit id, never by the
 position of a file in a sorted listing: a scan without its images (or the reverse) is reported.
+Which cameras are paired is the caller's choice (`image_folders`; default the two fish-eyes).
 Line i of a `timestamps.txt` belongs to frame i.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from mf360.kitti360.calibration import FISHEYE_CAMERAS
+
 SEQUENCE_PATTERN = re.compile(r"^2013_05_28_drive_(\d{4})_sync$")
 FRAME_PATTERN = re.compile(r"^(\d{10})\.(bin|png)$")
 # KITTI-360's official split of the sequences with raw data.
 TRAIN_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (0, 2, 3, 4, 5, 6, 7, 9, 10))
 TEST_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (8, 18))
-FISHEYE_NAMES = ("image_02", "image_03")
+FISHEYE_NAMES = tuple(f"image_{k:02d}" for k in FISHEYE_CAMERAS)
+# Where the frames of each KITTI-360 camera live below data_2d_raw/<seq>/<camera>/.
+IMAGE_FOLDERS = {
+    "image_00": "data_rect",
+    "image_01": "data_rect",
+    "image_02": "data_rgb",
+    "image_03": "data_rgb",
+}
 
 
 class DatasetError(ValueError):
@@ -113,13 +125,22 @@ class FrameRef:
     sequence: str
     frame: int
     scan_path: Path
-    image_02_path: Path
-    image_03_path: Path
+    images: Mapping[str, Path]  # camera name (image_02, image_00, ...) -> its image of this frame
     timestamp_ns: int  # from the scan's timestamps.txt, -1 when that line is missing
 
     @property
     def key(self) -> str:
         return f"{self.sequence}:{self.frame:010d}"
+
+    @property
+    def image_02_path(self) -> Path:
+        """The left fish-eye image (KeyError when the frame was paired without it)."""
+        return self.images["image_02"]
+
+    @property
+    def image_03_path(self) -> Path:
+        """The right fish-eye image (KeyError when the frame was paired without it)."""
+        return self.images["image_03"]
 
 
 @dataclass(frozen=True)
@@ -164,7 +185,7 @@ class Kitti360Root:
         return self.root / "calibration"
 
     def sequences(self) -> list[str]:
-        """Sequences with raw scans or fish-eye images, sorted by name."""
+        """Sequences with raw scans or camera images, sorted by name."""
         found: set[str] = set()
         for parent in (self.root / "data_3d_raw", self.root / "data_2d_raw"):
             if parent.is_dir():
@@ -175,29 +196,35 @@ class Kitti360Root:
                 )
         return sorted(found)
 
-    def pair_frames(self, sequence: str) -> SequencePairing:
-        """Pair the scan and both fish-eye images of every frame id of `sequence`."""
+    def pair_frames(
+        self, sequence: str, image_folders: Mapping[str, str] | None = None
+    ) -> SequencePairing:
+        """Pair the scan and the camera images of every frame id of `sequence`.
+
+        Args:
+            sequence: the sequence folder name.
+            image_folders: camera name -> folder of its frames below `data_2d_raw/<seq>/<camera>/`;
+                default the two fish-eyes (`image_02`, `image_03` in `data_rgb`).
+        """
+        if image_folders is None:
+            image_folders = {cam: IMAGE_FOLDERS[cam] for cam in FISHEYE_NAMES}
         scans = _frame_files(scan_dir(self.root, sequence) / "data", "bin")
         images = {
-            cam: _frame_files(image_dir(self.root, sequence, cam) / "data_rgb", "png")
-            for cam in FISHEYE_NAMES
+            cam: _frame_files(image_dir(self.root, sequence, cam) / folder, "png")
+            for cam, folder in image_folders.items()
         }
         stamps = read_timestamps(scan_dir(self.root, sequence) / "timestamps.txt")
         frames: list[FrameRef] = []
         unpaired: list[UnpairedFrame] = []
-        for frame in sorted(set(scans) | set(images["image_02"]) | set(images["image_03"])):
-            have = {
-                "velodyne": frame in scans,
-                **{cam: frame in images[cam] for cam in FISHEYE_NAMES},
-            }
+        for frame in sorted(set(scans).union(*images.values())):
+            have = {"velodyne": frame in scans, **{cam: frame in images[cam] for cam in images}}
             if all(have.values()):
                 frames.append(
                     FrameRef(
                         sequence=sequence,
                         frame=frame,
                         scan_path=scans[frame],
-                        image_02_path=images["image_02"][frame],
-                        image_03_path=images["image_03"][frame],
+                        images={cam: images[cam][frame] for cam in images},
                         timestamp_ns=stamps.get(frame),
                     )
                 )

@@ -15,17 +15,19 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import multiprocessing as mp
 import os
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mf360 import __version__
+from mf360.cameras.registry import DEFAULT_CAMERAS, camera_spec
 from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
 from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root, open_root
 from mf360.shards.manifest import (
@@ -44,6 +46,9 @@ from mf360.shards.record import (
     tensor_specs,
 )
 from mf360.shards.writer import ShardWriter, sha256_file
+
+if TYPE_CHECKING:
+    from mf360.cameras.model import RigCamera
 
 # Options that change no byte of the output, so a resumed job may use other values.
 _RUNTIME_OPTIONS = ("workers", "strict", "overwrite")
@@ -65,6 +70,7 @@ class ConvertConfig:
     fov_down_deg: float = -25.0
     rows: str = "elevation"
     camera_mode: str = "crop"
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
@@ -164,8 +170,9 @@ def make_plan(config: ConvertConfig, dataset: Kitti360Root) -> Plan:
         sequences = [s for s in sequences if s in config.sequences]
     by_split: dict[str, list[FrameRef]] = {s: [] for s in SPLITS}
     skipped: list[Skip] = []
+    folders = {name: camera_spec(name).folder for name in config.cameras}
     for sequence in sequences:
-        pairing = dataset.pair_frames(sequence)
+        pairing = dataset.pair_frames(sequence, folders)
         skipped.extend(Skip(u.sequence, u.frame, u.reason) for u in pairing.unpaired)
         for ref in pairing.frames:
             split = assign_split(config, sequence, ref.frame)
@@ -201,7 +208,8 @@ class FrameConverter:
     """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once per worker process."""
 
     def __init__(self, config: ConvertConfig, calib: Calibration) -> None:
-        from mf360.fisheye.matching import build_matcher
+        from mf360.cameras.modes import PanoramaRemap, build_matcher
+        from mf360.cameras.registry import rig_cameras
         from mf360.projection.spherical import SphericalProjection
 
         self.config = config
@@ -213,33 +221,66 @@ class FrameConverter:
             fov_down_deg=config.fov_down_deg,
             rows=config.rows,
         )
+        self.cameras = rig_cameras(calib, config.cameras)
         self.matcher = build_matcher(
-            config.camera_mode,
-            calib,
+            config.camera_mode,  # type: ignore[arg-type]
+            self.cameras,
             height=config.height,
             width=config.width,
             fov_up_deg=config.fov_up_deg,
             fov_down_deg=config.fov_down_deg,
             scale=config.camera_scale,
-            ego_masks=load_ego_masks(config.ego_mask_dir, calib),
+            ego_masks=load_ego_masks(config.ego_mask_dir, self.cameras),
             assumed_depth_m=config.assumed_depth_m,
         )
-        self.image_sizes = {k: (calib.fisheye[k].height, calib.fisheye[k].width) for k in (2, 3)}
+        # Panorama mode looks pixels with a point up at that point when a camera asks for it
+        # (the perspective cameras); the fish-eyes alone keep the calibration-only remap.
+        self.at_points = isinstance(self.matcher, PanoramaRemap) and any(
+            cam.sample_at_points for cam in self.cameras
+        )
+        self.image_sizes = {cam.name: cam.image_size for cam in self.cameras}
 
     def camera_shape(self) -> tuple[int, int]:
-        blank = {k: np.zeros((*self.image_sizes[k], 3), np.uint8) for k in (2, 3)}
-        camera, _ = self.matcher.apply(blank[2], blank[3])
-        return camera.shape[0], camera.shape[1]
+        return self.matcher.height, self.matcher.width
 
-    def _read_image(self, path: Path, k: int) -> np.ndarray:
+    def coverage(self) -> dict[str, Any]:
+        """The panorama columns the cameras see (at the assumed depth), for the manifest."""
+        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
+
+        remap = (
+            self.matcher
+            if isinstance(self.matcher, PanoramaRemap) and self.matcher.scale == 1
+            else PanoramaRemap.build(
+                self.cameras,
+                self.config.height,
+                self.config.width,
+                self.config.fov_up_deg,
+                self.config.fov_down_deg,
+                assumed_depth_m=self.config.assumed_depth_m,
+            )
+        )
+        columns = seen_columns(remap)
+        return {
+            "names": [cam.name for cam in self.cameras],
+            "kinds": [camera_spec(cam.name).kind for cam in self.cameras],
+            "mode": self.config.camera_mode,
+            "panorama_lookup": "points" if self.at_points else "assumed_depth",
+            "assumed_depth_m": self.config.assumed_depth_m,
+            "panorama_columns_seen": column_runs(columns),
+            "panorama_column_fraction_seen": float(columns.mean()),
+            "panorama_pixel_fraction_seen": float(remap.valid.mean()),
+        }
+
+    def _read_image(self, path: Path, name: str) -> np.ndarray:
         import cv2
 
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise FrameError(f"{path}: cannot decode the image (missing, empty or corrupt PNG)")
-        if image.shape[:2] != self.image_sizes[k]:
+        size = self.image_sizes[name]
+        if image.shape[:2] != size:
             raise FrameError(
-                f"{path}: image is {image.shape[1]}x{image.shape[0]}, calibration image_{k:02d}.yaml says {self.image_sizes[k][1]}x{self.image_sizes[k][0]}"
+                f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {name} says {size[1]}x{size[0]}"
             )
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
@@ -255,12 +296,18 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
-            camera, camera_valid = self.matcher.apply(
-                self._read_image(ref.image_02_path, 2), self._read_image(ref.image_03_path, 3)
-            )
+            images = [self._read_image(ref.images[cam.name], cam.name) for cam in self.cameras]
+            if self.at_points:
+                winners = points[np.maximum(pano.index, 0), :3]
+                camera, camera_valid = self.matcher.apply_at_points(  # type: ignore[union-attr]
+                    images, winners, pano.valid
+                )
+            else:
+                camera, camera_valid = self.matcher.apply(*images)
         except (ScanError, FrameError) as err:
             return Skip(ref.sequence, ref.frame, str(err))
         root = self.config.root
+        files = {name: path.relative_to(root).as_posix() for name, path in ref.images.items()}
         return FrameRecord(
             sequence=ref.sequence,
             frame=ref.frame,
@@ -275,8 +322,9 @@ class FrameConverter:
             camera=camera,
             camera_valid=camera_valid.astype(np.uint8),
             scan_file=ref.scan_path.relative_to(root).as_posix(),
-            image_02_file=ref.image_02_path.relative_to(root).as_posix(),
-            image_03_file=ref.image_03_path.relative_to(root).as_posix(),
+            image_02_file=files.get("image_02", ""),
+            image_03_file=files.get("image_03", ""),
+            image_files=json.dumps(files, sort_keys=True),
         )
 
 
@@ -284,35 +332,42 @@ class FrameError(ValueError):
     """A frame-level problem: the frame is skipped and the reason recorded."""
 
 
-def load_ego_masks(mask_dir: Path | None, calib: Calibration) -> dict[int, np.ndarray] | None:
-    """Optional ego-car masks `image_02.png|npy`, `image_03.png|npy` (True/non-zero = car body)."""
+def load_ego_masks(
+    mask_dir: Path | None, cameras: tuple[RigCamera, ...]
+) -> dict[int, np.ndarray] | None:
+    """Optional ego-car masks `<camera>.png|npy` or `ego_mask_<camera>.png|npy` (non-zero = car body).
+
+    Required for every chosen fish-eye (the car fills their lower part); optional for the others.
+    """
     if mask_dir is None:
         return None
     import cv2
 
     masks = {}
-    for k in (2, 3):
+    for cam in cameras:
         candidates = [
             mask_dir / f"{stem}{ext}"
-            for stem in (f"image_{k:02d}", f"ego_mask_image_{k:02d}")
+            for stem in (cam.name, f"ego_mask_{cam.name}")
             for ext in (".npy", ".png")
         ]
         path = next((p for p in candidates if p.is_file()), None)
         if path is None:
+            if camera_spec(cam.name).kind != "fisheye":
+                continue
             raise ConvertError(
-                f"{mask_dir}: no ego mask for image_{k:02d} (expected image_{k:02d}.png or .npy)"
+                f"{mask_dir}: no ego mask for {cam.name} (expected {cam.name}.png or .npy)"
             )
         mask = (
             np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         )
         if mask is None:
             raise ConvertError(f"{path}: cannot read the ego mask")
-        intr = calib.fisheye[k]
-        if mask.shape != (intr.height, intr.width):
+        h, w = cam.image_size
+        if mask.shape != (h, w):
             raise ConvertError(
-                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {intr.width}x{intr.height}"
+                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {w}x{h}"
             )
-        masks[k] = mask.astype(bool)
+        masks[cam.id] = mask.astype(bool)
     return masks
 
 
@@ -476,6 +531,7 @@ def run_conversion(
         ) from None
     cam_h, cam_w = probe.camera_shape()
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
     }
@@ -487,7 +543,7 @@ def run_conversion(
         )
 
     def manifest(complete: bool) -> dict[str, Any]:
-        return _build_manifest(config, plan, specs, entries, complete)
+        return _build_manifest(config, plan, specs, entries, complete, cameras)
 
     write_manifest(out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
@@ -559,6 +615,7 @@ def _build_manifest(
     specs: dict[str, TensorSpec],
     entries: dict[str, dict[str, Any]],
     complete: bool,
+    cameras: dict[str, Any],
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
     lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
@@ -583,6 +640,7 @@ def _build_manifest(
         },
         "splits": splits,
         "stats": stats_from_sums(lidar, camera),
+        "cameras": cameras,
         "skipped": skipped,
         "complete": complete,
     }

@@ -76,8 +76,19 @@ class FrameRecord:
         "(Hc, Wc) uint8, 1 where a camera saw the pixel (not the ego car, not outside both fish-eyes)"
     )
     scan_file: str = _scalar(pa.string(), "source scan, relative to the KITTI-360 root")
-    image_02_file: str = _scalar(pa.string(), "source left fish-eye image, relative to the root")
-    image_03_file: str = _scalar(pa.string(), "source right fish-eye image, relative to the root")
+    image_02_file: str = _scalar(
+        pa.string(), "source left fish-eye image, relative to the root; empty if not converted"
+    )
+    image_03_file: str = _scalar(
+        pa.string(), "source right fish-eye image, relative to the root; empty if not converted"
+    )
+    image_files: str = field(
+        default="{}",
+        metadata={
+            "arrow": pa.string(),
+            "doc": 'JSON {camera: source image relative to the root} of every converted camera, e.g. {"image_00": "data_2d_raw/..."}',
+        },
+    )
 
 
 TENSOR_FIELDS = tuple(f.name for f in dataclasses.fields(FrameRecord) if f.metadata.get("tensor"))
