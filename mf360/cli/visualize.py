@@ -90,13 +90,16 @@ def _metrics(metrics: Path, out_dir: Path, written: list[Path]) -> None:
     _save(out_dir / "training_curves.png", image, written)
 
 
-def _overlay(root: Path, key: str | None, out_dir: Path, written: list[Path]) -> None:
+def _overlay(
+    root: Path, key: str | None, cameras: tuple[str, ...], out_dir: Path, written: list[Path]
+) -> None:
     import cv2
 
+    from mf360.cameras.registry import camera_spec, rig_cameras
     from mf360.kitti360.calibration import CalibrationError, load_calibration
     from mf360.kitti360.layout import DatasetError, open_root
     from mf360.kitti360.scan import ScanError, read_scan
-    from mf360.viz.overlay import fisheye_points, overlay_figure
+    from mf360.viz.overlay import camera_points, overlay_figure
 
     if key is None:
         raise click.UsageError("--overlay needs --frame SEQ:FRAME (e.g. --frame 0:12)")
@@ -104,9 +107,10 @@ def _overlay(root: Path, key: str | None, out_dir: Path, written: list[Path]) ->
     try:
         dataset = open_root(root)
         calib = load_calibration(dataset.calibration_dir)
+        rig = rig_cameras(calib, cameras)
     except (DatasetError, CalibrationError) as err:
         raise click.ClickException(str(err)) from None
-    pairing = dataset.pair_frames(sequence)
+    pairing = dataset.pair_frames(sequence, {c: camera_spec(c).folder for c in cameras})
     ref = next((f for f in pairing.frames if f.frame == frame), None)
     if ref is None:
         why = next((u.reason for u in pairing.unpaired if u.frame == frame), None)
@@ -123,20 +127,21 @@ def _overlay(root: Path, key: str | None, out_dir: Path, written: list[Path]) ->
         points = read_scan(ref.scan_path)
     except ScanError as err:
         raise click.ClickException(str(err)) from None
-    for k, path in ((2, ref.image_02_path), (3, ref.image_03_path)):
+    for cam in rig:
+        path = ref.images[cam.name]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise click.ClickException(f"{path}: cannot decode the image")
-        intr = calib.fisheye[k]
-        if bgr.shape[:2] != (intr.height, intr.width):
+        if bgr.shape[:2] != cam.image_size:
+            h, w = cam.image_size
             raise click.ClickException(
-                f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]}, calibration image_{k:02d}.yaml "
-                f"says {intr.width}x{intr.height}"
+                f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]}, the calibration of {cam.name} "
+                f"says {w}x{h}"
             )
-        fp = fisheye_points(points, calib, k)
+        fp = camera_points(points, cam)
         caption = f"{sequence} : frame {frame:010d}   scan {ref.scan_path.name} into {path.name}"
         figure = overlay_figure(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), fp, caption=caption)
-        _save(out_dir / f"{sequence}_{frame:010d}_overlay_image_{k:02d}.png", figure.image, written)
+        _save(out_dir / f"{sequence}_{frame:010d}_overlay_{cam.name}.png", figure.image, written)
 
 
 def _shards(
@@ -289,7 +294,13 @@ class _Reconstructor:
 @click.option(
     "--overlay",
     is_flag=True,
-    help="SOURCE is a KITTI-360 root: draw the --frame scan into both fish-eye images.",
+    help="SOURCE is a KITTI-360 root: draw the --frame scan into the camera images (--camera).",
+)
+@click.option(
+    "--camera",
+    "overlay_cameras",
+    default=None,
+    help="With --overlay: comma-separated cameras to draw into (e.g. image_00). [default: image_02,image_03]",
 )
 @click.option(
     "--metrics",
@@ -314,6 +325,7 @@ def command(
     seed: int,
     device: str,
     overlay: bool,
+    overlay_cameras: str | None,
     metrics: Path | None,
     row_scale: int,
 ) -> None:
@@ -330,7 +342,7 @@ def command(
       IIII_SEQUENCE_FFFFFFFFFF_overview.png     camera above the three channels
       IIII_SEQUENCE_FFFFFFFFFF_recon_<ch>.png   with --checkpoint: camera, masked input,
                                                 reconstruction with / without camera, target
-      SEQUENCE_FFFFFFFFFF_overlay_image_02.png  with --overlay: scan points in the fish-eyes
+      SEQUENCE_FFFFFFFFFF_overlay_image_02.png  with --overlay: scan points in each --camera
       training_curves.png                       with --metrics
     IIII is the row of the split (the sample id `mf360 evaluate` uses), FFFFFFFFFF the frame id.
 
@@ -343,6 +355,7 @@ def command(
       mf360 visualize shards/ --out png/ --split val --count 8
       mf360 visualize shards/ --out png/ --split test --index 3 --checkpoint run/
       mf360 visualize kitti360/ --overlay --frame 0:12 --out png/
+      mf360 visualize kitti360/ --overlay --frame 0:12 --camera image_00 --out png/
       mf360 visualize --metrics run/metrics.csv --out png/
     """
     written: list[Path] = []
@@ -357,10 +370,18 @@ def command(
         )
     if indices and count is not None:
         raise click.UsageError("--index and --count exclude each other")
+    if overlay_cameras is not None and not overlay:
+        raise click.UsageError("--camera chooses the cameras of --overlay")
+    from mf360.cameras.registry import DEFAULT_CAMERAS, parse_camera_list
+
+    try:
+        cameras = parse_camera_list(overlay_cameras) if overlay_cameras else DEFAULT_CAMERAS
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint="--camera") from None
     if metrics is not None:
         _metrics(metrics, out_dir, written)
     if source is not None and overlay:
-        _overlay(source, frame_key, out_dir, written)
+        _overlay(source, frame_key, cameras, out_dir, written)
     elif source is not None:
         if not source.is_dir():
             raise click.UsageError(

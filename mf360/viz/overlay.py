@@ -1,9 +1,9 @@
-"""A scan's points drawn into a fish-eye image, coloured by range: the picture that checks calibration.
+"""A scan's points drawn into a camera image, coloured by range: the picture that checks calibration.
 
-The points go through exactly what `mf360 convert` uses: `Calibration.velo_to_cam(k)` (via
-`mf360.fisheye.matching.velo_to_camera_points`) and `MEICamera(calib.fisheye[k]).project`. If the
-calibration (or the camera model) were wrong, poles, façades and the kerb would not sit on
-their points.
+The points go through exactly what `mf360 convert` uses: the registry's `RigCamera`
+(`mf360.cameras.registry`), i.e. its Velodyne -> camera transform and its model's `project`
+(the MEI fish-eye, or the rectified pinhole `P_rect @ R_rect @ velo_to_cam`). If the calibration
+(or the camera model) were wrong, poles, façades, hedges and the kerb would not sit on their points.
 """
 
 from __future__ import annotations
@@ -12,23 +12,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mf360.fisheye.matching import velo_to_camera_points
-from mf360.fisheye.mei import MEICamera
+from mf360.cameras.model import RigCamera
 from mf360.kitti360.calibration import Calibration
 from mf360.viz.colormap import colorize
 from mf360.viz.figures import ColorBar, Figure, Panel, compose, robust_limits
 
 
 @dataclass(frozen=True, eq=False)
-class FisheyePoints:
-    """The points of a scan that land in one fish-eye image.
+class CameraPoints:
+    """The points of a scan that land in one camera image.
 
     Attributes:
-        camera: 2 (image_02, left) or 3 (image_03, right).
+        camera: the camera id (KITTI-360: k of `image_0k`).
         uv: (M, 2) float64 pixel coordinates (OpenCV convention: pixel (i, j) centred at (i, j)).
         range_m: (M,) float32 3-D range from the LiDAR, metres.
         index: (M,) int64 index of each point in the scan.
         num_points: points in the scan.
+        name: the camera's name (`image_00`).
     """
 
     camera: int
@@ -36,23 +36,37 @@ class FisheyePoints:
     range_m: np.ndarray
     index: np.ndarray
     num_points: int
+    name: str = ""
 
 
-def fisheye_points(points: np.ndarray, calib: Calibration, k: int) -> FisheyePoints:
-    """Project a scan into fish-eye camera `k` (2 or 3) and keep the points that land in the image.
+# The fish-eye overlay of earlier versions; the same type.
+FisheyePoints = CameraPoints
+
+
+def camera_points(points: np.ndarray, cam: RigCamera) -> CameraPoints:
+    """Project a scan into `cam` and keep the points that land in its image.
 
     Args:
         points: (N, 4) float32 x, y, z, intensity in the Velodyne frame.
-        calib: the rig; camera k's MEI intrinsics must match the image the points are drawn into.
+        cam: the placed camera; its model must match the image the points are drawn into.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, 4) x, y, z, intensity, got shape {points.shape}")
     xyz = points[:, :3].astype(np.float64)
-    uv, valid = MEICamera(calib.fisheye[k]).project(velo_to_camera_points(calib, k, xyz))
+    uv, valid = cam.project_velo(xyz)
     index = np.flatnonzero(valid)
     range_m = np.linalg.norm(xyz[index], axis=1).astype(np.float32)
-    return FisheyePoints(k, uv[index], range_m, index.astype(np.int64), int(points.shape[0]))
+    return CameraPoints(
+        cam.id, uv[index], range_m, index.astype(np.int64), int(points.shape[0]), cam.name
+    )
+
+
+def fisheye_points(points: np.ndarray, calib: Calibration, k: int) -> CameraPoints:
+    """`camera_points` for fish-eye camera `k` (2 or 3) of `calib`."""
+    from mf360.cameras.registry import camera_spec
+
+    return camera_points(points, camera_spec(f"image_{k:02d}").build(calib))
 
 
 def draw_points(
@@ -103,16 +117,16 @@ def point_radius(image_width: int) -> int:
 
 def overlay_figure(
     image: np.ndarray,
-    points: FisheyePoints,
+    points: CameraPoints,
     caption: str = "",
     limits: tuple[float, float] | None = None,
     cmap: str = "turbo",
 ) -> Figure:
-    """The fish-eye image at full resolution with the points drawn, and a range colour bar.
+    """The camera image at full resolution with the points drawn, and a range colour bar.
 
     Args:
-        image: (H, W, 3) uint8 RGB fish-eye image of camera `points.camera`.
-        points: the scan's points in that image (`fisheye_points`).
+        image: (H, W, 3) uint8 RGB image of camera `points.camera`.
+        points: the scan's points in that image (`camera_points`).
         limits: colour limits in metres; default the 1st / 99th percentile of the drawn ranges.
         cmap: turbo by default: over a photograph it keeps more contrast than viridis.
     """
@@ -121,9 +135,10 @@ def overlay_figure(
     drawn = draw_points(
         image, points.uv, points.range_m, limits, point_radius(image.shape[1]), cmap=cmap
     )
-    side = "left" if points.camera == 2 else "right"
+    side = {0: "forward left", 1: "forward right", 2: "left", 3: "right"}.get(points.camera)
+    name = points.name or f"image_{points.camera:02d}"
     title = (
-        f"image_{points.camera:02d} ({side} camera): {points.uv.shape[0]:,} of "
+        f"{name}{f' ({side} camera)' if side else ''}: {points.uv.shape[0]:,} of "
         f"{points.num_points:,} points, coloured by range (nearest on top)"
     )
     panel = Panel(drawn, title=title, colorbar=ColorBar(*limits, "range [m]", cmap))
