@@ -221,6 +221,25 @@ def test_pairing_by_id_not_by_position(tmp_path: Path) -> None:
     assert "missing image_02" in reasons[2] and "missing velodyne" in reasons[5]
 
 
+def test_pairing_the_perspective_camera(tmp_path: Path) -> None:
+    """`image_00` frames live in data_rect/; pairing with it ignores the fish-eyes."""
+    seq = "2013_05_28_drive_0003_sync"
+    _touch_tree(tmp_path, seq, scans=[0, 1, 2], img2=[0], img3=[0])
+    d = tmp_path / "data_2d_raw" / seq / "image_00" / "data_rect"
+    d.mkdir(parents=True)
+    for f in (1, 2, 3):
+        (d / f"{f:010d}.png").write_bytes(b"")
+    pairing = open_root(tmp_path).pair_frames(seq, {"image_00": "data_rect"})
+    assert [f.frame for f in pairing.frames] == [1, 2]
+    for f in pairing.frames:
+        assert set(f.images) == {"image_00"}
+        assert f.images["image_00"] == d / f"{f.frame:010d}.png"
+    reasons = {u.frame: u.reason for u in pairing.unpaired}
+    assert "missing image_00" in reasons[0] and "missing velodyne" in reasons[3]
+    # The default still pairs the two fish-eyes.
+    assert [f.frame for f in open_root(tmp_path).pair_frames(seq).frames] == [0]
+
+
 def test_open_root_errors(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="not found"):
         open_root(tmp_path / "nope")

@@ -1,0 +1,327 @@
+"""The camera registry: fish-eye bytes as before, the pinhole on the real pair, a toy camera recipe."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from realpair import FRAME, SEQUENCE, build_real_tree
+
+from mf360.cameras.model import RigCamera, in_image
+from mf360.cameras.modes import CropPlan, PanoramaRemap, band_box, build_matcher
+from mf360.cameras.registry import (
+    CAMERAS,
+    CameraSpec,
+    camera_spec,
+    parse_camera_list,
+    register_camera,
+    rig_cameras,
+    unregister_camera,
+)
+from mf360.kitti360.calibration import CalibrationError, load_calibration, read_pinhole_cameras
+from mf360.projection.spherical import SphericalProjection
+from mf360.shards.record import column_to_numpy, read_specs
+
+FIXTURE = Path(__file__).parent / "data" / "fisheye_matching_sha256.json"
+FOV_UP, FOV_DOWN = 3.0, -25.0
+
+
+# -- the fish-eyes: the same bytes as the code before the registry ----------------------------------
+
+
+def _bundled_calibration(tmp_path: Path, size: int):
+    from mf360.synthetic import rig
+
+    folder = tmp_path / f"calib{size}"
+    folder.mkdir()
+    for name, text in rig.calibration_texts(size).items():
+        (folder / name).write_text(text)
+    return load_calibration(folder)
+
+
+@pytest.mark.parametrize("size", [350, 1400])
+def test_fisheye_matchers_give_the_bytes_of_the_previous_code(tmp_path: Path, size: int) -> None:
+    """tests/data/fisheye_matching_sha256.json was written by the code of commit e0e2dfc (before the
+    camera registry) with exactly these inputs: the bundled calibration, seeded random images, a
+    made-up ego mask (bottom 20 %), both modes, two geometries."""
+    expected = json.loads(FIXTURE.read_text())
+    calib = _bundled_calibration(tmp_path, size)
+    rng = np.random.default_rng(size)
+    images = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(2)]
+    ego = {k: np.zeros((size, size), bool) for k in (2, 3)}
+    for k in (2, 3):
+        ego[k][int(size * 0.8) :] = True
+    for mode in ("crop", "panorama"):
+        for h, w, scale, masks in ((64, 1024, 1, None), (32, 256, 2, ego)):
+            matcher = build_matcher(
+                mode, calib, h, w, FOV_UP, FOV_DOWN, scale=scale, ego_masks=masks
+            )
+            camera, valid = matcher.apply(*images)
+            key = f"{size}/{mode}/{h}x{w}/s{scale}/{'ego' if masks else 'noego'}"
+            digest = hashlib.sha256(camera.tobytes() + valid.tobytes()).hexdigest()
+            assert digest == expected[key], key
+
+
+def test_one_camera_list() -> None:
+    assert parse_camera_list("image_00, image_01") == ("image_00", "image_01")
+    assert [s.kind for s in CAMERAS.values()].count("pinhole") == 2
+    with pytest.raises(ValueError, match="unknown camera 'image_07'"):
+        parse_camera_list("image_07")
+    with pytest.raises(ValueError, match="twice"):
+        parse_camera_list("image_00,image_00")
+    with pytest.raises(ValueError, match="at least one"):
+        parse_camera_list(" , ")
+
+
+# -- perspective.txt -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def calib(real_dir: Path):
+    return load_calibration(real_dir / "calibration")
+
+
+def _matrices(real_dir: Path, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """P_rect_0k, R_rect_0k (4x4) and cam_to_velo read here by hand from the real files."""
+    values = {}
+    for line in (real_dir / "calibration" / "perspective.txt").read_text().splitlines():
+        key, _, rest = line.partition(":")
+        if "_rect_" in key:
+            values[key.strip()] = np.array([float(x) for x in rest.split()])
+    p_rect = values[f"P_rect_{k:02d}"].reshape(3, 4)
+    r_rect = np.eye(4)
+    r_rect[:3, :3] = values[f"R_rect_{k:02d}"].reshape(3, 3)
+    cam_to_velo = np.eye(4)
+    text = (real_dir / "calibration" / "calib_cam_to_velo.txt").read_text()
+    cam_to_velo[:3] = np.array([float(x) for x in text.split()]).reshape(3, 4)
+    return p_rect, r_rect, cam_to_velo
+
+
+def _readme_projection(real_dir: Path, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) Velodyne points -> image_00 (u, v) and camera z: P_rect_00 @ R_rect_00 @ inv(cam_to_velo)."""
+    p_rect, r_rect, cam_to_velo = _matrices(real_dir, 0)
+    homog = np.concatenate([xyz, np.ones((xyz.shape[0], 1))], axis=1)
+    cam = homog @ (r_rect @ np.linalg.inv(cam_to_velo)).T
+    pix = cam @ p_rect.T
+    return pix[:, :2] / pix[:, 2:3], cam[:, 2]
+
+
+def test_perspective_txt_is_parsed(real_dir: Path, calib, tmp_path: Path) -> None:
+    for k in (0, 1):
+        p_rect, r_rect, _ = _matrices(real_dir, k)
+        intr = calib.perspective[k]
+        assert (intr.width, intr.height) == (1408, 376)
+        np.testing.assert_array_equal(intr.projection, p_rect)
+        np.testing.assert_array_equal(intr.rect, r_rect[:3, :3])
+    broken = tmp_path / "perspective.txt"
+    text = (real_dir / "calibration" / "perspective.txt").read_text()
+    broken.write_text("\n".join(l for l in text.splitlines() if not l.startswith("P_rect_01")))
+    with pytest.raises(CalibrationError, match=r"perspective.txt: missing key 'P_rect_01'"):
+        read_pinhole_cameras(broken)
+
+
+def test_pinhole_projects_as_the_readme_formula(real_dir: Path, calib) -> None:
+    (cam,) = rig_cameras(calib, ["image_00"])
+    points = np.fromfile(real_dir / "samples" / "velodyne_0000003000.bin", np.float32).reshape(
+        -1, 4
+    )
+    xyz = points[:, :3].astype(np.float64)
+    uv, valid = cam.project_velo(xyz)
+    ref_uv, z = _readme_projection(real_dir, xyz)
+    front = z > 0
+    np.testing.assert_allclose(uv[front], ref_uv[front], atol=1e-9)
+    inside = front & in_image(ref_uv, 1408, 376)
+    np.testing.assert_array_equal(valid, inside)
+    assert 27_000 < valid.sum() < 28_500  # README: about 27,700 points land in the image
+    # unproject inverts project on the image.
+    rays, ok = cam.model.unproject(uv[valid])
+    assert ok.all()
+    back, _ = cam.model.project(rays * 7.0)
+    np.testing.assert_allclose(back, uv[valid], atol=1e-9)
+
+
+# -- the real pair through `mf360 convert --cameras image_00` --------------------------------------
+
+
+@pytest.fixture(scope="module")
+def real_tree(real_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_real_tree(real_dir, tmp_path_factory.mktemp("real") / "kitti360")
+
+
+def _convert(root: Path, out: Path, mode: str, width: int = 1024) -> tuple[dict, pq.Table]:
+    from mf360.shards.convert import ConvertConfig, run_conversion
+
+    config = ConvertConfig(
+        root=root,
+        out_dir=out,
+        width=width,
+        cameras=("image_00",),
+        camera_mode=mode,
+        split="sequences",
+        train_sequences=(SEQUENCE,),
+        workers=1,
+    )
+    manifest = run_conversion(config).manifest
+    return manifest, pq.read_table(out / manifest["splits"]["train"]["shards"][0]["file"])
+
+
+def _bilinear(image: np.ndarray, u: float, v: float) -> np.ndarray:
+    """The four-neighbour bilinear colour at (u, v) of a float64 image, neighbours clamped to it."""
+    h, w = image.shape[:2]
+    x0, y0 = math.floor(u), math.floor(v)
+    fx, fy = u - x0, v - y0
+    xs = [min(max(x, 0), w - 1) for x in (x0, x0 + 1)]
+    ys = [min(max(y, 0), h - 1) for y in (y0, y0 + 1)]
+    img = image
+    return (
+        img[ys[0], xs[0]] * (1 - fx) * (1 - fy)
+        + img[ys[0], xs[1]] * fx * (1 - fy)
+        + img[ys[1], xs[0]] * (1 - fx) * fy
+        + img[ys[1], xs[1]] * fx * fy
+    )
+
+
+def test_real_pair_panorama_samples_each_pixels_own_point(
+    real_dir: Path, real_tree: Path, tmp_path: Path
+) -> None:
+    manifest, table = _convert(real_tree, tmp_path / "pano", "panorama")
+    specs = read_specs(table.schema)
+    camera = column_to_numpy(table["camera"], specs["camera"])[0]
+    camera_valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[0].astype(bool)
+    assert json.loads(table["image_files"][0].as_py()) == {
+        "image_00": f"data_2d_raw/{SEQUENCE}/image_00/data_rect/{FRAME:010d}.png"
+    }
+    points = np.fromfile(real_dir / "samples" / "velodyne_0000003000.bin", np.float32).reshape(
+        -1, 4
+    )
+    pano = SphericalProjection(width=1024).project(points)
+    image = cv2.imread(str(real_dir / "samples" / "image_00_0000003000.png"))[:, :, ::-1]
+    image = image.astype(np.float64)
+    rows, cols = np.nonzero(pano.valid)
+    winners = points[pano.index[rows, cols], :3].astype(np.float64)
+    uv, z = _readme_projection(real_dir, winners)
+    seen = (z > 0) & in_image(uv, 1408, 376)
+    # A pixel with a point is valid exactly where its own point projects into the image.
+    np.testing.assert_array_equal(camera_valid[rows, cols], seen)
+    assert seen.sum() > 10_000
+    for i in np.flatnonzero(seen):
+        want = _bilinear(image, uv[i, 0], uv[i, 1])
+        got = camera[rows[i], cols[i]].astype(np.float64)
+        assert np.all(np.abs(got - want) <= 0.5 + 1e-6), (rows[i], cols[i], got, want)
+    assert np.all(camera[~camera_valid] == 0)
+    # An empty pixel is looked up along its centre ray at the assumed depth (10 m).
+    er, ec = np.nonzero(~pano.valid)
+    yaw = ((ec + 0.5) / 1024 * 2 - 1) * math.pi
+    pitch = np.radians(FOV_DOWN + (1 - (er + 0.5) / 64) * (FOV_UP - FOV_DOWN))
+    ray = np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1)
+    uv_e, z_e = _readme_projection(real_dir, ray * 10.0)
+    seen_e = (z_e > 0) & in_image(uv_e, 1408, 376)
+    np.testing.assert_array_equal(camera_valid[er, ec], seen_e)
+    for i in np.flatnonzero(seen_e)[::7]:
+        want = _bilinear(image, uv_e[i, 0], uv_e[i, 1])
+        assert np.all(np.abs(camera[er[i], ec[i]] - want) <= 0.5 + 1e-6)
+    # The forward camera covers part of the circle, around the forward column W/2: recorded.
+    info = manifest["cameras"]
+    assert info["names"] == ["image_00"] and info["panorama_lookup"] == "points"
+    ((start, stop),) = info["panorama_columns_seen"]
+    assert start < 512 < stop and 0.2 < info["panorama_column_fraction_seen"] < 0.35
+    assert not camera_valid[:, :start].any() and not camera_valid[:, stop + 8 :].any()
+
+
+def test_real_pair_crop_box_is_the_band_of_the_pinhole(real_dir: Path, calib, real_tree, tmp_path):
+    """Every image pixel whose ray (10 m from the camera) lies in the vertical FOV, seen from the
+    LiDAR, is in the box, which is tight; the box is recomputed here from the raw matrices."""
+    p_rect, r_rect, cam_to_velo = _matrices(real_dir, 0)
+    rows, cols = np.mgrid[0:376, 0:1408]
+    pix = np.stack([cols.ravel(), rows.ravel(), np.ones(cols.size)], axis=1)
+    rays = pix @ np.linalg.inv(p_rect[:, :3]).T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    cam = np.concatenate([rays * 10.0, np.ones((rays.shape[0], 1))], axis=1)
+    velo = cam @ (cam_to_velo @ r_rect.T).T  # rectified camera -> Velodyne: inv(R_rect @ inv(c2v))
+    pitch = np.degrees(np.arcsin(velo[:, 2] / np.linalg.norm(velo[:, :3], axis=1)))
+    band = ((pitch >= FOV_DOWN) & (pitch <= FOV_UP)).reshape(376, 1408)
+    r = np.flatnonzero(band.any(axis=1))
+    c = np.flatnonzero(band.any(axis=0))
+    (rig,) = rig_cameras(calib, ["image_00"])
+    box = band_box(rig, FOV_UP, FOV_DOWN, 10.0)
+    assert (box.row0, box.row1, box.col0, box.col1) == (r[0], r[-1] + 1, c[0], c[-1] + 1)
+    assert 100 < box.row0 < 200 and box.row1 == 376  # the upper image is above the LiDAR FOV
+    # The converted crop is that box resized (INTER_AREA) to the camera tensor.
+    _, table = _convert(real_tree, tmp_path / "crop", "crop", width=512)
+    camera = column_to_numpy(table["camera"], read_specs(table.schema)["camera"])[0]
+    image = cv2.imread(str(real_dir / "samples" / "image_00_0000003000.png"))[:, :, ::-1]
+    want = cv2.resize(
+        np.ascontiguousarray(image[box.row0 : box.row1, box.col0 : box.col1]),
+        (512, 64),
+        interpolation=cv2.INTER_AREA,
+    )
+    np.testing.assert_array_equal(camera, want)
+
+
+def test_two_perspective_cameras_side_by_side(calib) -> None:
+    plan = build_matcher("crop", rig_cameras(calib, ["image_00", "image_01"]), 32, 256, 3.0, -25.0)
+    assert isinstance(plan, CropPlan) and plan.valid.all()
+    left = np.zeros((376, 1408, 3), np.uint8)
+    out, _ = plan.apply(left, left + 200)
+    assert np.all(out[:, :128] == 0) and np.all(out[:, 128:] == 200)
+
+
+# -- how to add a camera (docs/architecture.md), done in the test --------------------------------------
+
+
+@dataclass(frozen=True)
+class OrthoToy:
+    """A toy camera model: orthographic, 1 px = 0.1 m, 40 x 30 pixels, centre (19.5, 14.5)."""
+
+    width: int = 40
+    height: int = 30
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(points_cam, dtype=np.float64)
+        uv = np.stack([p[:, 0] * 10 + 19.5, p[:, 1] * 10 + 14.5], axis=1)
+        front = p[:, 2] > 0
+        uv[~front] = np.nan
+        return uv, front & in_image(uv, self.width, self.height)
+
+    def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError("an orthographic camera has no rays through one centre")
+
+
+def test_recipe_add_a_camera(calib) -> None:
+    # 1. the model (above); 2. a spec that places it (here: 5 m ahead of the LiDAR, looking forward,
+    # camera x = -velo y, y = -velo z, z = velo x); 3. register it. Modes and overlay need nothing else.
+    velo_to_cam = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, -5.0], [0, 0, 0, 1]], float)
+    spec = CameraSpec(
+        name="toy_ortho",
+        kind="orthographic",
+        folder="data_rgb",
+        build=lambda _calib: RigCamera(7, "toy_ortho", OrthoToy(), velo_to_cam),
+        doc="test camera",
+    )
+    register_camera(spec)
+    try:
+        assert camera_spec("toy_ortho") is spec
+        assert parse_camera_list("toy_ortho") == ("toy_ortho",)
+        rig = rig_cameras(calib, ["toy_ortho"])
+        remap = PanoramaRemap.build(rig, 8, 64, 3.0, -25.0, assumed_depth_m=10.0)
+        assert set(np.unique(remap.camera)) <= {-1, 7}
+        # The image holds its own pixel coordinates: the remap reads back where the toy model says.
+        rows, cols = np.mgrid[0:30, 0:40].astype(np.float32)
+        image = np.stack([cols, rows, np.zeros_like(rows)], axis=-1)
+        out, valid = remap.apply(image)
+        assert valid.any() and not valid[:, :16].any()  # nothing behind
+        ray = remap.rays[valid] * 10.0
+        np.testing.assert_allclose(out[valid][:, 0], -ray[:, 1] * 10 + 19.5, atol=0.05)
+        np.testing.assert_allclose(out[valid][:, 1], -ray[:, 2] * 10 + 14.5, atol=0.05)
+        with pytest.raises(ValueError, match="already registered"):
+            register_camera(spec)
+    finally:
+        unregister_camera("toy_ortho")
+    assert "toy_ortho" not in CAMERAS
