@@ -122,7 +122,7 @@ def test_perspective_txt_is_parsed(real_dir: Path, calib, tmp_path: Path) -> Non
         np.testing.assert_array_equal(intr.rect, r_rect[:3, :3])
     broken = tmp_path / "perspective.txt"
     text = (real_dir / "calibration" / "perspective.txt").read_text()
-    broken.write_text("\n".join(l for l in text.splitlines() if not l.startswith("P_rect_01")))
+    broken.write_text("\n".join(x for x in text.splitlines() if not x.startswith("P_rect_01")))
     with pytest.raises(CalibrationError, match=r"perspective.txt: missing key 'P_rect_01'"):
         read_pinhole_cameras(broken)
 
