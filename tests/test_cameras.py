@@ -325,3 +325,40 @@ def test_recipe_add_a_camera(calib) -> None:
     finally:
         unregister_camera("toy_ortho")
     assert "toy_ortho" not in CAMERAS
+
+
+# -- the synthetic world's perspective cameras ---------------------------------------------------------
+
+
+def test_synthetic_perspective_cameras_see_the_scan_where_the_registry_projects_it(
+    tmp_path: Path,
+) -> None:
+    """Scan points projected by the registry's image_00 / image_01 (from the world's own
+    perspective.txt) land on pixels whose rendered depth is the point's distance to the camera."""
+    from mf360.synthetic import perspective
+    from mf360.synthetic.world import SynthConfig, generate_world, sequence_scene, sequence_timing
+
+    config = SynthConfig(sequences=1, frames=1, image_size=700, perspective=True, workers=1)
+    root = generate_world(tmp_path / "world", config).root
+    seq = "2013_05_28_drive_0000_sync"
+    calib = load_calibration(root / "calibration")
+    scan = root / "data_3d_raw" / seq / "velodyne_points" / "data" / "0000000000.bin"
+    xyz = np.fromfile(scan, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+    scene = sequence_scene(0, 0, 1)
+    timing = sequence_timing(0, 0, 1)
+    for cam in rig_cameras(calib, ["image_00", "image_01"]):
+        png = cv2.imread(str(perspective.image_path(root, seq, cam.id, 0)))
+        assert png.shape == (188, 704, 3) == (*cam.image_size, 3)
+        t_s = timing.scene_time_s(perspective.camera_ns(timing.velodyne_ns, cam.id)[0])
+        depth = perspective.render_perspective(
+            scene, cam.id, 700, t_s, np.random.default_rng(0)
+        ).depth_m
+        uv, valid = cam.project_velo(xyz)
+        col, row = np.floor(uv[valid] + 0.5).astype(int).T
+        centre = cam.to_velo(np.zeros((1, 3)))[0]
+        want = np.linalg.norm(xyz[valid] - centre, axis=1)
+        got = depth[row, col]
+        rel = np.abs(got - want) / want
+        assert valid.sum() > 5_000
+        # Edges of objects and the half-pixel rounding make a few disagree.
+        assert np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.9, cam.name

@@ -39,6 +39,11 @@ import click
     show_default="all cores",
     help="Parallel worker processes; the output does not depend on it.",
 )
+@click.option(
+    "--perspective",
+    is_flag=True,
+    help="Also render the forward perspective cameras image_00 / image_01 (rectified pinholes).",
+)
 @click.option("--overwrite", is_flag=True, help="Replace a synthetic world already in ROOT.")
 @click.option(
     "--resume",
@@ -54,6 +59,7 @@ def command(
     test_sequences: int | None,
     debug: bool,
     workers: int,
+    perspective: bool,
     overwrite: bool,
     resume: bool,
 ) -> None:
@@ -68,6 +74,7 @@ def command(
       mf360 synth world/
       mf360 synth world/ --sequences 3 --frames 60 --image-size 700
       mf360 synth /tmp/tiny --sequences 1 --frames 2 --image-size 350 --debug
+      mf360 synth world/ --perspective     # + image_00 / image_01 for convert --cameras image_00
     """
     from tqdm import tqdm
 
@@ -83,6 +90,7 @@ def command(
         test_sequences=test_sequences,
         debug=debug,
         workers=workers,
+        perspective=perspective,
     )
     bar: tqdm | None = None
 

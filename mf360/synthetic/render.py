@@ -8,6 +8,7 @@ import numpy as np
 
 from mf360.synthetic.camera import (
     EGO_RGB,
+    FisheyeView,
     ego_body_mesh,
     fisheye_view,
     lambert,
@@ -94,7 +95,14 @@ def render_fisheye(
     threads: int = 1,
 ) -> FisheyeImage:
     """Fish-eye camera `camera` (2 or 3) at scene time `t_s`, `image_size` x `image_size` pixels."""
-    view = fisheye_view(camera, image_size)
+    return render_view(scene, fisheye_view(camera, image_size), t_s, rng, threads)
+
+
+def render_view(
+    scene: Scene, view: FisheyeView, t_s: float, rng: np.random.Generator, threads: int = 1
+) -> FisheyeImage:
+    """The image of a camera's pixel rays (`view`, fish-eye or perspective) at scene time `t_s`."""
+    camera = view.camera
     street_from_cam = scene.ego.street_from_cam(camera, t_s)
     rot, origin = street_from_cam[:3, :3], street_from_cam[:3, 3]
     sun = scene.sun_direction

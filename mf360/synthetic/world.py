@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mf360._io import write_bytes_atomic, write_text_atomic
-from mf360.kitti360.calibration import format_matrix_line
+from mf360.kitti360.calibration import PERSPECTIVE_CAMERAS, format_matrix_line
 from mf360.kitti360.layout import (
     TEST_SEQUENCES,
     TRAIN_SEQUENCES,
@@ -37,7 +37,7 @@ from mf360.kitti360.layout import (
     parse_timestamp_ns,
     sequence_name,
 )
-from mf360.synthetic import rig
+from mf360.synthetic import perspective, rig
 from mf360.synthetic.scene import Scene, build_scene
 
 GENERATOR_VERSION = 1
@@ -70,6 +70,8 @@ class SynthConfig:
         test_sequences: how many of the sequences are KITTI-360 test sequences (0008, 0018); None:
             one when `sequences >= 2`, else none.
         debug: also write per-point / per-pixel surface ids and depth under ROOT/debug/.
+        perspective: also render the forward perspective cameras image_00 / image_01
+            (rectified pinholes, `mf360.synthetic.perspective`).
         workers: processes rendering frames; 0 = one per CPU core.
     """
 
@@ -80,6 +82,7 @@ class SynthConfig:
     test_sequences: int | None = None
     debug: bool = False
     workers: int = 0
+    perspective: bool = False
 
     def n_test(self) -> int:
         """The number of test sequences."""
@@ -228,6 +231,12 @@ def render_frame_files(root: Path, config: SynthConfig, sequence: int, frame: in
         if config.debug:
             write_bytes_atomic(paths[f"debug_0{k}"], _npy_bytes(image.surface))
             write_bytes_atomic(paths[f"depth_0{k}"], _npy_bytes(image.depth_m))
+    if config.perspective:
+        for k in PERSPECTIVE_CAMERAS:
+            t_s = timing.scene_time_s(perspective.camera_ns(timing.velodyne_ns, k)[frame])
+            image = perspective.render_perspective(scene, k, config.image_size, t_s, rng)
+            path = perspective.image_path(root, name, frame=frame, k=k)
+            write_bytes_atomic(path, encode_png(image.rgb))
     return int(scan.points.shape[0])
 
 
@@ -240,6 +249,11 @@ def _finished_frame_points(
     if config.debug:
         names += ["debug_scan", "debug_02", "debug_03", "depth_02", "depth_03"]
     if not all(paths[name].is_file() for name in names):
+        return None
+    name = sequence_name(sequence)
+    if config.perspective and not all(
+        perspective.image_path(root, name, k, frame).is_file() for k in PERSPECTIVE_CAMERAS
+    ):
         return None
     return paths["scan"].stat().st_size // 16
 
@@ -374,6 +388,9 @@ def generate_world(
     _write_marker(root, config, numbers, complete=False)
     for name, text in rig.calibration_texts(config.image_size).items():
         write_text_atomic(root / "calibration" / name, text)
+    if config.perspective:
+        text = perspective.perspective_text(config.image_size)
+        write_text_atomic(root / "calibration" / "perspective.txt", text)
     for number in numbers:
         name = sequence_name(number)
         timing = sequence_timing(config.seed, number, config.frames)
@@ -387,6 +404,11 @@ def generate_world(
             write_text_atomic(
                 root / "data_2d_raw" / name / f"image_0{k}" / "timestamps.txt",
                 timestamps_text(timing.camera_ns[k]),
+            )
+        for k in PERSPECTIVE_CAMERAS if config.perspective else ():
+            write_text_atomic(
+                root / "data_2d_raw" / name / f"image_{k:02d}" / "timestamps.txt",
+                timestamps_text(perspective.camera_ns(timing.velodyne_ns, k)),
             )
         if config.debug:
             kinds = {str(i): kind for i, kind in enumerate(scene.surface_kinds)}
