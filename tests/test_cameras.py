@@ -362,3 +362,58 @@ def test_synthetic_perspective_cameras_see_the_scan_where_the_registry_projects_
         assert valid.sum() > 5_000
         # Edges of objects and the half-pixel rounding make a few disagree.
         assert np.median(rel) < 0.01 and np.mean(rel < 0.05) > 0.9, cam.name
+
+
+# -- tools/real_pairs.py end to end on the shared pair -------------------------------------------------
+
+
+def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
+    """Two frame ids (both the shared pair): train on the first, hold out the last, evaluate both
+    models; the camera-column restriction partitions the scored pixels."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import real_pairs
+
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.normalize import NormStats
+    from mf360.train.evaluate import camera_columns, evaluate_batches, load_model
+
+    root = build_real_tree(real_dir, tmp_path / "kitti360", frames=(FRAME, FRAME + 1))
+    out = tmp_path / "out"
+    argv = [str(root), str(out), "--test-frames=1", "--epochs=1", "--max-steps=1"]
+    argv += ["--batch-size=1", "--width=256", "--height=32", "--workers=1", "--mask-seeds=0"]
+    argv += ["--device=cpu", "--threads=1"]
+    assert real_pairs.main(argv) == 0
+    train = json.loads((out / "shards-train" / "manifest.json").read_text())
+    test = json.loads((out / "shards-test" / "manifest.json").read_text())
+    assert train["splits"]["train"]["frames"] == 1 and test["splits"]["test"]["frames"] == 1
+    held_out = pq.read_table(out / "shards-test" / test["splits"]["test"]["shards"][0]["file"])
+    assert held_out["frame"].to_pylist() == [FRAME + 1]
+    report = (out / "report.md").read_text()
+    assert "lidar_only" in report and "camera_columns" in report and "SMOKE" not in report
+    for scope in ("panorama", "camera_columns"):
+        results = json.loads((out / f"eval-{scope}" / "eval.json").read_text())
+        assert {"camera", "lidar_only"} <= set(results["results"]["test"])
+
+    # The restriction: all columns = none; columns C and not-C split the scored pixels and errors.
+    model, state = load_model(out / "run-fusion" / "checkpoint.pt", torch.device("cpu"))
+    stats = NormStats.from_dict(state["stats"])
+    cols = camera_columns(test)
+    assert 0 < cols.sum() < 256
+
+    def sums(columns):
+        batches = ShardDataset(out / "shards-test", "test", 1, drop_last=False)
+        s = evaluate_batches(
+            model, batches, stats, torch.device("cpu"), inputs=("camera",), score_columns=columns
+        )
+        return s.sums["camera"]
+
+    full, everything = sums(None), sums(torch.ones(256, dtype=torch.bool))
+    inside, outside = sums(cols), sums(~cols)
+    assert full["pixels"] == everything["pixels"] and full["abs_range"] == everything["abs_range"]
+    assert 0 < inside["pixels"] < full["pixels"]
+    assert inside["pixels"] + outside["pixels"] == full["pixels"]
+    assert inside["abs_range"] + outside["abs_range"] == pytest.approx(full["abs_range"], rel=1e-9)

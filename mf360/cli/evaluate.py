@@ -134,6 +134,12 @@ def report_text(report: Any) -> str:
     default=None,
     help="Where eval.csv / eval.json go. Default: the checkpoint's folder.",
 )
+@click.option(
+    "--camera-columns-only",
+    is_flag=True,
+    help="Score only the panorama columns the cameras see (a forward camera's sector, from the "
+    "manifest); the authors' patch-matrix MS-SSIM stays on whole patches.",
+)
 @click.option("--threads", type=int, default=None, help="torch CPU threads.")
 def command(
     checkpoint: Path,
@@ -146,6 +152,7 @@ def command(
     device: str,
     chamfer: bool,
     out_dir: Path | None,
+    camera_columns_only: bool,
     threads: int | None,
 ) -> None:
     """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR beside controls and baselines.
@@ -205,6 +212,7 @@ def command(
             device=dev,
             chamfer=chamfer,
             on_batch=on_batch,
+            camera_columns_only=camera_columns_only,
         )
     except (CheckpointError, ManifestError, DataError, ValueError) as err:
         bar.close()

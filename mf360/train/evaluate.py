@@ -378,6 +378,7 @@ def evaluate_batches(
     sums: EvalSums | None = None,
     lidar_only: torch.nn.Module | None = None,
     num_patches: int | None = None,
+    score_columns: Tensor | None = None,
 ) -> EvalSums:
     """Score `inputs` (names of `INPUTS`) on `batches` from a `ShardDataset`, all on the same masks.
 
@@ -393,6 +394,8 @@ def evaluate_batches(
         sums: accumulate into these (e.g. over several loaders).
         lidar_only: the LiDAR-only model for input `lidar_only`.
         num_patches: L, when no model is given (baselines only).
+        score_columns: (W,) bool; score only pixels of these panorama columns (the model still
+            sees the whole panorama). The authors' patch-matrix MS-SSIM stays on whole patches.
     """
     inputs = tuple(inputs)
     unknown = [n for n in inputs if n not in INPUTS]
@@ -448,11 +451,15 @@ def evaluate_batches(
                     elif not torch.equal(out.mask, mask):
                         raise RuntimeError(f"input {name} got another mask")  # cannot happen
                 s = sums.sums[name]
+                scored_valid, scored_masked = valid, masked
+                if score_columns is not None:
+                    cols = score_columns.to(device)[None, None, None, :]
+                    scored_valid, scored_masked = valid & cols, masked & cols
                 if out is not None:
                     s["loss"] += float(out.loss) * lidar.shape[0]
                     s["loss_frames"] += lidar.shape[0]
                 score_reconstruction(
-                    s, recon, lidar, lidar_phys, valid, masked, mask, noise, stats,
+                    s, recon, lidar, lidar_phys, scored_valid, scored_masked, mask, noise, stats,
                     cfg.patch_size, unprojection,
                 )  # fmt: skip
     finally:
@@ -700,6 +707,7 @@ def evaluate_checkpoint(
     chamfer: bool = True,
     amp: bool = True,
     on_batch: Any = None,
+    camera_columns_only: bool = False,
 ) -> EvalReport:
     """Every input of `INPUTS` (that applies) and every metric, per split and mask seed.
 
@@ -714,6 +722,8 @@ def evaluate_checkpoint(
         lidar_only: a LiDAR-only checkpoint to score as input `lidar_only` (same masks).
         chamfer: also compute the Chamfer distance (needs elevation rows and the FOV in the manifest).
         on_batch: optional callable(split, frames) for progress reporting.
+        camera_columns_only: score only the panorama columns the cameras see (the manifest's
+            `cameras.panorama_columns_seen`, e.g. a forward perspective camera's sector).
     """
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.manifest import read_manifest
@@ -756,6 +766,7 @@ def evaluate_checkpoint(
             if entry.get("shards") and sum(e["rows"] for e in entry["shards"])
         ]
     unprojection = Unprojection.from_manifest(manifest) if chamfer else None
+    score_columns = camera_columns(manifest, shards_dir) if camera_columns_only else None
     per_seed: dict[str, dict[str, dict[str, list[float]]]] = {}
     offsets = {}
     root = Path(shards_dir)
@@ -785,6 +796,7 @@ def evaluate_checkpoint(
                 unprojection=unprojection,
                 amp=amp,
                 lidar_only=other,
+                score_columns=score_columns,
             ).summary()
             for name in split_inputs:
                 for metric, values in per_seed[split][name].items():
@@ -801,6 +813,21 @@ def evaluate_checkpoint(
         None if other_path is None else str(other_path),
         offsets,
     )
+
+
+def camera_columns(manifest: dict[str, Any], shards_dir: str | Path = "") -> Tensor:
+    """(W,) bool panorama columns seen by the conversion's cameras (`cameras.panorama_columns_seen`)."""
+    cameras = manifest.get("cameras")
+    if not cameras or "panorama_columns_seen" not in cameras:
+        raise ValueError(
+            f"{shards_dir}: the manifest records no camera coverage (converted by an older mf360); "
+            "convert again to use --camera-columns-only"
+        )
+    width = int(manifest["tensors"]["range_m"]["shape"][1])
+    columns = torch.zeros(width, dtype=torch.bool)
+    for start, stop in cameras["panorama_columns_seen"]:
+        columns[start:stop] = True
+    return columns
 
 
 def _tap(batches: Iterable[dict[str, Any]], fn: Any) -> Iterator[dict[str, Any]]:
