@@ -417,3 +417,26 @@ def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
     assert 0 < inside["pixels"] < full["pixels"]
     assert inside["pixels"] + outside["pixels"] == full["pixels"]
     assert inside["abs_range"] + outside["abs_range"] == pytest.approx(full["abs_range"], rel=1e-9)
+
+
+def test_convert_cli_reports_camera_problems(real_dir: Path, tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+
+    root = build_real_tree(real_dir, tmp_path / "kitti360")
+    runner = CliRunner()
+    result = runner.invoke(
+        main, ["convert", str(root), str(tmp_path / "a"), "--cameras", "image_7"]
+    )
+    assert result.exit_code == 2 and "unknown camera 'image_7'" in result.output
+    # The tree has image_00 frames only: the default fish-eyes find nothing to pair.
+    result = runner.invoke(main, ["convert", str(root), str(tmp_path / "b"), "--workers", "1"])
+    assert result.exit_code == 1 and "no convertible frames" in result.output
+    (root / "calibration" / "perspective.txt").unlink()
+    args = ["convert", str(root), str(tmp_path / "c"), "--cameras", "image_00", "--workers", "1"]
+    args += ["--split", "sequences", "--train", "0"]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 1
+    assert "perspective.txt: not found, needed for camera image_00" in result.output
+    assert "Traceback" not in result.output
