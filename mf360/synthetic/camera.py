@@ -110,25 +110,44 @@ def fisheye_view(camera: int, image_size: int) -> FisheyeView:
     rays, valid = mei.unproject(uv)
     pixel = np.flatnonzero(valid)
     rays = rays[pixel]
-    cam_to_velo = rig.cam_to_velo(camera)
-    dirs_velo = rotate(cam_to_velo[:3, :3], rays)
-    ego_t, ego_n = ego_body_hits(cam_to_velo[:3, 3], dirs_velo)
-    on_ego = np.isfinite(ego_t)
     off_axis = np.arccos(np.clip(rays[:, 2], -1.0, 1.0))
     vignette = 1.0 - 0.35 * (off_axis / np.radians(mei.max_angle_deg)) ** 4
+    return camera_view(camera, intr.width, intr.height, pixel, rays, vignette, noise_seed=camera)
+
+
+def camera_view(
+    camera: int,
+    width: int,
+    height: int,
+    pixel: np.ndarray,
+    rays_cam: np.ndarray,
+    vignette: np.ndarray,
+    noise_seed: int,
+) -> FisheyeView:
+    """The view of camera k's pixel rays (any model): ego-body hits, vignette and noise bank.
+
+    Args:
+        camera: k of `image_0k` (its pose is `rig.cam_to_velo(k)`).
+        pixel, rays_cam: (P,) flat pixel indices and (P, 3) unit rays in the camera frame.
+        vignette: (P,) brightness factor; noise_seed: seed of the fixed noise bank.
+    """
+    cam_to_velo = rig.cam_to_velo(camera)
+    dirs_velo = rotate(cam_to_velo[:3, :3], rays_cam)
+    ego_t, ego_n = ego_body_hits(cam_to_velo[:3, 3], dirs_velo)
+    on_ego = np.isfinite(ego_t)
     return FisheyeView(
         camera=camera,
-        width=intr.width,
-        height=intr.height,
+        width=width,
+        height=height,
         pixel=pixel,
-        rays_cam=rays,
+        rays_cam=rays_cam,
         world=np.flatnonzero(~on_ego),
         ego_index=np.flatnonzero(on_ego),
         ego_t_m=ego_t[on_ego],
         ego_normal_velo=ego_n[on_ego],
         ego_albedo=ego_albedo(cam_to_velo[:3, 3] + dirs_velo[on_ego] * ego_t[on_ego, None]),
         vignette=vignette,
-        noise=np.random.default_rng(camera).standard_normal(
+        noise=np.random.default_rng(noise_seed).standard_normal(
             (pixel.shape[0] + _NOISE_SLACK, 3), dtype=np.float32
         )
         * np.float32(PIXEL_NOISE),

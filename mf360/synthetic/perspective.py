@@ -20,14 +20,7 @@ import numpy as np
 from mf360.cameras.pinhole import PinholeCamera
 from mf360.kitti360.calibration import PERSPECTIVE_CAMERAS, PinholeIntrinsics
 from mf360.synthetic import rig
-from mf360.synthetic.camera import (
-    _NOISE_SLACK,
-    PIXEL_NOISE,
-    FisheyeView,
-    ego_albedo,
-    ego_body_hits,
-)
-from mf360.synthetic.mesh import rotate
+from mf360.synthetic.camera import FisheyeView, camera_view
 
 if TYPE_CHECKING:
     from mf360.synthetic.render import FisheyeImage
@@ -79,30 +72,10 @@ def perspective_view(k: int, image_size: int) -> FisheyeView:
     uv = np.stack([cols.ravel(), rows.ravel()], axis=1).astype(np.float64)
     rays_rect, _ = model.unproject(uv)
     rays = rays_rect @ intr.rect  # rectified -> unrectified camera frame: R_rect^T r
-    pixel = np.arange(uv.shape[0])
-    cam_to_velo = rig.cam_to_velo(k)
-    dirs_velo = rotate(cam_to_velo[:3, :3], rays)
-    ego_t, ego_n = ego_body_hits(cam_to_velo[:3, 3], dirs_velo)
-    on_ego = np.isfinite(ego_t)
     # A mild lens fall-off towards the corners (cos^4 of the off-axis angle, softened).
     vignette = 1.0 - 0.3 * (1.0 - rays_rect[:, 2] ** 4)
-    return FisheyeView(
-        camera=k,
-        width=intr.width,
-        height=intr.height,
-        pixel=pixel,
-        rays_cam=rays,
-        world=np.flatnonzero(~on_ego),
-        ego_index=np.flatnonzero(on_ego),
-        ego_t_m=ego_t[on_ego],
-        ego_normal_velo=ego_n[on_ego],
-        ego_albedo=ego_albedo(cam_to_velo[:3, 3] + dirs_velo[on_ego] * ego_t[on_ego, None]),
-        vignette=vignette,
-        noise=np.random.default_rng(10 + k).standard_normal(
-            (pixel.shape[0] + _NOISE_SLACK, 3), dtype=np.float32
-        )
-        * np.float32(PIXEL_NOISE),
-    )
+    pixel = np.arange(uv.shape[0])
+    return camera_view(k, intr.width, intr.height, pixel, rays, vignette, noise_seed=10 + k)
 
 
 def image_path(root: Path, sequence: str, k: int, frame: int) -> Path:

@@ -288,6 +288,8 @@ class WorldSummary:
 def _marker_config(config: SynthConfig) -> dict[str, object]:
     """The options that decide the bytes (not `workers`)."""
     out = {k: v for k, v in asdict(config).items() if k != "workers"}
+    if not config.perspective:
+        del out["perspective"]  # worlds made before the option existed keep resuming
     out["test_sequences"] = config.n_test()
     return out
 
