@@ -43,3 +43,20 @@ def build_real_tree(real_dir: Path, root: Path, frames: tuple[int, ...] = (FRAME
     )
     (scans / "timestamps.txt").write_text(stamps, encoding="utf-8")
     return root
+
+
+def build_fisheye_tree(real_dir: Path, root: Path) -> Path:
+    """A one-frame tree for the fish-eyes: the real scan, the real image_02 as both fish-eyes.
+
+    (Not a pair of the same moment: the shared fish-eye image is of another one. Enough to pin the
+    bytes of a default conversion.)
+    """
+    for path in sorted((real_dir / "calibration").iterdir()):
+        link(path, root / "calibration" / path.name)
+    scans = root / "data_3d_raw" / SEQUENCE / "velodyne_points"
+    link(real_dir / "samples" / "velodyne_0000003000.bin", scans / "data" / "0000000000.bin")
+    (scans / "timestamps.txt").write_text("2013-05-28 10:00:00.000000000\n", encoding="utf-8")
+    for cam in ("image_02", "image_03"):
+        image = root / "data_2d_raw" / SEQUENCE / cam / "data_rgb" / "0000000000.png"
+        link(real_dir / "samples" / "fisheye_image_02.png", image)
+    return root

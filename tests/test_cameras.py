@@ -69,6 +69,34 @@ def test_fisheye_matchers_give_the_bytes_of_the_previous_code(tmp_path: Path, si
             assert digest == expected[key], key
 
 
+@pytest.mark.parametrize("mode", ["crop", "panorama"])
+def test_default_fisheye_conversion_gives_the_tensor_bytes_of_the_previous_code(
+    real_dir: Path, tmp_path: Path, mode: str
+) -> None:
+    """tests/data/fisheye_conversion_sha256.json: the tensors of this one-frame conversion (the real
+    scan, the real image_02 as both fish-eyes, default options) made by the code of commit e0e2dfc."""
+    from mf360.shards.convert import ConvertConfig, run_conversion
+    from realpair import build_fisheye_tree
+
+    expected = json.loads((FIXTURE.parent / "fisheye_conversion_sha256.json").read_text())
+    root = build_fisheye_tree(real_dir, tmp_path / "tree")
+    config = ConvertConfig(
+        root=root,
+        out_dir=tmp_path / "out",
+        camera_mode=mode,
+        workers=1,
+        split="sequences",
+        train_sequences=(SEQUENCE,),
+    )
+    manifest = run_conversion(config).manifest
+    table = pq.read_table(tmp_path / "out" / manifest["splits"]["train"]["shards"][0]["file"])
+    for column in ("range_m", "intensity", "height_m", "camera", "camera_valid"):
+        digest = hashlib.sha256(table[column][0].as_py()).hexdigest()
+        assert digest == expected[f"{mode}/{column}"], column
+    assert manifest["cameras"]["names"] == ["image_02", "image_03"]
+    assert manifest["cameras"]["panorama_lookup"] == "assumed_depth"
+
+
 def test_one_camera_list() -> None:
     assert parse_camera_list("image_00, image_01") == ("image_00", "image_01")
     assert [s.kind for s in CAMERAS.values()].count("pinhole") == 2
