@@ -75,8 +75,9 @@ def test_default_fisheye_conversion_gives_the_tensor_bytes_of_the_previous_code(
 ) -> None:
     """tests/data/fisheye_conversion_sha256.json: the tensors of this one-frame conversion (the real
     scan, the real image_02 as both fish-eyes, default options) made by the code of commit e0e2dfc."""
-    from mf360.shards.convert import ConvertConfig, run_conversion
     from realpair import build_fisheye_tree
+
+    from mf360.shards.convert import ConvertConfig, run_conversion
 
     expected = json.loads((FIXTURE.parent / "fisheye_conversion_sha256.json").read_text())
     root = build_fisheye_tree(real_dir, tmp_path / "tree")
