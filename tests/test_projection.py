@@ -8,9 +8,19 @@ import numpy as np
 import pytest
 
 from mf360.kitti360.scan import read_scan
-from mf360.projection import Panorama, SphericalProjection
+from mf360.projection import Panorama, SphericalProjection, spherical
 from mf360.projection.pixels import formula_pixel_ids, pixel_ids
 from mf360.projection.rings import unfold_rings
+
+
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request, monkeypatch) -> str:
+    """Runs a test once with the numpy reference path and once with the numba kernels."""
+    if request.param == "numba" and spherical._compiled_kernels() is None:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(spherical, "BACKEND", request.param)
+    assert spherical.backend_in_use() == request.param
+    return request.param
 
 
 def brute_force(points: np.ndarray, h: int, w: int, fov_up_deg: float, fov_down_deg: float) -> dict:
@@ -116,14 +126,14 @@ def tricky_points(seed: int, n: int = 4000) -> np.ndarray:
         (3, 4, 90.0, -90.0),
     ],
 )
-def test_project_equals_brute_force_on_tricky_points(h, w, fov_up_deg, fov_down_deg):
+def test_project_equals_brute_force_on_tricky_points(h, w, fov_up_deg, fov_down_deg, backend):
     points = tricky_points(seed=h * 1000 + w)
     pano = SphericalProjection(h, w, fov_up_deg, fov_down_deg).project(points)
     assert_matches(pano, points, brute_force(points, h, w, fov_up_deg, fov_down_deg))
     assert pano.row_mode == "elevation" and pano.note == ""
 
 
-def test_fov_edges_and_azimuth_wrap():
+def test_fov_edges_and_azimuth_wrap(backend):
     # pitch == fov_up is inside (row 0); pitch == fov_down is outside (it would be row H).
     level = np.array([[5.0, 0.0, 0.0, 1.0]], np.float32)
     top = SphericalProjection(4, 8, fov_up_deg=0.0, fov_down_deg=-10.0).project(level)
@@ -136,7 +146,7 @@ def test_fov_edges_and_azimuth_wrap():
     assert pano.valid.sum() == 1 and pano.index[2, 0] == 0  # same pixel, same range: lower index
 
 
-def test_columns_look_back_left_forward_right():
+def test_columns_look_back_left_forward_right(backend):
     w = 16
     points = np.array([[-1, 0, 0, 0], [0, 1, 0, 0], [1, 0, 0, 0], [0, -1, 0, 0]], np.float32)
     pano = SphericalProjection(2, w, fov_up_deg=1.0, fov_down_deg=-1.0).project(points)
@@ -144,26 +154,103 @@ def test_columns_look_back_left_forward_right():
     assert cols == {0: 0, 1: w // 4, 2: w // 2, 3: 3 * w // 4}
 
 
-def test_lookup_table_path_equals_float64_formula_near_every_border():
-    """Points within 1e-9 .. 1e-5 rad of every row and column border, at ranges from 1e-30 to 1e30 m."""
-    rng = np.random.default_rng(7)
-    for h, w, up, down in [(64, 2048, 3.0, -25.0), (16, 7, 10.0, -10.0), (32, 4096, 45.0, 0.0)]:
-        n = 200_000
-        fov_up, fov_down = math.radians(up), math.radians(down)
-        yaw = np.pi * (2 * rng.integers(0, w + 1, n) / w - 1)
-        pitch = fov_up - rng.integers(0, h + 1, n) * (fov_up - fov_down) / h
-        yaw += rng.choice([0, 1e-9, -1e-9, 1e-7, -1e-7, 1e-5], n) * rng.random(n)
-        pitch += rng.choice([0, 1e-9, -1e-9, 1e-7, -1e-7, 1e-5], n) * rng.random(n)
-        r = rng.choice([1e-30, 1e-3, 1.0, 50.0, 1e6, 1e30], n)
-        xyz = np.stack(
-            [r * np.cos(pitch) * np.cos(yaw), -r * np.cos(pitch) * np.sin(yaw), r * np.sin(pitch)],
-            1,
-        )
-        xyz = xyz.astype(np.float32)
-        range_m = np.sqrt((xyz.astype(np.float64) ** 2).sum(axis=1)).astype(np.float32)
-        x, y, z = xyz.T
-        fast = pixel_ids(x, y, z, range_m, h, w, fov_up, fov_down)
-        np.testing.assert_array_equal(fast, formula_pixel_ids(x, y, z, h, w, fov_up, fov_down))
+BORDER_CASES = [(64, 2048, 3.0, -25.0), (16, 7, 10.0, -10.0), (32, 4096, 45.0, 0.0)]
+
+
+def near_border_points(h: int, w: int, up: float, down: float, n: int = 200_000) -> np.ndarray:
+    """(n, 4) float32 points within 1e-9 .. 1e-5 rad of every row and column border, at ranges
+    from 1e-30 to 1e30 m; intensity = a distinct value per point."""
+    rng = np.random.default_rng(h * w)
+    fov_up, fov_down = math.radians(up), math.radians(down)
+    yaw = np.pi * (2 * rng.integers(0, w + 1, n) / w - 1)
+    pitch = fov_up - rng.integers(0, h + 1, n) * (fov_up - fov_down) / h
+    yaw += rng.choice([0, 1e-9, -1e-9, 1e-7, -1e-7, 1e-5], n) * rng.random(n)
+    pitch += rng.choice([0, 1e-9, -1e-9, 1e-7, -1e-7, 1e-5], n) * rng.random(n)
+    r = rng.choice([1e-30, 1e-3, 1.0, 50.0, 1e6, 1e30], n) * (1 + rng.random(n))
+    xyz = np.stack(
+        [r * np.cos(pitch) * np.cos(yaw), -r * np.cos(pitch) * np.sin(yaw), r * np.sin(pitch)], 1
+    )
+    return np.concatenate([xyz, np.arange(n)[:, None] / n], axis=1).astype(np.float32)
+
+
+@pytest.mark.parametrize(("h", "w", "up", "down"), BORDER_CASES)
+def test_lookup_table_path_equals_float64_formula_near_every_border(h, w, up, down):
+    fov_up, fov_down = math.radians(up), math.radians(down)
+    x, y, z, _ = near_border_points(h, w, up, down).T
+    range_m = np.sqrt(
+        x.astype(np.float64) ** 2 + y.astype(np.float64) ** 2 + z.astype(np.float64) ** 2
+    )
+    fast = pixel_ids(x, y, z, range_m.astype(np.float32), h, w, fov_up, fov_down)
+    np.testing.assert_array_equal(fast, formula_pixel_ids(x, y, z, h, w, fov_up, fov_down))
+
+
+def formula_winners(points: np.ndarray, h: int, w: int, up: float, down: float) -> np.ndarray:
+    """(H, W) int64 winning point per pixel, -1 empty: pixels from the numpy float64 formula,
+    nearest wins (float32 range), ties to the lower index, by sorting (finite points, r > 0)."""
+    x, y, z = points[:, :3].T
+    pix = formula_pixel_ids(x, y, z, h, w, math.radians(up), math.radians(down))
+    r32 = np.sqrt((points[:, :3].astype(np.float64) ** 2).sum(axis=1)).astype(np.float32)
+    idx = np.arange(points.shape[0])
+    order = np.lexsort((idx, r32, pix))
+    first = order[np.r_[True, np.diff(pix[order]) != 0]]
+    first = first[pix[first] >= 0]
+    out = np.full(h * w, -1, np.int64)
+    out[pix[first]] = first
+    return out.reshape(h, w)
+
+
+@pytest.mark.parametrize(("h", "w", "up", "down"), BORDER_CASES)
+def test_projection_near_every_border_equals_the_formula(h, w, up, down, backend):
+    """The whole projection (numpy tables or numba kernels) on the near-border points."""
+    points = near_border_points(h, w, up, down, n=100_000)
+    pano = SphericalProjection(h, w, up, down).project(points)
+    np.testing.assert_array_equal(pano.index, formula_winners(points, h, w, up, down))
+    x, y, z = points[:, :3].T
+    outside = formula_pixel_ids(x, y, z, h, w, math.radians(up), math.radians(down)) < 0
+    assert pano.num_dropped_fov == int(outside.sum()) > 0
+    np.testing.assert_array_equal(pano.intensity[pano.valid], points[pano.index[pano.valid], 3])
+
+
+def test_numba_and_numpy_paths_agree_on_synthetic_hdl64_scans():
+    """Synthetic HDL-64E scans of a street (the shape of real scans), several sizes and both row modes."""
+    if spherical._compiled_kernels() is None:
+        pytest.skip("numba is not installed")
+    from mf360.synthetic.render import render_scan
+    from mf360.synthetic.scene import build_scene
+
+    scene = build_scene(seed=3, sequence=0, duration_s=2.0)
+    rng = np.random.default_rng(0)
+    for t_s in (0.0, 1.0):
+        points = render_scan(scene, t_s, rng).points
+        for h, w, rows in [(64, 1024, "elevation"), (64, 2048, "elevation"), (64, 1024, "ring")]:
+            panos = {}
+            for name in ("numpy", "numba"):
+                spherical.BACKEND = name
+                try:
+                    panos[name] = SphericalProjection(h, w, rows=rows).project(points)
+                finally:
+                    spherical.BACKEND = "auto"
+            a, b = panos["numpy"], panos["numba"]
+            assert a.row_mode == b.row_mode == rows
+            for field in ("range_m", "intensity", "height_m", "index", "valid"):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+            assert (a.num_dropped_fov, a.num_dropped) == (b.num_dropped_fov, b.num_dropped)
+            if rows == "elevation":
+                np.testing.assert_array_equal(a.index, formula_winners(points, h, w, 3.0, -25.0))
+
+
+def test_backend_falls_back_to_numpy_without_numba(monkeypatch, real_points):
+    monkeypatch.setattr(spherical, "_compiled_kernels", lambda: None)
+    monkeypatch.setattr(spherical, "BACKEND", "auto")
+    assert spherical.backend_in_use() == "numpy"
+    pano = SphericalProjection().project(real_points)
+    np.testing.assert_array_equal(pano.index, formula_winners(real_points, 64, 1024, 3.0, -25.0))
+    monkeypatch.setattr(spherical, "BACKEND", "numba")
+    with pytest.raises(ImportError, match="numba"):
+        SphericalProjection().project(real_points)
+    monkeypatch.setattr(spherical, "BACKEND", "fast")
+    with pytest.raises(ValueError, match="MF360_PROJECTION"):
+        SphericalProjection().project(real_points)
 
 
 @pytest.fixture(scope="module")
@@ -172,13 +259,13 @@ def real_points(real_dir) -> np.ndarray:
 
 
 @pytest.mark.parametrize("w", [1024, 2048])
-def test_project_equals_brute_force_on_real_scan(real_points, w):
+def test_project_equals_brute_force_on_real_scan(real_points, w, backend):
     pano = SphericalProjection(64, w).project(real_points)
     assert_matches(pano, real_points, brute_force(real_points, 64, w, 3.0, -25.0))
     assert pano.num_dropped_fov > 0  # the real scan reaches 5.7 deg, above the 3 deg top edge
 
 
-def test_ring_rows_on_real_scan(real_points):
+def test_ring_rows_on_real_scan(real_points, backend):
     pano = SphericalProjection(rows="ring").project(real_points)
     assert pano.row_mode == "ring" and pano.note == ""
     assert pano.valid.any(axis=1).all()  # every ring fills a row
@@ -291,7 +378,7 @@ def test_unproject_refuses_ring_rows_and_other_sizes(real_points):
         SphericalProjection(64, 2048).unproject(SphericalProjection(64, 1024).project(real_points))
 
 
-def test_empty_and_all_dropped_scans():
+def test_empty_and_all_dropped_scans(backend):
     for rows in ("elevation", "ring"):
         pano = SphericalProjection(8, 16, rows=rows).project(np.zeros((0, 4), np.float32))
         assert pano.valid.shape == (8, 16) and not pano.valid.any() and np.all(pano.index == -1)
@@ -316,7 +403,7 @@ def test_empty_and_all_dropped_scans():
     assert SphericalProjection(8, 16).unproject(pano).shape == (0, 4)
 
 
-def test_float64_input_is_projected_as_float32():
+def test_float64_input_is_projected_as_float32(backend):
     points = tricky_points(seed=5, n=500)
     a = SphericalProjection(8, 16).project(points.astype(np.float64))
     b = SphericalProjection(8, 16).project(points)
@@ -421,7 +508,7 @@ def test_cli_project_reports_bad_scans(tmp_path):
     assert result.exit_code == 2 and "fov_up_deg" in result.output
 
 
-def test_a_point_is_dropped_for_one_reason_only() -> None:
+def test_a_point_is_dropped_for_one_reason_only(backend) -> None:
     # The origin with a NaN intensity is non-finite, not also "at the origin".
     points = np.array(
         [[0, 0, 0, np.nan], [1, 0, 0, 1], [np.nan, 0, 0, 1], [0, 0, 0, 0.5]], np.float32

@@ -8,18 +8,59 @@ nearest point wins a pixel; among equal ranges, the lower point index.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
+import os
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
 
-from mf360.projection.pixels import column_of_yaw, pixel_ids, yaw_rad
+from mf360.projection.pixels import (
+    _LUT_BINS,
+    column_of_yaw,
+    compact_tables,
+    formula_pixel_ids,
+    pixel_ids,
+    yaw_rad,
+)
 from mf360.projection.rings import unfold_rings
 
 RowMode = Literal["elevation", "ring"]
 _EMPTY_KEY = np.iinfo(np.uint64).max
+
+# Which implementation `project` runs: "auto" (numba kernels when numba imports, else numpy),
+# "numpy" (the reference), or "numba" (an ImportError without numba). Read at every call; the
+# environment variable MF360_PROJECTION sets it for a whole run.
+BACKEND: str = os.environ.get("MF360_PROJECTION", "auto")
+
+
+@functools.cache
+def _compiled_kernels() -> ModuleType | None:
+    try:
+        from mf360.projection import _compiled
+    except ImportError:
+        return None
+    return _compiled
+
+
+def _kernels() -> ModuleType | None:
+    """The numba kernels module for the current `BACKEND`, or None for the numpy path."""
+    if BACKEND not in ("auto", "numpy", "numba"):
+        raise ValueError(f"MF360_PROJECTION must be auto, numpy or numba, got {BACKEND!r}")
+    if BACKEND == "numpy":
+        return None
+    kernels = _compiled_kernels()
+    if kernels is None and BACKEND == "numba":
+        raise ImportError("MF360_PROJECTION=numba, but numba cannot be imported")
+    return kernels
+
+
+def backend_in_use() -> str:
+    """ "numba" or "numpy": what `project` runs now."""
+    return "numpy" if _kernels() is None else "numba"
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,6 +152,9 @@ class SphericalProjection:
     def project(self, points: np.ndarray) -> Panorama:
         """Project a scan; the result equals the float64 formula exactly (see `pixels.pixel_ids`).
 
+        Runs the numba kernels of `_compiled` when numba is installed, else numpy (see `BACKEND`);
+        both give the same panorama.
+
         Args:
             points: (N, 4) float32 x, y, z, intensity in the Velodyne frame (other real dtypes are
                 cast to float32 first), in the order the scan stores them (ring mode needs it).
@@ -118,12 +162,16 @@ class SphericalProjection:
             The panorama; `index` maps each pixel back to its point.
         """
         points = _as_points(points)
+        kernels = _kernels()
+        if kernels is not None and self.rows == "elevation":
+            return self._project_compiled(points, kernels)
         n, h, w = points.shape[0], self.height, self.width
         x, y, z, intensity = points.T  # (N,) strided views
         range_m = _range_m(x, y, z)
         if n and range_m.min() > 0 and range_m.max() < np.inf and np.isfinite(intensity).all():
             num_nonfinite = num_origin = 0  # the common case: no copies
             point_index = np.arange(n, dtype=np.uint64)
+            kept = None
         else:  # min() / max() are NaN if any value is
             finite = np.isfinite(range_m) & np.isfinite(intensity)
             num_nonfinite = n - int(np.count_nonzero(finite))
@@ -138,8 +186,20 @@ class SphericalProjection:
             row_mode = "ring" if pix is not None else "elevation"
         if pix is None:
             pix = pixel_ids(x, y, z, range_m, h, w, self.fov_up_rad, self.fov_down_rad)
-        num_fov = int(np.count_nonzero(pix < 0))
+        counts = {
+            "num_points": n,
+            "num_dropped_origin": num_origin,
+            "num_dropped_nonfinite": num_nonfinite,
+            "row_mode": row_mode,
+            "note": note,
+        }
+        if kernels is not None:  # ring rows: the compiled nearest-wins and tail
+            best_r = np.full(h * w, np.inf, np.float32)
+            best_i = np.full(h * w, -1, np.int32)
+            num_fov = kernels.scatter(pix, range_m, point_index, best_r, best_i)
+            return self._finish_compiled(points, best_r, best_i, kernels, num_fov, counts)
 
+        num_fov = int(np.count_nonzero(pix < 0))
         # Nearest wins, ties to the lower index: minimise (float32 range bits, index) packed in a
         # uint64 (bits of a positive float32 sort like the value). The last slot collects pix == -1.
         key = range_m.view(np.uint32).astype(np.uint64)
@@ -147,29 +207,85 @@ class SphericalProjection:
         key |= point_index
         best = np.full(h * w + 1, _EMPTY_KEY, dtype=np.uint64)
         np.minimum.at(best, pix, key)
-        best = best[:-1].reshape(h, w)
-        empty = best == _EMPTY_KEY
-        index = (best & 0xFFFFFFFF).astype(np.uint32).view(np.int32)  # empty -> 0xFFFFFFFF = -1
-        channels = [(best >> 32).astype(np.uint32).view(np.float32)]
-        if n:
-            # index -1 reads the last point; overwritten below. np.take: fast 1-D gathers.
-            channels += [np.take(intensity, index), np.take(points[:, 2], index)]
+        index = (best[:-1] & 0xFFFFFFFF).astype(np.uint32).view(np.int32)  # empty -> -1
+        # Gathers from arrays with a 0 appended: index -1 reads that 0, so empty pixels need no
+        # masking afterwards (np.take: fast 1-D gathers).
+        zero = np.float32(0)
+        if kept is None:
+            range_pad = np.append(range_m, zero)
         else:
-            channels += [np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)]
-        for channel in channels:
-            channel[empty] = 0.0
+            range_pad = np.zeros(n + 1, np.float32)
+            range_pad[kept] = range_m
+        channels = [
+            np.take(a, index)
+            for a in (range_pad, np.append(intensity, zero), np.append(points[:, 2], zero))
+        ]
         return Panorama(
-            range_m=channels[0],
-            intensity=channels[1],
-            height_m=channels[2],
-            index=index,
-            valid=~empty,
-            num_points=n,
+            range_m=channels[0].reshape(h, w),
+            intensity=channels[1].reshape(h, w),
+            height_m=channels[2].reshape(h, w),
+            index=index.reshape(h, w),
+            valid=(index >= 0).reshape(h, w),
             num_dropped_fov=num_fov,
-            num_dropped_origin=num_origin,
-            num_dropped_nonfinite=num_nonfinite,
-            row_mode=row_mode,
-            note=note,
+            **counts,
+        )
+
+    def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
+        """Elevation rows with the numba kernels: one pass over the points, the rare undecided
+        points through the numpy formula, one pass over the pixels."""
+        points = np.ascontiguousarray(points)
+        n, h, w = points.shape[0], self.height, self.width
+        best_r = np.full(h * w, np.inf, np.float32)
+        best_i = np.full(h * w, -1, np.int32)
+        undecided = np.empty(n, np.int64)
+        undecided_r = np.empty(n, np.float32)
+        col_table, row_table = compact_tables(h, w, self.fov_up_rad, self.fov_down_rad)
+        num_undecided, num_fov, num_origin, num_nonfinite = kernels.project_points(
+            points, col_table, row_table, _LUT_BINS, w, best_r, best_i, undecided, undecided_r
+        )
+        if num_undecided:
+            idx = undecided[:num_undecided]
+            x, y, z, _ = points[idx].T  # np.take of a strided column would copy all of it
+            pix = formula_pixel_ids(x, y, z, h, w, self.fov_up_rad, self.fov_down_rad)
+            num_fov += kernels.scatter(pix, undecided_r[:num_undecided], idx, best_r, best_i)
+        counts = {
+            "num_points": n,
+            "num_dropped_origin": num_origin,
+            "num_dropped_nonfinite": num_nonfinite,
+            "row_mode": "elevation",
+            "note": "",
+        }
+        return self._finish_compiled(points, best_r, best_i, kernels, num_fov, counts)
+
+    def _finish_compiled(
+        self,
+        points: np.ndarray,
+        best_r: np.ndarray,
+        best_i: np.ndarray,
+        kernels: ModuleType,
+        num_fov: int,
+        counts: dict,
+    ) -> Panorama:
+        shape = (self.height, self.width)
+        range_m, intensity, height_m = (np.empty(shape, np.float32) for _ in range(3))
+        valid = np.empty(shape, bool)
+        kernels.finish(
+            np.ascontiguousarray(points),
+            best_r,
+            best_i,
+            range_m.reshape(-1),
+            intensity.reshape(-1),
+            height_m.reshape(-1),
+            valid.reshape(-1),
+        )
+        return Panorama(
+            range_m=range_m,
+            intensity=intensity,
+            height_m=height_m,
+            index=best_i.reshape(shape),
+            valid=valid,
+            num_dropped_fov=int(num_fov),
+            **counts,
         )
 
     def _ring_pixels(
