@@ -2,50 +2,42 @@
 
 Usage::
 
-    python tools/bench_model.py                 # every preset counted, tiny @ 8 and paper @ 1 timed
-    python tools/bench_model.py --skip-paper    # without the (slow, ~8 GB) paper timing
-    python tools/bench_model.py --device cuda --bf16 --compile
+    python tools/bench_model.py                 # every preset counted; tiny @ 8, small @ 2 timed
+    python tools/bench_model.py --paper         # also the (slow, ~8 GB) paper preset @ 1
+    python tools/bench_model.py --device cuda --bf16 --compile --threads 1
 
-Prints markdown tables and the machine it ran on (with its load average: on a shared machine the
-median suffers, the best of ``--repeats`` less so). Timings are wall-clock forward + backward
-passes (one untimed warm-up) on random inputs with 10 % empty pixels.
+Prints markdown tables and the machine it ran on with its load average. Forward + backward passes
+(one untimed warm-up) on random inputs with 10 % empty pixels, 1 and 2 torch threads and a
+1024^3 sgemm (this CPU's matrix-product rate) interleaved round by round; achieved FLOP/s from
+torch.utils.flop_counter plus attention counted analytically (`step_flops`).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import statistics
-import time
+import math
+import sys
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench
 
 from mf360.model import PRESETS, build_model, count_parameters, get_config
 
 
 def machine_info(device: str) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    info = (
-        f"python {platform.python_version()}, torch {torch.__version__}, {cpu}, "
-        f"{os.cpu_count()} logical CPUs, torch threads {torch.get_num_threads()}, "
-        f"load average {os.getloadavg()[0]:.1f} at start"
-    )
+    info = f"{_bench.machine()}, torch {torch.__version__}; {_bench.load()} at start"
     if device.startswith("cuda"):
         info += f", GPU {torch.cuda.get_device_name(device)}"
+    else:
+        info += "; no GPU used"
     return info
 
 
-def time_step(
-    preset: str, batch: int, device: str, repeats: int, bf16: bool, compile_model: bool
-) -> tuple[float, float]:
-    """Median and fastest seconds of one forward + backward."""
+def make_step(preset: str, batch: int, device: str, bf16: bool, compile_model: bool):
+    """A function running one forward + backward of `preset` on random inputs (10 % empty pixels)."""
     torch.manual_seed(0)
     cfg = get_config(preset)
     model = build_model(cfg).to(device).train()
@@ -56,34 +48,72 @@ def time_step(
     camera = torch.randn(batch, cfg.camera_channels, *cfg.camera_size, generator=g).to(device)
     device_type = "cuda" if device.startswith("cuda") else "cpu"
 
-    def once() -> float:
-        if device_type == "cuda":
-            torch.cuda.synchronize(device)
-        start = time.perf_counter()
+    def once() -> None:
         with torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16):
             out = step(lidar, valid, camera)
         out.loss.backward()
         model.zero_grad(set_to_none=True)
         if device_type == "cuda":
             torch.cuda.synchronize(device)
-        return time.perf_counter() - start
 
     once()  # warm-up (and compilation)
-    seconds = [once() for _ in range(repeats)]
-    return statistics.median(seconds), min(seconds)
+    return once
+
+
+def step_flops(once) -> tuple[float, float]:
+    """(FLOPs of one step as torch.utils.flop_counter counts them, attention FLOPs it missed).
+
+    CPU SDPA kernels are not in the flop counter's registry; every
+    `F.scaled_dot_product_attention` call is therefore also counted analytically, 4 N h Lq Lk d
+    forward (Q K^T and P V) and 8 N h Lq Lk d backward (dV, dP, dQ, dK), and added when the counter
+    saw no attention op.
+    """
+    from torch.nn import functional
+    from torch.utils.flop_counter import FlopCounterMode
+
+    sdpa = functional.scaled_dot_product_attention
+    attention = 0.0
+
+    def counting(q, k, v, *args, **kwargs):
+        nonlocal attention
+        *lead, lq, d = q.shape
+        attention += 12.0 * math.prod(lead) * lq * k.shape[-2] * d
+        return sdpa(q, k, v, *args, **kwargs)
+
+    functional.scaled_dot_product_attention = counting
+    try:
+        with FlopCounterMode(display=False) as counter:
+            once()
+    finally:
+        functional.scaled_dot_product_attention = sdpa
+    counted_attention = any(
+        "attention" in str(op) for ops in counter.get_flop_counts().values() for op in ops
+    )
+    return float(counter.get_total_flops()), 0.0 if counted_attention else attention
+
+
+def sgemm(n: int = 1024):
+    """One n x n x n float32 matrix product (2 n^3 FLOPs)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    out = torch.empty(n, n)
+    return lambda: torch.mm(a, b, out=out), 2.0 * n**3
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
     parser.add_argument("--bf16", action="store_true", help="torch.autocast(bfloat16)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the model")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
-    parser.add_argument("--skip-paper", action="store_true", help="do not time the paper preset")
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to compare"
+    )
+    parser.add_argument(
+        "--paper", action="store_true", help="also time the paper preset at batch 1"
+    )
     args = parser.parse_args()
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
 
     print(f"machine: {machine_info(args.device)}\n")
     print("| preset | encoder (LiDAR / camera) | fusion | decoder | parameters |")
@@ -94,20 +124,66 @@ def main() -> None:
         dec = f"{cfg.decoder_dim} x {cfg.decoder_depth}"
         print(f"| {name} | {enc} | {fus} | {dec} | {count_parameters(cfg) / 1e6:.2f} M |")
 
-    runs = [("tiny", 8)] + ([] if args.skip_paper else [("paper", 1)])
+    runs = [("tiny", 8), ("small", 2)] + ([("paper", 1)] if args.paper else [])
+    steps, flops = {}, {}
+    for preset, batch in runs:
+        steps[preset] = make_step(preset, batch, args.device, args.bf16, args.compile)
+        counted, attention = step_flops(steps[preset])
+        flops[preset] = (counted, attention)
+    mm, mm_flops = sgemm()
+    fns = {}
+    for threads in args.threads:
+        for name, fn in [("sgemm", mm)] + [(p, steps[p]) for p, _ in runs]:
+
+            def run(fn=fn, threads=threads) -> None:
+                torch.set_num_threads(threads)
+                fn()
+
+            fns[(name, threads)] = run
+    results = _bench.interleave(fns, args.rounds)
     flags = ", ".join(f for f, on in (("bf16", args.bf16), ("compiled", args.compile)) if on)
     print(
-        f"\nforward + backward on {args.device}{f' ({flags})' if flags else ''}, "
-        f"{args.repeats} repeats:\n"
+        f"\nforward + backward on {args.device}{f' ({flags})' if flags else ''}; every round runs "
+        f"each (thing, threads) once in turn; {args.rounds} rounds; median (min - max); "
+        f"{_bench.load()} at the end\n"
     )
-    print("| preset | batch | s / step (median) | samples / s (median) | samples / s (best) |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for preset, batch in runs:
-        median, best = time_step(preset, batch, args.device, args.repeats, args.bf16, args.compile)
+    print(
+        "| preset | batch | threads | s / step | CPU s / step | samples / s | GFLOP / step "
+        "(of which attention, analytic) | GFLOP/s (wall) | GFLOP per CPU-s | of sgemm's per CPU-s |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for threads in args.threads:
+        # Rates per CPU-second do not move with the load of a shared machine; wall rates do.
+        gemm = results[("sgemm", threads)]
+        gemm_cpu_rate = [mm_flops / t / 1e9 for t in gemm.cpu]
         print(
-            f"| {preset} | {batch} | {median:.3f} | {batch / median:.3g} | {batch / best:.3g} |",
-            flush=True,
+            f"| sgemm 1024^3 | | {threads} | {_bench.spread(gemm.wall, fmt='.4f')} | "
+            f"{_bench.spread(gemm.cpu, fmt='.4f')} | | {mm_flops / 1e9:.2f} "
+            f"| {_bench.spread([mm_flops / t / 1e9 for t in gemm.wall], fmt='.1f')} "
+            f"| {_bench.spread(gemm_cpu_rate, fmt='.1f')} | 100 % |"
         )
+        for preset, batch in runs:
+            r = results[(preset, threads)]
+            counted, attention = flops[preset]
+            total = counted + attention
+            cpu_rate = [total / t / 1e9 for t in r.cpu]
+            share = _bench.ratios(cpu_rate, gemm_cpu_rate)
+            print(
+                f"| {preset} | {batch} | {threads} | {_bench.spread(r.wall, fmt='.3f')} "
+                f"| {_bench.spread(r.cpu, fmt='.3f')} "
+                f"| {_bench.spread([batch / t for t in r.wall], fmt='.2f')} "
+                f"| {total / 1e9:.1f} ({attention / 1e9:.1f}) "
+                f"| {_bench.spread([total / t / 1e9 for t in r.wall], fmt='.1f')} "
+                f"| {_bench.spread(cpu_rate, fmt='.1f')} | {_bench.spread(share, 100, '.0f')} % |",
+                flush=True,
+            )
+    if len(args.threads) == 2:
+        a, b = args.threads
+        for preset, _ in runs:
+            speed = _bench.ratios(results[(preset, a)].wall, results[(preset, b)].wall)
+            print(
+                f"\n{preset}: {b} threads vs {a}: {_bench.spread(speed)}x the speed (wall, per round)"
+            )
 
 
 if __name__ == "__main__":

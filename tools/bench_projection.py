@@ -7,22 +7,28 @@ It is not exact: its float32 ranges decide near-ties between neighbouring points
 float32 angles move a few points across pixel borders, and numpy does not promise which of several
 writes to the same element wins. The table counts the pixels whose winning point differs from ours.
 
+mf360 runs twice: the numba kernels and the numpy reference path (MF360_PROJECTION); the table
+counts the pixels where the two differ (must be 0). Scans: the real KITTI-360 sample and synthetic
+HDL-64E scans (mf360.synthetic), each timed in interleaved rounds.
+
 Usage:
-    python tools/bench_projection.py [--scan PATH] [--repeats 100]
+    python tools/bench_projection.py [--synthetic 15] [--rounds 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import platform
-import timeit
+import sys
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench
+
 from mf360.kitti360.scan import read_scan
-from mf360.projection import SphericalProjection
+from mf360.projection import SphericalProjection, spherical
 
 REAL_DIR = Path(
     os.environ.get(
@@ -67,65 +73,93 @@ def conventional_projection(
     return proj_range, proj_idx
 
 
-def _best_ms(fns: list, repeats: int) -> list[float]:
-    """Best wall time of each function in ms; the functions take turns so that load changes hit all."""
-    best = [float("inf")] * len(fns)
-    for _ in range(repeats):
-        for k, fn in enumerate(fns):
-            best[k] = min(best[k], timeit.timeit(fn, number=1) * 1e3)
-    return best
+def scans(num_synthetic: int) -> list[tuple[str, np.ndarray]]:
+    """The real scan plus `num_synthetic` synthetic HDL-64E scans of a street (real-sized)."""
+    from mf360.synthetic.render import render_scan
+    from mf360.synthetic.scene import build_scene
 
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    out = [(DEFAULT_SCAN.name, read_scan(DEFAULT_SCAN))] if DEFAULT_SCAN.is_file() else []
+    scene = build_scene(seed=0, sequence=0, duration_s=float(num_synthetic))
+    rng = np.random.default_rng(0)
+    for k in range(num_synthetic):
+        out.append((f"synthetic t={k} s", render_scan(scene, float(k), rng).points))
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--scan", type=Path, default=DEFAULT_SCAN)
-    parser.add_argument("--repeats", type=int, default=100)
+    parser.add_argument(
+        "--synthetic", type=int, default=15, help="synthetic scans besides the real one"
+    )
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per scan")
     args = parser.parse_args()
 
-    points = read_scan(args.scan)
+    data = scans(args.synthetic)
+    sizes = ", ".join(f"{p.shape[0]:,}" for _, p in data[:3])
+    print(f"machine: {_bench.machine()}; {_bench.load()} at start")
     print(
-        f"machine: {_cpu_model()}, {os.cpu_count()} cores; numpy {np.__version__}; "
-        f"scan {args.scan.name} ({points.shape[0]:,} points); best of {args.repeats}"
+        f"{len(data)} scans ({sizes}, ... points); per scan {args.rounds} rounds of conventional, "
+        "numba and numpy paths in turn; figures: median (min - max) over all scans and rounds\n"
     )
-    print()
     print(
-        "| size | conventional ms | mf360 ms | speed-up | first call ms | pixels differing (of valid) |"
+        "| size | conventional ms | mf360 numba ms | mf360 numpy ms | numba speed-up | numpy speed-up "
+        "| numba CPU speed-up | pixels numba != numpy | conventional not nearest-wins |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for height, width in ((64, 1024), (64, 2048)):
         projection = SphericalProjection(height=height, width=width)
-        # The first call includes building the projection's lookup tables (cached per size).
-        (first_ms,) = _best_ms([lambda p=projection: p.project(points)], 1)
-        conv_ms, ours_ms = _best_ms(
-            [
-                lambda h=height, w=width: conventional_projection(points, h, w, 3.0, -25.0),
-                lambda p=projection: p.project(points),
-            ],
-            args.repeats,
-        )
-        panorama = projection.project(points)
-        _, conv_index = conventional_projection(points, height, width, 3.0, -25.0)
-        differing = int(np.count_nonzero(conv_index != panorama.index))
+        for name in ("numba", "numpy"):
+            spherical.BACKEND = name
+            projection.project(data[0][1])  # tables and compiled code loaded before timing
+        conv, fast, ref = _bench.Samples(), _bench.Samples(), _bench.Samples()
+        differing = conventional_off = 0
+        for _, points in data:
+
+            def numba_path(p=points, proj=projection):
+                spherical.BACKEND = "numba"
+                return proj.project(p)
+
+            def numpy_path(p=points, proj=projection):
+                spherical.BACKEND = "numpy"
+                return proj.project(p)
+
+            def conventional(p=points, h=height, w=width):
+                return conventional_projection(p, h, w, 3.0, -25.0)
+
+            runs = _bench.interleave(
+                {
+                    "conv": conventional,
+                    "numba": numba_path,
+                    "numpy": numpy_path,
+                },
+                args.rounds,
+            )
+            for samples, key in ((conv, "conv"), (fast, "numba"), (ref, "numpy")):
+                samples.wall += runs[key].wall
+                samples.cpu += runs[key].cpu
+            a, b = numba_path(), numpy_path()
+            differing += int(np.count_nonzero(a.index != b.index))
+            _, conv_index = conventional_projection(points, height, width, 3.0, -25.0)
+            conventional_off += int(np.count_nonzero(conv_index != b.index))
         print(
-            f"| {height} x {width} | {conv_ms:.2f} | {ours_ms:.2f} | {conv_ms / ours_ms:.1f}x | {first_ms:.1f} "
-            f"| {differing} ({int(panorama.valid.sum()):,}) |"
+            f"| {height} x {width} | {_bench.spread(conv.wall, 1e3)} | {_bench.spread(fast.wall, 1e3)} "
+            f"| {_bench.spread(ref.wall, 1e3)} | **{_bench.spread(_bench.ratios(conv.wall, fast.wall), fmt='.1f')}x** "
+            f"| {_bench.spread(_bench.ratios(conv.wall, ref.wall), fmt='.1f')}x "
+            f"| {_bench.spread(_bench.ratios(conv.cpu, fast.cpu), fmt='.1f')}x | {differing} "
+            f"| {conventional_off / len(data):.0f} per scan |"
         )
+    spherical.BACKEND = "auto"
     ring = SphericalProjection(rows="ring")
-    (ring_ms,) = _best_ms([lambda: ring.project(points)], args.repeats)
-    print()
-    print(f"ring rows, 64 x 1024: {ring_ms:.2f} ms ({ring.project(points).row_mode} rows)")
+    ring_runs = _bench.Samples()
+    for _, points in data:
+        r = _bench.interleave({"ring": lambda p=points: ring.project(p)}, args.rounds)["ring"]
+        ring_runs.wall += r.wall
+    print(
+        f"\nring rows, 64 x 1024 (numba nearest-wins): {_bench.spread(ring_runs.wall, 1e3)} ms; "
+        f"{_bench.load()} at the end"
+    )
 
 
 if __name__ == "__main__":

@@ -55,6 +55,10 @@ class CameraMatcher(Protocol):
         """(H_img, W_img, 3) uint8 RGB x2 -> camera (height, width, 3) uint8, valid (height, width) bool."""
         ...
 
+    def source_rows(self) -> dict[int, int]:
+        """Camera k -> R: `apply` reads rows [0, R) of image k only (a decoder may stop there)."""
+        ...
+
 
 def panorama_rays(height: int, width: int, fov_up_deg: float, fov_down_deg: float) -> np.ndarray:
     """Unit rays through the centres of the panorama's pixels.
@@ -196,6 +200,17 @@ class PanoramaRemap:
         out[~self.valid] = 0
         return np.ascontiguousarray(out), self.valid.copy()
 
+    def source_rows(self) -> dict[int, int]:
+        """Camera k -> rows [0, R) that `apply` reads: bilinear taps reach floor(v) + 1."""
+        rows = {}
+        for k in FISHEYE_CAMERAS:
+            h, w = self.image_sizes[k]
+            u, v = self.maps[k][..., 0], self.maps[k][..., 1]
+            inside = (u > -1) & (u < w) & (v > -1) & (v < h)
+            top = int(np.floor(v[inside].max())) + 2 if inside.any() else 1
+            rows[k] = min(h, max(1, top))
+        return rows
+
 
 @dataclass(frozen=True)
 class PixelBox:
@@ -296,10 +311,17 @@ class CropPlan:
             image = _check_image(images[k], self.image_sizes[k], k)
             box = self.boxes[k]
             crop = image[box.row0 : box.row1, box.col0 : box.col1]
-            crop = np.where(self.source_valid[k][..., None], crop, 0).astype(image.dtype)
+            if crop.dtype in (np.uint8, np.float32):  # cv2: 50x faster than np.where here
+                crop = cv2.bitwise_and(crop, crop, mask=self.source_valid[k].view(np.uint8))
+            else:
+                crop = np.where(self.source_valid[k][..., None], crop, 0).astype(image.dtype)
             half = cv2.resize(crop, (self.width // 2, self.height), interpolation=cv2.INTER_AREA)
             halves.append(half.reshape(self.height, self.width // 2, -1))
         return np.concatenate(halves, axis=1), self.valid.copy()
+
+    def source_rows(self) -> dict[int, int]:
+        """Camera k -> rows [0, R) that `apply` reads: the bottom of its crop box."""
+        return {k: box.row1 for k, box in self.boxes.items()}
 
 
 def fov_box(

@@ -225,6 +225,7 @@ class FrameConverter:
             assumed_depth_m=config.assumed_depth_m,
         )
         self.image_sizes = {k: (calib.fisheye[k].height, calib.fisheye[k].width) for k in (2, 3)}
+        self.source_rows = self.matcher.source_rows()
 
     def camera_shape(self) -> tuple[int, int]:
         blank = {k: np.zeros((*self.image_sizes[k], 3), np.uint8) for k in (2, 3)}
@@ -232,16 +233,17 @@ class FrameConverter:
         return camera.shape[0], camera.shape[1]
 
     def _read_image(self, path: Path, k: int) -> np.ndarray:
-        import cv2
+        from mf360._imageio import ImageError, read_rgb
 
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise FrameError(f"{path}: cannot decode the image (missing, empty or corrupt PNG)")
+        try:  # decoding stops below the rows the matcher reads (mf360/_imageio.py)
+            image = read_rgb(path, rows=self.source_rows[k])
+        except ImageError as err:
+            raise FrameError(str(err)) from None
         if image.shape[:2] != self.image_sizes[k]:
             raise FrameError(
                 f"{path}: image is {image.shape[1]}x{image.shape[0]}, calibration image_{k:02d}.yaml says {self.image_sizes[k][1]}x{self.image_sizes[k][0]}"
             )
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return image
 
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
         from mf360.kitti360.scan import ScanError, read_scan

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,7 +53,10 @@ class ShardWriter:
     """Append rows to `path` in row groups of `row_group_size`; the file appears only on `close()`.
 
     Until then it lives under a temporary name beside `path`, so a reader (or a resumed job) never
-    sees a partial shard; `abort()` removes it.
+    sees a partial shard; `abort()` removes it. A full row group is encoded, compressed and written
+    by a background thread (pyarrow releases the GIL while it compresses), so the caller goes on
+    receiving rows meanwhile; at most one row group is in that thread while the next one fills, and
+    row groups are written in the order they were added.
     """
 
     def __init__(
@@ -61,6 +65,7 @@ class ShardWriter:
         specs: dict[str, TensorSpec],
         row_group_size: int,
         metadata: dict[str, Any] | None = None,
+        compression_level: int = COMPRESSION_LEVEL,
     ) -> None:
         self.path = path
         self.specs = specs
@@ -69,16 +74,18 @@ class ShardWriter:
         self.rows = 0
         self.row_groups = 0
         self._pending: list[FrameRecord] = []
+        self._in_flight: Future[None] | None = None
         path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = path.with_name(f".{path.name}.partial")
         self._writer = pq.ParquetWriter(
             self._tmp,
             self.schema,
             compression=COMPRESSION,
-            compression_level=COMPRESSION_LEVEL,
+            compression_level=compression_level,
             use_dictionary=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
             write_statistics=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
         )
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
 
     @property
     def num_rows(self) -> int:
@@ -93,15 +100,27 @@ class ShardWriter:
     def _flush(self) -> None:
         if not self._pending:
             return
-        table: pa.Table = to_table(self._pending, self.specs, self.schema)
-        self._writer.write_table(table, row_group_size=len(self._pending))
-        self.rows += len(self._pending)
+        self._wait()  # the previous row group first: order, and memory bounded to two groups
+        records, self._pending = self._pending, []
+        self._in_flight = self._thread.submit(self._write, records)
+        self.rows += len(records)
         self.row_groups += 1
-        self._pending = []
+
+    def _write(self, records: list[FrameRecord]) -> None:
+        table: pa.Table = to_table(records, self.specs, self.schema)
+        self._writer.write_table(table, row_group_size=len(records))
+
+    def _wait(self) -> None:
+        """Finish the row group in flight; re-raises its error here."""
+        if self._in_flight is not None:
+            future, self._in_flight = self._in_flight, None
+            future.result()
 
     def close(self, relative_to: Path) -> ShardInfo:
         """Finish the file, fsync it, rename it into place, and describe it."""
         self._flush()
+        self._wait()
+        self._thread.shutdown()
         self._writer.close()
         with open(self._tmp, "rb") as fh:
             os.fsync(fh.fileno())
@@ -114,6 +133,11 @@ class ShardWriter:
 
     def abort(self) -> None:
         try:
+            try:
+                self._wait()
+            except Exception:
+                pass  # the shard is discarded anyway; the caller is handling the first error
+            self._thread.shutdown()
             self._writer.close()
         finally:
             self._tmp.unlink(missing_ok=True)
