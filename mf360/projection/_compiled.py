@@ -51,10 +51,11 @@ def project_points(points, col_table, row_table, m, width, best_r, best_i, undec
             n_origin += 1
             continue
         # Table bins in float64, more accurate than the numpy path's float32 (both stay far inside
-        # the tables' margin): s = z / r for the row, the pseudo-angle t for the column. A sum of
-        # squares never rounds below z * z, so |s| <= 1.
-        ju = min(max(int((z / r64 + 1.0) * half), 0), m)
-        row = row_table[ju]
+        # the tables' margin): s = z / r for the row, the pseudo-angle t for the column. No clamp
+        # is needed: a sum of squares never rounds below z * z, so s is in [-1, 1], |x| / den is
+        # at most 1, so t is in [-2, 2]; the bins' end points are exact and rounding is monotone,
+        # so both bins lie in [0, M].
+        row = row_table[int((z / r64 + 1.0) * half)]
         if row == _OUTSIDE:
             n_fov += 1
             continue
@@ -62,7 +63,7 @@ def project_points(points, col_table, row_table, m, width, best_r, best_i, undec
         col = _UNSAFE
         if den > 0.0:  # x = y = 0 (straight up or down): the formula decides
             t = math.copysign(1.0 - x / den, y)
-            col = col_table[min(max(int(half - t * quarter), 0), m)]
+            col = col_table[int(half - t * quarter)]
         if row == _UNSAFE or col == _UNSAFE:
             undecided[n_undecided] = i
             undecided_r[n_undecided] = r
