@@ -516,3 +516,32 @@ def test_a_point_is_dropped_for_one_reason_only(backend) -> None:
     pano = SphericalProjection().project(points)
     assert (pano.num_dropped_nonfinite, pano.num_dropped_origin) == (2, 1)
     assert pano.num_dropped == 3 and int(pano.valid.sum()) == 1
+
+
+def test_compiled_ring_sweep_equals_numpy(real_points):
+    """`unfold_rings` with the numba sweep gives the numpy sweep's rings, reasons and refusals."""
+    kernels = spherical._compiled_kernels()
+    if kernels is None:
+        pytest.skip("numba is not installed")
+    from mf360.synthetic.render import render_scan
+    from mf360.synthetic.scene import build_scene
+
+    scans = [real_points, real_points[::-1], real_points[5000:60000]]
+    scans.append(
+        render_scan(
+            build_scene(seed=1, sequence=0, duration_s=1.0), 0.0, np.random.default_rng(1)
+        ).points
+    )
+    for points in scans:
+        xyz = points[:, :3].astype(np.float64)
+        yaw = -np.arctan2(xyz[:, 1], xyz[:, 0])
+        sin_pitch = xyz[:, 2] / np.linalg.norm(xyz, axis=1)
+        for max_rings in (64, 30):
+            a, why_a = unfold_rings(yaw, sin_pitch, max_rings)
+            b, why_b = unfold_rings(yaw, sin_pitch, max_rings, kernels)
+            assert why_a == why_b
+            if a is None:
+                assert b is None
+            else:
+                np.testing.assert_array_equal(a, b)
+    assert unfold_rings(yaw, sin_pitch, 30, kernels)[1] == "found more than 30 rings"

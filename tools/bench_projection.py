@@ -150,14 +150,23 @@ def main() -> None:
             f"| {_bench.spread(_bench.ratios(conv.cpu, fast.cpu), fmt='.1f')}x | {differing} "
             f"| {conventional_off / len(data):.0f} per scan |"
         )
-    spherical.BACKEND = "auto"
     ring = SphericalProjection(rows="ring")
-    ring_runs = _bench.Samples()
+    ring_runs = {"numba": _bench.Samples(), "numpy": _bench.Samples()}
     for _, points in data:
-        r = _bench.interleave({"ring": lambda p=points: ring.project(p)}, args.rounds)["ring"]
-        ring_runs.wall += r.wall
+
+        def ring_path(name: str, p=points):
+            spherical.BACKEND = name
+            return ring.project(p)
+
+        runs = _bench.interleave({k: lambda k=k: ring_path(k) for k in ring_runs}, args.rounds)
+        for k, samples in ring_runs.items():
+            samples.wall += runs[k].wall
+            samples.cpu += runs[k].cpu
+    spherical.BACKEND = "auto"
     print(
-        f"\nring rows, 64 x 1024 (numba nearest-wins): {_bench.spread(ring_runs.wall, 1e3)} ms; "
+        f"\nring rows, 64 x 1024, ms: numba {_bench.spread(ring_runs['numba'].wall, 1e3)} "
+        f"(CPU {_bench.spread(ring_runs['numba'].cpu, 1e3)}), numpy "
+        f"{_bench.spread(ring_runs['numpy'].wall, 1e3)} (CPU {_bench.spread(ring_runs['numpy'].cpu, 1e3)}); "
         f"{_bench.load()} at the end"
     )
 

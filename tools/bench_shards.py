@@ -7,21 +7,23 @@ with small per-row perturbations so that rows are not byte-identical. Candidates
 - panorama: float32 vs float16 in fixed_size_binary (zstd); the float16 precision loss is printed;
 - zstd level 1 / 3 / 9 for the chosen layout.
 
-    python tools/bench_shards.py [--rows 64]
+    python tools/bench_shards.py [--rows 64] [--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
+import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench
 
 from mf360.fisheye.matching import build_matcher
 from mf360.kitti360.calibration import load_calibration
@@ -67,15 +69,25 @@ def write(path: Path, columns: dict[str, pa.Array], level: int) -> int:
     return path.stat().st_size
 
 
-def load_time(path: Path, decode) -> float:
-    best = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        pf = pq.ParquetFile(path)
-        for g in range(pf.num_row_groups):
-            decode(pf.read_row_group(g))
-        best = min(best, time.perf_counter() - start)
-    return best
+def load(path: Path, decode) -> None:
+    pf = pq.ParquetFile(path)
+    for g in range(pf.num_row_groups):
+        decode(pf.read_row_group(g))
+
+
+def fixed(arrays: list[np.ndarray]) -> pa.Array:
+    return pa.array([a.tobytes() for a in arrays], type=pa.binary(arrays[0].nbytes))
+
+
+def decode_fixed(column: pa.ChunkedArray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    chunk = column.combine_chunks()
+    return np.frombuffer(chunk.buffers()[1], dtype=dtype).reshape((len(chunk), *shape))
+
+
+def decode_images(table: pa.Table) -> list[np.ndarray]:
+    return [
+        cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in table["x"].to_pylist()
+    ]
 
 
 def main() -> None:
@@ -83,89 +95,74 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--rows", type=int, default=64)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
     args = parser.parse_args()
+    print(f"machine: {_bench.machine()}, pyarrow {pa.__version__}; {_bench.load()} at start")
     lidars, cams = make_rows(args.rows)
     n = args.rows
-    lidar_bytes = lidars[0].nbytes
     cam_shape = cams[0].shape
-    results = []
+    f16 = [a.astype(np.float16) for a in lidars]
+    err = max(
+        float(np.abs(a[0].astype(np.float32) - b[0]).max())
+        for a, b in zip(f16, lidars, strict=True)
+    )
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, 95]
+    # name -> (column, zstd level, decoder of a row group)
+    candidates = {
+        "camera raw uint8": (fixed(cams), 3, lambda t: decode_fixed(t["x"], "uint8", cam_shape)),
+        "camera PNG": (
+            pa.array([cv2.imencode(".png", c)[1].tobytes() for c in cams]),
+            3,
+            decode_images,
+        ),
+        "camera JPEG q95": (
+            pa.array([cv2.imencode(".jpg", c, jpeg)[1].tobytes() for c in cams]),
+            3,
+            decode_images,
+        ),
+    }
+    for name, arrays, dtype, level in (
+        ("panorama float32 zstd-1", lidars, "float32", 1),
+        ("panorama float32 zstd-3", lidars, "float32", 3),
+        ("panorama float32 zstd-9", lidars, "float32", 9),
+        ("panorama float16 zstd-3", f16, "float16", 3),
+    ):
+        decoder = lambda t, d=dtype: decode_fixed(t["x"], d, (3, 64, 1024))  # noqa: E731
+        candidates[name] = (fixed(arrays), level, decoder)
     with tempfile.TemporaryDirectory() as tmp:
-        tmp_path = Path(tmp)
-
-        def fixed(arrays: list[np.ndarray]) -> pa.Array:
-            return pa.array([a.tobytes() for a in arrays], type=pa.binary(arrays[0].nbytes))
-
-        def decode_fixed(column: pa.ChunkedArray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-            chunk = column.combine_chunks()
-            return np.frombuffer(chunk.buffers()[1], dtype=dtype).reshape((len(chunk), *shape))
-
-        # Camera candidates.
-        for name, blobs, decode in (
-            ("camera raw uint8", fixed(cams), lambda t: decode_fixed(t["x"], "uint8", cam_shape)),
-            (
-                "camera PNG",
-                pa.array([cv2.imencode(".png", c)[1].tobytes() for c in cams]),
-                lambda t: [
-                    cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
-                    for b in t["x"].to_pylist()
-                ],
-            ),
-            (
-                "camera JPEG q95",
-                pa.array(
-                    [
-                        cv2.imencode(".jpg", c, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-                        for c in cams
-                    ]
-                ),
-                lambda t: [
-                    cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
-                    for b in t["x"].to_pylist()
-                ],
-            ),
-        ):
-            path = tmp_path / "c.parquet"
-            size = write(path, {"x": blobs}, 3)
-            results.append((name, size / n / 1e3, n / load_time(path, decode), ""))
-
-        # Panorama candidates.
-        f16 = [a.astype(np.float16) for a in lidars]
-        err = max(
-            float(np.abs(a[0].astype(np.float32) - b[0]).max())
-            for a, b in zip(f16, lidars, strict=True)
+        paths = {name: Path(tmp) / f"{k}.parquet" for k, name in enumerate(candidates)}
+        sizes = {}
+        writes = _bench.interleave(
+            {
+                name: (lambda c=c, p=paths[name]: write(p, {"x": c[0]}, c[1]))
+                for name, c in candidates.items()
+            },
+            args.rounds,
         )
-        for name, arrays, dtype, level in (
-            ("panorama float32 zstd-1", lidars, "float32", 1),
-            ("panorama float32 zstd-3", lidars, "float32", 3),
-            ("panorama float32 zstd-9", lidars, "float32", 9),
-            ("panorama float16 zstd-3", f16, "float16", 3),
-        ):
-            path = tmp_path / "p.parquet"
-            start = time.perf_counter()
-            size = write(path, {"x": fixed(arrays)}, level)
-            write_s = time.perf_counter() - start
-            note = f"write {1e3 * write_s / n:.1f} ms/row" + (
-                f"; max range error {err:.3f} m" if dtype == "float16" else ""
-            )
-            results.append(
-                (
-                    name,
-                    size / n / 1e3,
-                    n / load_time(path, lambda t, d=dtype: decode_fixed(t["x"], d, (3, 64, 1024))),
-                    note,
-                )
-            )
-
+        for name in candidates:
+            sizes[name] = paths[name].stat().st_size
+        loads = _bench.interleave(
+            {name: (lambda c=c, p=paths[name]: load(p, c[2])) for name, c in candidates.items()},
+            args.rounds,
+        )
     print(
-        f"machine: {platform.processor() or platform.machine()}, {platform.system()}, pyarrow {pa.__version__}, numpy {np.__version__}"
+        f"{n} rows; raw panorama {lidars[0].nbytes / 1e3:.0f} kB/row, raw camera "
+        f"{cams[0].nbytes / 1e3:.0f} kB/row; writes, then loads, of all candidates interleaved, "
+        f"{args.rounds} rounds, median (min - max); {_bench.load()} at the end\n"
     )
     print(
-        f"{n} rows; raw panorama {lidar_bytes / 1e3:.0f} kB/row, raw camera {cams[0].nbytes / 1e3:.0f} kB/row\n"
+        "| candidate | kB per row on disk | write ms / row (CPU) | load rows / s (1 core) "
+        "| load CPU ms / row | notes |"
     )
-    print("| candidate | kB per row on disk | rows/s loaded (1 core) | notes |")
-    print("| --- | ---: | ---: | --- |")
-    for name, kb, rate, note in results:
-        print(f"| {name} | {kb:.0f} | {rate:,.0f} | {note} |")
+    print("| --- | ---: | ---: | ---: | ---: | --- |")
+    for name in candidates:
+        w, r = writes[name], loads[name]
+        note = f"max range error {err:.3f} m" if "float16" in name else ""
+        print(
+            f"| {name} | {sizes[name] / n / 1e3:.0f} | {_bench.spread(w.cpu, 1e3 / n, '.1f')} "
+            f"| {_bench.spread([n / t for t in r.wall], fmt=',.0f')} "
+            f"| {_bench.spread(r.cpu, 1e3 / n, '.2f')} | {note} |"
+        )
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
 
 
 def step_only(root: Path, preset: str, batch_size: int, steps: int, warmup: int) -> float:
@@ -98,6 +100,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    print(f"machine: {_bench.machine()}, torch {torch.__version__}; {_bench.load()} at start")
     rng = np.random.default_rng(0)
     scan, image = bench_loader.source_scan_and_image(rng)
     with tempfile.TemporaryDirectory(prefix="mf360-bench-train-") as tmp:
@@ -112,8 +115,11 @@ def main() -> None:
         worker = loop(
             root, Path(tmp) / "run1", args.preset, args.batch_size, args.steps, args.warmup, 1
         )
+    # The three runs follow each other (a training loop cannot be interleaved step by step with
+    # another); the load average at both ends says how comparable they are.
     print(
-        f"\nTraining, preset {args.preset}, batch {args.batch_size}, 64 x 1024, CPU with {args.threads} torch threads\n"
+        f"\nTraining, preset {args.preset}, batch {args.batch_size}, 64 x 1024, CPU with {args.threads} torch threads; "
+        f"runs one after the other; {_bench.load()} at the end\n"
     )
     print("| run | samples/s | vs step only | waiting for data |")
     print("|---|---:|---:|---:|")

@@ -115,3 +115,38 @@ def finish(points, best_r, best_i, range_m, intensity, height_m, valid):
             intensity[p] = 0.0
             height_m[p] = 0.0
             valid[p] = False
+
+
+@numba.njit(cache=True, nogil=True)
+def sweep_rings(yaw, step, direction, max_rings, ring, past_seam):
+    """`rings.unfold_rings`' sweep in one loop: the same float64 operations in the same order.
+
+    Args:
+        yaw: (N,) float64 azimuth in scan order.
+        step: (N - 1,) float64 azimuth steps wrapped to [-pi, pi] (as `unfold_rings` computes them).
+        direction: +1.0 or -1.0, the rotation sense.
+        max_rings: give up past this many rings.
+        ring: (N,) intp out: ring index of each point.
+        past_seam: (N,) float64 out: rotation past the seam, in [0, 2 pi).
+    Returns:
+        The number of rings, or -1 when there are more than `max_rings`.
+    """
+    two_pi = 2.0 * np.pi
+    rotation = 0.0  # turned since the first point (numpy: a running cumsum, same order)
+    rotation_at_start = 0.0
+    rings = 1
+    ring[0] = 0
+    past_seam[0] = 0.0 * direction  # direction * (yaw[0] - yaw[0])
+    for i in range(1, yaw.shape[0]):
+        rotation += direction * step[i - 1]
+        p = direction * (yaw[i] - yaw[0])
+        if p < 0:
+            p += two_pi
+        past_seam[i] = p
+        if p - past_seam[i - 1] < -np.pi and rotation - rotation_at_start > np.pi:
+            rings += 1
+            if rings > max_rings:
+                return -1
+            rotation_at_start = rotation
+        ring[i] = rings - 1
+    return rings

@@ -10,6 +10,8 @@ a ring boundary), and the seven lowest lasers have no returns for the first 0.2 
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import numpy as np
 
 # A scan stored ring by ring sweeps monotonically; above this share of backward azimuth steps it is not.
@@ -18,7 +20,7 @@ _CLIP = 0.01  # sin(pitch) jumps are clipped at about 0.6 deg, about 1.5 laser s
 
 
 def unfold_rings(
-    yaw: np.ndarray, sin_pitch: np.ndarray, max_rings: int
+    yaw: np.ndarray, sin_pitch: np.ndarray, max_rings: int, kernels: ModuleType | None = None
 ) -> tuple[np.ndarray | None, str]:
     """Ring index of each point from the azimuths in scan order.
 
@@ -32,6 +34,8 @@ def unfold_rings(
         yaw: (N,) float64 azimuth in radians of each point, in the order the scan stores them.
         sin_pitch: (N,) float64 z / r of each point (only to place the seam).
         max_rings: give up once more rings than this are found.
+        kernels: `mf360.projection._compiled` to run the sweep in one compiled loop (the same
+            arithmetic in the same order, so the same rings), or None for numpy.
     Returns:
         (ring, reason): ring is (N,) intp ring index in 0..num_rings-1 in scan order, or None when the
         scan does not look stored ring by ring or has more than `max_rings` rings; reason says why.
@@ -49,18 +53,26 @@ def unfold_rings(
             None,
             f"scan is not stored ring by ring ({backward:.0%} of azimuth steps go backwards)",
         )
-    rotation = np.concatenate([[0.0], np.cumsum(direction * step)])  # turned since the first point
-    past_seam = direction * (yaw - yaw[0])  # rotation past the seam, in [0, 2 pi)
-    past_seam[past_seam < 0] += 2.0 * np.pi
-    starts = [0]
-    for i in np.flatnonzero(np.diff(past_seam) < -np.pi) + 1:
-        if rotation[i] - rotation[starts[-1]] > np.pi:
-            starts.append(int(i))
-            if len(starts) > max_rings:
-                return None, f"found more than {max_rings} rings"
-    ring = np.zeros(n, dtype=np.intp)
-    ring[starts[1:]] = 1
-    ring = np.cumsum(ring)
+    if kernels is not None:
+        ring = np.empty(n, dtype=np.intp)
+        past_seam = np.empty(n)
+        num_rings = kernels.sweep_rings(yaw, step, direction, max_rings, ring, past_seam)
+        if num_rings < 0:
+            return None, f"found more than {max_rings} rings"
+        starts = [0] * num_rings  # only its length is used below
+    else:
+        rotation = np.concatenate([[0.0], np.cumsum(direction * step)])  # turned since point 0
+        past_seam = direction * (yaw - yaw[0])  # rotation past the seam, in [0, 2 pi)
+        past_seam[past_seam < 0] += 2.0 * np.pi
+        starts = [0]
+        for i in np.flatnonzero(np.diff(past_seam) < -np.pi) + 1:
+            if rotation[i] - rotation[starts[-1]] > np.pi:
+                starts.append(int(i))
+                if len(starts) > max_rings:
+                    return None, f"found more than {max_rings} rings"
+        ring = np.zeros(n, dtype=np.intp)
+        ring[starts[1:]] = 1
+        ring = np.cumsum(ring)
     if len(starts) > 1:
         ring += _refine_seam(ring, past_seam, sin_pitch)
     return ring, ""

@@ -294,7 +294,7 @@ class SphericalProjection:
         """Pixel ids with row = laser ring (row 0 the highest), or (None, why not)."""
         yaw = yaw_rad(x, y)
         sin_pitch = z.astype(np.float64) / range_m
-        ring, reason = unfold_rings(yaw, sin_pitch, self.height)
+        ring, reason = unfold_rings(yaw, sin_pitch, self.height, _kernels())
         if ring is not None and ring[-1] + 1 != self.height:
             ring, reason = None, f"found {ring[-1] + 1} rings, expected {self.height}"
         if ring is None:
