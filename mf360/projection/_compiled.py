@@ -1,4 +1,4 @@
-"""numba kernels of the projection: one fused pass over the points, one over the pixels.
+"""numba kernels of the projection: one fused pass over the points writes the panorama.
 
 Imported only through `mf360.projection.spherical._kernels()`, which falls back to the numpy path
 when numba is absent. The kernels use the lookup tables of `pixels.pixel_ids` (in int16 / int8,
@@ -19,21 +19,24 @@ from mf360.projection.pixels import _OUTSIDE, _UNSAFE
 
 
 @numba.njit(cache=True, nogil=True)
-def project_points(points, col_table, row_table, m, width, best_r, best_i, undecided, undecided_r):
+def project_points(points, col_table, row_table, m, width, pano, undecided, undecided_r):
     """Range, drop reasons, pixel by table look-up and nearest-wins for every point, in one pass.
+
+    The winner's channels are written as it wins, so no pass over the pixels follows.
 
     Args:
         points: (N, 4) float32 x, y, z, intensity, C-contiguous.
         col_table, row_table: `pixels.compact_tables(H, W, ...)` (M + 1 entries each).
         m: table bins M (`pixels._LUT_BINS`).
         width: panorama columns W.
-        best_r: (H * W,) float32, +inf on entry; range of the winning point per pixel on return.
-        best_i: (H * W,) int32, -1 on entry; index of the winning point per pixel.
+        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3, 0 on entry, and int32,
+            -1 on entry; the winning point's values per pixel on return (untouched where empty).
         undecided: (N,) int64 out: indices of the points the tables cannot place (first k used).
         undecided_r: (N,) float32 out: their ranges.
     Returns:
         (k undecided, dropped outside the FOV, at the origin, non-finite).
     """
+    range_m, intensity, height_m, index = pano
     n_undecided = n_fov = n_origin = n_nonfinite = 0
     quarter = m / 4.0
     half = m / 2.0
@@ -70,22 +73,26 @@ def project_points(points, col_table, row_table, m, width, best_r, best_i, undec
             n_undecided += 1
             continue
         p = np.int64(row) * width + col
-        if r < best_r[p]:  # points come in index order: on a tie the earlier one stays
-            best_r[p] = r
-            best_i[p] = i
+        if index[p] < 0 or r < range_m[p]:  # index order: on a tie the earlier point stays
+            range_m[p] = r
+            index[p] = i
+            intensity[p] = points[i, 3]
+            height_m[p] = points[i, 2]
     return n_undecided, n_fov, n_origin, n_nonfinite
 
 
 @numba.njit(cache=True, nogil=True)
-def scatter(pix, range_m, point_index, best_r, best_i):
+def scatter(points, pix, range_m, point_index, pano):
     """Nearest wins (ties: lower point index) for points with known pixel ids; returns pix < 0 count.
 
     Args:
+        points: (N, 4) float32 scan (intensity and z of the winners are read from it).
         pix: (K,) int32 pixel id, -1 outside the FOV.
         range_m: (K,) float32 range of each point.
         point_index: (K,) integer index of each point in the scan (any order).
-        best_r, best_i: as in `project_points`, updated in place.
+        pano: as in `project_points`, updated in place.
     """
+    best_r, intensity, height_m, best_i = pano
     n_fov = 0
     for k in range(pix.shape[0]):
         p = pix[k]
@@ -94,27 +101,12 @@ def scatter(pix, range_m, point_index, best_r, best_i):
             continue
         r = range_m[k]
         i = np.int32(point_index[k])
-        if r < best_r[p] or (r == best_r[p] and i < best_i[p]):
+        if best_i[p] < 0 or r < best_r[p] or (r == best_r[p] and i < best_i[p]):
             best_r[p] = r
             best_i[p] = i
-    return n_fov
-
-
-@numba.njit(cache=True, nogil=True)
-def finish(points, best_r, best_i, range_m, intensity, height_m, valid):
-    """Per-pixel channels of the winners: (H * W,) outputs, 0 / False where no point landed."""
-    for p in range(best_i.shape[0]):
-        i = best_i[p]
-        if i >= 0:
-            range_m[p] = best_r[p]
             intensity[p] = points[i, 3]
             height_m[p] = points[i, 2]
-            valid[p] = True
-        else:
-            range_m[p] = 0.0
-            intensity[p] = 0.0
-            height_m[p] = 0.0
-            valid[p] = False
+    return n_fov
 
 
 @numba.njit(cache=True, nogil=True)

@@ -194,10 +194,10 @@ class SphericalProjection:
             "note": note,
         }
         if kernels is not None:  # ring rows: the compiled nearest-wins and tail
-            best_r = np.full(h * w, np.inf, np.float32)
-            best_i = np.full(h * w, -1, np.int32)
-            num_fov = kernels.scatter(pix, range_m, point_index, best_r, best_i)
-            return self._finish_compiled(points, best_r, best_i, kernels, num_fov, counts)
+            pano = self._empty_channels()
+            points = np.ascontiguousarray(points)
+            num_fov = kernels.scatter(points, pix, range_m, point_index, pano)
+            return self._panorama(pano, num_fov, counts)
 
         num_fov = int(np.count_nonzero(pix < 0))
         # Nearest wins, ties to the lower index: minimise (float32 range bits, index) packed in a
@@ -231,23 +231,22 @@ class SphericalProjection:
         )
 
     def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
-        """Elevation rows with the numba kernels: one pass over the points, the rare undecided
-        points through the numpy formula, one pass over the pixels."""
+        """Elevation rows with the numba kernels: one pass over the points writes the panorama;
+        the rare points the tables cannot place take the numpy formula and a compiled scatter."""
         points = np.ascontiguousarray(points)
         n, h, w = points.shape[0], self.height, self.width
-        best_r = np.full(h * w, np.inf, np.float32)
-        best_i = np.full(h * w, -1, np.int32)
+        pano = self._empty_channels()
         undecided = np.empty(n, np.int64)
         undecided_r = np.empty(n, np.float32)
         col_table, row_table = compact_tables(h, w, self.fov_up_rad, self.fov_down_rad)
         num_undecided, num_fov, num_origin, num_nonfinite = kernels.project_points(
-            points, col_table, row_table, _LUT_BINS, w, best_r, best_i, undecided, undecided_r
+            points, col_table, row_table, _LUT_BINS, w, pano, undecided, undecided_r
         )
         if num_undecided:
             idx = undecided[:num_undecided]
             x, y, z, _ = points[idx].T  # np.take of a strided column would copy all of it
             pix = formula_pixel_ids(x, y, z, h, w, self.fov_up_rad, self.fov_down_rad)
-            num_fov += kernels.scatter(pix, undecided_r[:num_undecided], idx, best_r, best_i)
+            num_fov += kernels.scatter(points, pix, undecided_r[:num_undecided], idx, pano)
         counts = {
             "num_points": n,
             "num_dropped_origin": num_origin,
@@ -255,35 +254,23 @@ class SphericalProjection:
             "row_mode": "elevation",
             "note": "",
         }
-        return self._finish_compiled(points, best_r, best_i, kernels, num_fov, counts)
+        return self._panorama(pano, num_fov, counts)
 
-    def _finish_compiled(
-        self,
-        points: np.ndarray,
-        best_r: np.ndarray,
-        best_i: np.ndarray,
-        kernels: ModuleType,
-        num_fov: int,
-        counts: dict,
-    ) -> Panorama:
+    def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(H * W,) range, intensity, height (float32 zeros) and index (int32 -1) to fill."""
+        size = self.height * self.width
+        zeros = (np.zeros(size, np.float32) for _ in range(3))
+        return (*zeros, np.full(size, -1, np.int32))
+
+    def _panorama(self, pano: tuple, num_fov: int, counts: dict) -> Panorama:
         shape = (self.height, self.width)
-        range_m, intensity, height_m = (np.empty(shape, np.float32) for _ in range(3))
-        valid = np.empty(shape, bool)
-        kernels.finish(
-            np.ascontiguousarray(points),
-            best_r,
-            best_i,
-            range_m.reshape(-1),
-            intensity.reshape(-1),
-            height_m.reshape(-1),
-            valid.reshape(-1),
-        )
+        range_m, intensity, height_m, index = (a.reshape(shape) for a in pano)
         return Panorama(
             range_m=range_m,
             intensity=intensity,
             height_m=height_m,
-            index=best_i.reshape(shape),
-            valid=valid,
+            index=index,
+            valid=index >= 0,
             num_dropped_fov=int(num_fov),
             **counts,
         )
