@@ -22,7 +22,6 @@ from mf360.projection.pixels import (
     _LUT_BINS,
     column_of_yaw,
     compact_tables,
-    formula_pixel_ids,
     pixel_ids,
     yaw_rad,
 )
@@ -231,30 +230,34 @@ class SphericalProjection:
         )
 
     def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
-        """Elevation rows with the numba kernels: one pass over the points writes the panorama;
-        the rare points the tables cannot place take the numpy formula and a compiled scatter."""
+        """Elevation rows with the numba kernel: one pass over the points, one over the pixels."""
         points = np.ascontiguousarray(points)
-        n, h, w = points.shape[0], self.height, self.width
-        pano = self._empty_channels()
-        undecided = np.empty(n, np.int64)
-        undecided_r = np.empty(n, np.float32)
-        col_table, row_table = compact_tables(h, w, self.fov_up_rad, self.fov_down_rad)
-        num_undecided, num_fov, num_origin, num_nonfinite = kernels.project_points(
-            points, col_table, row_table, _LUT_BINS, w, pano, undecided, undecided_r
+        size = self.height * self.width
+        pano = (*(np.empty(size, np.float32) for _ in range(3)), np.empty(size, np.int32))
+        valid = np.empty(size, np.bool_)
+        col_table, row_table = compact_tables(
+            self.height, self.width, self.fov_up_rad, self.fov_down_rad
         )
-        if num_undecided:
-            idx = undecided[:num_undecided]
-            x, y, z, _ = points[idx].T  # np.take of a strided column would copy all of it
-            pix = formula_pixel_ids(x, y, z, h, w, self.fov_up_rad, self.fov_down_rad)
-            num_fov += kernels.scatter(points, pix, undecided_r[:num_undecided], idx, pano)
+        num_fov, num_origin, num_nonfinite = kernels.project_points(
+            points,
+            col_table,
+            row_table,
+            _LUT_BINS,
+            self.height,
+            self.width,
+            self.fov_up_rad,
+            self.fov_down_rad,
+            np.empty(size + 1, np.uint64),
+            (*pano, valid),
+        )
         counts = {
-            "num_points": n,
+            "num_points": points.shape[0],
             "num_dropped_origin": num_origin,
             "num_dropped_nonfinite": num_nonfinite,
             "row_mode": "elevation",
             "note": "",
         }
-        return self._panorama(pano, num_fov, counts)
+        return self._panorama(pano, num_fov, counts, valid)
 
     def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(H * W,) range, intensity, height (float32 zeros) and index (int32 -1) to fill."""
@@ -262,7 +265,9 @@ class SphericalProjection:
         zeros = (np.zeros(size, np.float32) for _ in range(3))
         return (*zeros, np.full(size, -1, np.int32))
 
-    def _panorama(self, pano: tuple, num_fov: int, counts: dict) -> Panorama:
+    def _panorama(
+        self, pano: tuple, num_fov: int, counts: dict, valid: np.ndarray | None = None
+    ) -> Panorama:
         shape = (self.height, self.width)
         range_m, intensity, height_m, index = (a.reshape(shape) for a in pano)
         return Panorama(
@@ -270,7 +275,7 @@ class SphericalProjection:
             intensity=intensity,
             height_m=height_m,
             index=index,
-            valid=index >= 0,
+            valid=index >= 0 if valid is None else valid.reshape(shape),
             num_dropped_fov=int(num_fov),
             **counts,
         )
