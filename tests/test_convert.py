@@ -151,6 +151,15 @@ def test_bytes_do_not_depend_on_workers(
     assert again["stats"] == manifest["stats"]
 
 
+def _recorded_shards(out: Path) -> int:
+    """Shards listed with a checksum in OUT's manifest (0 while it does not exist yet)."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return 0
+    return sum(1 for e in manifest["splits"].values() for s in e["shards"] if s.get("sha256"))
+
+
 def test_kill_and_resume_gives_identical_dataset(synth_world: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), str(out), "--workers", "1",
@@ -160,7 +169,9 @@ def test_kill_and_resume_gives_identical_dataset(synth_world: Path, tmp_path: Pa
     subprocess.run([*cmd[:5], str(ref), *cmd[6:]], check=True, capture_output=True)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(out.glob("*/shard-*.parquet"))) < 2:
+    # Wait for two shards recorded in the manifest: a shard file renamed into place but killed
+    # before its manifest entry is (rightly) redone, so it would not count as resumed.
+    while time.time() < deadline and _recorded_shards(out) < 2:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

@@ -70,6 +70,10 @@ class CameraMatcher(Protocol):
         """(H_img, W_img, 3) uint8 RGB per camera -> camera (height, width, 3), valid (height, width) bool."""
         ...
 
+    def source_rows(self) -> dict[str, int]:
+        """Camera name -> R: `apply` reads rows [0, R) of that image only (a decoder may stop there)."""
+        ...
+
 
 def build_matcher(
     mode: CameraMode,

@@ -145,6 +145,18 @@ class PanoramaRemap:
         out[~self.valid] = 0
         return np.ascontiguousarray(out), self.valid.copy()
 
+    def source_rows(self) -> dict[str, int]:
+        """Camera name -> R: `apply` reads rows [0, R) of that image only (bilinear taps reach
+        floor(v) + 1). `apply_at_points` may read any row."""
+        rows = {}
+        for cam in self.cameras:
+            h, w = self.image_sizes[cam.id]
+            u, v = self.maps[cam.id][..., 0], self.maps[cam.id][..., 1]
+            inside = (u > -1) & (u < w) & (v > -1) & (v < h)
+            top = int(np.floor(v[inside].max())) + 2 if inside.any() else 1
+            rows[cam.name] = min(h, max(1, top))
+        return rows
+
     def apply_at_points(
         self, images: Sequence[np.ndarray], points_velo: np.ndarray, has_point: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

@@ -239,6 +239,10 @@ class FrameConverter:
             cam.sample_at_points for cam in self.cameras
         )
         self.image_sizes = {cam.name: cam.image_size for cam in self.cameras}
+        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py); a lookup
+        # at the points themselves may read any row.
+        rows = {} if self.at_points else self.matcher.source_rows()
+        self.source_rows = {cam.name: rows.get(cam.name) for cam in self.cameras}
 
     def camera_shape(self) -> tuple[int, int]:
         return self.matcher.height, self.matcher.width
@@ -272,17 +276,18 @@ class FrameConverter:
         }
 
     def _read_image(self, path: Path, name: str) -> np.ndarray:
-        import cv2
+        from mf360._imageio import ImageError, read_rgb
 
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise FrameError(f"{path}: cannot decode the image (missing, empty or corrupt PNG)")
+        try:
+            image = read_rgb(path, rows=self.source_rows[name])
+        except ImageError as err:
+            raise FrameError(str(err)) from None
         size = self.image_sizes[name]
         if image.shape[:2] != size:
             raise FrameError(
                 f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {name} says {size[1]}x{size[0]}"
             )
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return image
 
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
         from mf360.kitti360.scan import ScanError, read_scan
