@@ -37,6 +37,12 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def stale_temps(path: str | os.PathLike[str]) -> list[Path]:
+    """Temp files that interrupted `atomic_path(path)` blocks left behind (a killed process)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"))
+
+
 def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     """Write `data` to `path` atomically."""
     with atomic_path(path) as tmp:

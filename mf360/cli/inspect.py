@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import re
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import click
+
+from mf360.shards.manifest import skip_summary
 
 
 def summary_table(manifest: dict[str, Any], out_dir: Path) -> str:
@@ -29,36 +29,55 @@ def summary_table(manifest: dict[str, Any], out_dir: Path) -> str:
             f"{split:<6} {info['frames']:>7} {len(shards):>7} {sum(s['row_groups'] for s in shards):>11} {size_mb:>9.1f}"
         )
     lines += ["", f"{'channel':<10} {'mean':>10} {'std':>10}   (train split, valid pixels)"]
-    for name in ("range_m", "intensity", "height_m"):
-        st = manifest["stats"][name]
-        lines.append(f"{name:<10} {st['mean']:>10.4f} {st['std']:>10.4f}")
-    cam = manifest["stats"]["camera"]
-    lines.append(
-        f"{'camera':<10} {' '.join(f'{m:.1f}' for m in cam['mean']):>10}  std {' '.join(f'{s:.1f}' for s in cam['std'])}"
-    )
-    skipped = manifest["skipped"]
+    try:
+        stats = manifest["stats"]
+        for name in ("range_m", "intensity", "height_m"):
+            st = stats[name]
+            lines.append(f"{name:<10} {st['mean']:>10.4f} {st['std']:>10.4f}")
+        cam = stats["camera"]
+        lines.append(
+            f"{'camera':<10} {' '.join(f'{m:.1f}' for m in cam['mean']):>10}  std {' '.join(f'{s:.1f}' for s in cam['std'])}"
+        )
+    except (KeyError, TypeError, ValueError):
+        lines.append("(no usable 'stats' block: convert again)")
+    skipped = manifest.get("skipped", [])
     lines += ["", f"skipped   {len(skipped)} frame(s)"]
-    for reason, count in Counter(_reason_kind(s["reason"]) for s in skipped).most_common(5):
+    for reason, count in skip_summary(skipped):
         lines.append(f"  {count:>5} x {reason}")
     return "\n".join(lines)
 
 
-def _reason_kind(reason: str) -> str:
-    # "path: what went wrong" -> "what went wrong", so equal problems group together; frame-specific
-    # details (paths inside the message, line numbers) are cut off too.
-    head, sep, rest = reason.partition(": ")
-    text = rest if sep and "/" in head else reason
-    return re.sub(r"\S*/\S*|\(line \d+\)", "...", text)[:80]
+def verify_dataset(manifest: dict[str, Any], out_dir: Path) -> list[str]:
+    """Check every byte of every shard against the manifest; one line per damaged shard."""
+    from mf360.shards.integrity import IntegrityError, fix_hint, verify_shard_bytes
+    from mf360.shards.manifest import shard_paths
+
+    hint = fix_hint(out_dir, manifest)
+    problems = []
+    for split in manifest["splits"]:
+        entries = manifest["splits"][split]["shards"]
+        for path, entry in zip(shard_paths(out_dir, manifest, split), entries, strict=True):
+            try:
+                verify_shard_bytes(path, entry, hint)
+            except IntegrityError as err:
+                problems.append(str(err))
+    return problems
 
 
 @click.command()
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
-def command(out_dir: Path) -> None:
+@click.option(
+    "--verify",
+    is_flag=True,
+    help="Also read every byte of every shard and check it against the manifest (exit 1 if any differs).",
+)
+def command(out_dir: Path, verify: bool) -> None:
     """Print what a converted dataset holds (splits, shards, statistics, skipped frames).
 
     \b
-    Example:
+    Examples:
       mf360 inspect shards/
+      mf360 inspect shards/ --verify
     """
     from mf360.shards.manifest import ManifestError, read_manifest
 
@@ -67,3 +86,13 @@ def command(out_dir: Path) -> None:
     except ManifestError as err:
         raise click.ClickException(str(err)) from None
     click.echo(summary_table(manifest, out_dir))
+    if verify:
+        problems = verify_dataset(manifest, out_dir)
+        shards = sum(len(s["shards"]) for s in manifest["splits"].values())
+        if problems:
+            for line in problems:
+                click.echo(f"DAMAGED  {line}", err=True)
+            raise click.ClickException(
+                f"{len(problems)} of {shards} shard(s) differ from the manifest"
+            )
+        click.echo(f"\nverified  all {shards} shard(s): every byte matches the manifest")

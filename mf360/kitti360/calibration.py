@@ -169,6 +169,16 @@ def read_fisheye_yaml(path: str | Path) -> FisheyeIntrinsics:
         raise CalibrationError(
             f"{path}: image size must be positive, got {out['image_width']}x{out['image_height']}"
         )
+    # Values that make no camera: focal lengths must be positive, the MEI mirror parameter >= 0.
+    for name, bad, need in (
+        ("projection_parameters.gamma1", out["gamma1"] <= 0, "> 0 (a focal length in pixels)"),
+        ("projection_parameters.gamma2", out["gamma2"] <= 0, "> 0 (a focal length in pixels)"),
+        ("mirror_parameters.xi", out["xi"] < 0, ">= 0 (the MEI mirror parameter)"),
+    ):
+        if bad:
+            raise CalibrationError(
+                f"{path}:{raw[name][1]}: '{name}' is {raw[name][0]}, it must be {need}"
+            )
     return FisheyeIntrinsics(
         camera_name=str(out["camera_name"]),
         width=int(out["image_width"]),

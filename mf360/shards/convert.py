@@ -13,12 +13,14 @@ How it stays deterministic and resumable:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import multiprocessing as mp
 import os
-import threading
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,11 +30,13 @@ import numpy as np
 from mf360 import __version__
 from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
 from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root, open_root
+from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     read_manifest,
+    skip_summary,
     stats_from_sums,
     write_manifest,
 )
@@ -43,10 +47,10 @@ from mf360.shards.record import (
     TensorSpec,
     tensor_specs,
 )
-from mf360.shards.writer import ShardWriter, sha256_file
+from mf360.shards.writer import ShardWriter
 
 # Options that change no byte of the output, so a resumed job may use other values.
-_RUNTIME_OPTIONS = ("workers", "strict", "overwrite")
+_RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fraction")
 
 
 class ConvertError(RuntimeError):
@@ -55,7 +59,12 @@ class ConvertError(RuntimeError):
 
 @dataclass(frozen=True)
 class ConvertConfig:
-    """Every option of a conversion. All but `workers`, `strict`, `overwrite` are recorded and checked on resume."""
+    """Every option of a conversion. All but the `_RUNTIME_OPTIONS` are recorded and checked on resume.
+
+    `max_skip_fraction`: the conversion fails (after writing everything) when more than this share
+    of the planned frames was skipped for one and the same reason, or when no frame was converted.
+    `force`: allow OUT inside the source root.
+    """
 
     root: Path
     out_dir: Path
@@ -80,6 +89,8 @@ class ConvertConfig:
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     strict: bool = False
     overwrite: bool = False
+    force: bool = False
+    max_skip_fraction: float = 0.5
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -350,31 +361,56 @@ class ConvertResult:
     skipped: list[Skip]
 
 
-class _Window:
-    """Keeps at most `size` frames in flight between the task feeder and the writer.
+class WorkerDied(ConvertError):
+    """A worker process ended abruptly (killed, e.g. by the out-of-memory killer, or crashed)."""
 
-    Pool.imap reads its input eagerly from a thread; blocking that thread on a semaphore bounds
-    memory however many frames the dataset has. `stop()` wakes it so that terminating the pool on
-    an error or Ctrl-C never waits on a blocked feeder.
+
+def _ordered_results(
+    executor: ProcessPoolExecutor, tasks: list[tuple[FrameRef, str]], window: int
+) -> Iterator[FrameRecord | Skip]:
+    """Results of `tasks` in order, with at most `window` frames in flight (bounded memory).
+
+    A worker that dies loses its task; `ProcessPoolExecutor` notices (unlike `multiprocessing.Pool`,
+    which replaces the worker and waits for the lost result forever) and fails every pending future
+    with BrokenProcessPool.
     """
+    pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
+    it = iter(tasks)
+    for task in it:
+        pending.append((task[0], executor.submit(_work, task)))
+        if len(pending) >= window:
+            break
+    while pending:
+        ref, future = pending.popleft()
+        try:
+            result = future.result()
+        except BrokenProcessPool:
+            codes = sorted(
+                {p.exitcode for p in getattr(executor, "_processes", {}).values()} - {None, 0}
+            )
+            how = ", ".join(
+                f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes
+            )
+            raise WorkerDied(
+                f"a worker process died{f' ({how})' if how else ''} while converting frames around "
+                f"{ref.scan_path}; out of memory? The finished shards are kept: run the same command "
+                "again to resume (fewer --workers need less memory)"
+            ) from None
+        task = next(it, None)
+        if task is not None:
+            pending.append((task[0], executor.submit(_work, task)))
+        yield result
 
-    def __init__(self, size: int) -> None:
-        self._slots = threading.Semaphore(size)
-        self._stopped = False
 
-    def feed(self, tasks: list[Any]) -> Iterator[Any]:
-        for task in tasks:
-            self._slots.acquire()
-            if self._stopped:
-                return
-            yield task
-
-    def release(self) -> None:
-        self._slots.release()
-
-    def stop(self) -> None:
-        self._stopped = True
-        self._slots.release()
+def _stop_executor(executor: ProcessPoolExecutor) -> None:
+    """Stop the workers now (they may be busy with frames nobody will use)."""
+    processes = list(getattr(executor, "_processes", {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
@@ -389,7 +425,10 @@ def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
 def _reusable(
     out_dir: Path, previous: dict[str, Any] | None, plan: Plan
 ) -> dict[str, dict[str, Any]]:
-    """Shards of an earlier run that hold the frames planned now and are intact (checksum)."""
+    """Shards of an earlier run that hold the frames planned now and are intact (checksum).
+
+    Their digests are recomputed from the file, so a damaged manifest entry is repaired too.
+    """
     if previous is None:
         return {}
     planned = {s.file: s.frames_digest for s in plan.shards}
@@ -401,10 +440,46 @@ def _reusable(
                 planned.get(entry["file"]) == entry.get("frames_digest")
                 and path.is_file()
                 and path.stat().st_size == entry["bytes"]
-                and sha256_file(path) == entry["sha256"]
             ):
-                keep[entry["file"]] = entry
+                try:
+                    described = describe_shard(path)
+                except (OSError, ValueError):
+                    continue  # unreadable: redo it
+                if described["sha256"] == entry["sha256"]:
+                    keep[entry["file"]] = {**entry, **described}
     return keep
+
+
+def check_out_dir(config: ConvertConfig) -> None:
+    """OUT must not be the source root or inside it (its shards would mix with the data), unless `force`."""
+    root, out = config.root.resolve(), config.out_dir.resolve()
+    if not config.force and (out == root or root in out.parents):
+        raise ConvertError(
+            f"{config.out_dir}: the output folder is inside the source root {config.root}; "
+            "choose another folder (or pass --force)"
+        )
+
+
+def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
+    """Fail a conversion that converted nothing, or lost more than `max_fraction` of its frames to one reason.
+
+    Raises:
+        ConvertError: with the most common reason(s) and counts.
+    """
+    skipped = manifest["skipped"]
+    converted = sum(s["frames"] for s in manifest["splits"].values())
+    total = converted + len(skipped)
+    top = skip_summary(skipped, top=3)
+    if converted == 0:
+        reasons = "; ".join(f"{n} x {r}" for r, n in top) or "no frames"
+        raise ConvertError(f"all {total} frames skipped: {reasons}")
+    if top and top[0][1] > max_fraction * total:
+        reason, count = top[0]
+        raise ConvertError(
+            f"{count} of {total} frames ({100 * count / total:.0f} %) skipped for one reason: {reason}; "
+            f"the shards were written, but this looks like a problem with the data or calibration "
+            f"(limit: --max-skip-fraction {max_fraction})"
+        )
 
 
 def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | None:
@@ -449,7 +524,11 @@ def run_conversion(
     except (CalibrationError, ValueError) as err:
         raise ConvertError(str(err)) from None
     out_dir = config.out_dir
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_out_dir(config)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConvertError(f"{out_dir}: cannot create the output folder: {err.strerror}") from None
     previous = _check_previous(config, out_dir)
     for stale in out_dir.glob("*/.shard-*.parquet.partial"):
         stale.unlink()  # leftovers of a killed run; never valid
@@ -491,16 +570,20 @@ def run_conversion(
 
     write_manifest(out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
-    window = _Window(max(4, 4 * config.workers))
+    executor: ProcessPoolExecutor | None = None
     if config.workers > 1:
         # The converter is built once here and sent to the workers: its camera matcher costs seconds.
-        pool = mp.get_context("spawn" if os.name == "nt" else "forkserver").Pool(
-            config.workers, _init_worker, (probe,)
+        executor = ProcessPoolExecutor(
+            config.workers,
+            mp_context=mp.get_context("spawn" if os.name == "nt" else "forkserver"),
+            initializer=_init_worker,
+            initargs=(probe,),
         )
-        results: Iterator[FrameRecord | Skip] = pool.imap(_work, window.feed(tasks), chunksize=1)
+        results: Iterator[FrameRecord | Skip] = _ordered_results(
+            executor, tasks, max(4, 4 * config.workers)
+        )
     else:
-        pool = None
-        results = (probe(ref, split) for ref, split in window.feed(tasks))
+        results = (probe(ref, split) for ref, split in tasks)
     # Shards carry the options that define their content; the partition (`sequences`) is left out
     # so that partitioned jobs write the same bytes as one job.
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
@@ -513,7 +596,6 @@ def run_conversion(
             try:
                 for _ in shard.frames:
                     result = next(results)
-                    window.release()
                     if isinstance(result, Skip):
                         skipped.append(result)
                     else:
@@ -542,12 +624,11 @@ def run_conversion(
             }
             write_manifest(out_dir, manifest(complete=False))
     finally:
-        window.stop()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        if executor is not None:
+            _stop_executor(executor)
     final = manifest(complete=True)
     write_manifest(out_dir, final)
+    check_skips(final, config.max_skip_fraction)
     return ConvertResult(
         final, len(todo), len(plan.shards) - len(todo), [Skip(**s) for s in final["skipped"]]
     )
@@ -584,5 +665,9 @@ def _build_manifest(
         "splits": splits,
         "stats": stats_from_sums(lidar, camera),
         "skipped": skipped,
+        "planned": {
+            "shards": len(plan.shards),
+            "frames": sum(len(s.frames) for s in plan.shards),
+        },
         "complete": complete,
     }

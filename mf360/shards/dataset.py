@@ -28,12 +28,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from mf360.shards.manifest import manifest_specs, read_manifest, shard_paths
+from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.manifest import check_complete, manifest_specs, read_manifest, shard_paths
 from mf360.shards.record import LIDAR_CHANNELS, TensorSpec, column_to_numpy, read_specs
 
 TENSOR_COLUMNS = (*LIDAR_CHANNELS, "camera", "camera_valid")
@@ -62,26 +61,26 @@ class RowGroup:
 
 
 def scan_row_groups(
-    root: str | Path, manifest: dict[str, Any], split: str
+    root: str | Path, manifest: dict[str, Any], split: str, verify: bool = True
 ) -> tuple[list[Path], list[RowGroup]]:
     """Shard paths of `split` and their row groups, from the Parquet footers (no data read).
 
-    Each shard's schema must hold the manifest's tensor shapes and its row count must match the
-    manifest's entry.
+    Each shard's size and footer must match its manifest entry (digests, `mf360.shards.integrity`),
+    its schema must hold the manifest's tensor shapes and its row count the manifest's.
     """
     paths = shard_paths(root, manifest, split)
     entries = manifest["splits"][split]["shards"]
     specs = manifest_specs(manifest)
+    hint = fix_hint(root, manifest)
     groups: list[RowGroup] = []
     first_id = 0
     for shard, (path, entry) in enumerate(zip(paths, entries, strict=True)):
         try:
-            meta = pq.read_metadata(path)
-            file_specs = read_specs(pq.read_schema(path))
-        except FileNotFoundError:
-            raise DataError(f"{path}: shard listed in the manifest is missing") from None
-        except (OSError, pa.ArrowException) as err:  # ArrowInvalid: truncated or not Parquet
-            raise DataError(f"{path}: unreadable shard: {err}") from None
+            with VerifiedShard(path, entry, hint, verify) as opened:
+                meta = opened.file.metadata
+                file_specs = read_specs(opened.file.schema_arrow)
+        except IntegrityError as err:
+            raise DataError(str(err)) from None
         for name in TENSOR_COLUMNS:
             if file_specs.get(name) != specs.get(name):
                 raise DataError(
@@ -212,6 +211,13 @@ class ShardDataset(IterableDataset):
         num_workers: DataLoader workers this dataset will be iterated with (0: in-process).
         manifest: the parsed manifest, if already read.
         use_threads: let Arrow decompress with its thread pool (off: one core per stream).
+        allow_incomplete: stream the shards of an interrupted conversion (off: DataError).
+        verify: check every row group against the manifest's digests and the Parquet page
+            checksums before decoding it (off only to measure its cost: tools/bench_loader.py).
+
+    Raises:
+        DataError: incomplete conversion, missing, damaged or foreign shard (names the file and
+            the fix), too few rows for the layout.
     """
 
     def __init__(
@@ -229,6 +235,8 @@ class ShardDataset(IterableDataset):
         num_workers: int = 0,
         manifest: dict[str, Any] | None = None,
         use_threads: bool = False,
+        allow_incomplete: bool = False,
+        verify: bool = True,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -239,12 +247,19 @@ class ShardDataset(IterableDataset):
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
         self.root = Path(root)
         self.manifest = read_manifest(self.root) if manifest is None else manifest
+        try:
+            check_complete(self.manifest, self.root, allow_incomplete)
+        except ValueError as err:
+            raise DataError(str(err)) from None
         self.split = split
+        self.verify = verify
+        self._hint = fix_hint(self.root, self.manifest)
         self.specs = manifest_specs(self.manifest)
         missing = [c for c in TENSOR_COLUMNS if c not in self.specs]
         if missing:
             raise DataError(f"{self.root}: manifest lists no tensor column(s) {missing}")
-        self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split)
+        self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split, verify)
+        self._entries = self.manifest["splits"][split]["shards"]
         self.batch_size = batch_size
         self.seed = seed
         self.shuffle = shuffle
@@ -369,7 +384,14 @@ class ShardDataset(IterableDataset):
         position[np.asarray(groups, dtype=np.int64)] = np.arange(len(groups))
         slot_of_id = np.full(total, -1, dtype=np.int64)
         pool = _SlotPool(self.specs, self.shuffle_buffer + self.batch_size + int(self._rows.max()))
-        files: dict[int, pq.ParquetFile] = {}
+        # A shard is open from its first row group read by this stream to its last (then unmapped),
+        # and a read row group's pages leave the process: memory does not grow with the shards.
+        last_read: dict[int, int] = {}
+        for pos, g in enumerate(groups):
+            group = self.row_groups[g]
+            if needed[group.first_id : group.first_id + group.rows].any():
+                last_read[group.shard] = pos
+        files: dict[int, VerifiedShard] = {}
         columns = [*TENSOR_COLUMNS, *KEY_COLUMNS]
         next_pos = 0
         try:
@@ -377,24 +399,25 @@ class ShardDataset(IterableDataset):
                 last = int(position[self._group_of_id[batch]].max())
                 while next_pos <= last:
                     group = self.row_groups[groups[next_pos]]
+                    pos = next_pos
                     next_pos += 1
                     ids = group.first_id + np.arange(group.rows)
                     keep = needed[ids]
                     if not keep.any():
                         continue  # only skipped or dropped rows: never read
-                    if group.shard not in files:
-                        files[group.shard] = pq.ParquetFile(
-                            self.paths[group.shard], memory_map=True
-                        )
                     try:
+                        if group.shard not in files:
+                            files[group.shard] = VerifiedShard(
+                                self.paths[group.shard],
+                                self._entries[group.shard],
+                                self._hint,
+                                self.verify,
+                            )
                         table = files[group.shard].read_row_group(
                             group.index, columns=columns, use_threads=self.use_threads
                         )
-                    except (OSError, pa.ArrowException) as err:
-                        path = self.paths[group.shard]
-                        raise DataError(
-                            f"{path}: row group {group.index} unreadable: {err}"
-                        ) from None
+                    except IntegrityError as err:
+                        raise DataError(str(err)) from None
                     slots = pool.take(int(keep.sum()))
                     rows = slice(None) if keep.all() else np.flatnonzero(keep)
                     for c, name in enumerate(LIDAR_CHANNELS):
@@ -412,6 +435,9 @@ class ShardDataset(IterableDataset):
                     ):
                         pool.sequences[slot] = sequences[row]
                     slot_of_id[ids[keep]] = slots
+                    del table
+                    if last_read[group.shard] == pos:
+                        files.pop(group.shard).close()
                 slots = slot_of_id[batch]
                 out = {
                     # Fancy indexing copies: the batch owns its memory and the slots can be reused.
@@ -426,4 +452,6 @@ class ShardDataset(IterableDataset):
                 pool.release(slots)
                 yield out
         finally:
+            for opened in files.values():
+                opened.close()
             files.clear()

@@ -11,9 +11,14 @@
   "stats": {"range_m": {"mean": .., "std": .., "count": ..}, "intensity": {...}, "height_m": {...},
             "camera": {"mean": [r, g, b], "std": [r, g, b], "count": ..}},
   "skipped": [{"sequence": "...", "frame": 12, "reason": "..."}],
+  "planned": {"shards": 12, "frames": 3000},
   "complete": true
 }
 ```
+
+Each shard entry also holds `digests` (per row group and footer, see mf360/shards/integrity.py),
+which every reader checks. Readers use only complete conversions unless told otherwise
+(`check_complete`).
 
 Statistics are over valid pixels of the train split only (LiDAR: range > 0; camera: camera_valid),
 in physical units (metres, intensity as recorded, camera in 0..255).
@@ -22,6 +27,8 @@ in physical units (metres, intensity as recorded, camera in 0..255).
 from __future__ import annotations
 
 import json
+import re
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -153,3 +160,43 @@ def manifest_projection(manifest: dict[str, Any]) -> Any:
     return SphericalProjection(
         int(height), int(width), float(options["fov_up_deg"]), float(options["fov_down_deg"])
     )
+
+
+def check_complete(
+    manifest: dict[str, Any], root: str | Path, allow_incomplete: bool = False
+) -> str | None:
+    """Refuse the shards of an interrupted conversion unless `allow_incomplete`.
+
+    Returns:
+        None for a complete conversion; with `allow_incomplete`, a warning with the counts.
+    Raises:
+        ManifestError: the conversion is incomplete and `allow_incomplete` is off.
+    """
+    if manifest.get("complete"):
+        return None
+    shards = sum(len(s["shards"]) for s in manifest.get("splits", {}).values())
+    frames = sum(s.get("frames", 0) for s in manifest.get("splits", {}).values())
+    planned = manifest.get("planned")
+    counts = (
+        f"{shards} of {planned['shards']} shard(s), {frames} of {planned['frames']} frame(s)"
+        if planned
+        else f"{shards} shard(s), {frames} frame(s) so far"
+    )
+    if not allow_incomplete:
+        raise ManifestError(
+            f"{root}: the conversion is incomplete ({counts}); run the same `mf360 convert` "
+            "command again to finish it, or pass --allow-incomplete to use what is there"
+        )
+    return f"warning: {root}: using an incomplete conversion ({counts})"
+
+
+def reason_kind(reason: str) -> str:
+    """A skip reason without the frame-specific parts (paths, line numbers), so equal problems group."""
+    head, sep, rest = reason.partition(": ")
+    text = rest if sep and "/" in head else reason
+    return re.sub(r"\S*/\S*|\(line \d+\)", "...", text)[:80]
+
+
+def skip_summary(skipped: list[dict[str, Any]], top: int = 5) -> list[tuple[str, int]]:
+    """(reason kind, frames) of the most common skip reasons, most frequent first."""
+    return Counter(reason_kind(s["reason"]) for s in skipped).most_common(top)

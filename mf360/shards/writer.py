@@ -11,6 +11,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mf360.shards.integrity import describe_shard
 from mf360.shards.record import TENSOR_FIELDS, FrameRecord, TensorSpec, schema, to_table
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
@@ -29,6 +30,7 @@ class ShardInfo:
     row_groups: int
     bytes: int
     sha256: str
+    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.integrity)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -37,6 +39,7 @@ class ShardInfo:
             "row_groups": self.row_groups,
             "bytes": self.bytes,
             "sha256": self.sha256,
+            "digests": self.digests,
         }
 
 
@@ -52,7 +55,8 @@ class ShardWriter:
     """Append rows to `path` in row groups of `row_group_size`; the file appears only on `close()`.
 
     Until then it lives under a temporary name beside `path`, so a reader (or a resumed job) never
-    sees a partial shard; `abort()` removes it.
+    sees a partial shard; `abort()` removes it, and so does a failing `close()`. Pages carry CRC-32
+    checksums that readers verify.
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class ShardWriter:
             compression_level=COMPRESSION_LEVEL,
             use_dictionary=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
             write_statistics=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
+            write_page_checksum=True,
         )
 
     @property
@@ -100,20 +105,30 @@ class ShardWriter:
         self._pending = []
 
     def close(self, relative_to: Path) -> ShardInfo:
-        """Finish the file, fsync it, rename it into place, and describe it."""
-        self._flush()
-        self._writer.close()
-        with open(self._tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        digest = sha256_file(self._tmp)
-        size = self._tmp.stat().st_size
-        os.replace(self._tmp, self.path)
+        """Finish the file, fsync it, rename it into place, and describe it (digests of the bytes on disk)."""
+        try:
+            self._flush()
+            self._writer.close()
+            with open(self._tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            described = describe_shard(self._tmp)
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)  # disk full, Ctrl-C: never leave a partial file
+            raise
         return ShardInfo(
-            self.path.relative_to(relative_to).as_posix(), self.rows, self.row_groups, size, digest
+            self.path.relative_to(relative_to).as_posix(),
+            self.rows,
+            self.row_groups,
+            described["bytes"],
+            described["sha256"],
+            described["digests"],
         )
 
     def abort(self) -> None:
         try:
             self._writer.close()
+        except OSError:
+            pass  # e.g. disk full while flushing the footer: the file goes anyway
         finally:
             self._tmp.unlink(missing_ok=True)

@@ -48,6 +48,7 @@ class TrainConfig:
         checkpoint_every: also checkpoint every this many steps (None: only at epoch ends).
         resume: continue from out_dir/checkpoint.pt.
         overwrite: start afresh even if out_dir holds a checkpoint.
+        allow_incomplete: train on the shards of an interrupted conversion.
         log_every: steps between progress reports (loss and samples/s).
         deterministic: `torch.use_deterministic_algorithms` on CPU.
     """
@@ -80,6 +81,7 @@ class TrainConfig:
     checkpoint_every: int | None = None
     resume: bool = False
     overwrite: bool = False
+    allow_incomplete: bool = False
     log_every: int = 10
     deterministic: bool = True
 

@@ -44,6 +44,7 @@ from mf360.train.checkpoint import (
     check_resume,
     load_checkpoint,
     manifest_digest,
+    remove_stale_temps,
     save_checkpoint,
 )
 from mf360.train.config import RESUME_KEYS, TrainConfig
@@ -60,6 +61,10 @@ from mf360.train.metrics import check_ssim_size, write_metrics_csv
 
 class TrainError(ValueError):
     """A run cannot start as asked (RUN_DIR in use, nothing to resume, empty split); names the path."""
+
+
+class NonFiniteError(TrainError):
+    """The loss or the weights became NaN / infinite; training stopped before writing anything."""
 
 
 @dataclass(frozen=True)
@@ -218,6 +223,7 @@ class _Run:
             world_size=ctx.world_size,
             num_workers=cfg.num_workers,
             manifest=self.manifest,
+            allow_incomplete=cfg.allow_incomplete,
         )
         self.val_ds = None
         val_split = cfg.val_split
@@ -235,6 +241,7 @@ class _Run:
                 rank=ctx.rank,
                 world_size=ctx.world_size,
                 manifest=self.manifest,
+                allow_incomplete=cfg.allow_incomplete,
             )
         if self.val_ds is not None:
             # Fail now, not after the first epoch, where MS-SSIM cannot score these panoramas.
@@ -260,6 +267,7 @@ class _Run:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
 
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
+        self.saved_step: int | None = None  # step of the checkpoint on disk (None: none yet)
         self.history: list[dict[str, Any]] = []
         self.loss_sum, self.loss_count = 0.0, 0.0
         if state is not None:
@@ -292,6 +300,7 @@ class _Run:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
+        self.saved_step = self.step
         self.epoch = int(state["epoch"])
         self.batch_in_epoch = int(state["batches_in_epoch"])
         self.history = list(state["history"])
@@ -357,7 +366,29 @@ class _Run:
             "history": self.history,
         }
         save_checkpoint(self.ckpt_path, state)
+        self.saved_step = self.step
         self.hooks.on_checkpoint(self.ckpt_path, self.step)
+
+    def _check_finite(self, loss: float, weights: bool) -> None:
+        """Stop (on every rank alike) if the loss or, with `weights`, any weight is not finite."""
+        bad_loss = not math.isfinite(loss)
+        bad_weights = weights and not bool(
+            torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()
+        )
+        flags = all_reduce_sum([float(bad_loss), float(bad_weights)], self.ctx, self.device)
+        if not any(flags):
+            return
+        what = "the training loss" if flags[0] else "the weights"
+        kept = (
+            f"{self.ckpt_path} still holds step {self.saved_step} (the one before it: "
+            f"{self.ckpt_path.with_name('checkpoint.prev.pt').name})"
+            if self.saved_step is not None
+            else "no checkpoint was written"
+        )
+        raise NonFiniteError(
+            f"step {self.step}: {what} became NaN or infinite; training stopped and nothing was "
+            f"overwritten: {kept}. Try a lower --lr, --grad-clip, or --warmup-steps"
+        )
 
     def _write_metrics(self, partial: dict[str, Any] | None = None) -> None:
         if self.ctx.is_main:
@@ -447,6 +478,7 @@ class _Run:
         cfg, ctx = self.cfg, self.ctx
         if ctx.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
+            remove_stale_temps(self.out_dir)  # left by a run killed while writing
             self._write_config()
         self.hooks.on_start(
             {
@@ -500,6 +532,8 @@ class _Run:
                 log_steps += 1
                 if self.step % cfg.log_every == 0 or self.step == self.total_steps:
                     now = time.perf_counter()
+                    logged = float(log_loss) / log_steps
+                    self._check_finite(logged, weights=False)
                     self.hooks.on_step(
                         StepLog(
                             step=self.step,
@@ -507,7 +541,7 @@ class _Run:
                             epoch=epoch,
                             batch=self.batch_in_epoch,
                             batches=batches,
-                            loss=float(log_loss) / log_steps,
+                            loss=logged,
                             lr=self.optimizer.param_groups[0]["lr"],
                             samples_per_s=log_steps * samples_per_step / max(now - log_start, 1e-9),
                             data_wait_frac=log_wait / max(now - log_start, 1e-9),
@@ -522,9 +556,11 @@ class _Run:
                     and not epoch_done
                 ):
                     self.loss_sum = float(loss_acc)
+                    self._check_finite(self.loss_sum, weights=True)
                     self._checkpoint()
             del it
             self.loss_sum = float(loss_acc)
+            self._check_finite(self.loss_sum, weights=True)  # before validation and any write
             elapsed = time.perf_counter() - epoch_start
             session_time += elapsed
             session_wait += epoch_wait
@@ -561,6 +597,7 @@ class _Run:
 
 __all__ = [
     "CheckpointError",
+    "NonFiniteError",
     "StepLog",
     "TrainError",
     "TrainHooks",

@@ -1,0 +1,247 @@
+"""Verified shard reading: every byte a reader uses is checked against the manifest first.
+
+A shard's manifest entry records, besides its size and whole-file `sha256`, a `digests` block:
+
+```
+"digests": {"algorithm": "xxh3_128",
+            "row_group_ends": [e0, e1, ...],   # byte offset where row group g ends
+            "row_groups": ["..", ...],          # digest of bytes [e(g-1), e(g)) (e(-1) = 0)
+            "footer": ".."}                     # digest of bytes [e(last), size): Parquet footer
+```
+
+The ranges tile the file, so the row-group digests plus the footer digest cover every byte. A
+reader checks the size and the footer digest when it opens a shard (before Parquet parses the
+footer) and a row group's digest just before decoding it; Parquet page checksums (CRC-32, written
+by `ShardWriter`) are verified as well. The digests live in the manifest, not in the shard, so a
+shard swapped in from another conversion fails as surely as a damaged one. xxh3-128 runs at memory
+speed (sha256 would cost ~9 % of the loader's time on one core; docs/benchmarks.md).
+
+The shard is memory-mapped; after each row group its pages are dropped from the process
+(`MADV_DONTNEED`, the page cache keeps them) and the map is closed with the shard, so the
+loader's resident memory does not grow with the number of shards read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import mmap
+import os
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import xxhash
+
+DIGEST_ALGORITHM = "xxh3_128"
+_CHUNK_BYTES = 1 << 22
+_PAGE = mmap.PAGESIZE
+
+
+class IntegrityError(ValueError):
+    """A shard's bytes are not the ones its manifest recorded; the message names the file and the fix."""
+
+
+def _digest(data: Any) -> str:
+    return xxhash.xxh3_128(data).hexdigest()
+
+
+def row_group_ends(metadata: pq.FileMetaData) -> list[int]:
+    """Byte offset where each row group's column chunks end (increasing)."""
+    ends = []
+    for g in range(metadata.num_row_groups):
+        group = metadata.row_group(g)
+        end = 0
+        for c in range(group.num_columns):
+            col = group.column(c)
+            start = col.dictionary_page_offset if col.has_dictionary_page else col.data_page_offset
+            end = max(end, int(start) + int(col.total_compressed_size))
+        ends.append(end)
+    return ends
+
+
+def describe_shard(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Size, whole-file sha256 and the `digests` block of a finished shard (one pass over the file)."""
+    path = Path(path)
+    size = path.stat().st_size
+    ends = row_group_ends(pq.read_metadata(path))
+    bounds = [0, *ends, size]
+    if any(b < a for a, b in itertools.pairwise(bounds)):
+        raise IntegrityError(f"{path}: row groups are not laid out in file order")
+    sha = hashlib.sha256()
+    parts = []
+    with open(path, "rb") as fh:
+        for lo, hi in itertools.pairwise(bounds):
+            part, remaining = xxhash.xxh3_128(), hi - lo
+            while remaining:
+                block = fh.read(min(_CHUNK_BYTES, remaining))
+                if not block:
+                    raise IntegrityError(f"{path}: the file shrank while it was read")
+                sha.update(block)
+                part.update(block)
+                remaining -= len(block)
+            parts.append(part.hexdigest())
+    return {
+        "bytes": size,
+        "sha256": sha.hexdigest(),
+        "digests": {
+            "algorithm": DIGEST_ALGORITHM,
+            "row_group_ends": ends,
+            "row_groups": parts[:-1],
+            "footer": parts[-1],
+        },
+    }
+
+
+def fix_hint(root: str | os.PathLike[str] | None, manifest: dict[str, Any] | None) -> str:
+    """What to do about a damaged or foreign shard: re-run the conversion that made the folder."""
+    source = (manifest or {}).get("source_root", "KITTI360_ROOT")
+    if (manifest or {}).get("merged_from"):
+        return (
+            f"re-run the `mf360 convert` command of the part that held it (it keeps intact shards and "
+            f"rewrites damaged ones), then `mf360 merge {root} ...` again"
+        )
+    return (
+        f"re-run the same `mf360 convert {source} {root} ...` command: it keeps the intact shards "
+        "and rewrites only damaged ones"
+    )
+
+
+class VerifiedShard:
+    """One shard opened for verified reading (size and footer checked on open).
+
+    Args:
+        path: the shard file.
+        entry: its manifest entry (`bytes`, `sha256`, `digests`).
+        hint: what to do on a mismatch (see `fix_hint`), appended to every error.
+        verify: False skips every check (benchmarks only).
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], entry: dict[str, Any], hint: str, verify: bool = True
+    ) -> None:
+        self.path = Path(path)
+        self.entry = entry
+        self.hint = hint
+        self.verify = verify
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            raise IntegrityError(
+                f"{self.path}: shard listed in the manifest is missing; {hint}"
+            ) from None
+        except OSError as err:
+            raise IntegrityError(f"{self.path}: cannot open the shard: {err.strerror}") from None
+        try:
+            size = os.fstat(fd).st_size
+            if verify and size != entry.get("bytes"):
+                raise self._error(f"{size} bytes, the manifest says {entry.get('bytes')}")
+            self._map = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if size else None
+        finally:
+            os.close(fd)
+        if self._map is None:
+            raise self._error("the file is empty")
+        digests = entry.get("digests")
+        if verify and digests is None:
+            # A manifest from before per-row-group digests: check the whole file once.
+            if hashlib.sha256(self._map).hexdigest() != entry.get("sha256"):
+                raise self._error("content differs from the manifest's sha256")
+        elif verify:
+            if digests.get("algorithm") != DIGEST_ALGORITHM:
+                raise self._error(f"unknown digest algorithm {digests.get('algorithm')!r}")
+            footer_start = digests["row_group_ends"][-1] if digests["row_group_ends"] else 0
+            if _digest(memoryview(self._map)[footer_start:]) != digests["footer"]:
+                raise self._error("Parquet footer differs from the one the manifest recorded")
+        try:
+            self._buffer = pa.py_buffer(self._map)
+            self.file = pq.ParquetFile(
+                pa.BufferReader(self._buffer), page_checksum_verification=verify
+            )
+        except (OSError, pa.ArrowException) as err:
+            self.close()
+            raise self._error(f"unreadable Parquet: {err}") from None
+
+    def _error(self, what: str) -> IntegrityError:
+        return IntegrityError(
+            f"{self.path}: {what}: the shard is damaged or comes from another conversion; {self.hint}"
+        )
+
+    @property
+    def num_row_groups(self) -> int:
+        return self.file.metadata.num_row_groups
+
+    def read_row_group(
+        self, index: int, columns: list[str] | None = None, use_threads: bool = False
+    ) -> pa.Table:
+        """Decode row group `index` after checking its digest; its pages leave the process after."""
+        digests = self.entry.get("digests")
+        ends = digests["row_group_ends"] if digests else None
+        start = (ends[index - 1] if index else 0) if ends else 0
+        stop = ends[index] if ends else len(self._map)
+        if self.verify and digests is not None:
+            if index >= len(ends):
+                raise self._error(f"row group {index} is not in the manifest")
+            if _digest(memoryview(self._map)[start:stop]) != digests["row_groups"][index]:
+                raise self._error(f"row group {index} differs from the manifest's digest")
+        try:
+            table = self.file.read_row_group(index, columns=columns, use_threads=use_threads)
+        except (OSError, pa.ArrowException) as err:
+            raise self._error(f"row group {index} unreadable: {err}") from None
+        if ends is not None:
+            self._release(start, stop)
+        return table
+
+    def _release(self, start: int, stop: int) -> None:
+        # Decoded columns are new buffers (zstd), so the mapped pages are not needed any more;
+        # dropping them keeps resident memory bounded (they stay in the page cache).
+        if hasattr(self._map, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
+            first = start // _PAGE * _PAGE
+            self._map.madvise(mmap.MADV_DONTNEED, first, stop - first)
+
+    def close(self) -> None:
+        """Unmap the shard (idempotent)."""
+        self.file = None  # type: ignore[assignment]
+        self._buffer = None
+        if self._map is not None:
+            try:
+                self._map.close()
+            except BufferError:
+                pass  # an Arrow buffer still points into it; the map goes with that buffer
+            self._map = None
+
+    def __enter__(self) -> VerifiedShard:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def verify_shard_bytes(path: str | os.PathLike[str], entry: dict[str, Any], hint: str) -> None:
+    """`mf360 inspect --verify`: every byte of a shard against its manifest entry, and every page decoded.
+
+    Raises:
+        IntegrityError: the first mismatch found.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise IntegrityError(f"{path}: shard listed in the manifest is missing; {hint}")
+    described = describe_shard(path) if _parses(path) else None
+    if described is None or described["sha256"] != entry.get("sha256"):
+        raise IntegrityError(
+            f"{path}: content differs from the manifest's sha256: the shard is damaged or comes from "
+            f"another conversion; {hint}"
+        )
+    if entry.get("digests") is not None and described["digests"] != entry["digests"]:
+        raise IntegrityError(f"{path}: the manifest's digests do not describe this file; {hint}")
+    with VerifiedShard(path, entry, hint) as shard:
+        for g in range(shard.num_row_groups):
+            shard.read_row_group(g)
+
+
+def _parses(path: Path) -> bool:
+    try:
+        pq.read_metadata(path)
+    except (OSError, pa.ArrowException):
+        return False
+    return True
