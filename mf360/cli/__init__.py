@@ -7,6 +7,7 @@ so `mf360 --help` stays fast (no torch, no open3d at start-up). To add a command
 
 from __future__ import annotations
 
+import errno
 import importlib
 
 import click
@@ -49,6 +50,18 @@ class LazyGroup(click.Group):
         module = importlib.import_module(f"mf360.cli.{COMMANDS[cmd_name][0]}")
         return module.command
 
+    def invoke(self, ctx: click.Context) -> object:
+        # User and environment errors end in one line, never a traceback: the OS's (permissions,
+        # disk full, missing files) and mf360's own error types (bad data, checkpoints, options).
+        try:
+            return super().invoke(ctx)
+        except OSError as err:
+            raise click.ClickException(os_error_message(err)) from None
+        except (ValueError, RuntimeError) as err:
+            if type(err).__module__.startswith("mf360."):
+                raise click.ClickException(str(err)) from None
+            raise
+
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # Short help from the registry, so listing commands imports none of them.
         rows = [(name, help_text) for name, (_, help_text) in COMMANDS.items()]
@@ -69,3 +82,14 @@ def main() -> None:
       mf360 evaluate run/checkpoint.pt shards/
       mf360 visualize shards/ --out png/
     """
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an OSError: the file, what the OS said, and for a full disk what to do."""
+    where = f"{err.filename}: " if err.filename else ""
+    text = f"{where}{err.strerror or err}"
+    if err.errno == errno.ENOSPC:
+        text += " (free some space and run the same command again; no partial file was kept)"
+    elif err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        text += " (check the permissions of that path)"
+    return text

@@ -116,6 +116,15 @@ def _sequence_name(value: str) -> str:
 )
 @click.option("--strict", is_flag=True, help="Exit non-zero when any frame was skipped.")
 @click.option(
+    "--max-skip-fraction",
+    type=click.FloatRange(0.0, 1.0),
+    default=0.5,
+    help="Exit non-zero when more than this share of the frames was skipped for one reason (or none converted).",
+)
+@click.option(
+    "--force", is_flag=True, help="Allow OUT_DIR inside KITTI360_ROOT (refused by default)."
+)
+@click.option(
     "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."
 )
 def command(

@@ -60,6 +60,9 @@ def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     help="Where eval.csv / eval.json go. Default: the checkpoint's folder.",
 )
 @click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Score the shards of an interrupted conversion."
+)
 def command(
     checkpoint: Path,
     shards_dir: Path,
@@ -71,6 +74,7 @@ def command(
     chamfer: bool,
     out_dir: Path | None,
     threads: int | None,
+    allow_incomplete: bool,
 ) -> None:
     """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR.
 
@@ -98,6 +102,9 @@ def command(
 
     if threads:
         torch.set_num_threads(threads)
+    from mf360.cli.train import warn_if_incomplete
+
+    warn_if_incomplete(shards_dir, allow_incomplete)
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
     bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)
@@ -118,6 +125,7 @@ def command(
             device=dev,
             chamfer=chamfer,
             on_batch=on_batch,
+            allow_incomplete=allow_incomplete,
         )
     except (CheckpointError, ManifestError, DataError, ValueError) as err:
         bar.close()

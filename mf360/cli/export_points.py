@@ -60,6 +60,9 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 )
 @click.option("--seed", default=0, help="With CKPT: mask seed (as `mf360 evaluate --seed`).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Read the shards of an interrupted conversion."
+)
 def command(
     sources: tuple[Path, ...],
     out_path: Path,
@@ -71,6 +74,7 @@ def command(
     masked_only: bool,
     seed: int,
     device: str,
+    allow_incomplete: bool,
 ) -> None:
     """Unproject a panorama to a coloured point cloud (.ply) that opens in any 3-D viewer.
 
@@ -85,6 +89,7 @@ def command(
       mf360 export-points run/ shards/ --split val --index 3 --out frame3_recon.ply
       mf360 export-points run/ shards/ --index 3 --no-camera --masked-only --out pred_nocam.ply
     """
+    from mf360.cli.train import warn_if_incomplete
     from mf360.cli.visualize import frame_not_found, parse_frame_key
     from mf360.shards.manifest import ManifestError, read_manifest
     from mf360.viz.frames import find_frame, read_frames
@@ -102,6 +107,7 @@ def command(
         raise click.UsageError("--index and --frame exclude each other")
     if out_path.suffix.lower() != ".ply":
         raise click.UsageError(f"{out_path}: --out must end in .ply")
+    warn_if_incomplete(shards_dir, allow_incomplete)
     try:
         manifest = read_manifest(shards_dir)
         projection = projection_from_manifest(manifest)

@@ -81,6 +81,18 @@ class _ProgressHooks:
             self.writer.close()
 
 
+def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> None:
+    """Refuse an interrupted conversion (a one-line error) or, when allowed, warn with its counts."""
+    from mf360.shards.manifest import check_complete, read_manifest
+
+    try:
+        warning = check_complete(read_manifest(shards_dir), shards_dir, allow_incomplete)
+    except ValueError as err:
+        raise click.ClickException(str(err)) from None
+    if warning:
+        click.echo(warning, err=True)
+
+
 @click.command(context_settings={"show_default": True})
 @click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
 @click.option(
@@ -147,6 +159,9 @@ class _ProgressHooks:
 )
 @click.option("--resume", is_flag=True, help="Continue RUN_DIR/checkpoint.pt exactly.")
 @click.option("--overwrite", is_flag=True, help="Start afresh even if RUN_DIR holds a checkpoint.")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Train on the shards of an interrupted conversion."
+)
 @click.option("--log-every", default=10, help="Steps between progress updates.")
 @click.option(
     "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)."
@@ -189,6 +204,7 @@ def command(
 
     if threads:
         torch.set_num_threads(threads)
+    warn_if_incomplete(shards_dir, options["allow_incomplete"])
     try:
         ctx = DistContext.from_env(os.environ)
         config = TrainConfig(

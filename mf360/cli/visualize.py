@@ -151,9 +151,11 @@ def _shards(
     device: str,
     row_scale: int,
     written: list[Path],
+    allow_incomplete: bool = False,
 ) -> None:
     from tqdm import tqdm
 
+    from mf360.cli.train import warn_if_incomplete
     from mf360.shards.manifest import ManifestError, read_manifest
     from mf360.viz.frames import find_frame, read_frames, split_size, spread_indices
     from mf360.viz.panels import View, camera_figure, channel_figure, overview_figure
@@ -166,6 +168,7 @@ def _shards(
         if (shards_dir / "calibration").is_dir():
             hint = " (this looks like a KITTI-360 root: add --overlay --frame SEQ:FRAME)"
         raise click.ClickException(f"{err}{hint}") from None
+    warn_if_incomplete(shards_dir, allow_incomplete)
     chosen = list(indices)
     if key is not None:
         sequence, frame = parse_frame_key(key)
@@ -303,6 +306,9 @@ class _Reconstructor:
     type=click.IntRange(min=1),
     help="Every panorama row is drawn this many pixels tall (nearest neighbour).",
 )
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Draw from the shards of an interrupted conversion."
+)
 def command(
     source: Path | None,
     out_dir: Path,
@@ -316,6 +322,7 @@ def command(
     overlay: bool,
     metrics: Path | None,
     row_scale: int,
+    allow_incomplete: bool,
 ) -> None:
     """Write PNGs that show every stage: panoramas, camera, reconstructions, overlays, curves.
 
@@ -378,6 +385,7 @@ def command(
             device,
             row_scale,
             written,
+            allow_incomplete,
         )
     click.echo(f"wrote {len(written)} PNG(s) to {out_dir}")
     for path in written:

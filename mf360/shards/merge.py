@@ -2,8 +2,10 @@
 
 Each part must be complete and made with the same options apart from `sequences`. Shards are
 hard-linked (copied across file systems) into `OUT/<split>/shard-NNNNN.parquet`, numbered in the
-order of the parts' first sequence; their bytes and checksums are unchanged, and the normalisation
-statistics are recombined exactly from the per-shard sums.
+order of the parts' first sequence; their bytes are unchanged, and the normalisation statistics are
+recombined exactly from the per-shard sums. Every part's shards are checked against their manifest
+before anything is written, and the merged manifest's checksums and digests are computed from the
+files it lists (never copied). The manifest is written last: a failed merge leaves no manifest.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
+    MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     read_manifest,
@@ -60,7 +64,12 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
             seen[seq] = part
 
     manifests.sort(key=lambda pm: min(_sequences(pm[1]), default=""))
+    for part, manifest in manifests:
+        for split in manifest["splits"].values():
+            for entry in split["shards"]:
+                _check_source(part, manifest, entry)
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / MANIFEST_NAME).unlink(missing_ok=True)  # it would describe the old files
     splits: dict[str, Any] = {}
     lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
     for split in SPLITS:
@@ -69,7 +78,13 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
             for entry in manifest["splits"].get(split, {"shards": []})["shards"]:
                 name = f"{split}/shard-{len(shards):05d}.parquet"
                 _link(part / entry["file"], out_dir / name)
-                shards.append({**entry, "file": name})
+                written = describe_shard(out_dir / name)
+                if written["sha256"] != entry["sha256"]:
+                    (out_dir / name).unlink()
+                    raise MergeError(
+                        f"{part / entry['file']}: changed while it was merged; {fix_hint(part, manifest)}"
+                    )
+                shards.append({**entry, **written, "file": name})
                 if split == "train":
                     lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
                     camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
@@ -89,10 +104,31 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
             (s for _, m in manifests for s in m["skipped"]),
             key=lambda s: (s["sequence"], s["frame"]),
         ),
+        "planned": {
+            "shards": sum(len(v["shards"]) for v in splits.values()),
+            "frames": sum(v["frames"] for v in splits.values()),
+        },
         "complete": True,
     }
     write_manifest(out_dir, merged)
     return merged
+
+
+def _check_source(part: Path, manifest: dict[str, Any], entry: dict[str, Any]) -> None:
+    """A part's shard must be the file its manifest describes (size and sha256 of every byte)."""
+    path = part / entry["file"]
+    hint = fix_hint(part, manifest)
+    if not path.is_file():
+        raise MergeError(f"{path}: shard listed in {part / MANIFEST_NAME} is missing; {hint}")
+    try:
+        described = describe_shard(path)
+    except (OSError, ValueError) as err:  # not Parquet at all
+        raise MergeError(f"{path}: unreadable shard ({err}); {hint}") from None
+    if described["bytes"] != entry.get("bytes") or described["sha256"] != entry.get("sha256"):
+        raise MergeError(
+            f"{path}: content differs from its manifest: the shard is damaged or comes from another "
+            f"conversion; {hint}"
+        )
 
 
 def _sequences(manifest: dict[str, Any]) -> set[str]:
@@ -104,7 +140,11 @@ def _link(src: Path, dst: Path) -> None:
     tmp = dst.with_name(f".{dst.name}.partial")
     tmp.unlink(missing_ok=True)
     try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # disk full, Ctrl-C: no partial file
+        raise

@@ -87,11 +87,11 @@ def state_digest(state: dict[str, Any]) -> str:
             h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
             h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
         elif isinstance(value, dict):
-            h.update(b"D%d" % len(value))
-            for key in sorted(value, key=repr):
-                if key != DIGEST_KEY:
-                    feed(key)
-                    feed(value[key])
+            keys = sorted((k for k in value if k != DIGEST_KEY), key=repr)
+            h.update(b"D%d" % len(keys))
+            for key in keys:
+                feed(key)
+                feed(value[key])
         elif isinstance(value, (list, tuple)):
             h.update(b"L%d" % len(value) if isinstance(value, list) else b"U%d" % len(value))
             for item in value:

@@ -313,6 +313,7 @@ def _iter_split(
     batch_size: int,
     max_frames: int | None,
     seed: int,
+    allow_incomplete: bool = False,
 ) -> Iterator[dict[str, Any]]:
     from mf360.shards.dataset import ShardDataset
 
@@ -326,6 +327,7 @@ def _iter_split(
         shuffle_buffer=0,
         drop_last=False,
         manifest=manifest,
+        allow_incomplete=allow_incomplete,
     )
     seen = 0
     for batch in ds:
@@ -350,6 +352,7 @@ def evaluate_checkpoint(
     chamfer: bool = True,
     amp: bool = True,
     on_batch: Any = None,
+    allow_incomplete: bool = False,
 ) -> EvalReport:
     """MS-SSIM with / without camera features and physical errors, per split.
 
@@ -361,6 +364,7 @@ def evaluate_checkpoint(
         max_frames: score at most this many frames per split (whole row groups drawn at random).
         chamfer: also compute the Chamfer distance (needs elevation rows and the FOV in the manifest).
         on_batch: optional callable(split, frames) for progress reporting.
+        allow_incomplete: score the shards of an interrupted conversion (off: DataError).
     """
     from mf360.shards.manifest import read_manifest
     from mf360.train.checkpoint import check_data, resolve_checkpoint
@@ -381,7 +385,9 @@ def evaluate_checkpoint(
     results = {}
     for split in splits:
         sums = EvalSums()
-        batches = _iter_split(Path(shards_dir), manifest, split, batch_size, max_frames, seed)
+        batches = _iter_split(
+            Path(shards_dir), manifest, split, batch_size, max_frames, seed, allow_incomplete
+        )
         if on_batch is not None:
             batches = _tap(batches, lambda b, split=split: on_batch(split, len(b["sample_id"])))
         evaluate_batches(

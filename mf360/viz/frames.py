@@ -87,9 +87,9 @@ def read_frames(
 
     Raises:
         ManifestError: no such split; IndexError: an index outside the split (the message says
-            how many rows it has); OSError from pyarrow for unreadable shards.
+            how many rows it has); IntegrityError: a missing, damaged or foreign shard.
     """
-    import pyarrow.parquet as pq
+    from mf360.shards.integrity import VerifiedShard, fix_hint
 
     size = split_size(manifest, split)
     bad = [i for i in indices if not 0 <= i < size]
@@ -101,49 +101,64 @@ def read_frames(
         )
     paths = shard_paths(shards_dir, manifest, split)
     starts = np.cumsum([0] + [int(s["rows"]) for s in manifest["splits"][split]["shards"]])
+    entries = manifest["splits"][split]["shards"]
+    hint = fix_hint(shards_dir, manifest)
     out = []
     files: dict[int, Any] = {}
-    for index in indices:
-        shard = int(np.searchsorted(starts, index, side="right") - 1)
-        row = index - int(starts[shard])
-        if shard not in files:
-            files[shard] = pq.ParquetFile(paths[shard])
-        pf = files[shard]
-        specs = read_specs(pf.schema_arrow)
-        group, first = 0, 0
-        while first + pf.metadata.row_group(group).num_rows <= row:
-            first += pf.metadata.row_group(group).num_rows
-            group += 1
-        table = pf.read_row_group(group, columns=[*_KEYS, *_TENSORS]).slice(row - first, 1)
-        arrays = {
-            name: column_to_numpy(table.column(name), specs[name])[0].copy() for name in _TENSORS
-        }
-        out.append(
-            ShardFrame(
-                split=split,
-                index=index,
-                sequence=str(table.column("sequence")[0].as_py()),
-                frame=int(table.column("frame")[0].as_py()),
-                timestamp_ns=int(table.column("timestamp_ns")[0].as_py()),
-                **arrays,
+    try:
+        for index in indices:
+            shard = int(np.searchsorted(starts, index, side="right") - 1)
+            row = index - int(starts[shard])
+            if shard not in files:
+                files[shard] = VerifiedShard(paths[shard], entries[shard], hint)
+            pf = files[shard].file
+            specs = read_specs(pf.schema_arrow)
+            group, first = 0, 0
+            while first + pf.metadata.row_group(group).num_rows <= row:
+                first += pf.metadata.row_group(group).num_rows
+                group += 1
+            table = (
+                files[shard]
+                .read_row_group(group, columns=[*_KEYS, *_TENSORS])
+                .slice(row - first, 1)
             )
-        )
+            arrays = {
+                name: column_to_numpy(table.column(name), specs[name])[0].copy()
+                for name in _TENSORS
+            }
+            out.append(
+                ShardFrame(
+                    split=split,
+                    index=index,
+                    sequence=str(table.column("sequence")[0].as_py()),
+                    frame=int(table.column("frame")[0].as_py()),
+                    timestamp_ns=int(table.column("timestamp_ns")[0].as_py()),
+                    **arrays,
+                )
+            )
+    finally:
+        for opened in files.values():
+            opened.close()
     return out
 
 
 def find_frame(
     shards_dir: str | Path, manifest: dict[str, Any], split: str, sequence: str, frame: int
 ) -> int | None:
-    """The row index of (`sequence`, `frame`) in `split`, or None (reads only the key columns)."""
-    import pyarrow.parquet as pq
+    """The row index of (`sequence`, `frame`) in `split`, or None (decodes only the key columns)."""
+    from mf360.shards.integrity import VerifiedShard, fix_hint
 
+    hint = fix_hint(shards_dir, manifest)
+    entries = manifest["splits"][split]["shards"]
     first = 0
-    for path in shard_paths(shards_dir, manifest, split):
-        keys = pq.read_table(path, columns=["sequence", "frame"])
-        seqs = keys.column("sequence").to_numpy(zero_copy_only=False)
-        frames = keys.column("frame").to_numpy()
-        hit = np.flatnonzero((seqs == sequence) & (frames == frame))
-        if hit.size:
-            return first + int(hit[0])
-        first += keys.num_rows
+    for path, entry in zip(shard_paths(shards_dir, manifest, split), entries, strict=True):
+        with VerifiedShard(path, entry, hint) as shard:
+            for g in range(shard.num_row_groups):
+                keys = shard.read_row_group(g, columns=["sequence", "frame"])
+                seqs = keys.column("sequence").to_numpy(zero_copy_only=False)
+                frames = keys.column("frame").to_numpy()
+                hit = np.flatnonzero((seqs == sequence) & (frames == frame))
+                if hit.size:
+                    return first + int(hit[0])
+                first += keys.num_rows
     return None
