@@ -175,7 +175,10 @@ def test_shard_with_other_shapes_than_the_manifest_is_named(data_dir: Path, tmp_
     manifest = read_manifest(data_dir)
     # The manifest describes the other file exactly (digests included): only the shapes differ.
     manifest["splits"]["train"]["shards"] = [
-        {**read_manifest(other)["splits"]["train"]["shards"][0], "file": str(other / "train" / "shard-00000.parquet")}
+        {
+            **read_manifest(other)["splits"]["train"]["shards"][0],
+            "file": str(other / "train" / "shard-00000.parquet"),
+        }
     ]
     with pytest.raises(DataError, match=r"shard-00000\.parquet: column range_m"):
         ShardDataset(data_dir, "train", 2, manifest=manifest)

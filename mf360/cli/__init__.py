@@ -59,7 +59,7 @@ class LazyGroup(click.Group):
             raise click.ClickException(os_error_message(err)) from None
         except (ValueError, RuntimeError) as err:
             if type(err).__module__.startswith("mf360."):
-                raise click.ClickException(str(err)) from None
+                raise click.ClickException(_without_worker_traceback(str(err))) from None
             raise
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
@@ -93,3 +93,13 @@ def os_error_message(err: OSError) -> str:
     elif err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         text += " (check the permissions of that path)"
     return text
+
+
+def _without_worker_traceback(text: str) -> str:
+    # A DataLoader worker's error comes back with the worker's traceback in its message
+    # ("Caught DataError in DataLoader worker process 0. Original Traceback ..."): keep its last line.
+    if "Original Traceback" not in text:
+        return text
+    last = text.strip().splitlines()[-1]
+    head, sep, rest = last.partition(": ")
+    return rest if sep and "." in head and " " not in head else last

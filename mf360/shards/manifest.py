@@ -59,9 +59,10 @@ class ChannelSums:
         return cls(np.zeros(channels), np.zeros(channels), np.zeros(channels))
 
     def add(self, values: np.ndarray, mask: np.ndarray) -> None:
-        """Accumulate `values` (C, ...) at pixels where `mask` (...) is True."""
+        """Accumulate `values` (C, ...) at pixels where `mask` (...) is True and the value is finite."""
         for c in range(values.shape[0]):
             v = values[c][mask].astype(np.float64)
+            v = v[np.isfinite(v)]
             self.count[c] += v.size
             self.total[c] += v.sum()
             self.total_sq[c] += np.square(v).sum()
@@ -198,5 +199,16 @@ def reason_kind(reason: str) -> str:
 
 
 def skip_summary(skipped: list[dict[str, Any]], top: int = 5) -> list[tuple[str, int]]:
-    """(reason kind, frames) of the most common skip reasons, most frequent first."""
-    return Counter(reason_kind(s["reason"]) for s in skipped).most_common(top)
+    """(reason, frames) of the most common skip reasons, most frequent first.
+
+    Reasons that differ only in numbers (file sizes, frame ids) count as one; the first one
+    met stands for them.
+    """
+    counts: Counter[str] = Counter()
+    example: dict[str, str] = {}
+    for s in skipped:
+        kind = reason_kind(s["reason"])
+        key = re.sub(r"\d+(\.\d+)?", "#", kind)
+        counts[key] += 1
+        example.setdefault(key, kind)
+    return [(example[key], n) for key, n in counts.most_common(top)]

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from mf360.shards.manifest import ManifestError
 from mf360.shards.record import LIDAR_CHANNELS
 
 # A channel whose spread is (almost) zero is left unscaled rather than blown up.
@@ -42,17 +43,29 @@ class NormStats:
 
     @classmethod
     def from_manifest(cls, manifest: dict[str, Any]) -> NormStats:
-        """The `stats` block of a manifest (see mf360/shards/manifest.py)."""
+        """The `stats` block of a manifest (see mf360/shards/manifest.py).
+
+        Raises:
+            ManifestError: no `stats` block, or means that are not finite numbers (statistics of
+                invalid values), or not 3 camera channels.
+        """
         try:
             stats = manifest["stats"]
             lidar_mean = tuple(float(stats[name]["mean"]) for name in LIDAR_CHANNELS)
             lidar_std = tuple(_safe_std(stats[name]["std"]) for name in LIDAR_CHANNELS)
             camera_mean = tuple(float(v) for v in stats["camera"]["mean"])
             camera_std = tuple(_safe_std(v) for v in stats["camera"]["std"])
-        except (KeyError, TypeError) as err:
-            raise ValueError(f"manifest has no usable 'stats' block ({err!r})") from None
+        except (KeyError, TypeError, ValueError) as err:
+            raise ManifestError(
+                f"the manifest has no usable 'stats' block ({err!r}); convert again"
+            ) from None
         if len(camera_mean) != 3 or len(camera_std) != 3:
-            raise ValueError("manifest camera stats must hold 3 means and 3 stds (R, G, B)")
+            raise ManifestError("manifest camera stats must hold 3 means and 3 stds (R, G, B)")
+        if not all(math.isfinite(v) for v in (*lidar_mean, *camera_mean)):
+            raise ManifestError(
+                f"the manifest's statistics are not finite (means {lidar_mean}, {camera_mean}); "
+                "they were computed from invalid values: convert again with this mf360"
+            )
         return cls(lidar_mean, lidar_std, camera_mean, camera_std)  # type: ignore[arg-type]
 
     def to_dict(self) -> dict[str, list[float]]:
