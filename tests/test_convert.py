@@ -353,3 +353,63 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
     assert "resuming" in result.stderr
     manifest = read_manifest(out)
     assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 96
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _pool_workers(pid: int) -> list[int]:
+    """Worker processes of a `convert --workers N` process: the children of its forkserver."""
+    for child in _children(pid):
+        try:
+            cmdline = (Path("/proc") / str(child) / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"forkserver" in cmdline:
+            return _children(child)
+    return []
+
+
+def test_killed_worker_ends_the_conversion_with_a_message_and_the_rerun_resumes(
+    real_dir: Path, tmp_path: Path
+) -> None:
+    root = _real_tree(real_dir, tmp_path / "kitti360", 48)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mf360", "convert", str(root), str(out), "--workers", "2",
+           "--rows-per-shard", "4"]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not list(out.glob("*/shard-*.parquet")):
+            time.sleep(0.05)
+        workers = _pool_workers(proc.pid)
+        assert workers, "no pool worker found"
+        os.kill(workers[0], signal.SIGKILL)  # what the out-of-memory killer does
+        try:
+            _, stderr = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            pytest.fail("convert --workers 2 hung after one of its workers was killed")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 1
+    assert "a worker process died (killed by signal 9)" in stderr
+    assert "run the same command again to resume" in stderr and "Traceback" not in stderr
+    assert not read_manifest(out)["complete"]
+    done = len(list(out.glob("*/shard-*.parquet")))
+    result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    assert "resuming" in result.stderr and f"{4 * done} frames are already" in result.stderr
+    manifest = read_manifest(out)
+    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 48

@@ -376,30 +376,38 @@ def _ordered_results(
     """
     pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
     it = iter(tasks)
-    for task in it:
+    ref = tasks[0][0] if tasks else None
+    # The executor forgets its processes once broken; keep them to report how one ended.
+    seen: dict[int, Any] = {}
+
+    def submit(task: tuple[FrameRef, str]) -> None:
         pending.append((task[0], executor.submit(_work, task)))
-        if len(pending) >= window:
-            break
-    while pending:
-        ref, future = pending.popleft()
-        try:
+        seen.update(getattr(executor, "_processes", None) or {})
+
+    try:
+        for task in it:
+            submit(task)
+            if len(pending) >= window:
+                break
+        while pending:
+            ref, future = pending.popleft()
             result = future.result()
-        except BrokenProcessPool:
-            codes = sorted(
-                {p.exitcode for p in getattr(executor, "_processes", {}).values()} - {None, 0}
-            )
-            how = ", ".join(
-                f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes
-            )
-            raise WorkerDied(
-                f"a worker process died{f' ({how})' if how else ''} while converting frames around "
-                f"{ref.scan_path}; out of memory? The finished shards are kept: run the same command "
-                "again to resume (fewer --workers need less memory)"
-            ) from None
-        task = next(it, None)
-        if task is not None:
-            pending.append((task[0], executor.submit(_work, task)))
-        yield result
+            task = next(it, None)
+            if task is not None:
+                submit(task)
+            yield result
+    except BrokenProcessPool:
+        for process in seen.values():
+            process.join(timeout=1)
+        codes = sorted({p.exitcode for p in seen.values()} - {None, 0})
+        # The executor SIGTERMs the surviving workers itself; report the one that died first.
+        codes = [c for c in codes if c != -15] or codes
+        how = ", ".join(f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes)
+        where = f" while converting frames around {ref.scan_path}" if ref is not None else ""
+        raise WorkerDied(
+            f"a worker process died{f' ({how})' if how else ''}{where}; out of memory? The finished "
+            "shards are kept: run the same command again to resume (fewer --workers need less memory)"
+        ) from None
 
 
 def _stop_executor(executor: ProcessPoolExecutor) -> None:
