@@ -224,3 +224,47 @@ def test_stats_from_manifest_and_round_trip(data_dir: Path) -> None:
     assert stats.lidar_mean[0] == pytest.approx(manifest["stats"]["range_m"]["mean"])
     assert stats.camera_std == tuple(manifest["stats"]["camera"]["std"])
     assert NormStats.from_dict(stats.to_dict()) == stats
+
+
+def _open_shards(root: Path) -> set[str]:
+    """Shard files this process maps or holds open (/proc/self/maps and /proc/self/fd)."""
+    held = set()
+    for line in Path("/proc/self/maps").read_text().splitlines():
+        parts = line.split(maxsplit=5)
+        if len(parts) == 6 and parts[5].startswith(str(root)):
+            held.add(parts[5])
+    for fd in Path("/proc/self/fd").iterdir():
+        try:
+            target = str(fd.readlink())
+        except OSError:
+            continue
+        if target.startswith(str(root)):
+            held.add(target)
+    return held
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc (Linux)")
+def test_shards_are_released_after_their_last_row_group(data_dir: Path) -> None:
+    root = data_dir.resolve()
+    ds = ShardDataset(root, "train", 2, seed=5, shuffle_buffer=4, drop_last=False)
+    groups, batches = ds.stream_batches(0, 0)
+    # Reference: after batch t the stream has read every row group up to the last one holding an
+    # id of batches 0..t; a shard may stay open only while a later row group of it is still unread.
+    position = {g: i for i, g in enumerate(groups)}
+    read_upto = -1
+    seen_open = 0
+    for t, batch in enumerate(ds):
+        ids = batch["sample_id"].numpy()
+        read_upto = max(read_upto, max(position[int(ds._group_of_id[i])] for i in ids))
+        allowed = {
+            str(ds.paths[ds.row_groups[g].shard])
+            for g in groups[: read_upto + 1]
+            if any(
+                ds.row_groups[h].shard == ds.row_groups[g].shard for h in groups[read_upto + 1 :]
+            )
+        }
+        held = _open_shards(root)
+        seen_open += bool(held)
+        assert held <= allowed, f"batch {t}: {sorted(held - allowed)} still open"
+    assert t == len(batches) - 1 and seen_open > 0
+    assert _open_shards(root) == set()
