@@ -10,15 +10,26 @@ yaw so no two are equal), or synthetic stand-ins when that folder is absent.
 mf360: the same frames converted to shards (64 x 1024 panoramas, 64 x 1024 camera, zstd, row
 groups of 16), streamed by `ShardDataset` with shuffling (buffer 64) and normalised per batch.
 
+Verification: the same stream with every row group checked against the manifest's digests and
+the Parquet page checksums (the default) and without (`verify=False`), alternated epoch by epoch
+in this process; wall and CPU time per epoch, median with min / max.
+
+Memory: peak RSS of one epoch in a fresh process over 1x, 4x and 16x the shard bytes (shards of
+`--rows-per-shard` frames each, so the shard count grows too); in-process loader, shuffle buffer 64.
+
     python tools/bench_loader.py [--frames 128] [--baseline-frames 24] [--batch-size 8]
+                                 [--verify-repeats 5] [--rss-frames 96] [--rows-per-shard 32]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import shutil
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -129,7 +140,11 @@ def bench_authors(
 
 
 def make_shards(
-    out: Path, scans: list[np.ndarray], image: Path | None, rng: np.random.Generator
+    out: Path,
+    scans: list[np.ndarray],
+    image: Path | None,
+    rng: np.random.Generator,
+    rows_per_shard: int | None = None,
 ) -> None:
     import cv2
 
@@ -145,9 +160,15 @@ def make_shards(
         else rng.integers(0, 255, (1400, 1400, 3), dtype=np.uint8)
     )
     specs = tensor_specs(H, W, H, W)
-    writer = ShardWriter(out / "train" / "shard-00000.parquet", specs, 16)
+    per_shard = rows_per_shard or len(scans)
+    infos = []
+    writer = None
     lidar_sums, cam_sums = ChannelSums.zeros(3), ChannelSums.zeros(3)
     for i, scan in enumerate(scans):
+        if i % per_shard == 0:
+            if writer is not None:
+                infos.append(writer.close(out).to_json())
+            writer = ShardWriter(out / "train" / f"shard-{i // per_shard:05d}.parquet", specs, 16)
         pano = proj.project(scan)
         shift = int(rng.integers(-40, 40))
         band = fisheye[670 + shift : 977 + shift]
@@ -164,7 +185,7 @@ def make_shards(
                 camera=camera, camera_valid=valid, scan_file="", image_02_file="", image_03_file="",
             )
         )  # fmt: skip
-    info = writer.close(out)
+    infos.append(writer.close(out).to_json())
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "mf360_version": "bench",
@@ -177,7 +198,7 @@ def make_shards(
             "rows": "elevation",
         },
         "tensors": {k: {"shape": list(v.shape), "dtype": v.dtype} for k, v in specs.items()},
-        "splits": {"train": {"frames": len(scans), "shards": [info.to_json()]}},
+        "splits": {"train": {"frames": len(scans), "shards": infos}},
         "stats": stats_from_sums(lidar_sums, cam_sums),
         "skipped": [],
         "complete": True,
@@ -185,12 +206,14 @@ def make_shards(
     write_manifest(out, manifest)
 
 
-def bench_mf360(root: Path, batch_size: int, epochs: int) -> tuple[float, float]:
+def bench_mf360(
+    root: Path, batch_size: int, epochs: int, verify: bool = True
+) -> tuple[float, float]:
     """(samples/s with shuffling + normalisation, MB/s of panorama + camera tensors delivered)."""
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 
-    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64)
+    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, verify=verify)
     stats = NormStats.from_manifest(ds.manifest)
     samples, nbytes = 0, 0
     start = time.perf_counter()
@@ -207,6 +230,72 @@ def bench_mf360(root: Path, batch_size: int, epochs: int) -> tuple[float, float]
     return samples / elapsed, nbytes / elapsed / 1e6
 
 
+def epoch_times(root: Path, batch_size: int, verify: bool, epoch: int) -> tuple[float, float]:
+    """(wall s, CPU s) of one shuffled, normalised epoch (dataset set-up included: it verifies footers)."""
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, verify=verify)
+    stats = NormStats.from_manifest(ds.manifest)
+    ds.set_epoch(epoch)
+    for batch in ds:
+        normalize_lidar(batch["lidar"], stats)
+        normalize_camera(batch["camera"], batch["camera_valid"], stats)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def bench_verify(root: Path, batch_size: int, repeats: int) -> dict[str, list[float]]:
+    """Epochs with and without verification, alternated (which goes first alternates too)."""
+    out: dict[str, list[float]] = {"on_wall": [], "off_wall": [], "on_cpu": [], "off_cpu": []}
+    epoch_times(root, batch_size, True, 0)  # warm the page cache
+    for r in range(repeats):
+        for verify in (True, False) if r % 2 == 0 else (False, True):
+            wall, cpu = epoch_times(root, batch_size, verify, r)
+            key = "on" if verify else "off"
+            out[f"{key}_wall"].append(wall)
+            out[f"{key}_cpu"].append(cpu)
+    return out
+
+
+def _status_mb(key: str) -> float:
+    # /proc/self/status, not getrusage: ru_maxrss survives exec, so a child would report the
+    # parent's peak; VmHWM belongs to this process's own address space.
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no {key} in /proc/self/status")
+
+
+def rss_child(root: Path, batch_size: int) -> None:
+    """One epoch in this (fresh) process; prints its RSS after imports and its peak as JSON."""
+    import torch  # noqa: F401  (imported before the baseline: its pages are not the loader's)
+
+    from mf360.shards.dataset import ShardDataset  # noqa: F401
+
+    one_core()
+    start = _status_mb("VmRSS")
+    wall, cpu = epoch_times(root, batch_size, True, 0)
+    peak = _status_mb("VmHWM")
+    print(json.dumps({"peak_rss_mb": peak, "start_rss_mb": start, "wall_s": wall, "cpu_s": cpu}))
+
+
+def subset(src: Path, dst: Path, shards: int) -> int:
+    """A dataset folder with the first `shards` shards of `src` (hard links); returns its bytes."""
+    manifest = json.loads((src / "manifest.json").read_text())
+    entries = manifest["splits"]["train"]["shards"][:shards]
+    (dst / "train").mkdir(parents=True)
+    for e in entries:
+        os.link(src / e["file"], dst / e["file"])
+    manifest["splits"]["train"] = {"frames": sum(e["rows"] for e in entries), "shards": entries}
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    return sum(e["bytes"] for e in entries)
+
+
+def _spread(values: list[float]) -> str:
+    return f"{statistics.median(values):.3f} ({min(values):.3f} .. {max(values):.3f})"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -217,9 +306,19 @@ def main() -> None:
     )
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--epochs", type=int, default=3, help="passes of the mf360 loader")
+    parser.add_argument("--verify-repeats", type=int, default=5, help="epochs per verify setting")
+    parser.add_argument(
+        "--rss-frames", type=int, default=32, help="frames of the 1x memory dataset"
+    )
+    parser.add_argument("--rows-per-shard", type=int, default=32, help="frames per shard (memory)")
+    parser.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
+    if args.rss_child is not None:
+        rss_child(args.rss_child, args.batch_size)
+        return
     one_core()
+    load_before, cpu_before, wall_before = os.getloadavg(), time.process_time(), time.perf_counter()
     rng = np.random.default_rng(0)
     scan, image = source_scan_and_image(rng)
     with tempfile.TemporaryDirectory(prefix="mf360-bench-loader-") as tmp:
@@ -234,6 +333,21 @@ def main() -> None:
         make_shards(work / "shards", [rotated(scan, rng) for _ in range(args.frames)], image, rng)
         size_mb = sum(p.stat().st_size for p in (work / "shards").rglob("*.parquet")) / 1e6
         ours, mbps = bench_mf360(work / "shards", args.batch_size, args.epochs)
+        verify = bench_verify(work / "shards", args.batch_size, args.verify_repeats)
+        big = 16 * args.rss_frames
+        make_shards(
+            work / "rss", [rotated(scan, rng) for _ in range(big)], image, rng, args.rows_per_shard
+        )
+        rss = []
+        for factor in (1, 4, 16):
+            frames = factor * args.rss_frames
+            folder = work / f"rss-{factor}x"
+            nbytes = subset(work / "rss", folder, -(-frames // args.rows_per_shard))
+            child = subprocess.run(
+                [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size)],
+                capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+            )  # fmt: skip
+            rss.append((factor, frames, nbytes, json.loads(child.stdout.strip().splitlines()[-1])))
     print(
         f"\nLoader, one core, batch {args.batch_size}, 64 x 1024 panorama + 64 x 1024 camera ({'real' if image else 'synthetic'} KITTI-360 inputs)\n"
     )
@@ -245,6 +359,45 @@ def main() -> None:
     )
     print(
         f"\nmf360 delivers {mbps:.0f} MB/s of tensors; shards hold {size_mb / args.frames:.2f} MB per frame on disk."
+    )
+    on_w, off_w = statistics.median(verify["on_wall"]), statistics.median(verify["off_wall"])
+    on_c, off_c = statistics.median(verify["on_cpu"]), statistics.median(verify["off_cpu"])
+    print(
+        f"\nVerified reading, {args.frames} frames per epoch, {args.verify_repeats} epochs each, alternated "
+        "(median, min .. max)\n"
+    )
+    print("| reading | wall s / epoch | CPU s / epoch |")
+    print("|---|---:|---:|")
+    print(
+        f"| verify=False (no digests, no page checksums) | {_spread(verify['off_wall'])} | {_spread(verify['off_cpu'])} |"
+    )
+    print(f"| verified (default) | {_spread(verify['on_wall'])} | {_spread(verify['on_cpu'])} |")
+    print(
+        f"\nverification costs {100 * (on_w / off_w - 1):+.1f} % wall, {100 * (on_c / off_c - 1):+.1f} % CPU "
+        "(median over median; per-pair ratios: "
+        + ", ".join(
+            f"{a / b:.3f}" for a, b in zip(verify["on_cpu"], verify["off_cpu"], strict=True)
+        )
+        + " CPU)"
+    )
+    print(
+        f"\nPeak RSS of one epoch in a fresh process ({args.rows_per_shard} frames per shard, shuffle buffer 64)\n"
+    )
+    print(
+        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB | peak vs 1x |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    base = rss[0][3]["peak_rss_mb"]
+    for factor, frames, nbytes, child in rss:
+        print(
+            f"| {factor}x | {frames} | {-(-frames // args.rows_per_shard)} | {nbytes / 1e6:.0f} | "
+            f"{child['start_rss_mb']:.0f} | {child['peak_rss_mb']:.0f} | {child['peak_rss_mb'] / base:.3f} |"
+        )
+    load_after = os.getloadavg()
+    print(
+        f"\nload average {load_before[0]:.2f} -> {load_after[0]:.2f} (1 min); this process: "
+        f"{time.process_time() - cpu_before:.1f} s CPU in {time.perf_counter() - wall_before:.1f} s wall; "
+        f"{os.cpu_count()} cores"
     )
 
 
