@@ -308,7 +308,10 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=3, help="passes of the mf360 loader")
     parser.add_argument("--verify-repeats", type=int, default=5, help="epochs per verify setting")
     parser.add_argument(
-        "--rss-frames", type=int, default=32, help="frames of the 1x memory dataset"
+        "--rss-frames",
+        type=int,
+        default=96,
+        help="frames of the 1x memory dataset (> shuffle buffer)",
     )
     parser.add_argument("--rows-per-shard", type=int, default=32, help="frames per shard (memory)")
     parser.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
