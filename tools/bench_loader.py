@@ -230,31 +230,41 @@ def bench_mf360(
     return samples / elapsed, nbytes / elapsed / 1e6
 
 
-def epoch_times(root: Path, batch_size: int, verify: bool, epoch: int) -> tuple[float, float]:
-    """(wall s, CPU s) of one shuffled, normalised epoch (dataset set-up included: it verifies footers)."""
+VERIFY_MODES = {
+    "off": {"verify": False},
+    "digests": {"verify": True},
+    "digests + page CRC": {"verify": True, "page_checksums": True},
+}
+
+
+def epoch_times(
+    root: Path, batch_size: int, mode: str, epoch: int, normalize: bool = True
+) -> tuple[float, float]:
+    """(wall s, CPU s) of one shuffled epoch (dataset set-up included: it verifies footers)."""
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 
     wall, cpu = time.perf_counter(), time.process_time()
-    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, verify=verify)
+    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, **VERIFY_MODES[mode])
     stats = NormStats.from_manifest(ds.manifest)
     ds.set_epoch(epoch)
     for batch in ds:
-        normalize_lidar(batch["lidar"], stats)
-        normalize_camera(batch["camera"], batch["camera_valid"], stats)
+        if normalize:
+            normalize_lidar(batch["lidar"], stats)
+            normalize_camera(batch["camera"], batch["camera_valid"], stats)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def bench_verify(root: Path, batch_size: int, repeats: int) -> dict[str, list[float]]:
-    """Epochs with and without verification, alternated (which goes first alternates too)."""
-    out: dict[str, list[float]] = {"on_wall": [], "off_wall": [], "on_cpu": [], "off_cpu": []}
-    epoch_times(root, batch_size, True, 0)  # warm the page cache
+def bench_verify(root: Path, batch_size: int, repeats: int) -> dict[str, dict[str, list[float]]]:
+    """Epochs of every verification mode, interleaved (the order rotates every repeat)."""
+    modes = list(VERIFY_MODES)
+    out: dict[str, dict[str, list[float]]] = {m: {"wall": [], "cpu": []} for m in modes}
+    epoch_times(root, batch_size, "off", 0)  # warm the page cache
     for r in range(repeats):
-        for verify in (True, False) if r % 2 == 0 else (False, True):
-            wall, cpu = epoch_times(root, batch_size, verify, r)
-            key = "on" if verify else "off"
-            out[f"{key}_wall"].append(wall)
-            out[f"{key}_cpu"].append(cpu)
+        for mode in modes[r % len(modes) :] + modes[: r % len(modes)]:
+            wall, cpu = epoch_times(root, batch_size, mode, r)
+            out[mode]["wall"].append(wall)
+            out[mode]["cpu"].append(cpu)
     return out
 
 
@@ -267,7 +277,7 @@ def _status_mb(key: str) -> float:
     raise RuntimeError(f"no {key} in /proc/self/status")
 
 
-def rss_child(root: Path, batch_size: int) -> None:
+def rss_child(root: Path, batch_size: int, normalize: bool) -> None:
     """One epoch in this (fresh) process; prints its RSS after imports and its peak as JSON."""
     import torch  # noqa: F401  (imported before the baseline: its pages are not the loader's)
 
@@ -275,7 +285,7 @@ def rss_child(root: Path, batch_size: int) -> None:
 
     one_core()
     start = _status_mb("VmRSS")
-    wall, cpu = epoch_times(root, batch_size, True, 0)
+    wall, cpu = epoch_times(root, batch_size, "digests", 0, normalize)
     peak = _status_mb("VmHWM")
     print(json.dumps({"peak_rss_mb": peak, "start_rss_mb": start, "wall_s": wall, "cpu_s": cpu}))
 
@@ -315,10 +325,11 @@ def main() -> None:
     )
     parser.add_argument("--rows-per-shard", type=int, default=32, help="frames per shard (memory)")
     parser.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--rss-normalize", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     if args.rss_child is not None:
-        rss_child(args.rss_child, args.batch_size)
+        rss_child(args.rss_child, args.batch_size, args.rss_normalize)
         return
     one_core()
     load_before, cpu_before, wall_before = os.getloadavg(), time.process_time(), time.perf_counter()
@@ -346,11 +357,14 @@ def main() -> None:
             frames = factor * args.rss_frames
             folder = work / f"rss-{factor}x"
             nbytes = subset(work / "rss", folder, -(-frames // args.rows_per_shard))
-            child = subprocess.run(
-                [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size)],
-                capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(REPO)},
-            )  # fmt: skip
-            rss.append((factor, frames, nbytes, json.loads(child.stdout.strip().splitlines()[-1])))
+            row = []
+            for extra in ([], ["--rss-normalize"]):
+                child = subprocess.run(
+                    [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size), *extra],
+                    capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                )  # fmt: skip
+                row.append(json.loads(child.stdout.strip().splitlines()[-1]))
+            rss.append((factor, frames, nbytes, row))
     print(
         f"\nLoader, one core, batch {args.batch_size}, 64 x 1024 panorama + 64 x 1024 camera ({'real' if image else 'synthetic'} KITTI-360 inputs)\n"
     )
@@ -363,38 +377,33 @@ def main() -> None:
     print(
         f"\nmf360 delivers {mbps:.0f} MB/s of tensors; shards hold {size_mb / args.frames:.2f} MB per frame on disk."
     )
-    on_w, off_w = statistics.median(verify["on_wall"]), statistics.median(verify["off_wall"])
-    on_c, off_c = statistics.median(verify["on_cpu"]), statistics.median(verify["off_cpu"])
     print(
-        f"\nVerified reading, {args.frames} frames per epoch, {args.verify_repeats} epochs each, alternated "
-        "(median, min .. max)\n"
+        f"\nVerified reading, {args.frames} frames per epoch, {args.verify_repeats} epochs per mode, "
+        "interleaved (median, min .. max; CPU of this process)\n"
     )
-    print("| reading | wall s / epoch | CPU s / epoch |")
-    print("|---|---:|---:|")
-    print(
-        f"| verify=False (no digests, no page checksums) | {_spread(verify['off_wall'])} | {_spread(verify['off_cpu'])} |"
-    )
-    print(f"| verified (default) | {_spread(verify['on_wall'])} | {_spread(verify['on_cpu'])} |")
-    print(
-        f"\nverification costs {100 * (on_w / off_w - 1):+.1f} % wall, {100 * (on_c / off_c - 1):+.1f} % CPU "
-        "(median over median; per-pair ratios: "
-        + ", ".join(
-            f"{a / b:.3f}" for a, b in zip(verify["on_cpu"], verify["off_cpu"], strict=True)
+    print("| reading | wall s / epoch | CPU s / epoch | CPU vs off (median of per-repeat ratios) |")
+    print("|---|---:|---:|---:|")
+    for mode, times in verify.items():
+        ratios = [a / b for a, b in zip(times["cpu"], verify["off"]["cpu"], strict=True)]
+        print(
+            f"| {mode} | {_spread(times['wall'])} | {_spread(times['cpu'])} | "
+            f"{statistics.median(ratios):.3f} ({min(ratios):.3f} .. {max(ratios):.3f}) |"
         )
-        + " CPU)"
+    print(
+        f"\nPeak RSS of one epoch in a fresh process ({args.rows_per_shard} frames per shard, "
+        "shuffle buffer 64, batch 8, verified reading)\n"
     )
     print(
-        f"\nPeak RSS of one epoch in a fresh process ({args.rows_per_shard} frames per shard, shuffle buffer 64)\n"
+        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB, loader | "
+        "vs 1x | peak RSS MB, loader + CPU normalisation | vs 1x |"
     )
-    print(
-        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB | peak vs 1x |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    base = rss[0][3]["peak_rss_mb"]
-    for factor, frames, nbytes, child in rss:
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    base = [r["peak_rss_mb"] for r in rss[0][3]]
+    for factor, frames, nbytes, (plain, norm) in rss:
         print(
             f"| {factor}x | {frames} | {-(-frames // args.rows_per_shard)} | {nbytes / 1e6:.0f} | "
-            f"{child['start_rss_mb']:.0f} | {child['peak_rss_mb']:.0f} | {child['peak_rss_mb'] / base:.3f} |"
+            f"{plain['start_rss_mb']:.0f} | {plain['peak_rss_mb']:.0f} | {plain['peak_rss_mb'] / base[0]:.3f} | "
+            f"{norm['peak_rss_mb']:.0f} | {norm['peak_rss_mb'] / base[1]:.3f} |"
         )
     load_after = os.getloadavg()
     print(

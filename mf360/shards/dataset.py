@@ -212,8 +212,9 @@ class ShardDataset(IterableDataset):
         manifest: the parsed manifest, if already read.
         use_threads: let Arrow decompress with its thread pool (off: one core per stream).
         allow_incomplete: stream the shards of an interrupted conversion (off: DataError).
-        verify: check every row group against the manifest's digests and the Parquet page
-            checksums before decoding it (off only to measure its cost: tools/bench_loader.py).
+        verify: check every row group against the manifest's digests before decoding it (off
+            only to measure its cost: tools/bench_loader.py).
+        page_checksums: also verify the Parquet page CRC-32s (see `mf360.shards.integrity`).
 
     Raises:
         DataError: incomplete conversion, missing, damaged or foreign shard (names the file and
@@ -237,6 +238,7 @@ class ShardDataset(IterableDataset):
         use_threads: bool = False,
         allow_incomplete: bool = False,
         verify: bool = True,
+        page_checksums: bool | None = None,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -253,6 +255,7 @@ class ShardDataset(IterableDataset):
             raise DataError(str(err)) from None
         self.split = split
         self.verify = verify
+        self.page_checksums = page_checksums
         self._hint = fix_hint(self.root, self.manifest)
         self.specs = manifest_specs(self.manifest)
         missing = [c for c in TENSOR_COLUMNS if c not in self.specs]
@@ -412,6 +415,7 @@ class ShardDataset(IterableDataset):
                                 self._entries[group.shard],
                                 self._hint,
                                 self.verify,
+                                self.page_checksums,
                             )
                         table = files[group.shard].read_row_group(
                             group.index, columns=columns, use_threads=self.use_threads

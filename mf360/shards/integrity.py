@@ -11,10 +11,13 @@ A shard's manifest entry records, besides its size and whole-file `sha256`, a `d
 
 The ranges tile the file, so the row-group digests plus the footer digest cover every byte. A
 reader checks the size and the footer digest when it opens a shard (before Parquet parses the
-footer) and a row group's digest just before decoding it; Parquet page checksums (CRC-32, written
-by `ShardWriter`) are verified as well. The digests live in the manifest, not in the shard, so a
-shard swapped in from another conversion fails as surely as a damaged one. xxh3-128 runs at memory
-speed (sha256 would cost ~9 % of the loader's time on one core; docs/benchmarks.md).
+footer) and a row group's digest just before decoding it. The digests live in the manifest, not in
+the shard, so a shard swapped in from another conversion fails as surely as a damaged one. xxh3-128
+runs at memory speed (sha256 would cost ~9 % of the loader's time on one core). Parquet page
+checksums (CRC-32, written by `ShardWriter`) protect readers that do not know the manifest (pyarrow,
+DuckDB); mf360 verifies them in `inspect --verify`, where a manifest has no digests, and when asked
+(`page_checksums=True`): on top of the digests they cost the loader more than they add
+(docs/benchmarks.md).
 
 The shard is memory-mapped; after each row group its pages are dropped from the process
 (`MADV_DONTNEED`, the page cache keeps them) and the map is closed with the shard, so the
@@ -116,10 +119,17 @@ class VerifiedShard:
         entry: its manifest entry (`bytes`, `sha256`, `digests`).
         hint: what to do on a mismatch (see `fix_hint`), appended to every error.
         verify: False skips every check (benchmarks only).
+        page_checksums: also verify the Parquet page CRC-32s. None: only where the manifest has
+            no digests (the digests already cover every byte the CRCs cover, and more).
     """
 
     def __init__(
-        self, path: str | os.PathLike[str], entry: dict[str, Any], hint: str, verify: bool = True
+        self,
+        path: str | os.PathLike[str],
+        entry: dict[str, Any],
+        hint: str,
+        verify: bool = True,
+        page_checksums: bool | None = None,
     ) -> None:
         self.path = Path(path)
         self.entry = entry
@@ -153,10 +163,13 @@ class VerifiedShard:
             footer_start = digests["row_group_ends"][-1] if digests["row_group_ends"] else 0
             if _digest(memoryview(self._map)[footer_start:]) != digests["footer"]:
                 raise self._error("Parquet footer differs from the one the manifest recorded")
+        if page_checksums is None:
+            page_checksums = digests is None
         try:
             self._buffer = pa.py_buffer(self._map)
             self.file = pq.ParquetFile(
-                pa.BufferReader(self._buffer), page_checksum_verification=verify
+                pa.BufferReader(self._buffer),
+                page_checksum_verification=verify and page_checksums,
             )
         except (OSError, pa.ArrowException) as err:
             self.close()
@@ -234,7 +247,7 @@ def verify_shard_bytes(path: str | os.PathLike[str], entry: dict[str, Any], hint
         )
     if entry.get("digests") is not None and described["digests"] != entry["digests"]:
         raise IntegrityError(f"{path}: the manifest's digests do not describe this file; {hint}")
-    with VerifiedShard(path, entry, hint) as shard:
+    with VerifiedShard(path, entry, hint, page_checksums=True) as shard:
         for g in range(shard.num_row_groups):
             shard.read_row_group(g)
 
