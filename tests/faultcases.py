@@ -132,6 +132,7 @@ class Outcome:
     traceback: bool  # an exception escaped the CLI (a traceback for the user)
     message: str  # the last line of output
     leftovers: list[str]  # partial / temp files left behind
+    output: str = ""  # everything the command printed
 
 
 def run_cli(args: list[str]) -> tuple[int, str, bool]:
@@ -437,7 +438,7 @@ CASES: tuple[Case, ...] = (
     Case("shard swapped from another conversion", r"shard-00000\.parquet.*another conversion", case_swapped),
     Case("shard missing: visualize", r"shard-00000\.parquet.*missing", case_missing_shard),
     Case("interrupted conversion: train", r"incomplete \(3 shard\(s\), 12 frame\(s\).*--allow-incomplete", case_incomplete),
-    Case("manifest without stats: train", r"no usable 'stats'", case_no_stats),
+    Case("manifest without stats: train", r"manifest\.json: the manifest has no usable 'stats'", case_no_stats),
     Case("merge with a missing shard", r"b/train/shard-00001\.parquet.*missing", case_merge_missing),
     Case("checkpoint: one weight's exponent flipped", r"checkpoint\.pt: content differs from its digest", case_checkpoint_flip),
     Case("checkpoint: missing key", r"missing optimizer", case_checkpoint_missing_key),

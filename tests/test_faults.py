@@ -59,7 +59,7 @@ def test_bad_input_gives_one_line_error(
     assert not outcome.traceback, outcome.message
     assert outcome.exit_code == case.exit_code, outcome.message
     assert re.search(case.expect, outcome.message), outcome.message
-    assert "Traceback" not in outcome.message and "weights_only=False" not in outcome.message
+    assert "Traceback" not in outcome.output and "weights_only=False" not in outcome.output
     assert outcome.leftovers == []
 
 

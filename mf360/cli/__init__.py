@@ -59,7 +59,7 @@ class LazyGroup(click.Group):
             raise click.ClickException(os_error_message(err)) from None
         except (ValueError, RuntimeError) as err:
             if type(err).__module__.startswith("mf360."):
-                raise click.ClickException(_without_worker_traceback(str(err))) from None
+                raise click.ClickException(one_line(str(err))) from None
             raise
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
@@ -95,9 +95,11 @@ def os_error_message(err: OSError) -> str:
     return text
 
 
-def _without_worker_traceback(text: str) -> str:
-    # A DataLoader worker's error comes back with the worker's traceback in its message
-    # ("Caught DataError in DataLoader worker process 0. Original Traceback ..."): keep its last line.
+def one_line(text: str) -> str:
+    """An error message without the traceback a DataLoader worker's error carries.
+
+    ("Caught DataError in DataLoader worker process 0. Original Traceback ...": its last line.)
+    """
     if "Original Traceback" not in text:
         return text
     last = text.strip().splitlines()[-1]

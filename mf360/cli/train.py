@@ -221,7 +221,9 @@ def command(
     try:
         result = train(config, ctx, hooks)
     except (TrainError, CheckpointError, ManifestError, DataError) as err:
-        raise click.ClickException(str(err)) from None
+        from mf360.cli import one_line
+
+        raise click.ClickException(one_line(str(err))) from None
     finally:
         if isinstance(hooks, _ProgressHooks):
             hooks.close()

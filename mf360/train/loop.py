@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader
 
 from mf360._io import write_text_atomic
 from mf360.shards.dataset import ShardDataset
-from mf360.shards.manifest import manifest_specs, read_manifest
+from mf360.shards.manifest import MANIFEST_NAME, ManifestError, manifest_specs, read_manifest
 from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 from mf360.shards.record import SCHEMA_VERSION
 from mf360.train.checkpoint import (
@@ -188,7 +188,10 @@ class _Run:
 
         cfg, ctx = self.cfg, self.ctx
         self.manifest = read_manifest(cfg.shards_dir)
-        self.stats = NormStats.from_manifest(self.manifest)
+        try:
+            self.stats = NormStats.from_manifest(self.manifest)
+        except ManifestError as err:
+            raise ManifestError(f"{Path(cfg.shards_dir) / MANIFEST_NAME}: {err}") from None
         specs = manifest_specs(self.manifest)
         state = None
         if cfg.resume:
