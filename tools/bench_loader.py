@@ -358,10 +358,17 @@ def main() -> None:
             folder = work / f"rss-{factor}x"
             nbytes = subset(work / "rss", folder, -(-frames // args.rows_per_shard))
             row = []
-            for extra in ([], ["--rss-normalize"]):
+            # Loader alone; with CPU normalisation in the loop; the same with glibc's mmap
+            # threshold fixed (by default it adapts upwards and large temporaries fragment the heap).
+            for extra, malloc in (
+                ([], {}),
+                (["--rss-normalize"], {}),
+                (["--rss-normalize"], {"MALLOC_MMAP_THRESHOLD_": "131072"}),
+            ):
                 child = subprocess.run(
                     [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size), *extra],
-                    capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                    capture_output=True, text=True, check=True,
+                    env={**os.environ, "PYTHONPATH": str(REPO), **malloc},
                 )  # fmt: skip
                 row.append(json.loads(child.stdout.strip().splitlines()[-1]))
             rss.append((factor, frames, nbytes, row))
@@ -394,16 +401,19 @@ def main() -> None:
         "shuffle buffer 64, batch 8, verified reading)\n"
     )
     print(
-        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB, loader | "
-        "vs 1x | peak RSS MB, loader + CPU normalisation | vs 1x |"
+        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB: loader | "
+        "+ CPU normalisation | + CPU normalisation, MALLOC_MMAP_THRESHOLD_=131072 |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     base = [r["peak_rss_mb"] for r in rss[0][3]]
-    for factor, frames, nbytes, (plain, norm) in rss:
+    for factor, frames, nbytes, runs in rss:
+        cells = " | ".join(
+            f"{r['peak_rss_mb']:.0f} ({r['peak_rss_mb'] / b:.3f}x)"
+            for r, b in zip(runs, base, strict=True)
+        )
         print(
             f"| {factor}x | {frames} | {-(-frames // args.rows_per_shard)} | {nbytes / 1e6:.0f} | "
-            f"{plain['start_rss_mb']:.0f} | {plain['peak_rss_mb']:.0f} | {plain['peak_rss_mb'] / base[0]:.3f} | "
-            f"{norm['peak_rss_mb']:.0f} | {norm['peak_rss_mb'] / base[1]:.3f} |"
+            f"{runs[0]['start_rss_mb']:.0f} | {cells} |"
         )
     load_after = os.getloadavg()
     print(
