@@ -135,6 +135,9 @@ class VerifiedShard:
         self.entry = entry
         self.hint = hint
         self.verify = verify
+        self.file: pq.ParquetFile | None = None
+        self._buffer: pa.Buffer | None = None
+        self._map: mmap.mmap | None = None
         try:
             fd = os.open(self.path, os.O_RDONLY)
         except FileNotFoundError:
@@ -152,16 +155,31 @@ class VerifiedShard:
             os.close(fd)
         if self._map is None:
             raise self._error("the file is empty")
+        try:
+            self._open(entry, verify, page_checksums)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, entry: dict[str, Any], verify: bool, page_checksums: bool | None) -> None:
         digests = entry.get("digests")
         if verify and digests is None:
             # A manifest from before per-row-group digests: check the whole file once.
             if hashlib.sha256(self._map).hexdigest() != entry.get("sha256"):
                 raise self._error("content differs from the manifest's sha256")
         elif verify:
-            if digests.get("algorithm") != DIGEST_ALGORITHM:
-                raise self._error(f"unknown digest algorithm {digests.get('algorithm')!r}")
-            footer_start = digests["row_group_ends"][-1] if digests["row_group_ends"] else 0
-            if _digest(memoryview(self._map)[footer_start:]) != digests["footer"]:
+            try:
+                algorithm, ends, footer = (
+                    digests["algorithm"],
+                    digests["row_group_ends"],
+                    digests["footer"],
+                )
+                footer_start = int(ends[-1]) if ends else 0
+            except (KeyError, TypeError, IndexError, ValueError):
+                raise self._error("its manifest entry holds malformed digests") from None
+            if algorithm != DIGEST_ALGORITHM:
+                raise self._error(f"unknown digest algorithm {algorithm!r}")
+            if _digest(memoryview(self._map)[footer_start:]) != footer:
                 raise self._error("Parquet footer differs from the one the manifest recorded")
         if page_checksums is None:
             page_checksums = digests is None
@@ -172,7 +190,6 @@ class VerifiedShard:
                 page_checksum_verification=verify and page_checksums,
             )
         except (OSError, pa.ArrowException) as err:
-            self.close()
             raise self._error(f"unreadable Parquet: {err}") from None
 
     def _error(self, what: str) -> IntegrityError:
@@ -195,7 +212,11 @@ class VerifiedShard:
         if self.verify and digests is not None:
             if index >= len(ends):
                 raise self._error(f"row group {index} is not in the manifest")
-            if _digest(memoryview(self._map)[start:stop]) != digests["row_groups"][index]:
+            try:
+                want = digests["row_groups"][index]
+            except (KeyError, TypeError, IndexError):
+                raise self._error("its manifest entry holds malformed digests") from None
+            if _digest(memoryview(self._map)[start:stop]) != want:
                 raise self._error(f"row group {index} differs from the manifest's digest")
         try:
             table = self.file.read_row_group(index, columns=columns, use_threads=use_threads)
@@ -214,7 +235,7 @@ class VerifiedShard:
 
     def close(self) -> None:
         """Unmap the shard (idempotent)."""
-        self.file = None  # type: ignore[assignment]
+        self.file = None
         self._buffer = None
         if self._map is not None:
             try:
