@@ -279,3 +279,44 @@ def test_helpers_see_the_digest_fields_they_need(env: dict[str, Path]) -> None:
     # The row-group ranges and the footer tile the file: every byte is covered by one digest.
     assert len(ends) == entry["row_groups"] == len(entry["digests"]["row_groups"])
     assert ends == sorted(ends) and 4 <= ends[0] and ends[-1] < size
+
+
+@pytest.mark.parametrize(
+    "where", ["magic", "first data byte", "footer", "footer length", "last byte"]
+)
+def test_flips_outside_the_pages_are_caught_too(
+    env: dict[str, Path], tmp_path: Path, where: str
+) -> None:
+    data = tmp_path / "d"
+    shutil.copytree(env["data"], data)
+    entry = read_manifest(data)["splits"]["train"]["shards"][1]
+    path = data / entry["file"]
+    size = path.stat().st_size
+    footer_start = entry["digests"]["row_group_ends"][-1]
+    offset = {"magic": 0, "first data byte": 4, "footer": footer_start + 10,
+              "footer length": size - 6, "last byte": size - 1}[where]  # fmt: skip
+    raw = bytearray(path.read_bytes())
+    raw[offset] ^= 0x01
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DataError, match=re.escape(str(path))):
+        list(ShardDataset(data, "train", 2, shuffle=False, drop_last=False))
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("gamma2", "-5.0", r"'projection_parameters\.gamma2' is -5\.0, it must be > 0"),
+        ("xi", "-0.1", r"'mirror_parameters\.xi' is -0\.1, it must be >= 0"),
+        ("u0", "nan", r"'projection_parameters\.u0' is not finite"),
+    ],
+)
+def test_calibration_values_that_make_no_camera_are_refused(
+    real_dir: Path, tmp_path: Path, key: str, value: str, message: str
+) -> None:
+    from mf360.kitti360.calibration import CalibrationError, read_fisheye_yaml
+
+    text = (real_dir / "calibration" / "image_03.yaml").read_text()
+    bad = tmp_path / "image_03.yaml"
+    bad.write_text(re.sub(rf"(\b{key}: )\S+", rf"\g<1>{value}", text, count=1))
+    with pytest.raises(CalibrationError, match=r"image_03\.yaml:\d+: " + message):
+        read_fisheye_yaml(bad)
