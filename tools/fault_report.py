@@ -46,13 +46,13 @@ def main() -> None:
             f"\nSingle-byte flips ({args.flips}, seed {args.seed}; position uniform over the "
             f"{size:,} bytes of 3 shards, XOR with a random non-zero byte), every row read:\n"
         )
-        print("| reading | caught (error names the file) | silently changed values | no value changed |")
+        print(
+            "| reading | caught (error names the file) | silently changed values | no value changed |"
+        )
         print("|---|---:|---:|---:|")
         for label, verify in (("`verify=False` (before)", False), ("verified (default)", True)):
             c = faultcases.flip_trial(data, work / f"flips-{verify}", args.flips, args.seed, verify)
-            print(
-                f"| {label} | {c.caught} ({c.messages_name_file}) | {c.silent} | {c.unchanged} |"
-            )
+            print(f"| {label} | {c.caught} ({c.messages_name_file}) | {c.silent} | {c.unchanged} |")
         print("\nBad inputs through the CLI (in-process):\n")
         print("| case | command | exit | traceback | partial files left | message |")
         print("|---|---|---:|---|---:|---|")
