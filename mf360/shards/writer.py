@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,14 +40,6 @@ class ShardInfo:
             "sha256": self.sha256,
             "digests": self.digests,
         }
-
-
-def sha256_file(path: str | os.PathLike[str], chunk_bytes: int = 1 << 22) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk_bytes):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 class ShardWriter:
