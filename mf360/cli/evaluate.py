@@ -144,6 +144,9 @@ def report_text(report: Any) -> str:
     "manifest); the authors' patch-matrix MS-SSIM stays on whole patches.",
 )
 @click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Score the shards of an interrupted conversion."
+)
 def command(
     checkpoint: Path,
     shards_dir: Path,
@@ -157,6 +160,7 @@ def command(
     out_dir: Path | None,
     camera_columns_only: bool,
     threads: int | None,
+    allow_incomplete: bool,
 ) -> None:
     """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR beside controls and baselines.
 
@@ -194,6 +198,9 @@ def command(
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     if threads:
         torch.set_num_threads(threads)
+    from mf360.cli.train import warn_if_incomplete
+
+    warn_if_incomplete(shards_dir, allow_incomplete)
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
     bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)
@@ -215,6 +222,7 @@ def command(
             device=dev,
             chamfer=chamfer,
             on_batch=on_batch,
+            allow_incomplete=allow_incomplete,
             camera_columns_only=camera_columns_only,
         )
     except (CheckpointError, ManifestError, DataError, ValueError) as err:

@@ -11,9 +11,14 @@
   "stats": {"range_m": {"mean": .., "std": .., "count": ..}, "intensity": {...}, "height_m": {...},
             "camera": {"mean": [r, g, b], "std": [r, g, b], "count": ..}},
   "skipped": [{"sequence": "...", "frame": 12, "reason": "..."}],
+  "planned": {"shards": 12, "frames": 3000},
   "complete": true
 }
 ```
+
+Each shard entry also holds `digests` (per row group and footer, see mf360/shards/integrity.py),
+which every reader checks. Readers use only complete conversions unless told otherwise
+(`check_complete`).
 
 Statistics are over valid pixels of the train split only (LiDAR: range > 0; camera: camera_valid),
 in physical units (metres, intensity as recorded, camera in 0..255).
@@ -22,6 +27,8 @@ in physical units (metres, intensity as recorded, camera in 0..255).
 from __future__ import annotations
 
 import json
+import re
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,9 +59,10 @@ class ChannelSums:
         return cls(np.zeros(channels), np.zeros(channels), np.zeros(channels))
 
     def add(self, values: np.ndarray, mask: np.ndarray) -> None:
-        """Accumulate `values` (C, ...) at pixels where `mask` (...) is True."""
+        """Accumulate `values` (C, ...) at pixels where `mask` (...) is True and the value is finite."""
         for c in range(values.shape[0]):
             v = values[c][mask].astype(np.float64)
+            v = v[np.isfinite(v)]
             self.count[c] += v.size
             self.total[c] += v.sum()
             self.total_sq[c] += np.square(v).sum()
@@ -153,3 +161,54 @@ def manifest_projection(manifest: dict[str, Any]) -> Any:
     return SphericalProjection(
         int(height), int(width), float(options["fov_up_deg"]), float(options["fov_down_deg"])
     )
+
+
+def check_complete(
+    manifest: dict[str, Any], root: str | Path, allow_incomplete: bool = False
+) -> str | None:
+    """Refuse the shards of an interrupted conversion unless `allow_incomplete`.
+
+    Returns:
+        None for a complete conversion; with `allow_incomplete`, a warning with the counts.
+    Raises:
+        ManifestError: the conversion is incomplete and `allow_incomplete` is off.
+    """
+    if manifest.get("complete"):
+        return None
+    shards = sum(len(s["shards"]) for s in manifest.get("splits", {}).values())
+    frames = sum(s.get("frames", 0) for s in manifest.get("splits", {}).values())
+    planned = manifest.get("planned")
+    counts = (
+        f"{shards} of {planned['shards']} shard(s), {frames} of {planned['frames']} frame(s)"
+        if planned
+        else f"{shards} shard(s), {frames} frame(s) so far"
+    )
+    if not allow_incomplete:
+        raise ManifestError(
+            f"{root}: the conversion is incomplete ({counts}); run the same `mf360 convert` "
+            "command again to finish it, or pass --allow-incomplete to use what is there"
+        )
+    return f"warning: {root}: using an incomplete conversion ({counts})"
+
+
+def reason_kind(reason: str) -> str:
+    """A skip reason without the frame-specific parts (paths, line numbers), so equal problems group."""
+    head, sep, rest = reason.partition(": ")
+    text = rest if sep and "/" in head else reason
+    return re.sub(r"\S*/\S*|\(line \d+\)", "...", text)[:80]
+
+
+def skip_summary(skipped: list[dict[str, Any]], top: int = 5) -> list[tuple[str, int]]:
+    """(reason, frames) of the most common skip reasons, most frequent first.
+
+    Reasons that differ only in numbers (file sizes, frame ids) count as one; the first one
+    met stands for them.
+    """
+    counts: Counter[str] = Counter()
+    example: dict[str, str] = {}
+    for s in skipped:
+        kind = reason_kind(s["reason"])
+        key = re.sub(r"\d+(\.\d+)?", "#", kind)
+        counts[key] += 1
+        example.setdefault(key, kind)
+    return [(example[key], n) for key, n in counts.most_common(top)]

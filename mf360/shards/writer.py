@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -12,6 +11,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mf360.shards.integrity import describe_shard
 from mf360.shards.record import TENSOR_FIELDS, FrameRecord, TensorSpec, schema, to_table
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
@@ -30,6 +30,7 @@ class ShardInfo:
     row_groups: int
     bytes: int
     sha256: str
+    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.integrity)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -38,25 +39,19 @@ class ShardInfo:
             "row_groups": self.row_groups,
             "bytes": self.bytes,
             "sha256": self.sha256,
+            "digests": self.digests,
         }
-
-
-def sha256_file(path: str | os.PathLike[str], chunk_bytes: int = 1 << 22) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk_bytes):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 class ShardWriter:
     """Append rows to `path` in row groups of `row_group_size`; the file appears only on `close()`.
 
     Until then it lives under a temporary name beside `path`, so a reader (or a resumed job) never
-    sees a partial shard; `abort()` removes it. A full row group is encoded, compressed and written
-    by a background thread (pyarrow releases the GIL while it compresses), so the caller goes on
-    receiving rows meanwhile; at most one row group is in that thread while the next one fills, and
-    row groups are written in the order they were added.
+    sees a partial shard; `abort()` removes it, and so does a failing `close()`. A full row group
+    is encoded, compressed and written by a background thread (pyarrow releases the GIL while it
+    compresses), so the caller goes on receiving rows meanwhile; at most one row group is in that
+    thread while the next one fills, and row groups are written in the order they were added.
+    Pages carry CRC-32 checksums that readers verify.
     """
 
     def __init__(
@@ -84,6 +79,7 @@ class ShardWriter:
             compression_level=compression_level,
             use_dictionary=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
             write_statistics=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
+            write_page_checksum=True,
         )
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
 
@@ -117,18 +113,27 @@ class ShardWriter:
             future.result()
 
     def close(self, relative_to: Path) -> ShardInfo:
-        """Finish the file, fsync it, rename it into place, and describe it."""
-        self._flush()
-        self._wait()
-        self._thread.shutdown()
-        self._writer.close()
-        with open(self._tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        digest = sha256_file(self._tmp)
-        size = self._tmp.stat().st_size
-        os.replace(self._tmp, self.path)
+        """Finish the file, fsync it, rename it into place, and describe it (digests of the bytes on disk)."""
+        try:
+            self._flush()
+            self._wait()
+            self._thread.shutdown()
+            self._writer.close()
+            with open(self._tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            described = describe_shard(self._tmp)
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self._thread.shutdown(wait=True, cancel_futures=True)
+            self._tmp.unlink(missing_ok=True)  # disk full, Ctrl-C: never leave a partial file
+            raise
         return ShardInfo(
-            self.path.relative_to(relative_to).as_posix(), self.rows, self.row_groups, size, digest
+            self.path.relative_to(relative_to).as_posix(),
+            self.rows,
+            self.row_groups,
+            described["bytes"],
+            described["sha256"],
+            described["digests"],
         )
 
     def abort(self) -> None:
@@ -139,5 +144,7 @@ class ShardWriter:
                 pass  # the shard is discarded anyway; the caller is handling the first error
             self._thread.shutdown()
             self._writer.close()
+        except OSError:
+            pass  # e.g. disk full while flushing the footer: the file goes anyway
         finally:
             self._tmp.unlink(missing_ok=True)

@@ -651,6 +651,7 @@ def _iter_split(
     batch_size: int,
     max_frames: int | None,
     seed: int,
+    allow_incomplete: bool = False,
 ) -> Iterator[dict[str, Any]]:
     from mf360.shards.dataset import ShardDataset
 
@@ -664,6 +665,7 @@ def _iter_split(
         shuffle_buffer=0,
         drop_last=False,
         manifest=manifest,
+        allow_incomplete=allow_incomplete,
     )
     seen = 0
     for batch in ds:
@@ -738,6 +740,7 @@ def evaluate_checkpoint(
     chamfer: bool = True,
     amp: bool = True,
     on_batch: Any = None,
+    allow_incomplete: bool = False,
     camera_columns_only: bool = False,
 ) -> EvalReport:
     """Every input of `INPUTS` (that applies) and every metric, per split and mask seed.
@@ -753,6 +756,7 @@ def evaluate_checkpoint(
         lidar_only: a LiDAR-only checkpoint to score as input `lidar_only` (same masks).
         chamfer: also compute the Chamfer distance (needs elevation rows and the FOV in the manifest).
         on_batch: optional callable(split, frames) for progress reporting.
+        allow_incomplete: score the shards of an interrupted conversion (off: DataError).
         camera_columns_only: score only the panorama columns the cameras see (the manifest's
             `cameras.panorama_columns_seen`, e.g. a forward perspective camera's sector).
     """
@@ -802,7 +806,9 @@ def evaluate_checkpoint(
     offsets = {}
     root = Path(shards_dir)
     for split in splits:
-        n = ShardDataset(root, split, 1, drop_last=False, manifest=manifest).num_samples
+        n = ShardDataset(
+            root, split, 1, drop_last=False, manifest=manifest, allow_incomplete=allow_incomplete
+        ).num_samples
         n = n if max_frames is None else min(n, max_frames)
         split_inputs = [i for i in inputs if not (i == "camera_shuffled" and n < 2)]
         per_seed[split] = {i: {m: [] for m in (*METRICS, "frames")} for i in split_inputs}
@@ -810,7 +816,9 @@ def evaluate_checkpoint(
 
             def make(split: str = split) -> Iterator[dict[str, Any]]:
                 # The frame subset and its order depend on the data seed 0 only, not the mask seed.
-                return _iter_split(root, manifest, split, batch_size, max_frames, 0)
+                return _iter_split(
+                    root, manifest, split, batch_size, max_frames, 0, allow_incomplete
+                )
 
             batches: Iterable[dict[str, Any]] = make()
             if "camera_shuffled" in split_inputs:
