@@ -447,7 +447,7 @@ CASES: tuple[Case, ...] = (
     Case(".pcd header 100 points, payload 2", r"short\.pcd: the header declares 1,600 bytes.*holds 32", case_pcd_short),
     Case(".ply header only (100,000 points declared)", r"empty\.ply: the header declares 1,200,000 bytes", case_ply_header_only),
     Case("scan with 146 intensities of 3e38", r"146 point\(s\) have an intensity outside", case_bad_intensity),
-    Case("images 350 x 350, calibration says 400 x 400", r"all 8 frames skipped: 8 x image is 350x350, calibration image_0\d\.yaml says 400x400", case_size_mismatch),
+    Case("images 350 x 350, calibration says 400 x 400", r"all 8 frames skipped: 8 x image is 350x350, the calibration of image_0\d says 400x400", case_size_mismatch),
     Case("gamma1: 0 in image_02.yaml", r"image_02\.yaml:\d+: 'projection_parameters\.gamma1' is 0", case_gamma_zero),
     Case("OUT inside the source root", r"inside the source root.*--force", case_out_inside_root),
     Case("OUT's parent is a file", r"a-file.*Not a directory", case_out_parent_is_file),

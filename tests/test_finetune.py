@@ -34,7 +34,12 @@ from mf360.finetune import (
 )
 from mf360.model import MaskedFusion360, get_config
 from mf360.shards.record import SCHEMA_VERSION
-from mf360.train.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
+from mf360.train.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    REQUIRED_KEYS,
+    save_checkpoint,
+)
 
 SIZE = (16, 64)
 K = 5
@@ -107,18 +112,20 @@ def test_init_from_checkpoint_takes_the_encoder_only(tmp_path: Path) -> None:
     for fusion in ("token", "none"):
         torch.manual_seed(3)
         mae = MaskedFusion360(_config(fusion=fusion))
-        path = save_checkpoint(
-            tmp_path / f"{fusion}.pt",
-            {
-                "format": CHECKPOINT_FORMAT,
-                "checkpoint_version": CHECKPOINT_VERSION,
-                "schema_version": SCHEMA_VERSION,
-                "model_config": mae.config.to_dict(),
-                "model": mae.state_dict(),
-                "step": 7,
-                "stats": {"marker": 1.5},
-            },
+        # Every key a training checkpoint has (the loader refuses incomplete ones); only the
+        # model part and the statistics matter here.
+        state: dict = dict.fromkeys(REQUIRED_KEYS)
+        state.update(
+            format=CHECKPOINT_FORMAT,
+            checkpoint_version=CHECKPOINT_VERSION,
+            schema_version=SCHEMA_VERSION,
+            preset="test",
+            model_config=mae.config.to_dict(),
+            model=mae.state_dict(),
+            step=7,
+            stats={"marker": 1.5},
         )
+        path = save_checkpoint(tmp_path / f"{fusion}.pt", state)
         result = from_checkpoint(path, num_classes=K, seed=0)
         mae_state = mae.state_dict()
         for name, value in result.net.encoder.state_dict().items():
