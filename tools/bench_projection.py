@@ -105,9 +105,10 @@ def main() -> None:
     )
     print(
         "| size | conventional ms | mf360 numba ms | mf360 numpy ms | numba speed-up | numpy speed-up "
-        "| numba CPU speed-up | pixels numba != numpy | conventional not nearest-wins |"
+        "| conventional CPU ms | mf360 numba CPU ms | numba CPU speed-up | pixels numba != numpy "
+        "| conventional not nearest-wins |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for height, width in ((64, 1024), (64, 2048)):
         projection = SphericalProjection(height=height, width=width)
         for name in ("numba", "numpy"):
@@ -147,7 +148,8 @@ def main() -> None:
             f"| {height} x {width} | {_bench.spread(conv.wall, 1e3)} | {_bench.spread(fast.wall, 1e3)} "
             f"| {_bench.spread(ref.wall, 1e3)} | **{_bench.spread(_bench.ratios(conv.wall, fast.wall), fmt='.1f')}x** "
             f"| {_bench.spread(_bench.ratios(conv.wall, ref.wall), fmt='.1f')}x "
-            f"| {_bench.spread(_bench.ratios(conv.cpu, fast.cpu), fmt='.1f')}x | {differing} "
+            f"| {_bench.spread(conv.cpu, 1e3)} | {_bench.spread(fast.cpu, 1e3)} "
+            f"| **{_bench.spread(_bench.ratios(conv.cpu, fast.cpu), fmt='.1f')}x** | {differing} "
             f"| {conventional_off / len(data):.0f} per scan |"
         )
     ring = SphericalProjection(rows="ring")
