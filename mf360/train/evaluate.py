@@ -299,6 +299,16 @@ def _add_finite(s: dict[str, float], key: str, values: Tensor) -> None:
     s[key + "_frames"] += float(ok.sum())
 
 
+def mask_from_noise(noise: Tensor, mask_ratio: float) -> Tensor:
+    """(N, L) noise -> (N, L) float32 mask, 1 = masked: MAE's rule, as
+    `MaskedFusion360.random_masking` (the round(L * (1 - ratio)) lowest-noise patches stay
+    visible)."""
+    keep = round(noise.shape[1] * (1.0 - mask_ratio))
+    mask = torch.ones_like(noise, dtype=torch.float32)
+    mask.scatter_(1, torch.argsort(noise, dim=1, stable=True)[:, :keep], 0.0)
+    return mask
+
+
 def masked_patch_matrix(patches: Tensor, noise: Tensor, mask: Tensor) -> Tensor:
     """(N, L, P) patches -> (N, L_masked, P), the masked ones in masking order (ascending noise),
     as the authors' `patches[batch_range, masked_indices]`."""
@@ -380,7 +390,6 @@ def evaluate_batches(
     amp: bool = False,
     sums: EvalSums | None = None,
     lidar_only: torch.nn.Module | None = None,
-    num_patches: int | None = None,
     authors: bool = True,
 ) -> EvalSums:
     """Score `inputs` (names of `INPUTS`) on `batches` from a `ShardDataset`, all on the same masks.
@@ -396,7 +405,6 @@ def evaluate_batches(
         amp: bf16 autocast (CUDA only).
         sums: accumulate into these (e.g. over several loaders).
         lidar_only: the LiDAR-only model for input `lidar_only`.
-        num_patches: L, when no model is given (baselines only).
         authors: also compute `ms_ssim_authors` (per-epoch validation skips it).
     """
     inputs = tuple(inputs)
@@ -404,14 +412,13 @@ def evaluate_batches(
     if unknown:
         raise ValueError(f"unknown evaluation inputs {unknown}; known: {INPUTS}")
     ref = model if model is not None else lidar_only
-    if ref is None and num_patches is None:
-        raise ValueError("give a model, a lidar_only model or num_patches")
+    if ref is None:
+        raise ValueError("give a model or a lidar_only model (its patch grid defines the masks)")
     if "lidar_only" in inputs and lidar_only is None:
         raise ValueError("input lidar_only needs a lidar_only model")
     if any(n in CAMERA_INPUTS for n in inputs) and model is None:
         raise ValueError("camera inputs need a model")
-    length = ref.num_patches if ref is not None else num_patches
-    cfg = ref.config if ref is not None else None
+    cfg = ref.config
     if model is not None and lidar_only is not None and lidar_only.num_patches != model.num_patches:
         raise ValueError("the LiDAR-only model has another patch grid than the fusion model")
     sums = EvalSums(inputs) if sums is None else sums
@@ -425,13 +432,12 @@ def evaluate_batches(
                 break
             lidar_phys = batch["lidar"].to(device)
             lidar, valid = normalize_lidar(lidar_phys, stats)
-            noise = sample_noise(batch["sample_id"], length, seed).to(device)
+            noise = sample_noise(batch["sample_id"], ref.num_patches, seed).to(device)
             sums.frames += lidar.shape[0]
-            mask = masked = None
+            mask = mask_from_noise(noise, cfg.mask_ratio)
+            masked = mask_to_pixels(mask, ref.grid_size, cfg.patch_size)
             for name in inputs:
                 if name in BASELINES:
-                    if mask is None:
-                        raise ValueError("list a model input before the baselines")
                     recon, out = BASELINES[name](lidar, masked, valid), None
                 else:
                     net = lidar_only if name == "lidar_only" else model
@@ -447,10 +453,7 @@ def evaluate_batches(
                         zero_camera_tokens=name == "camera_tokens_zero",
                         amp=amp,
                     )
-                    if mask is None:
-                        mask = out.mask
-                        masked = mask_to_pixels(mask, net.grid_size, net.config.patch_size)
-                    elif not torch.equal(out.mask, mask):
+                    if not torch.equal(out.mask, mask):
                         raise RuntimeError(f"input {name} got another mask")  # cannot happen
                 s = sums.sums[name]
                 if out is not None:
