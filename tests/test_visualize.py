@@ -256,9 +256,7 @@ def test_reconstruction_matches_evaluation_and_keeps_the_visible_patches(recon) 
     summary = evaluate_batches(model, [batch], stats, torch.device("cpu"), seed=0).summary()
     for name, scored in (("with_camera", "camera"), ("without_camera", "camera_zeros")):
         assert r.ms_ssim[name] == pytest.approx(summary[scored]["ms_ssim_masked"], abs=1e-6)
-        assert r.range_mae_m[name] == pytest.approx(
-            summary[scored]["range_mae_masked_m"], rel=1e-5
-        )
+        assert r.range_mae_m[name] == pytest.approx(summary[scored]["range_mae_masked_m"], rel=1e-5)
         # Visible patches are the input, in physical units; empty pixels stay empty.
         pano = r.panoramas[name]
         visible = ~r.masked & frame.valid
