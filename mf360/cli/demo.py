@@ -71,7 +71,8 @@ class DemoPlan:
 # 64 x 512 panoramas and the pixel-aligned `panorama` camera mode: on two CPU cores this is what
 # lets the tiny model learn to use the camera within minutes (docs/benchmarks.md compares `crop`).
 FULL = DemoPlan(sequences=3, frames=40, image_size=700, width=512, epochs=60, batch_size=8)
-# The quick world has no val split; one split keeps the CI smoke run short.
+# The quick world has no val split; one split and no Chamfer distance (the costliest metric on
+# CPU, tested elsewhere) keep the CI smoke run short.
 QUICK = DemoPlan(
     sequences=2,
     frames=12,
@@ -80,6 +81,7 @@ QUICK = DemoPlan(
     epochs=2,
     batch_size=4,
     eval_splits=("test",),
+    chamfer=False,
 )
 
 STAGES = 6
