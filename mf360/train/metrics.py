@@ -235,7 +235,7 @@ def ms_ssim_authors(pred_masked: Tensor, target_masked: Tensor) -> Tensor:
             masking order (normalised units, empty pixels as they are).
 
     Returns:
-        (N,) float32; NaN where L_masked or p*p*C is too small for 5 scales (<= 160).
+        (N,) float32; NaN where L_masked or p*p*C is too small for 5 scales (side // 16 <= 10).
     """
     from torchmetrics.functional.image import multiscale_structural_similarity_index_measure
 
