@@ -341,10 +341,14 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
         "8",
     ]
     # Interrupt at three moments (a hang depended on where the workers were): after 1, 4 and 8 shards.
+    # On a hang, faulthandler (SIGABRT) writes every thread's stack to the log for the failure.
+    env = {**os.environ, "PYTHONFAULTHANDLER": "1"}
     for shards_before in (1, 4, 8):
-        proc = subprocess.Popen(
-            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-        )
+        log = tmp_path / f"convert-{shards_before}.log"
+        with open(log, "w") as err:
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True, env=env
+            )
         deadline = time.time() + 120
         while time.time() < deadline and len(list(out.glob("*/shard-*.parquet"))) < shards_before:
             time.sleep(0.05)
@@ -354,9 +358,14 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
         try:
             code = proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
+            tree = subprocess.run(["ps", "-o", "pid,ppid,stat,args", "-g", str(proc.pid)],
+                                  capture_output=True, text=True).stdout  # fmt: skip
+            os.kill(proc.pid, signal.SIGABRT)
+            time.sleep(2)
             os.killpg(proc.pid, signal.SIGKILL)
             pytest.fail(
-                f"convert --workers 2 did not stop within 20 s of Ctrl-C (after {shards_before} shards)"
+                f"convert --workers 2 did not stop within 20 s of Ctrl-C (after {shards_before} "
+                f"shards)\n{tree}\n{log.read_text()[-8000:]}"
             )
         assert code != 0
         assert not read_manifest(out)["complete"]
