@@ -238,6 +238,105 @@ def test_scan_has_no_points_on_sky_or_ego_and_covers_many_object_kinds(world: Pa
     assert len(seen & {"car", "tree", "pole", "sign", "pedestrian", "hedge"}) >= 2
 
 
+@pytest.fixture(scope="module")
+def street():
+    """Scene of seed 0, sequence 0 and one scan at t = 1 s with its per-point surface ids."""
+    from mf360.synthetic.render import render_scan
+    from mf360.synthetic.scene import build_scene
+
+    scene = build_scene(0, 0, 4.0)
+    scan = render_scan(scene, 1.0, np.random.default_rng(5))
+    return scene, scan
+
+
+def _object_triangles(scene, surface: int, t_s: float) -> np.ndarray:
+    """(T, 3, 3) street-frame corners of one object at time t_s (movers moved)."""
+    keep = scene.static.surface == surface
+    if keep.any():
+        return scene.static.vertices[keep]
+    keep = scene.movers.surface == surface
+    return scene.movers.vertices[keep] + (scene.mover_velocity[keep] * t_s)[:, None, :]
+
+
+def test_new_street_furniture_and_cyclists_are_labelled_and_placed(street) -> None:
+    scene, _ = street
+    kinds = scene.surface_kinds
+    ids = {k: [i for i, kind in enumerate(kinds) if kind == k] for k in set(kinds)}
+    for kind in ("bollard", "pole", "cyclist", "tree", "car", "pedestrian"):
+        assert len(ids.get(kind, [])) >= 3, kind
+    # Bollards: below 1.2 m, under 0.25 m across (one or two 8 x 8 patches at 64 x 512 from a
+    # few metres), standing on the sidewalk next to the kerb.
+    markings = scene.markings
+    for sid in ids["bollard"]:
+        v = _object_triangles(scene, sid, 0.0).reshape(-1, 3)
+        assert v[:, 2].max() < 1.35 and np.ptp(v[:, 0]) < 0.25 and np.ptp(v[:, 1]) < 0.25
+        assert 0.0 < np.abs(v[:, 1]).min() - markings.road_half_width_m < 0.5
+    # Cyclists move along x at 3-6.5 m/s, outside the road (no collision with the ego's lane).
+    for sid in ids["cyclist"]:
+        vel = scene.mover_velocity[scene.movers.surface == sid]
+        assert np.allclose(vel, vel[0]) and 3.0 <= abs(vel[0, 0]) <= 6.5 and vel[0, 1] == 0
+        v = _object_triangles(scene, sid, 0.0).reshape(-1, 3)
+        assert np.abs(v[:, 1]).min() > markings.road_half_width_m
+        assert 1.6 < np.ptp(v[:, 2]) < 2.0
+
+
+def test_points_on_thin_objects_lie_on_their_mesh(street) -> None:
+    """Every scan point labelled as a pole or bollard lies on that cylinder (axis and radius from
+    its own vertices), within the 1 cm range noise; the street-frame transform is the ego's."""
+    scene, scan = street
+    kinds = scene.surface_kinds
+    street_from_velo = scene.ego.street_from_velo(1.0)
+    pts = (
+        scan.points[:, :3].astype(np.float64) @ street_from_velo[:3, :3].T + street_from_velo[:3, 3]
+    )
+    checked = 0
+    for sid in np.unique(scan.surface):
+        if kinds[sid] not in ("bollard", "pole"):
+            continue
+        tris = _object_triangles(scene, int(sid), 1.0)
+        v = tris.reshape(-1, 3)
+        mine = pts[scan.surface == sid]
+        if kinds[sid] == "pole" and np.ptp(v[:, 0]) > 0.25:
+            continue  # a lamp post with an arm: not a single cylinder
+        centre = 0.5 * (v[:, :2].min(axis=0) + v[:, :2].max(axis=0))
+        radius = np.linalg.norm(v[:, :2] - centre, axis=1).max()
+        rho = np.linalg.norm(mine[:, :2] - centre, axis=1)
+        on_side = mine[:, 2] < v[:, 2].max() - 0.02
+        # An 8-sided prism: the side faces lie between radius * cos(pi / 8) and radius.
+        assert np.all(rho[on_side] <= radius + 0.05), (kinds[sid], rho.max(), radius)
+        assert np.all(rho[on_side] >= radius * np.cos(np.pi / 8) - 0.05)
+        assert np.all((mine[:, 2] >= v[:, 2].min() - 0.05) & (mine[:, 2] <= v[:, 2].max() + 0.05))
+        checked += len(mine)
+    assert checked >= 20  # the scan does hit several thin objects
+
+
+def test_bollard_band_reads_brighter_than_its_dark_body(street) -> None:
+    """The material drives intensity: the retro-reflective band of a bollard (whose height range
+    comes from its material's triangles) reads much brighter than the black body."""
+    scene, scan = street
+    kinds = scene.surface_kinds
+    mats = scene.materials
+    street_from_velo = scene.ego.street_from_velo(1.0)
+    pts = (
+        scan.points[:, :3].astype(np.float64) @ street_from_velo[:3, :3].T + street_from_velo[:3, 3]
+    )
+    band, body = [], []
+    for sid in np.unique(scan.surface):
+        if kinds[sid] != "bollard":
+            continue
+        keep = scene.static.surface == sid
+        tri_mat = scene.static.material[keep]
+        bright = tri_mat[np.argmax(mats.albedo[tri_mat])]
+        z = scene.static.vertices[keep][tri_mat == bright][..., 2]
+        mine = scan.surface == sid
+        in_band = (pts[mine, 2] > z.min() + 0.02) & (pts[mine, 2] < z.max() - 0.02)
+        band.append(scan.points[mine, 3][in_band])
+        body.append(scan.points[mine, 3][~in_band])
+    band_i, body_i = np.concatenate(band), np.concatenate(body)
+    assert len(band_i) >= 3 and len(body_i) >= 3
+    assert band_i.mean() > body_i.mean() + 0.3
+
+
 # ----------------------------------------------------------------------------- fish-eye images
 
 
@@ -339,6 +438,9 @@ def _scan_stats(points: np.ndarray) -> dict[str, np.ndarray | float]:
         "elevation": np.histogram(elevation, [-26, -20, -15, -10, -5, 0, 3, 10])[0] / len(p),
         "empty": 1.0 - pano.valid.mean(),
         "intensity_median": float(np.median(p[:, 3])),
+        "range_median": float(np.median(r)),
+        "zero_intensity": float(np.mean(p[:, 3] == 0)),
+        "row0_fill": float(pano.valid[0].mean()),
     }
 
 
@@ -362,6 +464,11 @@ def test_scan_statistics_match_the_real_scan_within_bands(world: Path, real_dir:
     )
     assert abs(mean["empty"] - real["empty"]) < 0.12, (mean["empty"], real["empty"])
     assert abs(mean["intensity_median"] - real["intensity_median"]) < 0.06
+    # Median range within 1.5 m, zero-intensity points within 0.03, the top panorama row's fill
+    # (tall things near the street: trees, facades, poles) within 0.15.
+    assert abs(mean["range_median"] - real["range_median"]) < 1.5
+    assert abs(mean["zero_intensity"] - real["zero_intensity"]) < 0.03
+    assert abs(mean["row0_fill"] - real["row0_fill"]) < 0.15
     # Every single scan is within the point-count band too (100k-125k per the brief).
     assert all(100_000 <= s["count"] <= 125_000 for s in scans)
 

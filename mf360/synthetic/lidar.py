@@ -29,6 +29,11 @@ AZIMUTH_STEPS = 2000
 MAX_RANGE_M = 80.0
 RANGE_NOISE_M = 0.01
 INTENSITY_NOISE = 0.02
+NEAR_FIELD_M = 5.0
+# Kept echoes weaker than this read intensity 0 (about 7 % of the real scan's points).
+ZERO_SIGNAL = 0.02
+# Extra random loss of the lower block's returns (the real scan's lower rings miss 10-25 %).
+LOWER_BLOCK_LOSS = 0.12
 
 
 # Per-beam elevation (deg) and laser height above the Velodyne origin (m), highest beam first,
@@ -60,6 +65,13 @@ def beam_elevations_deg() -> np.ndarray:
 def beam_azimuth_offsets() -> np.ndarray:
     """(64,) float64 fixed azimuth offset of each beam, in azimuth steps ([0, 1))."""
     return np.random.default_rng(64).random(N_BEAMS)
+
+
+def beam_extra_loss() -> np.ndarray:
+    """(64 * 2000,) float64 per-ray loss probability in scan order: LOWER_BLOCK_LOSS on the lower block."""
+    loss = np.zeros((N_BEAMS, AZIMUTH_STEPS))
+    loss[N_BEAMS // 2 :] = LOWER_BLOCK_LOSS
+    return loss.reshape(-1)
 
 
 def ray_origins() -> np.ndarray:
@@ -108,6 +120,7 @@ def lidar_returns(
     cos_incidence: np.ndarray,
     blocked: np.ndarray,
     rng: np.random.Generator,
+    extra_loss: np.ndarray | None = None,
 ) -> LidarReturns:
     """The return model.
 
@@ -117,6 +130,8 @@ def lidar_returns(
         cos_incidence: (N,) float64 |cos| of the angle between ray and surface normal.
         blocked: (N,) bool, the ray hits the ego car first.
         rng: this frame's generator (noise, drop-outs).
+        extra_loss: (N,) float64 probability that a ray's return is lost whatever its strength
+            (`beam_extra_loss` for a whole scan), or None.
     """
     n = t_m.shape[0]
     noise = rng.standard_normal((2, n))
@@ -124,14 +139,19 @@ def lidar_returns(
     # The returned power falls with the incidence cosine and, past 20 m, with range squared; weak
     # echoes are lost at random (grazing asphalt far away, dark glass, black paint) and the weakest
     # kept ones read intensity 0, like the real scanner's.
+    # Below NEAR_FIELD_M the receiver sees less of the echo (the real scan reads intensity 0 on
+    # about 20 % of its points closer than 5 m, against 4-5 % at 5-20 m).
     with np.errstate(invalid="ignore"):
-        signal = albedo * cos_incidence / np.maximum(1.0, (t_m / 20.0) ** 2)
+        near = np.minimum(1.0, (t_m / NEAR_FIELD_M) ** 2)
+        signal = albedo * cos_incidence * near / np.maximum(1.0, (t_m / 20.0) ** 2)
     u = rng.random((2, n))
     lost = (u[0] < np.exp(-signal / 0.012)) | (u[1] < 0.008)
+    if extra_loss is not None:
+        lost |= u[1] > 1.0 - extra_loss
     measured = t_m + RANGE_NOISE_M * noise[0]
     with np.errstate(invalid="ignore"):
         keep = np.isfinite(t_m) & (measured <= MAX_RANGE_M) & (measured > 0) & ~blocked & ~lost
     raw = 0.12 + 0.9 * echo + INTENSITY_NOISE * noise[1]
-    raw[signal < 0.01] = 0.0
+    raw[signal < ZERO_SIGNAL] = 0.0
     quantised = np.floor(np.clip(raw[keep], 0.0, 1.0) * 256.0).clip(0, 255) / 256.0
     return LidarReturns(keep=keep, range_m=measured[keep], intensity=quantised.astype(np.float32))

@@ -14,7 +14,7 @@ from mf360.synthetic.camera import (
     sky_colour,
     tone_map,
 )
-from mf360.synthetic.lidar import lidar_returns, ray_directions, ray_origins
+from mf360.synthetic.lidar import beam_extra_loss, lidar_returns, ray_directions, ray_origins
 from mf360.synthetic.mesh import Mesh, dot, rotate
 from mf360.synthetic.raycast import cast_rays
 from mf360.synthetic.scene import EGO, SKY, Scene
@@ -78,7 +78,7 @@ def render_scan(scene: Scene, t_s: float, rng: np.random.Generator, threads: int
     t_m[ray] = hits.t_m
     cos_inc[ray] = np.abs(dot(hits.normal, dirs[ray]))
     surface[ray] = hits.surface
-    ret = lidar_returns(t_m, albedo, cos_inc, surface == EGO, rng)
+    ret = lidar_returns(t_m, albedo, cos_inc, surface == EGO, rng, beam_extra_loss())
     points = np.empty((ret.range_m.shape[0], 4), dtype=np.float32)
     points[:, :3] = origins_velo[ret.keep] + dirs_velo[ret.keep] * ret.range_m[:, None]
     points[:, 3] = ret.intensity

@@ -283,6 +283,62 @@ def _sign(b: _Builder, rng: np.random.Generator, metal: int) -> Mesh:
     ])  # fmt: skip
 
 
+def _bollard(b: _Builder, rng: np.random.Generator, body: int, band: int) -> Mesh:
+    """A kerb bollard (0.8-1.1 m, dark body, retro-reflective band near the top) at the origin."""
+    sid = b.new_surface("bollard")
+    h = rng.uniform(0.8, 1.1)
+    r = rng.uniform(0.06, 0.1)
+    return Mesh.concat([
+        cylinder(r, 0.0, h - 0.22, sid, body, segments=8),
+        cylinder(r, h - 0.22, h - 0.1, sid, band, segments=8),
+        cylinder(r, h - 0.1, h, sid, body, segments=8),
+    ])  # fmt: skip
+
+
+def _post(b: _Builder, rng: np.random.Generator) -> Mesh:
+    """A bare post (bus stop, traffic light, bike rack): 2.5-4.5 m, 4-8 cm radius, painted."""
+    sid = b.new_surface("pole")
+    rgb, albedo = [((0.6, 0.6, 0.62), 0.35), ((0.3, 0.3, 0.3), 0.06), ((0.35, 0.55, 0.4), 0.15),
+                   ((0.95, 0.95, 0.95), 0.7)][int(rng.integers(4))]  # fmt: skip
+    paint = b.materials.add(PLAIN, albedo * rng.uniform(0.85, 1.15), rgb)
+    return cylinder(rng.uniform(0.04, 0.08), 0.0, rng.uniform(2.5, 4.5), sid, paint, segments=8)
+
+
+def _wall(
+    b: _Builder, rng: np.random.Generator, x0: float, x1: float, y0: float, side: float
+) -> Mesh:
+    """A low garden wall or fence (0.5-1.3 m, 0.25 m thick) from x0 to x1 whose street face is at |y| = y0."""
+    sid = b.new_surface("wall")
+    rgb, albedo = [((0.85, 0.55, 0.45), 0.35), ((0.8, 0.8, 0.78), 0.55), ((0.3, 0.3, 0.32), 0.07),
+                   ((0.95, 0.92, 0.85), 0.75)][int(rng.integers(4))]  # fmt: skip
+    mat = b.materials.add(PLAIN, albedo * rng.uniform(0.85, 1.15), rgb)
+    ya, yb = side * y0, side * (y0 + 0.25)
+    return box((x0, min(ya, yb), 0.0), (x1, max(ya, yb), rng.uniform(0.5, 1.3)), sid, mat)
+
+
+def _cyclist(b: _Builder, rng: np.random.Generator, tyre: int) -> Mesh:
+    """A cyclist riding towards +x in its own frame (bicycle and rider, wheels on z = 0)."""
+    sid = b.new_surface("cyclist")
+    frame = b.materials.add(
+        PLAIN, rng.uniform(0.1, 0.7), (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.5)
+    )
+    coat = b.materials.add(
+        PLAIN, rng.uniform(0.05, 0.8), (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.6)
+    )
+    skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6))
+    wheel = cylinder(0.34, -0.02, 0.02, sid, tyre, segments=12).transformed(
+        rotation_x(math.pi / 2), np.zeros(3)
+    )
+    return Mesh.concat([
+        wheel.transformed(np.eye(3), (0.55, 0.0, 0.34)),
+        wheel.transformed(np.eye(3), (-0.55, 0.0, 0.34)),
+        box((-0.5, -0.03, 0.4), (0.5, 0.03, 0.85), sid, frame),
+        box((-0.3, -0.13, 0.45), (0.0, 0.13, 1.05), sid, coat),
+        cylinder(0.19, 1.05, 1.55, sid, coat, segments=8).transformed(np.eye(3), (-0.05, 0.0, 0.0)),
+        sphere(0.11, sid, skin, subdivisions=1).transformed(np.eye(3), (0.0, 0.0, 1.68)),
+    ])  # fmt: skip
+
+
 def _building(
     b: _Builder,
     rng: np.random.Generator,
@@ -331,7 +387,7 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
     road_half = lanes * lane_w + parking_w + 0.15
     sidewalk_w = rng.uniform(2.5, 5.0)
     kerb_h = rng.uniform(0.1, 0.16)
-    verge = rng.uniform(1.0, 8.0) if rng.random() < 0.7 else 0.0
+    verge = rng.uniform(1.0, 4.0) if rng.random() < 0.5 else 0.0
 
     ego = EgoMotion(
         x0_m=0.0,
@@ -381,6 +437,9 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
         "plate": mats.add(PLAIN, 0.9, (1.0, 1.0, 0.95)),
         "metal": mats.add(PLAIN, rng.uniform(0.3, 0.45), (0.7, 0.72, 0.75)),
         "bark": mats.add(PLAIN, rng.uniform(0.12, 0.2), (0.5, 0.38, 0.28)),
+        # Bollards: black body (weak echoes, often intensity 0), retro-reflective white band.
+        "bollard": mats.add(PLAIN, rng.uniform(0.04, 0.08), (0.5, 0.5, 0.5)),
+        "band": mats.add(PLAIN, 0.9, (1.0, 1.0, 1.0)),
     }
     hedge_mat = mats.add(FOLIAGE, rng.uniform(0.18, 0.28), (0.35, 0.6, 0.25))
 
@@ -402,8 +461,11 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
             if rng.random() < 0.25:
                 x += rng.uniform(3.0, 12.0)  # gap (driveway, alley)
                 continue
-            setback = rng.uniform(0.0, 3.0) if rng.random() < 0.4 else 0.0
+            setback = rng.uniform(0.5, 5.0) if rng.random() < 0.5 else 0.0
             b.add_static(_building(b, rng, x, x + length, face + setback, side, rng.uniform(8, 14)))
+            if setback > 1.5 and rng.random() < 0.6:
+                # A front garden behind a low wall or fence at the sidewalk's edge.
+                b.add_static(_wall(b, rng, x, x + length, road_half + sidewalk_w, side))
             x += length
         x = x_lo
         while x < x_hi:
@@ -432,7 +494,7 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
                 x += length + rng.uniform(1.0, 8.0)
 
         # Trees along the sidewalk (a tree-lined street or not), lamps, signs.
-        tree_spacing = rng.uniform(7.0, 16.0) if rng.random() < 0.7 else 0.0
+        tree_spacing = rng.uniform(6.0, 12.0) if rng.random() < 0.85 else 0.0
         if tree_spacing:
             x = x_lo + rng.uniform(0, tree_spacing)
             while x < x_hi:
@@ -449,12 +511,27 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
             b.add_static(
                 _street_lamp(b, rng, shared["metal"], -side).transformed(np.eye(3), (x, y, kerb_h))
             )
-            x += rng.uniform(22.0, 36.0)
+            x += rng.uniform(18.0, 30.0)
         x = x_lo + rng.uniform(0, 40)
         while x < x_hi:
             y = side * (road_half + 0.35 + rng.uniform(0, 0.3))
             b.add_static(_sign(b, rng, shared["metal"]).transformed(np.eye(3), (x, y, kerb_h)))
-            x += rng.uniform(25.0, 70.0)
+            x += rng.uniform(15.0, 45.0)
+        x = x_lo + rng.uniform(0, 20)
+        while x < x_hi:
+            y = side * (road_half + 0.3 + rng.uniform(0, 0.4))
+            b.add_static(_post(b, rng).transformed(np.eye(3), (x, y, kerb_h)))
+            x += rng.uniform(8.0, 30.0)
+        # Rows of bollards along the kerb, here and there.
+        x = x_lo + rng.uniform(0, 30)
+        while x < x_hi:
+            if rng.random() < 0.5:
+                for _ in range(int(rng.integers(3, 9))):
+                    y = side * (road_half + 0.3)
+                    bollard = _bollard(b, rng, shared["bollard"], shared["band"])
+                    b.add_static(bollard.transformed(np.eye(3), (x, y, kerb_h)))
+                    x += rng.uniform(1.3, 2.2)
+            x += rng.uniform(15.0, 50.0)
 
         # Parked cars along the kerb, facing the direction of their side's traffic.
         if parking:
@@ -479,6 +556,18 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
             ped = _pedestrian(b, rng).transformed(np.eye(3), (x, y, kerb_h))
             b.add_mover(ped, (speed, 0.0, 0.0))
             x += rng.uniform(6.0, 30.0)
+
+    # Cyclists on a cycle path along the sidewalk (clear of the ego's lane), with their side's
+    # traffic, slower than the cars.
+    for side in (1.0, -1.0):
+        x = x_lo + rng.uniform(0, 20)
+        while x < x_hi:
+            speed = rng.uniform(3.0, 6.5)
+            y = side * (road_half + 0.6 * sidewalk_w)
+            yaw = math.pi if side > 0 else 0.0
+            bike = _cyclist(b, rng, shared["tyre"]).transformed(rotation_z(yaw), (x, y, kerb_h))
+            b.add_mover(bike, (-side * speed, 0.0, 0.0))
+            x += rng.uniform(20.0, 80.0)
 
     # Moving cars: oncoming lanes (towards -x) and the ego's direction, ahead of and behind it.
     horizon = max(duration_s, 1.0)

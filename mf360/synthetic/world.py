@@ -40,7 +40,7 @@ from mf360.kitti360.layout import (
 from mf360.synthetic import rig
 from mf360.synthetic.scene import Scene, build_scene
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 MARKER = "synthetic.json"
 FRAME_PERIOD_NS = 100_000_000  # 10 Hz
 # Camera trigger delay after the Velodyne's timestamp (the real rig triggers the cameras from the
