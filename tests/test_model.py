@@ -449,3 +449,39 @@ def test_config_validation_and_round_trip() -> None:
     model = small_model()
     with pytest.raises(ValueError, match="expected input"):
         model(torch.zeros(1, 3, 16, 32), None, torch.zeros(1, 3, 32, 64))
+
+
+def test_grid_locality_bias_matches_brute_force_and_steers_the_fusion() -> None:
+    from mf360.model.fusion import grid_locality_bias
+
+    # LiDAR grid 2 x 8, camera grid 4 x 8 covering the same panorama (SMALL): brute-force bias
+    # from cell centres in panorama coordinates, columns wrapping around.
+    sigma = 1.5
+    bias = grid_locality_bias((2, 8), (4, 8), sigma)
+    assert bias.shape == (1 + 16, 32) and torch.all(bias[0] == 0)
+    for q in range(16):
+        qr, qc = divmod(q, 8)
+        for k in range(32):
+            kr, kc = divmod(k, 8)
+            dr = ((qr + 0.5) / 2 - (kr + 0.5) / 4) * 2
+            dc = abs((qc + 0.5) / 8 - (kc + 0.5) / 8)
+            dc = min(dc, 1 - dc) * 8
+            assert math.isclose(float(bias[1 + q, k]), -(dr**2 + dc**2) / (2 * sigma**2), abs_tol=1e-5)
+    # A very narrow bias: each LiDAR patch token's prediction depends only on the two camera
+    # tokens of its own cell (decoder_depth 0, so nothing mixes after the fusion).
+    model = small_model(fusion="token", decoder_depth=0, fusion_locality_patches=0.05)
+    lidar, valid, camera = small_batch(model.config)
+    tokens = model.forward_camera(camera).detach().requires_grad_(True)  # [2, 32, D]
+    latent, _, ids_restore, _ = model.forward_encoder(lidar, 0.5, torch.rand(2, 16))
+    pred = model.forward_decoder(latent, ids_restore, tokens)
+    for idx in (0, 5, 11):
+        (grad,) = torch.autograd.grad(pred[0, idx].sum(), tokens, retain_graph=True)
+        per_token = grad[0].abs().sum(dim=1)  # [32]
+        qr, qc = divmod(idx, 8)
+        own = [(2 * qr) * 8 + qc, (2 * qr + 1) * 8 + qc]
+        assert torch.all(per_token[own] > 0)
+        assert float(per_token.sum() - per_token[own].sum()) < 1e-6 * float(per_token[own].sum())
+    # Off (the default) leaves the model as it was: no bias buffer.
+    assert small_model(fusion="token").fusion.attn_bias is None
+    with pytest.raises(ValueError, match="fusion_locality_patches"):
+        ModelConfig(fusion_locality_patches=-1.0)

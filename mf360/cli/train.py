@@ -101,6 +101,12 @@ class _ProgressHooks:
     "--norm-pix-loss", is_flag=True, help="Regress per-patch normalised targets (MAE option)."
 )
 @click.option("--mask-ratio", default=0.5, help="Fraction of LiDAR patches masked.")
+@click.option(
+    "--fusion-locality",
+    "fusion_locality_patches",
+    default=0.0,
+    help="token fusion: bias the cross-attention to the camera tokens at the query's place (Gaussian sigma in patches; for --camera-mode panorama shards; 0: off).",
+)
 @click.option("--epochs", default=57, help="Passes over the train split (paper: 57).")
 @click.option(
     "--max-steps",

@@ -23,6 +23,28 @@ from torch import Tensor, nn
 from mf360.model.vit import CrossBlock
 
 
+def grid_locality_bias(
+    lidar_grid: tuple[int, int], camera_grid: tuple[int, int], sigma_patches: float
+) -> Tensor:
+    """(1 + L, L_cam) float32 logit bias -d^2 / (2 sigma^2) for pixel-aligned cameras.
+
+    Both token grids are taken to cover the same panorama (``camera_mode="panorama"``); d is the
+    distance in LiDAR patches between a LiDAR token's cell centre and a camera token's, the
+    column difference wrapping around 360 degrees. Row 0 (the class token) is 0: unbiased.
+    """
+    (rl, cl), (rc, cc) = lidar_grid, camera_grid
+    lr = (torch.arange(rl) + 0.5) / rl
+    lc = (torch.arange(cl) + 0.5) / cl
+    cr = (torch.arange(rc) + 0.5) / rc
+    ccol = (torch.arange(cc) + 0.5) / cc
+    dr = (lr[:, None] - cr[None, :]) * rl  # [rl, rc]
+    dc = (lc[:, None] - ccol[None, :]).abs()
+    dc = torch.minimum(dc, 1.0 - dc) * cl  # [cl, cc]
+    d2 = dr[:, None, :, None] ** 2 + dc[None, :, None, :] ** 2  # [rl, cl, rc, cc]
+    bias = -d2.reshape(rl * cl, rc * cc) / (2.0 * sigma_patches**2)
+    return torch.cat([torch.zeros(1, rc * cc), bias], dim=0).float()
+
+
 class TokenFusion(nn.Module):
     """Every LiDAR decoder token cross-attends to the camera tokens.
 
@@ -33,6 +55,8 @@ class TokenFusion(nn.Module):
         depth: number of cross-attention blocks.
         num_heads: attention heads, dividing ``fusion_dim``.
         mlp_ratio: MLP hidden width over ``decoder_dim``.
+        attn_bias: optional (1 + L, L_cam) logit bias of every cross-attention (e.g.
+            :func:`grid_locality_bias`); fixed, not trained, not in the state dict.
     """
 
     def __init__(
@@ -43,6 +67,7 @@ class TokenFusion(nn.Module):
         depth: int,
         num_heads: int,
         mlp_ratio: float = 4.0,
+        attn_bias: Tensor | None = None,
     ):
         super().__init__()
         self.camera_proj = nn.Linear(camera_dim, fusion_dim)
@@ -50,12 +75,13 @@ class TokenFusion(nn.Module):
             CrossBlock(decoder_dim, fusion_dim, num_heads, mlp_ratio, attn_dim=fusion_dim)
             for _ in range(depth)
         )
+        self.register_buffer("attn_bias", attn_bias, persistent=False)
 
     def forward(self, x: Tensor, camera: Tensor) -> Tensor:
         """x (N, 1 + L, D_dec), camera (N, L_cam, D_cam) -> (N, 1 + L, D_dec)."""
         context = self.camera_proj(camera)  # [N, L_cam, D_fus]
         for blk in self.blocks:
-            x = blk(x, context)
+            x = blk(x, context, self.attn_bias)
         return x
 
 

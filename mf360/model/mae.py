@@ -23,7 +23,7 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from mf360.model.fusion import FUSIONS
+from mf360.model.fusion import FUSIONS, grid_locality_bias
 from mf360.model.vit import (
     LAYER_NORM_EPS,
     Block,
@@ -54,6 +54,10 @@ class ModelConfig:
             encoder).
         fusion_dim, fusion_depth, fusion_heads: fusion stage.
         decoder_dim, decoder_depth, decoder_heads: MAE decoder.
+        fusion_locality_patches: ``token`` fusion only: sigma, in LiDAR patches, of a fixed
+            Gaussian bias of the cross-attention towards the camera tokens at the query's place
+            (:func:`mf360.model.fusion.grid_locality_bias`), for pixel-aligned cameras
+            (``camera_mode="panorama"``); 0 = off; other fusions ignore it.
         mlp_ratio: MLP hidden width over token width, everywhere.
         mask_ratio: default fraction of LiDAR patches masked.
         norm_pix_loss: regress per-patch, per-channel normalised targets (MAE option).
@@ -78,6 +82,7 @@ class ModelConfig:
     decoder_dim: int = 64
     decoder_depth: int = 2
     decoder_heads: int = 2
+    fusion_locality_patches: float = 0.0
     mlp_ratio: float = 4.0
     mask_ratio: float = 0.5
     norm_pix_loss: bool = False
@@ -115,6 +120,8 @@ class ModelConfig:
             problems.append("fusion='cls' needs decoder_depth >= 1")
         if not 0.0 <= self.mask_ratio < 1.0:
             problems.append(f"mask_ratio={self.mask_ratio} must be in [0, 1)")
+        if self.fusion_locality_patches < 0:
+            problems.append(f"fusion_locality_patches={self.fusion_locality_patches} must be >= 0")
         if problems:
             raise ValueError("invalid ModelConfig: " + "; ".join(problems))
 
@@ -300,6 +307,11 @@ class MaskedFusion360(nn.Module):
                 cfg.camera_heads,
                 cfg.mlp_ratio,
             )
+            extra = {}
+            if cfg.fusion == "token" and cfg.fusion_locality_patches > 0:
+                extra["attn_bias"] = grid_locality_bias(
+                    cfg.lidar_grid, cfg.camera_grid, cfg.fusion_locality_patches
+                )
             self.fusion = FUSIONS[cfg.fusion](
                 cfg.decoder_dim,
                 cfg.camera_dim,
@@ -307,6 +319,7 @@ class MaskedFusion360(nn.Module):
                 cfg.fusion_depth,
                 cfg.fusion_heads,
                 cfg.mlp_ratio,
+                **extra,
             )
 
         # Decoder.

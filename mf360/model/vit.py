@@ -167,11 +167,12 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(context_dim, 2 * attn_dim)
         self.proj = nn.Linear(attn_dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        """x (N, Lq, dim), context (N, Lk, context_dim) -> (N, Lq, dim)."""
+    def forward(self, x: Tensor, context: Tensor, bias: Tensor | None = None) -> Tensor:
+        """x (N, Lq, dim), context (N, Lk, context_dim), bias (Lq, Lk) added to the logits -> (N, Lq, dim)."""
         q = _split_heads(self.q(x), self.num_heads)
         k, v = (_split_heads(t, self.num_heads) for t in self.kv(context).chunk(2, dim=-1))
-        out = F.scaled_dot_product_attention(q, k, v)  # [N, h, Lq, d]
+        bias = None if bias is None else bias.to(q.dtype)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # [N, h, Lq, d]
         return self.proj(_merge_heads(out))
 
 
@@ -217,9 +218,9 @@ class CrossBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim, eps=LAYER_NORM_EPS)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        """x (N, Lq, dim), context (N, Lk, context_dim) -> (N, Lq, dim)."""
-        x = x + self.attn(self.norm_q(x), self.norm_kv(context))
+    def forward(self, x: Tensor, context: Tensor, bias: Tensor | None = None) -> Tensor:
+        """x (N, Lq, dim), context (N, Lk, context_dim), optional (Lq, Lk) logit bias -> (N, Lq, dim)."""
+        x = x + self.attn(self.norm_q(x), self.norm_kv(context), bias)
         return x + self.mlp(self.norm2(x))
 
 

@@ -28,6 +28,7 @@ class TrainConfig:
         fusion: "token" | "cls" | "none"; None keeps the preset's.
         norm_pix_loss: regress per-patch normalised targets (MAE option).
         mask_ratio: fraction of LiDAR patches masked.
+        fusion_locality_patches: `ModelConfig.fusion_locality_patches` (0: off).
         epochs: passes over the train split (paper: 57).
         max_steps: stop after this many optimiser steps in total (smoke runs); the cosine schedule
             then anneals over min(epochs x steps per epoch, max_steps).
@@ -58,6 +59,7 @@ class TrainConfig:
     fusion: str | None = None
     norm_pix_loss: bool = False
     mask_ratio: float = 0.5
+    fusion_locality_patches: float = 0.0
     epochs: int = 57
     max_steps: int | None = None
     batch_size: int = 8
@@ -115,6 +117,8 @@ class TrainConfig:
         out: dict[str, Any] = {"mask_ratio": self.mask_ratio, "norm_pix_loss": self.norm_pix_loss}
         if self.fusion is not None:
             out["fusion"] = self.fusion
+        if self.fusion_locality_patches > 0:
+            out["fusion_locality_patches"] = self.fusion_locality_patches
         return out
 
     def to_dict(self) -> dict[str, Any]:
