@@ -21,12 +21,24 @@ class DemoPlan:
     width: int
     epochs: int
     batch_size: int
+    fusion_locality: float
 
 
-# 64 x 512 panoramas and the pixel-aligned `panorama` camera mode: on two CPU cores this is what
-# lets the tiny model learn to use the camera within minutes (docs/benchmarks.md compares `crop`).
-FULL = DemoPlan(sequences=3, frames=40, image_size=700, width=512, epochs=60, batch_size=8)
-QUICK = DemoPlan(sequences=2, frames=12, image_size=350, width=512, epochs=2, batch_size=4)
+# Many short streets (9 train / val, 1 test), 64 x 256 panoramas, the pixel-aligned `panorama`
+# camera mode and the fusion's locality bias: on two CPU cores this is what lets the tiny model
+# learn to use the camera within minutes (measurements in docs/benchmarks.md).
+FULL = DemoPlan(
+    sequences=10,
+    frames=22,
+    image_size=400,
+    width=256,
+    epochs=20,
+    batch_size=8,
+    fusion_locality=1.0,
+)
+QUICK = DemoPlan(
+    sequences=2, frames=12, image_size=350, width=256, epochs=2, batch_size=4, fusion_locality=1.0
+)
 
 
 def _run(stage: str, args: list[str]) -> float:
@@ -83,10 +95,14 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
         synth_args.append("--resume")
     times["synth"] = _run("1/5 synthetic KITTI-360 world", synth_args)
     times["convert"] = _run("2/5 convert to Parquet shards", ["convert", str(world), str(shards), "--width", str(plan.width), "--camera-mode", "panorama", "--workers", str(workers), "--val-fraction", "0.15"])  # fmt: skip
-    train_args = ["train", str(shards), "--out", str(run), "--preset", "tiny", "--epochs", str(plan.epochs), "--batch-size", str(plan.batch_size), "--lr", "2e-3", "--warmup-steps", "20", "--overwrite", "--device", "cpu"]  # fmt: skip
-    times["train"] = _run("3/5 train MaskedFusion360 (tiny preset)", train_args)
+    train_args = ["train", str(shards), "--preset", "tiny", "--epochs", str(plan.epochs), "--batch-size", str(plan.batch_size), "--lr", "2e-3", "--warmup-steps", "20", "--fusion-locality", str(plan.fusion_locality), "--overwrite", "--device", "cpu"]  # fmt: skip
+    times["train"] = _run(
+        "3/5 train MaskedFusion360 (tiny preset)", [*train_args, "--out", str(run)]
+    )
+    run_lidar = out_dir / "run-lidar"
+    times["train_lidar"] = _run("3/5 train the LiDAR-only model, same settings", [*train_args, "--out", str(run_lidar), "--fusion", "none"])  # fmt: skip
     checkpoint = run / "checkpoint.pt"
-    times["evaluate"] = _run("4/5 evaluate with / without camera features", ["evaluate", str(checkpoint), str(shards), "--device", "cpu"])  # fmt: skip
+    times["evaluate"] = _run("4/5 evaluate: camera, controls, LiDAR-only, baselines", ["evaluate", str(checkpoint), str(shards), "--device", "cpu", "--lidar-only", str(run_lidar)])  # fmt: skip
     start = time.perf_counter()
     _run("5/5 pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
     _run("5/5 pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
@@ -103,16 +119,23 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
 
 
 def result_table(report: dict) -> str:
-    """The paper's table from `eval.json`: MS-SSIM and range error, with / without camera features."""
-    results = report["results"]
+    """The demo's table from `eval.json`: masked MS-SSIM and range MAE of every input, mean ± std over mask seeds."""
+    results, std = report["results"], report.get("std", {})
     splits = list(results)
-    lines = [f"| {'metric':<26} | {'input':<16} | " + " | ".join(f"{s:>6}" for s in splits) + " |"]
-    lines.append("|" + "|".join("-" * (w + 2) for w in (26, 16, *(6 for _ in splits))) + "|")
+    inputs = list(results[splits[0]])
+    head = f"| {'metric':<24} | {'input':<18} | " + " | ".join(f"{s:>15}" for s in splits) + " |"
+    lines = [head, "|" + "|".join("-" * (w + 2) for w in (24, 18, *(15 for _ in splits))) + "|"]
     for metric, label in (
-        ("ms_ssim", "MS-SSIM (higher is better)"),
-        ("range_mae_m", "range MAE, masked px [m]"),
+        ("ms_ssim_masked", "MS-SSIM masked (higher)"),
+        ("range_mae_masked_m", "range MAE masked [m]"),
     ):
-        for name, text in (("with_camera", "with camera"), ("without_camera", "without camera")):
-            cells = " | ".join(f"{results[s][name][metric]:>6.3f}" for s in splits)
-            lines.append(f"| {label:<26} | {text:<16} | {cells} |")
+        for name in inputs:
+            cells = []
+            for s in splits:
+                value = results[s][name].get(metric)
+                spread = std.get(s, {}).get(name, {}).get(metric)
+                cells.append("n/a" if value is None else f"{value:.4f} ± {spread or 0.0:.4f}")
+            lines.append(
+                f"| {label:<24} | {name:<18} | " + " | ".join(f"{c:>15}" for c in cells) + " |"
+            )
     return "\n".join(lines)
