@@ -22,13 +22,16 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     for stage in ("1/5", "2/5", "3/5", "4/5", "5/5"):
         assert f"== {stage}" in result.stdout
-    # The table: MS-SSIM with and without camera features, a column per split, values in [0, 1].
+    # The table: masked MS-SSIM of the fusion model with every camera input, of the LiDAR-only
+    # model trained beside it, and of both baselines, per split, values in [0, 1].
+    assert (out / "run-lidar" / "checkpoint.pt").is_file()
     with open(out / "run" / "eval.csv") as fh:
-        rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim"]
-    assert len(rows) == 2
-    for row in rows:
-        scores = [float(row[s]) for s in ("train", "test")]
-        assert all(0.0 < v <= 1.0 for v in scores), row
+        rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim_masked"]
+    scored = {(r["input"], r["split"]): float(r["value"]) for r in rows}
+    for name in ("camera", "camera_shuffled", "lidar_only", "copy_baseline", "interp_baseline"):
+        for split in ("train", "test"):
+            assert 0.0 < scored[(name, split)] <= 1.0, (name, split)
+    assert "lidar_only" in result.stdout and "interp_baseline" in result.stdout
     pngs = sorted((out / "png").glob("*.png"))
     assert any("recon" in p.name for p in pngs) and any("overview" in p.name for p in pngs)
     assert (out / "png" / "training_curves.png") in pngs
