@@ -13,7 +13,7 @@ import click
 
 @dataclass(frozen=True)
 class DemoPlan:
-    """Sizes of one demo run: `FULL` takes about 6 minutes on 2 cores, `QUICK` about 30 s."""
+    """Sizes of one demo run (times in docs/benchmarks.md: `FULL` 17 min on 2 cores loaded by other jobs)."""
 
     sequences: int
     frames: int
@@ -32,7 +32,7 @@ FULL = DemoPlan(
     frames=22,
     image_size=400,
     width=256,
-    epochs=20,
+    epochs=30,
     batch_size=8,
     fusion_locality=1.0,
 )
@@ -78,7 +78,7 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
 
     \b
     Examples:
-      mf360 demo                 # about 6 minutes on 2 cores
+      mf360 demo                 # minutes on 2 cores (docs/benchmarks.md)
       mf360 demo --quick --out /tmp/demo
     """
     plan = QUICK if quick else FULL
