@@ -7,6 +7,7 @@ so `mf360 --help` stays fast (no torch, no open3d at start-up). To add a command
 
 from __future__ import annotations
 
+import errno
 import importlib
 
 import click
@@ -25,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("inspect", "Summarise a converted dataset from its manifest."),
     "merge": ("merge", "Join datasets converted in sequence partitions."),
     "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
-    "evaluate": ("evaluate", "MS-SSIM with / without camera features and errors in metres."),
+    "evaluate": ("evaluate", "Masked metrics: camera, controls, LiDAR-only, baselines."),
     "visualize": (
         "visualize",
         "PNG panoramas, reconstructions, calibration overlays and training curves.",
@@ -49,6 +50,18 @@ class LazyGroup(click.Group):
         module = importlib.import_module(f"mf360.cli.{COMMANDS[cmd_name][0]}")
         return module.command
 
+    def invoke(self, ctx: click.Context) -> object:
+        # User and environment errors end in one line, never a traceback: the OS's (permissions,
+        # disk full, missing files) and mf360's own error types (bad data, checkpoints, options).
+        try:
+            return super().invoke(ctx)
+        except OSError as err:
+            raise click.ClickException(os_error_message(err)) from None
+        except (ValueError, RuntimeError) as err:
+            if type(err).__module__.startswith("mf360."):
+                raise click.ClickException(one_line(str(err))) from None
+            raise
+
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # Short help from the registry, so listing commands imports none of them.
         rows = [(name, help_text) for name, (_, help_text) in COMMANDS.items()]
@@ -69,3 +82,26 @@ def main() -> None:
       mf360 evaluate run/checkpoint.pt shards/
       mf360 visualize shards/ --out png/
     """
+
+
+def os_error_message(err: OSError) -> str:
+    """One line for an OSError: the file, what the OS said, and for a full disk what to do."""
+    where = f"{err.filename}: " if err.filename else ""
+    text = f"{where}{err.strerror or err}"
+    if err.errno == errno.ENOSPC:
+        text += " (free some space and run the same command again; no partial file was kept)"
+    elif err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        text += " (check the permissions of that path)"
+    return text
+
+
+def one_line(text: str) -> str:
+    """An error message without the traceback a DataLoader worker's error carries.
+
+    ("Caught DataError in DataLoader worker process 0. Original Traceback ...": its last line.)
+    """
+    if "Original Traceback" not in text:
+        return text
+    last = text.strip().splitlines()[-1]
+    head, sep, rest = last.partition(": ")
+    return rest if sep and "." in head and " " not in head else last

@@ -44,21 +44,24 @@ def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
-def metric_table(report: Any, metric: str) -> str:
-    """Rows = inputs (in `INPUTS` order), columns = splits, cells mean ± std over mask seeds."""
+def summary_table(
+    report: Any, metrics: tuple[str, ...] = ("ms_ssim_masked", "range_mae_masked_m")
+) -> str:
+    """One table: a row per (metric, input), a column per split, cells mean ± std over seeds."""
     from mf360.train.evaluate import INPUTS
 
     results, std = report.results, report.std
     splits = list(results)
     names = [n for n in INPUTS if any(n in results[s] for s in splits)]
     rows = []
-    for name in names:
-        row = {"input": name}
-        for s in splits:
-            r = results[s].get(name)
-            row[s] = "" if r is None else mean_pm(r[metric], std[s][name][metric])
-        rows.append(row)
-    return markdown_table(rows, ["input", *splits])
+    for metric in metrics:
+        for name in names:
+            row = {"metric": metric, "input": name}
+            for s in splits:
+                r = results[s].get(name)
+                row[s] = "" if r is None else mean_pm(r[metric], std[s][name][metric])
+            rows.append(row)
+    return markdown_table(rows, ["metric", "input", *splits])
 
 
 def benefit_lines(report: Any) -> list[str]:
@@ -85,7 +88,7 @@ def report_text(report: Any) -> str:
     if report.lidar_only_checkpoint:
         out.append(f"lidar_only: {report.lidar_only_checkpoint}")
     for metric, label in TABLE_METRICS:
-        out += ["", f"{metric}: {label}", "", metric_table(report, metric)]
+        out += ["", f"{metric}: {label}", "", summary_table(report, (metric,))]
     lines = benefit_lines(report)
     out += ["", "camera benefit (camera minus the other input, per mask seed)", ""]
     out += lines or ["(needs inputs camera and camera_shuffled / lidar_only)"]
@@ -134,7 +137,16 @@ def report_text(report: Any) -> str:
     default=None,
     help="Where eval.csv / eval.json go. Default: the checkpoint's folder.",
 )
+@click.option(
+    "--camera-columns-only",
+    is_flag=True,
+    help="Score only the panorama columns the cameras see (a forward camera's sector, from the "
+    "manifest); the authors' patch-matrix MS-SSIM stays on whole patches.",
+)
 @click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Score the shards of an interrupted conversion."
+)
 def command(
     checkpoint: Path,
     shards_dir: Path,
@@ -146,7 +158,9 @@ def command(
     device: str,
     chamfer: bool,
     out_dir: Path | None,
+    camera_columns_only: bool,
     threads: int | None,
+    allow_incomplete: bool,
 ) -> None:
     """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR beside controls and baselines.
 
@@ -184,6 +198,9 @@ def command(
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     if threads:
         torch.set_num_threads(threads)
+    from mf360.cli.train import warn_if_incomplete
+
+    warn_if_incomplete(shards_dir, allow_incomplete)
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
     bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)
@@ -205,6 +222,8 @@ def command(
             device=dev,
             chamfer=chamfer,
             on_batch=on_batch,
+            allow_incomplete=allow_incomplete,
+            camera_columns_only=camera_columns_only,
         )
     except (CheckpointError, ManifestError, DataError, ValueError) as err:
         bar.close()

@@ -13,26 +13,32 @@ How it stays deterministic and resumable:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
+import json
 import multiprocessing as mp
 import os
-import threading
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mf360 import __version__
+from mf360.cameras.registry import DEFAULT_CAMERAS, camera_spec
 from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
 from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root, open_root
+from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     read_manifest,
+    skip_summary,
     stats_from_sums,
     write_manifest,
 )
@@ -43,10 +49,13 @@ from mf360.shards.record import (
     TensorSpec,
     tensor_specs,
 )
-from mf360.shards.writer import ShardWriter, sha256_file
+from mf360.shards.writer import ShardWriter
+
+if TYPE_CHECKING:
+    from mf360.cameras.model import RigCamera
 
 # Options that change no byte of the output, so a resumed job may use other values.
-_RUNTIME_OPTIONS = ("workers", "strict", "overwrite")
+_RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fraction")
 
 
 class ConvertError(RuntimeError):
@@ -55,7 +64,12 @@ class ConvertError(RuntimeError):
 
 @dataclass(frozen=True)
 class ConvertConfig:
-    """Every option of a conversion. All but `workers`, `strict`, `overwrite` are recorded and checked on resume."""
+    """Every option of a conversion. All but the `_RUNTIME_OPTIONS` are recorded and checked on resume.
+
+    `max_skip_fraction`: the conversion fails (after writing everything) when more than this share
+    of the planned frames was skipped for one and the same reason, or when no frame was converted.
+    `force`: allow OUT inside the source root.
+    """
 
     root: Path
     out_dir: Path
@@ -65,6 +79,7 @@ class ConvertConfig:
     fov_down_deg: float = -25.0
     rows: str = "elevation"
     camera_mode: str = "crop"
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
@@ -80,6 +95,8 @@ class ConvertConfig:
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)
     strict: bool = False
     overwrite: bool = False
+    force: bool = False
+    max_skip_fraction: float = 0.5
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -164,8 +181,9 @@ def make_plan(config: ConvertConfig, dataset: Kitti360Root) -> Plan:
         sequences = [s for s in sequences if s in config.sequences]
     by_split: dict[str, list[FrameRef]] = {s: [] for s in SPLITS}
     skipped: list[Skip] = []
+    folders = {name: camera_spec(name).folder for name in config.cameras}
     for sequence in sequences:
-        pairing = dataset.pair_frames(sequence)
+        pairing = dataset.pair_frames(sequence, folders)
         skipped.extend(Skip(u.sequence, u.frame, u.reason) for u in pairing.unpaired)
         for ref in pairing.frames:
             split = assign_split(config, sequence, ref.frame)
@@ -201,7 +219,8 @@ class FrameConverter:
     """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once per worker process."""
 
     def __init__(self, config: ConvertConfig, calib: Calibration) -> None:
-        from mf360.fisheye.matching import build_matcher
+        from mf360.cameras.modes import PanoramaRemap, build_matcher
+        from mf360.cameras.registry import rig_cameras
         from mf360.projection.spherical import SphericalProjection
 
         self.config = config
@@ -213,35 +232,73 @@ class FrameConverter:
             fov_down_deg=config.fov_down_deg,
             rows=config.rows,
         )
+        self.cameras = rig_cameras(calib, config.cameras)
         self.matcher = build_matcher(
-            config.camera_mode,
-            calib,
+            config.camera_mode,  # type: ignore[arg-type]
+            self.cameras,
             height=config.height,
             width=config.width,
             fov_up_deg=config.fov_up_deg,
             fov_down_deg=config.fov_down_deg,
             scale=config.camera_scale,
-            ego_masks=load_ego_masks(config.ego_mask_dir, calib),
+            ego_masks=load_ego_masks(config.ego_mask_dir, self.cameras),
             assumed_depth_m=config.assumed_depth_m,
         )
-        self.image_sizes = {k: (calib.fisheye[k].height, calib.fisheye[k].width) for k in (2, 3)}
+        # Panorama mode looks pixels with a point up at that point when a camera asks for it
+        # (the perspective cameras); the fish-eyes alone keep the calibration-only remap.
+        self.at_points = isinstance(self.matcher, PanoramaRemap) and any(
+            cam.sample_at_points for cam in self.cameras
+        )
+        self.image_sizes = {cam.name: cam.image_size for cam in self.cameras}
+        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py); a lookup
+        # at the points themselves may read any row.
+        rows = {} if self.at_points else self.matcher.source_rows()
+        self.source_rows = {cam.name: rows.get(cam.name) for cam in self.cameras}
 
     def camera_shape(self) -> tuple[int, int]:
-        blank = {k: np.zeros((*self.image_sizes[k], 3), np.uint8) for k in (2, 3)}
-        camera, _ = self.matcher.apply(blank[2], blank[3])
-        return camera.shape[0], camera.shape[1]
+        return self.matcher.height, self.matcher.width
 
-    def _read_image(self, path: Path, k: int) -> np.ndarray:
-        import cv2
+    def coverage(self) -> dict[str, Any]:
+        """The panorama columns the cameras see (at the assumed depth), for the manifest."""
+        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
 
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise FrameError(f"{path}: cannot decode the image (missing, empty or corrupt PNG)")
-        if image.shape[:2] != self.image_sizes[k]:
-            raise FrameError(
-                f"{path}: image is {image.shape[1]}x{image.shape[0]}, calibration image_{k:02d}.yaml says {self.image_sizes[k][1]}x{self.image_sizes[k][0]}"
+        remap = (
+            self.matcher
+            if isinstance(self.matcher, PanoramaRemap) and self.matcher.scale == 1
+            else PanoramaRemap.build(
+                self.cameras,
+                self.config.height,
+                self.config.width,
+                self.config.fov_up_deg,
+                self.config.fov_down_deg,
+                assumed_depth_m=self.config.assumed_depth_m,
             )
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        )
+        columns = seen_columns(remap)
+        return {
+            "names": [cam.name for cam in self.cameras],
+            "kinds": [camera_spec(cam.name).kind for cam in self.cameras],
+            "mode": self.config.camera_mode,
+            "panorama_lookup": "points" if self.at_points else "assumed_depth",
+            "assumed_depth_m": self.config.assumed_depth_m,
+            "panorama_columns_seen": column_runs(columns),
+            "panorama_column_fraction_seen": float(columns.mean()),
+            "panorama_pixel_fraction_seen": float(remap.valid.mean()),
+        }
+
+    def _read_image(self, path: Path, name: str) -> np.ndarray:
+        from mf360._imageio import ImageError, read_rgb
+
+        try:
+            image = read_rgb(path, rows=self.source_rows[name])
+        except ImageError as err:
+            raise FrameError(str(err)) from None
+        size = self.image_sizes[name]
+        if image.shape[:2] != size:
+            raise FrameError(
+                f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {name} says {size[1]}x{size[0]}"
+            )
+        return image
 
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
         from mf360.kitti360.scan import ScanError, read_scan
@@ -255,12 +312,18 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
-            camera, camera_valid = self.matcher.apply(
-                self._read_image(ref.image_02_path, 2), self._read_image(ref.image_03_path, 3)
-            )
+            images = [self._read_image(ref.images[cam.name], cam.name) for cam in self.cameras]
+            if self.at_points:
+                winners = points[np.maximum(pano.index, 0), :3]
+                camera, camera_valid = self.matcher.apply_at_points(  # type: ignore[union-attr]
+                    images, winners, pano.valid
+                )
+            else:
+                camera, camera_valid = self.matcher.apply(*images)
         except (ScanError, FrameError) as err:
             return Skip(ref.sequence, ref.frame, str(err))
         root = self.config.root
+        files = {name: path.relative_to(root).as_posix() for name, path in ref.images.items()}
         return FrameRecord(
             sequence=ref.sequence,
             frame=ref.frame,
@@ -275,8 +338,9 @@ class FrameConverter:
             camera=camera,
             camera_valid=camera_valid.astype(np.uint8),
             scan_file=ref.scan_path.relative_to(root).as_posix(),
-            image_02_file=ref.image_02_path.relative_to(root).as_posix(),
-            image_03_file=ref.image_03_path.relative_to(root).as_posix(),
+            image_02_file=files.get("image_02", ""),
+            image_03_file=files.get("image_03", ""),
+            image_files=json.dumps(files, sort_keys=True),
         )
 
 
@@ -284,35 +348,42 @@ class FrameError(ValueError):
     """A frame-level problem: the frame is skipped and the reason recorded."""
 
 
-def load_ego_masks(mask_dir: Path | None, calib: Calibration) -> dict[int, np.ndarray] | None:
-    """Optional ego-car masks `image_02.png|npy`, `image_03.png|npy` (True/non-zero = car body)."""
+def load_ego_masks(
+    mask_dir: Path | None, cameras: tuple[RigCamera, ...]
+) -> dict[int, np.ndarray] | None:
+    """Optional ego-car masks `<camera>.png|npy` or `ego_mask_<camera>.png|npy` (non-zero = car body).
+
+    Required for every chosen fish-eye (the car fills their lower part); optional for the others.
+    """
     if mask_dir is None:
         return None
     import cv2
 
     masks = {}
-    for k in (2, 3):
+    for cam in cameras:
         candidates = [
             mask_dir / f"{stem}{ext}"
-            for stem in (f"image_{k:02d}", f"ego_mask_image_{k:02d}")
+            for stem in (cam.name, f"ego_mask_{cam.name}")
             for ext in (".npy", ".png")
         ]
         path = next((p for p in candidates if p.is_file()), None)
         if path is None:
+            if camera_spec(cam.name).kind != "fisheye":
+                continue
             raise ConvertError(
-                f"{mask_dir}: no ego mask for image_{k:02d} (expected image_{k:02d}.png or .npy)"
+                f"{mask_dir}: no ego mask for {cam.name} (expected {cam.name}.png or .npy)"
             )
         mask = (
             np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         )
         if mask is None:
             raise ConvertError(f"{path}: cannot read the ego mask")
-        intr = calib.fisheye[k]
-        if mask.shape != (intr.height, intr.width):
+        h, w = cam.image_size
+        if mask.shape != (h, w):
             raise ConvertError(
-                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {intr.width}x{intr.height}"
+                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {w}x{h}"
             )
-        masks[k] = mask.astype(bool)
+        masks[cam.id] = mask.astype(bool)
     return masks
 
 
@@ -350,31 +421,64 @@ class ConvertResult:
     skipped: list[Skip]
 
 
-class _Window:
-    """Keeps at most `size` frames in flight between the task feeder and the writer.
+class WorkerDied(ConvertError):
+    """A worker process ended abruptly (killed, e.g. by the out-of-memory killer, or crashed)."""
 
-    Pool.imap reads its input eagerly from a thread; blocking that thread on a semaphore bounds
-    memory however many frames the dataset has. `stop()` wakes it so that terminating the pool on
-    an error or Ctrl-C never waits on a blocked feeder.
+
+def _ordered_results(
+    executor: ProcessPoolExecutor, tasks: list[tuple[FrameRef, str]], window: int
+) -> Iterator[FrameRecord | Skip]:
+    """Results of `tasks` in order, with at most `window` frames in flight (bounded memory).
+
+    A worker that dies loses its task; `ProcessPoolExecutor` notices (unlike `multiprocessing.Pool`,
+    which replaces the worker and waits for the lost result forever) and fails every pending future
+    with BrokenProcessPool.
     """
+    pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
+    it = iter(tasks)
+    ref = tasks[0][0] if tasks else None
+    # The executor forgets its processes once broken; keep them to report how one ended.
+    seen: dict[int, Any] = {}
 
-    def __init__(self, size: int) -> None:
-        self._slots = threading.Semaphore(size)
-        self._stopped = False
+    def submit(task: tuple[FrameRef, str]) -> None:
+        pending.append((task[0], executor.submit(_work, task)))
+        seen.update(getattr(executor, "_processes", None) or {})
 
-    def feed(self, tasks: list[Any]) -> Iterator[Any]:
-        for task in tasks:
-            self._slots.acquire()
-            if self._stopped:
-                return
-            yield task
+    try:
+        for task in it:
+            submit(task)
+            if len(pending) >= window:
+                break
+        while pending:
+            ref, future = pending.popleft()
+            result = future.result()
+            task = next(it, None)
+            if task is not None:
+                submit(task)
+            yield result
+    except BrokenProcessPool:
+        for process in seen.values():
+            process.join(timeout=1)
+        codes = sorted({p.exitcode for p in seen.values()} - {None, 0})
+        # The executor SIGTERMs the surviving workers itself; report the one that died first.
+        codes = [c for c in codes if c != -15] or codes
+        how = ", ".join(f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes)
+        where = f" while converting frames around {ref.scan_path}" if ref is not None else ""
+        raise WorkerDied(
+            f"a worker process died{f' ({how})' if how else ''}{where}; out of memory? The finished "
+            "shards are kept: run the same command again to resume (fewer --workers need less memory)"
+        ) from None
 
-    def release(self) -> None:
-        self._slots.release()
 
-    def stop(self) -> None:
-        self._stopped = True
-        self._slots.release()
+def _stop_executor(executor: ProcessPoolExecutor) -> None:
+    """Stop the workers now (they may be busy with frames nobody will use)."""
+    processes = list(getattr(executor, "_processes", {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
@@ -389,7 +493,10 @@ def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
 def _reusable(
     out_dir: Path, previous: dict[str, Any] | None, plan: Plan
 ) -> dict[str, dict[str, Any]]:
-    """Shards of an earlier run that hold the frames planned now and are intact (checksum)."""
+    """Shards of an earlier run that hold the frames planned now and are intact (checksum).
+
+    Their digests are recomputed from the file, so a damaged manifest entry is repaired too.
+    """
     if previous is None:
         return {}
     planned = {s.file: s.frames_digest for s in plan.shards}
@@ -401,10 +508,46 @@ def _reusable(
                 planned.get(entry["file"]) == entry.get("frames_digest")
                 and path.is_file()
                 and path.stat().st_size == entry["bytes"]
-                and sha256_file(path) == entry["sha256"]
             ):
-                keep[entry["file"]] = entry
+                try:
+                    described = describe_shard(path)
+                except (OSError, ValueError):
+                    continue  # unreadable: redo it
+                if described["sha256"] == entry["sha256"]:
+                    keep[entry["file"]] = {**entry, **described}
     return keep
+
+
+def check_out_dir(config: ConvertConfig) -> None:
+    """OUT must not be the source root or inside it (its shards would mix with the data), unless `force`."""
+    root, out = config.root.resolve(), config.out_dir.resolve()
+    if not config.force and (out == root or root in out.parents):
+        raise ConvertError(
+            f"{config.out_dir}: the output folder is inside the source root {config.root}; "
+            "choose another folder (or pass --force)"
+        )
+
+
+def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
+    """Fail a conversion that converted nothing, or lost more than `max_fraction` of its frames to one reason.
+
+    Raises:
+        ConvertError: with the most common reason(s) and counts.
+    """
+    skipped = manifest["skipped"]
+    converted = sum(s["frames"] for s in manifest["splits"].values())
+    total = converted + len(skipped)
+    top = skip_summary(skipped, top=3)
+    if converted == 0:
+        reasons = "; ".join(f"{n} x {r}" for r, n in top) or "no frames"
+        raise ConvertError(f"all {total} frames skipped: {reasons}")
+    if top and top[0][1] > max_fraction * total:
+        reason, count = top[0]
+        raise ConvertError(
+            f"{count} of {total} frames ({100 * count / total:.0f} %) skipped for one reason: {reason}; "
+            f"the shards were written, but this looks like a problem with the data or calibration "
+            f"(limit: --max-skip-fraction {max_fraction})"
+        )
 
 
 def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | None:
@@ -449,7 +592,11 @@ def run_conversion(
     except (CalibrationError, ValueError) as err:
         raise ConvertError(str(err)) from None
     out_dir = config.out_dir
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_out_dir(config)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConvertError(f"{out_dir}: cannot create the output folder: {err.strerror}") from None
     previous = _check_previous(config, out_dir)
     for stale in out_dir.glob("*/.shard-*.parquet.partial"):
         stale.unlink()  # leftovers of a killed run; never valid
@@ -476,6 +623,7 @@ def run_conversion(
         ) from None
     cam_h, cam_w = probe.camera_shape()
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
     }
@@ -487,20 +635,24 @@ def run_conversion(
         )
 
     def manifest(complete: bool) -> dict[str, Any]:
-        return _build_manifest(config, plan, specs, entries, complete)
+        return _build_manifest(config, plan, specs, entries, complete, cameras)
 
     write_manifest(out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
-    window = _Window(max(4, 4 * config.workers))
+    executor: ProcessPoolExecutor | None = None
     if config.workers > 1:
         # The converter is built once here and sent to the workers: its camera matcher costs seconds.
-        pool = mp.get_context("spawn" if os.name == "nt" else "forkserver").Pool(
-            config.workers, _init_worker, (probe,)
+        executor = ProcessPoolExecutor(
+            config.workers,
+            mp_context=mp.get_context("spawn" if os.name == "nt" else "forkserver"),
+            initializer=_init_worker,
+            initargs=(probe,),
         )
-        results: Iterator[FrameRecord | Skip] = pool.imap(_work, window.feed(tasks), chunksize=1)
+        results: Iterator[FrameRecord | Skip] = _ordered_results(
+            executor, tasks, max(4, 4 * config.workers)
+        )
     else:
-        pool = None
-        results = (probe(ref, split) for ref, split in window.feed(tasks))
+        results = (probe(ref, split) for ref, split in tasks)
     # Shards carry the options that define their content; the partition (`sequences`) is left out
     # so that partitioned jobs write the same bytes as one job.
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
@@ -513,7 +665,6 @@ def run_conversion(
             try:
                 for _ in shard.frames:
                     result = next(results)
-                    window.release()
                     if isinstance(result, Skip):
                         skipped.append(result)
                     else:
@@ -542,12 +693,11 @@ def run_conversion(
             }
             write_manifest(out_dir, manifest(complete=False))
     finally:
-        window.stop()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        if executor is not None:
+            _stop_executor(executor)
     final = manifest(complete=True)
     write_manifest(out_dir, final)
+    check_skips(final, config.max_skip_fraction)
     return ConvertResult(
         final, len(todo), len(plan.shards) - len(todo), [Skip(**s) for s in final["skipped"]]
     )
@@ -559,6 +709,7 @@ def _build_manifest(
     specs: dict[str, TensorSpec],
     entries: dict[str, dict[str, Any]],
     complete: bool,
+    cameras: dict[str, Any],
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
     lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
@@ -583,6 +734,11 @@ def _build_manifest(
         },
         "splits": splits,
         "stats": stats_from_sums(lidar, camera),
+        "cameras": cameras,
         "skipped": skipped,
+        "planned": {
+            "shards": len(plan.shards),
+            "frames": sum(len(s.frames) for s in plan.shards),
+        },
         "complete": complete,
     }

@@ -45,9 +45,8 @@ from mf360.train.metrics import (
     abs_error_sums,
     chamfer_m,
     mask_to_pixels,
+    masked_ms_ssim,
     ms_ssim_authors,
-    ms_ssim_full_image,
-    ms_ssim_masked,
 )
 
 CAMERA_INPUTS = (
@@ -320,26 +319,30 @@ def score_reconstruction(
     stats: NormStats,
     patch_size: int,
     unprojection: Unprojection | None,
+    authors: bool = True,
 ) -> None:
     """Add one batch's scores of `recon` to the sums `s` of one input.
 
     Args:
         recon, lidar: (N, C, H, W) reconstruction and target, normalised; lidar_phys the target
             in physical units; valid, masked: (N, 1, H, W) bool; mask, noise: (N, L) the mask.
+        authors: also compute `ms_ssim_authors` (else it stays NaN).
     """
     from mf360.model import patchify
 
     pixels = masked & valid
-    _add_finite(s, "ssim_masked", ms_ssim_masked(recon, lidar, valid, masked))
-    _add_finite(s, "ssim_full", ms_ssim_full_image(recon, lidar, valid))
-    _add_finite(
-        s,
-        "ssim_authors",
-        ms_ssim_authors(
-            masked_patch_matrix(patchify(recon, patch_size), noise, mask),
-            masked_patch_matrix(patchify(lidar.float(), patch_size), noise, mask),
-        ),
-    )
+    ssim_masked, ssim_full = masked_ms_ssim(recon, lidar, valid, masked, valid)
+    _add_finite(s, "ssim_masked", ssim_masked)
+    _add_finite(s, "ssim_full", ssim_full)
+    if authors:
+        _add_finite(
+            s,
+            "ssim_authors",
+            ms_ssim_authors(
+                masked_patch_matrix(patchify(recon, patch_size), noise, mask),
+                masked_patch_matrix(patchify(lidar.float(), patch_size), noise, mask),
+            ),
+        )
     sq = ((recon.double() - lidar.double()) ** 2) * pixels
     s["sq_err"] += float(sq.sum())
     s["sq_count"] += float(pixels.sum()) * lidar.shape[1]
@@ -378,6 +381,8 @@ def evaluate_batches(
     sums: EvalSums | None = None,
     lidar_only: torch.nn.Module | None = None,
     num_patches: int | None = None,
+    authors: bool = True,
+    score_columns: Tensor | None = None,
 ) -> EvalSums:
     """Score `inputs` (names of `INPUTS`) on `batches` from a `ShardDataset`, all on the same masks.
 
@@ -393,6 +398,9 @@ def evaluate_batches(
         sums: accumulate into these (e.g. over several loaders).
         lidar_only: the LiDAR-only model for input `lidar_only`.
         num_patches: L, when no model is given (baselines only).
+        authors: also compute `ms_ssim_authors` (per-epoch validation skips it).
+        score_columns: (W,) bool; score only pixels of these panorama columns (the model still
+            sees the whole panorama). The authors' patch-matrix MS-SSIM stays on whole patches.
     """
     inputs = tuple(inputs)
     unknown = [n for n in inputs if n not in INPUTS]
@@ -448,12 +456,16 @@ def evaluate_batches(
                     elif not torch.equal(out.mask, mask):
                         raise RuntimeError(f"input {name} got another mask")  # cannot happen
                 s = sums.sums[name]
+                scored_valid, scored_masked = valid, masked
+                if score_columns is not None:
+                    cols = score_columns.to(device)[None, None, None, :]
+                    scored_valid, scored_masked = valid & cols, masked & cols
                 if out is not None:
                     s["loss"] += float(out.loss) * lidar.shape[0]
                     s["loss_frames"] += lidar.shape[0]
                 score_reconstruction(
-                    s, recon, lidar, lidar_phys, valid, masked, mask, noise, stats,
-                    cfg.patch_size, unprojection,
+                    s, recon, lidar, lidar_phys, scored_valid, scored_masked, mask, noise, stats,
+                    cfg.patch_size, unprojection, authors,
                 )  # fmt: skip
     finally:
         for m, t in zip(models, was_training, strict=True):
@@ -554,6 +566,32 @@ class EvalReport:
                     )
         return rows
 
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EvalReport:
+        """Inverse of :meth:`to_json` (None back to NaN)."""
+
+        def nan(v: Any) -> Any:
+            return [math.nan if x is None else x for x in v]
+
+        per_seed = {
+            split: {
+                name: {m: nan(v) for m, v in metrics.items()} for name, metrics in inputs.items()
+            }
+            for split, inputs in data["per_seed"].items()
+        }
+        return cls(
+            per_seed,
+            data["checkpoint"],
+            data["shards_dir"],
+            data["step"],
+            data["epoch"],
+            data["preset"],
+            tuple(data["mask_seeds"]),
+            data["fusion"],
+            data.get("lidar_only_checkpoint"),
+            data.get("camera_shuffled_offset", {}),
+        )
+
     def to_json(self) -> dict[str, Any]:
         return _clean(
             {
@@ -613,6 +651,7 @@ def _iter_split(
     batch_size: int,
     max_frames: int | None,
     seed: int,
+    allow_incomplete: bool = False,
 ) -> Iterator[dict[str, Any]]:
     from mf360.shards.dataset import ShardDataset
 
@@ -626,6 +665,7 @@ def _iter_split(
         shuffle_buffer=0,
         drop_last=False,
         manifest=manifest,
+        allow_incomplete=allow_incomplete,
     )
     seen = 0
     for batch in ds:
@@ -700,6 +740,8 @@ def evaluate_checkpoint(
     chamfer: bool = True,
     amp: bool = True,
     on_batch: Any = None,
+    allow_incomplete: bool = False,
+    camera_columns_only: bool = False,
 ) -> EvalReport:
     """Every input of `INPUTS` (that applies) and every metric, per split and mask seed.
 
@@ -714,6 +756,9 @@ def evaluate_checkpoint(
         lidar_only: a LiDAR-only checkpoint to score as input `lidar_only` (same masks).
         chamfer: also compute the Chamfer distance (needs elevation rows and the FOV in the manifest).
         on_batch: optional callable(split, frames) for progress reporting.
+        allow_incomplete: score the shards of an interrupted conversion (off: DataError).
+        camera_columns_only: score only the panorama columns the cameras see (the manifest's
+            `cameras.panorama_columns_seen`, e.g. a forward perspective camera's sector).
     """
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.manifest import read_manifest
@@ -756,11 +801,14 @@ def evaluate_checkpoint(
             if entry.get("shards") and sum(e["rows"] for e in entry["shards"])
         ]
     unprojection = Unprojection.from_manifest(manifest) if chamfer else None
+    score_columns = camera_columns(manifest, shards_dir) if camera_columns_only else None
     per_seed: dict[str, dict[str, dict[str, list[float]]]] = {}
     offsets = {}
     root = Path(shards_dir)
     for split in splits:
-        n = ShardDataset(root, split, 1, drop_last=False, manifest=manifest).num_samples
+        n = ShardDataset(
+            root, split, 1, drop_last=False, manifest=manifest, allow_incomplete=allow_incomplete
+        ).num_samples
         n = n if max_frames is None else min(n, max_frames)
         split_inputs = [i for i in inputs if not (i == "camera_shuffled" and n < 2)]
         per_seed[split] = {i: {m: [] for m in (*METRICS, "frames")} for i in split_inputs}
@@ -768,7 +816,9 @@ def evaluate_checkpoint(
 
             def make(split: str = split) -> Iterator[dict[str, Any]]:
                 # The frame subset and its order depend on the data seed 0 only, not the mask seed.
-                return _iter_split(root, manifest, split, batch_size, max_frames, 0)
+                return _iter_split(
+                    root, manifest, split, batch_size, max_frames, 0, allow_incomplete
+                )
 
             batches: Iterable[dict[str, Any]] = make()
             if "camera_shuffled" in split_inputs:
@@ -785,6 +835,7 @@ def evaluate_checkpoint(
                 unprojection=unprojection,
                 amp=amp,
                 lidar_only=other,
+                score_columns=score_columns,
             ).summary()
             for name in split_inputs:
                 for metric, values in per_seed[split][name].items():
@@ -801,6 +852,21 @@ def evaluate_checkpoint(
         None if other_path is None else str(other_path),
         offsets,
     )
+
+
+def camera_columns(manifest: dict[str, Any], shards_dir: str | Path = "") -> Tensor:
+    """(W,) bool panorama columns seen by the conversion's cameras (`cameras.panorama_columns_seen`)."""
+    cameras = manifest.get("cameras")
+    if not cameras or "panorama_columns_seen" not in cameras:
+        raise ValueError(
+            f"{shards_dir}: the manifest records no camera coverage (converted by an older mf360); "
+            "convert again to use --camera-columns-only"
+        )
+    width = int(manifest["tensors"]["range_m"]["shape"][1])
+    columns = torch.zeros(width, dtype=torch.bool)
+    for start, stop in cameras["panorama_columns_seen"]:
+        columns[start:stop] = True
+    return columns
 
 
 def _tap(batches: Iterable[dict[str, Any]], fn: Any) -> Iterator[dict[str, Any]]:
