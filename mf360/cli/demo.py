@@ -68,9 +68,18 @@ class DemoPlan:
         return ["evaluate", str(run / "checkpoint.pt"), str(shards), "--lidar-only", str(lidar_run / "checkpoint.pt"), "--mask-seeds", seeds, "--device", "cpu", chamfer, *splits]  # fmt: skip
 
 
-# 64 x 512 panoramas and the pixel-aligned `panorama` camera mode: on two CPU cores this is what
-# lets the tiny model learn to use the camera within minutes (docs/benchmarks.md compares `crop`).
-FULL = DemoPlan(sequences=3, frames=40, image_size=700, width=512, epochs=60, batch_size=8)
+# Many short streets (9 train / val, 1 test), 64 x 256 panoramas, the pixel-aligned `panorama`
+# camera mode and the token fusion's locality bias: on two CPU cores this is what lets the tiny
+# model learn to use the camera within minutes (measurements in docs/benchmarks.md).
+FULL = DemoPlan(
+    sequences=10,
+    frames=22,
+    image_size=400,
+    width=256,
+    epochs=30,
+    batch_size=8,
+    train_extra=("--fusion-locality", "1.0"),
+)
 # The quick world has no val split; one split and no Chamfer distance (the costliest metric on
 # CPU, tested elsewhere) keep the CI smoke run short.
 QUICK = DemoPlan(
@@ -80,6 +89,7 @@ QUICK = DemoPlan(
     width=512,
     epochs=2,
     batch_size=4,
+    train_extra=("--fusion-locality", "1.0"),
     eval_splits=("test",),
     chamfer=False,
 )
