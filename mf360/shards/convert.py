@@ -19,6 +19,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -451,7 +452,7 @@ def _ordered_results(
                 break
         while pending:
             ref, future = pending.popleft()
-            result = future.result()
+            result = _result_or_death(future, seen)
             task = next(it, None)
             if task is not None:
                 submit(task)
@@ -470,15 +471,42 @@ def _ordered_results(
         ) from None
 
 
-def _stop_executor(executor: ProcessPoolExecutor) -> None:
-    """Stop the workers now (they may be busy with frames nobody will use)."""
-    processes = list(getattr(executor, "_processes", {}).values())
+def _result_or_death(future: Future, processes: dict[int, Any]) -> Any:
+    """`future.result()`, or BrokenProcessPool as soon as a worker is seen dead.
+
+    The executor notices a dead worker by itself, except when the worker died halfway through
+    sending a result: its reader thread then waits for the rest of the message forever.
+    """
+    while True:
+        try:
+            return future.result(timeout=1.0)
+        except TimeoutError:
+            if any(p.exitcode not in (None, 0) for p in processes.values()):
+                raise BrokenProcessPool("a worker process died") from None
+
+
+def _stop_executor(executor: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
+    """Stop the workers: frames not started are cancelled, the ones in hand finish (a second or so).
+
+    Terminating a worker at once could kill it halfway through sending a result; the executor's
+    reader thread would then wait for the rest of that message forever (the parent holds the
+    pipe's write end too) and hang the interpreter's exit. So workers get `grace_s` to finish
+    their frame and exit; only one that does not is terminated, and the pipe's write end in this
+    process is closed so that the reader thread sees end-of-file.
+    """
+    processes = list((getattr(executor, "_processes", None) or {}).values())
+    result_queue = getattr(executor, "_result_queue", None)
     executor.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + grace_s
     for process in processes:
-        if process.is_alive():
-            process.terminate()
-    for process in processes:
-        process.join(timeout=10)
+        process.join(timeout=max(0.0, deadline - time.monotonic()))
+    stuck = [p for p in processes if p.is_alive()]
+    for process in stuck:
+        process.terminate()
+    for process in stuck:
+        process.join(timeout=5)
+    if stuck and result_queue is not None:
+        result_queue._writer.close()
 
 
 def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
