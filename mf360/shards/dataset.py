@@ -214,8 +214,7 @@ class ShardDataset(IterableDataset):
         allow_incomplete: stream the shards of an interrupted conversion (off: DataError).
         verify: check every row group against the manifest's digests before decoding it (off
             only to measure its cost: tools/bench_loader.py).
-        page_checksums: also verify the Parquet page CRC-32s while decoding (None: yes; see
-            `mf360.shards.integrity`).
+        page_checksums: also verify the Parquet page CRC-32s (see `mf360.shards.integrity`).
 
     Raises:
         DataError: incomplete conversion, missing, damaged or foreign shard (names the file and

@@ -15,8 +15,9 @@ footer) and a row group's digest just before decoding it. The digests live in th
 the shard, so a shard swapped in from another conversion fails as surely as a damaged one. xxh3-128
 runs at memory speed (sha256 would cost ~9 % of the loader's time on one core). Parquet page
 checksums (CRC-32, written by `ShardWriter`) protect readers that do not know the manifest (pyarrow,
-DuckDB); mf360's readers verify them too, as Parquet decodes each page (`page_checksums=False`
-turns that off; its cost is measured in docs/benchmarks.md).
+DuckDB); mf360 verifies them in `inspect --verify`, where a manifest has no digests, and when asked
+(`page_checksums=True`): on top of the digests they cost the loader more than they add
+(docs/benchmarks.md).
 
 The shard is memory-mapped; after each row group its pages are dropped from the process
 (`MADV_DONTNEED`, the page cache keeps them) and the map is closed with the shard, so the
@@ -118,7 +119,8 @@ class VerifiedShard:
         entry: its manifest entry (`bytes`, `sha256`, `digests`).
         hint: what to do on a mismatch (see `fix_hint`), appended to every error.
         verify: False skips every check (benchmarks only).
-        page_checksums: also verify the Parquet page CRC-32s while decoding (None: yes).
+        page_checksums: also verify the Parquet page CRC-32s. None: only where the manifest has
+            no digests (the digests already cover every byte the CRCs cover, and more).
     """
 
     def __init__(
@@ -180,7 +182,7 @@ class VerifiedShard:
             if _digest(memoryview(self._map)[footer_start:]) != footer:
                 raise self._error("Parquet footer differs from the one the manifest recorded")
         if page_checksums is None:
-            page_checksums = True
+            page_checksums = digests is None
         try:
             self._buffer = pa.py_buffer(self._map)
             self.file = pq.ParquetFile(
