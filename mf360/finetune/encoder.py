@@ -3,7 +3,8 @@
 `MaskedFusion360.forward_encoder` returns the visible tokens in shuffled order (argsort of the
 mask noise), even at mask ratio 0. Segmentation needs every patch at its place on the grid, so
 `LidarEncoder` runs the same steps (patch embedding + sin-cos positions, class token, blocks,
-norm) on all patches and returns them in `patchify` order. Its parameter names are the MAE's
+norm) on all patches and returns them in `patchify` order, through `mf360.model.mae.encode_patch_order`,
+the implementation `MaskedFusion360.forward_features` uses too. Its parameter names are the MAE's
 (`patch_embed.*`, `cls_token`, `blocks.*`, `norm.*`), so the encoder part of any MaskedFusion360
 state dict (fusion or LiDAR-only) loads into it unchanged; the camera encoder, the fusion stage and
 the decoder are not built.
@@ -14,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from mf360.model.mae import ModelConfig
+from mf360.model.mae import ModelConfig, encode_patch_order
 from mf360.model.vit import LAYER_NORM_EPS, Block, PatchEmbed, init_weights, sincos_pos_embed_2d
 
 # State-dict keys of a MaskedFusion360 that belong to its LiDAR encoder.
@@ -65,9 +66,4 @@ class LidarEncoder(nn.Module):
 
     def forward(self, lidar: Tensor) -> Tensor:
         """(N, C, H, W) normalised panorama -> (N, L, D_enc) tokens, row-major patch order."""
-        x = self.patch_embed(lidar) + self.pos_embed[:, 1:]  # [N, L, D]
-        cls = (self.cls_token + self.pos_embed[:, :1]).expand(x.shape[0], -1, -1)
-        x = torch.cat([cls, x], dim=1)  # [N, 1 + L, D]
-        for blk in self.blocks:
-            x = blk(x)
-        return self.norm(x)[:, 1:]  # [N, L, D], class token dropped
+        return encode_patch_order(self, lidar)

@@ -2,6 +2,7 @@
 
 from mf360.model.fusion import ClassTokenFusion, TokenFusion
 from mf360.model.mae import (
+    Features,
     MAEOutput,
     MaskedFusion360,
     ModelConfig,
@@ -30,6 +31,7 @@ __all__ = [
     "ClassTokenFusion",
     "CrossAttention",
     "CrossBlock",
+    "Features",
     "MAEOutput",
     "MaskedFusion360",
     "Mlp",

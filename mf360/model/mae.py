@@ -315,6 +315,46 @@ def reconstruct(output: MAEOutput, lidar: Tensor) -> Tensor:
     return unpatchify(pasted, p, (height // p, width // p))
 
 
+class Features(NamedTuple):
+    """Encoder outputs of :meth:`MaskedFusion360.forward_features`.
+
+    Attributes:
+        lidar_tokens: (N, L, D_enc) float, one token per LiDAR patch in patch order (row-major
+            over ``grid``, the order of :func:`patchify`), after the encoder's final norm; the
+            class token is dropped.
+        grid: (rows, cols) of the LiDAR patch grid, ``rows * cols == L``.
+        camera_tokens: (N, L_cam, D_cam) camera ViT tokens (patch order), or ``None`` when no
+            camera image was given or the model has no camera encoder.
+    """
+
+    lidar_tokens: Tensor
+    grid: tuple[int, int]
+    camera_tokens: Tensor | None
+
+
+def encode_patch_order(encoder: nn.Module, lidar: Tensor) -> Tensor:
+    """Run a LiDAR ViT encoder on every patch (no masking), tokens in patch order.
+
+    The one implementation behind :meth:`MaskedFusion360.forward_features` and
+    `mf360.finetune.encoder.LidarEncoder`: the same steps as :meth:`MaskedFusion360.forward_encoder`
+    (patch embedding + sin-cos positions, class token, blocks, norm) without the shuffle.
+
+    Args:
+        encoder: a module with ``patch_embed``, ``pos_embed`` (1, 1 + L, D), ``cls_token``,
+            ``blocks`` and ``norm`` (a MaskedFusion360 or a LidarEncoder).
+        lidar: (N, C, H, W) normalised panorama.
+
+    Returns:
+        (N, L, D_enc) tokens, row-major patch order, class token dropped.
+    """
+    x = encoder.patch_embed(lidar) + encoder.pos_embed[:, 1:]  # [N, L, D]
+    cls = (encoder.cls_token + encoder.pos_embed[:, :1]).expand(x.shape[0], -1, -1)
+    x = torch.cat([cls, x], dim=1)  # [N, 1 + L, D]
+    for blk in encoder.blocks:
+        x = blk(x)
+    return encoder.norm(x)[:, 1:]
+
+
 class MaskedFusion360(nn.Module):
     """MAE over LiDAR panoramas whose decoder tokens are fused with camera ViT tokens.
 
@@ -474,6 +514,43 @@ class MaskedFusion360(nn.Module):
         for blk in self.blocks:
             x = blk(x)
         return self.norm(x), mask, ids_restore, noise
+
+    def forward_features(
+        self, lidar: Tensor, valid: Tensor | None = None, camera: Tensor | None = None
+    ) -> Features:
+        """Features of every patch for downstream use (no masking, patch order).
+
+        Unlike ``forward_encoder(lidar, 0.0)``, whose tokens come in the shuffled order of the
+        mask noise, the tokens here sit at their patch's place: token ``i`` is patch
+        ``(i // cols, i % cols)`` of ``grid``.
+
+        Args:
+            lidar: (N, C, H, W) float normalised panorama (`mf360.shards.normalize.normalize_lidar`).
+            valid: (N, 1, H, W) or (N, H, W) bool, or ``None``; pixels where it is False are set
+                to 0 (the normalised value of an empty pixel) before encoding, so a panorama
+                normalised elsewhere gives the same tokens as one from ``normalize_lidar``.
+            camera: (N, C_cam, H_cam, W_cam) normalised camera image, optional; encoded by the
+                camera ViT when the model has one. The LiDAR tokens never depend on it (the
+                camera enters only in the decoder's fusion stage).
+
+        Returns:
+            :class:`Features`.
+        """
+        if valid is not None:
+            if valid.dim() == 3:
+                valid = valid[:, None]
+            if valid.shape[0] != lidar.shape[0] or valid.shape[-2:] != lidar.shape[-2:]:
+                raise ValueError(
+                    f"valid {tuple(valid.shape)} does not fit lidar {tuple(lidar.shape)}"
+                )
+            lidar = lidar * valid.to(lidar.dtype)
+        tokens = encode_patch_order(self, lidar)
+        camera_tokens = None
+        if camera is not None and self.camera_encoder is not None:
+            if camera.shape[0] != lidar.shape[0]:
+                raise ValueError(f"camera batch {camera.shape[0]} != lidar batch {lidar.shape[0]}")
+            camera_tokens = self.forward_camera(camera)
+        return Features(tokens, tuple(self.grid_size), camera_tokens)
 
     def forward_camera(self, camera: Tensor) -> Tensor:
         """Encode the whole camera image (no masking).
