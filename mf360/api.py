@@ -110,7 +110,10 @@ def reconstruct(
 
     shaped = [
         SimpleNamespace(
-            lidar=f["lidar"], camera=f["camera"], camera_valid=f["camera_valid"], index=f["sample_id"]
+            lidar=f["lidar"],
+            camera=f["camera"],
+            camera_valid=f["camera_valid"],
+            index=f["sample_id"],
         )
         for f in frames
     ]
