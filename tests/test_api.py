@@ -130,7 +130,6 @@ def test_view_refuses_damage_and_unknown_split(workdir: Path, tmp_path: Path) ->
 def test_load_model_returns_checkpoint_stats(workdir: Path) -> None:
     from mf360.model import MaskedFusion360, ModelConfig
     from mf360.shards.normalize import NormStats
-
     from mf360.train.checkpoint import load_checkpoint
 
     state = load_checkpoint(workdir / "run" / "checkpoint.pt")
@@ -235,7 +234,7 @@ def test_docs_api_examples_run(workdir: Path, monkeypatch: pytest.MonkeyPatch, c
     for i, code in enumerate(blocks):
         try:
             exec(compile(code, f"docs/api.md block {i}", "exec"), namespace)
-        except Exception as err:  # noqa: BLE001 - name the block that failed
+        except Exception as err:
             pytest.fail(f"docs/api.md python block {i} fails: {err!r}\n{code}")
     out = capsys.readouterr().out
     assert "torch.Size([4, 3, 64, 256]) torch.float32" in out
