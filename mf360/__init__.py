@@ -16,9 +16,9 @@ __all__ = ["__version__", *_API]
 
 def __getattr__(name: str) -> Any:
     if name in _API:
-        from mf360 import api
+        from importlib import import_module
 
-        return getattr(api, name)
+        return getattr(import_module("mf360.api"), name)
     raise AttributeError(f"module 'mf360' has no attribute {name!r}")
 
 
