@@ -144,6 +144,20 @@ def test_view_refuses_damage_and_unknown_split(workdir: Path, tmp_path: Path) ->
         view[8 + 4]
 
 
+def test_missing_inputs_name_the_file(tmp_path: Path) -> None:
+    from mf360.shards.manifest import ManifestError
+    from mf360.train.checkpoint import CheckpointError
+
+    with pytest.raises(
+        ManifestError, match=rf"{re.escape(str(tmp_path / 'manifest.json'))}: no manifest"
+    ):
+        mf360.open_dataset(tmp_path, "train")
+    with pytest.raises(
+        CheckpointError, match=rf"{re.escape(str(tmp_path / 'checkpoint.pt'))}: no checkpoint"
+    ):
+        mf360.load_model(tmp_path)
+
+
 def test_load_model_returns_checkpoint_stats(workdir: Path) -> None:
     from mf360.model import MaskedFusion360, ModelConfig
     from mf360.shards.normalize import NormStats
