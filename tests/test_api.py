@@ -206,7 +206,11 @@ def test_forward_features_patch_order(workdir: Path) -> None:
     noisy = torch.where(valid, lidar, torch.full_like(lidar, 7.0))
     with torch.no_grad():
         again = model.forward_features(noisy, valid)
+        squeezed = model.forward_features(noisy, valid[:, 0])  # (N, H, W) valid
     torch.testing.assert_close(again.lidar_tokens, feats.lidar_tokens, rtol=0, atol=0)
+    torch.testing.assert_close(squeezed.lidar_tokens, feats.lidar_tokens, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="does not fit lidar"):
+        model.forward_features(lidar, valid[:1])
 
 
 def test_project_scan_pixel_formula() -> None:
