@@ -402,7 +402,9 @@ def _pool_workers(pid: int) -> list[int]:
 def test_killed_worker_ends_the_conversion_with_a_message_and_the_rerun_resumes(
     real_dir: Path, tmp_path: Path
 ) -> None:
-    root = _real_tree(real_dir, tmp_path / "kitti360", 48)
+    # Enough frames that the conversion is still running when the test, slowed by a loaded
+    # machine, gets to kill a worker.
+    root = _real_tree(real_dir, tmp_path / "kitti360", 160)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mf360", "convert", str(root), str(out), "--workers", "2",
            "--rows-per-shard", "4"]  # fmt: skip
@@ -432,4 +434,4 @@ def test_killed_worker_ends_the_conversion_with_a_message_and_the_rerun_resumes(
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     assert "resuming" in result.stderr and f"{4 * done} frames are already" in result.stderr
     manifest = read_manifest(out)
-    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 48
+    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 160
