@@ -7,6 +7,7 @@ so `mf360 --help` stays fast (no torch, no open3d at start-up). To add a command
 
 from __future__ import annotations
 
+import difflib
 import errno
 import importlib
 
@@ -44,6 +45,15 @@ class LazyGroup(click.Group):
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(COMMANDS)
 
+    def resolve_command(
+        self, ctx: click.Context, args: list[str]
+    ) -> tuple[str | None, click.Command | None, list[str]]:
+        name = args[0] if args else ""
+        if args and name not in COMMANDS and not name.startswith("-"):
+            hint = did_you_mean(name, COMMANDS)
+            ctx.fail(f"No such command {name!r}.{hint}")
+        return super().resolve_command(ctx, args)
+
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
         if cmd_name not in COMMANDS:
             return None
@@ -69,7 +79,15 @@ class LazyGroup(click.Group):
             formatter.write_dl(rows)
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+EXIT_CODES = """\b
+Exit codes: 0 done; 1 runtime error (bad data, a failed run, the OS); 2 usage error (an
+unknown command, option, choice, split or sequence; a device this machine lacks).
+Every error is one line on stderr, without a traceback. Commands are described in docs/cli.md."""
+
+
+@click.group(
+    cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]}, epilog=EXIT_CODES
+)
 @click.version_option(__version__, prog_name="mf360")
 def main() -> None:
     """mf360: KITTI-360 -> LiDAR panoramas + fish-eye crops -> Parquet shards -> MaskedFusion360.
@@ -82,6 +100,12 @@ def main() -> None:
       mf360 evaluate run/checkpoint.pt shards/
       mf360 visualize shards/ --out png/
     """
+
+
+def did_you_mean(name: str, known: object) -> str:
+    """ " Did you mean 'x'?" for the closest of `known` (an iterable of str), or "" when none is close."""
+    matches = difflib.get_close_matches(name, list(known), n=1)  # type: ignore[call-overload]
+    return f" Did you mean {matches[0]!r}?" if matches else ""
 
 
 def os_error_message(err: OSError) -> str:

@@ -23,6 +23,16 @@ def _sequence_name(value: str) -> str:
     return sequence_name(int(value)) if value.isdigit() else value
 
 
+# `check_split_options`'s names for the options of this command.
+_OPTION_NAMES = {
+    "split": "--split ",
+    "train_sequences": "--train",
+    "val_sequences": "--val",
+    "test_sequences": "--test",
+    "sequences": "--sequences",
+}
+
+
 @click.command(context_settings={"show_default": True})
 @click.argument("root", type=click.Path(path_type=Path, file_okay=False))
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
@@ -162,27 +172,43 @@ def command(
     from tqdm import tqdm
 
     from mf360.cameras.registry import parse_camera_list
-    from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion
+    from mf360.kitti360.layout import Kitti360Root
+    from mf360.shards.convert import (
+        ConvertConfig,
+        ConvertError,
+        ConvertOptionError,
+        check_split_options,
+        run_conversion,
+    )
 
     try:
         cameras = parse_camera_list(camera_list)
     except ValueError as err:
         raise click.BadParameter(str(err), param_hint="--cameras") from None
 
+    split_lists = {
+        "train_sequences": _csv(train_seqs),
+        "val_sequences": _csv(val_seqs),
+        "test_sequences": _csv(test_seqs),
+    }
+    sequences = _csv(only)
+    # Unknown sequences are usage errors too, found from the folder listing before any work (a
+    # root that is no KITTI-360 root is reported by the conversion itself).
+    available = Kitti360Root(root).sequences() if root.is_dir() else []
+    try:
+        check_split_options(
+            str(options["split"]), split_lists, sequences, available or None, _OPTION_NAMES
+        )
+    except ConvertOptionError as err:
+        raise click.UsageError(str(err)) from None
     config = ConvertConfig(
         root=root,
         out_dir=out_dir,
-        train_sequences=_csv(train_seqs),
-        val_sequences=_csv(val_seqs),
-        test_sequences=_csv(test_seqs),
-        sequences=_csv(only),
+        sequences=sequences,
         cameras=cameras,
+        **split_lists,
         **options,  # type: ignore[arg-type]
     )
-    if config.split == "sequences" and not (
-        config.train_sequences or config.val_sequences or config.test_sequences
-    ):
-        raise click.UsageError("--split sequences needs at least one of --train, --val, --test")
     bars: list[tqdm] = []
 
     def on_plan(todo: int, done: int) -> None:

@@ -14,6 +14,8 @@ from typing import Any
 
 import click
 
+from mf360.cli.options import device_option
+
 TABLE_METRICS = (
     ("ms_ssim_masked", "MS-SSIM over masked valid pixels (higher is better)"),
     ("range_mae_masked_m", "range MAE over masked valid pixels [m]"),
@@ -124,7 +126,7 @@ def report_text(report: Any) -> str:
     default=None,
     help="A LiDAR-only checkpoint (fusion none, same data) to score as input lidar_only.",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@device_option()
 @click.option(
     "--chamfer/--no-chamfer",
     default=True,

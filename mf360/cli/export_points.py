@@ -9,6 +9,7 @@ import click
 import numpy as np
 
 from mf360._io import atomic_path
+from mf360.cli.options import device_option
 
 if TYPE_CHECKING:
     from mf360.viz.frames import ShardFrame
@@ -61,7 +62,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 @click.option(
     "--seed", default=0, help="With CKPT: mask seed (one of `mf360 evaluate --mask-seeds`)."
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@device_option()
 @click.option(
     "--allow-incomplete", is_flag=True, help="Read the shards of an interrupted conversion."
 )

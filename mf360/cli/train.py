@@ -8,6 +8,8 @@ from typing import Any
 
 import click
 
+from mf360.cli.options import PRESET, device_option
+
 
 class _ProgressHooks:
     """tqdm progress bar and, when tensorboard is installed, TensorBoard scalars (rank 0 only)."""
@@ -81,16 +83,43 @@ class _ProgressHooks:
             self.writer.close()
 
 
-def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> None:
-    """Refuse an interrupted conversion (a one-line error) or, when allowed, warn with its counts."""
+def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> dict[str, Any]:
+    """Refuse an interrupted conversion (a one-line error) or, when allowed, warn with its counts.
+
+    Returns:
+        The manifest.
+    """
     from mf360.shards.manifest import check_complete, read_manifest
 
     try:
-        warning = check_complete(read_manifest(shards_dir), shards_dir, allow_incomplete)
+        manifest = read_manifest(shards_dir)
+        warning = check_complete(manifest, shards_dir, allow_incomplete)
     except ValueError as err:
         raise click.ClickException(str(err)) from None
     if warning:
         click.echo(warning, err=True)
+    return manifest
+
+
+def check_split_name(
+    shards_dir: Path, manifest: dict[str, Any], split: str, option: str, empty_ok: bool = False
+) -> None:
+    """A split name the manifest lacks is a usage error naming the ones it has; an empty split an
+    error too, or with `empty_ok` a warning on stderr (validation that would silently not run)."""
+    from mf360.shards.manifest import ManifestError, split_rows
+
+    try:
+        rows = split_rows(shards_dir, manifest, split)
+    except ManifestError as err:
+        raise click.BadParameter(str(err), param_hint=option) from None
+    if rows == 0:
+        text = f"{shards_dir}: split {split!r} has no frames"
+        if not empty_ok:
+            raise click.BadParameter(text, param_hint=option)
+        click.echo(
+            f"WARNING: {text}, so this run is not validated (pass {option} '' to skip validation on purpose)",
+            err=True,
+        )
 
 
 @click.command(context_settings={"show_default": True})
@@ -102,7 +131,7 @@ def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> None:
     default=Path("run"),
     help="RUN_DIR for checkpoint.pt, metrics.csv, config.json.",
 )
-@click.option("--preset", default="tiny", help="Model size: tiny, small, base, paper.")
+@click.option("--preset", type=PRESET, default="tiny", help="Model size (mf360.model.PRESETS).")
 @click.option(
     "--fusion",
     type=click.Choice(["token", "cls", "none"]),
@@ -135,7 +164,7 @@ def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> None:
 @click.option("--warmup-steps", default=0, help="Linear warm-up steps before the cosine.")
 @click.option("--grad-clip", default=1.0, help="Max gradient norm; 0 disables clipping.")
 @click.option("--seed", default=0, help="Seeds model init, data order and masks.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@device_option()
 @click.option("--amp/--no-amp", default=True, help="bf16 autocast on CUDA.")
 @click.option("--compile", "compile_", is_flag=True, help="torch.compile the model.")
 @click.option("--num-workers", default=1, help="DataLoader worker processes per GPU/process.")
@@ -210,7 +239,9 @@ def command(
 
     if threads:
         torch.set_num_threads(threads)
-    warn_if_incomplete(shards_dir, options["allow_incomplete"])
+    manifest = warn_if_incomplete(shards_dir, options["allow_incomplete"])
+    if val_split:
+        check_split_name(shards_dir, manifest, val_split, "--val-split", empty_ok=True)
     try:
         ctx = DistContext.from_env(os.environ)
         config = TrainConfig(

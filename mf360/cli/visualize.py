@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
+from mf360.cli.options import device_option
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -295,7 +296,7 @@ class _Reconstructor:
     default=0,
     help="Mask seed of the reconstructions (one of `mf360 evaluate --mask-seeds`).",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@device_option()
 @click.option(
     "--overlay",
     is_flag=True,

@@ -20,7 +20,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -61,6 +61,69 @@ _RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fractio
 
 class ConvertError(RuntimeError):
     """The conversion cannot start or continue (bad root, changed options, ...); names the path."""
+
+
+class ConvertOptionError(ConvertError, ValueError):
+    """The split options contradict each other or the dataset (a usage error, not a data error)."""
+
+
+SPLIT_LISTS = {"train": "train_sequences", "val": "val_sequences", "test": "test_sequences"}
+# How `check_split_options` names things; the CLI passes its own option names instead.
+FIELD_NAMES = {"split": "split=", **{f: f for f in SPLIT_LISTS.values()}, "sequences": "sequences"}
+
+
+def check_split_options(
+    split: str,
+    split_lists: Mapping[str, Sequence[str]],
+    sequences: Sequence[str] = (),
+    available: Sequence[str] | None = None,
+    names: Mapping[str, str] = FIELD_NAMES,
+) -> None:
+    """Refuse split options that would be ignored, overlap, or name no sequence of the root.
+
+    Args:
+        split: "paper" or "sequences".
+        split_lists: each `SPLIT_LISTS` field -> its sequences (`ConvertConfig.train_sequences`, ...).
+        sequences: `ConvertConfig.sequences` (the partition to convert; empty = all).
+        available: the root's sequences (`Kitti360Root.sequences()`); None skips that check.
+        names: display name of `split`, `sequences` and each `SPLIT_LISTS` field (for `split` a
+            prefix of the value, e.g. "--split ").
+
+    Raises:
+        ConvertOptionError: naming the option and the sequences concerned.
+    """
+    shown = names["split"]
+    if split not in ("paper", "sequences"):
+        raise ConvertOptionError(f"{shown}{split} is not one of: paper, sequences")
+    if split != "sequences":
+        for name, members in split_lists.items():
+            if members:
+                raise ConvertOptionError(
+                    f"{names[name]} applies only to {shown}sequences "
+                    f"(with {shown}{split} it would be ignored)"
+                )
+    elif not any(split_lists.values()):
+        raise ConvertOptionError(
+            f"{shown}sequences needs at least one of " + ", ".join(names[n] for n in split_lists)
+        )
+    seen: dict[str, str] = {}
+    for name, members in split_lists.items():
+        for sequence in members:
+            if sequence in seen:
+                raise ConvertOptionError(
+                    f"sequence {sequence} is in both {names[seen[sequence]]} and {names[name]}; "
+                    "a sequence belongs to one split"
+                )
+            seen[sequence] = name
+    if available is None:
+        return
+    for name, members in (*split_lists.items(), ("sequences", sequences)):
+        unknown = sorted(set(members) - set(available))
+        if unknown:
+            raise ConvertOptionError(
+                f"{names[name]}: no sequence {', '.join(unknown)} in the root; "
+                f"it has {', '.join(available) or 'none'}"
+            )
 
 
 @dataclass(frozen=True)
@@ -112,6 +175,13 @@ class ConvertConfig:
                 else (str(value) if isinstance(value, Path) else value)
             )
         return out
+
+    def split_lists(self) -> dict[str, tuple[str, ...]]:
+        """Each `SPLIT_LISTS` field -> its sequences."""
+        return {name: getattr(self, name) for name in SPLIT_LISTS.values()}
+
+    def __post_init__(self) -> None:
+        check_split_options(self.split, self.split_lists())
 
 
 @dataclass(frozen=True)
@@ -175,10 +245,8 @@ def assign_split(config: ConvertConfig, sequence: str, frame: int) -> str | None
 def make_plan(config: ConvertConfig, dataset: Kitti360Root) -> Plan:
     """Pair every frame, give it a split, and cut each split into shards of `rows_per_shard` frames."""
     sequences = dataset.sequences()
+    check_split_options(config.split, config.split_lists(), config.sequences, sequences)
     if config.sequences:
-        unknown = sorted(set(config.sequences) - set(sequences))
-        if unknown:
-            raise ConvertError(f"{dataset.root}: sequence(s) not found: {', '.join(unknown)}")
         sequences = [s for s in sequences if s in config.sequences]
     by_split: dict[str, list[FrameRef]] = {s: [] for s in SPLITS}
     skipped: list[Skip] = []

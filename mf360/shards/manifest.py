@@ -143,10 +143,20 @@ def manifest_specs(manifest: dict[str, Any]) -> dict[str, TensorSpec]:
     }
 
 
-def shard_paths(out_dir: str | Path, manifest: dict[str, Any], split: str) -> list[Path]:
-    """Absolute paths of the shards of `split`, in order."""
+def split_rows(out_dir: str | Path, manifest: dict[str, Any], split: str) -> int:
+    """Frames in `split` (0 for a split that conversion left empty).
+
+    Raises:
+        ManifestError: the manifest has no split of that name (naming the ones it has).
+    """
     if split not in manifest["splits"]:
         raise ManifestError(f"{out_dir}: no split {split!r}; have {', '.join(manifest['splits'])}")
+    return sum(s["rows"] for s in manifest["splits"][split]["shards"])
+
+
+def shard_paths(out_dir: str | Path, manifest: dict[str, Any], split: str) -> list[Path]:
+    """Absolute paths of the shards of `split`, in order."""
+    split_rows(out_dir, manifest, split)
     return [Path(out_dir) / s["file"] for s in manifest["splits"][split]["shards"]]
 
 

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-DeviceKind = Literal["auto", "cpu", "cuda"]
+DeviceKind = Literal["auto", "cpu", "cuda", "mps"]
 
 # Options that fix the data stream and the masks: a resumed run must use the same values, or it
 # would not continue the interrupted run exactly.
@@ -38,7 +38,7 @@ class TrainConfig:
         warmup_steps: linear warm-up from 0 before the cosine.
         grad_clip: max global gradient norm; None = no clipping.
         seed: model init, data order and masks all follow from it.
-        device: "auto" (CUDA if available), "cpu" or "cuda".
+        device: "auto" (CUDA if available), "cpu", "cuda" or "mps".
         amp: bf16 autocast on CUDA (ignored on CPU).
         compile: wrap the model in `torch.compile`.
         num_workers: DataLoader worker processes per rank (0: load in the training process).
@@ -107,8 +107,8 @@ class TrainConfig:
             )
         if self.fusion not in (None, "token", "cls", "none"):
             problems.append(f"fusion={self.fusion!r} is not one of token, cls, none")
-        if self.device not in ("auto", "cpu", "cuda"):
-            problems.append(f"device={self.device!r} is not one of auto, cpu, cuda")
+        if self.device not in ("auto", "cpu", "cuda", "mps"):
+            problems.append(f"device={self.device!r} is not one of auto, cpu, cuda, mps")
         if self.resume and self.overwrite:
             problems.append("resume and overwrite exclude each other")
         if problems:

@@ -48,13 +48,17 @@ class DistContext:
 
 
 def resolve_device(kind: str, ctx: DistContext) -> torch.device:
-    """ "auto" | "cpu" | "cuda" -> a device; with several processes on CUDA, GPU `local_rank`."""
+    """ "auto" | "cpu" | "cuda" | "mps" -> a device; with several processes on CUDA, GPU `local_rank`."""
     if kind == "auto":
         kind = "cuda" if torch.cuda.is_available() else "cpu"
     if kind == "cuda":
         if not torch.cuda.is_available():
             raise ValueError("--device cuda, but torch sees no CUDA device")
         return torch.device("cuda", ctx.local_rank % torch.cuda.device_count())
+    if kind == "mps":
+        if not torch.backends.mps.is_available():
+            raise ValueError("--device mps, but torch sees no MPS device")
+        return torch.device("mps")
     if kind != "cpu":
         raise ValueError(f"unknown device {kind!r}")
     return torch.device("cpu")

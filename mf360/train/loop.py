@@ -35,7 +35,13 @@ from torch.utils.data import DataLoader
 
 from mf360._io import write_text_atomic
 from mf360.shards.dataset import ShardDataset
-from mf360.shards.manifest import MANIFEST_NAME, ManifestError, manifest_specs, read_manifest
+from mf360.shards.manifest import (
+    MANIFEST_NAME,
+    ManifestError,
+    manifest_specs,
+    read_manifest,
+    split_rows,
+)
 from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 from mf360.shards.record import SCHEMA_VERSION
 from mf360.train.checkpoint import (
@@ -232,11 +238,8 @@ class _Run:
         )
         self.val_ds = None
         val_split = cfg.val_split
-        if (
-            val_split
-            and sum(s["rows"] for s in self.manifest["splits"].get(val_split, {}).get("shards", []))
-            > 0
-        ):
+        # An unknown name is an error (ManifestError); an empty split means no validation.
+        if val_split and split_rows(cfg.shards_dir, self.manifest, val_split) > 0:
             self.val_ds = ShardDataset(
                 cfg.shards_dir,
                 val_split,
