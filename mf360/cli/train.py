@@ -111,11 +111,11 @@ def check_split_name(
     try:
         rows = split_rows(shards_dir, manifest, split)
     except ManifestError as err:
-        raise click.BadParameter(str(err), param_hint=option) from None
+        raise click.BadParameter(str(err), param_hint=f"'{option}'") from None
     if rows == 0:
         text = f"{shards_dir}: split {split!r} has no frames"
         if not empty_ok:
-            raise click.BadParameter(text, param_hint=option)
+            raise click.BadParameter(text, param_hint=f"'{option}'")
         click.echo(
             f"WARNING: {text}, so this run is not validated (pass {option} '' to skip validation on purpose)",
             err=True,
