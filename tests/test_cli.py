@@ -192,3 +192,32 @@ def test_docs_cli_lists_every_command_and_the_exit_codes() -> None:
         assert f"`mf360 {name}" in text, name
     for code in ("0", "1", "2"):
         assert re.search(rf"^\| *{code} *\|", text, re.MULTILINE), code
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["visualize", "{shards}", "--out", "{tmp}/png", "--split", "vall"],
+        ["export-points", "{shards}", "--split", "vall", "--index", "0", "--out", "{tmp}/f.ply"],
+        ["evaluate", "{tmp}/checkpoint.pt", "{shards}", "--split", "vall", "--device", "cpu"],
+    ],
+)
+def test_unknown_split_of_reading_commands_is_a_usage_error(
+    shards: Path, tmp_path: Path, command: list[str]
+) -> None:
+    (tmp_path / "checkpoint.pt").write_bytes(b"not read: the split is checked first")
+    args = [a.format(shards=shards, tmp=tmp_path) for a in command]
+    message = _usage_error(CliRunner().invoke(main, args))
+    assert "'--split'" in message and message.endswith("no split 'vall'; have train, val")
+    assert not (tmp_path / "png").exists() and not (tmp_path / "f.ply").exists()
+
+
+def test_library_refuses_an_unknown_val_split(shards: Path, tmp_path: Path) -> None:
+    from mf360.shards.manifest import ManifestError
+    from mf360.train.config import TrainConfig
+    from mf360.train.distributed import DistContext
+    from mf360.train.loop import train
+
+    config = TrainConfig(shards_dir=str(shards), out_dir=str(tmp_path / "r"), val_split="vall", device="cpu", num_workers=0, max_steps=1, batch_size=2)  # fmt: skip
+    with pytest.raises(ManifestError, match="no split 'vall'; have train, val"):
+        train(config, DistContext())

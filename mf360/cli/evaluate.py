@@ -200,9 +200,11 @@ def command(
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     if threads:
         torch.set_num_threads(threads)
-    from mf360.cli.train import warn_if_incomplete
+    from mf360.cli.train import split_frames, warn_if_incomplete
 
-    warn_if_incomplete(shards_dir, allow_incomplete)
+    manifest = warn_if_incomplete(shards_dir, allow_incomplete)
+    for split in splits:
+        split_frames(shards_dir, manifest, split, "--split")
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
     bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)

@@ -92,7 +92,7 @@ def command(
       mf360 export-points run/ shards/ --split val --index 3 --out frame3_recon.ply
       mf360 export-points run/ shards/ --index 3 --no-camera --masked-only --out pred_nocam.ply
     """
-    from mf360.cli.train import warn_if_incomplete
+    from mf360.cli.train import split_frames, warn_if_incomplete
     from mf360.cli.visualize import frame_not_found, parse_frame_key
     from mf360.shards.manifest import ManifestError, read_manifest
     from mf360.viz.frames import find_frame, read_frames
@@ -110,7 +110,7 @@ def command(
         raise click.UsageError("--index and --frame exclude each other")
     if out_path.suffix.lower() != ".ply":
         raise click.UsageError(f"{out_path}: --out must end in .ply")
-    warn_if_incomplete(shards_dir, allow_incomplete)
+    split_frames(shards_dir, warn_if_incomplete(shards_dir, allow_incomplete), split, "--split")
     try:
         manifest = read_manifest(shards_dir)
         projection = projection_from_manifest(manifest)

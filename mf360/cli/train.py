@@ -101,25 +101,14 @@ def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> dict[str, An
     return manifest
 
 
-def check_split_name(
-    shards_dir: Path, manifest: dict[str, Any], split: str, option: str, empty_ok: bool = False
-) -> None:
-    """A split name the manifest lacks is a usage error naming the ones it has; an empty split an
-    error too, or with `empty_ok` a warning on stderr (validation that would silently not run)."""
+def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option: str) -> int:
+    """Frames in `split`; a name the manifest lacks is a usage error naming the ones it has."""
     from mf360.shards.manifest import ManifestError, split_rows
 
     try:
-        rows = split_rows(shards_dir, manifest, split)
+        return split_rows(shards_dir, manifest, split)
     except ManifestError as err:
         raise click.BadParameter(str(err), param_hint=f"'{option}'") from None
-    if rows == 0:
-        text = f"{shards_dir}: split {split!r} has no frames"
-        if not empty_ok:
-            raise click.BadParameter(text, param_hint=f"'{option}'")
-        click.echo(
-            f"WARNING: {text}, so this run is not validated (pass {option} '' to skip validation on purpose)",
-            err=True,
-        )
 
 
 @click.command(context_settings={"show_default": True})
@@ -240,8 +229,12 @@ def command(
     if threads:
         torch.set_num_threads(threads)
     manifest = warn_if_incomplete(shards_dir, options["allow_incomplete"])
-    if val_split:
-        check_split_name(shards_dir, manifest, val_split, "--val-split", empty_ok=True)
+    if val_split and split_frames(shards_dir, manifest, val_split, "--val-split") == 0:
+        click.echo(
+            f"WARNING: {shards_dir}: split {val_split!r} has no frames, so this run is not "
+            "validated (pass --val-split '' to skip validation on purpose)",
+            err=True,
+        )
     try:
         ctx = DistContext.from_env(os.environ)
         config = TrainConfig(

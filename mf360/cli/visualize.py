@@ -161,20 +161,20 @@ def _shards(
 ) -> None:
     from tqdm import tqdm
 
-    from mf360.cli.train import warn_if_incomplete
-    from mf360.shards.manifest import ManifestError, read_manifest
-    from mf360.viz.frames import find_frame, read_frames, split_size, spread_indices
+    from mf360.cli.train import split_frames, warn_if_incomplete
+    from mf360.shards.manifest import ManifestError, read_manifest, split_rows
+    from mf360.viz.frames import find_frame, read_frames, spread_indices
     from mf360.viz.panels import View, camera_figure, channel_figure, overview_figure
 
     try:
         manifest = read_manifest(shards_dir)
-        size = split_size(manifest, split)
     except ManifestError as err:
         hint = ""
         if (shards_dir / "calibration").is_dir():
             hint = " (this looks like a KITTI-360 root: add --overlay --frame SEQ:FRAME)"
         raise click.ClickException(f"{err}{hint}") from None
-    warn_if_incomplete(shards_dir, allow_incomplete)
+    split_frames(shards_dir, warn_if_incomplete(shards_dir, allow_incomplete), split, "--split")
+    size = split_rows(shards_dir, manifest, split)
     chosen = list(indices)
     if key is not None:
         sequence, frame = parse_frame_key(key)
@@ -189,7 +189,7 @@ def _shards(
     if not chosen:
         raise click.ClickException(
             f"{shards_dir}: split {split!r} has no frames; choose another with --split "
-            f"({', '.join(f'{s}: {split_size(manifest, s)}' for s in manifest['splits'])})"
+            f"({', '.join(f'{s}: {split_rows(shards_dir, manifest, s)}' for s in manifest['splits'])})"
         )
     try:
         frames = read_frames(shards_dir, manifest, split, chosen)

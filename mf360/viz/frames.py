@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.manifest import ManifestError, shard_paths
+from mf360.shards.manifest import shard_paths, split_rows
 from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
 
 _KEYS = ("sequence", "frame", "timestamp_ns")
@@ -64,13 +64,6 @@ class ShardFrame:
         return f"{self.index:04d}_{self.sequence}_{self.frame:010d}"
 
 
-def split_size(manifest: dict[str, Any], split: str) -> int:
-    """Rows of `split` (0 if the manifest lists it without shards)."""
-    if split not in manifest.get("splits", {}):
-        raise ManifestError(f"no split {split!r}; have {', '.join(manifest.get('splits', {}))}")
-    return sum(int(s["rows"]) for s in manifest["splits"][split]["shards"])
-
-
 def spread_indices(size: int, count: int) -> list[int]:
     """`count` row indices spread evenly over a split of `size` rows, first and last included."""
     if size <= 0 or count <= 0:
@@ -91,7 +84,7 @@ def read_frames(
     """
     from mf360.shards.integrity import VerifiedShard, fix_hint
 
-    size = split_size(manifest, split)
+    size = split_rows(shards_dir, manifest, split)
     bad = [i for i in indices if not 0 <= i < size]
     if bad and size == 0:
         raise IndexError(f"{shards_dir}: split {split!r} has no frames; choose another --split")
