@@ -14,6 +14,8 @@ from typing import Any
 
 import click
 
+from mf360.cli.options import device_option
+
 TABLE_METRICS = (
     ("ms_ssim_masked", "MS-SSIM over masked valid pixels (higher is better)"),
     ("range_mae_masked_m", "range MAE over masked valid pixels [m]"),
@@ -124,7 +126,7 @@ def report_text(report: Any) -> str:
     default=None,
     help="A LiDAR-only checkpoint (fusion none, same data) to score as input lidar_only.",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@device_option()
 @click.option(
     "--chamfer/--no-chamfer",
     default=True,
@@ -198,9 +200,11 @@ def command(
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     if threads:
         torch.set_num_threads(threads)
-    from mf360.cli.train import warn_if_incomplete
+    from mf360.cli.train import split_frames, warn_if_incomplete
 
-    warn_if_incomplete(shards_dir, allow_incomplete)
+    manifest = warn_if_incomplete(shards_dir, allow_incomplete)
+    for split in splits:
+        split_frames(shards_dir, manifest, split, "--split")
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
     bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)
