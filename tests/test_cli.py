@@ -3,11 +3,13 @@ errors (exit 2) with a message naming what is valid, never a traceback."""
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import click
 import pytest
 import torch
 from click.testing import CliRunner, Result
@@ -221,3 +223,239 @@ def test_library_refuses_an_unknown_val_split(shards: Path, tmp_path: Path) -> N
     config = TrainConfig(shards_dir=str(shards), out_dir=str(tmp_path / "r"), val_split="vall", device="cpu", num_workers=0, max_steps=1, batch_size=2)  # fmt: skip
     with pytest.raises(ManifestError, match="no split 'vall'; have train, val"):
         train(config, DistContext())
+
+
+# -- run configurations: --resume reads config.json, --config FILE, --init-from --------------
+
+# 4 train frames, batch 2: 2 steps per epoch.
+SMOKE = ["--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "--no-tensorboard", "--quiet"]  # fmt: skip
+
+
+def _train(*args: str) -> Result:
+    return CliRunner().invoke(main, ["train", *args])
+
+
+def _state(run: Path) -> dict:
+    return torch.load(run / "checkpoint.pt", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def finished_run(shards: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished 1-epoch run with non-default options (lr, seed, mask ratio, fusion)."""
+    run = tmp_path_factory.mktemp("runs") / "done"
+    result = _train(str(shards), "--out", str(run), "--epochs", "1", "--lr", "3e-4", "--seed", "5", "--mask-ratio", "0.25", "--fusion", "cls", *SMOKE)  # fmt: skip
+    assert result.exit_code == 0, result.output
+    return run
+
+
+def _copy_run(run: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(run, tmp_path / "copy"))
+
+
+def test_cli_defaults_are_train_config_defaults() -> None:
+    # The CLI fills only what was given; TrainConfig's defaults do the rest, so they must agree.
+    import dataclasses
+
+    from mf360.cli.train import _FIELD_OF, _field_value
+    from mf360.train.config import TrainConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    command = main.get_command(None, "train")  # type: ignore[arg-type]
+    checked = 0
+    for param in command.params:
+        field = _FIELD_OF.get(param.name, param.name)
+        if isinstance(param, click.Option) and field in defaults and param.default is not None:
+            assert _field_value(param.name, param.default) == defaults[field], param.name
+            checked += 1
+    assert checked >= 20
+
+
+def test_resume_reads_the_runs_options_and_extends_it(finished_run: Path, tmp_path: Path) -> None:
+    run = _copy_run(finished_run, tmp_path)
+    # No SHARDS_DIR, no options: all from run/config.json. --epochs 2 trains one more epoch.
+    result = _train("--out", str(run), "--resume", "--epochs", "2", "--quiet", "--no-tensorboard")
+    assert result.exit_code == 0, result.output
+    assert "note: resuming with --epochs 2 instead of 1: the cosine learning-rate schedule is re-planned" in result.stderr  # fmt: skip
+    state = _state(run)
+    assert state["step"] == 4 and len(state["history"]) == 2  # 2 epochs of 4 frames / batch 2
+    stored = json.loads((finished_run / "config.json").read_text())["train"]
+    for key in ("lr", "seed", "mask_ratio", "fusion", "batch_size", "num_workers", "shards_dir"):
+        assert state["train_config"][key] == stored[key], key
+    assert state["train_config"]["lr"] == 3e-4 and state["train_config"]["fusion"] == "cls"
+
+
+def test_resume_with_nothing_left_says_so(finished_run: Path, tmp_path: Path) -> None:
+    run = _copy_run(finished_run, tmp_path)
+    before = (run / "checkpoint.pt").read_bytes()
+    # Options that change where and how it runs, not what it computes, are accepted.
+    result = _train("--out", str(run), "--resume", "--threads", "1", "--device", "cpu", "--log-every", "1", "--val-max-batches", "1", "--no-tensorboard")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == (
+        f"nothing to do: {run / 'checkpoint.pt'} is at step 2 of the 2 this run plans "
+        "(--epochs 1); pass a larger --epochs or --max-steps to train on"
+    )
+    assert "nan" not in result.output
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "field", "stored"),
+    [
+        ("--preset", "small", "preset", "'tiny'"),
+        ("--seed", "1", "seed", "5"),
+        ("--batch-size", "4", "batch_size", "2"),
+        ("--lr", "0.001", "lr", "0.0003"),
+        ("--mask-ratio", "0.5", "mask_ratio", "0.25"),
+        ("--fusion", "token", "fusion", "'cls'"),
+        ("--workers", "1", "num_workers", "0"),
+        ("--grad-clip", "0", "grad_clip", "1.0"),
+    ],
+)
+def test_resume_refuses_an_option_that_changes_the_run(
+    finished_run: Path, tmp_path: Path, option: str, value: str, field: str, stored: str
+) -> None:
+    run = _copy_run(finished_run, tmp_path)
+    before = (run / "checkpoint.pt").read_bytes()
+    message = _usage_error(_train("--out", str(run), "--resume", "--epochs", "2", option, value))
+    given = {"0": "None", "0.001": "0.001"}.get(value, repr(value) if not value[0].isdigit() else value)  # fmt: skip
+    assert message.startswith(
+        f"Error: {option} {given} conflicts with the run ({field}={stored} in {run / 'config.json'})"
+    ), message
+    assert "start a new run with another --out to change it" in message
+    assert (run / "checkpoint.pt").read_bytes() == before
+
+
+def test_resume_names_every_conflict_and_those_of_a_config_file(
+    finished_run: Path, tmp_path: Path
+) -> None:
+    run = _copy_run(finished_run, tmp_path)
+    config = tmp_path / "other.json"
+    config.write_text(json.dumps({"weight_decay": 0.1, "epochs": 3}))
+    message = _usage_error(_train("--out", str(run), "--resume", "--config", str(config), "--seed", "9"))  # fmt: skip
+    assert f"weight_decay in {config} 0.1 conflicts with the run (weight_decay=0.05 in" in message
+    assert "--seed 9 conflicts with the run (seed=5 in" in message
+
+
+def test_config_file_sets_options_and_the_command_line_wins(shards: Path, tmp_path: Path) -> None:
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps({"batch_size": 2, "lr": 3e-4, "max_steps": 1, "seed": 7, "num_workers": 0, "val_split": None, "device": "cpu"}))  # fmt: skip
+    run = tmp_path / "r"
+    result = _train(str(shards), "--out", str(run), "--config", str(config), "--seed", "8", "--quiet", "--no-tensorboard")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    got = json.loads((run / "config.json").read_text())["train"]
+    assert (got["batch_size"], got["lr"], got["max_steps"], got["seed"]) == (2, 3e-4, 1, 8)
+    # A run's own config.json is a config file too: the same options, another RUN_DIR.
+    again = tmp_path / "again"
+    result = _train("--config", str(run / "config.json"), "--out", str(again), "--quiet", "--no-tensorboard")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert torch.equal(
+        torch.cat([t.flatten() for t in _state(again)["model"].values()]),
+        torch.cat([t.flatten() for t in _state(run)["model"].values()]),
+    )  # same options, same seed: the same weights
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ('{"lrr": 1}', "unknown option 'lrr'; did you mean 'lr'?"),
+        ('{"lr": "fast"}', "lr='fast' is not a number"),
+        ('{"device": "tpu"}', "device='tpu' is not one of 'auto', 'cpu', 'cuda', 'mps'"),
+        ('{"lr": 1e-4,}', "not valid JSON (line 1, column 13"),
+        ("[1, 2]", "a config file holds a JSON object of options"),
+    ],
+)
+def test_bad_config_file_is_a_usage_error_naming_file_and_key(
+    shards: Path, tmp_path: Path, text: str, expected: str
+) -> None:
+    config = tmp_path / "c.json"
+    config.write_text(text)
+    message = _usage_error(_train(str(shards), "--out", str(tmp_path / "r"), "--config", str(config)))  # fmt: skip
+    assert message.startswith(f"Error: Invalid value for '--config': {config}: "), message
+    assert expected in message
+    assert not (tmp_path / "r").exists()
+
+
+def _weights(run: Path) -> torch.Tensor:
+    return torch.cat([t.flatten().double() for t in _state(run)["model"].values()])
+
+
+def test_init_from_starts_a_new_run_from_the_weights(
+    shards: Path, finished_run: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / "ft"
+    # No --fusion: the checkpoint's (cls) is taken. An lr of 1e-12 leaves the weights where they
+    # started, so they must be the checkpoint's; a fresh AdamW has taken exactly one step.
+    result = _train(str(shards), "--out", str(run), "--init-from", str(finished_run), "--max-steps", "1", "--lr", "1e-12", *SMOKE)  # fmt: skip
+    assert result.exit_code == 0, result.output
+    state = _state(run)
+    assert state["step"] == 1 and state["model_config"]["fusion"] == "cls"
+    assert {s["step"].item() for s in state["optimizer"]["state"].values()} == {1.0}
+    start = _weights(finished_run)
+    assert torch.allclose(_weights(run), start, atol=1e-9, rtol=0)
+    # Without --init-from the same run starts elsewhere.
+    fresh = tmp_path / "fresh"
+    assert _train(str(shards), "--out", str(fresh), "--fusion", "cls", "--max-steps", "1", "--lr", "1e-12", *SMOKE).exit_code == 0  # fmt: skip
+    assert (_weights(fresh) - start).abs().max() > 1e-3
+
+
+def test_init_from_refuses_another_architecture(
+    shards: Path, finished_run: Path, tmp_path: Path
+) -> None:
+    result = _train(str(shards), "--out", str(tmp_path / "r"), "--init-from", str(finished_run), "--preset", "small", *SMOKE)  # fmt: skip
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert (
+        f"Error: {finished_run / 'checkpoint.pt'}: cannot start from these weights" in result.output
+    )
+    assert "encoder_dim (64 there, 256 here)" in result.output
+    assert "(it was trained with preset 'tiny')" in result.output
+    wide = tmp_path / "wide"
+    make_dataset(wide, {"train": 4, "val": 0}, width=256, camera_size=(32, 128), rows_per_shard=4)
+    result = _train(str(wide), "--out", str(tmp_path / "w"), "--init-from", str(finished_run), *SMOKE)  # fmt: skip
+    assert result.exit_code == 1 and "lidar_size ([64, 128] there, [64, 256] here)" in result.output
+    message = _usage_error(_train(str(shards), "--out", str(finished_run), "--resume", "--init-from", str(finished_run)))  # fmt: skip
+    assert (
+        message
+        == "Error: --init-from starts a new run and --resume continues one; give one of them"
+    )
+
+
+def test_train_without_out_warns_and_writes_run(shards: Path) -> None:
+    runner = CliRunner()
+    with runner.isolated_filesystem():
+        result = runner.invoke(main, ["train", str(shards), "--max-steps", "1", *SMOKE])
+        assert result.exit_code == 0, result.output
+        assert result.stderr.startswith(
+            "WARNING: no --out given, so the run is written to ./run; this default is deprecated"
+        )
+        assert Path("run/checkpoint.pt").is_file()
+
+
+def test_old_option_spelling_works_with_a_deprecation_note(shards: Path, tmp_path: Path) -> None:
+    args = [str(shards), "--out", str(tmp_path / "r"), "--max-steps", "1", "--batch-size", "2", "--device", "cpu", "--val-split", "", "--no-tensorboard", "-q"]  # fmt: skip
+    result = _train(*args, "--num-workers", "0")
+    assert result.exit_code == 0, result.output
+    assert "DEPRECATED: --num-workers still works in this release but goes in the next; use --workers" in result.stderr  # fmt: skip
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["train"]["num_workers"] == 0
+    both = _train(*args, "--overwrite", "--workers", "0", "--num-workers", "0")
+    assert _usage_error(both) == "Error: --num-workers is the old spelling of --workers; give --workers only"  # fmt: skip
+
+
+def test_merge_config_layers_and_rules() -> None:
+    from mf360.train.config import TrainConfig
+    from mf360.train.runconfig import ResumeConflictError, merge_config
+
+    stored = {"shards_dir": "a", "out_dir": "r", "seed": 1, "epochs": 2, "resume": False, "device": "cuda"}  # fmt: skip
+    merged = merge_config(TrainConfig, {"epochs": 3, "device": "cpu", "resume": True}, {"log_every": 5}, stored)  # fmt: skip
+    assert merged.values == {"shards_dir": "a", "out_dir": "r", "seed": 1, "epochs": 3, "device": "cpu", "resume": True, "log_every": 5}  # fmt: skip
+    assert [(c.key, c.stored, c.given) for c in merged.length_changes] == [("epochs", 2, 3)]
+    with pytest.raises(ResumeConflictError) as err:
+        merge_config(TrainConfig, {"seed": 2}, {"betas": [0.9, 0.99]}, {**stored, "betas": [0.9, 0.95]})  # fmt: skip
+    assert [(c.key, c.given) for c in err.value.conflicts] == [
+        ("betas", [0.9, 0.99]),
+        ("seed", 2),
+    ]  # field order
+    assert err.value.sources["betas"] == "file"
+    # Not resuming: nothing to conflict with.
+    assert merge_config(TrainConfig, {"seed": 2}, {"seed": 3}).values == {"seed": 2}

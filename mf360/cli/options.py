@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 import click
@@ -82,3 +83,142 @@ def _preset_names() -> list[str]:
 
 
 PRESET = LazyChoice(_preset_names, "model preset")
+
+
+# -- one output convention and renamed options, the old forms kept one release ------------------
+
+EXPLICIT_SOURCES = (
+    click.core.ParameterSource.COMMANDLINE,
+    click.core.ParameterSource.ENVIRONMENT,
+    click.core.ParameterSource.PROMPT,
+)
+_RENAMED_KEY = "mf360.renamed"
+
+
+def deprecation_note(old: str, new: str) -> None:
+    """One `DEPRECATED:` line on stderr: `old` still works in this release; use `new`."""
+    click.echo(
+        f"DEPRECATED: {old} still works in this release but goes in the next; use {new}", err=True
+    )
+
+
+def was_given(ctx: click.Context, name: str) -> bool:
+    """Whether parameter `name` was set by the user (command line, old spelling too), not by its default."""
+    return _explicit(ctx, name) or name in ctx.meta.get(_RENAMED_KEY, {})
+
+
+def _explicit(ctx: click.Context, name: str) -> bool:
+    return ctx.get_parameter_source(name) in EXPLICIT_SOURCES
+
+
+def out_option(
+    help_text: str, *, file_okay: bool = False, dir_okay: bool = True
+) -> Callable[..., Any]:
+    """`--out PATH`, the one way every command names what it writes (`out_dir` in the callback).
+
+    Defaults to None so a command can tell it was left out (see `resolve_out`).
+    """
+    return click.option(
+        "--out",
+        "out_dir",
+        type=click.Path(path_type=Path, file_okay=file_okay, dir_okay=dir_okay),
+        default=None,
+        help=help_text,
+    )
+
+
+def legacy_out_argument(name: str = "legacy_out") -> Callable[..., Any]:
+    """An optional positional output kept for one release (`resolve_out` reports its use)."""
+    return click.argument(
+        name, required=False, type=click.Path(path_type=Path, file_okay=False), metavar=""
+    )
+
+
+def resolve_out(command: str, out: Path | None, positional: Path | None) -> Path:
+    """The output of `command`: `--out`, or the deprecated positional form with a note on stderr.
+
+    Raises:
+        click.UsageError: both given, or neither.
+    """
+    if positional is not None:
+        if out is not None:
+            raise click.UsageError(
+                f"the output is given twice: --out {out} and the argument {positional}; give --out only"
+            )
+        deprecation_note(f"`mf360 {command}` with the output as an argument", f"--out {positional}")
+        return positional
+    if out is None:
+        raise click.UsageError("Missing option '--out'.")
+    return out
+
+
+def renamed_option(*decls: str, old: str, **kwargs: Any) -> Callable[..., Any]:
+    """`click.option(*decls, **kwargs)` plus a hidden old spelling `old` kept for one release.
+
+    The old spelling sets the same parameter (and counts as given, for `was_given`) and prints a `DEPRECATED:` note; giving both spellings is a usage error.
+    """
+    new = next(d for d in decls if d.startswith("--"))
+    dest = next((d for d in decls if not d.startswith("-")), new[2:].replace("-", "_"))
+    user_callback = kwargs.pop("callback", None)
+
+    def take_old(ctx: click.Context, param: click.Parameter, value: Any) -> Any:
+        renamed = ctx.meta.get(_RENAMED_KEY, {})
+        if dest in renamed:
+            if _explicit(ctx, dest):
+                raise click.UsageError(f"{old} is the old spelling of {new}; give {new} only")
+            value = renamed[dest]
+        return user_callback(ctx, param, value) if user_callback else value
+
+    def note_old(ctx: click.Context, param: click.Parameter, value: Any) -> None:
+        if value is None:
+            return
+        if dest in ctx.params and _explicit(ctx, dest):
+            raise click.UsageError(f"{old} is the old spelling of {new}; give {new} only")
+        deprecation_note(old, new)
+        ctx.meta.setdefault(_RENAMED_KEY, {})[dest] = value
+
+    value_type = kwargs.get("type")
+    if value_type is None and kwargs.get("default") is not None:
+        value_type = type(kwargs["default"])
+
+    def decorate(func: Callable[..., Any]) -> Callable[..., Any]:
+        func = click.option(
+            old,
+            f"_old_{dest}",
+            type=value_type,
+            default=None,
+            hidden=True,
+            expose_value=False,
+            callback=note_old,
+        )(func)
+        return click.option(*decls, callback=take_old, **kwargs)(func)
+
+    return decorate
+
+
+def quiet_option() -> Callable[..., Any]:
+    """`--quiet/-q`: no progress bars or per-step lines; warnings, errors and the result still print."""
+    return click.option(
+        "--quiet",
+        "-q",
+        is_flag=True,
+        help="No progress bars or per-step lines (warnings, errors and the final summary still print).",
+    )
+
+
+def threads_option() -> Callable[..., Any]:
+    """`--threads N`: torch CPU threads (default: torch's choice); set with `apply_threads`."""
+    return click.option(
+        "--threads",
+        type=click.IntRange(min=1),
+        default=None,
+        help="torch CPU threads (default: torch's choice).",
+    )
+
+
+def apply_threads(threads: int | None) -> None:
+    """`torch.set_num_threads(threads)` when given."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)

@@ -8,38 +8,62 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import PRESET, device_option
+from mf360.cli.options import (
+    PRESET,
+    apply_threads,
+    device_option,
+    quiet_option,
+    renamed_option,
+    threads_option,
+    was_given,
+)
+
+TENSORBOARD_ABSENT = (
+    "note: tensorboard is not installed, so no RUN_DIR/tensorboard logs are written "
+    "(pip install tensorboard, or pass --no-tensorboard to silence this note)"
+)
 
 
 class _ProgressHooks:
-    """tqdm progress bar and, when tensorboard is installed, TensorBoard scalars (rank 0 only)."""
+    """tqdm progress bar, per-epoch lines and, when tensorboard is installed, TensorBoard scalars.
 
-    def __init__(self, out_dir: Path, tensorboard: bool) -> None:
+    Rank 0 only. `quiet` drops the banner, the bar and the epoch lines. A resumed run with no step
+    left sets `nothing_left` (total_steps, start_step) and shows no bar.
+    """
+
+    def __init__(self, out_dir: Path, tensorboard: bool, quiet: bool = False) -> None:
         self.out_dir = out_dir
+        self.quiet = quiet
         self.bar: Any = None
         self.writer: Any = None
+        self.nothing_left: tuple[int, int] | None = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
-                self.writer = None
+                click.echo(TENSORBOARD_ABSENT, err=True)
             else:
                 self.writer = SummaryWriter(str(out_dir / "tensorboard"))
 
     def on_start(self, info: dict[str, Any]) -> None:
         from tqdm import tqdm
 
-        click.echo(
-            f"training {info['parameters'] / 1e6:.2f} M parameters on {info['device']} x {info['world_size']}, "
-            f"{info['total_steps']} steps ({', '.join(map(str, sorted(set(info['steps_per_epoch']))))} per epoch)"
-            + (f", resuming at step {info['start_step']}" if info["start_step"] else "")
-        )
+        if info["start_step"] >= info["total_steps"]:
+            self.nothing_left = (info["total_steps"], info["start_step"])
+            return
+        if not self.quiet:
+            click.echo(
+                f"training {info['parameters'] / 1e6:.2f} M parameters on {info['device']} x {info['world_size']}, "
+                f"{info['total_steps']} steps ({', '.join(map(str, sorted(set(info['steps_per_epoch']))))} per epoch)"
+                + (f", resuming at step {info['start_step']}" if info["start_step"] else "")
+            )
         self.bar = tqdm(
             total=info["total_steps"],
             initial=info["start_step"],
             unit="step",
             desc="train",
             dynamic_ncols=True,
+            disable=self.quiet,
         )
 
     def on_batch(self, step: int, batch: dict[str, Any]) -> None:
@@ -66,7 +90,8 @@ class _ProgressHooks:
             for k in ("epoch", "step", "train_loss", "val_loss", "ssim_full_input", "ssim_no_cam")
             if k in row
         ]
-        self.bar.write("  ".join(parts))
+        if not self.quiet:
+            self.bar.write("  ".join(parts))
         if self.writer is not None:
             for key, value in row.items():
                 if key not in ("epoch", "step") and isinstance(value, (int, float)):
@@ -111,15 +136,92 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
         raise click.BadParameter(str(err), param_hint=f"'{option}'") from None
 
 
+# Command-line parameter -> TrainConfig field, where the names differ.
+_FIELD_OF = {"compile_": "compile"}
+# Parameters that are no TrainConfig field: how this process runs, not what the run is.
+_CLI_ONLY = ("threads", "tensorboard", "quiet", "config_file")
+DEFAULT_RUN_DIR = Path("run")
+
+
+def _field_value(name: str, value: Any) -> Any:
+    """A command-line value in TrainConfig terms (0 clips nothing, '' validates nothing)."""
+    if name == "grad_clip":
+        return value if value > 0 else None
+    if name == "val_split":
+        return value or None
+    if name == "max_steps":
+        return value or None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _shown(value: Any) -> str:
+    return "none (no limit)" if value is None else str(value)
+
+
+def _option_names(command: click.Command) -> dict[str, str]:
+    """TrainConfig field -> the option that sets it (`--workers`, `SHARDS_DIR`, ...)."""
+    names = {}
+    for param in command.params:
+        if param.name is None or param.name.startswith("_old_"):
+            continue
+        label = param.opts[0] if isinstance(param, click.Option) else param.human_readable_name
+        names[_FIELD_OF.get(param.name, param.name)] = label
+    return names
+
+
+def _conflict_message(err: Any, options: dict[str, str], config_file: Path | None) -> str:
+    parts = []
+    for c in err.conflicts:
+        where = (
+            options.get(c.key, c.key)
+            if err.sources.get(c.key) == "option"
+            else f"{c.key} in {config_file}"
+        )
+        parts.append(
+            f"{where} {c.given!r} conflicts with the run ({c.key}={c.stored!r} in {err.run_config})"
+        )
+    return (
+        "; ".join(parts)
+        + ". A resumed run keeps what fixes what it computes (model, data stream, optimiser, schedule); "
+        "start a new run with another --out to change it"
+    )
+
+
 @click.command(context_settings={"show_default": True})
-@click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
+@click.argument(
+    "shards_dir",
+    required=False,
+    type=click.Path(path_type=Path, file_okay=False, exists=True),
+)
 @click.option(
     "--out",
     "out_dir",
     type=click.Path(path_type=Path, file_okay=False),
-    default=Path("run"),
-    help="RUN_DIR for checkpoint.pt, metrics.csv, config.json.",
+    default=None,
+    show_default=False,
+    help="RUN_DIR for checkpoint.pt, metrics.csv, config.json. Leaving it out writes ./run with a warning (deprecated).",
 )
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path, dir_okay=False, exists=True),
+    default=None,
+    help='JSON of options (a run\'s config.json, or {"lr": 2e-4, ...} in TrainConfig names); options given here win.',
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue RUN_DIR/checkpoint.pt exactly, with the options of RUN_DIR/config.json (SHARDS_DIR too).",
+)
+@click.option(
+    "--init-from",
+    type=click.Path(path_type=Path, exists=True),
+    default=None,
+    help="Start a new run from this checkpoint's (or RUN_DIR's) model weights; fresh optimiser and schedule; --preset/--fusion default to its.",
+)
+@click.option("--overwrite", is_flag=True, help="Start afresh even if RUN_DIR holds a checkpoint.")
 @click.option("--preset", type=PRESET, default="tiny", help="Model size (mf360.model.PRESETS).")
 @click.option(
     "--fusion",
@@ -142,7 +244,7 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
     "--max-steps",
     type=int,
     default=None,
-    help="Stop after this many steps in total (smoke runs); the cosine then anneals over them.",
+    help="Stop after this many steps in total (smoke runs); the cosine then anneals over them. 0: no limit (lifts a resumed run's).",
 )
 @click.option("--batch-size", default=8, help="Samples per step per process.")
 @click.option("--lr", default=1e-4, help="Peak learning rate (AdamW).")
@@ -156,7 +258,14 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
 @device_option()
 @click.option("--amp/--no-amp", default=True, help="bf16 autocast on CUDA.")
 @click.option("--compile", "compile_", is_flag=True, help="torch.compile the model.")
-@click.option("--num-workers", default=1, help="DataLoader worker processes per GPU/process.")
+@renamed_option(
+    "--workers",
+    "num_workers",
+    old="--num-workers",
+    type=click.IntRange(min=0),
+    default=1,
+    help="DataLoader worker processes per GPU/process (0: load in the training process).",
+)
 @click.option(
     "--shuffle-buffer",
     default=64,
@@ -181,54 +290,149 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
     default=None,
     help="Also checkpoint every N steps (always at epoch ends).",
 )
-@click.option("--resume", is_flag=True, help="Continue RUN_DIR/checkpoint.pt exactly.")
-@click.option("--overwrite", is_flag=True, help="Start afresh even if RUN_DIR holds a checkpoint.")
 @click.option(
     "--allow-incomplete", is_flag=True, help="Train on the shards of an interrupted conversion."
 )
 @click.option("--log-every", default=10, help="Steps between progress updates.")
-@click.option(
-    "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)."
-)
+@threads_option()
 @click.option(
     "--tensorboard/--no-tensorboard",
     default=True,
-    help="Write RUN_DIR/tensorboard when tensorboard is installed.",
+    help="Write RUN_DIR/tensorboard (a note on stderr when tensorboard is not installed).",
 )
+@quiet_option()
 def command(
-    shards_dir: Path,
-    out_dir: Path,
-    compile_: bool,
-    grad_clip: float,
-    val_split: str,
-    threads: int | None,
-    tensorboard: bool,
-    **options: Any,
+    threads: int | None, tensorboard: bool, quiet: bool, config_file: Path | None, **params: Any
 ) -> None:
     """Train MaskedFusion360 on the shards in SHARDS_DIR.
 
     One process trains on one device; several GPUs or nodes run the same command under torchrun,
     which gives DistributedDataParallel (NCCL on GPU, gloo on CPU) with only rank 0 writing.
 
+    Options come from, later ones winning: the defaults, the run being resumed (--resume reads
+    RUN_DIR/config.json, SHARDS_DIR included), --config FILE, the command line. A resumed run
+    refuses an option that would change what it computes; --epochs and --max-steps may change
+    (the cosine is re-planned) and so may where and how it runs (docs/cli.md).
+
     \b
     Examples:
       mf360 train shards/ --out run/ --epochs 57
       mf360 train shards/ --out smoke/ --max-steps 20 --device cpu
-      mf360 train shards/ --out run/ --resume
+      mf360 train --out run/ --resume
+      mf360 train --out run/ --resume --epochs 80        # a finished run, trained on
+      mf360 train shards/ --out run2/ --config run/config.json --lr 2e-4
+      mf360 train shards/ --out ft/ --init-from run/ --epochs 5
       torchrun --nproc-per-node 4 -m mf360 train shards/ --out run/ --batch-size 32
     """
-    import torch
-
     from mf360.shards.dataset import DataError
     from mf360.shards.manifest import ManifestError
     from mf360.train.checkpoint import CheckpointError
     from mf360.train.config import TrainConfig
     from mf360.train.distributed import DistContext
     from mf360.train.loop import TrainError, TrainHooks, train
+    from mf360.train.runconfig import (
+        TRAIN_RESUME_RULES,
+        ResumeConflictError,
+        RunConfigError,
+        init_options,
+        merge_config,
+        read_config_file,
+        run_config_path,
+    )
 
-    if threads:
-        torch.set_num_threads(threads)
-    manifest = warn_if_incomplete(shards_dir, options["allow_incomplete"])
+    click_ctx = click.get_current_context()
+    options = _option_names(click_ctx.command)
+    given = {
+        _FIELD_OF.get(name, name): _field_value(name, value)
+        for name, value in params.items()
+        if was_given(click_ctx, name)
+    }
+    for key in ("shards_dir", "init_from"):
+        if key in given:  # stored absolute, so the run's config.json works from anywhere
+            given[key] = str(Path(given[key]).absolute())
+    try:
+        file_values = (
+            read_config_file(config_file, TrainConfig, drop_actions=TRAIN_RESUME_RULES.actions)
+            if config_file
+            else None
+        )
+    except RunConfigError as err:
+        raise click.BadParameter(str(err), param_hint="'--config'") from None
+    out_text = given.get("out_dir") or (file_values or {}).get("out_dir")
+    if out_text is None:
+        click.echo(
+            f"WARNING: no --out given, so the run is written to ./{DEFAULT_RUN_DIR}; this default is "
+            "deprecated and goes in the next release: pass --out RUN_DIR",
+            err=True,
+        )
+        out_text = str(DEFAULT_RUN_DIR)
+    out_dir = Path(out_text)
+    given["out_dir"] = out_text
+
+    stored = None
+    resume = bool(params["resume"])
+    if resume:
+        if given.get("init_from"):
+            raise click.UsageError(
+                "--init-from starts a new run and --resume continues one; give one of them"
+            )
+        stored_path = run_config_path(out_dir)
+        if stored_path.is_file():
+            try:
+                stored = read_config_file(stored_path, TrainConfig)
+            except RunConfigError as err:
+                raise click.ClickException(str(err)) from None
+        elif (out_dir / "checkpoint.pt").is_file():
+            click.echo(
+                f"WARNING: {stored_path} is missing, so the run's options are not read back: "
+                "give them again (the checkpoint still refuses a different run)",
+                err=True,
+            )
+    try:
+        merged = merge_config(
+            TrainConfig,
+            given,
+            file_values,
+            stored,
+            TRAIN_RESUME_RULES,
+            run_config=run_config_path(out_dir),
+        )
+    except ResumeConflictError as err:
+        raise click.UsageError(_conflict_message(err, options, config_file)) from None
+    except RunConfigError as err:
+        raise click.UsageError(str(err)) from None
+    values = merged.values
+    for change in merged.length_changes:
+        click.echo(
+            f"note: resuming with {options.get(change.key, change.key)} {_shown(change.given)} "
+            f"instead of {_shown(change.stored)}: the cosine learning-rate schedule is re-planned over the new length "
+            "from the step the checkpoint reached",
+            err=True,
+        )
+
+    shards_text = values.get("shards_dir")
+    if shards_text is None:
+        raise click.UsageError(
+            "Missing argument 'SHARDS_DIR' (or a --config FILE / --resume run that names it)."
+        )
+    shards_dir = Path(shards_text)
+    if not shards_dir.is_dir():
+        origin = run_config_path(out_dir) if merged.sources["shards_dir"] == "run" else config_file
+        raise click.BadParameter(
+            f"Directory {str(shards_dir)!r} (named by {origin}) does not exist; give SHARDS_DIR",
+            param_hint="'SHARDS_DIR'",
+        )
+    if values.get("init_from") and not resume:
+        try:
+            inherited = init_options(values["init_from"])
+        except CheckpointError as err:
+            raise click.ClickException(str(err)) from None
+        for key, value in inherited.items():
+            values.setdefault(key, value)
+
+    apply_threads(threads)
+    manifest = warn_if_incomplete(shards_dir, bool(values.get("allow_incomplete")))
+    val_split = values.get("val_split", "val")
     if val_split and split_frames(shards_dir, manifest, val_split, "--val-split") == 0:
         click.echo(
             f"WARNING: {shards_dir}: split {val_split!r} has no frames, so this run is not "
@@ -237,17 +441,11 @@ def command(
         )
     try:
         ctx = DistContext.from_env(os.environ)
-        config = TrainConfig(
-            shards_dir=str(shards_dir),
-            out_dir=str(out_dir),
-            compile=compile_,
-            grad_clip=grad_clip if grad_clip > 0 else None,
-            val_split=val_split or None,
-            **options,
-        )
-    except ValueError as err:
-        raise click.UsageError(str(err)) from None
-    hooks: Any = _ProgressHooks(out_dir, tensorboard) if ctx.is_main else TrainHooks()
+        config = TrainConfig(**values)
+    except (TypeError, ValueError) as err:
+        origin = f" (options from {config_file} and the command line)" if config_file else ""
+        raise click.UsageError(f"{err}{origin}") from None
+    hooks: Any = _ProgressHooks(out_dir, tensorboard, quiet) if ctx.is_main else TrainHooks()
     try:
         result = train(config, ctx, hooks)
     except (TrainError, CheckpointError, ManifestError, DataError) as err:
@@ -257,8 +455,18 @@ def command(
     finally:
         if isinstance(hooks, _ProgressHooks):
             hooks.close()
-    if ctx.is_main:
+    if not ctx.is_main:
+        return
+    if hooks.nothing_left is not None:
+        total, start = hooks.nothing_left
         click.echo(
-            f"step {result.step}: {result.samples_per_s:.1f} samples/s, {100 * result.data_wait_frac:.1f} % waiting for data"
+            f"nothing to do: {result.checkpoint} is at step {start} of the {total} this run plans "
+            f"(--epochs {config.epochs}"
+            + (f", --max-steps {config.max_steps}" if config.max_steps is not None else "")
+            + "); pass a larger --epochs or --max-steps to train on"
         )
-        click.echo(f"wrote {result.checkpoint} and {out_dir / 'metrics.csv'}")
+        return
+    click.echo(
+        f"step {result.step}: {result.samples_per_s:.1f} samples/s, {100 * result.data_wait_frac:.1f} % waiting for data"
+    )
+    click.echo(f"wrote {result.checkpoint} and {out_dir / 'metrics.csv'}")

@@ -12,9 +12,20 @@ DeviceKind = Literal["auto", "cpu", "cuda", "mps"]
 # would not continue the interrupted run exactly.
 STREAM_KEYS = ("seed", "batch_size", "shuffle_buffer", "num_workers", "train_split", "mask_ratio")
 # The optimiser and scheduler states come back from the checkpoint, so a resumed run must not
-# change what they were built from (the lr would jump along the cosine).
-SCHEDULE_KEYS = ("epochs", "max_steps", "lr", "min_lr", "weight_decay", "warmup_steps")
+# change what they were built from, nor how each step's update is computed.
+SCHEDULE_KEYS = (
+    "lr",
+    "min_lr",
+    "weight_decay",
+    "warmup_steps",
+    "grad_clip",
+    "amp",
+    "deterministic",
+)
 RESUME_KEYS = STREAM_KEYS + SCHEDULE_KEYS
+# How long the run goes: a resumed run may change these (extend a finished run, stop earlier);
+# the cosine is then re-planned over the new total from the step reached (docs/cli.md).
+LENGTH_KEYS = ("epochs", "max_steps")
 
 
 @dataclass(frozen=True)
@@ -52,6 +63,8 @@ class TrainConfig:
         allow_incomplete: train on the shards of an interrupted conversion.
         log_every: steps between progress reports (loss and samples/s).
         deterministic: `torch.use_deterministic_algorithms` on CPU.
+        init_from: start a new run from this checkpoint's model weights (a file or a RUN_DIR;
+            fresh optimiser and schedule; the architecture must match). Ignored on resume.
     """
 
     shards_dir: str
@@ -86,6 +99,7 @@ class TrainConfig:
     allow_incomplete: bool = False
     log_every: int = 10
     deterministic: bool = True
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))

@@ -221,6 +221,10 @@ class _Run:
             **cfg.model_overrides(),
         )
         self.model = MaskedFusion360(self.model_config).to(self.device)
+        if cfg.init_from and state is None:
+            from mf360.train.runconfig import load_init_weights
+
+            load_init_weights(self.model, cfg.init_from, self.model_config.to_dict())
 
         self.train_ds = ShardDataset(
             cfg.shards_dir,
