@@ -459,3 +459,165 @@ def test_merge_config_layers_and_rules() -> None:
     assert err.value.sources["betas"] == "file"
     # Not resuming: nothing to conflict with.
     assert merge_config(TrainConfig, {"seed": 2}, {"seed": 3}).values == {"seed": 2}
+
+
+# -- one output convention, consistent names, --quiet, inspect --json -------------------------
+
+WRITERS = ["synth", "project", "convert", "merge", "train", "evaluate", "visualize", "export-points", "demo"]  # fmt: skip
+
+
+def _params(name: str) -> dict[str, click.Parameter]:
+    command = main.get_command(None, name)  # type: ignore[arg-type]
+    return {p.opts[0] if isinstance(p, click.Option) else p.name: p for p in command.params}
+
+
+def test_every_command_that_writes_names_its_output_with_out() -> None:
+    assert set(WRITERS) | {"inspect"} == set(COMMANDS)
+    for name in WRITERS:
+        params = _params(name)
+        assert "--out" in params, name
+        assert not any(p.name in ("out_dir", "root") for p in params.values() if isinstance(p, click.Argument) and name != "convert"), name  # fmt: skip
+
+
+def test_model_commands_take_threads_and_long_ones_quiet() -> None:
+    for name in _commands_with_device():
+        assert "--threads" in _params(name), name
+    for name in ("synth", "convert", "train", "evaluate", "demo"):
+        assert "--quiet" in _params(name), name
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def test_old_positional_outputs_work_with_a_deprecation_note(
+    synth_world: Path, tmp_path: Path
+) -> None:
+    runner = CliRunner()
+    world = ["--frames", "1", "--image-size", "64", "--workers", "1", "--quiet"]
+    new = runner.invoke(main, ["synth", "--out", str(tmp_path / "w-new"), "--num-sequences", "1", *world])  # fmt: skip
+    assert new.exit_code == 0 and new.stderr == "", new.output
+    old = runner.invoke(main, ["synth", str(tmp_path / "w-old"), "--sequences", "1", *world])
+    assert old.exit_code == 0, old.output
+    assert old.stderr.splitlines() == [
+        "DEPRECATED: --sequences still works in this release but goes in the next; use --num-sequences",
+        f"DEPRECATED: `mf360 synth` with the output as an argument still works in this release but goes in the next; use --out {tmp_path / 'w-old'}",
+    ]  # fmt: skip
+    assert _files(tmp_path / "w-old") == _files(tmp_path / "w-new")  # the same world, byte for byte
+
+    convert = ["--width", "128", "--workers", "1", "--quiet"]
+    for part, seq in (("a", "0"), ("b", "8")):
+        done = runner.invoke(main, ["convert", str(synth_world), "--out", str(tmp_path / part), "--sequences", seq, *convert])  # fmt: skip
+        assert done.exit_code == 0 and done.stderr == "", done.output
+    old = runner.invoke(main, ["convert", str(synth_world), str(tmp_path / "a-old"), "--sequences", "0", *convert])  # fmt: skip
+    assert old.exit_code == 0, old.output
+    assert old.stderr == (
+        f"DEPRECATED: `mf360 convert` with the output as an argument still works in this release "
+        f"but goes in the next; use --out {tmp_path / 'a-old'}\n"
+    )
+    assert (tmp_path / "a-old" / "manifest.json").is_file()
+    parts = [str(tmp_path / "a"), str(tmp_path / "b")]
+    new = runner.invoke(main, ["merge", *parts, "--out", str(tmp_path / "m-new")])
+    assert new.exit_code == 0 and new.stderr == "", new.output
+    old = runner.invoke(main, ["merge", str(tmp_path / "m-old"), *parts])
+    assert old.exit_code == 0, old.output
+    assert old.stderr.startswith("DEPRECATED: `mf360 merge OUT_DIR PART...` still works")
+    shards = lambda root: {k: v for k, v in _files(root).items() if k.endswith(".parquet")}  # noqa: E731
+    assert shards(tmp_path / "m-old") == shards(tmp_path / "m-new") and shards(tmp_path / "m-new")
+    # Both forms at once, or no output at all, are usage errors.
+    both = runner.invoke(main, ["convert", str(synth_world), str(tmp_path / "x"), "--out", str(tmp_path / "y")])  # fmt: skip
+    assert _usage_error(both) == (
+        f"Error: the output is given twice: --out {tmp_path / 'y'} and the argument {tmp_path / 'x'}; give --out only"
+    )  # fmt: skip
+    assert _usage_error(runner.invoke(main, ["convert", str(synth_world)])) == "Error: Missing option '--out'."  # fmt: skip
+    assert _usage_error(runner.invoke(main, ["merge", parts[0]])) == "Error: Missing option '--out'."  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["train", "{missing}", "--out", "{tmp}/r"],
+        ["convert", "{missing}", "--out", "{tmp}/o"],
+        ["inspect", "{missing}"],
+        ["merge", "{missing}", "{shards}", "--out", "{tmp}/o"],
+        ["merge", "{tmp}/o", "{missing}"],
+        ["evaluate", "{missing}", "{shards}"],
+        ["evaluate", "{tmp}/c.pt", "{missing}"],
+        ["visualize", "{missing}", "--out", "{tmp}/o"],
+        ["export-points", "{missing}", "--out", "{tmp}/f.ply"],
+        ["project", "{missing}", "--out", "{tmp}/o"],
+        ["train", "{shards}", "--out", "{tmp}/r", "--config", "{missing}"],
+        ["train", "{shards}", "--out", "{tmp}/r", "--init-from", "{missing}"],
+    ],
+)
+def test_a_missing_input_is_a_usage_error_in_every_command(
+    shards: Path, tmp_path: Path, command: list[str]
+) -> None:
+    (tmp_path / "c.pt").write_bytes(b"")
+    missing = tmp_path / "absent"
+    args = [a.format(missing=missing, shards=shards, tmp=tmp_path) for a in command]
+    message = _usage_error(CliRunner().invoke(main, args))
+    assert str(missing) in message and ("not found" in message or "does not exist" in message)
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
+
+
+def test_quiet_train_prints_only_the_result(shards: Path, tmp_path: Path) -> None:
+    args = [str(shards), "--out", str(tmp_path / "r"), "--max-steps", "1", "--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "--no-tensorboard"]  # fmt: skip
+    loud = _train(*args)
+    assert loud.exit_code == 0 and "training " in loud.stdout and "train: " in loud.stderr
+    quiet = _train(*args, "--overwrite", "--quiet")
+    assert quiet.exit_code == 0 and quiet.stderr == "", quiet.output
+    lines = quiet.stdout.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("step 1: ") and lines[1].startswith("wrote ")
+
+
+def test_absent_tensorboard_is_said_not_silent(
+    shards: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails: as if absent
+    from mf360.cli.train import TENSORBOARD_ABSENT
+
+    args = [str(shards), "--out", str(tmp_path / "r"), "--max-steps", "1", "--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "-q"]  # fmt: skip
+    result = _train(*args)
+    assert result.exit_code == 0 and result.stderr == TENSORBOARD_ABSENT + "\n", result.output
+    assert (
+        "pip install tensorboard" in TENSORBOARD_ABSENT and "--no-tensorboard" in TENSORBOARD_ABSENT
+    )
+    assert not (tmp_path / "r" / "tensorboard").exists()
+    assert _train(*args, "--overwrite", "--no-tensorboard").stderr == ""
+
+
+def test_inspect_json_matches_the_files(shards: Path) -> None:
+    import pyarrow.parquet as pq
+
+    result = CliRunner().invoke(main, ["inspect", str(shards), "--json", "--verify"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["verified"] == {"shards": 1, "damaged": []}
+    assert summary["complete"] is True and summary["skipped"] == {"count": 0, "reasons": []}
+    for split in ("train", "val"):
+        files = sorted((shards / split).glob("*.parquet"))
+        got = summary["splits"][split]
+        assert got["frames"] == sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+        assert got["shards"] == len(files)
+        assert got["row_groups"] == sum(pq.ParquetFile(f).metadata.num_row_groups for f in files)
+        assert got["bytes"] == sum(f.stat().st_size for f in files)
+    assert summary["tensors"]["range_m"]["shape"] == [64, 128]
+    assert summary["options"]["width"] == 128
+
+
+def test_inspect_json_reports_damage_and_exits_1(shards: Path, tmp_path: Path) -> None:
+    import shutil
+
+    copy = Path(shutil.copytree(shards, tmp_path / "s"))
+    shard = next((copy / "train").glob("*.parquet"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    result = CliRunner().invoke(main, ["inspect", str(copy), "--json", "--verify"])
+    assert result.exit_code == 1
+    summary = json.loads(result.stdout)
+    assert (
+        len(summary["verified"]["damaged"]) == 1 and shard.name in summary["verified"]["damaged"][0]
+    )
+    assert result.stderr.splitlines()[-1] == "Error: 1 of 1 shard(s) differ from the manifest"

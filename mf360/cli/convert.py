@@ -1,4 +1,4 @@
-"""`mf360 convert KITTI360_ROOT OUT_DIR`."""
+"""`mf360 convert KITTI360_ROOT --out OUT_DIR`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,13 @@ from pathlib import Path
 import click
 
 from mf360.cameras.registry import DEFAULT_CAMERAS
+from mf360.cli.options import (
+    ExistingPath,
+    legacy_out_argument,
+    out_option,
+    quiet_option,
+    resolve_out,
+)
 
 
 def _csv(value: str | None) -> tuple[str, ...]:
@@ -34,8 +41,9 @@ _OPTION_NAMES = {
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("root", type=click.Path(path_type=Path, file_okay=False))
-@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.argument("root", type=ExistingPath(file_okay=False))
+@legacy_out_argument()
+@out_option("OUT_DIR for the shards and manifest.json.")
 @click.option("--height", type=click.IntRange(min=1), default=64, help="Panorama rows.")
 @click.option("--width", type=click.IntRange(min=1), default=1024, help="Panorama columns.")
 @click.option("--fov-up-deg", default=3.0, help="Elevation of the panorama's top edge.")
@@ -147,9 +155,12 @@ _OPTION_NAMES = {
 @click.option(
     "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."
 )
+@quiet_option()
 def command(
     root: Path,
-    out_dir: Path,
+    legacy_out: Path | None,
+    out_dir: Path | None,
+    quiet: bool,
     train_seqs: str | None,
     val_seqs: str | None,
     test_seqs: str | None,
@@ -164,10 +175,10 @@ def command(
 
     \b
     Examples:
-      mf360 convert /data/KITTI-360 shards/
-      mf360 convert world/ shards/ --camera-mode panorama --camera-scale 2 --workers 8
-      mf360 convert /data/KITTI-360 part0/ --sequences 0,2    # one partition of a big job
-      mf360 convert /data/KITTI-360 shards/ --cameras image_00 --camera-mode panorama
+      mf360 convert /data/KITTI-360 --out shards/
+      mf360 convert world/ --out shards/ --camera-mode panorama --camera-scale 2 --workers 8
+      mf360 convert /data/KITTI-360 --out part0/ --sequences 0,2    # one partition of a big job
+      mf360 convert /data/KITTI-360 --out shards/ --cameras image_00 --camera-mode panorama
     """
     from tqdm import tqdm
 
@@ -181,6 +192,7 @@ def command(
         run_conversion,
     )
 
+    out_dir = resolve_out("convert", out_dir, legacy_out)
     try:
         cameras = parse_camera_list(camera_list)
     except ValueError as err:
@@ -212,9 +224,11 @@ def command(
     bars: list[tqdm] = []
 
     def on_plan(todo: int, done: int) -> None:
-        if done:
+        if done and not quiet:
             click.echo(f"resuming: {done} frames are already in finished shards", err=True)
-        bars.append(tqdm(total=todo, unit="frame", desc="convert", dynamic_ncols=True))
+        bars.append(
+            tqdm(total=todo, unit="frame", desc="convert", dynamic_ncols=True, disable=quiet)
+        )
 
     try:
         result = run_conversion(config, on_frame=lambda: bars[0].update(1), on_plan=on_plan)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.options import quiet_option, threads_option
+
 
 @dataclass(frozen=True)
 class DemoPlan:
@@ -53,10 +55,10 @@ class DemoPlan:
     chamfer: bool = True
 
     def synth_args(self, world: Path, workers: int) -> list[str]:
-        return ["synth", str(world), "--sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
+        return ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
 
     def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
-        return ["convert", str(world), str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
+        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
 
     def train_args(self, shards: Path, run: Path, fusion: str) -> list[str]:
         return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--overwrite", "--device", "cpu", *self.train_extra]  # fmt: skip
@@ -126,7 +128,11 @@ def _run(stage: str, args: list[str]) -> float:
     show_default="all cores",
     help="Processes for synth and convert.",
 )
-def command(out_dir: Path | None, quick: bool, workers: int) -> None:
+@threads_option()
+@quiet_option()
+def command(
+    out_dir: Path | None, quick: bool, workers: int, threads: int | None, quiet: bool
+) -> None:
     """Synthesise a world, convert it, train a fusion and a LiDAR-only model, evaluate, draw.
 
     Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
@@ -135,7 +141,7 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     \b
     Examples:
       mf360 demo
-      mf360 demo --quick --out /tmp/demo
+      mf360 demo --quick --out /tmp/demo --quiet
     """
     plan = QUICK if quick else FULL
     out_dir = out_dir or Path("demo-quick" if quick else "demo")
@@ -147,18 +153,21 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
         out_dir / "png",
     )
     times: dict[str, float] = {}
+    # Passed on to every stage that has them.
+    thread_args = ["--threads", str(threads)] if threads else []
+    quiet_args = ["--quiet"] if quiet else []
     synth_args = plan.synth_args(world, workers)
     if (world / "synthetic.json").exists():
         synth_args.append("--resume")
     n = STAGES
-    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", synth_args)
-    times["convert"] = _run(f"2/{n} convert to Parquet shards", plan.convert_args(world, shards, workers))  # fmt: skip
-    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", plan.train_args(shards, run, plan.fusion))  # fmt: skip
-    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", plan.train_args(shards, lidar_run, "none"))  # fmt: skip
-    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", plan.evaluate_args(run, lidar_run, shards))  # fmt: skip
+    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", [*synth_args, *quiet_args])
+    times["convert"] = _run(f"2/{n} convert to Parquet shards", [*plan.convert_args(world, shards, workers), *quiet_args])  # fmt: skip
+    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", [*plan.train_args(shards, run, plan.fusion), *thread_args, *quiet_args])  # fmt: skip
+    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", [*plan.train_args(shards, lidar_run, "none"), *thread_args, *quiet_args])  # fmt: skip
+    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", [*plan.evaluate_args(run, lidar_run, shards), *thread_args, *quiet_args])  # fmt: skip
     checkpoint = run / "checkpoint.pt"
     start = time.perf_counter()
-    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
+    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint), *thread_args])  # fmt: skip
     _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
     times["visualize"] = time.perf_counter() - start
 

@@ -14,7 +14,13 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import device_option
+from mf360.cli.options import (
+    ExistingPath,
+    apply_threads,
+    device_option,
+    quiet_option,
+    threads_option,
+)
 
 TABLE_METRICS = (
     ("ms_ssim_masked", "MS-SSIM over masked valid pixels (higher is better)"),
@@ -98,8 +104,8 @@ def report_text(report: Any) -> str:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("checkpoint", type=click.Path(path_type=Path, exists=True))
-@click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
+@click.argument("checkpoint", type=ExistingPath())
+@click.argument("shards_dir", type=ExistingPath(file_okay=False))
 @click.option(
     "--split",
     "splits",
@@ -122,7 +128,7 @@ def report_text(report: Any) -> str:
 @click.option(
     "--lidar-only",
     "lidar_only",
-    type=click.Path(path_type=Path, exists=True),
+    type=ExistingPath(),
     default=None,
     help="A LiDAR-only checkpoint (fusion none, same data) to score as input lidar_only.",
 )
@@ -145,10 +151,11 @@ def report_text(report: Any) -> str:
     help="Score only the panorama columns the cameras see (a forward camera's sector, from the "
     "manifest); the authors' patch-matrix MS-SSIM stays on whole patches.",
 )
-@click.option("--threads", type=int, default=None, help="torch CPU threads.")
+@threads_option()
 @click.option(
     "--allow-incomplete", is_flag=True, help="Score the shards of an interrupted conversion."
 )
+@quiet_option()
 def command(
     checkpoint: Path,
     shards_dir: Path,
@@ -163,6 +170,7 @@ def command(
     camera_columns_only: bool,
     threads: int | None,
     allow_incomplete: bool,
+    quiet: bool,
 ) -> None:
     """Score a trained checkpoint (a file or a RUN_DIR) on SHARDS_DIR beside controls and baselines.
 
@@ -180,7 +188,6 @@ def command(
       mf360 evaluate run/ shards/ --lidar-only run-lidar/ --mask-seeds 0,1,2,3,4
       mf360 evaluate run/checkpoint.pt shards/ --split test --max-frames 500
     """
-    import torch
     from tqdm import tqdm
 
     from mf360._io import atomic_path, write_text_atomic
@@ -198,8 +205,7 @@ def command(
         ) from None
     if not seeds:
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
-    if threads:
-        torch.set_num_threads(threads)
+    apply_threads(threads)
     from mf360.cli.train import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)
@@ -207,7 +213,7 @@ def command(
         split_frames(shards_dir, manifest, split, "--split")
     path = resolve_checkpoint(checkpoint)
     out_dir = path.parent if out_dir is None else out_dir
-    bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True)
+    bar = tqdm(unit="frame", desc="evaluate", dynamic_ncols=True, disable=quiet)
 
     def on_batch(split: str, frames: int) -> None:
         bar.set_description(f"evaluate {split}")

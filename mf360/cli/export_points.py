@@ -9,7 +9,7 @@ import click
 import numpy as np
 
 from mf360._io import atomic_path
-from mf360.cli.options import device_option
+from mf360.cli.options import apply_threads, device_option, threads_option
 
 if TYPE_CHECKING:
     from mf360.viz.frames import ShardFrame
@@ -66,6 +66,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Read the shards of an interrupted conversion."
 )
+@threads_option()
 def command(
     sources: tuple[Path, ...],
     out_path: Path,
@@ -78,6 +79,7 @@ def command(
     seed: int,
     device: str,
     allow_incomplete: bool,
+    threads: int | None,
 ) -> None:
     """Unproject a panorama to a coloured point cloud (.ply) that opens in any 3-D viewer.
 
@@ -92,6 +94,7 @@ def command(
       mf360 export-points run/ shards/ --split val --index 3 --out frame3_recon.ply
       mf360 export-points run/ shards/ --index 3 --no-camera --masked-only --out pred_nocam.ply
     """
+    apply_threads(threads)
     from mf360.cli.train import split_frames, warn_if_incomplete
     from mf360.cli.visualize import frame_not_found, parse_frame_key
     from mf360.shards.manifest import ManifestError, read_manifest

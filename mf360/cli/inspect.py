@@ -1,4 +1,4 @@
-"""`mf360 inspect OUT_DIR`: a summary of a converted dataset from its manifest."""
+"""`mf360 inspect SHARDS_DIR`: a summary of a converted dataset from its manifest (text or JSON)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from typing import Any
 
 import click
 
+from mf360.cli.options import ExistingPath
 from mf360.shards.manifest import skip_summary
 
 
@@ -47,6 +48,41 @@ def summary_table(manifest: dict[str, Any], out_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def summary_json(manifest: dict[str, Any], out_dir: Path) -> dict[str, Any]:
+    """The machine-readable form of `summary_table` (`mf360 inspect --json`).
+
+    Keys: dataset, schema_version, mf360_version, complete, source_root, options (the convert
+    options), tensors (column -> shape, dtype, as in the manifest), splits (name -> frames,
+    shards, row_groups, bytes), stats (the manifest's normalisation statistics, or null),
+    skipped (count, reasons: [{reason, count}]).
+    """
+    splits = {
+        name: {
+            "frames": info["frames"],
+            "shards": len(info["shards"]),
+            "row_groups": sum(s["row_groups"] for s in info["shards"]),
+            "bytes": sum(s["bytes"] for s in info["shards"]),
+        }
+        for name, info in manifest["splits"].items()
+    }
+    skipped = manifest.get("skipped", [])
+    return {
+        "dataset": str(out_dir),
+        "schema_version": manifest["schema_version"],
+        "mf360_version": manifest.get("mf360_version"),
+        "complete": bool(manifest.get("complete")),
+        "source_root": manifest.get("source_root"),
+        "options": manifest.get("options", {}),
+        "tensors": manifest.get("tensors", {}),
+        "splits": splits,
+        "stats": manifest.get("stats"),
+        "skipped": {
+            "count": len(skipped),
+            "reasons": [{"reason": r, "count": c} for r, c in skip_summary(skipped)],
+        },
+    }
+
+
 def verify_dataset(manifest: dict[str, Any], out_dir: Path) -> list[str]:
     """Check every byte of every shard against the manifest; one line per damaged shard."""
     from mf360.shards.integrity import IntegrityError, fix_hint, verify_shard_bytes
@@ -65,34 +101,49 @@ def verify_dataset(manifest: dict[str, Any], out_dir: Path) -> list[str]:
 
 
 @click.command()
-@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
+@click.argument("out_dir", metavar="SHARDS_DIR", type=ExistingPath(file_okay=False))
 @click.option(
     "--verify",
     is_flag=True,
     help="Also read every byte of every shard and check it against the manifest (exit 1 if any differs).",
 )
-def command(out_dir: Path, verify: bool) -> None:
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the summary as one JSON object (with --verify: a 'verified' entry) instead of text.",
+)
+def command(out_dir: Path, verify: bool, as_json: bool) -> None:
     """Print what a converted dataset holds (splits, shards, statistics, skipped frames).
 
     \b
     Examples:
       mf360 inspect shards/
       mf360 inspect shards/ --verify
+      mf360 inspect shards/ --json | jq .splits.train.frames
     """
+    import json
+
     from mf360.shards.manifest import ManifestError, read_manifest
 
     try:
         manifest = read_manifest(out_dir)
     except ManifestError as err:
         raise click.ClickException(str(err)) from None
-    click.echo(summary_table(manifest, out_dir))
+    summary = summary_json(manifest, out_dir) if as_json else None
+    if summary is None:
+        click.echo(summary_table(manifest, out_dir))
+    problems: list[str] = []
+    shards = sum(len(s["shards"]) for s in manifest["splits"].values())
     if verify:
         problems = verify_dataset(manifest, out_dir)
-        shards = sum(len(s["shards"]) for s in manifest["splits"].values())
-        if problems:
-            for line in problems:
-                click.echo(f"DAMAGED  {line}", err=True)
-            raise click.ClickException(
-                f"{len(problems)} of {shards} shard(s) differ from the manifest"
-            )
+        if summary is not None:
+            summary["verified"] = {"shards": shards, "damaged": problems}
+    if summary is not None:
+        click.echo(json.dumps(summary, indent=2))
+    if problems:
+        for line in problems:
+            click.echo(f"DAMAGED  {line}", err=True)
+        raise click.ClickException(f"{len(problems)} of {shards} shard(s) differ from the manifest")
+    if verify and summary is None:
         click.echo(f"\nverified  all {shards} shard(s): every byte matches the manifest")

@@ -1,4 +1,4 @@
-"""`mf360 merge OUT_DIR PART...`: join conversions of sequence partitions."""
+"""`mf360 merge PART... --out OUT_DIR`: join conversions of sequence partitions."""
 
 from __future__ import annotations
 
@@ -6,27 +6,44 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.options import deprecation_note, out_option
+
 
 @click.command()
-@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
-@click.argument(
-    "parts", nargs=-1, required=True, type=click.Path(path_type=Path, file_okay=False, exists=True)
-)
-def command(out_dir: Path, parts: tuple[Path, ...]) -> None:
+@click.argument("parts", nargs=-1, required=True, type=click.Path(path_type=Path))
+@out_option("OUT_DIR for the joined dataset.")
+def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
     """Join datasets converted with `mf360 convert --sequences ...` into OUT_DIR.
 
     Shards are hard-linked (or copied) and renumbered; checksums and statistics stay exact.
 
     \b
     Example (two machines, then one merge):
-      mf360 convert /data/KITTI-360 part-a/ --sequences 0,2,3,4
-      mf360 convert /data/KITTI-360 part-b/ --sequences 5,6,7,9,10,8,18
-      mf360 merge shards/ part-a/ part-b/
+      mf360 convert /data/KITTI-360 --out part-a/ --sequences 0,2,3,4
+      mf360 convert /data/KITTI-360 --out part-b/ --sequences 5,6,7,9,10,8,18
+      mf360 merge part-a/ part-b/ --out shards/
     """
     from mf360.cli.inspect import summary_table
     from mf360.shards.manifest import ManifestError
     from mf360.shards.merge import MergeError, merge_datasets
 
+    if out_dir is None:
+        # The form of the last release: `mf360 merge OUT_DIR PART...`.
+        if len(parts) < 2:
+            raise click.UsageError("Missing option '--out'.")
+        out_dir, parts = parts[0], parts[1:]
+        deprecation_note(
+            "`mf360 merge OUT_DIR PART...`",
+            f"`mf360 merge {' '.join(map(str, parts))} --out {out_dir}`",
+        )
+    for part in parts:  # checked here, not by click: the old form's first argument is the output
+        if not part.is_dir():
+            raise click.BadParameter(
+                f"{part}: not found"
+                if not part.exists()
+                else f"{part}: is a file, not a directory",
+                param_hint="'PARTS...'",
+            )
     try:
         manifest = merge_datasets(list(parts), out_dir)
     except (MergeError, ManifestError) as err:

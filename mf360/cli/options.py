@@ -222,3 +222,24 @@ def apply_threads(threads: int | None) -> None:
         import torch
 
         torch.set_num_threads(threads)
+
+
+class ExistingPath(click.Path):
+    """`click.Path(exists=True)` whose message names the path first, like mf360's other errors.
+
+    A missing input is a usage error (exit 2) in every command: `Invalid value for 'ROOT':
+    world/: not found`.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(exists=False, path_type=Path, **kwargs)
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        path = Path(value)
+        if not path.exists():
+            self.fail(f"{value}: not found", param, ctx)
+        if not self.file_okay and not path.is_dir():
+            self.fail(f"{value}: is a file, not a directory", param, ctx)
+        if not self.dir_okay and path.is_dir():
+            self.fail(f"{value}: is a directory, not a file", param, ctx)
+        return super().convert(value, param, ctx)

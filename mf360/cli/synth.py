@@ -1,4 +1,4 @@
-"""`mf360 synth ROOT`: write a small synthetic KITTI-360 world."""
+"""`mf360 synth --out ROOT`: write a small synthetic KITTI-360 world."""
 
 from __future__ import annotations
 
@@ -8,11 +8,24 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.options import (
+    legacy_out_argument,
+    out_option,
+    quiet_option,
+    renamed_option,
+    resolve_out,
+)
+
 
 @click.command(context_settings={"show_default": True})
-@click.argument("root", type=click.Path(path_type=Path, file_okay=False))
-@click.option(
-    "--sequences", default=2, help="Number of sequences (training ones first, then test ones)."
+@legacy_out_argument()
+@out_option("ROOT the world is written to (the KITTI-360 layout).")
+@renamed_option(
+    "--num-sequences",
+    "sequences",
+    old="--sequences",
+    default=2,
+    help="Number of sequences (training ones first, then test ones).",
 )
 @click.option("--frames", default=40, help="Frames per sequence (10 Hz).")
 @click.option(
@@ -25,7 +38,7 @@ import click
     "--test-sequences",
     type=int,
     default=None,
-    show_default="1 if --sequences >= 2, else 0",
+    show_default="1 if --num-sequences >= 2, else 0",
     help="How many sequences are KITTI-360 test sequences (0008, 0018).",
 )
 @click.option(
@@ -50,8 +63,10 @@ import click
     is_flag=True,
     help="Keep the finished frames of an interrupted run with the same options.",
 )
+@quiet_option()
 def command(
-    root: Path,
+    legacy_out: Path | None,
+    out_dir: Path | None,
     sequences: int,
     frames: int,
     image_size: int,
@@ -62,6 +77,7 @@ def command(
     perspective: bool,
     overwrite: bool,
     resume: bool,
+    quiet: bool,
 ) -> None:
     """Write a synthetic KITTI-360 world to ROOT (the exact on-disk layout).
 
@@ -71,15 +87,16 @@ def command(
 
     \b
     Examples:
-      mf360 synth world/
-      mf360 synth world/ --sequences 3 --frames 60 --image-size 700
-      mf360 synth /tmp/tiny --sequences 1 --frames 2 --image-size 350 --debug
-      mf360 synth world/ --perspective     # + image_00 / image_01 for convert --cameras image_00
+      mf360 synth --out world/
+      mf360 synth --out world/ --num-sequences 3 --frames 60 --image-size 700
+      mf360 synth --out /tmp/tiny --num-sequences 1 --frames 2 --image-size 350 --debug
+      mf360 synth --out world/ --perspective   # + image_00 / image_01 for convert --cameras image_00
     """
     from tqdm import tqdm
 
     from mf360.synthetic.world import SynthConfig, SynthError, generate_world
 
+    root = resolve_out("synth", out_dir, legacy_out)
     if overwrite and resume:
         raise click.UsageError("--overwrite and --resume exclude each other")
     config = SynthConfig(
@@ -97,7 +114,7 @@ def command(
     def progress(done: int, total: int) -> None:
         nonlocal bar
         if bar is None:
-            bar = tqdm(total=total, unit="frame", desc="synth", dynamic_ncols=True)
+            bar = tqdm(total=total, unit="frame", desc="synth", dynamic_ncols=True, disable=quiet)
         bar.n = done
         bar.refresh()
 

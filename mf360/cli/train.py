@@ -10,6 +10,7 @@ import click
 
 from mf360.cli.options import (
     PRESET,
+    ExistingPath,
     apply_threads,
     device_option,
     quiet_option,
@@ -193,7 +194,7 @@ def _conflict_message(err: Any, options: dict[str, str], config_file: Path | Non
 @click.argument(
     "shards_dir",
     required=False,
-    type=click.Path(path_type=Path, file_okay=False, exists=True),
+    type=ExistingPath(file_okay=False),
 )
 @click.option(
     "--out",
@@ -206,7 +207,7 @@ def _conflict_message(err: Any, options: dict[str, str], config_file: Path | Non
 @click.option(
     "--config",
     "config_file",
-    type=click.Path(path_type=Path, dir_okay=False, exists=True),
+    type=ExistingPath(dir_okay=False),
     default=None,
     help='JSON of options (a run\'s config.json, or {"lr": 2e-4, ...} in TrainConfig names); options given here win.',
 )
@@ -217,7 +218,7 @@ def _conflict_message(err: Any, options: dict[str, str], config_file: Path | Non
 )
 @click.option(
     "--init-from",
-    type=click.Path(path_type=Path, exists=True),
+    type=ExistingPath(),
     default=None,
     help="Start a new run from this checkpoint's (or RUN_DIR's) model weights; fresh optimiser and schedule; --preset/--fusion default to its.",
 )

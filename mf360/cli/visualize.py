@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from mf360.cli.options import device_option
+from mf360.cli.options import apply_threads, device_option, threads_option
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -323,6 +323,7 @@ class _Reconstructor:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Draw from the shards of an interrupted conversion."
 )
+@threads_option()
 def command(
     source: Path | None,
     out_dir: Path,
@@ -338,6 +339,7 @@ def command(
     metrics: Path | None,
     row_scale: int,
     allow_incomplete: bool,
+    threads: int | None,
 ) -> None:
     """Write PNGs that show every stage: panoramas, camera, reconstructions, overlays, curves.
 
@@ -373,6 +375,7 @@ def command(
         raise click.UsageError("give SHARDS_DIR, KITTI360_ROOT with --overlay, or --metrics CSV")
     if overlay and source is None:
         raise click.UsageError("--overlay needs a KITTI360_ROOT")
+    apply_threads(threads)
     if overlay and (checkpoint is not None or indices or count is not None):
         raise click.UsageError(
             "--overlay draws one --frame of a KITTI-360 root; --checkpoint, "
