@@ -495,3 +495,22 @@ def test_export_points_reconstruction(
     xyz = np.asarray(o3d.io.read_point_cloud(str(out)).points)
     assert xyz.shape == (int(keep.sum()), 3)
     np.testing.assert_allclose(np.linalg.norm(xyz, axis=1), range_m[keep], rtol=1e-5)
+
+
+def test_fisheye_docs_api_block_runs_on_the_real_sample(
+    real_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "fisheye.md").read_text()
+    block = re.search(r"## API\n.*?```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(real_dir)
+    scope: dict = {}
+    exec(compile(block, "docs/fisheye.md", "exec"), scope)
+    # What the comments promise, checked against the formulas they name.
+    assert scope["uv"].shape == (2, 2) and scope["ok"].all()  # `valid` is reused below
+    assert np.allclose(np.linalg.norm(scope["rays"], axis=1), 1.0)
+    points = scope["points_cam"]
+    assert np.allclose(scope["rays"], points / np.linalg.norm(points, axis=1, keepdims=True), atol=1e-6)  # fmt: skip
+    assert scope["camera"].shape == (64, 1024, 3) and scope["camera"].dtype == np.uint8
+    assert scope["valid"].shape == (64, 1024) and scope["valid"].dtype == bool

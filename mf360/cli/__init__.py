@@ -94,8 +94,8 @@ def main() -> None:
 
     \b
     Typical run:
-      mf360 synth world/                 # or use a real KITTI-360 root
-      mf360 convert world/ shards/
+      mf360 synth --out world/           # or use a real KITTI-360 root
+      mf360 convert world/ --out shards/
       mf360 train shards/ --out run/
       mf360 evaluate run/checkpoint.pt shards/
       mf360 visualize shards/ --out png/

@@ -127,7 +127,7 @@ _OPTION_NAMES = {
     "--rows-per-shard",
     type=click.IntRange(min=1),
     default=256,
-    help="Frames per shard (~150 MB at 64 x 1024).",
+    help="Frames per shard (about 0.5 MB per frame at 64 x 1024: ~130 MB per 256).",
 )
 @click.option(
     "--row-group-size",
