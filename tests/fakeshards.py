@@ -77,17 +77,20 @@ def make_dataset(
     rows_per_shard: int = 16,
     row_group_size: int = 4,
     seed: int = 0,
+    cameras: bool = True,
 ) -> dict[str, Any]:
     """Write a dataset folder and return its manifest.
 
     Args:
         splits: rows per split, default {"train": 32, "val": 8, "test": 8}.
+        cameras: False: LiDAR-only shards (no camera / camera_valid columns, as `--cameras none`).
     """
     out_dir = Path(out_dir)
     splits = {"train": 32, "val": 8, "test": 8} if splits is None else splits
-    specs = tensor_specs(height, width, *camera_size)
+    specs = tensor_specs(height, width, *(camera_size if cameras else (None, None)))
     rng = np.random.default_rng(seed)
-    lidar_sums, camera_sums = ChannelSums.zeros(3), ChannelSums.zeros(3)
+    lidar_sums = ChannelSums.zeros(3)
+    camera_sums = ChannelSums.zeros(3) if cameras else None
     options = {
         "height": height,
         "width": width,
@@ -104,15 +107,21 @@ def make_dataset(
         shards = []
         for start in range(0, count, rows_per_shard):
             path = out_dir / split / f"shard-{start // rows_per_shard:05d}.parquet"
-            writer = ShardWriter(path, specs, row_group_size, metadata={"options": options})
+            names = ("image_02", "image_03") if cameras else ()
+            writer = ShardWriter(
+                path, specs, row_group_size, metadata={"options": options}, cameras=names
+            )
             for frame in range(start, min(start + rows_per_shard, count)):
                 arrays = make_frame(rng, height, width, camera_size)
+                if not cameras:
+                    del arrays["camera"], arrays["camera_valid"]
                 if split == "train":
                     lidar = np.stack([arrays["range_m"], arrays["intensity"], arrays["height_m"]])
                     lidar_sums.add(lidar, arrays["range_m"] > 0)
-                    camera_sums.add(
-                        np.moveaxis(arrays["camera"], -1, 0), arrays["camera_valid"] > 0
-                    )
+                    if camera_sums is not None:
+                        camera_sums.add(
+                            np.moveaxis(arrays["camera"], -1, 0), arrays["camera_valid"] > 0
+                        )
                 writer.add(
                     FrameRecord(
                         sequence=SEQUENCES.get(split, split),
@@ -138,6 +147,7 @@ def make_dataset(
         "tensors": {
             name: {"shape": list(spec.shape), "dtype": spec.dtype} for name, spec in specs.items()
         },
+        "cameras": {"names": list(names)},
         "splits": entries,
         "stats": stats_from_sums(lidar_sums, camera_sums),
         "skipped": [],

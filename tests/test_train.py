@@ -188,7 +188,7 @@ def test_refusals(data_dir: Path, tmp_path: Path) -> None:
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     state["schema_version"] = 99
     torch.save(state, tmp_path / "old.pt")
-    with pytest.raises(CheckpointError, match="schema version 99"):
+    with pytest.raises(CheckpointError, match=r"reads schema 2, old\.pt has 99\), then retrain"):
         load_checkpoint(tmp_path / "old.pt")
 
     torch.save(

@@ -10,6 +10,7 @@ import numpy as np
 
 from mf360._io import atomic_path
 from mf360.cli.options import device_option
+from mf360.viz.points import color_channels
 
 if TYPE_CHECKING:
     from mf360.viz.frames import ShardFrame
@@ -45,7 +46,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 @click.option("--frame", "frame_key", default=None, help="SEQ:FRAME instead of --index, e.g. 0:12.")
 @click.option(
     "--color-by",
-    type=click.Choice(["range_m", "intensity", "height_m"]),
+    type=click.Choice(color_channels()),
     default="range_m",
     help="Channel that colours the points (viridis, 1st / 99th percentile of the original frame).",
 )
@@ -128,14 +129,18 @@ def command(
     # Colours over the original frame's range of values, so original and reconstruction compare.
     from mf360.viz.figures import robust_limits
 
+    if color_by not in frame.tensors:
+        raise click.ClickException(f"{shards_dir}: the shards hold no {color_by} channel")
     limits = robust_limits([getattr(frame, color_by)], [frame.valid])
-    channels = {name: getattr(frame, name) for name in ("range_m", "intensity", "height_m")}
+    channels = {name: getattr(frame, name) for name in frame.channels}
     pixels = frame.valid
     what = "original panorama"
     if checkpoint is not None:
         channels, pixels, what = _reconstruction(
             checkpoint, shards_dir, manifest, frame, seed, device, no_camera, masked_only
         )
+    if color_by not in channels:
+        raise click.ClickException(f"{checkpoint}: the model does not reconstruct {color_by}")
     cloud = panorama_points(projection, channels, pixels, color_by, limits)
     write_ply(out_path, cloud.xyz, cloud.rgb)
     click.echo(
@@ -167,12 +172,11 @@ def _reconstruction(
         check_data(state, manifest, path)
     except (CheckpointError, ValueError, RuntimeError) as err:
         raise click.ClickException(str(err)) from None
-    (r,) = reconstruct_frames(
-        model, NormStats.from_dict(state["stats"]), [frame], seed=seed, device=dev
-    )
+    stats = NormStats.from_dict(state["stats"])
+    (r,) = reconstruct_frames(model, stats, [frame], seed=seed, device=dev)
     name = "without_camera" if no_camera else "with_camera"
     pano = r.panoramas[name]
-    channels = {"range_m": pano[0], "intensity": pano[1], "height_m": pano[2]}
+    channels = dict(zip(stats.lidar_channels, pano, strict=True))
     pixels = r.valid & r.masked if masked_only else r.valid
     label = "without" if no_camera else "with"
     what = (

@@ -9,8 +9,11 @@ import click
 import numpy as np
 
 from mf360._io import atomic_path
+from mf360.channels import continuous, panorama_fields
 
-CHANNELS = ("range_m", "intensity", "height_m")
+# What a scan alone gives: the channels the projection computes (mf360/channels.py).
+SCAN_FIELDS = panorama_fields()
+PICTURED = continuous(SCAN_FIELDS)
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed member dates: the same panorama gives the same bytes
 
 
@@ -106,9 +109,9 @@ def command(
         raise click.ClickException(str(err)) from None
     pano = projection.project(points)
 
-    arrays = {name: getattr(pano, name) for name in (*CHANNELS, "index", "valid")}
+    arrays = {**pano.channels(SCAN_FIELDS), "valid": pano.valid}
     write_npz(out_dir / "panorama.npz", arrays)
-    for name in CHANNELS:
+    for name in PICTURED:
         rgb = colorize(getattr(pano, name), pano.valid)
         write_png(out_dir / f"{name}.png", np.repeat(rgb, row_scale, axis=0))
 

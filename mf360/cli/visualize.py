@@ -17,8 +17,6 @@ if TYPE_CHECKING:
     from mf360.viz.frames import ShardFrame
     from mf360.viz.panels import View
 
-CHANNELS = ("range_m", "intensity", "height_m")
-
 
 def parse_frame_key(value: str) -> tuple[str, int]:
     """`SEQ:FRAME` -> (sequence folder name, frame id); SEQ may be `3`, `0003` or the full name."""
@@ -161,6 +159,7 @@ def _shards(
 ) -> None:
     from tqdm import tqdm
 
+    from mf360.channels import continuous
     from mf360.cli.train import split_frames, warn_if_incomplete
     from mf360.shards.manifest import ManifestError, read_manifest, split_rows
     from mf360.viz.frames import find_frame, read_frames, spread_indices
@@ -202,8 +201,9 @@ def _shards(
         recon = _Reconstructor(checkpoint, shards_dir, manifest, seed, device)
 
     for f in tqdm(frames, desc="visualize", unit="frame", dynamic_ncols=True):
-        _save(out_dir / f"{f.stem}_camera.png", camera_figure(f, view).image, written)
-        for name in CHANNELS:
+        if f.has_camera:
+            _save(out_dir / f"{f.stem}_camera.png", camera_figure(f, view).image, written)
+        for name in continuous(f.channels):
             _save(out_dir / f"{f.stem}_{name}.png", channel_figure(f, name, view).image, written)
         _save(out_dir / f"{f.stem}_overview.png", overview_figure(f, view).image, written)
         if recon is not None:
@@ -242,7 +242,7 @@ class _Reconstructor:
         (r,) = reconstruct_frames(
             self.model, self.stats, [frame], seed=self.seed, device=self.device
         )
-        for c, name in enumerate(CHANNELS):
+        for c, name in enumerate(self.stats.lidar_channels):
             figure = reconstruction_figure(
                 frame,
                 name,

@@ -12,12 +12,14 @@ import functools
 import math
 import numbers
 import os
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Literal
 
 import numpy as np
 
+from mf360.channels import gather_channels, panorama_fields
 from mf360.projection.pixels import (
     _LUT_BINS,
     column_of_yaw,
@@ -66,6 +68,9 @@ def backend_in_use() -> str:
 class Panorama:
     """One scan as H x W panoramas in physical units; row 0 is the highest elevation.
 
+    The attributes below are the channels the projection computes (`PanoramaField` rules in
+    mf360/channels.py); `channels()` gathers any registry channel through `index`.
+
     Attributes:
         range_m: (H, W) float32 3-D range of the winning point in metres, 0 where empty.
         intensity: (H, W) float32 intensity of the winning point as recorded, 0 where empty.
@@ -94,11 +99,25 @@ class Panorama:
 
     def __post_init__(self) -> None:
         shape = self.valid.shape
-        for name in ("range_m", "intensity", "height_m", "index"):
+        for name in panorama_fields():
             if getattr(self, name).shape != shape:
                 raise ValueError(
                     f"Panorama.{name} has shape {getattr(self, name).shape}, valid has {shape}"
                 )
+
+    def channels(
+        self, names: Iterable[str], point_attrs: Mapping[str, np.ndarray] | None = None
+    ) -> dict[str, np.ndarray]:
+        """The registry channels `names` of this scan (`mf360.channels.gather_channels`).
+
+        Args:
+            names: channel names (mf360/channels.py).
+            point_attrs: per-point arrays of the scan the rules need (e.g. "label"); the channels
+                the projection computes need none.
+        Returns:
+            {name: (H, W) array of the channel's dtype}, in registry order.
+        """
+        return gather_channels(self, point_attrs or {}, names)
 
     @property
     def num_dropped(self) -> int:

@@ -31,6 +31,7 @@ import numpy as np
 
 from mf360 import __version__
 from mf360.cameras.registry import DEFAULT_CAMERAS, camera_spec
+from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, gather_channels, ordered
 from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
 from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root, open_root
 from mf360.shards.integrity import describe_shard
@@ -38,16 +39,17 @@ from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
+    frame_sums,
     read_manifest,
     skip_summary,
     stats_from_sums,
     write_manifest,
 )
 from mf360.shards.record import (
-    LIDAR_CHANNELS,
     SCHEMA_VERSION,
     FrameRecord,
     TensorSpec,
+    check_stored_channels,
     tensor_specs,
 )
 from mf360.shards.writer import ShardWriter
@@ -144,6 +146,7 @@ class ConvertConfig:
     rows: str = "elevation"
     camera_mode: str = "crop"
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    channels: tuple[str, ...] = DEFAULT_STORED  # registry channels stored (mf360/channels.py)
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
@@ -182,6 +185,10 @@ class ConvertConfig:
 
     def __post_init__(self) -> None:
         check_split_options(self.split, self.split_lists())
+        try:
+            object.__setattr__(self, "channels", check_stored_channels(self.channels))
+        except ValueError as err:
+            raise ConvertOptionError(str(err)) from None
 
 
 @dataclass(frozen=True)
@@ -381,6 +388,10 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
+            try:
+                tensors = gather_channels(pano, {"points": points}, self.config.channels)
+            except ValueError as err:
+                raise FrameError(f"{ref.scan_path}: {err}") from None
             images = [self._read_image(ref.images[cam.name], cam.name) for cam in self.cameras]
             if self.at_points:
                 winners = points[np.maximum(pano.index, 0), :3]
@@ -398,14 +409,10 @@ class FrameConverter:
             frame=ref.frame,
             timestamp_ns=ref.timestamp_ns,
             split=split,
-            range_m=pano.range_m,
-            intensity=pano.intensity,
-            height_m=pano.height_m,
+            tensors={**tensors, "camera": camera, "camera_valid": camera_valid.astype(np.uint8)},
             num_valid=int(pano.valid.sum()),
             num_points=int(pano.num_points),
             num_dropped=int(pano.num_dropped),
-            camera=camera,
-            camera_valid=camera_valid.astype(np.uint8),
             scan_file=ref.scan_path.relative_to(root).as_posix(),
             image_02_file=files.get("image_02", ""),
             image_03_file=files.get("image_03", ""),
@@ -577,15 +584,6 @@ def _stop_executor(executor: ProcessPoolExecutor, grace_s: float = 10.0) -> None
         result_queue._writer.close()
 
 
-def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
-    lidar = ChannelSums.zeros(len(LIDAR_CHANNELS))
-    valid = record.range_m > 0
-    lidar.add(np.stack([getattr(record, c) for c in LIDAR_CHANNELS]), valid)
-    camera = ChannelSums.zeros(3)
-    camera.add(np.moveaxis(record.camera, -1, 0), record.camera_valid.astype(bool))
-    return lidar, camera
-
-
 def _reusable(
     out_dir: Path, previous: dict[str, Any] | None, plan: Plan
 ) -> dict[str, dict[str, Any]]:
@@ -718,7 +716,7 @@ def run_conversion(
             f"{calib.source}: cannot set up the projection or camera matching: {err}"
         ) from None
     cam_h, cam_w = probe.camera_shape()
-    specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    specs = tensor_specs(config.height, config.width, cam_h, cam_w, config.channels)
     cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
@@ -755,8 +753,13 @@ def run_conversion(
     metadata = {"options": content_options, "mf360_version": __version__}
     try:
         for shard in todo:
-            writer = ShardWriter(out_dir / shard.file, specs, config.row_group_size, metadata)
-            lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+            writer = ShardWriter(
+                out_dir / shard.file, specs, config.row_group_size, metadata, cameras=config.cameras
+            )
+            lidar, camera = (
+                ChannelSums.zeros(len(continuous(config.channels))),
+                ChannelSums.zeros(3),
+            )
             skipped: list[Skip] = []
             try:
                 for _ in shard.frames:
@@ -765,7 +768,7 @@ def run_conversion(
                         skipped.append(result)
                     else:
                         writer.add(result)
-                        frame_lidar, frame_camera = _frame_sums(result)
+                        frame_lidar, frame_camera = frame_sums(result.tensors, config.channels)
                         lidar, camera = lidar.merge(frame_lidar), camera.merge(frame_camera)
                     if on_frame:
                         on_frame()
@@ -808,7 +811,7 @@ def _build_manifest(
     cameras: dict[str, Any],
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    lidar, camera = ChannelSums.zeros(len(continuous(config.channels))), ChannelSums.zeros(3)
     skipped = [s.to_json() for s in plan.skipped]
     for split in SPLITS:
         shards = [entries[s.file] for s in plan.shards if s.split == split and s.file in entries]
@@ -828,8 +831,9 @@ def _build_manifest(
         "tensors": {
             name: {"shape": list(spec.shape), "dtype": spec.dtype} for name, spec in specs.items()
         },
+        "channels": [CHANNELS[name].describe() for name in ordered(config.channels)],
         "splits": splits,
-        "stats": stats_from_sums(lidar, camera),
+        "stats": stats_from_sums(lidar, camera, continuous(config.channels)),
         "cameras": cameras,
         "skipped": skipped,
         "planned": {

@@ -32,11 +32,48 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
-from mf360.shards.manifest import check_complete, manifest_specs, read_manifest, shard_paths
-from mf360.shards.record import LIDAR_CHANNELS, TensorSpec, column_to_numpy, read_specs
+from mf360.shards.manifest import (
+    Manifest,
+    ManifestError,
+    as_manifest,
+    check_complete,
+    load_manifest,
+    shard_paths,
+)
+from mf360.shards.record import CAMERA_COLUMNS, TensorSpec, column_to_numpy, read_specs
 
-TENSOR_COLUMNS = (*LIDAR_CHANNELS, "camera", "camera_valid")
 KEY_COLUMNS = ("sequence", "frame")
+
+
+@dataclass(frozen=True)
+class BatchLayout:
+    """Which tensor columns of a dataset a batch (or a frame) holds, and under which keys.
+
+    Attributes:
+        lidar: the stored model-input channels (`Manifest.lidar_channels`), stacked in this order
+            as one (C, H, W) float32 array under the key "lidar".
+        others: every other tensor column (camera, camera_valid, label, index, ...), each under
+            its own name with its stored dtype.
+    """
+
+    lidar: tuple[str, ...]
+    others: tuple[str, ...]
+
+    @classmethod
+    def of(cls, manifest: Manifest) -> BatchLayout:
+        if not manifest.lidar_channels:
+            raise DataError(f"{manifest.path}: the shards hold no model-input channel")
+        lidar = manifest.lidar_channels
+        return cls(lidar, tuple(n for n in manifest.specs if n not in lidar))
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Every tensor column to read."""
+        return (*self.lidar, *self.others)
+
+    @property
+    def has_camera(self) -> bool:
+        return all(c in self.others for c in CAMERA_COLUMNS)
 
 
 class DataError(ValueError):
@@ -61,16 +98,18 @@ class RowGroup:
 
 
 def scan_row_groups(
-    root: str | Path, manifest: dict[str, Any], split: str, verify: bool = True
+    root: str | Path, manifest: Manifest | dict[str, Any], split: str, verify: bool = True
 ) -> tuple[list[Path], list[RowGroup]]:
     """Shard paths of `split` and their row groups, from the Parquet footers (no data read).
 
     Each shard's size and footer must match its manifest entry (digests, `mf360.shards.integrity`),
-    its schema must hold the manifest's tensor shapes and its row count the manifest's.
+    its schema must hold exactly the manifest's tensor columns and shapes and its row count the
+    manifest's.
     """
+    manifest = as_manifest(manifest)
     paths = shard_paths(root, manifest, split)
-    entries = manifest["splits"][split]["shards"]
-    specs = manifest_specs(manifest)
+    entries = manifest.entries(split)
+    specs = manifest.specs
     hint = fix_hint(root, manifest)
     groups: list[RowGroup] = []
     first_id = 0
@@ -81,19 +120,31 @@ def scan_row_groups(
                 file_specs = read_specs(opened.file.schema_arrow)
         except IntegrityError as err:
             raise DataError(str(err)) from None
-        for name in TENSOR_COLUMNS:
+        for name in {**specs, **file_specs}:
             if file_specs.get(name) != specs.get(name):
                 raise DataError(
                     f"{path}: column {name} is {file_specs.get(name)}, the manifest says {specs.get(name)}"
                 )
-        if meta.num_rows != entry["rows"]:
-            raise DataError(f"{path}: {meta.num_rows} rows, the manifest says {entry['rows']}")
+        if meta.num_rows != entry.rows:
+            raise DataError(f"{path}: {meta.num_rows} rows, the manifest says {entry.rows}")
         for index in range(meta.num_row_groups):
             rows = meta.row_group(index).num_rows
             if rows:
                 groups.append(RowGroup(shard, index, rows, first_id))
                 first_id += rows
     return paths, groups
+
+
+def open_manifest(
+    root: Path, manifest: Manifest | dict[str, Any] | None, allow_incomplete: bool
+) -> Manifest:
+    """The manifest of `root` (read unless given), complete unless `allow_incomplete` (DataError)."""
+    manifest = load_manifest(root) if manifest is None else as_manifest(manifest)
+    try:
+        check_complete(manifest, root, allow_incomplete)
+    except ManifestError as err:
+        raise DataError(str(err)) from None
+    return manifest
 
 
 def assign_row_groups(rows: np.ndarray, order: np.ndarray, streams: int) -> list[list[int]]:
@@ -146,8 +197,9 @@ def shuffle_buffer_order(
 class _SlotPool:
     """Preallocated rows for loaded samples; grows by doubling when full (bounded by the buffer)."""
 
-    def __init__(self, specs: dict[str, TensorSpec], capacity: int) -> None:
+    def __init__(self, specs: dict[str, TensorSpec], layout: BatchLayout, capacity: int) -> None:
         self.specs = specs
+        self.layout = layout
         self.capacity = 0
         self.arrays: dict[str, np.ndarray] = {}
         self.frames = np.zeros(0, dtype=np.int64)
@@ -156,12 +208,9 @@ class _SlotPool:
         self._grow(max(capacity, 1))
 
     def _grow(self, capacity: int) -> None:
-        pano = self.specs[LIDAR_CHANNELS[0]]
-        shapes = {
-            "lidar": ((len(LIDAR_CHANNELS), *pano.shape), pano.dtype),
-            "camera": (self.specs["camera"].shape, self.specs["camera"].dtype),
-            "camera_valid": (self.specs["camera_valid"].shape, self.specs["camera_valid"].dtype),
-        }
+        pano = self.specs[self.layout.lidar[0]]
+        shapes = {"lidar": ((len(self.layout.lidar), *pano.shape), "float32")}
+        shapes.update({n: (self.specs[n].shape, self.specs[n].dtype) for n in self.layout.others})
         for name, (shape, dtype) in shapes.items():
             new = np.empty((capacity, *shape), dtype=dtype)
             if name in self.arrays:
@@ -188,10 +237,14 @@ class _SlotPool:
 class ShardDataset(IterableDataset):
     """Batches of one split, for `DataLoader(dataset, batch_size=None, num_workers=num_workers)`.
 
-    Each item is a dict:
-        lidar: (B, 3, H, W) float32 range_m, intensity, height_m in physical units (0 = empty).
-        camera: (B, Hc, Wc, 3) uint8 RGB.
-        camera_valid: (B, Hc, Wc) uint8, 1 where a camera saw the pixel.
+    Each item is a dict holding every tensor column of the shards (`BatchLayout`):
+        lidar: (B, C, H, W) float32, the stored model-input channels in registry order
+            (`self.layout.lidar`; by default range_m, intensity, height_m) in physical units
+            (0 = empty).
+        camera: (B, Hc, Wc, 3) uint8 RGB; camera_valid: (B, Hc, Wc) uint8, 1 where a camera saw
+            the pixel (absent for shards converted without cameras).
+        every other stored column under its name, e.g. label: (B, H, W) uint8, index:
+            (B, H, W) int32.
         sample_id: (B,) int64 row of the split (manifest shard order).
         frame: (B,) int64 frame id; sequence: list of B sequence names.
 
@@ -234,7 +287,7 @@ class ShardDataset(IterableDataset):
         rank: int = 0,
         world_size: int = 1,
         num_workers: int = 0,
-        manifest: dict[str, Any] | None = None,
+        manifest: Manifest | dict[str, Any] | None = None,
         use_threads: bool = False,
         allow_incomplete: bool = False,
         verify: bool = True,
@@ -248,21 +301,15 @@ class ShardDataset(IterableDataset):
         if shuffle_buffer < 0 or num_workers < 0:
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
         self.root = Path(root)
-        self.manifest = read_manifest(self.root) if manifest is None else manifest
-        try:
-            check_complete(self.manifest, self.root, allow_incomplete)
-        except ValueError as err:
-            raise DataError(str(err)) from None
+        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         self.split = split
         self.verify = verify
         self.page_checksums = page_checksums
         self._hint = fix_hint(self.root, self.manifest)
-        self.specs = manifest_specs(self.manifest)
-        missing = [c for c in TENSOR_COLUMNS if c not in self.specs]
-        if missing:
-            raise DataError(f"{self.root}: manifest lists no tensor column(s) {missing}")
+        self.specs = self.manifest.specs
+        self.layout = BatchLayout.of(self.manifest)
         self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split, verify)
-        self._entries = self.manifest["splits"][split]["shards"]
+        self._entries = self.manifest.entries(split)
         self.batch_size = batch_size
         self.seed = seed
         self.shuffle = shuffle
@@ -386,7 +433,10 @@ class ShardDataset(IterableDataset):
         position = np.full(len(self.row_groups), -1, dtype=np.int64)
         position[np.asarray(groups, dtype=np.int64)] = np.arange(len(groups))
         slot_of_id = np.full(total, -1, dtype=np.int64)
-        pool = _SlotPool(self.specs, self.shuffle_buffer + self.batch_size + int(self._rows.max()))
+        layout = self.layout
+        pool = _SlotPool(
+            self.specs, layout, self.shuffle_buffer + self.batch_size + int(self._rows.max())
+        )
         # A shard is open from its first row group read by this stream to its last (then unmapped),
         # and a read row group's pages leave the process: memory does not grow with the shards.
         last_read: dict[int, int] = {}
@@ -395,7 +445,7 @@ class ShardDataset(IterableDataset):
             if needed[group.first_id : group.first_id + group.rows].any():
                 last_read[group.shard] = pos
         files: dict[int, VerifiedShard] = {}
-        columns = [*TENSOR_COLUMNS, *KEY_COLUMNS]
+        columns = [*layout.columns, *KEY_COLUMNS]
         next_pos = 0
         try:
             for batch in batches:
@@ -424,11 +474,11 @@ class ShardDataset(IterableDataset):
                         raise DataError(str(err)) from None
                     slots = pool.take(int(keep.sum()))
                     rows = slice(None) if keep.all() else np.flatnonzero(keep)
-                    for c, name in enumerate(LIDAR_CHANNELS):
+                    for c, name in enumerate(layout.lidar):
                         pool.arrays["lidar"][slots, c] = column_to_numpy(
                             table.column(name), self.specs[name]
                         )[rows]
-                    for name in ("camera", "camera_valid"):
+                    for name in layout.others:
                         pool.arrays[name][slots] = column_to_numpy(
                             table.column(name), self.specs[name]
                         )[rows]
@@ -445,9 +495,10 @@ class ShardDataset(IterableDataset):
                 slots = slot_of_id[batch]
                 out = {
                     # Fancy indexing copies: the batch owns its memory and the slots can be reused.
-                    "lidar": torch.from_numpy(pool.arrays["lidar"][slots]),
-                    "camera": torch.from_numpy(pool.arrays["camera"][slots]),
-                    "camera_valid": torch.from_numpy(pool.arrays["camera_valid"][slots]),
+                    name: torch.from_numpy(pool.arrays[name][slots])
+                    for name in ("lidar", *layout.others)
+                }
+                out |= {
                     "sample_id": torch.from_numpy(batch.astype(np.int64)),
                     "frame": torch.from_numpy(pool.frames[slots]),
                     "sequence": [pool.sequences[s] for s in slots.tolist()],

@@ -37,6 +37,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
 
+from mf360.shards.record import SchemaVersionError, check_schema_version
+
 DIGEST_ALGORITHM = "xxh3_128"
 _CHUNK_BYTES = 1 << 22
 _PAGE = mmap.PAGESIZE
@@ -191,6 +193,10 @@ class VerifiedShard:
             )
         except (OSError, pa.ArrowException) as err:
             raise self._error(f"unreadable Parquet: {err}") from None
+        try:
+            check_schema_version(self.file.schema_arrow, self.path)
+        except SchemaVersionError as err:
+            raise IntegrityError(str(err)) from None
 
     def _error(self, what: str) -> IntegrityError:
         return IntegrityError(

@@ -15,16 +15,18 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from mf360.channels import continuous
 from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
-    read_manifest,
+    Manifest,
+    ShardEntry,
+    load_manifest,
     stats_from_sums,
     write_manifest,
 )
-from mf360.shards.record import LIDAR_CHANNELS
 
 
 class MergeError(ValueError):
@@ -38,17 +40,17 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
     for part in parts:
         if part.resolve() == out_dir.resolve():
             raise MergeError(f"{out_dir}: the output folder must not be one of the parts")
-    manifests = [(part, read_manifest(part)) for part in parts]
+    manifests = [(part, load_manifest(part)) for part in parts]
     for part, manifest in manifests:
-        if not manifest.get("complete"):
+        if not manifest.complete:
             raise MergeError(
                 f"{part}: conversion is incomplete; run its convert command again first"
             )
     base_part, base = manifests[0]
-    base_opts = {k: v for k, v in base["options"].items() if k != "sequences"}
+    base_opts = {k: v for k, v in base.options.items() if k != "sequences"}
     seen: dict[str, Path] = {}
     for part, manifest in manifests:
-        opts = {k: v for k, v in manifest["options"].items() if k != "sequences"}
+        opts = {k: v for k, v in manifest.options.items() if k != "sequences"}
         if opts != base_opts or manifest["tensors"] != base["tensors"]:
             diff = sorted(k for k in set(opts) | set(base_opts) if opts.get(k) != base_opts.get(k))
             raise MergeError(
@@ -65,41 +67,45 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
 
     manifests.sort(key=lambda pm: min(_sequences(pm[1]), default=""))
     for part, manifest in manifests:
-        for split in manifest["splits"].values():
-            for entry in split["shards"]:
+        for entries in manifest.splits.values():
+            for entry in entries:
                 _check_source(part, manifest, entry)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / MANIFEST_NAME).unlink(missing_ok=True)  # it would describe the old files
     splits: dict[str, Any] = {}
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    stats_channels = continuous(base.channels)
+    lidar = ChannelSums.zeros(len(stats_channels))
+    camera = ChannelSums.zeros(3) if base.has_camera else None
     for split in SPLITS:
         shards = []
         for part, manifest in manifests:
-            for entry in manifest["splits"].get(split, {"shards": []})["shards"]:
+            for entry in manifest.splits.get(split, ()):
                 name = f"{split}/shard-{len(shards):05d}.parquet"
-                _link(part / entry["file"], out_dir / name)
+                _link(part / entry.file, out_dir / name)
                 written = describe_shard(out_dir / name)
-                if written["sha256"] != entry["sha256"]:
+                if written["sha256"] != entry.sha256:
                     (out_dir / name).unlink()
                     raise MergeError(
-                        f"{part / entry['file']}: changed while it was merged; {fix_hint(part, manifest)}"
+                        f"{part / entry.file}: changed while it was merged; {fix_hint(part, manifest)}"
                     )
-                shards.append({**entry, **written, "file": name})
+                shards.append({**entry.raw, **written, "file": name})
                 if split == "train":
-                    lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
-                    camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
+                    entry_lidar, entry_camera = entry.sums()
+                    lidar = lidar.merge(entry_lidar) if entry_lidar else lidar
+                    if camera is not None and entry_camera is not None:
+                        camera = camera.merge(entry_camera)
         splits[split] = {"frames": sum(s["rows"] for s in shards), "shards": shards}
     listed = {s["file"] for split in splits.values() for s in split["shards"]}
     for stale in out_dir.glob("*/shard-*.parquet"):
         if stale.relative_to(out_dir).as_posix() not in listed:
             stale.unlink()  # left by an earlier, larger merge into the same folder
     merged = {
-        **base,
+        **base.raw,
         "source_root": sorted({m["source_root"] for _, m in manifests})[0],
-        "options": {**base["options"], "sequences": sorted(seen)},
+        "options": {**base.options, "sequences": sorted(seen)},
         "merged_from": [str(p) for p, _ in manifests],
         "splits": splits,
-        "stats": stats_from_sums(lidar, camera),
+        "stats": stats_from_sums(lidar, camera, stats_channels),
         "skipped": sorted(
             (s for _, m in manifests for s in m["skipped"]),
             key=lambda s: (s["sequence"], s["frame"]),
@@ -114,9 +120,9 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
     return merged
 
 
-def _check_source(part: Path, manifest: dict[str, Any], entry: dict[str, Any]) -> None:
+def _check_source(part: Path, manifest: Manifest, entry: ShardEntry) -> None:
     """A part's shard must be the file its manifest describes (size and sha256 of every byte)."""
-    path = part / entry["file"]
+    path = part / entry.file
     hint = fix_hint(part, manifest)
     if not path.is_file():
         raise MergeError(f"{path}: shard listed in {part / MANIFEST_NAME} is missing; {hint}")
@@ -124,15 +130,15 @@ def _check_source(part: Path, manifest: dict[str, Any], entry: dict[str, Any]) -
         described = describe_shard(path)
     except (OSError, ValueError) as err:  # not Parquet at all
         raise MergeError(f"{path}: unreadable shard ({err}); {hint}") from None
-    if described["bytes"] != entry.get("bytes") or described["sha256"] != entry.get("sha256"):
+    if described["bytes"] != entry.bytes or described["sha256"] != entry.sha256:
         raise MergeError(
             f"{path}: content differs from its manifest: the shard is damaged or comes from another "
             f"conversion; {hint}"
         )
 
 
-def _sequences(manifest: dict[str, Any]) -> set[str]:
-    return set(manifest["options"].get("sequences") or [])
+def _sequences(manifest: Manifest) -> set[str]:
+    return set(manifest.options.get("sequences") or [])
 
 
 def _link(src: Path, dst: Path) -> None:

@@ -18,20 +18,28 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.dataset import KEY_COLUMNS, TENSOR_COLUMNS, DataError, scan_row_groups
+from mf360.shards.dataset import (
+    KEY_COLUMNS,
+    BatchLayout,
+    DataError,
+    open_manifest,
+    scan_row_groups,
+)
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
-from mf360.shards.manifest import check_complete, manifest_specs, read_manifest
-from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy
+from mf360.shards.manifest import Manifest
+from mf360.shards.record import column_to_numpy
 
 
 class FrameView:
     """The frames of one split, by index.
 
-    ``view[i]`` is a dict:
-        lidar: (3, H, W) float32 range_m (metres), intensity (as recorded, 0..1), height_m
-            (metres, Velodyne z), in physical units; 0 in every channel where no point landed.
-        camera: (Hc, Wc, 3) uint8 RGB.
-        camera_valid: (Hc, Wc) uint8, 1 where a camera saw the pixel.
+    ``view[i]`` is a dict holding every tensor column of the shards (`BatchLayout`):
+        lidar: (C, H, W) float32, the stored model-input channels (``view.layout.lidar``; by
+            default range_m in metres, intensity as recorded (0..1), height_m in metres), in
+            physical units; 0 in every channel where no point landed.
+        camera: (Hc, Wc, 3) uint8 RGB; camera_valid: (Hc, Wc) uint8, 1 where a camera saw the
+            pixel (both absent for shards converted without cameras).
+        every other stored column under its name, e.g. label: (H, W) uint8, index: (H, W) int32.
         sample_id: int, ``i`` (the row of the split in manifest shard order).
         frame: int, the KITTI-360 frame id; sequence: str, its sequence name.
 
@@ -55,25 +63,19 @@ class FrameView:
         root: str | Path,
         split: str,
         *,
-        manifest: dict[str, Any] | None = None,
+        manifest: Manifest | dict[str, Any] | None = None,
         allow_incomplete: bool = False,
     ) -> None:
         self.root = Path(root)
-        self.manifest = read_manifest(self.root) if manifest is None else manifest
-        try:
-            check_complete(self.manifest, self.root, allow_incomplete)
-        except ValueError as err:
-            raise DataError(str(err)) from None
+        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         known = sorted(self.manifest.get("splits", {}))
         if split not in known:
             raise DataError(f"{self.root}: no split {split!r}; the manifest has {known}")
         self.split = split
-        self.specs = manifest_specs(self.manifest)
-        missing = [c for c in TENSOR_COLUMNS if c not in self.specs]
-        if missing:
-            raise DataError(f"{self.root}: manifest lists no tensor column(s) {missing}")
+        self.specs = self.manifest.specs
+        self.layout = BatchLayout.of(self.manifest)
         self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split)
-        self._entries = self.manifest["splits"][split]["shards"]
+        self._entries = self.manifest.entries(split)
         self._hint = fix_hint(self.root, self.manifest)
         self._first_ids = np.array([g.first_id for g in self.row_groups], dtype=np.int64)
         self._length = sum(g.rows for g in self.row_groups)
@@ -99,11 +101,10 @@ class FrameView:
         g = int(np.searchsorted(self._first_ids, i, side="right")) - 1
         columns = self._row_group(g)
         row = i - self.row_groups[g].first_id
-        return {
-            # Copies: the frame owns its memory (the cached row group is replaced later).
-            "lidar": np.stack([columns[name][row] for name in LIDAR_CHANNELS]),
-            "camera": columns["camera"][row].copy(),
-            "camera_valid": columns["camera_valid"][row].copy(),
+        # Copies: the frame owns its memory (the cached row group is replaced later).
+        out = {"lidar": np.stack([columns[name][row] for name in self.layout.lidar])}
+        out |= {name: columns[name][row].copy() for name in self.layout.others}
+        return out | {
             "sample_id": i,
             "frame": int(columns["frame"][row]),
             "sequence": columns["sequence"][row],
@@ -121,12 +122,13 @@ class FrameView:
                 )
                 self._open = (group.shard, shard)
             table = self._open[1].read_row_group(
-                group.index, columns=[*TENSOR_COLUMNS, *KEY_COLUMNS]
+                group.index, columns=[*self.layout.columns, *KEY_COLUMNS]
             )
         except IntegrityError as err:
             raise DataError(str(err)) from None
         columns: dict[str, Any] = {
-            name: column_to_numpy(table.column(name), self.specs[name]) for name in TENSOR_COLUMNS
+            name: column_to_numpy(table.column(name), self.specs[name])
+            for name in self.layout.columns
         }
         columns["frame"] = table.column("frame").to_numpy()
         columns["sequence"] = table.column("sequence").to_pylist()

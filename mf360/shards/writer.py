@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mf360.shards.integrity import describe_shard
-from mf360.shards.record import TENSOR_FIELDS, FrameRecord, TensorSpec, schema, to_table
+from mf360.shards.record import FrameRecord, TensorSpec, schema, to_table
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
 # levels at a fraction of the write time; tensors skip dictionary encoding and min/max statistics,
@@ -51,6 +51,7 @@ class ShardWriter:
     is encoded, compressed and written by a background thread (pyarrow releases the GIL while it
     compresses), so the caller goes on receiving rows meanwhile; at most one row group is in that
     thread while the next one fills, and row groups are written in the order they were added.
+    `cameras`: the camera names the schema metadata records (when `specs` has camera columns).
     Pages carry CRC-32 checksums that readers verify.
     """
 
@@ -61,11 +62,12 @@ class ShardWriter:
         row_group_size: int,
         metadata: dict[str, Any] | None = None,
         compression_level: int = COMPRESSION_LEVEL,
+        cameras: tuple[str, ...] | list[str] = (),
     ) -> None:
         self.path = path
         self.specs = specs
         self.row_group_size = row_group_size
-        self.schema = schema(specs, metadata)
+        self.schema = schema(specs, metadata, cameras)
         self.rows = 0
         self.row_groups = 0
         self._pending: list[FrameRecord] = []
@@ -77,8 +79,8 @@ class ShardWriter:
             self.schema,
             compression=COMPRESSION,
             compression_level=compression_level,
-            use_dictionary=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
-            write_statistics=[f.name for f in self.schema if f.name not in TENSOR_FIELDS],
+            use_dictionary=[f.name for f in self.schema if f.name not in specs],
+            write_statistics=[f.name for f in self.schema if f.name not in specs],
             write_page_checksum=True,
         )
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")

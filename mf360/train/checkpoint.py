@@ -33,6 +33,7 @@ import os
 import pickle
 import re
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,13 @@ import torch
 import xxhash
 
 from mf360._io import atomic_path, stale_temps
-from mf360.shards.record import SCHEMA_VERSION
+from mf360.shards.manifest import raw_manifest
+from mf360.shards.record import (
+    CAMERA_COLUMNS,
+    LIDAR_CHANNELS,
+    SCHEMA_VERSION,
+    schema_version_message,
+)
 
 CHECKPOINT_NAME = "checkpoint.pt"
 PREVIOUS_NAME = "checkpoint.prev.pt"
@@ -62,9 +69,9 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, unreadable, or does not fit the run or data; names the file."""
 
 
-def manifest_digest(manifest: dict[str, Any]) -> str:
+def manifest_digest(manifest: Mapping[str, Any]) -> str:
     """sha256 of the manifest's canonical JSON."""
-    text = json.dumps(manifest, sort_keys=True, separators=(",", ":"))
+    text = json.dumps(raw_manifest(manifest), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -213,8 +220,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         )
     if state.get("schema_version") != SCHEMA_VERSION:
         raise CheckpointError(
-            f"{path}: trained on shard schema version {state.get('schema_version')}, this mf360 reads version {SCHEMA_VERSION}; "
-            "convert the data again and retrain"
+            f"{schema_version_message(path, state.get('schema_version'))}, then retrain"
         )
     missing = [k for k in REQUIRED_KEYS if k not in state]
     if missing:
@@ -246,7 +252,10 @@ def check_data(state: dict[str, Any], manifest: dict[str, Any], path: str | Path
         raise CheckpointError(
             f"{path}: trained on schema version {state['schema_version']}, the data is version {manifest.get('schema_version')}"
         )
-    for name in ("range_m", "intensity", "height_m", "camera", "camera_valid"):
+    # The model's inputs must be there with the same shapes: its LiDAR channels and, when it was
+    # trained with cameras, the camera columns; other columns (label, index) do not matter.
+    channels = state["stats"].get("lidar_channels", LIDAR_CHANNELS)
+    for name in (*channels, *(c for c in CAMERA_COLUMNS if c in state["tensors"])):
         want, have = state["tensors"].get(name), manifest["tensors"].get(name)
         if want != have:
             raise CheckpointError(f"{path}: trained on {name} {want}, the data holds {have}")

@@ -130,12 +130,15 @@ def unnormalise_patches(pred: Tensor, lidar: Tensor, valid: Tensor, model: Any) 
 
 def camera_input(
     name: str, batch: dict[str, Any], stats: NormStats, device: torch.device
-) -> Tensor:
+) -> Tensor | None:
     """The normalised (N, 3, Hc, Wc) camera tensor of a camera input (see `CAMERA_INPUTS`).
 
     `camera_shuffled` needs the batch's `camera_other` / `camera_other_valid` (the cameras of the
-    frames the derangement assigns, `paired_batches`).
+    frames the derangement assigns, `paired_batches`). None for batches of shards without
+    cameras (only a LiDAR-only model takes them).
     """
+    if "camera" not in batch:
+        return None
     valid = batch["camera_valid"].to(device)
     if name in ("camera", "camera_tokens_zero"):
         return normalize_camera(batch["camera"].to(device), valid, stats)

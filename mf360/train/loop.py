@@ -214,12 +214,19 @@ class _Run:
         if self.device.type == "cpu" and cfg.deterministic:
             torch.use_deterministic_algorithms(True)
         torch.manual_seed(cfg.seed)
-        self.model_config = get_config(
-            cfg.preset,
-            lidar_size=tuple(specs["range_m"].shape),
-            camera_size=tuple(specs["camera"].shape[:2]),
-            **cfg.model_overrides(),
-        )
+        # Sizes and the input channel count come from the data (mf360/channels.py).
+        sizes: dict[str, Any] = {
+            "lidar_size": tuple(specs["range_m"].shape),
+            "lidar_channels": len(self.stats.lidar_channels),
+        }
+        if "camera" in specs:
+            sizes["camera_size"] = tuple(specs["camera"].shape[:2])
+        self.model_config = get_config(cfg.preset, **sizes, **cfg.model_overrides())
+        if "camera" not in specs and self.model_config.fusion != "none":
+            raise TrainError(
+                f"{cfg.shards_dir}: the shards hold no camera images (converted with --cameras none); "
+                "only a LiDAR-only model trains on them (--fusion none)"
+            )
         self.model = MaskedFusion360(self.model_config).to(self.device)
 
         self.train_ds = ShardDataset(
@@ -410,11 +417,13 @@ class _Run:
         lidar, valid = normalize_lidar(
             batch["lidar"].to(self.device, non_blocking=True), self.stats
         )
-        camera = normalize_camera(
-            batch["camera"].to(self.device, non_blocking=True),
-            batch["camera_valid"].to(self.device, non_blocking=True),
-            self.stats,
-        )
+        camera = None  # LiDAR-only shards: a LiDAR-only model (checked in _setup)
+        if "camera" in batch:
+            camera = normalize_camera(
+                batch["camera"].to(self.device, non_blocking=True),
+                batch["camera_valid"].to(self.device, non_blocking=True),
+                self.stats,
+            )
         gen = torch.Generator(device=self.device).manual_seed(
             step_seed(self.cfg.seed, self.step, self.ctx.rank)
         )

@@ -7,17 +7,18 @@ row of the split counted over its shards in manifest order, so index I here is s
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mf360.shards.manifest import shard_paths, split_rows
-from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
+from mf360.channels import CHANNELS, model_inputs
+from mf360.shards.manifest import as_manifest, shard_paths, split_rows
+from mf360.shards.record import CAMERA_COLUMNS, column_to_numpy, read_specs
 
 _KEYS = ("sequence", "frame", "timestamp_ns")
-_TENSORS = (*LIDAR_CHANNELS, "camera", "camera_valid")
 
 
 @dataclass(frozen=True, eq=False)
@@ -27,9 +28,11 @@ class ShardFrame:
     Attributes:
         split, index: the split and the row within it (manifest shard order).
         sequence, frame, timestamp_ns: its keys.
-        range_m, intensity, height_m: (H, W) float32 panorama channels in physical units, 0 = empty.
-        camera: (Hc, Wc, 3) uint8 RGB camera image matched to the panorama's FOV.
-        camera_valid: (Hc, Wc) uint8, 1 where a camera saw the pixel.
+        tensors: every tensor column of the row: the stored registry channels, (H, W) in physical
+            units (e.g. range_m, intensity, height_m float32, 0 = empty; label uint8), and unless
+            converted without cameras camera (Hc, Wc, 3) uint8 RGB and camera_valid (Hc, Wc)
+            uint8, 1 where a camera saw the pixel. Each is also an attribute
+            (``frame.range_m``).
     """
 
     split: str
@@ -37,11 +40,22 @@ class ShardFrame:
     sequence: str
     frame: int
     timestamp_ns: int
-    range_m: np.ndarray
-    intensity: np.ndarray
-    height_m: np.ndarray
-    camera: np.ndarray
-    camera_valid: np.ndarray
+    tensors: dict[str, np.ndarray]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        tensors = self.__dict__.get("tensors")
+        if tensors is not None and name in tensors:
+            return tensors[name]
+        raise AttributeError(f"the frame holds no {name!r} (stored: {sorted(tensors or ())})")
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The stored registry channels, in registry order."""
+        return tuple(n for n in CHANNELS if n in self.tensors)
+
+    @property
+    def has_camera(self) -> bool:
+        return all(c in self.tensors for c in CAMERA_COLUMNS)
 
     @property
     def valid(self) -> np.ndarray:
@@ -50,8 +64,8 @@ class ShardFrame:
 
     @property
     def lidar(self) -> np.ndarray:
-        """(3, H, W) float32 range_m, intensity, height_m (the model's channel order)."""
-        return np.stack([self.range_m, self.intensity, self.height_m])
+        """(C, H, W) float32 stored model-input channels (the model's channel order)."""
+        return np.stack([self.tensors[n] for n in model_inputs(self.channels)])
 
     @property
     def key(self) -> str:
@@ -74,7 +88,7 @@ def spread_indices(size: int, count: int) -> list[int]:
 
 
 def read_frames(
-    shards_dir: str | Path, manifest: dict[str, Any], split: str, indices: list[int]
+    shards_dir: str | Path, manifest: Mapping[str, Any], split: str, indices: list[int]
 ) -> list[ShardFrame]:
     """Read rows `indices` of `split`, each from the one row group that holds it.
 
@@ -92,9 +106,11 @@ def read_frames(
         raise IndexError(
             f"{shards_dir}: split {split!r} has {size} frames (indices 0..{size - 1}), asked for {bad}"
         )
+    manifest = as_manifest(manifest)
     paths = shard_paths(shards_dir, manifest, split)
-    starts = np.cumsum([0] + [int(s["rows"]) for s in manifest["splits"][split]["shards"]])
-    entries = manifest["splits"][split]["shards"]
+    entries = manifest.entries(split)
+    starts = np.cumsum([0] + [e.rows for e in entries])
+    tensors = list(manifest.specs)
     hint = fix_hint(shards_dir, manifest)
     out = []
     files: dict[int, Any] = {}
@@ -111,13 +127,10 @@ def read_frames(
                 first += pf.metadata.row_group(group).num_rows
                 group += 1
             table = (
-                files[shard]
-                .read_row_group(group, columns=[*_KEYS, *_TENSORS])
-                .slice(row - first, 1)
+                files[shard].read_row_group(group, columns=[*_KEYS, *tensors]).slice(row - first, 1)
             )
             arrays = {
-                name: column_to_numpy(table.column(name), specs[name])[0].copy()
-                for name in _TENSORS
+                name: column_to_numpy(table.column(name), specs[name])[0].copy() for name in tensors
             }
             out.append(
                 ShardFrame(
@@ -126,7 +139,7 @@ def read_frames(
                     sequence=str(table.column("sequence")[0].as_py()),
                     frame=int(table.column("frame")[0].as_py()),
                     timestamp_ns=int(table.column("timestamp_ns")[0].as_py()),
-                    **arrays,
+                    tensors=arrays,
                 )
             )
     finally:
@@ -136,13 +149,13 @@ def read_frames(
 
 
 def find_frame(
-    shards_dir: str | Path, manifest: dict[str, Any], split: str, sequence: str, frame: int
+    shards_dir: str | Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
 ) -> int | None:
     """The row index of (`sequence`, `frame`) in `split`, or None (decodes only the key columns)."""
     from mf360.shards.integrity import VerifiedShard, fix_hint
 
     hint = fix_hint(shards_dir, manifest)
-    entries = manifest["splits"][split]["shards"]
+    entries = as_manifest(manifest).entries(split)
     first = 0
     for path, entry in zip(shard_paths(shards_dir, manifest, split), entries, strict=True):
         with VerifiedShard(path, entry, hint) as shard:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.record import LIDAR_CHANNELS
+from mf360.channels import CHANNELS, channel, continuous
 from mf360.viz.colormap import colorize
 from mf360.viz.figures import (
     EMPTY_RGB,
@@ -30,13 +30,10 @@ from mf360.viz.figures import (
 )
 from mf360.viz.frames import ShardFrame
 
-# Colour-bar labels (with units) and a one-line description per LiDAR channel.
-UNITS = {"range_m": "range [m]", "intensity": "intensity", "height_m": "height [m]"}
-DESCRIPTIONS = {
-    "range_m": "range: 3-D distance of the nearest point, metres",
-    "intensity": "intensity: reflectance as recorded by the sensor (0..1)",
-    "height_m": "height: z of the point in the Velodyne frame, metres (sensor at 0)",
-}
+
+def _label(name: str) -> str:
+    """Colour-bar label with unit of a registry channel (mf360/channels.py), else the name."""
+    return CHANNELS[name].axis_label if name in CHANNELS else name
 
 
 @dataclass(frozen=True)
@@ -85,7 +82,7 @@ def channel_panel(
     Args:
         values: (H, W) float channel in physical units.
         valid: (H, W) bool, True where a point landed.
-        name: a `LIDAR_CHANNELS` name (sets the colour-bar unit).
+        name: a channel name (mf360/channels.py; sets the colour-bar label and unit).
         limits: (vmin, vmax) of the colour map.
         masked: optional (H, W) bool, pixels painted `MASKED_RGB` (hidden from the model).
     """
@@ -95,7 +92,7 @@ def channel_panel(
     return Panel(
         upscale_rows(rgb, view.row_scale),
         title=title,
-        colorbar=ColorBar(*limits, UNITS.get(name, name), view.cmap),
+        colorbar=ColorBar(*limits, _label(name), view.cmap),
         xaxis="azimuth",
         elevation=view.elevation,
     )
@@ -122,8 +119,19 @@ def camera_panel(
 
 
 def frame_limits(frame: ShardFrame) -> dict[str, tuple[float, float]]:
-    """Robust colour limits per channel of one frame (1st / 99th percentile of valid pixels)."""
-    return {name: robust_limits([getattr(frame, name)], [frame.valid]) for name in LIDAR_CHANNELS}
+    """Robust colour limits per continuous channel of one frame (1st / 99th percentile of valid
+    pixels)."""
+    return {
+        name: robust_limits([getattr(frame, name)], [frame.valid])
+        for name in continuous(frame.channels)
+    }
+
+
+def _need_camera(frame: ShardFrame) -> None:
+    if not frame.has_camera:
+        raise ValueError(
+            f"{frame.key}: the shards hold no camera images (converted with --cameras none)"
+        )
 
 
 def _display_size(frame: ShardFrame, view: View) -> tuple[int, int]:
@@ -146,13 +154,14 @@ def channel_figure(frame: ShardFrame, name: str, view: View) -> Figure:
         name,
         limits,
         view,
-        title=f"{DESCRIPTIONS[name]}   (no return: dark grey)",
+        title=f"{channel(name).description}   (no return: dark grey)",
     )
     return compose([panel], caption=frame_caption(frame))
 
 
 def camera_figure(frame: ShardFrame, view: View) -> Figure:
     """The frame's camera image at the panorama's display size."""
+    _need_camera(frame)
     panel = camera_panel(
         frame.camera, frame.camera_valid, _display_size(frame, view), view, _camera_title(view)
     )
@@ -160,16 +169,19 @@ def camera_figure(frame: ShardFrame, view: View) -> Figure:
 
 
 def overview_figure(frame: ShardFrame, view: View) -> Figure:
-    """Camera above the three LiDAR channels, columns aligned."""
+    """Camera (when the shards hold one) above the continuous channels, columns aligned."""
     limits = frame_limits(frame)
-    panels = [
-        camera_panel(
-            frame.camera, frame.camera_valid, _display_size(frame, view), view, _camera_title(view)
+    panels = []
+    if frame.has_camera:
+        size = _display_size(frame, view)
+        panels.append(
+            camera_panel(frame.camera, frame.camera_valid, size, view, _camera_title(view))
         )
-    ]
     panels += [
-        channel_panel(getattr(frame, n), frame.valid, n, limits[n], view, title=DESCRIPTIONS[n])
-        for n in LIDAR_CHANNELS
+        channel_panel(
+            getattr(frame, n), frame.valid, n, limits[n], view, title=channel(n).description
+        )
+        for n in limits
     ]
     valid = int(frame.valid.sum())
     extra = (
@@ -203,14 +215,11 @@ def reconstruction_figure(
     target, valid = getattr(frame, name), frame.valid
     limits = robust_limits([target], [valid])
     share = f"{100.0 * masked.mean():.0f} %"
-    panels = [
-        camera_panel(
-            frame.camera,
-            frame.camera_valid,
-            _display_size(frame, view),
-            view,
-            "camera input",
-        ),
+    panels = []
+    if frame.has_camera:
+        size = _display_size(frame, view)
+        panels.append(camera_panel(frame.camera, frame.camera_valid, size, view, "camera input"))
+    panels += [
         channel_panel(
             target,
             valid,
@@ -240,7 +249,7 @@ def reconstruction_figure(
         channel_panel(target, valid, name, limits, view, title="target"),
     ]
     extra = (
-        f"{DESCRIPTIONS[name]}\nMS-SSIM of the frame (all 3 channels): with camera "
+        f"{channel(name).description}\nMS-SSIM of the frame (all channels): with camera "
         f"{ms_ssim['with_camera']:.4f}, without {ms_ssim['without_camera']:.4f}"
     )
     if note:

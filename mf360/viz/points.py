@@ -13,11 +13,15 @@ from typing import Any
 
 import numpy as np
 
+from mf360.channels import CHANNELS
 from mf360.projection.spherical import SphericalProjection
 from mf360.viz.colormap import colorize
 from mf360.viz.figures import robust_limits
 
-COLOR_CHANNELS = ("range_m", "intensity", "height_m")
+
+def color_channels() -> tuple[str, ...]:
+    """Channels points can be coloured by: the continuous registry channels (mf360/channels.py)."""
+    return tuple(c.name for c in CHANNELS.values() if c.kind == "continuous")
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,14 +66,15 @@ def panorama_points(
 
     Args:
         projection: the dataset's projection (elevation rows).
-        channels: "range_m", "intensity", "height_m" -> (H, W) float arrays in physical units
+        channels: channel name (at least range_m and `color_by`) -> (H, W) float arrays in
+            physical units
             (a reconstruction may hold negative ranges: those pixels are left out).
         valid: (H, W) bool, pixels to export.
         color_by: the channel that sets the colour.
         limits: colour limits; default its 1st / 99th percentile over the exported pixels.
     """
-    if color_by not in COLOR_CHANNELS:
-        raise ValueError(f"color_by must be one of {COLOR_CHANNELS}, got {color_by!r}")
+    if color_by not in color_channels():
+        raise ValueError(f"color_by must be one of {color_channels()}, got {color_by!r}")
     range_m = np.asarray(channels["range_m"], dtype=np.float32)
     keep = np.asarray(valid, bool) & np.isfinite(range_m) & (range_m > 0)
     xyz = projection.unproject_pixels(range_m, keep)
