@@ -28,9 +28,9 @@ class Reconstruction:
     Attributes:
         masked: (H, W) bool, pixels of the masked (predicted) patches.
         valid: (H, W) bool, pixels with a LiDAR return (the others are never scored).
-        panoramas: pass -> (3, H, W) float32 range_m, intensity, height_m in physical units,
-            0 where not `valid`.
-        ms_ssim: pass -> the frame's `ms_ssim_masked` (normalised units, all three channels).
+        panoramas: pass -> (C, H, W) float32, the model's input channels (`stats.lidar_channels`,
+            by default range_m, intensity, height_m) in physical units, 0 where not `valid`.
+        ms_ssim: pass -> the frame's `ms_ssim_masked` (normalised units, all channels).
         range_mae_m: pass -> mean |range error| in metres over masked valid pixels (NaN if none).
     """
 
@@ -68,11 +68,13 @@ def reconstruct_frames(
         return []
     device = torch.device("cpu") if device is None else device
     cfg = model.config
-    lidar_phys = torch.from_numpy(np.stack([f.lidar for f in frames])).to(device)  # [N, 3, H, W]
-    camera_u8 = torch.from_numpy(np.stack([f.camera for f in frames])).to(device)
-    camera_ok = torch.from_numpy(np.stack([f.camera_valid for f in frames])).to(device)
+    lidar_phys = torch.from_numpy(np.stack([f.lidar for f in frames])).to(device)  # [N, C, H, W]
     lidar, valid = normalize_lidar(lidar_phys, stats)
-    camera = normalize_camera(camera_u8, camera_ok, stats)
+    camera = None  # LiDAR-only shards: only a LiDAR-only model reconstructs them
+    if all(f.has_camera for f in frames):
+        camera_u8 = torch.from_numpy(np.stack([f.camera for f in frames])).to(device)
+        camera_ok = torch.from_numpy(np.stack([f.camera_valid for f in frames])).to(device)
+        camera = normalize_camera(camera_u8, camera_ok, stats)
     ids = torch.tensor([f.index for f in frames], dtype=torch.int64)
     noise = sample_noise(ids, model.num_patches, seed).to(device)
     was_training = model.training
