@@ -1,0 +1,49 @@
+"""`mf360 convert`: a KITTI-360 root -> Parquet shards + manifest.json (parallel, resumable, deterministic).
+
+`config` holds the options and errors, `plan` the frame -> split -> shard plan, `frame` the
+per-frame work of the workers, `pool` the worker pool, `driver` the conversion itself.
+"""
+
+from mf360.shards.convert.config import (
+    FIELD_NAMES,
+    SPLIT_LISTS,
+    ConvertConfig,
+    ConvertError,
+    ConvertOptionError,
+    Skip,
+    check_split_options,
+)
+from mf360.shards.convert.driver import (
+    ConvertResult,
+    _frame_sums,
+    check_out_dir,
+    check_skips,
+    run_conversion,
+)
+from mf360.shards.convert.frame import FrameConverter, FrameError, load_ego_masks
+from mf360.shards.convert.plan import Plan, PlannedShard, assign_split, make_plan, val_draw
+from mf360.shards.convert.pool import WorkerDied
+
+__all__ = [
+    "FIELD_NAMES",
+    "SPLIT_LISTS",
+    "ConvertConfig",
+    "ConvertError",
+    "ConvertOptionError",
+    "ConvertResult",
+    "FrameConverter",
+    "FrameError",
+    "Plan",
+    "PlannedShard",
+    "Skip",
+    "WorkerDied",
+    "_frame_sums",
+    "assign_split",
+    "check_out_dir",
+    "check_skips",
+    "check_split_options",
+    "load_ego_masks",
+    "make_plan",
+    "run_conversion",
+    "val_draw",
+]

@@ -1,0 +1,102 @@
+"""The worker pool of a conversion: results in plan order, a dead worker reported, a clean stop."""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from mf360.kitti360.layout import FrameRef
+from mf360.shards.convert.config import ConvertError, Skip
+from mf360.shards.convert.frame import _work
+from mf360.shards.record import FrameRecord
+
+
+class WorkerDied(ConvertError):
+    """A worker process ended abruptly (killed, e.g. by the out-of-memory killer, or crashed)."""
+
+
+def _ordered_results(
+    executor: ProcessPoolExecutor, tasks: list[tuple[FrameRef, str]], window: int
+) -> Iterator[FrameRecord | Skip]:
+    """Results of `tasks` in order, with at most `window` frames in flight (bounded memory).
+
+    A worker that dies loses its task; `ProcessPoolExecutor` notices (unlike `multiprocessing.Pool`,
+    which replaces the worker and waits for the lost result forever) and fails every pending future
+    with BrokenProcessPool.
+    """
+    pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
+    it = iter(tasks)
+    ref = tasks[0][0] if tasks else None
+    # The executor forgets its processes once broken; keep them to report how one ended.
+    seen: dict[int, Any] = {}
+
+    def submit(task: tuple[FrameRef, str]) -> None:
+        pending.append((task[0], executor.submit(_work, task)))
+        seen.update(getattr(executor, "_processes", None) or {})
+
+    try:
+        for task in it:
+            submit(task)
+            if len(pending) >= window:
+                break
+        while pending:
+            ref, future = pending.popleft()
+            result = _result_or_death(future, seen)
+            task = next(it, None)
+            if task is not None:
+                submit(task)
+            yield result
+    except BrokenProcessPool:
+        for process in seen.values():
+            process.join(timeout=1)
+        codes = sorted({p.exitcode for p in seen.values()} - {None, 0})
+        # The executor SIGTERMs the surviving workers itself; report the one that died first.
+        codes = [c for c in codes if c != -15] or codes
+        how = ", ".join(f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes)
+        where = f" while converting frames around {ref.scan_path}" if ref is not None else ""
+        raise WorkerDied(
+            f"a worker process died{f' ({how})' if how else ''}{where}; out of memory? The finished "
+            "shards are kept: run the same command again to resume (fewer --workers need less memory)"
+        ) from None
+
+
+def _result_or_death(future: Future, processes: dict[int, Any]) -> Any:
+    """`future.result()`, or BrokenProcessPool as soon as a worker is seen dead.
+
+    The executor notices a dead worker by itself, except when the worker died halfway through
+    sending a result: its reader thread then waits for the rest of the message forever.
+    """
+    while True:
+        try:
+            return future.result(timeout=1.0)
+        except TimeoutError:
+            if any(p.exitcode not in (None, 0) for p in processes.values()):
+                raise BrokenProcessPool("a worker process died") from None
+
+
+def _stop_executor(executor: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
+    """Stop the workers: frames not started are cancelled, the ones in hand finish (a second or so).
+
+    Terminating a worker at once could kill it halfway through sending a result; the executor's
+    reader thread would then wait for the rest of that message forever (the parent holds the
+    pipe's write end too) and hang the interpreter's exit. So workers get `grace_s` to finish
+    their frame and exit; only one that does not is terminated, and the pipe's write end in this
+    process is closed so that the reader thread sees end-of-file.
+    """
+    processes = list((getattr(executor, "_processes", None) or {}).values())
+    result_queue = getattr(executor, "_result_queue", None)
+    executor.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + grace_s
+    for process in processes:
+        process.join(timeout=max(0.0, deadline - time.monotonic()))
+    stuck = [p for p in processes if p.is_alive()]
+    for process in stuck:
+        process.terminate()
+    for process in stuck:
+        process.join(timeout=5)
+    if stuck and result_queue is not None:
+        result_queue._writer.close()
