@@ -1,9 +1,12 @@
 """Training and evaluation of MaskedFusion360 on converted shards (torch).
 
-`config.TrainConfig` describes a run, `loop.train` runs it (DDP under torchrun, exact resume),
-`checkpoint` saves and checks weights-only checkpoints, `evaluate` scores a checkpoint with its
-camera beside camera controls, a LiDAR-only model and no-model `baselines`, `metrics` holds the
-masked MS-SSIM, physical errors and metrics.csv.
+`config.TrainConfig` describes a run, `loop.train` runs it (DDP under torchrun, exact resume;
+`assemble` builds its datasets, optimiser and DDP wrapper, `resume` its checkpoint and RUN_DIR
+files, `validation` the per-epoch scores, `hooks` what it reports), `checkpoint` saves and
+checks weights-only checkpoints, `evaluate` scores a checkpoint with its camera beside camera
+controls (`eval_inputs`), a LiDAR-only model and no-model `baselines` on fixed masks
+(`eval_passes`), summed by `eval_scores` into an `eval_report`; `metrics` holds the masked
+MS-SSIM, physical errors and metrics.csv.
 """
 
 from mf360.train.config import TrainConfig

@@ -99,3 +99,19 @@ def all_reduce_sum(values: list[float], ctx: DistContext, device: torch.device) 
 def barrier(ctx: DistContext) -> None:
     if ctx.distributed and dist.is_initialized():
         dist.barrier()
+
+
+def all_gather_floats(
+    values: list[float], ctx: DistContext, device: torch.device
+) -> list[list[float]]:
+    """Every rank's `values` (float64), in rank order; `[values]` for one process."""
+    local = torch.tensor(values, dtype=torch.float64)
+    if not ctx.distributed:
+        return [local.tolist()]
+    gathered = [torch.zeros_like(local) for _ in range(ctx.world_size)]
+    if device.type == "cuda":
+        gathered = [g.to(device) for g in gathered]
+        dist.all_gather(gathered, local.to(device))
+    else:
+        dist.all_gather(gathered, local)
+    return [g.cpu().tolist() for g in gathered]

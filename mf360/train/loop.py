@@ -22,10 +22,9 @@ checkpoint too, so a resumed run rewrites the same file.
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,29 +32,15 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from mf360._io import write_text_atomic
-from mf360.shards.dataset import ShardDataset
-from mf360.shards.manifest import (
-    MANIFEST_NAME,
-    ManifestError,
-    manifest_specs,
-    read_manifest,
-    split_rows,
-)
+from mf360.shards.manifest import MANIFEST_NAME, ManifestError, manifest_specs, read_manifest
 from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
-from mf360.shards.record import SCHEMA_VERSION
+from mf360.train.assemble import lr_factor, make_datasets, make_optimizer, wrap_model
 from mf360.train.checkpoint import (
-    CHECKPOINT_FORMAT,
     CHECKPOINT_NAME,
-    CHECKPOINT_VERSION,
     CheckpointError,
-    check_resume,
-    load_checkpoint,
-    manifest_digest,
     remove_stale_temps,
-    save_checkpoint,
 )
-from mf360.train.config import RESUME_KEYS, TrainConfig
+from mf360.train.config import TrainConfig
 from mf360.train.distributed import (
     DistContext,
     all_reduce_sum,
@@ -63,89 +48,9 @@ from mf360.train.distributed import (
     init_process_group,
     resolve_device,
 )
-from mf360.train.evaluate import EvalSums, evaluate_batches
-from mf360.train.metrics import check_ssim_size, write_metrics_csv
-
-
-class TrainError(ValueError):
-    """A run cannot start as asked (RUN_DIR in use, nothing to resume, empty split); names the path."""
-
-
-class NonFiniteError(TrainError):
-    """The loss or the weights became NaN / infinite; training stopped before writing anything."""
-
-
-@dataclass(frozen=True)
-class StepLog:
-    """A progress report, every `log_every` steps.
-
-    Attributes:
-        step: optimiser steps done; total_steps: planned.
-        epoch: 0-based epoch; batch, batches: position in it.
-        loss: mean train loss of this rank since the last report.
-        lr: learning rate of the next step (read after the scheduler stepped).
-        samples_per_s: over all ranks, since the last report.
-        data_wait_frac: share of the interval spent waiting for the loader.
-    """
-
-    step: int
-    total_steps: int
-    epoch: int
-    batch: int
-    batches: int
-    loss: float
-    lr: float
-    samples_per_s: float
-    data_wait_frac: float
-
-
-class TrainHooks:
-    """Callbacks of `train`; override what you need. Called on every rank (the CLI gives rank > 0 none)."""
-
-    def on_start(self, info: dict[str, Any]) -> None:
-        """Once: total_steps, start_step, steps per epoch, parameter count, device, world_size."""
-
-    def on_batch(self, step: int, batch: dict[str, Any]) -> None:
-        """Every step, with the batch about to be trained on (before the step)."""
-
-    def on_step(self, log: StepLog) -> None:
-        """Every `log_every` steps."""
-
-    def on_epoch(self, row: dict[str, Any]) -> None:
-        """After each epoch (or the partial one a `max_steps` stop ends), with its metrics row."""
-
-    def on_checkpoint(self, path: Path, step: int) -> None:
-        """After rank 0 wrote a checkpoint."""
-
-
-@dataclass
-class TrainResult:
-    """What a run produced.
-
-    Attributes:
-        model: the trained network (unwrapped, on the training device).
-        step: optimiser steps done.
-        history: metrics rows (finished epochs, then a partial one if `max_steps` stopped mid-epoch).
-        checkpoint: RUN_DIR/checkpoint.pt.
-        samples_per_s: training throughput of this session over all ranks (loader waits included).
-        data_wait_frac: share of this session's training time spent waiting for data.
-    """
-
-    model: torch.nn.Module
-    step: int
-    history: list[dict[str, Any]]
-    checkpoint: Path
-    samples_per_s: float = math.nan
-    data_wait_frac: float = math.nan
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
-def lr_factor(step: int, total_steps: int, warmup_steps: int, min_ratio: float) -> float:
-    """Multiplier of the peak lr for optimiser step `step` (0-based): linear warm-up, then cosine to `min_ratio`."""
-    if step < warmup_steps:
-        return (step + 1) / warmup_steps
-    progress = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
-    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+from mf360.train.hooks import NonFiniteError, StepLog, TrainError, TrainHooks, TrainResult
+from mf360.train.resume import RunState
+from mf360.train.validation import validate
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -177,7 +82,16 @@ def train(
             destroy_process_group()
 
 
-class _Run:
+@dataclass
+class _Interval:
+    """Loader wait and optimiser steps since `start_s` (a `time.perf_counter` reading)."""
+
+    start_s: float
+    wait_s: float = 0.0
+    steps: int = 0
+
+
+class _Run(RunState):
     def __init__(
         self, config: TrainConfig, ctx: DistContext, device: torch.device, hooks: TrainHooks
     ) -> None:
@@ -188,28 +102,21 @@ class _Run:
         self.out_dir = Path(config.out_dir)
         self.ckpt_path = self.out_dir / CHECKPOINT_NAME
         self.amp = config.amp and device.type == "cuda"
+        self.samples_per_step = config.batch_size * ctx.world_size
 
     # -- set-up ------------------------------------------------------------------------------
 
     def _setup(self) -> None:
         from mf360.model import MaskedFusion360, get_config
 
-        cfg, ctx = self.cfg, self.ctx
+        cfg = self.cfg
         self.manifest = read_manifest(cfg.shards_dir)
         try:
             self.stats = NormStats.from_manifest(self.manifest)
         except ManifestError as err:
             raise ManifestError(f"{Path(cfg.shards_dir) / MANIFEST_NAME}: {err}") from None
         specs = manifest_specs(self.manifest)
-        state = None
-        if cfg.resume:
-            if not self.ckpt_path.is_file():
-                raise TrainError(f"{self.ckpt_path}: nothing to resume (no checkpoint in RUN_DIR)")
-            state = load_checkpoint(self.ckpt_path)
-        elif self.ckpt_path.exists() and not cfg.overwrite:
-            raise TrainError(
-                f"{self.out_dir}: already holds a checkpoint; pass --resume to continue it or --overwrite to start again"
-            )
+        state = self._resume_state()
 
         if self.device.type == "cpu" and cfg.deterministic:
             torch.use_deterministic_algorithms(True)
@@ -221,58 +128,11 @@ class _Run:
             **cfg.model_overrides(),
         )
         self.model = MaskedFusion360(self.model_config).to(self.device)
-
-        self.train_ds = ShardDataset(
-            cfg.shards_dir,
-            cfg.train_split,
-            cfg.batch_size,
-            seed=cfg.seed,
-            shuffle=True,
-            shuffle_buffer=cfg.shuffle_buffer,
-            drop_last=True,
-            rank=ctx.rank,
-            world_size=ctx.world_size,
-            num_workers=cfg.num_workers,
-            manifest=self.manifest,
-            allow_incomplete=cfg.allow_incomplete,
-        )
-        self.val_ds = None
-        val_split = cfg.val_split
-        # An unknown name is an error (ManifestError); an empty split means no validation.
-        if val_split and split_rows(cfg.shards_dir, self.manifest, val_split) > 0:
-            self.val_ds = ShardDataset(
-                cfg.shards_dir,
-                val_split,
-                cfg.eval_batch_size or cfg.batch_size,
-                shuffle=False,
-                drop_last=False,
-                rank=ctx.rank,
-                world_size=ctx.world_size,
-                manifest=self.manifest,
-                allow_incomplete=cfg.allow_incomplete,
-            )
-        if self.val_ds is not None:
-            # Fail now, not after the first epoch, where MS-SSIM cannot score these panoramas.
-            h, w = self.manifest["tensors"]["range_m"]["shape"]
-            try:
-                check_ssim_size(h, w)
-            except ValueError as err:
-                raise TrainError(
-                    f"{cfg.shards_dir}: {err}; pass --val-split '' to train without validation"
-                ) from None
+        self.train_ds, self.val_ds = make_datasets(cfg, self.manifest, self.ctx)
         self.steps_per_epoch = [self.train_ds.batches_in_epoch(e) for e in range(cfg.epochs)]
         total = sum(self.steps_per_epoch)
         self.total_steps = total if cfg.max_steps is None else min(total, cfg.max_steps)
-
-        self.optimizer = torch.optim.AdamW(
-            self.model.param_groups(cfg.weight_decay), lr=cfg.lr, betas=cfg.betas
-        )
-        total_steps, warmup, min_ratio = self.total_steps, cfg.warmup_steps, cfg.min_lr / cfg.lr
-
-        def schedule(step: int) -> float:
-            return lr_factor(step, total_steps, warmup, min_ratio)
-
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, schedule)
+        self.optimizer, self.scheduler = make_optimizer(self.model, cfg, self.total_steps)
 
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
         self.saved_step: int | None = None  # step of the checkpoint on disk (None: none yet)
@@ -281,128 +141,8 @@ class _Run:
         if state is not None:
             self._restore(state)
 
-        if ctx.distributed:
-            from torch.nn.parallel import DistributedDataParallel
-
-            # Buffers are fixed sin-cos positions: nothing to broadcast.
-            self.wrapped: torch.nn.Module = DistributedDataParallel(
-                self.model,
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                broadcast_buffers=False,
-            )
-        else:
-            self.wrapped = self.model
+        self.wrapped = wrap_model(self.model, self.ctx, self.device)
         self.runner = torch.compile(self.wrapped) if cfg.compile else self.wrapped
-
-    def _restore(self, state: dict[str, Any]) -> None:
-        check_resume(
-            state,
-            self.cfg.preset,
-            self.model_config.to_dict(),
-            {k: getattr(self.cfg, k) for k in RESUME_KEYS},
-            self.ctx.world_size,
-            self.manifest,
-            self.ckpt_path,
-        )
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.step = int(state["step"])
-        self.saved_step = self.step
-        self.epoch = int(state["epoch"])
-        self.batch_in_epoch = int(state["batches_in_epoch"])
-        self.history = list(state["history"])
-        self.loss_sum, self.loss_count = (float(v) for v in state["epoch_loss"][self.ctx.rank])
-        torch.set_rng_state(state["rng_torch"])
-        if self.device.type == "cuda" and state["rng_cuda"]:
-            torch.cuda.set_rng_state_all(state["rng_cuda"])
-
-    # -- files -------------------------------------------------------------------------------
-
-    def _write_config(self) -> None:
-        info = {
-            "train": self.cfg.to_dict(),
-            "model": self.model_config.to_dict(),
-            "preset": self.cfg.preset,
-            "world_size": self.ctx.world_size,
-            "device": str(self.device),
-            "schema_version": SCHEMA_VERSION,
-            "manifest_sha256": manifest_digest(self.manifest),
-            "total_steps": self.total_steps,
-            "steps_per_epoch": self.steps_per_epoch,
-        }
-        write_text_atomic(self.out_dir / "config.json", json.dumps(info, indent=2) + "\n")
-
-    def _checkpoint(self) -> None:
-        # Every rank takes part (all-gather of the loss sums); only rank 0 writes.
-        local = torch.tensor([self.loss_sum, self.loss_count], dtype=torch.float64)
-        if self.ctx.distributed:
-            import torch.distributed as dist
-
-            gathered = [torch.zeros_like(local) for _ in range(self.ctx.world_size)]
-            if self.device.type == "cuda":
-                gathered = [g.to(self.device) for g in gathered]
-                dist.all_gather(gathered, local.to(self.device))
-            else:
-                dist.all_gather(gathered, local)
-            epoch_loss = [g.cpu().tolist() for g in gathered]
-        else:
-            epoch_loss = [local.tolist()]
-        if not self.ctx.is_main:
-            return
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "checkpoint_version": CHECKPOINT_VERSION,
-            "schema_version": SCHEMA_VERSION,
-            "preset": self.cfg.preset,
-            "model_config": self.model_config.to_dict(),
-            "train_config": self.cfg.to_dict(),
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "scheduler": self.scheduler.state_dict(),
-            "step": self.step,
-            "epoch": self.epoch,
-            "batches_in_epoch": self.batch_in_epoch,
-            "epoch_loss": epoch_loss,
-            "rng_torch": torch.get_rng_state(),
-            "rng_cuda": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else [],
-            "data_seed": self.cfg.seed,
-            "world_size": self.ctx.world_size,
-            "stats": self.stats.to_dict(),
-            "tensors": self.manifest["tensors"],
-            "manifest_sha256": manifest_digest(self.manifest),
-            "history": self.history,
-        }
-        save_checkpoint(self.ckpt_path, state)
-        self.saved_step = self.step
-        self.hooks.on_checkpoint(self.ckpt_path, self.step)
-
-    def _check_finite(self, loss: float, weights: bool) -> None:
-        """Stop (on every rank alike) if the loss or, with `weights`, any weight is not finite."""
-        bad_loss = not math.isfinite(loss)
-        bad_weights = weights and not bool(
-            torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()
-        )
-        flags = all_reduce_sum([float(bad_loss), float(bad_weights)], self.ctx, self.device)
-        if not any(flags):
-            return
-        what = "the training loss" if flags[0] else "the weights"
-        kept = (
-            f"{self.ckpt_path} still holds step {self.saved_step} (the one before it: "
-            f"{self.ckpt_path.with_name('checkpoint.prev.pt').name})"
-            if self.saved_step is not None
-            else "no checkpoint was written"
-        )
-        raise NonFiniteError(
-            f"step {self.step}: {what} became NaN or infinite; training stopped and nothing was "
-            f"overwritten: {kept}. Try a lower --lr, --grad-clip, or --warmup-steps"
-        )
-
-    def _write_metrics(self, partial: dict[str, Any] | None = None) -> None:
-        if self.ctx.is_main:
-            write_metrics_csv(
-                self.out_dir / "metrics.csv", self.history + ([partial] if partial else [])
-            )
 
     # -- steps -------------------------------------------------------------------------------
 
@@ -431,34 +171,16 @@ class _Run:
     def _validate(self) -> dict[str, float]:
         if self.val_ds is None:
             return {}
-        unprojection = None  # Chamfer is for `mf360 evaluate`; per-epoch validation stays fast.
-        loader = DataLoader(self.val_ds, batch_size=None, num_workers=0)
-        # The paper's two columns, now the masked metric (docs/evaluation.md): the frame's own
-        # camera and zeros after normalisation, on the same masks.
-        inputs = ("camera",) if self.model.config.fusion == "none" else ("camera", "camera_zeros")
-        sums = evaluate_batches(
+        return validate(
             self.model,
-            loader,
+            self.val_ds,
             self.stats,
             self.device,
-            inputs=inputs,
+            self.ctx,
             seed=self.cfg.seed,
             max_batches=self.cfg.val_max_batches,
-            unprojection=unprojection,
             amp=self.amp,
-            authors=False,  # the authors' patch-matrix MS-SSIM is for `mf360 evaluate`
         )
-        summary = EvalSums.from_values(
-            all_reduce_sum(sums.values(), self.ctx, self.device), inputs
-        ).summary()
-        full, none = summary["camera"], summary[inputs[-1]]
-        return {
-            "val_loss": full["loss"],
-            "val_loss_no_cam": none["loss"],
-            "ssim_full_input": full["ms_ssim_masked"],
-            "ssim_no_cam": none["ms_ssim_masked"],
-            "val_range_mae_m": full["range_mae_masked_m"],
-        }
 
     def _epoch_row(
         self,
@@ -488,8 +210,31 @@ class _Run:
 
     def run(self) -> TrainResult:
         self._setup()
-        cfg, ctx = self.cfg, self.ctx
-        if ctx.is_main:
+        self._start()
+        session_s, session_wait_s, session_steps = 0.0, 0.0, 0
+        partial = None
+        while self.epoch < self.cfg.epochs and self.step < self.total_steps:
+            epoch, batches = self.epoch, self.steps_per_epoch[self.epoch]
+            meter = self._train_epoch(epoch, batches)
+            elapsed_s = time.perf_counter() - meter.start_s
+            session_s += elapsed_s
+            session_wait_s += meter.wait_s
+            session_steps += meter.steps
+            partial = self._end_epoch(epoch, batches, meter, elapsed_s)
+        return TrainResult(
+            model=self.model,
+            step=self.step,
+            history=self.history + ([partial] if partial else []),
+            checkpoint=self.ckpt_path,
+            samples_per_s=session_steps * self.samples_per_step / session_s
+            if session_s > 0
+            else math.nan,
+            data_wait_frac=session_wait_s / session_s if session_s > 0 else math.nan,
+        )
+
+    def _start(self) -> None:
+        """Rank 0 prepares RUN_DIR and writes config.json; every rank tells its hooks the plan."""
+        if self.ctx.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             remove_stale_temps(self.out_dir)  # left by a run killed while writing
             self._write_config()
@@ -500,112 +245,127 @@ class _Run:
                 "steps_per_epoch": self.steps_per_epoch,
                 "parameters": sum(p.numel() for p in self.model.parameters()),
                 "device": str(self.device),
-                "world_size": ctx.world_size,
+                "world_size": self.ctx.world_size,
                 "model_config": self.model_config.to_dict(),
             }
         )
-        samples_per_step = cfg.batch_size * ctx.world_size
-        session_time, session_wait, session_steps = 0.0, 0.0, 0
-        partial = None
-        while self.epoch < cfg.epochs and self.step < self.total_steps:
-            epoch, batches = self.epoch, self.steps_per_epoch[self.epoch]
-            self.train_ds.set_epoch(epoch, skip_batches=self.batch_in_epoch)
-            loader = DataLoader(
-                self.train_ds,
-                batch_size=None,
-                num_workers=cfg.num_workers,
-                pin_memory=self.device.type == "cuda",
-                prefetch_factor=4 if cfg.num_workers else None,
-            )
-            epoch_start, epoch_wait, epoch_steps = time.perf_counter(), 0.0, 0
-            log_start, log_wait, log_steps = epoch_start, 0.0, 0
-            log_loss = torch.zeros((), dtype=torch.float64, device=self.device)
-            loss_acc = torch.tensor(self.loss_sum, dtype=torch.float64, device=self.device)
-            self.model.train()
-            it = iter(loader)
-            while self.step < self.total_steps and self.batch_in_epoch < batches:
-                t0 = time.perf_counter()
-                try:
-                    batch = next(it)
-                except StopIteration:
-                    raise RuntimeError(
-                        f"loader ended after {self.batch_in_epoch} of {batches} batches of epoch {epoch}"
-                    ) from None
-                wait = time.perf_counter() - t0
-                epoch_wait += wait
-                log_wait += wait
-                self.hooks.on_batch(self.step, batch)
-                loss = self._train_step(batch)
-                loss_acc += loss
-                log_loss += loss
-                self.loss_count += 1
-                self.step += 1
-                self.batch_in_epoch += 1
-                epoch_steps += 1
-                log_steps += 1
-                if self.step % cfg.log_every == 0 or self.step == self.total_steps:
-                    now = time.perf_counter()
-                    logged = float(log_loss) / log_steps
-                    self._check_finite(logged, weights=False)
-                    self.hooks.on_step(
-                        StepLog(
-                            step=self.step,
-                            total_steps=self.total_steps,
-                            epoch=epoch,
-                            batch=self.batch_in_epoch,
-                            batches=batches,
-                            loss=logged,
-                            lr=self.optimizer.param_groups[0]["lr"],
-                            samples_per_s=log_steps * samples_per_step / max(now - log_start, 1e-9),
-                            data_wait_frac=log_wait / max(now - log_start, 1e-9),
-                        )
-                    )
-                    log_start, log_wait, log_steps = now, 0.0, 0
-                    log_loss.zero_()
-                epoch_done = self.batch_in_epoch >= batches
-                if (
-                    cfg.checkpoint_every
-                    and self.step % cfg.checkpoint_every == 0
-                    and not epoch_done
-                ):
-                    self.loss_sum = float(loss_acc)
-                    self._check_finite(self.loss_sum, weights=True)
-                    self._checkpoint()
-            del it
-            self.loss_sum = float(loss_acc)
-            self._check_finite(self.loss_sum, weights=True)  # before validation and any write
-            elapsed = time.perf_counter() - epoch_start
-            session_time += elapsed
-            session_wait += epoch_wait
-            session_steps += epoch_steps
-            row = self._epoch_row(
-                epoch,
-                self.batch_in_epoch,
-                batches,
-                elapsed,
-                epoch_steps * samples_per_step,
-                epoch_wait,
-            )
-            if self.batch_in_epoch >= batches:
-                self.history.append(row)
-                self.epoch, self.batch_in_epoch = epoch + 1, 0
-                self.loss_sum, self.loss_count = 0.0, 0.0
-                partial = None
-            else:
-                partial = row  # stopped by max_steps mid-epoch: resumable from here
-            self._write_metrics(partial)
-            self._checkpoint()
-            self.hooks.on_epoch(row)
-        return TrainResult(
-            model=self.model,
-            step=self.step,
-            history=self.history + ([partial] if partial else []),
-            checkpoint=self.ckpt_path,
-            samples_per_s=session_steps * samples_per_step / session_time
-            if session_time > 0
-            else math.nan,
-            data_wait_frac=session_wait / session_time if session_time > 0 else math.nan,
+
+    def _epoch_loader(self, epoch: int) -> DataLoader:
+        """The loader of `epoch`, skipping the batches a resumed run already trained on."""
+        cfg = self.cfg
+        self.train_ds.set_epoch(epoch, skip_batches=self.batch_in_epoch)
+        return DataLoader(
+            self.train_ds,
+            batch_size=None,
+            num_workers=cfg.num_workers,
+            pin_memory=self.device.type == "cuda",
+            prefetch_factor=4 if cfg.num_workers else None,
         )
+
+    def _train_epoch(self, epoch: int, batches: int) -> _Interval:
+        """Train the rest of `epoch` (`batches` steps in all), or up to `total_steps`.
+
+        Logs every `log_every` steps, checkpoints every `checkpoint_every` steps inside the
+        epoch, and checks the epoch's loss sum and weights are finite at its end.
+
+        Returns:
+            the epoch's loader wait and steps since its start.
+        """
+        cfg = self.cfg
+        loader = self._epoch_loader(epoch)
+        meter = _Interval(time.perf_counter())
+        log = _Interval(meter.start_s)
+        log_loss = torch.zeros((), dtype=torch.float64, device=self.device)
+        loss_acc = torch.tensor(self.loss_sum, dtype=torch.float64, device=self.device)
+        self.model.train()
+        it = iter(loader)
+        while self.step < self.total_steps and self.batch_in_epoch < batches:
+            batch, wait = self._next_batch(it, epoch, batches)
+            meter.wait_s += wait
+            log.wait_s += wait
+            self.hooks.on_batch(self.step, batch)
+            loss = self._train_step(batch)
+            loss_acc += loss
+            log_loss += loss
+            self.loss_count += 1
+            self.step += 1
+            self.batch_in_epoch += 1
+            meter.steps += 1
+            log.steps += 1
+            if self.step % cfg.log_every == 0 or self.step == self.total_steps:
+                log = self._log_step(epoch, batches, log, log_loss)
+            epoch_done = self.batch_in_epoch >= batches
+            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0 and not epoch_done:
+                self.loss_sum = float(loss_acc)
+                self._check_finite(self.loss_sum, weights=True)
+                self._checkpoint()
+        del it
+        self.loss_sum = float(loss_acc)
+        self._check_finite(self.loss_sum, weights=True)  # before validation and any write
+        return meter
+
+    def _next_batch(self, it: Any, epoch: int, batches: int) -> tuple[dict[str, Any], float]:
+        """The next batch and the seconds spent waiting for it."""
+        t0 = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            raise RuntimeError(
+                f"loader ended after {self.batch_in_epoch} of {batches} batches of epoch {epoch}"
+            ) from None
+        return batch, time.perf_counter() - t0
+
+    def _log_step(
+        self, epoch: int, batches: int, log: _Interval, log_loss: torch.Tensor
+    ) -> _Interval:
+        """Report the steps since the last report to the hooks; returns the next interval."""
+        now = time.perf_counter()
+        logged = float(log_loss) / log.steps
+        self._check_finite(logged, weights=False)
+        span_s = max(now - log.start_s, 1e-9)
+        self.hooks.on_step(
+            StepLog(
+                step=self.step,
+                total_steps=self.total_steps,
+                epoch=epoch,
+                batch=self.batch_in_epoch,
+                batches=batches,
+                loss=logged,
+                lr=self.optimizer.param_groups[0]["lr"],
+                samples_per_s=log.steps * self.samples_per_step / span_s,
+                data_wait_frac=log.wait_s / span_s,
+            )
+        )
+        log_loss.zero_()
+        return _Interval(now)
+
+    def _end_epoch(
+        self, epoch: int, batches: int, meter: _Interval, elapsed_s: float
+    ) -> dict[str, Any] | None:
+        """Metrics row, metrics.csv and checkpoint after an epoch or a `max_steps` stop.
+
+        Returns:
+            the row of a partial epoch (stopped by `max_steps`, resumable from here), else None.
+        """
+        row = self._epoch_row(
+            epoch,
+            self.batch_in_epoch,
+            batches,
+            elapsed_s,
+            meter.steps * self.samples_per_step,
+            meter.wait_s,
+        )
+        partial = None
+        if self.batch_in_epoch >= batches:
+            self.history.append(row)
+            self.epoch, self.batch_in_epoch = epoch + 1, 0
+            self.loss_sum, self.loss_count = 0.0, 0.0
+        else:
+            partial = row
+        self._write_metrics(partial)
+        self._checkpoint()
+        self.hooks.on_epoch(row)
+        return partial
 
 
 __all__ = [
