@@ -499,6 +499,34 @@ def test_bytes_do_not_depend_on_workers_and_change_with_the_seed(tmp_path: Path)
     assert all(a[k] == c[k] for k in a if k.startswith("calibration"))
 
 
+DIGESTS = Path(__file__).parent / "data" / "synth_digests_v1.json"
+
+
+def test_bytes_match_the_world_recorded_before_labels_existed(tmp_path: Path) -> None:
+    """tests/data/synth_digests_v1.json (tools/synth_digests.py, recorded before the label files
+    were added): every file it lists is written again with the same bytes; the only new files are
+    the per-point label files."""
+    import cv2
+
+    record = json.loads(DIGESTS.read_text())
+    config = SynthConfig(**record["config"])
+    generate_world(tmp_path / "w", config)
+    root = tmp_path / "w"
+    files = {p.relative_to(root).as_posix(): p for p in sorted(root.rglob("*")) if p.is_file()}
+    for name, expected in record["files"].items():
+        assert name in files, name
+        data = files[name].read_bytes()
+        if name.endswith(".png"):
+            # Encoded PNG bytes depend on OpenCV's libpng / zlib; the pixels do not.
+            pixels = cv2.imread(str(files[name]), cv2.IMREAD_UNCHANGED)
+            assert hashlib.sha256(pixels.tobytes()).hexdigest() == expected["pixels_sha256"], name
+            if cv2.__version__ != record["opencv"]:
+                continue
+        assert hashlib.sha256(data).hexdigest() == expected["sha256"], name
+    new = sorted(set(files) - set(record["files"]))
+    assert all("/velodyne_points/labels/" in n and n.endswith(".label") for n in new), new
+
+
 def test_root_protection_overwrite_and_resume(tmp_path: Path) -> None:
     foreign = tmp_path / "foreign"
     foreign.mkdir()
