@@ -15,15 +15,23 @@ L = (H / p) * (W / p) patches on a (H / p, W / p) grid, row-major.
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from mf360.model.config import FusionKind, ModelConfig
+from mf360.model.features import Features, encode_patch_order
 from mf360.model.fusion import FUSIONS, grid_locality_bias
+from mf360.model.patches import (
+    MAEOutput,
+    mask_to_noise,
+    patch_stats,
+    patchify,
+    random_masking,
+    reconstruct,
+    unpatchify,
+)
 from mf360.model.vit import (
     LAYER_NORM_EPS,
     Block,
@@ -32,327 +40,6 @@ from mf360.model.vit import (
     init_weights,
     sincos_pos_embed_2d,
 )
-
-FusionKind = Literal["token", "cls", "none"]
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Every size of a MaskedFusion360 network (defaults: the ``tiny`` preset).
-
-    Attributes:
-        lidar_size: (H, W) of the LiDAR panorama in pixels, multiples of ``patch_size``.
-        lidar_channels: panorama channels C (range_m, intensity, height_m).
-        patch_size: LiDAR patch side in pixels.
-        camera_size: (H, W) of the camera image in pixels, multiples of ``camera_patch_size``.
-        camera_channels: camera channels.
-        camera_patch_size: camera patch side in pixels.
-        encoder_dim, encoder_depth, encoder_heads: LiDAR encoder ViT.
-        camera_dim, camera_depth, camera_heads: camera encoder ViT.
-        fusion: ``"token"`` (every LiDAR token queries the camera tokens), ``"cls"`` (the LiDAR
-            class token does, CrossViT style) or ``"none"`` (LiDAR-only baseline, no camera
-            encoder).
-        fusion_dim, fusion_depth, fusion_heads: fusion stage.
-        decoder_dim, decoder_depth, decoder_heads: MAE decoder.
-        fusion_locality_patches: ``token`` fusion only: sigma, in LiDAR patches, of a fixed
-            Gaussian bias of the cross-attention towards the camera tokens at the query's place
-            (:func:`mf360.model.fusion.grid_locality_bias`), for pixel-aligned cameras
-            (``camera_mode="panorama"``); 0 = off; other fusions ignore it.
-        mlp_ratio: MLP hidden width over token width, for every stage without its own
-            ``*_mlp_dim`` (the fusion's MLP works on decoder tokens with ``"token"``, on
-            ``fusion_dim`` tokens with ``"cls"``).
-        encoder_mlp_dim, camera_mlp_dim, fusion_mlp_dim, decoder_mlp_dim: MLP hidden width of
-            that stage (vit-pytorch's ``mlp_dim``); ``None``: from ``mlp_ratio``. ``fusion_mlp_dim
-            = 0``: cross-attention blocks without MLP (CrossViT).
-        encoder_head_dim, camera_head_dim, fusion_head_dim, decoder_head_dim: width of one
-            attention head of that stage (vit-pytorch's ``dim_head``); the attention works in
-            heads x head_dim channels, projected back to the token width. ``None``: token width
-            / heads (the fusion's: ``fusion_dim`` / heads).
-        mask_ratio: default fraction of LiDAR patches masked.
-        norm_pix_loss: regress per-patch, per-channel normalised targets (MAE option).
-    """
-
-    lidar_size: tuple[int, int] = (64, 1024)
-    lidar_channels: int = 3
-    patch_size: int = 8
-    camera_size: tuple[int, int] = (64, 1024)
-    camera_channels: int = 3
-    camera_patch_size: int = 8
-    encoder_dim: int = 64
-    encoder_depth: int = 2
-    encoder_heads: int = 2
-    camera_dim: int = 64
-    camera_depth: int = 2
-    camera_heads: int = 2
-    fusion: FusionKind = "token"
-    fusion_dim: int = 64
-    fusion_depth: int = 1
-    fusion_heads: int = 2
-    decoder_dim: int = 64
-    decoder_depth: int = 2
-    decoder_heads: int = 2
-    fusion_locality_patches: float = 0.0
-    mlp_ratio: float = 4.0
-    mask_ratio: float = 0.5
-    norm_pix_loss: bool = False
-    encoder_mlp_dim: int | None = None
-    camera_mlp_dim: int | None = None
-    fusion_mlp_dim: int | None = None
-    decoder_mlp_dim: int | None = None
-    encoder_head_dim: int | None = None
-    camera_head_dim: int | None = None
-    fusion_head_dim: int | None = None
-    decoder_head_dim: int | None = None
-
-    def __post_init__(self) -> None:
-        # Tuples even when built from JSON lists, so configs compare and hash.
-        object.__setattr__(self, "lidar_size", tuple(int(v) for v in self.lidar_size))
-        object.__setattr__(self, "camera_size", tuple(int(v) for v in self.camera_size))
-        problems = []
-        for name, size, patch in (
-            ("lidar_size", self.lidar_size, self.patch_size),
-            ("camera_size", self.camera_size, self.camera_patch_size),
-        ):
-            if patch <= 0 or len(size) != 2 or any(v <= 0 or v % patch for v in size):
-                problems.append(f"{name}={size} must be two positive multiples of {patch}")
-        stages = [("encoder", self.encoder_dim, self.encoder_heads, self.encoder_depth)]
-        stages.append(("decoder", self.decoder_dim, self.decoder_heads, self.decoder_depth))
-        if self.fusion != "none":
-            stages.append(("camera", self.camera_dim, self.camera_heads, self.camera_depth))
-            stages.append(("fusion", self.fusion_dim, self.fusion_heads, self.fusion_depth))
-        for name, dim, heads, depth in stages:
-            head_dim = getattr(self, f"{name}_head_dim")
-            if head_dim is not None:
-                if head_dim <= 0 or heads <= 0 or dim <= 0:
-                    problems.append(
-                        f"{name}_dim={dim}, {name}_heads={heads}, {name}_head_dim={head_dim} must be positive"
-                    )
-            elif dim <= 0 or heads <= 0 or dim % heads:
-                problems.append(
-                    f"{name}_dim={dim} must be a positive multiple of {name}_heads={heads}"
-                )
-            mlp_dim = getattr(self, f"{name}_mlp_dim")
-            if mlp_dim is not None and (mlp_dim < 0 or (mlp_dim == 0 and name != "fusion")):
-                problems.append(
-                    f"{name}_mlp_dim={mlp_dim} must be positive"
-                    + (" (or 0: no MLP)" if name == "fusion" else "")
-                )
-            if name != "fusion" and dim % 4:
-                problems.append(f"{name}_dim={dim} must be a multiple of 4 (2-D sin-cos positions)")
-            if depth < 0 or (name == "fusion" and depth < 1):
-                problems.append(f"{name}_depth={depth} is out of range")
-        if self.fusion not in ("token", "cls", "none"):
-            problems.append(f"fusion={self.fusion!r} is not one of 'token', 'cls', 'none'")
-        if self.fusion == "cls" and self.decoder_depth < 1:
-            # The class token is dropped before the head: without decoder self-attention the
-            # camera would reach no patch.
-            problems.append("fusion='cls' needs decoder_depth >= 1")
-        if self.mlp_ratio <= 0:
-            problems.append(f"mlp_ratio={self.mlp_ratio} must be positive")
-        if not 0.0 <= self.mask_ratio < 1.0:
-            problems.append(f"mask_ratio={self.mask_ratio} must be in [0, 1)")
-        if self.fusion_locality_patches < 0:
-            problems.append(f"fusion_locality_patches={self.fusion_locality_patches} must be >= 0")
-        if problems:
-            raise ValueError("invalid ModelConfig: " + "; ".join(problems))
-
-    def mlp_dim(self, stage: str) -> int:
-        """MLP hidden width of ``stage`` ("encoder", "camera", "fusion", "decoder")."""
-        explicit = getattr(self, f"{stage}_mlp_dim")
-        if explicit is not None:
-            return explicit
-        width = self.decoder_dim if stage == "fusion" and self.fusion == "token" else None
-        width = width or getattr(self, f"{stage}_dim")
-        return int(width * self.mlp_ratio)
-
-    def attn_dim(self, stage: str) -> int:
-        """Attention width (heads x head width) of ``stage``."""
-        head_dim = getattr(self, f"{stage}_head_dim")
-        dim, heads = getattr(self, f"{stage}_dim"), getattr(self, f"{stage}_heads")
-        return dim if head_dim is None else heads * head_dim
-
-    @property
-    def lidar_grid(self) -> tuple[int, int]:
-        """(rows, cols) of the LiDAR patch grid, e.g. (8, 128) for 64 x 1024 and 8 x 8 patches."""
-        return (self.lidar_size[0] // self.patch_size, self.lidar_size[1] // self.patch_size)
-
-    @property
-    def camera_grid(self) -> tuple[int, int]:
-        """(rows, cols) of the camera token grid."""
-        return (
-            self.camera_size[0] // self.camera_patch_size,
-            self.camera_size[1] // self.camera_patch_size,
-        )
-
-    @property
-    def num_patches(self) -> int:
-        """L, LiDAR patches per panorama."""
-        return self.lidar_grid[0] * self.lidar_grid[1]
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able dict (tuples become lists); unset (None) ``*_mlp_dim`` / ``*_head_dim``
-        are left out, so configs saved before those fields existed compare equal."""
-        return {
-            k: list(v) if isinstance(v, tuple) else v
-            for k, v in dataclasses.asdict(self).items()
-            if not (v is None and (k.endswith("_mlp_dim") or k.endswith("_head_dim")))
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
-        return cls(**data)
-
-
-class MAEOutput(NamedTuple):
-    """Result of :meth:`MaskedFusion360.forward`.
-
-    Attributes:
-        loss: () float32, MSE over valid pixels of masked patches.
-        pred: (N, L, p*p*C) predicted patches (all of them; only masked ones are trained), in
-            patchify order; in normalised-target units when ``norm_pix_loss``.
-        mask: (N, L) float32, 1 = masked (predicted), 0 = visible to the encoder.
-        noise: (N, L) float32, the noise that chose the mask; pass it again for the same mask.
-    """
-
-    loss: Tensor
-    pred: Tensor
-    mask: Tensor
-    noise: Tensor
-
-
-def patchify(imgs: Tensor, patch_size: int) -> Tensor:
-    """(N, C, H, W) -> (N, L, p*p*C), L = (H/p) * (W/p) row-major, channel fastest in a patch."""
-    n, c, height, width = imgs.shape
-    p = patch_size
-    if height % p or width % p:
-        raise ValueError(f"image {height} x {width} is not a multiple of the patch size {p}")
-    rows, cols = height // p, width // p
-    x = imgs.reshape(n, c, rows, p, cols, p)
-    x = torch.einsum("nchpwq->nhwpqc", x)
-    return x.reshape(n, rows * cols, p * p * c)  # [N, L, p*p*C]
-
-
-def unpatchify(x: Tensor, patch_size: int, grid_size: tuple[int, int]) -> Tensor:
-    """(N, L, p*p*C) -> (N, C, rows*p, cols*p) for a (rows, cols) grid; inverse of :func:`patchify`."""
-    n, length, width = x.shape
-    p = patch_size
-    rows, cols = grid_size
-    if length != rows * cols or width % (p * p):
-        raise ValueError(
-            f"{tuple(x.shape)} does not fit a {rows} x {cols} grid of {p} x {p} patches"
-        )
-    c = width // (p * p)
-    x = x.reshape(n, rows, cols, p, p, c)
-    x = torch.einsum("nhwpqc->nchpwq", x)
-    return x.reshape(n, c, rows * p, cols * p)  # [N, C, H, W]
-
-
-def mask_to_noise(mask: Tensor) -> tuple[Tensor, float]:
-    """Noise and mask ratio for which :meth:`MaskedFusion360.random_masking` gives ``mask``.
-
-    Args:
-        mask: (N, L) bool or 0/1, 1 = masked; every row must mask the same number of patches.
-
-    Returns:
-        noise (N, L) float32 (0 for visible, 1 for masked: a stable sort keeps visible ones first),
-        mask_ratio = masked / L.
-    """
-    if mask.ndim != 2:
-        raise ValueError(f"mask must be (N, L), got {tuple(mask.shape)}")
-    mask = mask.to(torch.bool)
-    counts = mask.sum(dim=1)
-    if bool((counts != counts[0]).any()):
-        raise ValueError(
-            f"every sample must mask the same number of patches, got {counts.tolist()}"
-        )
-    return mask.to(torch.float32), float(counts[0]) / mask.shape[1]
-
-
-def patch_stats(target: Tensor, weight: Tensor, channels: int) -> tuple[Tensor, Tensor]:
-    """Mean and sqrt(var + 1e-6) of each patch and channel over its valid pixels (norm_pix_loss).
-
-    Args:
-        target: (N, L, p*p*C) patchified panorama; weight: the same shape, 1 where valid.
-
-    Returns:
-        (mean, std), each (N, L, 1, C) float; the unbiased variance, as MAE's norm_pix_loss.
-    """
-    t = target.float().reshape(*target.shape[:2], -1, channels)  # [N, L, p*p, C]
-    w = weight.reshape(t.shape)
-    count = w.sum(dim=2, keepdim=True)
-    mean = (t * w).sum(dim=2, keepdim=True) / count.clamp(min=1.0)
-    var = ((t - mean) ** 2 * w).sum(dim=2, keepdim=True) / (count - 1).clamp(min=1.0)
-    return mean, (var + 1e-6).sqrt()
-
-
-def reconstruct(output: MAEOutput, lidar: Tensor) -> Tensor:
-    """The reconstructed panorama: predictions in masked patches, the input in visible ones.
-
-    This is the image to score (MS-SSIM) against ``lidar``. Only meaningful when the model was
-    trained without ``norm_pix_loss`` (otherwise ``pred`` is in per-patch normalised units).
-
-    Args:
-        output: a model output for ``lidar``.
-        lidar: (N, C, H, W) the normalised panorama that was fed to the model.
-
-    Returns:
-        (N, C, H, W) in ``lidar``'s dtype.
-    """
-    _, c, height, width = lidar.shape
-    patch_area, rem = divmod(output.pred.shape[-1], c)
-    p = math.isqrt(patch_area)
-    if rem or p * p != patch_area or height % p or width % p:
-        raise ValueError(
-            f"prediction {tuple(output.pred.shape)} does not fit a panorama {tuple(lidar.shape)}"
-        )
-    target = patchify(lidar, p)
-    mask = output.mask.to(lidar.dtype)[..., None]  # [N, L, 1]
-    pasted = output.pred.to(lidar.dtype) * mask + target * (1 - mask)
-    return unpatchify(pasted, p, (height // p, width // p))
-
-
-class Features(NamedTuple):
-    """Encoder outputs of :meth:`MaskedFusion360.forward_features`.
-
-    Attributes:
-        lidar_tokens: (N, L, D_enc) float, one token per LiDAR patch in patch order (row-major
-            over ``grid``, the order of :func:`patchify`), after the encoder's final norm; the
-            class token is dropped.
-        grid: (rows, cols) of the LiDAR patch grid, ``rows * cols == L``.
-        camera_tokens: (N, L_cam, D_cam) camera ViT tokens (patch order), or ``None`` when no
-            camera image was given or the model has no camera encoder.
-    """
-
-    lidar_tokens: Tensor
-    grid: tuple[int, int]
-    camera_tokens: Tensor | None
-
-
-def encode_patch_order(encoder: nn.Module, lidar: Tensor) -> Tensor:
-    """Run a LiDAR ViT encoder on every patch (no masking), tokens in patch order.
-
-    The one implementation behind :meth:`MaskedFusion360.forward_features` and
-    `mf360.finetune.encoder.LidarEncoder`: the same steps as :meth:`MaskedFusion360.forward_encoder`
-    (patch embedding + sin-cos positions, class token, blocks, norm) without the shuffle.
-
-    Args:
-        encoder: a module with ``patch_embed``, ``pos_embed`` (1, 1 + L, D), ``cls_token``,
-            ``blocks`` and ``norm`` (a MaskedFusion360 or a LidarEncoder).
-        lidar: (N, C, H, W) normalised panorama.
-
-    Returns:
-        (N, L, D_enc) tokens, row-major patch order, class token dropped.
-    """
-    x = encoder.patch_embed(lidar) + encoder.pos_embed[:, 1:]  # [N, L, D]
-    cls = (encoder.cls_token + encoder.pos_embed[:, :1]).expand(x.shape[0], -1, -1)
-    x = torch.cat([cls, x], dim=1)  # [N, 1 + L, D]
-    for blk in encoder.blocks:
-        x = blk(x)
-    return encoder.norm(x)[:, 1:]
 
 
 class MaskedFusion360(nn.Module):
@@ -468,25 +155,7 @@ class MaskedFusion360(nn.Module):
             x_visible (N, L_vis, D), mask (N, L) float 1 = masked, ids_restore (N, L) long
             (the unshuffle permutation), noise (N, L) float32.
         """
-        n, length, dim = x.shape
-        len_keep = round(length * (1.0 - mask_ratio))
-        if noise is None:
-            device = x.device if generator is None else generator.device
-            noise = torch.rand(n, length, generator=generator, device=device)
-            noise = noise.to(x.device)
-        elif tuple(noise.shape) != (n, length):
-            raise ValueError(f"noise must be ({n}, {length}), got {tuple(noise.shape)}")
-        noise = noise.to(device=x.device, dtype=torch.float32)
-
-        ids_shuffle = torch.argsort(noise, dim=1, stable=True)  # ascend: small is kept
-        ids_restore = torch.argsort(ids_shuffle, dim=1)
-        ids_keep = ids_shuffle[:, :len_keep]
-        x_visible = torch.gather(x, 1, ids_keep[..., None].expand(-1, -1, dim))  # [N, L_vis, D]
-
-        mask = torch.ones(n, length, device=x.device)
-        mask[:, :len_keep] = 0
-        mask = torch.gather(mask, 1, ids_restore)  # [N, L], in patch order
-        return x_visible, mask, ids_restore, noise
+        return random_masking(x, mask_ratio, noise, generator)
 
     # -- encoders ------------------------------------------------------------------------------
 
@@ -708,3 +377,18 @@ class MaskedFusion360(nn.Module):
             {"params": decay, "weight_decay": weight_decay},
             {"params": no_decay, "weight_decay": 0.0},
         ]
+
+
+__all__ = [
+    "Features",
+    "FusionKind",
+    "MAEOutput",
+    "MaskedFusion360",
+    "ModelConfig",
+    "encode_patch_order",
+    "mask_to_noise",
+    "patch_stats",
+    "patchify",
+    "reconstruct",
+    "unpatchify",
+]
