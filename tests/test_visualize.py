@@ -7,6 +7,7 @@ is flipped, resampled or cropped); overlay points are projected with the MEI for
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from pathlib import Path
@@ -101,13 +102,11 @@ def tensor(table: pa.Table, name: str, row: int) -> np.ndarray:
     return column_to_numpy(table.column(name), read_specs(table.schema)[name])[row]
 
 
-def viridis(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """matplotlib's viridis as a 256-entry table, values clipped to [lo, hi]."""
+def viridis(values: np.ndarray, lo: float, hi: float, cmap: str = "viridis") -> np.ndarray:
+    """matplotlib's viridis (or `cmap`) as a 256-entry table, values clipped to [lo, hi]."""
     import matplotlib
 
-    lut = np.round(matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3] * 255).astype(
-        np.uint8
-    )
+    lut = np.round(matplotlib.colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
     level = np.clip((values.astype(np.float64) - lo) / (hi - lo), 0, 1)
     return lut[np.rint(level * 255).astype(int)]
 
@@ -296,25 +295,83 @@ def test_reconstruction_pngs_share_limits_and_show_the_mask(
         values = getattr(frame, name)
         lo, hi = np.percentile(values[frame.valid].astype(np.float64), [1, 99])
 
+        # The outline, by brute force: a display pixel of a masked patch with a 4-neighbour
+        # outside the masked patches (neighbours beyond the image's edge do not count).
+        big = np.repeat(r.masked, ROW_SCALE, axis=0)
+        border = np.zeros_like(big)
+        for y, x in zip(*np.nonzero(big), strict=True):
+            for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                yy, xx = y + dy, x + dx
+                if 0 <= yy < big.shape[0] and 0 <= xx < big.shape[1] and not big[yy, xx]:
+                    border[y, x] = True
+
         def block(
-            v: np.ndarray, masked: np.ndarray | None = None, lo: float = lo, hi: float = hi
+            v: np.ndarray,
+            masked: np.ndarray | None = None,
+            shown: np.ndarray = frame.valid,
+            lo: float = lo,
+            hi: float = hi,
+            cmap: str = "viridis",
+            outline: bool = False,
+            border: np.ndarray = border,
         ) -> np.ndarray:
-            rgb = viridis(v, lo, hi)
-            rgb[~frame.valid] = EMPTY
+            rgb = viridis(v, lo, hi, cmap)
+            rgb[~shown] = EMPTY
             if masked is not None:
                 rgb[masked] = MASKED
-            return np.repeat(rgb, ROW_SCALE, axis=0)
+            rgb = np.repeat(rgb, ROW_SCALE, axis=0)
+            if outline:
+                rgb[border] = (255, 255, 255)
+            return rgb
 
-        # Target, masked input and both reconstructions, all with the target's colour limits.
+        raw = {p: r.raw[p][c] for p in ("with_camera", "without_camera")}
+        # Raw predictions: every pixel of a masked patch, also where the target has no return.
+        shown = frame.valid | r.masked
+        scored = frame.valid & r.masked
+        errors = {p: np.abs(raw[p] - values) for p in raw}
+        err_hi = np.percentile(np.concatenate([e[scored] for e in errors.values()]), 99)
+        # Masked input, both raw reconstructions, both error maps (plasma, 0 .. 99th percentile
+        # of both), the target: the LiDAR panels with the target's colour limits.
         spots = [
             find_exact(image, block(values, r.masked)),
-            find_exact(image, block(r.panoramas["with_camera"][c])),
-            find_exact(image, block(r.panoramas["without_camera"][c])),
-        ]
-        spots.append(find_exact(image, block(values)))
+            find_exact(image, block(raw["with_camera"], shown=shown, outline=True)),
+            find_exact(image, block(raw["without_camera"], shown=shown, outline=True)),
+            find_exact(image, block(errors["with_camera"], shown=scored, lo=0.0, hi=err_hi, cmap="plasma", outline=True)),
+            find_exact(image, block(errors["without_camera"], shown=scored, lo=0.0, hi=err_hi, cmap="plasma", outline=True)),
+            find_exact(image, block(values)),
+        ]  # fmt: skip
         rows = [s[0] for s in spots]
-        assert rows == sorted(rows) and len(set(rows)) == 4
+        assert rows == sorted(rows) and len(set(rows)) == len(spots)
         assert len({s[1] for s in spots}) == 1
+        # The raw prediction differs from the valid-masked one exactly off the target's returns.
+        differs = raw["with_camera"] != r.panoramas["with_camera"][c]
+        assert np.array_equal(
+            differs & r.masked, r.masked & ~frame.valid & (raw["with_camera"] != 0)
+        )
+        assert 0 < border.sum() < big.sum()
+
+
+def test_reconstruction_titles_fit_on_one_line_without_markup(recon) -> None:
+    from mf360.viz.figures import FONT_SIZE, new_figure, wrap_text
+    from mf360.viz.panels import View, reconstruction_panels
+
+    _, _, frame, r = recon
+    canvas, _ = new_figure(100, 100)
+    renderer = canvas.get_renderer()
+    # The demo's panoramas are 256 wide, the narrowest drawn: titles must fit there too.
+    for width in (WIDTH, 256):
+        cols = slice(0, width)
+        lidar = {k: frame.tensors[k][:, cols] for k in frame.channels}
+        narrow = dataclasses.replace(frame, tensors={**frame.tensors, **lidar})
+        panels = reconstruction_panels(
+            narrow, "range_m", r.masked[:, cols], r.raw["with_camera"][0][:, cols],
+            r.raw["without_camera"][0][:, cols], r.ms_ssim, View(ROW_SCALE),
+        )  # fmt: skip
+        assert len(panels) == 7
+        for panel in panels:
+            assert "`" not in panel.title and "*" not in panel.title
+            wrapped = wrap_text(renderer, panel.title, FONT_SIZE, width + RIGHT_PX - 8)
+            assert "\n" not in wrapped, (width, panel.title)
 
 
 # -- calibration overlay -------------------------------------------------------------------------

@@ -232,7 +232,7 @@ class _Reconstructor:
         self.seed = seed
         self.note = (
             f"checkpoint {path} (preset {state['preset']}, step {state['step']}); mask seed {seed}, "
-            f"the mask `mf360 evaluate --mask-seeds {seed}` uses for this frame"
+            f"the mask that mf360 evaluate --mask-seeds {seed} uses for this frame"
         )
 
     def write(self, frame: ShardFrame, view: View, out_dir: Path, written: list[Path]) -> None:
@@ -247,8 +247,8 @@ class _Reconstructor:
                 frame,
                 name,
                 r.masked,
-                r.panoramas["with_camera"][c],
-                r.panoramas["without_camera"][c],
+                r.raw["with_camera"][c],
+                r.raw["without_camera"][c],
                 r.ms_ssim,
                 view,
                 note=self.note,

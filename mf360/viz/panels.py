@@ -8,6 +8,7 @@ image is shown at the same display size, so columns line up in the overview.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -190,6 +191,86 @@ def overview_figure(frame: ShardFrame, view: View) -> Figure:
     return compose(panels, caption=frame_caption(frame, extra))
 
 
+# The outline of the masked (predicted) patches in reconstruction and error panels.
+OUTLINE_RGB = (255, 255, 255)
+# Low errors in dark blue, so they do not read as the dark grey of pixels that are not scored.
+ERROR_CMAP = "plasma"
+
+
+def patch_outline(masked: np.ndarray, row_scale: int) -> np.ndarray:
+    """The inner border of the masked region at display size: (H * row_scale, W) bool.
+
+    A display pixel is on it when it lies in a masked patch and one of its 4 neighbours does not
+    (the image's own edges draw no line).
+    """
+    m = upscale_rows(np.asarray(masked, dtype=bool), row_scale)
+    padded = np.pad(m, 1, mode="edge")
+    inner = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return m & ~inner
+
+
+def error_limits(errors: list[np.ndarray], scored: np.ndarray) -> tuple[float, float]:
+    """Colour limits of error maps: 0 to the 99th percentile of the scored errors (at least > 0)."""
+    values = np.concatenate([np.asarray(e, np.float64)[scored] for e in errors])
+    values = values[np.isfinite(values)]
+    high = float(np.percentile(values, 99)) if values.size else 1.0
+    return 0.0, high if high > 0 else 1.0
+
+
+def reconstruction_panels(
+    frame: ShardFrame,
+    name: str,
+    masked: np.ndarray,
+    with_camera: np.ndarray,
+    without_camera: np.ndarray,
+    ms_ssim: Mapping[str, float],
+    view: View,
+) -> list[Panel]:
+    """The panels of `reconstruction_figure` (same arguments, no caption)."""
+    target, valid = getattr(frame, name), frame.valid
+    masked = np.asarray(masked, dtype=bool)
+    limits = robust_limits([target], [valid])
+    shown = valid | masked  # the model predicts every pixel of a masked patch
+    scored = valid & masked
+    outline = patch_outline(masked, view.row_scale)
+    errors = [np.abs(with_camera - target), np.abs(without_camera - target)]
+    err_limits = error_limits(errors, scored)
+    unit = CHANNELS[name].unit if name in CHANNELS else ""
+    err_label = f"|error| [{unit}]" if unit not in ("", "1") else "|error|"
+    err_view = dataclasses.replace(view, cmap=ERROR_CMAP)
+
+    def outlined(panel: Panel) -> Panel:
+        image = panel.image.copy()
+        image[outline] = OUTLINE_RGB
+        return dataclasses.replace(panel, image=image)
+
+    share = f"{100.0 * masked.mean():.0f} %"
+    panels = []
+    if frame.has_camera:
+        size = _display_size(frame, view)
+        panels.append(camera_panel(frame.camera, frame.camera_valid, size, view, "camera input"))
+    panels.append(
+        channel_panel(
+            target, valid, name, limits, view,
+            title=f"input, {share} of the patches masked (light grey)", masked=masked,
+        )
+    )  # fmt: skip
+    passes = (
+        ("with camera", with_camera, ms_ssim["with_camera"]),
+        ("without camera", without_camera, ms_ssim["without_camera"]),  # zeros, the same mask
+    )
+    for label, recon, score in passes:
+        title = f"{label}: MS-SSIM {score:.4f}"
+        panels.append(outlined(channel_panel(recon, shown, name, limits, view, title=title)))
+    for (label, _, _), error in zip(passes, errors, strict=True):
+        title = f"|{label} - target|"
+        panels.append(
+            outlined(channel_panel(error, scored, err_label, err_limits, err_view, title=title))
+        )
+    panels.append(channel_panel(target, valid, name, limits, view, title="target"))
+    return panels
+
+
 def reconstruction_figure(
     frame: ShardFrame,
     name: str,
@@ -200,57 +281,33 @@ def reconstruction_figure(
     view: View,
     note: str = "",
 ) -> Figure:
-    """The paper's Figure 2/3 panel for one channel: camera, masked input, both reconstructions, target.
+    """The paper's Figure 2/3 panel for one channel, with error maps and the predicted patches.
 
-    One set of colour limits (robust, from the target) for the four LiDAR panels.
+    Panels: camera, masked input, the raw reconstruction with and without camera features,
+    |reconstruction - target| of both, target. One set of colour limits (robust, from the
+    target) for the LiDAR panels, one for the two error maps. Reconstructions show the model's
+    raw prediction at every pixel of a masked patch (also where the target has no return) and the
+    input elsewhere; the masked patches are outlined in white. Error maps cover the pixels that
+    are scored (masked patches with a return); every other pixel is dark grey.
 
     Args:
         frame: the target frame.
         name: the channel.
         masked: (H, W) bool, pixels of masked patches (the model saw the others).
-        with_camera, without_camera: (H, W) float reconstructions of the channel, physical units.
-        ms_ssim: "with_camera" / "without_camera" -> the frame's MS-SSIM (all three channels).
+        with_camera, without_camera: (H, W) float raw reconstructions of the channel in physical
+            units (`Reconstruction.raw`: not multiplied by the target's valid mask).
+        ms_ssim: "with_camera" / "without_camera" -> the frame's MS-SSIM (all channels).
         note: extra caption text (checkpoint, seed).
     """
-    target, valid = getattr(frame, name), frame.valid
-    limits = robust_limits([target], [valid])
-    share = f"{100.0 * masked.mean():.0f} %"
-    panels = []
-    if frame.has_camera:
-        size = _display_size(frame, view)
-        panels.append(camera_panel(frame.camera, frame.camera_valid, size, view, "camera input"))
-    panels += [
-        channel_panel(
-            target,
-            valid,
-            name,
-            limits,
-            view,
-            title=f"masked input: {share} of the patches hidden (light grey)",
-            masked=masked,
-        ),
-        channel_panel(
-            with_camera,
-            valid,
-            name,
-            limits,
-            view,
-            title=f"reconstruction with camera features: MS-SSIM {ms_ssim['with_camera']:.4f}",
-        ),
-        channel_panel(
-            without_camera,
-            valid,
-            name,
-            limits,
-            view,
-            title="reconstruction without camera features (camera input zeros, same mask): "
-            f"MS-SSIM {ms_ssim['without_camera']:.4f}",
-        ),
-        channel_panel(target, valid, name, limits, view, title="target"),
-    ]
+    panels = reconstruction_panels(frame, name, masked, with_camera, without_camera, ms_ssim, view)
     extra = (
-        f"{channel(name).description}\nMS-SSIM of the frame (all channels): with camera "
-        f"{ms_ssim['with_camera']:.4f}, without {ms_ssim['without_camera']:.4f}"
+        f"{channel(name).description}\n"
+        "Rows: camera, masked input, the reconstruction with camera features and without them "
+        "(camera input zeros, the same mask), their errors |reconstruction - target|, target. Dark grey: no LiDAR return (input, target) or not scored (error maps). White outline: the "
+        "masked patches, where the reconstructions show the raw prediction at every pixel, also "
+        "where the target has no return; elsewhere they show the input.\n"
+        f"MS-SSIM of the frame (all channels): with camera {ms_ssim['with_camera']:.4f}, "
+        f"without {ms_ssim['without_camera']:.4f}"
     )
     if note:
         extra += f"\n{note}"

@@ -11,7 +11,7 @@ in `mf360 evaluate` with the same `--seed`.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,6 +32,9 @@ class Reconstruction:
             by default range_m, intensity, height_m) in physical units, 0 where not `valid`.
         ms_ssim: pass -> the frame's `ms_ssim_masked` (normalised units, all channels).
         range_mae_m: pass -> mean |range error| in metres over masked valid pixels (NaN if none).
+        raw: pass -> (C, H, W) float32 like `panoramas` but not multiplied by `valid`: in masked
+            patches the model's prediction at every pixel, also where the target has no return
+            (what the pictures show); in visible patches the input (meaningless where not valid).
     """
 
     masked: np.ndarray
@@ -39,6 +42,7 @@ class Reconstruction:
     panoramas: dict[str, np.ndarray]
     ms_ssim: dict[str, float]
     range_mae_m: dict[str, float]
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def reconstruct_frames(
@@ -83,7 +87,7 @@ def reconstruct_frames(
         with torch.no_grad():
             passes = reconstruct_passes(model, lidar, valid, camera, noise)
             masked = mask_to_pixels(passes["with_camera"][0].mask, model.grid_size, cfg.patch_size)
-            panoramas, scores, maes = {}, {}, {}
+            panoramas, scores, maes, raws = {}, {}, {}, {}
             for name, (_, recon) in passes.items():
                 scores[name] = ms_ssim_masked(recon, lidar, valid, masked).double().cpu().numpy()
                 recon_phys = denormalize_lidar(recon, stats, valid)
@@ -91,6 +95,7 @@ def reconstruct_frames(
                 with np.errstate(invalid="ignore", divide="ignore"):
                     maes[name] = (err[:, 0] / count).cpu().numpy()
                 panoramas[name] = recon_phys.float().cpu().numpy()
+                raws[name] = denormalize_lidar(recon, stats).float().cpu().numpy()
     finally:
         model.train(was_training)
     masked_np = masked[:, 0].cpu().numpy()
@@ -102,6 +107,7 @@ def reconstruct_frames(
             panoramas={p: panoramas[p][i] for p in PASSES},
             ms_ssim={p: float(scores[p][i]) for p in PASSES},
             range_mae_m={p: float(maes[p][i]) for p in PASSES},
+            raw={p: raws[p][i] for p in PASSES},
         )
         for i in range(len(frames))
     ]
