@@ -462,6 +462,7 @@ def test_colorize_uses_the_colour_map_and_marks_empty_pixels():
 
 def test_cli_project_writes_npz_pngs_and_summary(real_dir, tmp_path):
     import cv2
+    import matplotlib
     from click.testing import CliRunner
 
     from mf360.cli import main
@@ -481,11 +482,23 @@ def test_cli_project_writes_npz_pngs_and_summary(real_dir, tmp_path):
         np.testing.assert_array_equal(npz["range_m"], pano.range_m)
         np.testing.assert_array_equal(npz["index"], pano.index)
     for name in ("range_m", "intensity", "height_m"):
-        image = cv2.imread(str(tmp_path / "out" / f"{name}.png"))
-        assert image.shape == (4 * 64, 1024, 3)
-        np.testing.assert_array_equal(image[0::4], image[3::4])  # rows repeated 4 times
-        row, col = np.argwhere(~pano.valid)[0]
-        assert tuple(image[4 * row, col]) == (40, 40, 40)  # empty pixels grey
+        image = cv2.cvtColor(cv2.imread(str(tmp_path / "out" / f"{name}.png")), cv2.COLOR_BGR2RGB)
+        # The panorama pixel for pixel (viridis at the 1st / 99th percentile, empty pixels grey,
+        # rows repeated 4 times), inside a figure with axes and a colour bar around it.
+        values = getattr(pano, name).astype(np.float64)
+        lo, hi = np.percentile(values[pano.valid], [1, 99])
+        lut = np.round(matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3] * 255)
+        block = lut.astype(np.uint8)[
+            np.rint(np.clip((values - lo) / (hi - lo), 0, 1) * 255).astype(int)
+        ]
+        block[~pano.valid] = (40, 40, 40)
+        block = np.repeat(block, 4, axis=0)
+        score = cv2.matchTemplate(image.astype(np.float32), block.astype(np.float32), cv2.TM_SQDIFF)
+        _, _, (col, row), _ = cv2.minMaxLoc(score)
+        np.testing.assert_array_equal(image[row : row + 256, col : col + 1024], block)
+        assert image.shape[1] > 1024 + 60 and col > 30  # room for the elevation axis and the bar
+        bar = image[row : row + 256, col + 1024 :]
+        assert len(np.unique(bar.reshape(-1, 3), axis=0)) > 50  # a colour bar, not a blank margin
     first = (tmp_path / "out" / "panorama.npz").read_bytes()
     CliRunner().invoke(
         main, ["project", str(scan), "--out", str(tmp_path / "out"), "--rows", "ring"]

@@ -86,18 +86,22 @@ def command(
     """Project one LiDAR scan (.bin, .pcd, .ply) to range / intensity / height panoramas.
 
     Writes OUT/panorama.npz (range_m, intensity, height_m float32, index int32 with -1 empty,
-    valid bool; all H x W, physical units) and OUT/range_m.png, intensity.png, height_m.png
-    (viridis, limits at the 1st / 99th percentile, empty pixels grey). Each PNG row is repeated
-    --row-scale times (nearest neighbour) so that a 64-row panorama is legible. Column W/2 looks
-    forward, W/4 left, 3W/4 right, column 0 backwards; row 0 is the highest elevation.
+    valid bool; all H x W, physical units) and OUT/range_m.png, intensity.png, height_m.png:
+    the panorama pixel for pixel (viridis, limits at the 1st / 99th percentile, empty pixels dark
+    grey) with azimuth and elevation axes and a colour bar in the channel's unit. Each panorama
+    row is repeated --row-scale times (nearest neighbour) so that a 64-row panorama is legible.
+    Column W/2 looks forward, W/4 left, 3W/4 right, column 0 backwards; row 0 is the highest
+    elevation.
 
     \b
     Example:
       mf360 project velodyne_points/data/0000003000.bin --out pano/ --width 2048
     """
+    from mf360.channels import channel
     from mf360.kitti360.scan import ScanError, read_scan
     from mf360.projection import SphericalProjection
-    from mf360.viz.colormap import colorize
+    from mf360.viz.figures import Elevation, compose, robust_limits
+    from mf360.viz.panels import View, channel_panel
 
     try:
         projection = SphericalProjection(height, width, fov_up_deg, fov_down_deg, rows)
@@ -111,9 +115,16 @@ def command(
 
     arrays = {**pano.channels(SCAN_FIELDS), "valid": pano.valid}
     write_npz(out_dir / "panorama.npz", arrays)
+    # Ring rows are not evenly spaced in elevation: no elevation ticks for them.
+    ticks = Elevation(fov_up_deg, fov_down_deg) if pano.row_mode == "elevation" else None
+    view = View(row_scale, ticks)
+    caption = f"{scan.name}: {int(pano.valid.sum()):,} of {height * width:,} pixels hold a point"
     for name in PICTURED:
-        rgb = colorize(getattr(pano, name), pano.valid)
-        write_png(out_dir / f"{name}.png", np.repeat(rgb, row_scale, axis=0))
+        values = getattr(pano, name)
+        limits = robust_limits([values], [pano.valid])
+        title = f"{channel(name).description}   (no return: dark grey)"
+        panel = channel_panel(values, pano.valid, name, limits, view, title=title)
+        write_png(out_dir / f"{name}.png", compose([panel], caption=caption).image)
 
     note = f" ({pano.note})" if pano.note else ""
     click.echo(
