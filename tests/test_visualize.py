@@ -571,3 +571,43 @@ def test_fisheye_docs_api_block_runs_on_the_real_sample(
     assert np.allclose(scope["rays"], points / np.linalg.norm(points, axis=1, keepdims=True), atol=1e-6)  # fmt: skip
     assert scope["camera"].shape == (64, 1024, 3) and scope["camera"].dtype == np.uint8
     assert scope["valid"].shape == (64, 1024) and scope["valid"].dtype == bool
+
+
+def test_few_epochs_get_per_step_curves(tmp_path: Path) -> None:
+    import csv
+
+    from fakeshards import make_dataset
+
+    from mf360.viz.curves import training_curves
+
+    shards = tmp_path / "shards"
+    make_dataset(shards, {"train": 4, "val": 0}, width=128, camera_size=(32, 128), rows_per_shard=4)
+    run = tmp_path / "run"
+    common = ["--out", str(run), "--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "--no-tensorboard", "-q", "--log-every", "1"]  # fmt: skip
+    invoke(["train", str(shards), *common, "--epochs", "2", "--max-steps", "2"])
+    # A killed run may have logged steps past its last checkpoint: a resume drops them.
+    with open(run / "steps.csv", "a", encoding="utf-8") as fh:
+        fh.write("3,1.5,9.9,0,1\n")
+    invoke(["train", *common, "--resume", "--max-steps", "4"])
+    with open(run / "steps.csv", newline="") as fh:
+        steps = list(csv.DictReader(fh))
+    with open(run / "metrics.csv", newline="") as fh:
+        epochs = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in steps] == [1, 2, 3, 4]
+    assert [float(r["epoch"]) for r in steps] == [0.5, 1.0, 1.5, 2.0]
+    # With --log-every 1 each row is one step's loss: an epoch's mean is its metrics.csv row.
+    for e, row in enumerate(epochs):
+        mean = np.mean([float(r["train_loss"]) for r in steps[2 * e : 2 * e + 2]])
+        assert mean == pytest.approx(float(row["train_loss"]), rel=1e-5)
+
+    green = np.array([0x98, 0xDF, 0x8A])  # the per-step line's colour
+    columns = {k: np.array([float(r[k]) for r in epochs]) for k in ("epoch", "train_loss")}
+    step_columns = {k: np.array([float(r[k]) for r in steps]) for k in ("epoch", "train_loss")}
+    with_steps = training_curves(columns, steps=step_columns)
+    without = training_curves(columns)
+    assert (np.abs(with_steps.astype(int) - green).sum(axis=2) < 6).sum() > 50
+    assert (np.abs(without.astype(int) - green).sum(axis=2) < 6).sum() == 0
+    # The CLI reads RUN_DIR/steps.csv beside metrics.csv.
+    invoke(["visualize", "--metrics", str(run), "--out", str(tmp_path / "png")])
+    drawn = read_png(tmp_path / "png" / "training_curves.png")
+    assert (np.abs(drawn.astype(int) - green).sum(axis=2) < 6).sum() > 50

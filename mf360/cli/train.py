@@ -19,6 +19,11 @@ from mf360.cli.options import (
     was_given,
 )
 
+# RUN_DIR/steps.csv: one row per progress report (every --log-every steps), for per-step curves
+# (`mf360 visualize --metrics RUN_DIR`). epoch is fractional: epochs done + batches / batches per epoch.
+STEP_LOG_NAME = "steps.csv"
+STEP_COLUMNS = ("step", "epoch", "train_loss", "lr", "samples_per_s")
+
 TENSORBOARD_ABSENT = (
     "note: tensorboard is not installed, so no RUN_DIR/tensorboard logs are written "
     "(pip install tensorboard, or pass --no-tensorboard to silence this note)"
@@ -38,6 +43,7 @@ class _ProgressHooks:
         self.bar: Any = None
         self.writer: Any = None
         self.nothing_left: tuple[int, int] | None = None
+        self.step_log: Any = None
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -52,6 +58,7 @@ class _ProgressHooks:
         if info["start_step"] >= info["total_steps"]:
             self.nothing_left = (info["total_steps"], info["start_step"])
             return
+        self.step_log = _open_step_log(self.out_dir / STEP_LOG_NAME, info["start_step"])
         if not self.quiet:
             click.echo(
                 f"training {info['parameters'] / 1e6:.2f} M parameters on {info['device']} x {info['world_size']}, "
@@ -79,6 +86,12 @@ class _ProgressHooks:
             samples_s=f"{log.samples_per_s:.1f}",
             refresh=False,
         )
+        if self.step_log is not None:
+            epoch = log.epoch + log.batch / log.batches
+            self.step_log.write(
+                f"{log.step},{epoch:.6g},{log.loss:.6g},{log.lr:.6g},{log.samples_per_s:.4g}\n"
+            )
+            self.step_log.flush()
         if self.writer is not None:
             self.writer.add_scalar("train/loss", log.loss, log.step)
             self.writer.add_scalar("train/lr", log.lr, log.step)
@@ -103,10 +116,31 @@ class _ProgressHooks:
         pass
 
     def close(self) -> None:
+        if self.step_log is not None:
+            self.step_log.close()
         if self.bar is not None:
             self.bar.close()
         if self.writer is not None:
             self.writer.close()
+
+
+def _open_step_log(path: Path, start_step: int) -> Any:
+    """RUN_DIR/steps.csv for appending: a new file, or on resume the rows up to `start_step`.
+
+    Rows past the checkpoint (a killed run logged them, the resumed one trains those steps again)
+    are dropped, so the file matches the run as resumed.
+    """
+    from mf360._io import write_text_atomic
+
+    header = ",".join(STEP_COLUMNS) + "\n"
+    kept = [header]
+    if start_step > 0 and path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines(keepends=True)[1:]:
+            step = line.split(",", 1)[0]
+            if step.isdigit() and int(step) <= start_step and line.endswith("\n"):
+                kept.append(line)
+    write_text_atomic(path, "".join(kept))
+    return open(path, "a", encoding="utf-8")
 
 
 def warn_if_incomplete(shards_dir: Path, allow_incomplete: bool) -> dict[str, Any]:

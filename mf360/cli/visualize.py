@@ -78,12 +78,16 @@ def _save(path: Path, rgb: np.ndarray, written: list[Path]) -> None:
 
 
 def _metrics(metrics: Path, out_dir: Path, written: list[Path]) -> None:
+    from mf360.cli.train import STEP_LOG_NAME
     from mf360.viz.curves import training_curves
 
     path = metrics / "metrics.csv" if metrics.is_dir() else metrics
     columns = read_metrics_csv(path)
+    step_log = path.parent / STEP_LOG_NAME
+    logged = step_log.is_file() and len(step_log.read_text(encoding="utf-8").splitlines()) > 1
+    steps = read_metrics_csv(step_log) if logged else None
     try:
-        image = training_curves(columns, title=str(path))
+        image = training_curves(columns, title=str(path), steps=steps)
     except ValueError as err:
         raise click.ClickException(f"{path}: {err}") from None
     _save(out_dir / "training_curves.png", image, written)

@@ -1,7 +1,9 @@
 """The training curve of the paper's figure: validation MS-SSIM with / without camera features per epoch.
 
 Reads the columns of `RUN_DIR/metrics.csv` (`mf360.train.metrics.METRICS_COLUMNS`); the paper's own
-CSV (`epoch, ssim_full_input, ssim_no_cam`) works too, then without the loss panel.
+CSV (`epoch, ssim_full_input, ssim_no_cam`) works too, then without the loss panel. When a run has
+few epochs, the train loss of `RUN_DIR/steps.csv` (every `--log-every` steps) is drawn too, so a
+one-epoch run shows a curve, not a lone dot.
 """
 
 from __future__ import annotations
@@ -27,13 +29,23 @@ LOSS_SERIES = (
 )
 
 
-def training_curves(columns: Mapping[str, np.ndarray], title: str = "") -> np.ndarray:
+# Up to this many epoch rows, the per-step train loss is drawn beside the per-epoch points.
+FEW_EPOCHS = 5
+
+
+def training_curves(
+    columns: Mapping[str, np.ndarray],
+    title: str = "",
+    steps: Mapping[str, np.ndarray] | None = None,
+) -> np.ndarray:
     """Validation MS-SSIM against epoch (left) and the losses (right, if any loss column is present).
 
     Args:
         columns: column name -> (E,) float array (NaN for blank cells); needs "epoch" and at least
             one of "ssim_full_input", "ssim_no_cam".
         title: figure title (e.g. the run folder).
+        steps: optional columns of RUN_DIR/steps.csv ("epoch" fractional, "train_loss"); drawn in
+            the loss panel when there are at most `FEW_EPOCHS` epoch rows.
     Returns:
         (H, W, 3) uint8 RGB image.
     """
@@ -42,6 +54,10 @@ def training_curves(columns: Mapping[str, np.ndarray], title: str = "") -> np.nd
     epoch = np.asarray(columns["epoch"], dtype=np.float64)
     has_ssim = [k for k, *_ in SSIM_SERIES if _has_values(columns, k)]
     has_loss = [k for k, *_ in LOSS_SERIES if _has_values(columns, k)]
+    few = int(np.isfinite(epoch).sum()) <= FEW_EPOCHS
+    per_step = steps is not None and few and "epoch" in steps and _has_values(steps, "train_loss")
+    if per_step and "train_loss" not in has_loss:
+        has_loss.append("train_loss")
     if not has_ssim and not has_loss:
         raise ValueError(
             "metrics hold no values in ssim_full_input / ssim_no_cam / train_loss / val_loss "
@@ -74,8 +90,14 @@ def training_curves(columns: Mapping[str, np.ndarray], title: str = "") -> np.nd
         ax.set_ylim(max(0.0, min(low - 0.05, 0.5)), 1.0)
     if has_loss:
         ax = axes[i]
+        if per_step:
+            assert steps is not None
+            x, y = np.asarray(steps["epoch"], float), np.asarray(steps["train_loss"], float)
+            ok = np.isfinite(x) & np.isfinite(y)
+            ax.plot(x[ok], y[ok], color="#98df8a", linewidth=1.0, marker=".", markersize=3,
+                    label=f"train loss per logged step ({int(ok.sum())} points)")  # fmt: skip
         for key, label, color, marker in LOSS_SERIES:
-            if key in has_loss:
+            if key in has_loss and _has_values(columns, key):
                 _plot(ax, epoch, np.asarray(columns[key], float), label, color, marker)
         ax.set_ylabel("MSE loss (normalised units)")
         ax.set_title("loss on masked patches (lower is better)", fontsize=FONT_SIZE + 1)
@@ -83,7 +105,8 @@ def training_curves(columns: Mapping[str, np.ndarray], title: str = "") -> np.nd
 
     for ax in axes:
         ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        # Fractional epochs when per-step points are drawn; whole ones otherwise.
+        ax.xaxis.set_major_locator(MaxNLocator(integer=not per_step, steps=[1, 2, 2.5, 5, 10]))
         ax.grid(True, linewidth=0.4, alpha=0.6)
         ax.legend(fontsize=FONT_SIZE - 1, loc="best")
         ax.tick_params(labelsize=FONT_SIZE - 1)
