@@ -621,3 +621,13 @@ def test_inspect_json_reports_damage_and_exits_1(shards: Path, tmp_path: Path) -
         len(summary["verified"]["damaged"]) == 1 and shard.name in summary["verified"]["damaged"][0]
     )
     assert result.stderr.splitlines()[-1] == "Error: 1 of 1 shard(s) differ from the manifest"
+
+
+def test_every_docs_image_is_used_by_a_page() -> None:
+    pages = [DOCS.parent / "README.md", *sorted(DOCS.glob("*.md"))]
+    text = "\n".join(p.read_text() for p in pages)
+    unused = [p.name for p in sorted((DOCS / "img").iterdir()) if f"img/{p.name}" not in text]
+    assert unused == []
+    # And every image a page shows exists.
+    for name in re.findall(r"img/([\w.-]+\.png)", text):
+        assert (DOCS / "img" / name).is_file(), name
