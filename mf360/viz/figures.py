@@ -32,6 +32,7 @@ GAP_PX = 6
 BOTTOM_PX = 6
 COLORBAR_GAP_PX = 10
 COLORBAR_WIDTH_PX = 14
+NARROW_PX = 480  # below this panel width the azimuth ticks are words without degrees
 
 # Empty pixels (no LiDAR return, no camera view) and masked patches, in every figure.
 EMPTY_RGB = (40, 40, 40)
@@ -253,7 +254,12 @@ def _decorate(
         ax.set_title(title, fontsize=FONT_SIZE, loc="left", pad=4, linespacing=1.1)
     if panel.xaxis == "azimuth":
         ax.set_xticks([0, w / 4, w / 2, 3 * w / 4, w])
-        ax.set_xticklabels(["back 180°", "left 90°", "front 0°", "right −90°", "back −180°"])
+        # Narrow panoramas (the demo's 256 columns) get labels that do not run into each other.
+        if w >= NARROW_PX:
+            labels = ["back 180°", "left 90°", "front 0°", "right −90°", "back −180°"]
+        else:
+            labels = ["back", "left", "front", "right", "back"]
+        ax.set_xticklabels(labels)
         ax.get_xticklabels()[0].set_ha("left")
         ax.get_xticklabels()[-1].set_ha("right")
     elif panel.xaxis == "cameras":

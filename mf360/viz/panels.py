@@ -302,10 +302,9 @@ def reconstruction_figure(
     panels = reconstruction_panels(frame, name, masked, with_camera, without_camera, ms_ssim, view)
     extra = (
         f"{channel(name).description}\n"
-        "Rows: camera, masked input, the reconstruction with camera features and without them "
-        "(camera input zeros, the same mask), their errors |reconstruction - target|, target. Dark grey: no LiDAR return (input, target) or not scored (error maps). White outline: the "
-        "masked patches, where the reconstructions show the raw prediction at every pixel, also "
-        "where the target has no return; elsewhere they show the input.\n"
+        "Dark grey: no LiDAR return, or not scored (error maps). White outline: the masked "
+        "patches; there the reconstructions show the raw prediction at every pixel, also where "
+        "the target has no return.\n"
         f"MS-SSIM of the frame (all channels): with camera {ms_ssim['with_camera']:.4f}, "
         f"without {ms_ssim['without_camera']:.4f}"
     )
