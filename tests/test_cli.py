@@ -604,6 +604,12 @@ def test_inspect_json_matches_the_files(shards: Path) -> None:
         assert got["bytes"] == sum(f.stat().st_size for f in files)
     assert summary["tensors"]["range_m"]["shape"] == [64, 128]
     assert summary["options"]["width"] == 128
+    # Strict JSON: a NaN statistic (an empty split's) is printed as null.
+    from mf360.cli.inspect import _finite
+
+    assert _finite({"a": [float("nan"), 1.0, {"b": float("inf")}]}) == {
+        "a": [None, 1.0, {"b": None}]
+    }
 
 
 def test_inspect_json_reports_damage_and_exits_1(shards: Path, tmp_path: Path) -> None:
@@ -631,3 +637,46 @@ def test_every_docs_image_is_used_by_a_page() -> None:
     # And every image a page shows exists.
     for name in re.findall(r"img/([\w.-]+\.png)", text):
         assert (DOCS / "img" / name).is_file(), name
+
+
+def test_resume_names_a_stored_dataset_that_is_gone(
+    shards: Path, finished_run: Path, tmp_path: Path
+) -> None:
+    run = _copy_run(finished_run, tmp_path)
+    config = json.loads((run / "config.json").read_text())
+    config["train"]["shards_dir"] = str(tmp_path / "moved-away")
+    (run / "config.json").write_text(json.dumps(config))
+    message = _usage_error(_train("--out", str(run), "--resume"))
+    assert message == (
+        f"Error: Invalid value for 'SHARDS_DIR': Directory {str(tmp_path / 'moved-away')!r} "
+        f"(named by {run / 'config.json'}) does not exist; give SHARDS_DIR"
+    )
+    # Given again (a moved copy of the same data), the run goes on.
+    again = _train(str(shards), "--out", str(run), "--resume", "-q", "--no-tensorboard")
+    assert again.exit_code == 0 and again.stdout.startswith("nothing to do: "), again.output
+
+
+def test_run_config_rules_serve_the_finetune_config_too() -> None:
+    from mf360.finetune.loop import RESUME_KEYS, FinetuneConfig
+    from mf360.train.runconfig import (
+        ResumeConflictError,
+        ResumeRules,
+        RunConfigError,
+        check_fields,
+        merge_config,
+    )
+
+    # Its own rules: the fine-tuning schedule may be lengthened, the rest of RESUME_KEYS is fixed.
+    rules = ResumeRules(fixed=tuple(k for k in RESUME_KEYS if k != "total_steps"), length=("total_steps",))  # fmt: skip
+    stored = FinetuneConfig(out_dir="ft", total_steps=100, class_weights=(1.0, 2.0)).to_dict()
+    merged = merge_config(FinetuneConfig, {"total_steps": 200, "log_every": 5}, None, stored, rules)
+    assert FinetuneConfig(**merged.values).total_steps == 200
+    assert [(c.key, c.stored, c.given) for c in merged.length_changes] == [
+        ("total_steps", 100, 200)
+    ]
+    with pytest.raises(
+        ResumeConflictError, match=r"class_weights: \[1\.0, 2\.0\] -> \[1\.0, 3\.0\]"
+    ):
+        merge_config(FinetuneConfig, {"class_weights": (1.0, 3.0)}, None, stored, rules)
+    with pytest.raises(RunConfigError, match="class_weights=\\['a'\\] is not a list or null"):
+        check_fields(FinetuneConfig, {"class_weights": ["a"]}, "f.json")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,17 @@ def summary_json(manifest: Mapping[str, Any], out_dir: Path) -> dict[str, Any]:
     }
 
 
+def _finite(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (recursively)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
 def verify_dataset(manifest: Mapping[str, Any], out_dir: Path) -> list[str]:
     """Check every byte of every shard against the manifest; one line per damaged shard."""
     from mf360.shards.integrity import IntegrityError, fix_hint, verify_shard_bytes
@@ -161,7 +173,8 @@ def command(out_dir: Path, verify: bool, as_json: bool) -> None:
         if summary is not None:
             summary["verified"] = {"shards": shards, "damaged": problems}
     if summary is not None:
-        click.echo(json.dumps(summary, indent=2))
+        # Strict JSON (jq, JavaScript): a statistic that is NaN (an empty split) becomes null.
+        click.echo(json.dumps(_finite(summary), indent=2, allow_nan=False))
     if problems:
         for line in problems:
             click.echo(f"DAMAGED  {line}", err=True)
