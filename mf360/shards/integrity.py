@@ -105,10 +105,10 @@ def fix_hint(root: str | os.PathLike[str] | None, manifest: dict[str, Any] | Non
     if (manifest or {}).get("merged_from"):
         return (
             f"re-run the `mf360 convert` command of the part that held it (it keeps intact shards and "
-            f"rewrites damaged ones), then `mf360 merge {root} ...` again"
+            f"rewrites damaged ones), then `mf360 merge ... --out {root}` again"
         )
     return (
-        f"re-run the same `mf360 convert {source} {root} ...` command: it keeps the intact shards "
+        f"re-run the same `mf360 convert {source} --out {root} ...` command: it keeps the intact shards "
         "and rewrites only damaged ones"
     )
 
