@@ -167,8 +167,8 @@ def command(
     times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", [*plan.evaluate_args(run, lidar_run, shards), *thread_args, *quiet_args])  # fmt: skip
     checkpoint = run / "checkpoint.pt"
     start = time.perf_counter()
-    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint), *thread_args])  # fmt: skip
-    _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
+    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint), *thread_args, *quiet_args])  # fmt: skip
+    _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png), *quiet_args])  # fmt: skip
     times["visualize"] = time.perf_counter() - start
 
     click.secho("\n== done", bold=True)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from mf360.cli.options import apply_threads, device_option, threads_option
+from mf360.cli.options import apply_threads, device_option, quiet_option, threads_option
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -160,6 +160,7 @@ def _shards(
     row_scale: int,
     written: list[Path],
     allow_incomplete: bool = False,
+    quiet: bool = False,
 ) -> None:
     from tqdm import tqdm
 
@@ -204,7 +205,7 @@ def _shards(
     if checkpoint is not None:
         recon = _Reconstructor(checkpoint, shards_dir, manifest, seed, device)
 
-    for f in tqdm(frames, desc="visualize", unit="frame", dynamic_ncols=True):
+    for f in tqdm(frames, desc="visualize", unit="frame", dynamic_ncols=True, disable=quiet):
         if f.has_camera:
             _save(out_dir / f"{f.stem}_camera.png", camera_figure(f, view).image, written)
         for name in continuous(f.channels):
@@ -328,6 +329,7 @@ class _Reconstructor:
     "--allow-incomplete", is_flag=True, help="Draw from the shards of an interrupted conversion."
 )
 @threads_option()
+@quiet_option()
 def command(
     source: Path | None,
     out_dir: Path,
@@ -344,6 +346,7 @@ def command(
     row_scale: int,
     allow_incomplete: bool,
     threads: int | None,
+    quiet: bool,
 ) -> None:
     """Write PNGs that show every stage: panoramas, camera, reconstructions, overlays, curves.
 
@@ -417,7 +420,8 @@ def command(
             row_scale,
             written,
             allow_incomplete,
+            quiet,
         )
     click.echo(f"wrote {len(written)} PNG(s) to {out_dir}")
-    for path in written:
+    for path in [] if quiet else written:
         click.echo(f"  {path.name}")
