@@ -249,15 +249,6 @@ def street():
     return scene, scan
 
 
-def _object_triangles(scene, surface: int, t_s: float) -> np.ndarray:
-    """(T, 3, 3) street-frame corners of one object at time t_s (movers moved)."""
-    keep = scene.static.surface == surface
-    if keep.any():
-        return scene.static.vertices[keep]
-    keep = scene.movers.surface == surface
-    return scene.movers.vertices[keep] + (scene.mover_velocity[keep] * t_s)[:, None, :]
-
-
 def test_new_street_furniture_and_cyclists_are_labelled_and_placed(street) -> None:
     scene, _ = street
     kinds = scene.surface_kinds
@@ -268,14 +259,14 @@ def test_new_street_furniture_and_cyclists_are_labelled_and_placed(street) -> No
     # few metres), standing on the sidewalk next to the kerb.
     markings = scene.markings
     for sid in ids["bollard"]:
-        v = _object_triangles(scene, sid, 0.0).reshape(-1, 3)
+        v = scene.object_triangles(sid, 0.0).reshape(-1, 3)
         assert v[:, 2].max() < 1.35 and np.ptp(v[:, 0]) < 0.25 and np.ptp(v[:, 1]) < 0.25
         assert 0.0 < np.abs(v[:, 1]).min() - markings.road_half_width_m < 0.5
     # Cyclists move along x at 3-6.5 m/s, outside the road (no collision with the ego's lane).
     for sid in ids["cyclist"]:
         vel = scene.mover_velocity[scene.movers.surface == sid]
         assert np.allclose(vel, vel[0]) and 3.0 <= abs(vel[0, 0]) <= 6.5 and vel[0, 1] == 0
-        v = _object_triangles(scene, sid, 0.0).reshape(-1, 3)
+        v = scene.object_triangles(sid, 0.0).reshape(-1, 3)
         assert np.abs(v[:, 1]).min() > markings.road_half_width_m
         assert 1.6 < np.ptp(v[:, 2]) < 2.0
 
@@ -293,7 +284,7 @@ def test_points_on_thin_objects_lie_on_their_mesh(street) -> None:
     for sid in np.unique(scan.surface):
         if kinds[sid] not in ("bollard", "pole"):
             continue
-        tris = _object_triangles(scene, int(sid), 1.0)
+        tris = scene.object_triangles(int(sid), 1.0)
         v = tris.reshape(-1, 3)
         mine = pts[scan.surface == sid]
         if kinds[sid] == "pole" and np.ptp(v[:, 0]) > 0.25:
@@ -489,7 +480,8 @@ def test_bytes_do_not_depend_on_workers_and_change_with_the_seed(tmp_path: Path)
     generate_world(tmp_path / "a", config)
     generate_world(tmp_path / "b", SynthConfig(sequences=2, frames=1, image_size=96, workers=2))
     a, b = _digest(tmp_path / "a"), _digest(tmp_path / "b")
-    assert a == b and len(a) == len(CALIB_FILES) + 1 + 2 * (1 + 3 + 3)
+    # Per sequence: poses, 3 timestamps; per frame: scan, its label file, 2 fish-eye images.
+    assert a == b and len(a) == len(CALIB_FILES) + 1 + 2 * (1 + 3 + 4)
     generate_world(
         tmp_path / "c", SynthConfig(sequences=2, frames=1, image_size=96, seed=1, workers=1)
     )

@@ -1,4 +1,4 @@
-"""`mf360 synth ROOT`: write a small synthetic KITTI-360 world."""
+"""`mf360 synth ROOT`: write a small synthetic world (KITTI-360 or SemanticKITTI layout)."""
 
 from __future__ import annotations
 
@@ -44,6 +44,13 @@ import click
     is_flag=True,
     help="Also render the forward perspective cameras image_00 / image_01 (rectified pinholes).",
 )
+@click.option(
+    "--layout",
+    type=click.Choice(["kitti360", "semantickitti"]),
+    default="kitti360",
+    help="Folder tree: KITTI-360 (+ mf360's per-point label files) or SemanticKITTI "
+    "(sequences/NN/velodyne, labels, calib.txt, poses.txt, times.txt; image_2 with --perspective).",
+)
 @click.option("--overwrite", is_flag=True, help="Replace a synthetic world already in ROOT.")
 @click.option(
     "--resume",
@@ -60,6 +67,7 @@ def command(
     debug: bool,
     workers: int,
     perspective: bool,
+    layout: str,
     overwrite: bool,
     resume: bool,
 ) -> None:
@@ -68,6 +76,8 @@ def command(
     One procedural street per sequence, seen by a ray-cast Velodyne HDL-64E and the two MEI
     fish-eye cameras with the real KITTI-360 calibration. The default two sequences are 0000
     (training) and 0008 (test), so the paper split of `mf360 convert` finds train, val and test.
+    Every scan gets a per-point label file (the class and instance of the object each ray hit).
+    With --layout semantickitti the same scans are written as SemanticKITTI sequences 00 and 08.
 
     \b
     Examples:
@@ -75,6 +85,7 @@ def command(
       mf360 synth world/ --sequences 3 --frames 60 --image-size 700
       mf360 synth /tmp/tiny --sequences 1 --frames 2 --image-size 350 --debug
       mf360 synth world/ --perspective     # + image_00 / image_01 for convert --cameras image_00
+      mf360 synth skitti/ --layout semantickitti --perspective
     """
     from tqdm import tqdm
 
@@ -91,6 +102,7 @@ def command(
         debug=debug,
         workers=workers,
         perspective=perspective,
+        layout=layout,
     )
     bar: tqdm | None = None
 

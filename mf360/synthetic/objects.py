@@ -39,7 +39,11 @@ _FACADE_COLOURS: tuple[tuple[float, float, float], ...] = (
 
 
 class SceneBuilder:
-    """Accumulates objects, each a mesh with a fresh surface id and an x-extent."""
+    """Accumulates objects, each a mesh with a fresh surface id and an x-extent.
+
+    `parts` maps (surface id, material) to the semantic class (`mf360.synthetic.semantics`) of
+    an object's part whose class is not its kind's, e.g. a sign's post (`pole`).
+    """
 
     def __init__(self) -> None:
         self.materials = MaterialBuilder()
@@ -47,10 +51,15 @@ class SceneBuilder:
         self.static: list[Mesh] = []
         self.movers: list[Mesh] = []
         self.velocities: list[np.ndarray] = []
+        self.parts: dict[tuple[int, int], str] = {}
 
     def new_surface(self, kind: str) -> int:
         self.kinds.append(kind)
         return len(self.kinds) - 1
+
+    def mark_part(self, surface: int, material: int, class_key: str) -> None:
+        """The triangles of `surface` with `material` are of class `class_key`."""
+        self.parts[(surface, material)] = class_key
 
     def add_static(self, mesh: Mesh) -> None:
         self.static.append(mesh)
@@ -122,6 +131,7 @@ def tree(b: SceneBuilder, rng: np.random.Generator, bark: int) -> Mesh:
     trunk_h = rng.uniform(2.0, 3.5)
     crown_r = rng.uniform(1.6, 3.2)
     parts = [cylinder(rng.uniform(0.12, 0.25), 0.0, trunk_h + crown_r, sid, bark, segments=12)]
+    b.mark_part(sid, bark, "trunk")
     for i in range(int(rng.integers(1, 4))):
         r = crown_r * (1.0 if i == 0 else rng.uniform(0.55, 0.8))
         off = (
@@ -160,6 +170,7 @@ def sign(b: SceneBuilder, rng: np.random.Generator, metal: int) -> Mesh:
     )
     h = rng.uniform(2.2, 2.8)
     size = rng.uniform(0.5, 0.8)
+    b.mark_part(sid, metal, "pole")
     return Mesh.concat([
         cylinder(0.04, 0.0, h, sid, metal, segments=8),
         box((-0.03, -0.5 * size, h - 0.1), (0.03, 0.5 * size, h - 0.1 + size), sid, panel),
@@ -209,6 +220,8 @@ def cyclist(b: SceneBuilder, rng: np.random.Generator, tyre: int) -> Mesh:
         PLAIN, rng.uniform(0.05, 0.8), (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.6)
     )
     skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6))
+    b.mark_part(sid, frame, "bicycle")
+    b.mark_part(sid, tyre, "bicycle")
     wheel = cylinder(0.34, -0.02, 0.02, sid, tyre, segments=12).transformed(
         rotation_x(math.pi / 2), np.zeros(3)
     )

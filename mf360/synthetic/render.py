@@ -19,6 +19,7 @@ from mf360.synthetic.lidar import beam_extra_loss, lidar_returns, ray_directions
 from mf360.synthetic.mesh import Mesh, dot, rotate
 from mf360.synthetic.raycast import cast_rays
 from mf360.synthetic.scene import EGO, SKY, Scene
+from mf360.synthetic.semantics import point_classes
 from mf360.synthetic.texture import shade_albedo
 
 # Surface id of pixels without a ray (past the fold-back angle) in the debug surface image.
@@ -34,10 +35,13 @@ class Scan:
     Attributes:
         points: (N, 4) float32 x, y, z, intensity in the Velodyne frame, ring by ring.
         surface: (N,) int32 surface id each point lies on.
+        classes: (N,) uint8 semantic class of each point (index into
+            `mf360.synthetic.semantics.CLASSES`).
     """
 
     points: np.ndarray
     surface: np.ndarray
+    classes: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,7 @@ def render_scan(scene: Scene, t_s: float, rng: np.random.Generator, threads: int
     albedo = np.zeros(n)
     cos_inc = np.zeros(n)
     surface = np.zeros(n, dtype=np.int32)
+    classes = np.zeros(n, dtype=np.uint8)  # unlabeled where nothing is hit
     ray = hits.ray
     points_street = origin + offsets[ray] + dirs[ray] * hits.t_m[:, None]
     albedo[ray], _ = shade_albedo(
@@ -79,11 +84,12 @@ def render_scan(scene: Scene, t_s: float, rng: np.random.Generator, threads: int
     t_m[ray] = hits.t_m
     cos_inc[ray] = np.abs(dot(hits.normal, dirs[ray]))
     surface[ray] = hits.surface
+    classes[ray] = point_classes(scene.classes, hits.surface, hits.material, points_street[:, 1])
     ret = lidar_returns(t_m, albedo, cos_inc, surface == EGO, rng, beam_extra_loss())
     points = np.empty((ret.range_m.shape[0], 4), dtype=np.float32)
     points[:, :3] = origins_velo[ret.keep] + dirs_velo[ret.keep] * ret.range_m[:, None]
     points[:, 3] = ret.intensity
-    return Scan(points=points, surface=surface[ret.keep])
+    return Scan(points=points, surface=surface[ret.keep], classes=classes[ret.keep])
 
 
 def render_fisheye(

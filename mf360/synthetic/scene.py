@@ -17,6 +17,7 @@ import numpy as np
 from mf360.synthetic.ego import EgoMotion
 from mf360.synthetic.mesh import Mesh, box, rotation_z
 from mf360.synthetic.objects import SceneBuilder
+from mf360.synthetic.semantics import SceneClasses, class_index, surface_classes
 from mf360.synthetic.street import Street, add_cyclists, add_roadside, add_traffic
 from mf360.synthetic.texture import FOLIAGE, GROUND, PLAIN, MaterialTable, RoadMarkings
 
@@ -46,6 +47,7 @@ class Scene:
         sun_direction: (3,) unit vector towards the sun, street frame.
         ego: the ego trajectory.
         world_from_street: (4,4) float64 street frame -> world frame of poses.txt.
+        classes: the semantic class of every surface and part (`mf360.synthetic.semantics`).
     """
 
     markings: RoadMarkings
@@ -58,6 +60,7 @@ class Scene:
     sun_direction: np.ndarray
     ego: EgoMotion
     world_from_street: np.ndarray
+    classes: SceneClasses
 
     def mesh_at(self, t_s: float, centre_x_m: float, radius_m: float = CULL_RADIUS_M) -> Mesh:
         """Every triangle at time `t_s` whose object lies within `radius_m` (along x) of `centre_x_m`."""
@@ -79,6 +82,14 @@ class Scene:
             self.movers.material[near],
         )
         return Mesh.concat([static, movers])
+
+    def object_triangles(self, surface: int, t_s: float) -> np.ndarray:
+        """(T, 3, 3) float64 street-frame corners of the object with id `surface` at time `t_s`."""
+        keep = self.static.surface == surface
+        if keep.any():
+            return self.static.vertices[keep]
+        keep = self.movers.surface == surface
+        return self.movers.vertices[keep] + (self.mover_velocity[keep] * t_s)[:, None, :]
 
 
 def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
@@ -227,4 +238,24 @@ def _finish(
         sun_direction=sun,
         ego=ego,
         world_from_street=world,
+        classes=_scene_classes(b, markings, movers, velocity),
+    )
+
+
+def _scene_classes(
+    b: SceneBuilder, markings: RoadMarkings, movers: Mesh, velocity: np.ndarray
+) -> SceneClasses:
+    """The classes of the surfaces, of the parts the builder marked, and which objects move."""
+    m = len(b.materials)
+    parts = sorted((s * m + mat, class_index(key)) for (s, mat), key in b.parts.items())
+    moving = np.zeros(len(b.kinds), dtype=bool)
+    moving[movers.surface[np.any(velocity != 0.0, axis=1)]] = True
+    return SceneClasses(
+        surface_class=surface_classes(b.kinds),
+        part_keys=np.array([k for k, _ in parts], dtype=np.int64),
+        part_class=np.array([c for _, c in parts], dtype=np.uint8),
+        material_count=m,
+        ground_surface=b.kinds.index("ground"),
+        road_half_width_m=markings.road_half_width_m,
+        surface_moving=moving,
     )

@@ -79,6 +79,9 @@ class MaterialBuilder:
         self._rows.append((kind, float(albedo), chroma(rgb), p))
         return len(self._rows) - 1
 
+    def __len__(self) -> int:
+        return len(self._rows)
+
     def build(self) -> MaterialTable:
         return MaterialTable(
             kind=np.array([r[0] for r in self._rows], dtype=np.int32),
