@@ -16,270 +16,32 @@ Every error names the file and, where one is at fault, the line.
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mf360.kitti360.calib_text import (
+    CalibrationError,
+    _is_float,
+    _parse_numbers,
+    _read_text,
+    _rigid,
+    format_matrix_line,
+    read_keyed_lines,
+)
+from mf360.kitti360.fisheye_yaml import (
+    FisheyeIntrinsics,
+    format_fisheye_yaml,
+    parse_opencv_yaml,
+    read_fisheye_yaml,
+    write_fisheye_yaml,
+)
+
 FISHEYE_CAMERAS = (2, 3)
 PERSPECTIVE_CAMERAS = (0, 1)
 ALL_CAMERAS = (0, 1, 2, 3)
-
-
-class CalibrationError(ValueError):
-    """A calibration file is missing or malformed; the message names the file (and line)."""
-
-
-@dataclass(frozen=True)
-class FisheyeIntrinsics:
-    """One MEI fish-eye camera as stored in `image_02.yaml` / `image_03.yaml`.
-
-    `gamma1, gamma2, u0, v0` are in pixels; `xi` is the mirror parameter; `k1, k2` radial and
-    `p1, p2` tangential distortion of the normalised image plane.
-    """
-
-    camera_name: str
-    width: int
-    height: int
-    xi: float
-    k1: float
-    k2: float
-    p1: float
-    p2: float
-    gamma1: float
-    gamma2: float
-    u0: float
-    v0: float
-
-    def scaled(self, image_size: int) -> FisheyeIntrinsics:
-        """The same camera rendered at `image_size` x `image_size` pixels (square sensors only).
-
-        Focal lengths and principal point scale with the image; the distortion and mirror
-        parameters act on the normalised plane and do not change.
-        """
-        if self.width != self.height:
-            raise ValueError(
-                f"{self.camera_name}: scaling needs a square image, got {self.width}x{self.height}"
-            )
-        if image_size <= 0:
-            raise ValueError(f"image_size must be positive, got {image_size}")
-        s = image_size / self.width
-        # Plain scaling about the image corner; the half-pixel shift between centre conventions
-        # ((u0 + 0.5) * s - 0.5) stays below 0.5 px and cancels when one file is used both ways.
-        return dataclasses.replace(
-            self,
-            width=image_size,
-            height=image_size,
-            gamma1=self.gamma1 * s,
-            gamma2=self.gamma2 * s,
-            u0=self.u0 * s,
-            v0=self.v0 * s,
-        )
-
-
-# (section, key, python type) of every value an MEI YAML must hold.
-_MEI_FIELDS: tuple[tuple[str | None, str, type], ...] = (
-    (None, "camera_name", str),
-    (None, "image_width", int),
-    (None, "image_height", int),
-    ("mirror_parameters", "xi", float),
-    ("distortion_parameters", "k1", float),
-    ("distortion_parameters", "k2", float),
-    ("distortion_parameters", "p1", float),
-    ("distortion_parameters", "p2", float),
-    ("projection_parameters", "gamma1", float),
-    ("projection_parameters", "gamma2", float),
-    ("projection_parameters", "u0", float),
-    ("projection_parameters", "v0", float),
-)
-
-
-def parse_opencv_yaml(path: str | Path) -> dict[str, tuple[str, int]]:
-    """Read the flat-or-one-level-nested OpenCV-YAML that KITTI-360 uses.
-
-    Returns:
-        `{"section.key" or "key": (raw value string, 1-based line number)}`.
-
-    Handles the quirks of the real files: a `%YAML:1.0` directive, `key:value` without a space,
-    sections opened by `name:` and continued by indented lines, `#` comments, optional `---`.
-    """
-    path = Path(path)
-    text = _read_text(path)
-    values: dict[str, tuple[str, int]] = {}
-    section: str | None = None
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].rstrip()
-        if not line.strip() or line.startswith("%") or line.strip() == "---":
-            continue
-        indented = line[0] in " \t"
-        if ":" not in line:
-            raise CalibrationError(f"{path}:{lineno}: expected 'key: value', got {raw.strip()!r}")
-        key, value = (part.strip() for part in line.split(":", 1))
-        if not key:
-            raise CalibrationError(f"{path}:{lineno}: empty key in {raw.strip()!r}")
-        if not indented:
-            section = None
-        if value == "":
-            if indented:
-                raise CalibrationError(
-                    f"{path}:{lineno}: nested sections are not supported: {raw.strip()!r}"
-                )
-            section = key
-            continue
-        if indented and section is None:
-            raise CalibrationError(
-                f"{path}:{lineno}: indented value outside any section: {raw.strip()!r}"
-            )
-        name = f"{section}.{key}" if indented else key
-        if name in values:
-            raise CalibrationError(
-                f"{path}:{lineno}: duplicate key {name!r} (first on line {values[name][1]})"
-            )
-        values[name] = (value.strip("\"'"), lineno)
-    return values
-
-
-def read_fisheye_yaml(path: str | Path) -> FisheyeIntrinsics:
-    """Parse an MEI fish-eye calibration (`image_02.yaml`, `image_03.yaml`)."""
-    path = Path(path)
-    raw = parse_opencv_yaml(path)
-    model = raw.get("model_type", ("MEI", 0))
-    if model[0] != "MEI":
-        raise CalibrationError(
-            f"{path}:{model[1]}: model_type is {model[0]!r}, only MEI is supported"
-        )
-    out: dict[str, object] = {}
-    for section, key, kind in _MEI_FIELDS:
-        name = f"{section}.{key}" if section else key
-        if name not in raw:
-            where = f" in section '{section}'" if section else ""
-            raise CalibrationError(f"{path}: missing key '{key}'{where}")
-        text, lineno = raw[name]
-        try:
-            value = kind(text)
-        except ValueError:
-            raise CalibrationError(
-                f"{path}:{lineno}: '{name}' is {text!r}, expected {kind.__name__}"
-            ) from None
-        if kind is float and not math.isfinite(value):
-            raise CalibrationError(f"{path}:{lineno}: '{name}' is not finite: {text!r}")
-        out[key] = value
-    if out["image_width"] <= 0 or out["image_height"] <= 0:
-        raise CalibrationError(
-            f"{path}: image size must be positive, got {out['image_width']}x{out['image_height']}"
-        )
-    # Values that make no camera: focal lengths must be positive, the MEI mirror parameter >= 0.
-    for name, bad, need in (
-        ("projection_parameters.gamma1", out["gamma1"] <= 0, "> 0 (a focal length in pixels)"),
-        ("projection_parameters.gamma2", out["gamma2"] <= 0, "> 0 (a focal length in pixels)"),
-        ("mirror_parameters.xi", out["xi"] < 0, ">= 0 (the MEI mirror parameter)"),
-    ):
-        if bad:
-            raise CalibrationError(
-                f"{path}:{raw[name][1]}: '{name}' is {raw[name][0]}, it must be {need}"
-            )
-    return FisheyeIntrinsics(
-        camera_name=str(out["camera_name"]),
-        width=int(out["image_width"]),
-        height=int(out["image_height"]),
-        **{
-            key: float(out[key])
-            for key in ("xi", "k1", "k2", "p1", "p2", "gamma1", "gamma2", "u0", "v0")
-        },
-    )
-
-
-def format_fisheye_yaml(intr: FisheyeIntrinsics) -> str:
-    """The OpenCV-YAML text KITTI-360 ships for a fish-eye camera (same layout and quirks)."""
-    return (
-        "%YAML:1.0\n"
-        "model_type: MEI\n"
-        f"camera_name: {intr.camera_name}\n"
-        f"image_width: {intr.width}\n"
-        f"image_height: {intr.height}\n"
-        "mirror_parameters:\n"
-        f"   xi: {intr.xi:.16e}\n"
-        "distortion_parameters:\n"
-        f"   k1: {intr.k1:.16e}\n"
-        f"   k2: {intr.k2:.16e}\n"
-        f"   p1: {intr.p1:.16e}\n"
-        f"   p2: {intr.p2:.16e}\n"
-        "projection_parameters:\n"
-        f"   gamma1: {intr.gamma1:.16e}\n"
-        f"   gamma2: {intr.gamma2:.16e}\n"
-        f"   u0: {intr.u0:.16e}\n"
-        f"   v0: {intr.v0:.16e}\n"
-    )
-
-
-def write_fisheye_yaml(path: str | Path, intr: FisheyeIntrinsics) -> None:
-    """Write `intr` as KITTI-360 does (atomically)."""
-    from mf360._io import write_text_atomic
-
-    write_text_atomic(path, format_fisheye_yaml(intr))
-
-
-def format_matrix_line(matrix: np.ndarray) -> str:
-    """12 floats of a (3,4) or (4,4) rigid transform, row-major, as in the KITTI-360 text files."""
-    return " ".join(f"{v:.10f}" for v in np.asarray(matrix, dtype=np.float64)[:3, :4].ravel())
-
-
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise CalibrationError(f"{path}: cannot read calibration file: {err}") from None
-
-
-def _parse_numbers(path: Path, lineno: int, text: str, count: int | None) -> np.ndarray:
-    try:
-        numbers = np.array([float(tok) for tok in text.split()], dtype=np.float64)
-    except ValueError:
-        bad = next(tok for tok in text.split() if not _is_float(tok))
-        raise CalibrationError(f"{path}:{lineno}: {bad!r} is not a number") from None
-    if count is not None and numbers.size != count:
-        raise CalibrationError(f"{path}:{lineno}: expected {count} numbers, found {numbers.size}")
-    if not np.all(np.isfinite(numbers)):
-        raise CalibrationError(f"{path}:{lineno}: non-finite value in {text.strip()!r}")
-    return numbers
-
-
-def _is_float(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
-
-
-def _rigid(path: Path, lineno: int, numbers: np.ndarray) -> np.ndarray:
-    """(12,) row-major 3x4 -> (4,4), checked to be a rotation (within calibration rounding)."""
-    transform = np.eye(4)
-    transform[:3, :4] = numbers.reshape(3, 4)
-    rot = transform[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
-        raise CalibrationError(f"{path}:{lineno}: the 3x3 part is not a rotation matrix")
-    return transform
-
-
-def read_keyed_lines(path: str | Path) -> dict[str, tuple[str, int]]:
-    """`KEY: values` lines (calib_cam_to_pose.txt, perspective.txt) -> {KEY: (values text, line)}."""
-    path = Path(path)
-    out: dict[str, tuple[str, int]] = {}
-    for lineno, raw in enumerate(_read_text(path).splitlines(), start=1):
-        if not raw.strip():
-            continue
-        if ":" not in raw:
-            raise CalibrationError(
-                f"{path}:{lineno}: expected 'KEY: values', got {raw.strip()[:60]!r}"
-            )
-        key, value = raw.split(":", 1)
-        out[key.strip()] = (value, lineno)
-    return out
 
 
 def read_cam_to_pose(path: str | Path) -> dict[int, np.ndarray]:
@@ -442,3 +204,31 @@ def read_pinhole_cameras(path: str | Path) -> dict[int, PinholeIntrinsics]:
             projection=projection,
         )
     return out
+
+
+__all__ = [
+    "ALL_CAMERAS",
+    "FISHEYE_CAMERAS",
+    "PERSPECTIVE_CAMERAS",
+    "PERSPECTIVE_FILE",
+    "REQUIRED_FILES",
+    "Calibration",
+    "CalibrationError",
+    "FisheyeIntrinsics",
+    "PinholeIntrinsics",
+    "_is_float",
+    "_parse_numbers",
+    "_read_text",
+    "_rigid",
+    "format_fisheye_yaml",
+    "format_matrix_line",
+    "load_calibration",
+    "parse_opencv_yaml",
+    "read_cam_to_pose",
+    "read_fisheye_yaml",
+    "read_keyed_lines",
+    "read_perspective",
+    "read_pinhole_cameras",
+    "read_single_transform",
+    "write_fisheye_yaml",
+]
