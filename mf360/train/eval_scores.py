@@ -241,19 +241,8 @@ def evaluate_batches(
             sees the whole panorama). The authors' patch-matrix MS-SSIM stays on whole patches.
     """
     inputs = tuple(inputs)
-    unknown = [n for n in inputs if n not in INPUTS]
-    if unknown:
-        raise ValueError(f"unknown evaluation inputs {unknown}; known: {INPUTS}")
-    ref = model if model is not None else lidar_only
-    if ref is None:
-        raise ValueError("give a model or a lidar_only model (its patch grid defines the masks)")
-    if "lidar_only" in inputs and lidar_only is None:
-        raise ValueError("input lidar_only needs a lidar_only model")
-    if any(n in CAMERA_INPUTS for n in inputs) and model is None:
-        raise ValueError("camera inputs need a model")
+    ref = _reference_model(inputs, model, lidar_only)
     cfg = ref.config
-    if model is not None and lidar_only is not None and lidar_only.num_patches != model.num_patches:
-        raise ValueError("the LiDAR-only model has another patch grid than the fusion model")
     sums = EvalSums(inputs) if sums is None else sums
     models = [m for m in (model, lidar_only) if m is not None]
     was_training = [m.training for m in models]
@@ -274,18 +263,7 @@ def evaluate_batches(
                     recon, out = BASELINES[name](lidar, masked, valid), None
                 else:
                     net = lidar_only if name == "lidar_only" else model
-                    camera = None
-                    if net.config.fusion != "none" and name != "camera_tokens_zero":
-                        camera = camera_input(name, batch, stats, device)
-                    out, recon = model_reconstruction(
-                        net,
-                        lidar,
-                        valid,
-                        camera,
-                        noise,
-                        zero_camera_tokens=name == "camera_tokens_zero",
-                        amp=amp,
-                    )
+                    out, recon = _model_input(name, net, batch, lidar, valid, noise, stats, amp)
                     if not torch.equal(out.mask, mask):
                         raise RuntimeError(f"input {name} got another mask")  # cannot happen
                 s = sums.sums[name]
@@ -304,3 +282,47 @@ def evaluate_batches(
         for m, t in zip(models, was_training, strict=True):
             m.train(t)
     return sums
+
+
+def _reference_model(
+    inputs: tuple[str, ...], model: torch.nn.Module | None, lidar_only: torch.nn.Module | None
+) -> torch.nn.Module:
+    """The model whose patch grid and mask ratio define the masks; checks `inputs` fit the models."""
+    unknown = [n for n in inputs if n not in INPUTS]
+    if unknown:
+        raise ValueError(f"unknown evaluation inputs {unknown}; known: {INPUTS}")
+    ref = model if model is not None else lidar_only
+    if ref is None:
+        raise ValueError("give a model or a lidar_only model (its patch grid defines the masks)")
+    if "lidar_only" in inputs and lidar_only is None:
+        raise ValueError("input lidar_only needs a lidar_only model")
+    if any(n in CAMERA_INPUTS for n in inputs) and model is None:
+        raise ValueError("camera inputs need a model")
+    if model is not None and lidar_only is not None and lidar_only.num_patches != model.num_patches:
+        raise ValueError("the LiDAR-only model has another patch grid than the fusion model")
+    return ref
+
+
+def _model_input(
+    name: str,
+    net: Any,
+    batch: dict[str, Any],
+    lidar: Tensor,
+    valid: Tensor,
+    noise: Tensor,
+    stats: NormStats,
+    amp: bool,
+) -> tuple[Any, Tensor]:
+    """The model pass of input `name` (a camera input or `lidar_only`) on the given mask noise."""
+    camera = None
+    if net.config.fusion != "none" and name != "camera_tokens_zero":
+        camera = camera_input(name, batch, stats, lidar.device)
+    return model_reconstruction(
+        net,
+        lidar,
+        valid,
+        camera,
+        noise,
+        zero_camera_tokens=name == "camera_tokens_zero",
+        amp=amp,
+    )
