@@ -251,3 +251,28 @@ def test_semantickitti_layout_refuses_debug() -> None:
         SynthConfig(layout="semantickitti", debug=True).validate()
     with pytest.raises(SynthError, match="--layout"):
         SynthConfig(layout="nuscenes").validate()
+
+
+def test_semantickitti_resume_re_renders_a_lost_label_file(tmp_path: Path) -> None:
+    import hashlib
+
+    def digest(root: Path) -> dict[str, str]:
+        files = sorted(p for p in root.rglob("*") if p.is_file())
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+    config = SynthConfig(sequences=1, frames=2, image_size=SIZE, layout="semantickitti", workers=1)
+    root = tmp_path / "sk"
+    generate_world(root, config)
+    before = digest(root)
+    assert sorted(before) == [
+        "sequences/00/calib.txt", "sequences/00/labels/000000.label",
+        "sequences/00/labels/000001.label", "sequences/00/poses.txt", "sequences/00/times.txt",
+        "sequences/00/velodyne/000000.bin", "sequences/00/velodyne/000001.bin", "synthetic.json",
+    ]  # fmt: skip
+    (root / "sequences" / "00" / "labels" / "000001.label").unlink()
+    with pytest.raises(SynthError, match="other options"):  # the layout is part of the options
+        generate_world(root, SynthConfig(sequences=1, frames=2, image_size=SIZE), resume=True)
+    assert generate_world(root, config, resume=True).rendered == 1
+    assert digest(root) == before
+    generate_world(root, SynthConfig(sequences=1, frames=1, image_size=SIZE), overwrite=True)
+    assert not (root / "sequences").exists()  # --overwrite removes the other layout's tree
