@@ -176,7 +176,7 @@ def test_convert_config_checks_the_same_in_its_own_names(tmp_path: Path) -> None
         ConvertConfig(root=tmp_path, out_dir=tmp_path / "o", train_sequences=(SEQ.format(0),))
     with pytest.raises(ConvertOptionError, match="in both train_sequences and test_sequences"):
         ConvertConfig(root=tmp_path, out_dir=tmp_path / "o", split="sequences", train_sequences=("a",), test_sequences=("a",))  # fmt: skip
-    with pytest.raises(ConvertOptionError, match="is not one of: paper, sequences"):
+    with pytest.raises(ConvertOptionError, match="is not one of: paper, official, sequences"):
         ConvertConfig(root=tmp_path, out_dir=tmp_path / "o", split="random")
     ok = ConvertConfig(root=tmp_path, out_dir=tmp_path / "o", split="sequences", val_sequences=("a",))  # fmt: skip
     assert ok.split_lists() == {

@@ -44,6 +44,7 @@ __all__ = [
     "CropPlan",
     "PanoramaRemap",
     "PixelBox",
+    "apply_named",
     "as_rig",
     "band_box",
     "bilinear",
@@ -73,6 +74,34 @@ class CameraMatcher(Protocol):
     def source_rows(self) -> dict[str, int]:
         """Camera name -> R: `apply` reads rows [0, R) of that image only (a decoder may stop there)."""
         ...
+
+
+def apply_named(
+    matcher: PanoramaRemap | CropPlan,
+    images: Mapping[str, np.ndarray],
+    points_velo: np.ndarray | None = None,
+    has_point: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`matcher.apply` (or `apply_at_points` when points are given) with images keyed by camera name.
+
+    Args:
+        matcher: a built matcher.
+        images: camera name -> (H_img, W_img, 3) uint8 RGB image, for every camera of the matcher.
+        points_velo, has_point: panorama mode only: the winning point of every pixel and where there
+            is one (see `PanoramaRemap.apply_at_points`).
+    Raises:
+        ValueError: an image of a matcher camera is missing.
+    """
+    missing = [cam.name for cam in matcher.cameras if cam.name not in images]
+    if missing:
+        raise ValueError(f"no image for camera(s) {', '.join(missing)}")
+    ordered = [images[cam.name] for cam in matcher.cameras]
+    if points_velo is None:
+        return matcher.apply(*ordered)
+    if not isinstance(matcher, PanoramaRemap):
+        raise ValueError("a lookup at the points needs the panorama mode")
+    assert has_point is not None
+    return matcher.apply_at_points(ordered, points_velo, has_point)
 
 
 def build_matcher(

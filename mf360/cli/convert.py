@@ -1,4 +1,4 @@
-"""`mf360 convert KITTI360_ROOT OUT_DIR`."""
+"""`mf360 convert ROOT OUT_DIR`: a KITTI-360 or SemanticKITTI root -> shards."""
 
 from __future__ import annotations
 
@@ -7,20 +7,37 @@ from pathlib import Path
 
 import click
 
-from mf360.cameras.registry import DEFAULT_CAMERAS
+from mf360.shards.convert.config import SPLIT_RULES
+from mf360.sources import SOURCES, FrameSource
 
 
-def _csv(value: str | None) -> tuple[str, ...]:
+def _csv(value: str | None, source: FrameSource) -> tuple[str, ...]:
     if not value:
         return ()
-    return tuple(_sequence_name(v.strip()) for v in value.split(",") if v.strip())
+    return tuple(source.sequence_name(v.strip()) for v in value.split(",") if v.strip())
 
 
-def _sequence_name(value: str) -> str:
-    # Accept "3", "0003" or the full folder name.
-    from mf360.kitti360.layout import sequence_name
-
-    return sequence_name(int(value)) if value.isdigit() else value
+def _cameras(value: str | None, source: FrameSource) -> tuple[str, ...]:
+    """`--cameras`: None -> the source's default, "none" -> LiDAR only, else checked names."""
+    if value is None:
+        return source.default_cameras
+    if value.strip().lower() == "none":
+        return ()
+    names = tuple(part.strip() for part in value.split(",") if part.strip())
+    offered = source.cameras()
+    if not names:
+        raise click.BadParameter(
+            f"give camera names ({', '.join(offered)}) or none", param_hint="--cameras"
+        )
+    if len(set(names)) != len(names):
+        raise click.BadParameter(f"camera listed twice in {value!r}", param_hint="--cameras")
+    unknown = [n for n in names if n not in offered]
+    if unknown:
+        raise click.BadParameter(
+            f"unknown camera {unknown[0]!r}; {source.name} offers: {', '.join(offered)} (or none)",
+            param_hint="--cameras",
+        )
+    return names
 
 
 # `check_split_options`'s names for the options of this command.
@@ -36,6 +53,12 @@ _OPTION_NAMES = {
 @click.command(context_settings={"show_default": True})
 @click.argument("root", type=click.Path(path_type=Path, file_okay=False))
 @click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option(
+    "--dataset",
+    type=click.Choice(["auto", *SOURCES]),
+    default="auto",
+    help="The dataset's layout; auto detects it (KITTI-360 or SemanticKITTI).",
+)
 @click.option("--height", type=click.IntRange(min=1), default=64, help="Panorama rows.")
 @click.option("--width", type=click.IntRange(min=1), default=1024, help="Panorama columns.")
 @click.option("--fov-up-deg", default=3.0, help="Elevation of the panorama's top edge.")
@@ -55,9 +78,11 @@ _OPTION_NAMES = {
 @click.option(
     "--cameras",
     "camera_list",
-    default=",".join(DEFAULT_CAMERAS),
-    help="Comma-separated cameras: the fish-eyes image_02,image_03, or the forward perspective "
-    "image_00 (and image_01); each is a crop side by side, or shares the panorama grid.",
+    default=None,
+    show_default="KITTI-360: image_02,image_03; SemanticKITTI: none",
+    help="Comma-separated cameras, or none (LiDAR-only shards). KITTI-360: the fish-eyes "
+    "image_02,image_03, the forward perspective image_00 (and image_01); SemanticKITTI: image_2. "
+    "Each is a crop side by side, or shares the panorama grid.",
 )
 @click.option(
     "--camera-scale",
@@ -80,9 +105,12 @@ _OPTION_NAMES = {
 )
 @click.option(
     "--split",
-    type=click.Choice(["paper", "sequences"]),
-    default="paper",
-    help="paper: val drawn at random from training sequences, test = KITTI-360 test sequences; sequences: explicit lists.",
+    type=click.Choice(list(SPLIT_RULES)),
+    default=None,
+    show_default="KITTI-360: paper; SemanticKITTI: official",
+    help="paper: val drawn at random from the non-test sequences, test = the dataset's test "
+    "sequences; official: the dataset's own split (SemanticKITTI: train 00-07, 09, 10; val 08; "
+    "test 11-21); sequences: explicit lists.",
 )
 @click.option(
     "--val-fraction",
@@ -142,8 +170,12 @@ _OPTION_NAMES = {
     help="Exit non-zero when more than this share of the frames was skipped for one reason (or none converted).",
 )
 @click.option(
-    "--force", is_flag=True, help="Allow OUT_DIR inside KITTI360_ROOT (refused by default)."
+    "--store-index",
+    is_flag=True,
+    help="Also store the index channel: the scan index of each pixel's winning point (-1 empty), "
+    "to carry pixel predictions back to the points.",
 )
+@click.option("--force", is_flag=True, help="Allow OUT_DIR inside ROOT (refused by default).")
 @click.option(
     "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."
 )
@@ -154,10 +186,11 @@ def command(
     val_seqs: str | None,
     test_seqs: str | None,
     only: str | None,
-    camera_list: str,
+    camera_list: str | None,
+    dataset: str,
     **options: object,
 ) -> None:
-    """Convert a KITTI-360 root into Parquet shards of panoramas and matched camera images.
+    """Convert a KITTI-360 or SemanticKITTI root into Parquet shards of panoramas and camera images.
 
     Writes OUT_DIR/<split>/shard-NNNNN.parquet and OUT_DIR/manifest.json. Interrupt it at any time:
     running the same command again keeps the finished shards and does the rest.
@@ -168,11 +201,11 @@ def command(
       mf360 convert world/ shards/ --camera-mode panorama --camera-scale 2 --workers 8
       mf360 convert /data/KITTI-360 part0/ --sequences 0,2    # one partition of a big job
       mf360 convert /data/KITTI-360 shards/ --cameras image_00 --camera-mode panorama
+      mf360 convert /data/SemanticKITTI seg/ --store-index      # labels, official split, LiDAR only
+      mf360 convert /data/SemanticKITTI seg/ --cameras image_2 --camera-mode panorama
     """
     from tqdm import tqdm
 
-    from mf360.cameras.registry import parse_camera_list
-    from mf360.kitti360.layout import Kitti360Root
     from mf360.shards.convert import (
         ConvertConfig,
         ConvertError,
@@ -180,30 +213,32 @@ def command(
         check_split_options,
         run_conversion,
     )
+    from mf360.sources import SourceError, open_source
 
     try:
-        cameras = parse_camera_list(camera_list)
-    except ValueError as err:
-        raise click.BadParameter(str(err), param_hint="--cameras") from None
-
+        # Only the listing here: usage errors come before any data is read; a root that is no
+        # dataset root is reported as such.
+        source = open_source(root, dataset, check=False)
+    except SourceError as err:
+        raise click.ClickException(str(err)) from None
+    cameras = _cameras(camera_list, source)
     split_lists = {
-        "train_sequences": _csv(train_seqs),
-        "val_sequences": _csv(val_seqs),
-        "test_sequences": _csv(test_seqs),
+        "train_sequences": _csv(train_seqs, source),
+        "val_sequences": _csv(val_seqs, source),
+        "test_sequences": _csv(test_seqs, source),
     }
-    sequences = _csv(only)
-    # Unknown sequences are usage errors too, found from the folder listing before any work (a
-    # root that is no KITTI-360 root is reported by the conversion itself).
-    available = Kitti360Root(root).sequences() if root.is_dir() else []
+    sequences = _csv(only, source)
+    split = str(options.pop("split") or source.default_split)
+    # Unknown sequences are usage errors too, found from the folder listing before any work.
     try:
-        check_split_options(
-            str(options["split"]), split_lists, sequences, available or None, _OPTION_NAMES
-        )
+        check_split_options(split, split_lists, sequences, source.sequences(), _OPTION_NAMES)
     except ConvertOptionError as err:
         raise click.UsageError(str(err)) from None
     config = ConvertConfig(
         root=root,
         out_dir=out_dir,
+        dataset=source.name,
+        split=split,
         sequences=sequences,
         cameras=cameras,
         **split_lists,

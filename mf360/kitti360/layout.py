@@ -8,28 +8,32 @@ ROOT/
   data_2d_raw/<seq>/image_03/data_rgb/0000000000.png      + image_03/timestamps.txt
   data_2d_raw/<seq>/image_00/data_rect/0000000000.png     (rectified perspective, image_01 alike)
   data_poses/<seq>/poses.txt                              (optional)
+  data_3d_raw/<seq>/velodyne_points/labels/0000000000.label  (mf360's extension, optional; see
+                                                          mf360/sources/kitti360_labels.py)
 ```
 
 `<seq>` is `2013_05_28_drive_%04d_sync`. Frames are paired by their 10-digit id, never by the
 position of a file in a sorted listing: a scan without its images (or the reverse) is reported.
 Which cameras are paired is the caller's choice (`image_folders`; default the two fish-eyes).
-Line i of a `timestamps.txt` belongs to frame i.
+Line i of a `timestamps.txt` belongs to frame i. In a sequence with a `velodyne_points/labels/`
+folder every scan needs its label file too (training it as unlabelled would be wrong).
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 from mf360.kitti360.calibration import FISHEYE_CAMERAS
+from mf360.sources.base import FrameRef, SequenceListing, UnpairedFrame
 
 SEQUENCE_PATTERN = re.compile(r"^2013_05_28_drive_(\d{4})_sync$")
-FRAME_PATTERN = re.compile(r"^(\d{10})\.(bin|png)$")
+FRAME_PATTERN = re.compile(r"^(\d{10})\.(bin|png|label)$")
 # KITTI-360's official split of the sequences with raw data.
 TRAIN_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (0, 2, 3, 4, 5, 6, 7, 9, 10))
 TEST_SEQUENCES = tuple(f"2013_05_28_drive_{n:04d}_sync" for n in (8, 18))
@@ -118,48 +122,8 @@ def read_timestamps(path: str | Path) -> Timestamps:
     return Timestamps(path, ns, tuple(problems))
 
 
-@dataclass(frozen=True)
-class FrameRef:
-    """One paired frame: where its files are and when it was taken."""
-
-    sequence: str
-    frame: int
-    scan_path: Path
-    images: Mapping[str, Path]  # camera name (image_02, image_00, ...) -> its image of this frame
-    timestamp_ns: int  # from the scan's timestamps.txt, -1 when that line is missing
-
-    @property
-    def key(self) -> str:
-        return f"{self.sequence}:{self.frame:010d}"
-
-    @property
-    def image_02_path(self) -> Path:
-        """The left fish-eye image (KeyError when the frame was paired without it)."""
-        return self.images["image_02"]
-
-    @property
-    def image_03_path(self) -> Path:
-        """The right fish-eye image (KeyError when the frame was paired without it)."""
-        return self.images["image_03"]
-
-
-@dataclass(frozen=True)
-class UnpairedFrame:
-    """A frame id that some sensor has and another lacks."""
-
-    sequence: str
-    frame: int
-    reason: str
-
-
-@dataclass(frozen=True)
-class SequencePairing:
-    """Result of pairing one sequence: complete frames, and every frame id missing a sensor."""
-
-    sequence: str
-    frames: tuple[FrameRef, ...]
-    unpaired: tuple[UnpairedFrame, ...]
-    timestamp_problems: tuple[str, ...] = field(default=())
+# Result of pairing one sequence: complete frames, every frame id missing a sensor, timestamp problems.
+SequencePairing = SequenceListing
 
 
 def _frame_files(directory: Path, suffix: str) -> dict[int, Path]:
@@ -198,7 +162,7 @@ class Kitti360Root:
 
     def pair_frames(
         self, sequence: str, image_folders: Mapping[str, str] | None = None
-    ) -> SequencePairing:
+    ) -> SequenceListing:
         """Pair the scan and the camera images of every frame id of `sequence`.
 
         Args:
@@ -214,10 +178,14 @@ class Kitti360Root:
             for cam, folder in image_folders.items()
         }
         stamps = read_timestamps(scan_dir(self.root, sequence) / "timestamps.txt")
+        label_dir = scan_dir(self.root, sequence) / "labels"
+        labels = _frame_files(label_dir, "label") if label_dir.is_dir() else None
         frames: list[FrameRef] = []
         unpaired: list[UnpairedFrame] = []
-        for frame in sorted(set(scans).union(*images.values())):
+        for frame in sorted(set(scans).union(*images.values(), labels or ())):
             have = {"velodyne": frame in scans, **{cam: frame in images[cam] for cam in images}}
+            if labels is not None:
+                have["labels"] = frame in labels
             if all(have.values()):
                 frames.append(
                     FrameRef(
@@ -226,6 +194,7 @@ class Kitti360Root:
                         scan_path=scans[frame],
                         images={cam: images[cam][frame] for cam in images},
                         timestamp_ns=stamps.get(frame),
+                        label_path=None if labels is None else labels[frame],
                     )
                 )
             else:
@@ -234,7 +203,7 @@ class Kitti360Root:
                 unpaired.append(
                     UnpairedFrame(sequence, frame, f"missing {missing} (present: {present})")
                 )
-        return SequencePairing(sequence, tuple(frames), tuple(unpaired), stamps.problems)
+        return SequenceListing(sequence, tuple(frames), tuple(unpaired), stamps.problems)
 
 
 def open_root(root: str | Path) -> Kitti360Root:

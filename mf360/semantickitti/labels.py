@@ -15,14 +15,15 @@ from __future__ import annotations
 import functools
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from mf360.sources.classes import ClassTable
+
 _LABEL_BYTES = 4  # one uint32 per point
-_SEMANTIC_IDS = 1 << 16  # raw semantic ids are the lower 16 bits
 
 
 class LabelError(ValueError):
@@ -30,52 +31,16 @@ class LabelError(ValueError):
 
 
 @dataclass(frozen=True, eq=False)
-class ClassMap:
-    """The official SemanticKITTI class table.
+class ClassMap(ClassTable):
+    """The official SemanticKITTI class table (`ClassTable`: 10 -> "car", 252 -> "moving-car", ...).
+
+    Colours are RGB (the source stores BGR); `names[0]` = "unlabeled".
 
     Attributes:
-        raw_names: {raw semantic id: name}, e.g. 10 -> "car", 252 -> "moving-car".
-        learning_map: {raw semantic id: training id in 0..19}, 0 = ignore.
-        names: (20,) training class names, index = training id; names[0] = "unlabeled".
-        colors_rgb: (20, 3) uint8 colour of each training class (the source stores BGR).
         split: {"train": sequence numbers, "valid": ..., "test": ...} of the official split.
-        source: where the tables come from (repository, path, commit, licence).
     """
 
-    raw_names: dict[int, str]
-    learning_map: dict[int, int]
-    names: tuple[str, ...]
-    colors_rgb: np.ndarray
-    split: dict[str, tuple[int, ...]]
-    source: dict[str, str]
-
-    @property
-    def num_classes(self) -> int:
-        """Training ids 0..K-1 including the ignore class 0 (20 for SemanticKITTI)."""
-        return len(self.names)
-
-    @functools.cached_property
-    def lookup(self) -> np.ndarray:
-        """(65536,) uint8: training id of every raw semantic id; ids not in the table give 0."""
-        table = np.zeros(_SEMANTIC_IDS, dtype=np.uint8)
-        for raw, train_id in self.learning_map.items():
-            table[raw] = train_id
-        table.setflags(write=False)
-        return table
-
-    def to_training(self, semantic: np.ndarray) -> np.ndarray:
-        """(N,) uint16 raw semantic ids -> (N,) uint8 training ids (0 = ignore)."""
-        semantic = np.asarray(semantic)
-        if semantic.dtype.kind not in "iu" or (
-            semantic.size and (semantic.min() < 0 or semantic.max() >= _SEMANTIC_IDS)
-        ):
-            raise ValueError("raw semantic ids must be integers in 0..65535")
-        return np.take(self.lookup, semantic.astype(np.intp, copy=False))
-
-    def unknown_ids(self, semantic: np.ndarray) -> list[int]:
-        """Raw ids present in `semantic` that the class table does not know (they map to 0)."""
-        present = np.unique(np.asarray(semantic))
-        return [int(v) for v in present if int(v) not in self.learning_map]
+    split: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
 
 @functools.lru_cache(maxsize=1)

@@ -27,6 +27,7 @@ import numpy as np
 
 from mf360.kitti360.layout import DatasetError
 from mf360.semantickitti.labels import load_class_map
+from mf360.sources.base import UnpairedFrame
 
 SEQUENCE_PATTERN = re.compile(r"^\d{2}$")
 FRAME_DIGITS = 6
@@ -75,13 +76,8 @@ class SemanticKittiFrame:
         return f"{self.sequence}:{self.frame:06d}"
 
 
-@dataclass(frozen=True)
-class SkippedFrame:
-    """A frame id that cannot be used as asked, with the reason (names the file at fault)."""
-
-    sequence: str
-    frame: int
-    reason: str
+# A frame id that cannot be used as asked, with the reason (names the file at fault).
+SkippedFrame = UnpairedFrame
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mf360.cameras.registry import DEFAULT_CAMERAS
+from mf360.sources.base import FrameSource
 
 # Options that change no byte of the output, so a resumed job may use other values.
 _RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fraction")
@@ -23,6 +23,10 @@ class ConvertOptionError(ConvertError, ValueError):
     """The split options contradict each other or the dataset (a usage error, not a data error)."""
 
 
+# paper: the dataset's test sequences as test, val drawn per frame from the others (KITTI-360's
+# default); official: the dataset's own split of its sequences (SemanticKITTI's default);
+# sequences: explicit lists.
+SPLIT_RULES = ("paper", "official", "sequences")
 SPLIT_LISTS = {"train": "train_sequences", "val": "val_sequences", "test": "test_sequences"}
 # How `check_split_options` names things; the CLI passes its own option names instead.
 FIELD_NAMES = {"split": "split=", **{f: f for f in SPLIT_LISTS.values()}, "sequences": "sequences"}
@@ -38,7 +42,7 @@ def check_split_options(
     """Refuse split options that would be ignored, overlap, or name no sequence of the root.
 
     Args:
-        split: "paper" or "sequences".
+        split: one of `SPLIT_RULES`.
         split_lists: each `SPLIT_LISTS` field -> its sequences (`ConvertConfig.train_sequences`, ...).
         sequences: `ConvertConfig.sequences` (the partition to convert; empty = all).
         available: the root's sequences (`Kitti360Root.sequences()`); None skips that check.
@@ -49,8 +53,8 @@ def check_split_options(
         ConvertOptionError: naming the option and the sequences concerned.
     """
     shown = names["split"]
-    if split not in ("paper", "sequences"):
-        raise ConvertOptionError(f"{shown}{split} is not one of: paper, sequences")
+    if split not in SPLIT_RULES:
+        raise ConvertOptionError(f"{shown}{split} is not one of: {', '.join(SPLIT_RULES)}")
     if split != "sequences":
         for name, members in split_lists.items():
             if members:
@@ -93,17 +97,18 @@ class ConvertConfig:
 
     root: Path
     out_dir: Path
+    dataset: str = "auto"  # a name of `mf360.sources.SOURCES`, or auto: detected from the layout
     height: int = 64
     width: int = 1024
     fov_up_deg: float = 3.0
     fov_down_deg: float = -25.0
     rows: str = "elevation"
     camera_mode: str = "crop"
-    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    cameras: tuple[str, ...] | None = None  # None: the source's default (KITTI-360 the fish-eyes)
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
-    split: str = "paper"
+    split: str | None = None  # one of SPLIT_RULES; None: the source's default (`for_source`)
     val_fraction: float = 6 / 76
     train_sequences: tuple[str, ...] = ()
     val_sequences: tuple[str, ...] = ()
@@ -117,6 +122,7 @@ class ConvertConfig:
     overwrite: bool = False
     force: bool = False
     max_skip_fraction: float = 0.5
+    store_index: bool = False  # also store the `index` channel (the winning point of each pixel)
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -137,7 +143,17 @@ class ConvertConfig:
         return {name: getattr(self, name) for name in SPLIT_LISTS.values()}
 
     def __post_init__(self) -> None:
-        check_split_options(self.split, self.split_lists())
+        if self.split is not None or any(self.split_lists().values()):
+            check_split_options(self.split or "paper", self.split_lists())
+
+    def for_source(self, source: FrameSource) -> ConvertConfig:
+        """This config with the defaults that depend on the dataset filled in from `source`."""
+        return dataclasses.replace(
+            self,
+            dataset=source.name,
+            split=source.default_split if self.split is None else self.split,
+            cameras=source.default_cameras if self.cameras is None else self.cameras,
+        )
 
 
 @dataclass(frozen=True)

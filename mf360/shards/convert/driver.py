@@ -24,8 +24,6 @@ from typing import Any
 import numpy as np
 
 from mf360 import __version__
-from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
-from mf360.kitti360.layout import FrameRef, Kitti360Root, open_root
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _init_worker
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
@@ -48,6 +46,7 @@ from mf360.shards.record import (
     tensor_specs,
 )
 from mf360.shards.writer import ShardWriter
+from mf360.sources import FrameRef, FrameSource, SourceError, open_source
 
 
 @dataclass
@@ -163,9 +162,13 @@ def run_conversion(
         on_frame: called once per frame finished (converted or skipped), for progress bars.
         on_plan: called once with (frames to do now, frames already done in kept shards).
     """
-    dataset, calib = _open_dataset(config)
+    source = _open_source(config)
+    config = config.for_source(source)
     previous = _prepare_out_dir(config)
-    plan = make_plan(config, dataset)
+    try:
+        plan = make_plan(config, source)
+    except SourceError as err:
+        raise ConvertError(str(err)) from None
     if plan.num_frames == 0:
         raise ConvertError(
             f"{config.root}: no convertible frames (all unpaired, or no sequence in the chosen splits)"
@@ -173,8 +176,11 @@ def run_conversion(
     keep = _reusable(config.out_dir, previous, plan)
     if previous is not None or config.overwrite:
         _remove_unplanned(config.out_dir, plan)
-    probe = _build_converter(config, calib)
-    cam_h, cam_w = probe.camera_shape()
+    probe = _build_converter(config, source, plan)
+    shape = probe.camera_shape()
+    if shape is None:
+        raise ConvertError("a conversion without cameras (--cameras none) is not supported yet")
+    cam_h, cam_w = shape
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
     cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
@@ -209,14 +215,12 @@ def run_conversion(
     )
 
 
-def _open_dataset(config: ConvertConfig) -> tuple[Kitti360Root, Calibration]:
-    """The dataset root and its calibration; a bad root is a `ConvertError` naming the path."""
+def _open_source(config: ConvertConfig) -> FrameSource:
+    """The dataset of `config.root` (`config.dataset`, or detected); a bad root is a `ConvertError`."""
     try:
-        dataset = open_root(config.root)
-        calib = load_calibration(dataset.calibration_dir)
-    except (CalibrationError, ValueError) as err:
+        return open_source(config.root, config.dataset)
+    except SourceError as err:
         raise ConvertError(str(err)) from None
-    return dataset, calib
 
 
 def _prepare_out_dir(config: ConvertConfig) -> dict[str, Any] | None:
@@ -249,13 +253,18 @@ def _remove_unplanned(out_dir: Path, plan: Plan) -> None:
             old.unlink()
 
 
-def _build_converter(config: ConvertConfig, calib: Calibration) -> FrameConverter:
-    """The per-frame converter; a projection or camera set-up that cannot work is a `ConvertError`."""
+def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> FrameConverter:
+    """The per-frame converter, with one camera matcher per calibration group of the plan.
+
+    A projection or camera set-up that cannot work is a `ConvertError` naming the calibration.
+    """
+    groups = list(dict.fromkeys(source.calibration_group(r) for s in plan.shards for r in s.frames))
     try:
-        return FrameConverter(config, calib)
+        return FrameConverter(config, source, groups)
     except ValueError as err:  # e.g. a FOV that a camera does not see, an impossible size
+        where = ", ".join(str(source.calibration_path(g)) for g in groups[:3])
         raise ConvertError(
-            f"{calib.source}: cannot set up the projection or camera matching: {err}"
+            f"{where}: cannot set up the projection or camera matching: {err}"
         ) from None
 
 

@@ -1,33 +1,57 @@
-"""The per-frame work of a conversion (runs in the worker processes): one frame -> one record or a skip."""
+"""The per-frame work of a conversion (runs in the worker processes): one frame -> one record or a skip.
+
+The frame is read through its `FrameSource`, projected, and its images matched by the `CameraSet` of
+its calibration group.
+"""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mf360.cameras.registry import camera_spec
-from mf360.kitti360.calibration import Calibration
-from mf360.kitti360.layout import FrameRef
-from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
+from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
+from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.record import FrameRecord
+from mf360.sources.base import FrameRef, FrameSkip, FrameSource
 
 if TYPE_CHECKING:
-    from mf360.cameras.model import RigCamera
+    from mf360.kitti360.calibration import Calibration
+
+__all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
 
 
 class FrameConverter:
-    """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once per worker process."""
+    """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once, sent to every worker.
 
-    def __init__(self, config: ConvertConfig, calib: Calibration) -> None:
-        from mf360.cameras.modes import PanoramaRemap, build_matcher
-        from mf360.cameras.registry import rig_cameras
+    Args:
+        config: the conversion's options (dataset-dependent defaults are filled from `source`).
+        source: the dataset (a KITTI-360 `Calibration` is accepted too, for older callers).
+        groups: the calibration groups of the frames to convert (`FrameSource.calibration_group`);
+            one camera matcher is built per group.
+    Raises:
+        ValueError: a projection or camera set-up that cannot work (bad FOV, missing calibration).
+    """
+
+    def __init__(
+        self,
+        config: ConvertConfig,
+        source: FrameSource | Calibration,
+        groups: Sequence[str] = ("",),
+    ) -> None:
         from mf360.projection.spherical import SphericalProjection
 
+        if not isinstance(source, FrameSource):
+            from mf360.sources.kitti360 import Kitti360Source
+
+            source = Kitti360Source(Path(config.root), source)
+        config = config.for_source(source)
+        assert config.cameras is not None
         self.config = config
-        self.calib = calib
+        self.source = source
         self.projection = SphericalProjection(
             height=config.height,
             width=config.width,
@@ -35,95 +59,48 @@ class FrameConverter:
             fov_down_deg=config.fov_down_deg,
             rows=config.rows,
         )
-        self.cameras = rig_cameras(calib, config.cameras)
-        self.matcher = build_matcher(
-            config.camera_mode,  # type: ignore[arg-type]
-            self.cameras,
-            height=config.height,
-            width=config.width,
-            fov_up_deg=config.fov_up_deg,
-            fov_down_deg=config.fov_down_deg,
-            scale=config.camera_scale,
-            ego_masks=load_ego_masks(config.ego_mask_dir, self.cameras),
-            assumed_depth_m=config.assumed_depth_m,
-        )
-        # Panorama mode looks pixels with a point up at that point when a camera asks for it
-        # (the perspective cameras); the fish-eyes alone keep the calibration-only remap.
-        self.at_points = isinstance(self.matcher, PanoramaRemap) and any(
-            cam.sample_at_points for cam in self.cameras
-        )
-        self.image_sizes = {cam.name: cam.image_size for cam in self.cameras}
-        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py); a lookup
-        # at the points themselves may read any row.
-        rows = {} if self.at_points else self.matcher.source_rows()
-        self.source_rows = {cam.name: rows.get(cam.name) for cam in self.cameras}
+        self.camera_sets: dict[str, CameraSet] = {}
+        if config.cameras:
+            for group in dict.fromkeys(groups):
+                cameras = source.rig_cameras(config.cameras, group)
+                self.camera_sets[group] = CameraSet.build(config, cameras, source.camera_kind)
 
-    def camera_shape(self) -> tuple[int, int]:
-        return self.matcher.height, self.matcher.width
+    def camera_shape(self) -> tuple[int, int] | None:
+        """(H, W) of the camera tensor (the same for every group), None without cameras."""
+        if not self.camera_sets:
+            return None
+        matcher = next(iter(self.camera_sets.values())).matcher
+        return matcher.height, matcher.width
 
     def coverage(self) -> dict[str, Any]:
-        """The panorama columns the cameras see (at the assumed depth), for the manifest."""
-        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
+        """The panorama columns the cameras see (at the assumed depth), for the manifest.
 
-        remap = (
-            self.matcher
-            if isinstance(self.matcher, PanoramaRemap) and self.matcher.scale == 1
-            else PanoramaRemap.build(
-                self.cameras,
-                self.config.height,
-                self.config.width,
-                self.config.fov_up_deg,
-                self.config.fov_down_deg,
-                assumed_depth_m=self.config.assumed_depth_m,
-            )
-        )
-        columns = seen_columns(remap)
-        return {
-            "names": [cam.name for cam in self.cameras],
-            "kinds": [camera_spec(cam.name).kind for cam in self.cameras],
-            "mode": self.config.camera_mode,
-            "panorama_lookup": "points" if self.at_points else "assumed_depth",
-            "assumed_depth_m": self.config.assumed_depth_m,
-            "panorama_columns_seen": column_runs(columns),
-            "panorama_column_fraction_seen": float(columns.mean()),
-            "panorama_pixel_fraction_seen": float(remap.valid.mean()),
-        }
-
-    def _read_image(self, path: Path, name: str) -> np.ndarray:
-        from mf360._imageio import ImageError, read_rgb
-
-        try:
-            image = read_rgb(path, rows=self.source_rows[name])
-        except ImageError as err:
-            raise FrameError(str(err)) from None
-        size = self.image_sizes[name]
-        if image.shape[:2] != size:
-            raise FrameError(
-                f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {name} says {size[1]}x{size[0]}"
-            )
-        return image
+        With several calibration groups (SemanticKITTI's sequences) the top level describes the
+        first group and `by_calibration` each of them.
+        """
+        if not self.camera_sets:
+            return {"names": [], "kinds": [], "mode": None}
+        kind = self.source.camera_kind
+        per_group = {g: c.coverage(self.config, kind) for g, c in self.camera_sets.items()}
+        first = next(iter(per_group.values()))
+        if len(per_group) == 1:
+            return first
+        return {**first, "by_calibration": per_group}
 
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
-        from mf360.kitti360.scan import ScanError, read_scan
-
         try:
-            points = read_scan(ref.scan_path)
+            points, intensity = self.source.read_scan(ref)
             if points.shape[0] == 0:
                 raise FrameError(f"{ref.scan_path}: the scan is empty")
-            pano = self.projection.project(points)
+            scan = np.concatenate([points, intensity[:, None]], axis=1, dtype=np.float32)
+            pano = self.projection.project(scan)
             if not pano.valid.any():
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
-            images = [self._read_image(ref.images[cam.name], cam.name) for cam in self.cameras]
-            if self.at_points:
-                winners = points[np.maximum(pano.index, 0), :3]
-                camera, camera_valid = self.matcher.apply_at_points(  # type: ignore[union-attr]
-                    images, winners, pano.valid
-                )
-            else:
-                camera, camera_valid = self.matcher.apply(*images)
-        except (ScanError, FrameError) as err:
+            cameras = self.camera_sets[self.source.calibration_group(ref)]
+            camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
+        except (FrameSkip, FrameError) as err:
             return Skip(ref.sequence, ref.frame, str(err))
         root = self.config.root
         files = {name: path.relative_to(root).as_posix() for name, path in ref.images.items()}
@@ -145,49 +122,6 @@ class FrameConverter:
             image_03_file=files.get("image_03", ""),
             image_files=json.dumps(files, sort_keys=True),
         )
-
-
-class FrameError(ValueError):
-    """A frame-level problem: the frame is skipped and the reason recorded."""
-
-
-def load_ego_masks(
-    mask_dir: Path | None, cameras: tuple[RigCamera, ...]
-) -> dict[int, np.ndarray] | None:
-    """Optional ego-car masks `<camera>.png|npy` or `ego_mask_<camera>.png|npy` (non-zero = car body).
-
-    Required for every chosen fish-eye (the car fills their lower part); optional for the others.
-    """
-    if mask_dir is None:
-        return None
-    import cv2
-
-    masks = {}
-    for cam in cameras:
-        candidates = [
-            mask_dir / f"{stem}{ext}"
-            for stem in (cam.name, f"ego_mask_{cam.name}")
-            for ext in (".npy", ".png")
-        ]
-        path = next((p for p in candidates if p.is_file()), None)
-        if path is None:
-            if camera_spec(cam.name).kind != "fisheye":
-                continue
-            raise ConvertError(
-                f"{mask_dir}: no ego mask for {cam.name} (expected {cam.name}.png or .npy)"
-            )
-        mask = (
-            np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        )
-        if mask is None:
-            raise ConvertError(f"{path}: cannot read the ego mask")
-        h, w = cam.image_size
-        if mask.shape != (h, w):
-            raise ConvertError(
-                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {w}x{h}"
-            )
-        masks[cam.id] = mask.astype(bool)
-    return masks
 
 
 _WORKER: FrameConverter | None = None

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-from mf360.cameras.registry import camera_spec
-from mf360.kitti360.layout import TEST_SEQUENCES, FrameRef, Kitti360Root
 from mf360.shards.convert.config import ConvertConfig, Skip, check_split_options
 from mf360.shards.manifest import SPLITS
+from mf360.sources.base import FrameRef, FrameSource
 
 
 @dataclass(frozen=True)
@@ -41,12 +42,21 @@ def val_draw(seed: int, sequence: str, frame: int) -> float:
     return int.from_bytes(digest, "little") / 2**64
 
 
-def assign_split(config: ConvertConfig, sequence: str, frame: int) -> str | None:
-    """The split of one frame; None when an explicit `--split sequences` list leaves it out."""
+def assign_split(
+    config: ConvertConfig, source: FrameSource, sequence: str, frame: int
+) -> str | None:
+    """The split of one frame; None when the rule leaves its sequence out.
+
+    `paper`: the source's official test sequences are test, every other frame is val with
+    probability `val_fraction` (`val_draw`), else train. `official`: the source's split of the
+    sequence. `sequences`: the explicit lists.
+    """
     if config.split == "paper":
-        if sequence in TEST_SEQUENCES:
+        if source.official_split(sequence) == "test":
             return "test"
         return "val" if val_draw(config.seed, sequence, frame) < config.val_fraction else "train"
+    if config.split == "official":
+        return source.official_split(sequence)
     for name, members in (
         ("train", config.train_sequences),
         ("val", config.val_sequences),
@@ -57,32 +67,38 @@ def assign_split(config: ConvertConfig, sequence: str, frame: int) -> str | None
     return None
 
 
-def make_plan(config: ConvertConfig, dataset: Kitti360Root) -> Plan:
-    """Pair every frame, give it a split, and cut each split into shards of `rows_per_shard` frames."""
-    sequences = dataset.sequences()
+def as_source(dataset: Any, root: Path) -> FrameSource:
+    """`dataset` if it is a `FrameSource`; a bare `Kitti360Root` (older callers) becomes one."""
+    if isinstance(dataset, FrameSource):
+        return dataset
+    from mf360.sources import open_source
+
+    return open_source(root, "kitti360")
+
+
+def make_plan(config: ConvertConfig, dataset: FrameSource) -> Plan:
+    """List every frame, give it a split, and cut each split into shards of `rows_per_shard` frames."""
+    source = as_source(dataset, config.root)
+    config = config.for_source(source)
+    assert config.split is not None and config.cameras is not None
+    sequences = source.sequences()
     check_split_options(config.split, config.split_lists(), config.sequences, sequences)
     if config.sequences:
         sequences = [s for s in sequences if s in config.sequences]
     by_split: dict[str, list[FrameRef]] = {s: [] for s in SPLITS}
     skipped: list[Skip] = []
-    folders = {name: camera_spec(name).folder for name in config.cameras}
     for sequence in sequences:
-        pairing = dataset.pair_frames(sequence, folders)
-        skipped.extend(Skip(u.sequence, u.frame, u.reason) for u in pairing.unpaired)
-        for ref in pairing.frames:
-            split = assign_split(config, sequence, ref.frame)
+        listing = source.frames(sequence, config.cameras)
+        skipped.extend(Skip(u.sequence, u.frame, u.reason) for u in listing.unpaired)
+        for ref in listing.frames:
+            split = assign_split(config, source, sequence, ref.frame)
             if split is None:
                 continue
             if ref.timestamp_ns < 0:
-                stamps = ref.scan_path.parent.parent / "timestamps.txt"
-                skipped.append(
-                    Skip(
-                        sequence,
-                        ref.frame,
-                        f"no timestamp for this frame in {stamps} (line {ref.frame + 1})",
-                    )
-                )
-                continue
+                reason = source.missing_timestamp(ref)
+                if reason is not None:
+                    skipped.append(Skip(sequence, ref.frame, reason))
+                    continue
             by_split[split].append(ref)
     shards = []
     for split in SPLITS:

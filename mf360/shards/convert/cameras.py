@@ -1,0 +1,174 @@
+"""The cameras of one calibration, set up for a conversion: placed cameras, matcher, image reading."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mf360.shards.convert.config import ConvertConfig, ConvertError
+
+if TYPE_CHECKING:
+    from mf360.cameras.model import RigCamera
+    from mf360.cameras.modes import CropPlan, PanoramaRemap
+
+
+class FrameError(ValueError):
+    """A frame-level problem: the frame is skipped and the reason recorded."""
+
+
+@dataclass(frozen=True, eq=False)
+class CameraSet:
+    """The chosen cameras of one calibration group and their matcher.
+
+    Attributes:
+        cameras: the placed cameras, in `--cameras` order.
+        matcher: the camera matcher of the chosen mode.
+        at_points: panorama mode with a camera that looks pixels up at their own point.
+        source_rows: camera name -> rows of its image the matcher reads (None = all).
+    """
+
+    cameras: tuple[RigCamera, ...]
+    matcher: PanoramaRemap | CropPlan
+    at_points: bool
+    source_rows: dict[str, int | None]
+
+    @classmethod
+    def build(
+        cls, config: ConvertConfig, cameras: tuple[RigCamera, ...], kind: Callable[[str], str]
+    ) -> CameraSet:
+        """Build the matcher of `config.camera_mode` for `cameras` (raises ValueError if impossible)."""
+        from mf360.cameras.modes import PanoramaRemap, build_matcher
+
+        matcher = build_matcher(
+            config.camera_mode,  # type: ignore[arg-type]
+            cameras,
+            height=config.height,
+            width=config.width,
+            fov_up_deg=config.fov_up_deg,
+            fov_down_deg=config.fov_down_deg,
+            scale=config.camera_scale,
+            ego_masks=load_ego_masks(config.ego_mask_dir, cameras, kind),
+            assumed_depth_m=config.assumed_depth_m,
+        )
+        # Panorama mode looks pixels with a point up at that point when a camera asks for it
+        # (the perspective cameras); the fish-eyes alone keep the calibration-only remap.
+        at_points = isinstance(matcher, PanoramaRemap) and any(
+            cam.sample_at_points for cam in cameras
+        )
+        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py); a lookup
+        # at the points themselves may read any row.
+        rows = {} if at_points else matcher.source_rows()
+        return cls(cameras, matcher, at_points, {cam.name: rows.get(cam.name) for cam in cameras})
+
+    def read_image(self, path: Path, cam: RigCamera) -> np.ndarray:
+        """The (H_img, W_img, 3) uint8 RGB image of `cam` (FrameError: unreadable or wrong size)."""
+        from mf360._imageio import ImageError, read_rgb
+
+        try:
+            image = read_rgb(path, rows=self.source_rows[cam.name])
+        except ImageError as err:
+            raise FrameError(str(err)) from None
+        size = cam.image_size
+        if image.shape[:2] != size:
+            raise FrameError(
+                f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {cam.name} says {size[1]}x{size[0]}"
+            )
+        return image
+
+    def match(
+        self, images: Mapping[str, Path], points: np.ndarray, index: np.ndarray, valid: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's camera tensor and its validity from its image files.
+
+        Args:
+            images: camera name -> image file of this frame.
+            points: (N, 3) float32 scan points (the lookup at the points needs them).
+            index: (H, W) int32 winning point per pixel, -1 where empty.
+            valid: (H, W) bool pixels with a point.
+        """
+        from mf360.cameras.modes import apply_named
+
+        read = {cam.name: self.read_image(images[cam.name], cam) for cam in self.cameras}
+        if self.at_points:
+            return apply_named(self.matcher, read, points[np.maximum(index, 0), :3], valid)
+        return apply_named(self.matcher, read)
+
+    def coverage(self, config: ConvertConfig, kind: Callable[[str], str]) -> dict[str, Any]:
+        """The panorama columns the cameras see (at the assumed depth), for the manifest."""
+        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
+
+        remap = (
+            self.matcher
+            if isinstance(self.matcher, PanoramaRemap) and self.matcher.scale == 1
+            else PanoramaRemap.build(
+                self.cameras,
+                config.height,
+                config.width,
+                config.fov_up_deg,
+                config.fov_down_deg,
+                assumed_depth_m=config.assumed_depth_m,
+            )
+        )
+        columns = seen_columns(remap)
+        return {
+            "names": [cam.name for cam in self.cameras],
+            "kinds": [kind(cam.name) for cam in self.cameras],
+            "mode": config.camera_mode,
+            "panorama_lookup": "points" if self.at_points else "assumed_depth",
+            "assumed_depth_m": config.assumed_depth_m,
+            "panorama_columns_seen": column_runs(columns),
+            "panorama_column_fraction_seen": float(columns.mean()),
+            "panorama_pixel_fraction_seen": float(remap.valid.mean()),
+        }
+
+
+def load_ego_masks(
+    mask_dir: Path | None,
+    cameras: tuple[RigCamera, ...],
+    kind: Callable[[str], str] | None = None,
+) -> dict[int, np.ndarray] | None:
+    """Optional ego-car masks `<camera>.png|npy` or `ego_mask_<camera>.png|npy` (non-zero = car body).
+
+    Required for every chosen fish-eye (the car fills their lower part); optional for the others.
+    `kind`: camera name -> model family (default: the KITTI-360 camera registry's).
+    """
+    if mask_dir is None:
+        return None
+    import cv2
+
+    if kind is None:
+        from mf360.cameras.registry import camera_spec
+
+        def kind(name: str) -> str:
+            return camera_spec(name).kind
+
+    masks = {}
+    for cam in cameras:
+        candidates = [
+            mask_dir / f"{stem}{ext}"
+            for stem in (cam.name, f"ego_mask_{cam.name}")
+            for ext in (".npy", ".png")
+        ]
+        path = next((p for p in candidates if p.is_file()), None)
+        if path is None:
+            if kind(cam.name) != "fisheye":
+                continue
+            raise ConvertError(
+                f"{mask_dir}: no ego mask for {cam.name} (expected {cam.name}.png or .npy)"
+            )
+        mask = (
+            np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        )
+        if mask is None:
+            raise ConvertError(f"{path}: cannot read the ego mask")
+        h, w = cam.image_size
+        if mask.shape != (h, w):
+            raise ConvertError(
+                f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the camera is {w}x{h}"
+            )
+        masks[cam.id] = mask.astype(bool)
+    return masks

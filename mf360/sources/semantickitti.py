@@ -1,0 +1,179 @@
+"""SemanticKITTI as a `FrameSource`: scans, official labels and split, the `image_2` camera.
+
+Wraps `mf360.semantickitti` (layout, label files, official class map and split, `calib.txt`).
+Each sequence is its own calibration group: its `calib.txt` places `image_2`, a rectified pinhole
+camera (`mf360.cameras.pinhole`), with `K = P2[:, :3]` and the Velodyne -> camera-2 transform
+`translate(K^-1 P2[:, 3]) @ Tr`, so that `K @ (that transform) @ x = P2 @ Tr @ x` exactly (the
+projection of `calib.txt`). Its image size is read from the sequence's first image.
+Timestamps are `times.txt` (seconds since the sequence's first frame) in ns; frames of a sequence
+without `times.txt` keep -1 and are converted all the same.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from mf360.sources.base import (
+    FrameRef,
+    SequenceListing,
+    SourceError,
+    UnpairedFrame,
+)
+from mf360.sources.classes import ClassTable
+from mf360.sources.kitti360 import read_label_attrs, read_scan_file
+
+if TYPE_CHECKING:
+    from mf360.cameras.model import RigCamera
+
+CAMERA = "image_2"  # the left colour camera, the one SemanticKITTI's image-based work uses
+CAMERA_ID = 2
+
+
+@dataclass(frozen=True, eq=False)
+class SemanticKittiSource:
+    """A SemanticKITTI root (`ROOT/sequences/NN/...`, any subset of the sequences)."""
+
+    name: ClassVar[str] = "semantickitti"
+    default_split: ClassVar[str] = "official"
+    default_cameras: ClassVar[tuple[str, ...]] = ()  # most copies hold no images: LiDAR only
+    root: Path
+
+    @property
+    def class_map(self) -> ClassTable:
+        """The official class table (`semantic_kitti.json`, semantic-kitti-api's learning map)."""
+        from mf360.semantickitti.labels import load_class_map
+
+        return load_class_map()
+
+    def _root(self):
+        from mf360.semantickitti.layout import SemanticKittiRoot
+
+        return SemanticKittiRoot(self.root)
+
+    def sequences(self) -> list[str]:
+        """Two-digit sequences with a `velodyne/` folder, sorted."""
+        return self._root().sequences()
+
+    def sequence_name(self, text: str) -> str:
+        """ "8" or "08" -> "08"."""
+        return f"{int(text):02d}" if text.isdigit() else text
+
+    def cameras(self) -> tuple[str, ...]:
+        return (CAMERA,)
+
+    def camera_kind(self, name: str) -> str:
+        self._check_camera(name)
+        return "pinhole"
+
+    def _check_camera(self, name: str) -> None:
+        if name != CAMERA:
+            raise SourceError(f"SemanticKITTI has no camera {name!r}; it offers {CAMERA}")
+
+    def frames(self, sequence: str, cameras: Sequence[str]) -> SequenceListing:
+        """Scans with their label file (where the sequence has `labels/`) and `image_2` if asked."""
+        for name in cameras:
+            self._check_camera(name)
+        listing = self._root().pair_frames(sequence, need_image=CAMERA in cameras)
+        frames = tuple(
+            FrameRef(
+                sequence=f.sequence,
+                frame=f.frame,
+                scan_path=f.scan_path,
+                images={CAMERA: f.image_path} if CAMERA in cameras and f.image_path else {},
+                timestamp_ns=round(f.time_s * 1e9) if math.isfinite(f.time_s) else -1,
+                label_path=f.label_path,
+                frame_digits=6,
+            )
+            for f in listing.frames
+        )
+        unpaired = tuple(UnpairedFrame(s.sequence, s.frame, s.reason) for s in listing.skipped)
+        return SequenceListing(sequence, frames, unpaired, listing.problems)
+
+    def official_split(self, sequence: str) -> str | None:
+        """Train 00-07, 09, 10; val 08; test 11-21."""
+        from mf360.semantickitti.layout import official_split
+
+        return official_split(sequence)
+
+    def missing_timestamp(self, ref: FrameRef) -> str | None:
+        return None  # times.txt is optional
+
+    def calibration_group(self, ref: FrameRef) -> str:
+        return ref.sequence
+
+    def calibration_path(self, group: str) -> Path:
+        return self.root / "sequences" / group / "calib.txt"
+
+    def rig_cameras(self, names: Sequence[str], group: str) -> tuple[RigCamera, ...]:
+        """`image_2` of sequence `group`, from its `calib.txt` and the size of its first image."""
+        for name in names:
+            self._check_camera(name)
+        if not names:
+            return ()
+        from mf360._imageio import read_rgb
+        from mf360.semantickitti.calibration import read_calib
+
+        try:
+            calib = read_calib(self.calibration_path(group))
+        except ValueError as err:
+            raise SourceError(str(err)) from None
+        images = sorted((self.root / "sequences" / group / CAMERA).glob("*.png"))
+        if not images:
+            raise SourceError(f"{self.root / 'sequences' / group / CAMERA}: no images")
+        height, width = read_rgb(images[0]).shape[:2]
+        return (image_2_camera(calib.projections["P2"], calib.velo_to_cam0, width, height),)
+
+    def has_labels(self, sequences: Sequence[str]) -> bool:
+        return any((self.root / "sequences" / s / "labels").is_dir() for s in sequences)
+
+    def read_scan(self, ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
+        """(points (N, 3) float32, reflectance (N,) float32) of the `.bin` scan."""
+        return read_scan_file(ref)
+
+    def read_point_attrs(self, ref: FrameRef, num_points: int) -> dict[str, np.ndarray]:
+        """{"label": (N,) uint8 training ids of the official learning map}; {} without labels."""
+        return read_label_attrs(ref, num_points, self.class_map)
+
+
+def image_2_camera(
+    projection: np.ndarray, velo_to_cam0: np.ndarray, width: int, height: int
+) -> RigCamera:
+    """The placed `image_2` camera of a `calib.txt`.
+
+    Args:
+        projection: (3, 4) `P2`, rectified camera 0 -> pixels of camera 2.
+        velo_to_cam0: (4, 4) `Tr`, Velodyne -> camera 0.
+        width, height: image size in pixels.
+    """
+    from mf360.cameras.model import RigCamera
+    from mf360.cameras.pinhole import PinholeCamera
+
+    matrix = np.asarray(projection, dtype=np.float64)[:, :3]
+    shift = np.eye(4)
+    shift[:3, 3] = np.linalg.solve(matrix, np.asarray(projection, dtype=np.float64)[:, 3])
+    return RigCamera(
+        id=CAMERA_ID,
+        name=CAMERA,
+        model=PinholeCamera(CAMERA, matrix.copy(), int(width), int(height)),
+        velo_to_cam=shift @ velo_to_cam0,
+        azimuth_sector_rad=None,
+        sample_at_points=True,
+    )
+
+
+def open_semantickitti(root: str | Path, check: bool = True) -> SemanticKittiSource:
+    """Open a SemanticKITTI root (raises SourceError when it holds no `sequences/NN/velodyne/`)."""
+    from mf360.semantickitti.layout import open_root
+
+    if not check:
+        return SemanticKittiSource(Path(root))
+    try:
+        return SemanticKittiSource(open_root(root).root)
+    except ValueError as err:
+        raise SourceError(str(err)) from None
