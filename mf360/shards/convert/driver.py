@@ -259,8 +259,10 @@ def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> 
     A projection or camera set-up that cannot work is a `ConvertError` naming the calibration.
     """
     groups = list(dict.fromkeys(source.calibration_group(r) for s in plan.shards for r in s.frames))
+    planned = sorted({r.sequence for s in plan.shards for r in s.frames})
+    point_attrs = ("label",) if source.class_map is not None and source.has_labels(planned) else ()
     try:
-        return FrameConverter(config, source, groups)
+        return FrameConverter(config, source, groups, point_attrs)
     except ValueError as err:  # e.g. a FOV that a camera does not see, an impossible size
         where = ", ".join(str(source.calibration_path(g)) for g in groups[:3])
         raise ConvertError(

@@ -32,6 +32,10 @@ class FrameConverter:
         source: the dataset (a KITTI-360 `Calibration` is accepted too, for older callers).
         groups: the calibration groups of the frames to convert (`FrameSource.calibration_group`);
             one camera matcher is built per group.
+        point_attrs: the per-point arrays to read from the source (`read_point_attrs`), e.g.
+            ("label",) when the planned sequences have label files; a file that does not fit
+            its scan skips the frame, a frame without one (a sequence without labels, like
+            SemanticKITTI's test split) gets the empty value (0 = ignore).
     Raises:
         ValueError: a projection or camera set-up that cannot work (bad FOV, missing calibration).
     """
@@ -41,6 +45,7 @@ class FrameConverter:
         config: ConvertConfig,
         source: FrameSource | Calibration,
         groups: Sequence[str] = ("",),
+        point_attrs: Sequence[str] = (),
     ) -> None:
         from mf360.projection.spherical import SphericalProjection
 
@@ -52,6 +57,7 @@ class FrameConverter:
         assert config.cameras is not None
         self.config = config
         self.source = source
+        self.point_attrs = tuple(point_attrs)
         self.projection = SphericalProjection(
             height=config.height,
             width=config.width,
@@ -98,6 +104,7 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
+            attrs = self.source.read_point_attrs(ref, points.shape[0]) if self.point_attrs else {}  # noqa: F841 (stored after the channel registry lands)
             cameras = self.camera_sets[self.source.calibration_group(ref)]
             camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
         except (FrameSkip, FrameError) as err:
