@@ -357,3 +357,190 @@ def test_read_frame_from_a_tree_of_the_real_frame(semantickitti_dir: Path, tmp_p
     with pytest.raises(LabelError, match="124666 labels for a scan of 124668"):
         read_frame(frames.frames[0])
     assert "124666 labels" in open_root(tmp_path / "sk").pair_frames("08").skipped[0].reason
+
+
+# -- the SemanticKITTI source and its conversion -------------------------------------------------
+
+
+def _gradient_image(width: int, height: int) -> np.ndarray:
+    """(H, W, 3) uint8 image whose colour varies smoothly with the pixel (bilinear is testable)."""
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    return np.stack([(u * 0.2) % 256, (v * 0.6) % 256, ((u + v) * 0.1) % 256], -1).astype(np.uint8)
+
+
+def _real_tree(semantickitti_dir: Path, root: Path, sequences: tuple[str, ...]) -> Path:
+    """A SemanticKITTI tree whose every sequence holds the real frame twice, an image_2 and calib."""
+    import cv2
+
+    for sequence in sequences:
+        seq = root / "sequences" / sequence
+        for sub in ("velodyne", "labels", "image_2"):
+            (seq / sub).mkdir(parents=True)
+        for frame in (0, 1):
+            shutil.copy(semantickitti_dir / "000000.bin", seq / "velodyne" / f"{frame:06d}.bin")
+            if int(sequence) <= 10:
+                shutil.copy(
+                    semantickitti_dir / "000000.label", seq / "labels" / f"{frame:06d}.label"
+                )
+            image = _gradient_image(1241, 376)
+            cv2.imwrite(str(seq / "image_2" / f"{frame:06d}.png"), image[:, :, ::-1])
+        if int(sequence) > 10:
+            shutil.rmtree(seq / "labels")  # the test split has no labels
+        (seq / "calib.txt").write_text(_calib_text())
+        (seq / "times.txt").write_text("0.0\n0.103730\n")
+    return root
+
+
+def test_source_lists_the_official_split_and_skips_bad_label_files(tmp_path: Path) -> None:
+    from mf360.shards.convert import ConvertConfig, make_plan
+    from mf360.sources import open_source
+
+    root = tmp_path / "sk"
+    for sequence, frames in (("00", 3), ("08", 2), ("11", 2)):
+        for frame in range(frames):
+            _write_scan(root / "sequences" / sequence / "velodyne" / f"{frame:06d}.bin", 5)
+            if sequence != "11":
+                _write_label(root / "sequences" / sequence / "labels" / f"{frame:06d}.label", 5)
+    bad = root / "sequences" / "00" / "labels" / "000001.label"
+    _write_label(bad, 4)  # does not fit its 5-point scan
+    source = open_source(root)
+    assert source.name == "semantickitti" and source.default_cameras == ()
+    assert source.sequence_name("8") == "08"
+    plan = make_plan(ConvertConfig(root=root, out_dir=tmp_path / "out", cameras=()), source)
+    got = {(s.split, r.key) for s in plan.shards for r in s.frames}
+    assert got == {
+        ("train", "00:000000"),
+        ("train", "00:000002"),
+        ("val", "08:000000"),
+        ("val", "08:000001"),
+        ("test", "11:000000"),
+        ("test", "11:000001"),
+    }
+    ((seq, frame, reason),) = [(s.sequence, s.frame, s.reason) for s in plan.skipped]
+    assert (seq, frame) == ("00", 1) and str(bad) in reason and "4 labels for a scan of 5" in reason
+    refs = {r.key: r for s in plan.shards for r in s.frames}
+    assert refs["00:000000"].label_path == root / "sequences" / "00" / "labels" / "000000.label"
+    assert refs["11:000000"].label_path is None
+    assert source.read_point_attrs(refs["11:000000"], 5) == {}
+    np.testing.assert_array_equal(
+        source.read_point_attrs(refs["00:000000"], 5)["label"], [_json_learning_map()[40]] * 5
+    )
+    assert source.has_labels(["00"]) and not source.has_labels(["11"])
+
+
+def test_image_2_from_calib_is_the_p2_tr_projection(tmp_path: Path) -> None:
+    from mf360.sources.semantickitti import image_2_camera
+
+    calib = read_calib(_write_calib(tmp_path))
+    cam = image_2_camera(calib.projections["P2"], calib.velo_to_cam0, 1241, 376)
+    rng = np.random.default_rng(0)
+    points = np.column_stack(
+        [rng.uniform(3, 40, 200), rng.uniform(-10, 10, 200), rng.uniform(-2, 2, 200)]
+    )
+    uv, valid = cam.project_velo(points)
+    homog = (
+        np.array(P2).reshape(3, 4) @ calib.velo_to_cam0 @ np.column_stack([points, np.ones(200)]).T
+    )
+    want = (homog[:2] / homog[2]).T
+    np.testing.assert_allclose(uv, want, rtol=0, atol=1e-9)
+    inside = (
+        (homog[2] > 0) & (np.floor(want[:, 0] + 0.5) >= 0) & (np.floor(want[:, 0] + 0.5) < 1241)
+    )
+    inside &= (np.floor(want[:, 1] + 0.5) >= 0) & (np.floor(want[:, 1] + 0.5) < 376)
+    np.testing.assert_array_equal(valid, inside)
+    assert valid.sum() > 20
+
+
+def _write_calib(tmp_path: Path) -> Path:
+    path = tmp_path / "calib.txt"
+    path.write_text(_calib_text())
+    return path
+
+
+def _bilinear(image: np.ndarray, u: float, v: float) -> np.ndarray:
+    """The four-neighbour bilinear colour at (u, v) of a float64 image, neighbours clamped to it."""
+    h, w = image.shape[:2]
+    x0, y0 = math.floor(u), math.floor(v)
+    fx, fy = u - x0, v - y0
+    xs = [min(max(x, 0), w - 1) for x in (x0, x0 + 1)]
+    ys = [min(max(y, 0), h - 1) for y in (y0, y0 + 1)]
+    return (
+        image[ys[0], xs[0]] * (1 - fx) * (1 - fy)
+        + image[ys[0], xs[1]] * fx * (1 - fy)
+        + image[ys[1], xs[0]] * (1 - fx) * fy
+        + image[ys[1], xs[1]] * fx * fy
+    )
+
+
+def test_convert_detects_semantickitti_and_samples_image_2_at_each_point(
+    semantickitti_dir: Path, tmp_path: Path
+) -> None:
+    import pyarrow.parquet as pq
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+    from mf360.shards.record import column_to_numpy, read_specs
+
+    root = _real_tree(semantickitti_dir, tmp_path / "sk", ("08",))
+    out = tmp_path / "out"
+    args = ["convert", str(root), str(out), "--width", "512", "--workers", "1"]
+    result = CliRunner().invoke(main, [*args, "--cameras", "image_2", "--camera-mode", "panorama"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["dataset"] == "semantickitti"
+    assert manifest["options"]["split"] == "official"
+    assert manifest["splits"]["val"]["frames"] == 2 and manifest["splits"]["train"]["frames"] == 0
+    assert manifest["cameras"]["names"] == ["image_2"]
+    assert manifest["cameras"]["kinds"] == ["pinhole"]
+    table = pq.read_table(out / manifest["splits"]["val"]["shards"][0]["file"])
+    assert table["sequence"].to_pylist() == ["08", "08"]
+    assert table["timestamp_ns"].to_pylist() == [0, 103_730_000]
+    assert json.loads(table["image_files"][0].as_py()) == {
+        "image_2": "sequences/08/image_2/000000.png"
+    }
+    specs = read_specs(table.schema)
+    camera = column_to_numpy(table["camera"], specs["camera"])[0].astype(np.float64)
+    camera_valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[0].astype(bool)
+
+    points = read_scan(semantickitti_dir / "000000.bin")
+    winners, _ = _brute_force_winners(points, 64, 512, 3.0, -25.0)
+    pixels = np.flatnonzero(winners >= 0)
+    xyz = points[winners[pixels], :3].astype(np.float64)
+    homog = np.array(P2).reshape(3, 4) @ read_calib(_write_calib(tmp_path)).velo_to_cam0
+    proj = homog @ np.column_stack([xyz, np.ones(len(xyz))]).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (proj[:2] / proj[2]).T
+    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    seen = (proj[2] > 0) & (col >= 0) & (col < 1241) & (row >= 0) & (row < 376)
+    # A pixel with a point is valid exactly where its own point projects into image_2 ...
+    np.testing.assert_array_equal(camera_valid.ravel()[pixels], seen)
+    assert seen.sum() > 1000
+    image = _gradient_image(1241, 376).astype(np.float64)
+    flat = camera.reshape(-1, 3)
+    for i in np.flatnonzero(seen)[::5]:
+        # ... and takes the bilinear colour there.
+        want = _bilinear(image, uv[i, 0], uv[i, 1])
+        assert np.all(np.abs(flat[pixels[i]] - want) <= 0.5 + 1e-6), (
+            pixels[i],
+            flat[pixels[i]],
+            want,
+        )
+    assert not camera[~camera_valid].any()
+
+
+def test_convert_cli_checks_semantickitti_cameras_and_sequences(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+
+    root = tmp_path / "sk"
+    _write_scan(root / "sequences" / "08" / "velodyne" / "000000.bin", 5)
+    base = ["convert", str(root), str(tmp_path / "out")]
+    result = CliRunner().invoke(main, [*base, "--cameras", "image_02"])
+    assert result.exit_code == 2
+    assert "unknown camera 'image_02'; semantickitti offers: image_2 (or none)" in result.output
+    result = CliRunner().invoke(main, [*base, "--sequences", "9"])
+    assert result.exit_code == 2
+    assert "--sequences: no sequence 09 in the root; it has 08" in result.output
+    result = CliRunner().invoke(main, [*base, "--dataset", "kitti360"])
+    assert result.exit_code == 1 and "no calibration directory" in result.output
