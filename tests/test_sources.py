@@ -6,6 +6,7 @@ kitti360Scripts' `labels.py` as listed in the project's notes, and label files w
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -168,3 +169,191 @@ def test_conversion_skips_a_frame_whose_label_file_does_not_fit(
     assert str(bad) in skip.reason and "labels for a scan of" in skip.reason
     converted = sum(s["frames"] for s in result.manifest["splits"].values())
     assert converted == sum(1 for _ in (labelled_world / "data_3d_raw").glob("*/*/data/*.bin")) - 1
+
+
+# -- the recipe: a toy dataset source added in the test (docs/architecture.md) ---------------------
+
+TOY_K = np.array([[60.0, 0.0, 80.0], [0.0, 60.0, 30.0], [0.0, 0.0, 1.0]])  # 160 x 60 pinhole
+# Velodyne (x forward, y left, z up) -> camera (x right, y down, z forward), 0.2 m above the LiDAR.
+TOY_VELO_TO_CAM = np.array(
+    [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.2], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+)
+TOY_COLOUR = (10, 200, 30)
+
+
+class ToySource:
+    """A made-up dataset: `ROOT/toy.txt`, scans `ROOT/<seq>/NNNN.npy` ((N, 4) float32), images
+    `ROOT/<seq>/cam/NNNN.png`; sequence `a` is train, every other one test."""
+
+    name = "toy"
+    default_split = "official"
+    default_cameras = ("cam",)
+    class_map = None
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def sequences(self) -> list[str]:
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir())
+
+    def sequence_name(self, text: str) -> str:
+        return text
+
+    def cameras(self) -> tuple[str, ...]:
+        return ("cam",)
+
+    def camera_kind(self, name: str) -> str:
+        return "pinhole"
+
+    def frames(self, sequence: str, cameras):
+        from mf360.sources import SequenceListing, UnpairedFrame
+
+        frames, unpaired = [], []
+        for scan in sorted((self.root / sequence).glob("*.npy")):
+            frame = int(scan.stem)
+            images = {c: self.root / sequence / c / f"{scan.stem}.png" for c in cameras}
+            missing = [c for c, p in images.items() if not p.is_file()]
+            if missing:
+                unpaired.append(UnpairedFrame(sequence, frame, f"{scan}: no image for {missing}"))
+                continue
+            frames.append(FrameRef(sequence, frame, scan, images, frame * 100_000_000, None, 4))
+        return SequenceListing(sequence, tuple(frames), tuple(unpaired))
+
+    def official_split(self, sequence: str) -> str:
+        return "train" if sequence == "a" else "test"
+
+    def missing_timestamp(self, ref: FrameRef) -> None:
+        return None
+
+    def calibration_group(self, ref: FrameRef) -> str:
+        return ""
+
+    def calibration_path(self, group: str) -> Path:
+        return self.root / "toy.txt"
+
+    def rig_cameras(self, names, group: str):
+        from mf360.cameras.model import RigCamera
+        from mf360.cameras.pinhole import PinholeCamera
+
+        model = PinholeCamera("cam", TOY_K, 160, 60)
+        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None, True) for n in names)
+
+    def has_labels(self, sequences) -> bool:
+        return False
+
+    def read_scan(self, ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            scan = np.load(ref.scan_path).astype(np.float32)
+        except (OSError, ValueError) as err:
+            raise FrameSkip(f"{ref.scan_path}: not a toy scan ({err})") from None
+        return scan[:, :3], scan[:, 3]
+
+    def read_point_attrs(self, ref: FrameRef, num_points: int) -> dict[str, np.ndarray]:
+        return {}
+
+
+def _toy_root(root: Path) -> Path:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    (root).mkdir()
+    (root / "toy.txt").write_text("a toy dataset\n")
+    for sequence, frames in (("a", 2), ("b", 1)):
+        (root / sequence / "cam").mkdir(parents=True)
+        for frame in range(frames):
+            n = 3000
+            azimuth, elevation = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(-24, 2, n))
+            r = rng.uniform(2, 30, n)
+            xyz = np.column_stack(
+                [
+                    r * np.cos(elevation) * np.cos(azimuth),
+                    r * np.cos(elevation) * np.sin(azimuth),
+                    r * np.sin(elevation),
+                ]
+            )
+            scan = np.column_stack([xyz, rng.uniform(0, 1, n)]).astype(np.float32)
+            np.save(root / sequence / f"{frame:04d}.npy", scan)
+            image = np.zeros((60, 160, 3), np.uint8) + np.uint8(TOY_COLOUR)
+            cv2.imwrite(str(root / sequence / "cam" / f"{frame:04d}.png"), image[:, :, ::-1])
+    return root
+
+
+@pytest.fixture()
+def toy_source():
+    from mf360.sources import SourceSpec, register_source, unregister_source
+
+    spec = register_source(
+        SourceSpec(
+            "toy",
+            lambda root, check: ToySource(root),
+            lambda root: (root / "toy.txt").is_file(),
+            "toy (toy.txt)",
+        )
+    )
+    yield spec
+    unregister_source("toy")
+
+
+def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+    from mf360.detect import detect_dataset
+    from mf360.shards.record import column_to_numpy, read_specs
+
+    root = _toy_root(tmp_path / "toy")
+    assert detect_dataset(root) == "toy"
+    assert isinstance(ToySource(root), FrameSource)
+    (root / "b" / "0007.npy").write_bytes(b"not a scan")
+    (root / "b" / "cam" / "0007.png").write_bytes((root / "b" / "cam" / "0000.png").read_bytes())
+    out = tmp_path / "out"
+    args = ["convert", str(root), str(out), "--height", "16", "--width", "256", "--workers", "1"]
+    result = CliRunner().invoke(main, [*args, "--camera-mode", "panorama"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["dataset"] == "toy" and manifest["options"]["cameras"] == ["cam"]
+    assert (manifest["splits"]["train"]["frames"], manifest["splits"]["test"]["frames"]) == (2, 1)
+    (skip,) = manifest["skipped"]
+    assert (skip["sequence"], skip["frame"]) == ("b", 7) and "0007.npy: not a toy scan" in skip[
+        "reason"
+    ]
+
+    table = pq.read_table(out / manifest["splits"]["train"]["shards"][0]["file"])
+    specs = read_specs(table.schema)
+    assert table["frame"].to_pylist() == [0, 1] and table["timestamp_ns"].to_pylist() == [
+        0,
+        100_000_000,
+    ]
+    for row in range(2):
+        scan = np.load(root / "a" / f"{row:04d}.npy")
+        range_m = column_to_numpy(table["range_m"], specs["range_m"])[row]
+        valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[row].astype(bool)
+        camera = column_to_numpy(table["camera"], specs["camera"])[row]
+        # Brute force: each pixel's nearest point (formula of DESIGN.md), written out here.
+        x, y, z = (scan[:, k].astype(np.float64) for k in range(3))
+        r = np.sqrt(x * x + y * y + z * z)
+        rows = np.floor((1 - (np.arcsin(z / r) - np.radians(-25)) / np.radians(28)) * 16).astype(
+            int
+        )
+        cols = (np.floor(0.5 * (1 - np.arctan2(y, x) / np.pi) * 256) % 256).astype(int)
+        want = np.full((16, 256), np.inf)
+        np.minimum.at(want, (rows, cols), r.astype(np.float32))
+        want[np.isinf(want)] = 0
+        np.testing.assert_array_equal(range_m, want.astype(np.float32))
+        # A pixel with a point sees the camera exactly where its nearest point projects into it.
+        has = want > 0
+        winner = np.full((16, 256), -1)
+        order = np.argsort(r.astype(np.float32), kind="stable")[::-1]
+        winner[rows[order], cols[order]] = order  # the nearest (lowest index on ties) written last
+        cam = (
+            scan[winner[has], :3].astype(np.float64) @ TOY_VELO_TO_CAM[:3, :3].T
+            + TOY_VELO_TO_CAM[:3, 3]
+        )
+        uv = cam @ TOY_K.T
+        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        seen = (cam[:, 2] > 0) & (np.floor(u + 0.5) >= 0) & (np.floor(u + 0.5) < 160)
+        seen &= (np.floor(v + 0.5) >= 0) & (np.floor(v + 0.5) < 60)
+        np.testing.assert_array_equal(valid[has], seen)
+        assert seen.sum() > 50
+        assert np.all(camera[valid] == TOY_COLOUR) and not camera[~valid].any()
