@@ -357,3 +357,36 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
         np.testing.assert_array_equal(valid[has], seen)
         assert seen.sum() > 50
         assert np.all(camera[valid] == TOY_COLOUR) and not camera[~valid].any()
+
+
+def test_split_rules_and_defaults_come_from_the_source(synth_world: Path, tmp_path: Path) -> None:
+    from mf360.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
+    from mf360.shards.convert import ConvertConfig, make_plan, val_draw
+
+    source = open_source(synth_world)
+    config = ConvertConfig(root=synth_world, out_dir=tmp_path / "o")
+    resolved = config.for_source(source)
+    assert (resolved.dataset, resolved.split, resolved.cameras) == (
+        "kitti360",
+        "paper",
+        ("image_02", "image_03"),
+    )
+    sequences = source.sequences()
+    assert sequences[0] in TRAIN_SEQUENCES and sequences[1] in TEST_SEQUENCES
+    # official: KITTI-360's lists, no val; paper: the same test, val drawn per frame.
+    for rule in ("official", "paper"):
+        cfg = ConvertConfig(root=synth_world, out_dir=tmp_path / "o", split=rule, val_fraction=0.5)
+        got = {
+            (s.split, r.sequence, r.frame) for s in make_plan(cfg, source).shards for r in s.frames
+        }
+        want = set()
+        for sequence in sequences:
+            for frame in range(4):
+                if sequence in TEST_SEQUENCES:
+                    split = "test"
+                elif rule == "paper" and val_draw(0, sequence, frame) < 0.5:
+                    split = "val"
+                else:
+                    split = "train"
+                want.add((split, sequence, frame))
+        assert got == want
