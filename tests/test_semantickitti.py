@@ -544,3 +544,60 @@ def test_convert_cli_checks_semantickitti_cameras_and_sequences(tmp_path: Path) 
     assert "--sequences: no sequence 09 in the root; it has 08" in result.output
     result = CliRunner().invoke(main, [*base, "--dataset", "kitti360"])
     assert result.exit_code == 1 and "no calibration directory" in result.output
+
+
+def test_convert_lidar_only_stores_official_training_labels_and_the_index(
+    semantickitti_dir: Path, tmp_path: Path
+) -> None:
+    """`mf360 convert ROOT OUT --store-index` on SemanticKITTI: no camera columns, `label` is the
+    learning map of each pixel's winning point's raw label (brute force), `index` that point."""
+    import pyarrow.parquet as pq
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+    from mf360.shards.record import column_to_numpy, read_specs
+
+    root = _real_tree(semantickitti_dir, tmp_path / "sk", ("08", "11"))
+    out = tmp_path / "out"
+    args = ["convert", str(root), str(out), "--width", "512", "--workers", "1", "--store-index"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["cameras"] == []
+    assert manifest["options"]["channels"] == ["range_m", "intensity", "height_m", "label", "index"]
+    assert (manifest["splits"]["val"]["frames"], manifest["splits"]["test"]["frames"]) == (2, 2)
+
+    points = read_scan(semantickitti_dir / "000000.bin")
+    winners, _ = _brute_force_winners(points, 64, 512, 3.0, -25.0)
+    raw = np.fromfile(semantickitti_dir / "000000.label", "<u4") & 0xFFFF
+    mapping = _json_learning_map()
+    want = np.array([mapping[int(raw[i])] if i >= 0 else 0 for i in winners], np.uint8)
+    for split, labelled in (("val", True), ("test", False)):
+        table = pq.read_table(out / manifest["splits"][split]["shards"][0]["file"])
+        assert "camera" not in table.column_names and "camera_valid" not in table.column_names
+        specs = read_specs(table.schema)
+        assert specs["label"].dtype == "uint8" and specs["index"].dtype == "int32"
+        labels = column_to_numpy(table["label"], specs["label"])
+        index = column_to_numpy(table["index"], specs["index"])
+        for row in range(2):
+            np.testing.assert_array_equal(index[row].ravel(), winners)
+            # Sequence 11 (official test split) has no labels: every pixel is 0 (ignore).
+            np.testing.assert_array_equal(labels[row].ravel(), want if labelled else 0)
+    assert len(np.unique(want)) >= 10
+
+
+def test_convert_skips_a_semantickitti_frame_whose_label_file_is_cut_short(
+    semantickitti_dir: Path, tmp_path: Path
+) -> None:
+    from mf360.shards.convert import ConvertConfig, run_conversion
+
+    root = _real_tree(semantickitti_dir, tmp_path / "sk", ("08",))
+    bad = root / "sequences" / "08" / "labels" / "000001.label"
+    bad.write_bytes(bad.read_bytes()[:-4])
+    result = run_conversion(
+        ConvertConfig(root=root, out_dir=tmp_path / "out", width=256, workers=1)
+    )
+    (skip,) = result.skipped
+    assert (skip.sequence, skip.frame) == ("08", 1)
+    assert skip.reason == f"{bad}: 124667 labels for a scan of 124668 points (000001.bin)"
+    assert result.manifest["splits"]["val"]["frames"] == 1

@@ -98,6 +98,22 @@ def test_open_source_detects_names_and_refuses(tmp_path: Path) -> None:
         open_source(tmp_path / "missing")
 
 
+def _winners(scan: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Brute force (formula of DESIGN.md, FOV +3 / -25 deg): (H, W) index of each pixel's nearest
+    point (lowest index on ties, -1 empty) and its float32 range (0 empty)."""
+    x, y, z = (scan[:, k].astype(np.float64) for k in range(3))
+    r = np.sqrt(x * x + y * y + z * z)
+    rows = np.floor((1 - (np.arcsin(z / r) - np.radians(-25)) / np.radians(28)) * h).astype(int)
+    cols = (np.floor(0.5 * (1 - np.arctan2(y, x) / np.pi) * w) % w).astype(int)
+    inside = (rows >= 0) & (rows < h)
+    winner = np.full((h, w), -1)
+    order = np.lexsort((-np.arange(len(r)), -r.astype(np.float32)))  # far first, then high index
+    order = order[inside[order]]
+    winner[rows[order], cols[order]] = order  # the nearest, lowest index, is written last
+    range_m = np.where(winner >= 0, r.astype(np.float32)[np.maximum(winner, 0)], 0)
+    return winner, range_m.astype(np.float32)
+
+
 @pytest.fixture()
 def labelled_world(synth_world: Path, tmp_path: Path) -> Path:
     """A copy of the synthetic world whose training sequence alone has a label file per scan."""
@@ -169,6 +185,38 @@ def test_conversion_skips_a_frame_whose_label_file_does_not_fit(
     assert str(bad) in skip.reason and "labels for a scan of" in skip.reason
     converted = sum(s["frames"] for s in result.manifest["splits"].values())
     assert converted == sum(1 for _ in (labelled_world / "data_3d_raw").glob("*/*/data/*.bin")) - 1
+
+    # The label channel: each pixel's winning point's training id (the map written out above).
+    import pyarrow.parquet as pq
+
+    from mf360.shards.record import column_to_numpy, read_specs
+
+    assert result.manifest["options"]["channels"] == ["range_m", "intensity", "height_m", "label"]
+    seen_labelled = seen_unlabelled = 0
+    for split in result.manifest["splits"].values():
+        for entry in split["shards"]:
+            table = pq.read_table(tmp_path / "out" / entry["file"])
+            labels = column_to_numpy(table["label"], read_specs(table.schema)["label"])
+            for row, scan_file in enumerate(table["scan_file"].to_pylist()):
+                scan = np.fromfile(labelled_world / scan_file, "<f4").reshape(-1, 4)
+                winner, _ = _winners(scan, 16, 128)
+                label_file = labels_of(labelled_world / scan_file)
+                if label_file.is_file():
+                    raw = np.fromfile(label_file, "<u4") & 0xFFFF
+                    ids = [KITTI360_IDS[int(v)][1] if int(v) in KITTI360_IDS else 255 for v in raw]
+                    train = np.array([_training_id(t) for t in ids], np.uint8)
+                    want = np.where(winner >= 0, train[np.maximum(winner, 0)], 0)
+                    seen_labelled += 1
+                else:
+                    want = np.zeros_like(winner)  # a sequence without labels: ignore everywhere
+                    seen_unlabelled += 1
+                np.testing.assert_array_equal(labels[row], want)
+    assert seen_labelled == 3 and seen_unlabelled == 4
+
+
+def labels_of(scan: Path) -> Path:
+    """mf360's label file of a KITTI-360 scan (velodyne_points/labels/<stem>.label)."""
+    return scan.parent.parent / "labels" / f"{scan.stem}.label"
 
 
 # -- the recipe: a toy dataset source added in the test (docs/architecture.md) ---------------------
@@ -330,22 +378,10 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
         range_m = column_to_numpy(table["range_m"], specs["range_m"])[row]
         valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[row].astype(bool)
         camera = column_to_numpy(table["camera"], specs["camera"])[row]
-        # Brute force: each pixel's nearest point (formula of DESIGN.md), written out here.
-        x, y, z = (scan[:, k].astype(np.float64) for k in range(3))
-        r = np.sqrt(x * x + y * y + z * z)
-        rows = np.floor((1 - (np.arcsin(z / r) - np.radians(-25)) / np.radians(28)) * 16).astype(
-            int
-        )
-        cols = (np.floor(0.5 * (1 - np.arctan2(y, x) / np.pi) * 256) % 256).astype(int)
-        want = np.full((16, 256), np.inf)
-        np.minimum.at(want, (rows, cols), r.astype(np.float32))
-        want[np.isinf(want)] = 0
-        np.testing.assert_array_equal(range_m, want.astype(np.float32))
+        winner, want = _winners(scan, 16, 256)
+        np.testing.assert_array_equal(range_m, want)
         # A pixel with a point sees the camera exactly where its nearest point projects into it.
-        has = want > 0
-        winner = np.full((16, 256), -1)
-        order = np.argsort(r.astype(np.float32), kind="stable")[::-1]
-        winner[rows[order], cols[order]] = order  # the nearest (lowest index on ties) written last
+        has = winner >= 0
         cam = (
             scan[winner[has], :3].astype(np.float64) @ TOY_VELO_TO_CAM[:3, :3].T
             + TOY_VELO_TO_CAM[:3, 3]

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mf360.channels import DEFAULT_STORED
+from mf360.shards.record import check_stored_channels
 from mf360.sources.base import FrameSource
 
 # Options that change no byte of the output, so a resumed job may use other values.
@@ -105,6 +107,9 @@ class ConvertConfig:
     rows: str = "elevation"
     camera_mode: str = "crop"
     cameras: tuple[str, ...] | None = None  # None: the source's default (KITTI-360 the fish-eyes)
+    # Registry channels stored (mf360/channels.py); None: range_m, intensity, height_m, plus
+    # `label` when the source has labels (`for_source`). `store_index` adds `index` to either.
+    channels: tuple[str, ...] | None = None
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
@@ -145,14 +150,29 @@ class ConvertConfig:
     def __post_init__(self) -> None:
         if self.split is not None or any(self.split_lists().values()):
             check_split_options(self.split or "paper", self.split_lists())
+        if self.channels is not None:
+            channels = (*self.channels, "index") if self.store_index else self.channels
+            try:
+                object.__setattr__(self, "channels", check_stored_channels(channels))
+            except ValueError as err:
+                raise ConvertOptionError(str(err)) from None
 
     def for_source(self, source: FrameSource) -> ConvertConfig:
-        """This config with the defaults that depend on the dataset filled in from `source`."""
+        """This config with the defaults that depend on the dataset filled in from `source`.
+
+        The `label` channel is stored by default when any sequence of the root has label files
+        (all of the root's, not only the converted ones: partitions of one root agree).
+        """
+        channels = self.channels
+        if channels is None:
+            labelled = source.class_map is not None and source.has_labels(source.sequences())
+            channels = (*DEFAULT_STORED, *(("label",) if labelled else ()))
         return dataclasses.replace(
             self,
             dataset=source.name,
             split=source.default_split if self.split is None else self.split,
             cameras=source.default_cameras if self.cameras is None else self.cameras,
+            channels=channels,
         )
 
 

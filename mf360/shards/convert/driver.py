@@ -21,9 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mf360 import __version__
+from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _init_worker
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
@@ -33,13 +32,13 @@ from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
+    frame_sums,
     read_manifest,
     skip_summary,
     stats_from_sums,
     write_manifest,
 )
 from mf360.shards.record import (
-    LIDAR_CHANNELS,
     SCHEMA_VERSION,
     FrameRecord,
     TensorSpec,
@@ -57,13 +56,11 @@ class ConvertResult:
     skipped: list[Skip]
 
 
-def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
-    lidar = ChannelSums.zeros(len(LIDAR_CHANNELS))
-    valid = record.range_m > 0
-    lidar.add(np.stack([getattr(record, c) for c in LIDAR_CHANNELS]), valid)
-    camera = ChannelSums.zeros(3)
-    camera.add(np.moveaxis(record.camera, -1, 0), record.camera_valid.astype(bool))
-    return lidar, camera
+def _frame_sums(
+    record: FrameRecord, channels: tuple[str, ...] = DEFAULT_STORED
+) -> tuple[ChannelSums, ChannelSums | None]:
+    """One record's statistics sums (`mf360.shards.manifest.frame_sums`)."""
+    return frame_sums(record.tensors, channels)
 
 
 def _reusable(
@@ -177,11 +174,8 @@ def run_conversion(
     if previous is not None or config.overwrite:
         _remove_unplanned(config.out_dir, plan)
     probe = _build_converter(config, source, plan)
-    shape = probe.camera_shape()
-    if shape is None:
-        raise ConvertError("a conversion without cameras (--cameras none) is not supported yet")
-    cam_h, cam_w = shape
-    specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    cam_h, cam_w = probe.camera_shape() or (None, None)  # None: LiDAR only, no camera columns
+    specs = tensor_specs(config.height, config.width, cam_h, cam_w, config.channels)
     cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
@@ -259,10 +253,8 @@ def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> 
     A projection or camera set-up that cannot work is a `ConvertError` naming the calibration.
     """
     groups = list(dict.fromkeys(source.calibration_group(r) for s in plan.shards for r in s.frames))
-    planned = sorted({r.sequence for s in plan.shards for r in s.frames})
-    point_attrs = ("label",) if source.class_map is not None and source.has_labels(planned) else ()
     try:
-        return FrameConverter(config, source, groups, point_attrs)
+        return FrameConverter(config, source, groups)
     except ValueError as err:  # e.g. a FOV that a camera does not see, an impossible size
         where = ", ".join(str(source.calibration_path(g)) for g in groups[:3])
         raise ConvertError(
@@ -309,8 +301,11 @@ def _write_shard(
     A shard whose frames were all skipped writes no file (an entry with 0 rows).
     """
     out_dir = config.out_dir
-    writer = ShardWriter(out_dir / shard.file, specs, config.row_group_size, metadata)
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    writer = ShardWriter(
+        out_dir / shard.file, specs, config.row_group_size, metadata, cameras=config.cameras
+    )
+    lidar = ChannelSums.zeros(len(continuous(config.channels)))
+    camera = ChannelSums.zeros(3) if config.cameras else None
     skipped: list[Skip] = []
     try:
         for _ in shard.frames:
@@ -319,8 +314,10 @@ def _write_shard(
                 skipped.append(result)
             else:
                 writer.add(result)
-                frame_lidar, frame_camera = _frame_sums(result)
-                lidar, camera = lidar.merge(frame_lidar), camera.merge(frame_camera)
+                frame_lidar, frame_camera = _frame_sums(result, config.channels)
+                lidar = lidar.merge(frame_lidar)
+                if camera is not None and frame_camera is not None:
+                    camera = camera.merge(frame_camera)
             if on_frame:
                 on_frame()
     except BaseException:
@@ -336,7 +333,7 @@ def _write_shard(
         "frames_digest": shard.frames_digest,
         "skipped": [s.to_json() for s in skipped],
         "lidar_sums": lidar.to_json(),
-        "camera_sums": camera.to_json(),
+        "camera_sums": None if camera is None else camera.to_json(),
     }
 
 
@@ -349,7 +346,8 @@ def _build_manifest(
     cameras: dict[str, Any],
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    lidar = ChannelSums.zeros(len(continuous(config.channels)))
+    camera = ChannelSums.zeros(3) if config.cameras else None
     skipped = [s.to_json() for s in plan.skipped]
     for split in SPLITS:
         shards = [entries[s.file] for s in plan.shards if s.split == split and s.file in entries]
@@ -357,7 +355,8 @@ def _build_manifest(
             skipped.extend(entry["skipped"])
             if split == "train":
                 lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
-                camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
+                if camera is not None:
+                    camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
         written = [e for e in shards if e["rows"] > 0]
         splits[split] = {"frames": sum(e["rows"] for e in written), "shards": written}
     skipped.sort(key=lambda s: (s["sequence"], s["frame"]))
@@ -369,8 +368,9 @@ def _build_manifest(
         "tensors": {
             name: {"shape": list(spec.shape), "dtype": spec.dtype} for name, spec in specs.items()
         },
+        "channels": [CHANNELS[name].describe() for name in ordered(config.channels)],
         "splits": splits,
-        "stats": stats_from_sums(lidar, camera),
+        "stats": stats_from_sums(lidar, camera, continuous(config.channels)),
         "cameras": cameras,
         "skipped": skipped,
         "planned": {

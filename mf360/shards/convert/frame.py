@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mf360.channels import CHANNELS, WinningPoint, gather_channels
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.record import FrameRecord
@@ -20,6 +21,7 @@ from mf360.sources.base import FrameRef, FrameSkip, FrameSource
 
 if TYPE_CHECKING:
     from mf360.kitti360.calibration import Calibration
+    from mf360.projection.spherical import Panorama
 
 __all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
 
@@ -27,15 +29,17 @@ __all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
 class FrameConverter:
     """Turns one `FrameRef` into a `FrameRecord` (or a `Skip`); built once, sent to every worker.
 
+    Stored channels taken from a per-point attribute of the source (`label`) are gathered from
+    `FrameSource.read_point_attrs`: a file that does not fit its scan skips the frame, a frame
+    without one (a sequence without labels, like SemanticKITTI's test split) gets the channel's
+    empty value (0 = ignore).
+
     Args:
         config: the conversion's options (dataset-dependent defaults are filled from `source`).
         source: the dataset (a KITTI-360 `Calibration` is accepted too, for older callers).
         groups: the calibration groups of the frames to convert (`FrameSource.calibration_group`);
             one camera matcher is built per group.
-        point_attrs: the per-point arrays to read from the source (`read_point_attrs`), e.g.
-            ("label",) when the planned sequences have label files; a file that does not fit
-            its scan skips the frame, a frame without one (a sequence without labels, like
-            SemanticKITTI's test split) gets the empty value (0 = ignore).
+
     Raises:
         ValueError: a projection or camera set-up that cannot work (bad FOV, missing calibration).
     """
@@ -45,7 +49,6 @@ class FrameConverter:
         config: ConvertConfig,
         source: FrameSource | Calibration,
         groups: Sequence[str] = ("",),
-        point_attrs: Sequence[str] = (),
     ) -> None:
         from mf360.projection.spherical import SphericalProjection
 
@@ -57,7 +60,13 @@ class FrameConverter:
         assert config.cameras is not None
         self.config = config
         self.source = source
-        self.point_attrs = tuple(point_attrs)
+        # Stored channels that need a per-point attribute of the source (not the scan itself).
+        self.point_attrs = tuple(
+            name
+            for name in config.channels or ()
+            if isinstance(CHANNELS[name].gather, WinningPoint)
+            and CHANNELS[name].gather.attr != "points"
+        )
         self.projection = SphericalProjection(
             height=config.height,
             width=config.width,
@@ -93,6 +102,24 @@ class FrameConverter:
             return first
         return {**first, "by_calibration": per_group}
 
+    def _gather(self, ref: FrameRef, scan: np.ndarray, pano: Panorama) -> dict[str, np.ndarray]:
+        """The stored channels of one frame, from the projection and the source's point attributes.
+
+        A per-point attribute the frame lacks (no label file in a sequence without labels) gives
+        the channel's empty value at every point (`label` 0 = ignore).
+        """
+        attrs: dict[str, np.ndarray] = {"points": scan}
+        if self.point_attrs:
+            attrs.update(self.source.read_point_attrs(ref, scan.shape[0]))
+            for name in self.point_attrs:
+                rule = CHANNELS[name].gather
+                if isinstance(rule, WinningPoint) and rule.attr not in attrs:
+                    attrs[rule.attr] = np.full(scan.shape[0], rule.empty, dtype=rule.dtype)
+        try:
+            return gather_channels(pano, attrs, self.config.channels or ())
+        except ValueError as err:
+            raise FrameError(f"{ref.scan_path}: {err}") from None
+
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
         try:
             points, intensity = self.source.read_scan(ref)
@@ -104,9 +131,11 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
-            attrs = self.source.read_point_attrs(ref, points.shape[0]) if self.point_attrs else {}  # noqa: F841 (stored after the channel registry lands)
-            cameras = self.camera_sets[self.source.calibration_group(ref)]
-            camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
+            tensors = self._gather(ref, scan, pano)
+            if self.camera_sets:
+                cameras = self.camera_sets[self.source.calibration_group(ref)]
+                camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
+                tensors.update(camera=camera, camera_valid=camera_valid.astype(np.uint8))
         except (FrameSkip, FrameError) as err:
             return Skip(ref.sequence, ref.frame, str(err))
         root = self.config.root
@@ -116,14 +145,10 @@ class FrameConverter:
             frame=ref.frame,
             timestamp_ns=ref.timestamp_ns,
             split=split,
-            range_m=pano.range_m,
-            intensity=pano.intensity,
-            height_m=pano.height_m,
+            tensors=tensors,
             num_valid=int(pano.valid.sum()),
             num_points=int(pano.num_points),
             num_dropped=int(pano.num_dropped),
-            camera=camera,
-            camera_valid=camera_valid.astype(np.uint8),
             scan_file=ref.scan_path.relative_to(root).as_posix(),
             image_02_file=files.get("image_02", ""),
             image_03_file=files.get("image_03", ""),
