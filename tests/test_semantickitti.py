@@ -542,6 +542,10 @@ def test_convert_cli_checks_semantickitti_cameras_and_sequences(tmp_path: Path) 
     result = CliRunner().invoke(main, [*base, "--sequences", "9"])
     assert result.exit_code == 2
     assert "--sequences: no sequence 09 in the root; it has 08" in result.output
+    result = CliRunner().invoke(main, [*base, "--channels", "intensity,label"])
+    assert result.exit_code == 2 and "must include range_m" in result.output
+    result = CliRunner().invoke(main, [*base, "--channels", "range_m,colour"])
+    assert result.exit_code == 2 and "colour" in result.output
     result = CliRunner().invoke(main, [*base, "--dataset", "kitti360"])
     assert result.exit_code == 1 and "no calibration directory" in result.output
 
@@ -562,10 +566,22 @@ def test_convert_lidar_only_stores_official_training_labels_and_the_index(
     args = ["convert", str(root), str(out), "--width", "512", "--workers", "1", "--store-index"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
+    # --channels chooses what is stored; --store-index adds the index to it.
+    chosen = tmp_path / "chosen"
+    result = CliRunner().invoke(main, [*args[:2], str(chosen), *args[3:], "--channels", "range_m"])
+    assert result.exit_code == 0, result.output
+    options = json.loads((chosen / "manifest.json").read_text())["options"]
+    assert options["channels"] == ["range_m", "index"]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["cameras"] == []
     assert manifest["options"]["channels"] == ["range_m", "intensity", "height_m", "label", "index"]
     assert (manifest["splits"]["val"]["frames"], manifest["splits"]["test"]["frames"]) == (2, 2)
+    # The class table travels with the labels: names and the official raw -> training map.
+    assert manifest["classes"]["names"] == TRAINING_NAMES
+    assert {
+        int(k): v for k, v in manifest["classes"]["learning_map"].items()
+    } == _json_learning_map()
+    assert "semantic-kitti-api" in manifest["classes"]["source"]["repository"]
 
     points = read_scan(semantickitti_dir / "000000.bin")
     winners, _ = _brute_force_winners(points, 64, 512, 3.0, -25.0)
@@ -575,6 +591,8 @@ def test_convert_lidar_only_stores_official_training_labels_and_the_index(
     for split, labelled in (("val", True), ("test", False)):
         table = pq.read_table(out / manifest["splits"][split]["shards"][0]["file"])
         assert "camera" not in table.column_names and "camera_valid" not in table.column_names
+        options = json.loads(table.schema.metadata[b"mf360.options"])
+        assert options["classes"]["names"] == TRAINING_NAMES
         specs = read_specs(table.schema)
         assert specs["label"].dtype == "uint8" and specs["index"].dtype == "int32"
         labels = column_to_numpy(table["label"], specs["label"])

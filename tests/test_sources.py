@@ -394,6 +394,26 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
         assert seen.sum() > 50
         assert np.all(camera[valid] == TOY_COLOUR) and not camera[~valid].any()
 
+    # The same source without its camera: LiDAR-only shards, the same range channel.
+    lidar_only = tmp_path / "lidar"
+    args = [
+        "convert",
+        str(root),
+        str(lidar_only),
+        "--height",
+        "16",
+        "--width",
+        "256",
+        "--workers",
+        "1",
+    ]
+    result = CliRunner().invoke(main, [*args, "--cameras", "none"])
+    assert result.exit_code == 0, result.output
+    entry = json.loads((lidar_only / "manifest.json").read_text())["splits"]["train"]["shards"][0]
+    other = pq.read_table(lidar_only / entry["file"])
+    assert "camera" not in other.column_names and "camera_valid" not in other.column_names
+    assert other["range_m"].to_pylist() == table["range_m"].to_pylist()
+
 
 def test_split_rules_and_defaults_come_from_the_source(synth_world: Path, tmp_path: Path) -> None:
     from mf360.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES

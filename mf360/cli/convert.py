@@ -170,6 +170,13 @@ _OPTION_NAMES = {
     help="Exit non-zero when more than this share of the frames was skipped for one reason (or none converted).",
 )
 @click.option(
+    "--channels",
+    "channel_list",
+    default=None,
+    show_default="range_m,intensity,height_m, + label when the dataset has label files",
+    help="Comma-separated registry channels to store (mf360/channels.py; range_m always).",
+)
+@click.option(
     "--store-index",
     is_flag=True,
     help="Also store the index channel: the scan index of each pixel's winning point (-1 empty), "
@@ -187,6 +194,7 @@ def command(
     test_seqs: str | None,
     only: str | None,
     camera_list: str | None,
+    channel_list: str | None,
     dataset: str,
     **options: object,
 ) -> None:
@@ -222,6 +230,14 @@ def command(
     except SourceError as err:
         raise click.ClickException(str(err)) from None
     cameras = _cameras(camera_list, source)
+    channels = None
+    if channel_list is not None:
+        from mf360.channels import parse_channel_list
+
+        try:
+            channels = parse_channel_list(channel_list)
+        except ValueError as err:
+            raise click.BadParameter(str(err), param_hint="--channels") from None
     split_lists = {
         "train_sequences": _csv(train_seqs, source),
         "val_sequences": _csv(val_seqs, source),
@@ -234,16 +250,20 @@ def command(
         check_split_options(split, split_lists, sequences, source.sequences(), _OPTION_NAMES)
     except ConvertOptionError as err:
         raise click.UsageError(str(err)) from None
-    config = ConvertConfig(
-        root=root,
-        out_dir=out_dir,
-        dataset=source.name,
-        split=split,
-        sequences=sequences,
-        cameras=cameras,
-        **split_lists,
-        **options,  # type: ignore[arg-type]
-    )
+    try:
+        config = ConvertConfig(
+            root=root,
+            out_dir=out_dir,
+            dataset=source.name,
+            split=split,
+            sequences=sequences,
+            cameras=cameras,
+            channels=channels,
+            **split_lists,
+            **options,  # type: ignore[arg-type]
+        )
+    except ConvertOptionError as err:  # e.g. --channels without range_m
+        raise click.UsageError(str(err)) from None
     bars: list[tqdm] = []
 
     def on_plan(todo: int, done: int) -> None:

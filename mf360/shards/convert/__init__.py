@@ -1,7 +1,9 @@
-"""`mf360 convert`: a KITTI-360 root -> Parquet shards + manifest.json (parallel, resumable, deterministic).
+"""`mf360 convert`: a dataset root (KITTI-360, SemanticKITTI, ...) -> Parquet shards + manifest.json (parallel, resumable, deterministic).
 
 `config` holds the options and errors, `plan` the frame -> split -> shard plan, `frame` the
-per-frame work of the workers, `pool` the worker pool, `driver` the conversion itself.
+per-frame work of the workers (`cameras`: the camera matcher of one calibration), `pool` the
+worker pool, `outdir` the output folder and resume, `driver` the conversion itself. The dataset
+is read through a `mf360.sources.FrameSource`.
 """
 
 from mf360.shards.convert.config import (
@@ -13,14 +15,9 @@ from mf360.shards.convert.config import (
     Skip,
     check_split_options,
 )
-from mf360.shards.convert.driver import (
-    ConvertResult,
-    _frame_sums,
-    check_out_dir,
-    check_skips,
-    run_conversion,
-)
+from mf360.shards.convert.driver import ConvertResult, _frame_sums, check_skips, run_conversion
 from mf360.shards.convert.frame import FrameConverter, FrameError, load_ego_masks
+from mf360.shards.convert.outdir import check_out_dir
 from mf360.shards.convert.plan import Plan, PlannedShard, assign_split, make_plan, val_draw
 from mf360.shards.convert.pool import WorkerDied
 

@@ -18,22 +18,23 @@ import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from mf360 import __version__
 from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _init_worker
+from mf360.shards.convert.outdir import (
+    _prepare_out_dir,
+    _remove_unplanned,
+    _reusable,
+)
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import _ordered_results, _stop_executor
-from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import (
-    MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     frame_sums,
-    read_manifest,
     skip_summary,
     stats_from_sums,
     write_manifest,
@@ -63,44 +64,6 @@ def _frame_sums(
     return frame_sums(record.tensors, channels)
 
 
-def _reusable(
-    out_dir: Path, previous: dict[str, Any] | None, plan: Plan
-) -> dict[str, dict[str, Any]]:
-    """Shards of an earlier run that hold the frames planned now and are intact (checksum).
-
-    Their digests are recomputed from the file, so a damaged manifest entry is repaired too.
-    """
-    if previous is None:
-        return {}
-    planned = {s.file: s.frames_digest for s in plan.shards}
-    keep = {}
-    for split in previous.get("splits", {}).values():
-        for entry in split["shards"]:
-            path = out_dir / entry["file"]
-            if (
-                planned.get(entry["file"]) == entry.get("frames_digest")
-                and path.is_file()
-                and path.stat().st_size == entry["bytes"]
-            ):
-                try:
-                    described = describe_shard(path)
-                except (OSError, ValueError):
-                    continue  # unreadable: redo it
-                if described["sha256"] == entry["sha256"]:
-                    keep[entry["file"]] = {**entry, **described}
-    return keep
-
-
-def check_out_dir(config: ConvertConfig) -> None:
-    """OUT must not be the source root or inside it (its shards would mix with the data), unless `force`."""
-    root, out = config.root.resolve(), config.out_dir.resolve()
-    if not config.force and (out == root or root in out.parents):
-        raise ConvertError(
-            f"{config.out_dir}: the output folder is inside the source root {config.root}; "
-            "choose another folder (or pass --force)"
-        )
-
-
 def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
     """Fail a conversion that converted nothing, or lost more than `max_fraction` of its frames to one reason.
 
@@ -121,30 +84,6 @@ def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
             f"the shards were written, but this looks like a problem with the data or calibration "
             f"(limit: --max-skip-fraction {max_fraction})"
         )
-
-
-def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | None:
-    if not (out_dir / MANIFEST_NAME).exists():
-        return None
-    try:
-        previous = read_manifest(out_dir)
-    except ValueError as err:
-        if config.overwrite:
-            return None
-        raise ConvertError(f"{err}; pass --overwrite to replace the dataset") from None
-    if config.overwrite:
-        return None
-    old, new = previous.get("options", {}), config.recorded_options()
-    changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    if changed or previous.get("source_root") != str(config.root.resolve()):
-        what = (
-            ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
-            or "the source root"
-        )
-        raise ConvertError(
-            f"{out_dir} holds a conversion made with other options ({what}); pass --overwrite to replace it"
-        )
-    return previous
 
 
 def run_conversion(
@@ -177,6 +116,7 @@ def run_conversion(
     cam_h, cam_w = probe.camera_shape() or (None, None)  # None: LiDAR only, no camera columns
     specs = tensor_specs(config.height, config.width, cam_h, cam_w, config.channels)
     cameras = probe.coverage()
+    classes = _class_table(config, source)
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
     }
@@ -188,12 +128,12 @@ def run_conversion(
         )
 
     def manifest(complete: bool) -> dict[str, Any]:
-        return _build_manifest(config, plan, specs, entries, complete, cameras)
+        return _build_manifest(config, plan, specs, entries, complete, cameras, classes)
 
     write_manifest(config.out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
     executor, results = _start_results(config, probe, tasks)
-    metadata = _shard_metadata(config)
+    metadata = _shard_metadata(config, classes)
     try:
         for shard in todo:
             entries[shard.file] = _write_shard(config, shard, specs, metadata, results, on_frame)
@@ -215,36 +155,6 @@ def _open_source(config: ConvertConfig) -> FrameSource:
         return open_source(config.root, config.dataset)
     except SourceError as err:
         raise ConvertError(str(err)) from None
-
-
-def _prepare_out_dir(config: ConvertConfig) -> dict[str, Any] | None:
-    """Create OUT, check an earlier conversion there, drop a killed run's leftovers.
-
-    Returns:
-        The earlier run's manifest when it may be resumed, else None.
-    """
-    out_dir = config.out_dir
-    check_out_dir(config)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConvertError(f"{out_dir}: cannot create the output folder: {err.strerror}") from None
-    previous = _check_previous(config, out_dir)
-    for stale in out_dir.glob("*/.shard-*.parquet.partial"):
-        stale.unlink()  # leftovers of a killed run; never valid
-    return previous
-
-
-def _remove_unplanned(out_dir: Path, plan: Plan) -> None:
-    """Remove the shards of an earlier run that the current plan no longer has.
-
-    Frames came or went, or --overwrite changed the options: afterwards a glob over the folder
-    sees only the shards the manifest lists.
-    """
-    planned_files = {s.file for s in plan.shards}
-    for old in out_dir.glob("*/shard-*.parquet"):
-        if old.relative_to(out_dir).as_posix() not in planned_files:
-            old.unlink()
 
 
 def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> FrameConverter:
@@ -278,14 +188,30 @@ def _start_results(
     return executor, _ordered_results(executor, tasks, max(4, 4 * config.workers))
 
 
-def _shard_metadata(config: ConvertConfig) -> dict[str, Any]:
+def _class_table(config: ConvertConfig, source: FrameSource) -> dict[str, Any] | None:
+    """The class table of the `label` channel (names, raw -> training ids, colours, source), if stored.
+
+    Raises:
+        ConvertError: `label` asked for from a dataset without labels.
+    """
+    assert config.channels is not None
+    if "label" not in config.channels:
+        return None
+    if source.class_map is None:
+        raise ConvertError(f"{config.root}: the label channel needs labels; {source.name} has none")
+    return source.class_map.to_json()
+
+
+def _shard_metadata(config: ConvertConfig, classes: dict[str, Any] | None) -> dict[str, Any]:
     """What every shard file records about its making.
 
-    Shards carry the options that define their content; the partition (`sequences`) is left out
-    so that partitioned jobs write the same bytes as one job.
+    Shards carry the options that define their content (and the class table of a `label`
+    channel); the partition (`sequences`) is left out so that partitioned jobs write the same
+    bytes as one job.
     """
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
-    return {"options": content_options, "mf360_version": __version__}
+    extra = {} if classes is None else {"classes": classes}
+    return {"options": content_options, "mf360_version": __version__, **extra}
 
 
 def _write_shard(
@@ -344,6 +270,7 @@ def _build_manifest(
     entries: dict[str, dict[str, Any]],
     complete: bool,
     cameras: dict[str, Any],
+    classes: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
     lidar = ChannelSums.zeros(len(continuous(config.channels)))
@@ -372,6 +299,7 @@ def _build_manifest(
         "splits": splits,
         "stats": stats_from_sums(lidar, camera, continuous(config.channels)),
         "cameras": cameras,
+        **({} if classes is None else {"classes": classes}),
         "skipped": skipped,
         "planned": {
             "shards": len(plan.shards),
