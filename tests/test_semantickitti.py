@@ -457,26 +457,12 @@ def _write_calib(tmp_path: Path) -> Path:
     return path
 
 
-def _bilinear(image: np.ndarray, u: float, v: float) -> np.ndarray:
-    """The four-neighbour bilinear colour at (u, v) of a float64 image, neighbours clamped to it."""
-    h, w = image.shape[:2]
-    x0, y0 = math.floor(u), math.floor(v)
-    fx, fy = u - x0, v - y0
-    xs = [min(max(x, 0), w - 1) for x in (x0, x0 + 1)]
-    ys = [min(max(y, 0), h - 1) for y in (y0, y0 + 1)]
-    return (
-        image[ys[0], xs[0]] * (1 - fx) * (1 - fy)
-        + image[ys[0], xs[1]] * fx * (1 - fy)
-        + image[ys[1], xs[0]] * (1 - fx) * fy
-        + image[ys[1], xs[1]] * fx * fy
-    )
-
-
 def test_convert_detects_semantickitti_and_samples_image_2_at_each_point(
     semantickitti_dir: Path, tmp_path: Path
 ) -> None:
     import pyarrow.parquet as pq
     from click.testing import CliRunner
+    from test_cameras import _bilinear  # the bilinear reference of the perspective tests
 
     from mf360.cli import main
     from mf360.shards.record import column_to_numpy, read_specs
