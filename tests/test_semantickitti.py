@@ -558,6 +558,16 @@ def test_convert_lidar_only_stores_official_training_labels_and_the_index(
     assert result.exit_code == 0, result.output
     options = json.loads((chosen / "manifest.json").read_text())["options"]
     assert options["channels"] == ["range_m", "index"]
+    # Worker processes get a copy of the source: the same bytes as one process.
+    parallel = tmp_path / "parallel"
+    result = CliRunner().invoke(
+        main, [*args[:2], str(parallel), *args[3:-3], "--workers", "2", "--store-index"]
+    )
+    assert result.exit_code == 0, result.output
+    shards = sorted(out.glob("*/shard-*.parquet"))
+    assert len(shards) == 2
+    for shard in shards:
+        assert (parallel / shard.relative_to(out)).read_bytes() == shard.read_bytes()
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["cameras"] == []
     assert manifest["options"]["channels"] == ["range_m", "intensity", "height_m", "label", "index"]
