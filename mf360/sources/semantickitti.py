@@ -30,6 +30,7 @@ from mf360.sources.kitti360 import read_label_attrs, read_scan_file
 
 if TYPE_CHECKING:
     from mf360.cameras.model import RigCamera
+    from mf360.semantickitti.layout import SemanticKittiRoot
 
 CAMERA = "image_2"  # the left colour camera, the one SemanticKITTI's image-based work uses
 CAMERA_ID = 2
@@ -51,7 +52,7 @@ class SemanticKittiSource:
 
         return load_class_map()
 
-    def _root(self):
+    def _root(self) -> SemanticKittiRoot:
         from mf360.semantickitti.layout import SemanticKittiRoot
 
         return SemanticKittiRoot(self.root)
