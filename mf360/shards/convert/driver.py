@@ -18,24 +18,23 @@ import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from mf360 import __version__
 from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
-from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
-from mf360.kitti360.layout import FrameRef, Kitti360Root, open_root
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _init_worker
+from mf360.shards.convert.outdir import (
+    _prepare_out_dir,
+    _remove_unplanned,
+    _reusable,
+)
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import _ordered_results, _stop_executor
-from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import (
-    MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     frame_sums,
-    read_manifest,
     skip_summary,
     stats_from_sums,
     write_manifest,
@@ -47,6 +46,7 @@ from mf360.shards.record import (
     tensor_specs,
 )
 from mf360.shards.writer import ShardWriter
+from mf360.sources import FrameRef, FrameSource, SourceError, open_source
 
 
 @dataclass
@@ -62,44 +62,6 @@ def _frame_sums(
 ) -> tuple[ChannelSums, ChannelSums | None]:
     """One record's statistics sums (`mf360.shards.manifest.frame_sums`)."""
     return frame_sums(record.tensors, channels)
-
-
-def _reusable(
-    out_dir: Path, previous: dict[str, Any] | None, plan: Plan
-) -> dict[str, dict[str, Any]]:
-    """Shards of an earlier run that hold the frames planned now and are intact (checksum).
-
-    Their digests are recomputed from the file, so a damaged manifest entry is repaired too.
-    """
-    if previous is None:
-        return {}
-    planned = {s.file: s.frames_digest for s in plan.shards}
-    keep = {}
-    for split in previous.get("splits", {}).values():
-        for entry in split["shards"]:
-            path = out_dir / entry["file"]
-            if (
-                planned.get(entry["file"]) == entry.get("frames_digest")
-                and path.is_file()
-                and path.stat().st_size == entry["bytes"]
-            ):
-                try:
-                    described = describe_shard(path)
-                except (OSError, ValueError):
-                    continue  # unreadable: redo it
-                if described["sha256"] == entry["sha256"]:
-                    keep[entry["file"]] = {**entry, **described}
-    return keep
-
-
-def check_out_dir(config: ConvertConfig) -> None:
-    """OUT must not be the source root or inside it (its shards would mix with the data), unless `force`."""
-    root, out = config.root.resolve(), config.out_dir.resolve()
-    if not config.force and (out == root or root in out.parents):
-        raise ConvertError(
-            f"{config.out_dir}: the output folder is inside the source root {config.root}; "
-            "choose another folder (or pass --force)"
-        )
 
 
 def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
@@ -124,30 +86,6 @@ def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
         )
 
 
-def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | None:
-    if not (out_dir / MANIFEST_NAME).exists():
-        return None
-    try:
-        previous = read_manifest(out_dir)
-    except ValueError as err:
-        if config.overwrite:
-            return None
-        raise ConvertError(f"{err}; pass --overwrite to replace the dataset") from None
-    if config.overwrite:
-        return None
-    old, new = previous.get("options", {}), config.recorded_options()
-    changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-    if changed or previous.get("source_root") != str(config.root.resolve()):
-        what = (
-            ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
-            or "the source root"
-        )
-        raise ConvertError(
-            f"{out_dir} holds a conversion made with other options ({what}); pass --overwrite to replace it"
-        )
-    return previous
-
-
 def run_conversion(
     config: ConvertConfig,
     on_frame: Callable[[], None] | None = None,
@@ -160,9 +98,13 @@ def run_conversion(
         on_frame: called once per frame finished (converted or skipped), for progress bars.
         on_plan: called once with (frames to do now, frames already done in kept shards).
     """
-    dataset, calib = _open_dataset(config)
+    source = _open_source(config)
+    config = config.for_source(source)
     previous = _prepare_out_dir(config)
-    plan = make_plan(config, dataset)
+    try:
+        plan = make_plan(config, source)
+    except SourceError as err:
+        raise ConvertError(str(err)) from None
     if plan.num_frames == 0:
         raise ConvertError(
             f"{config.root}: no convertible frames (all unpaired, or no sequence in the chosen splits)"
@@ -170,10 +112,11 @@ def run_conversion(
     keep = _reusable(config.out_dir, previous, plan)
     if previous is not None or config.overwrite:
         _remove_unplanned(config.out_dir, plan)
-    probe = _build_converter(config, calib)
-    cam_h, cam_w = probe.camera_shape()
+    probe = _build_converter(config, source, plan)
+    cam_h, cam_w = probe.camera_shape() or (None, None)  # None: LiDAR only, no camera columns
     specs = tensor_specs(config.height, config.width, cam_h, cam_w, config.channels)
     cameras = probe.coverage()
+    classes = _class_table(config, source)
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
     }
@@ -185,12 +128,12 @@ def run_conversion(
         )
 
     def manifest(complete: bool) -> dict[str, Any]:
-        return _build_manifest(config, plan, specs, entries, complete, cameras)
+        return _build_manifest(config, plan, specs, entries, complete, cameras, classes)
 
     write_manifest(config.out_dir, manifest(complete=False))
     tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
     executor, results = _start_results(config, probe, tasks)
-    metadata = _shard_metadata(config)
+    metadata = _shard_metadata(config, classes)
     try:
         for shard in todo:
             entries[shard.file] = _write_shard(config, shard, specs, metadata, results, on_frame)
@@ -206,53 +149,26 @@ def run_conversion(
     )
 
 
-def _open_dataset(config: ConvertConfig) -> tuple[Kitti360Root, Calibration]:
-    """The dataset root and its calibration; a bad root is a `ConvertError` naming the path."""
+def _open_source(config: ConvertConfig) -> FrameSource:
+    """The dataset of `config.root` (`config.dataset`, or detected); a bad root is a `ConvertError`."""
     try:
-        dataset = open_root(config.root)
-        calib = load_calibration(dataset.calibration_dir)
-    except (CalibrationError, ValueError) as err:
+        return open_source(config.root, config.dataset)
+    except SourceError as err:
         raise ConvertError(str(err)) from None
-    return dataset, calib
 
 
-def _prepare_out_dir(config: ConvertConfig) -> dict[str, Any] | None:
-    """Create OUT, check an earlier conversion there, drop a killed run's leftovers.
+def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> FrameConverter:
+    """The per-frame converter, with one camera matcher per calibration group of the plan.
 
-    Returns:
-        The earlier run's manifest when it may be resumed, else None.
+    A projection or camera set-up that cannot work is a `ConvertError` naming the calibration.
     """
-    out_dir = config.out_dir
-    check_out_dir(config)
+    groups = list(dict.fromkeys(source.calibration_group(r) for s in plan.shards for r in s.frames))
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConvertError(f"{out_dir}: cannot create the output folder: {err.strerror}") from None
-    previous = _check_previous(config, out_dir)
-    for stale in out_dir.glob("*/.shard-*.parquet.partial"):
-        stale.unlink()  # leftovers of a killed run; never valid
-    return previous
-
-
-def _remove_unplanned(out_dir: Path, plan: Plan) -> None:
-    """Remove the shards of an earlier run that the current plan no longer has.
-
-    Frames came or went, or --overwrite changed the options: afterwards a glob over the folder
-    sees only the shards the manifest lists.
-    """
-    planned_files = {s.file for s in plan.shards}
-    for old in out_dir.glob("*/shard-*.parquet"):
-        if old.relative_to(out_dir).as_posix() not in planned_files:
-            old.unlink()
-
-
-def _build_converter(config: ConvertConfig, calib: Calibration) -> FrameConverter:
-    """The per-frame converter; a projection or camera set-up that cannot work is a `ConvertError`."""
-    try:
-        return FrameConverter(config, calib)
+        return FrameConverter(config, source, groups)
     except ValueError as err:  # e.g. a FOV that a camera does not see, an impossible size
+        where = ", ".join(str(source.calibration_path(g)) for g in groups[:3])
         raise ConvertError(
-            f"{calib.source}: cannot set up the projection or camera matching: {err}"
+            f"{where}: cannot set up the projection or camera matching: {err}"
         ) from None
 
 
@@ -272,14 +188,30 @@ def _start_results(
     return executor, _ordered_results(executor, tasks, max(4, 4 * config.workers))
 
 
-def _shard_metadata(config: ConvertConfig) -> dict[str, Any]:
+def _class_table(config: ConvertConfig, source: FrameSource) -> dict[str, Any] | None:
+    """The class table of the `label` channel (names, raw -> training ids, colours, source), if stored.
+
+    Raises:
+        ConvertError: `label` asked for from a dataset without labels.
+    """
+    assert config.channels is not None
+    if "label" not in config.channels:
+        return None
+    if source.class_map is None:
+        raise ConvertError(f"{config.root}: the label channel needs labels; {source.name} has none")
+    return source.class_map.to_json()
+
+
+def _shard_metadata(config: ConvertConfig, classes: dict[str, Any] | None) -> dict[str, Any]:
     """What every shard file records about its making.
 
-    Shards carry the options that define their content; the partition (`sequences`) is left out
-    so that partitioned jobs write the same bytes as one job.
+    Shards carry the options that define their content (and the class table of a `label`
+    channel); the partition (`sequences`) is left out so that partitioned jobs write the same
+    bytes as one job.
     """
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
-    return {"options": content_options, "mf360_version": __version__}
+    extra = {} if classes is None else {"classes": classes}
+    return {"options": content_options, "mf360_version": __version__, **extra}
 
 
 def _write_shard(
@@ -298,7 +230,8 @@ def _write_shard(
     writer = ShardWriter(
         out_dir / shard.file, specs, config.row_group_size, metadata, cameras=config.cameras
     )
-    lidar, camera = ChannelSums.zeros(len(continuous(config.channels))), ChannelSums.zeros(3)
+    lidar = ChannelSums.zeros(len(continuous(config.channels)))
+    camera = ChannelSums.zeros(3) if config.cameras else None
     skipped: list[Skip] = []
     try:
         for _ in shard.frames:
@@ -308,7 +241,9 @@ def _write_shard(
             else:
                 writer.add(result)
                 frame_lidar, frame_camera = _frame_sums(result, config.channels)
-                lidar, camera = lidar.merge(frame_lidar), camera.merge(frame_camera)
+                lidar = lidar.merge(frame_lidar)
+                if camera is not None and frame_camera is not None:
+                    camera = camera.merge(frame_camera)
             if on_frame:
                 on_frame()
     except BaseException:
@@ -324,7 +259,7 @@ def _write_shard(
         "frames_digest": shard.frames_digest,
         "skipped": [s.to_json() for s in skipped],
         "lidar_sums": lidar.to_json(),
-        "camera_sums": camera.to_json(),
+        "camera_sums": None if camera is None else camera.to_json(),
     }
 
 
@@ -335,9 +270,11 @@ def _build_manifest(
     entries: dict[str, dict[str, Any]],
     complete: bool,
     cameras: dict[str, Any],
+    classes: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
-    lidar, camera = ChannelSums.zeros(len(continuous(config.channels))), ChannelSums.zeros(3)
+    lidar = ChannelSums.zeros(len(continuous(config.channels)))
+    camera = ChannelSums.zeros(3) if config.cameras else None
     skipped = [s.to_json() for s in plan.skipped]
     for split in SPLITS:
         shards = [entries[s.file] for s in plan.shards if s.split == split and s.file in entries]
@@ -345,7 +282,8 @@ def _build_manifest(
             skipped.extend(entry["skipped"])
             if split == "train":
                 lidar = lidar.merge(ChannelSums.from_json(entry["lidar_sums"]))
-                camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
+                if camera is not None:
+                    camera = camera.merge(ChannelSums.from_json(entry["camera_sums"]))
         written = [e for e in shards if e["rows"] > 0]
         splits[split] = {"frames": sum(e["rows"] for e in written), "shards": written}
     skipped.sort(key=lambda s: (s["sequence"], s["frame"]))
@@ -361,6 +299,7 @@ def _build_manifest(
         "splits": splits,
         "stats": stats_from_sums(lidar, camera, continuous(config.channels)),
         "cameras": cameras,
+        **({} if classes is None else {"classes": classes}),
         "skipped": skipped,
         "planned": {
             "shards": len(plan.shards),
