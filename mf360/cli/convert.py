@@ -1,4 +1,4 @@
-"""`mf360 convert ROOT OUT_DIR`: a KITTI-360 or SemanticKITTI root -> shards."""
+"""`mf360 convert ROOT --out OUT_DIR`: a KITTI-360 or SemanticKITTI root -> shards."""
 
 from __future__ import annotations
 
@@ -7,6 +7,13 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.options import (
+    ExistingPath,
+    legacy_out_argument,
+    out_option,
+    quiet_option,
+    resolve_out,
+)
 from mf360.shards.convert.config import SPLIT_RULES
 from mf360.sources import SOURCES, FrameSource
 
@@ -51,8 +58,9 @@ _OPTION_NAMES = {
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("root", type=click.Path(path_type=Path, file_okay=False))
-@click.argument("out_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.argument("root", type=ExistingPath(file_okay=False))
+@legacy_out_argument()
+@out_option("OUT_DIR for the shards and manifest.json.")
 @click.option(
     "--dataset",
     type=click.Choice(["auto", *SOURCES]),
@@ -147,7 +155,7 @@ _OPTION_NAMES = {
     "--rows-per-shard",
     type=click.IntRange(min=1),
     default=256,
-    help="Frames per shard (~150 MB at 64 x 1024).",
+    help="Frames per shard (about 0.5 MB per frame at 64 x 1024: ~130 MB per 256).",
 )
 @click.option(
     "--row-group-size",
@@ -186,9 +194,12 @@ _OPTION_NAMES = {
 @click.option(
     "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."
 )
+@quiet_option()
 def command(
     root: Path,
-    out_dir: Path,
+    legacy_out: Path | None,
+    out_dir: Path | None,
+    quiet: bool,
     train_seqs: str | None,
     val_seqs: str | None,
     test_seqs: str | None,
@@ -205,12 +216,12 @@ def command(
 
     \b
     Examples:
-      mf360 convert /data/KITTI-360 shards/
-      mf360 convert world/ shards/ --camera-mode panorama --camera-scale 2 --workers 8
-      mf360 convert /data/KITTI-360 part0/ --sequences 0,2    # one partition of a big job
-      mf360 convert /data/KITTI-360 shards/ --cameras image_00 --camera-mode panorama
-      mf360 convert /data/SemanticKITTI seg/ --store-index      # labels, official split, LiDAR only
-      mf360 convert /data/SemanticKITTI seg/ --cameras image_2 --camera-mode panorama
+      mf360 convert /data/KITTI-360 --out shards/
+      mf360 convert world/ --out shards/ --camera-mode panorama --camera-scale 2 --workers 8
+      mf360 convert /data/KITTI-360 --out part0/ --sequences 0,2    # one partition of a big job
+      mf360 convert /data/KITTI-360 --out shards/ --cameras image_00 --camera-mode panorama
+      mf360 convert /data/SemanticKITTI --out seg/ --store-index      # labels, official split, LiDAR only
+      mf360 convert /data/SemanticKITTI --out seg/ --cameras image_2 --camera-mode panorama
     """
     from tqdm import tqdm
 
@@ -223,6 +234,7 @@ def command(
     )
     from mf360.sources import SourceError, open_source
 
+    out_dir = resolve_out("convert", out_dir, legacy_out)
     try:
         # Only the listing here: usage errors come before any data is read; a root that is no
         # dataset root is reported as such.
@@ -267,9 +279,11 @@ def command(
     bars: list[tqdm] = []
 
     def on_plan(todo: int, done: int) -> None:
-        if done:
+        if done and not quiet:
             click.echo(f"resuming: {done} frames are already in finished shards", err=True)
-        bars.append(tqdm(total=todo, unit="frame", desc="convert", dynamic_ncols=True))
+        bars.append(
+            tqdm(total=todo, unit="frame", desc="convert", dynamic_ncols=True, disable=quiet)
+        )
 
     try:
         result = run_conversion(config, on_frame=lambda: bars[0].update(1), on_plan=on_plan)
