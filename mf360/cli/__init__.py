@@ -28,6 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "merge": ("merge", "Join datasets converted in sequence partitions."),
     "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
     "evaluate": ("evaluate", "Masked metrics: camera, controls, LiDAR-only, baselines."),
+    "finetune": (
+        "finetune",
+        "Fine-tune a LiDAR segmentation network from a checkpoint's encoder or from scratch.",
+    ),
+    "evaluate-seg": (
+        "evaluate_seg",
+        "Segmentation scores: per-class IoU and mIoU (pixels and points), confusion, panels.",
+    ),
     "visualize": (
         "visualize",
         "PNG panoramas, reconstructions, calibration overlays and training curves.",

@@ -1,12 +1,28 @@
-"""Batches for the fine-tuning loop from frames held in memory, in a seeded order per epoch."""
+"""Batches for the fine-tuning loop, in a seeded order per epoch: from memory or from labelled shards.
+
+`EpochBatches` batches frames held in memory. `LabelledSplit` reads the LiDAR channels, the
+`label` column and (when present) the `index` column of converted shards on demand, and
+`ShardBatches` cuts chosen frames of it into the same batches for the same epoch, split over DDP
+ranks; its batches (`LazyBatch`) are read only when used, so a resumed run skips an epoch's first
+batches without reading them.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections import OrderedDict
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.manifest import check_complete, manifest_specs, read_manifest, shard_paths
+from mf360.shards.normalize import NormStats, normalize_lidar
+from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -58,3 +74,306 @@ class EpochBatches:
             }
             for s in range(0, stop, self.batch_size)
         ]
+
+
+# -- labelled shards ------------------------------------------------------------------------------
+
+LABEL_COLUMN = "label"
+INDEX_COLUMN = "index"
+_KEY_COLUMNS = ("sequence", "frame", "scan_file")
+
+
+class LabelledDataError(ValueError):
+    """Shards that cannot give labelled frames as asked; names the folder or file."""
+
+
+@dataclass(frozen=True)
+class FrameRow:
+    """Where one frame of a split lives.
+
+    Attributes:
+        key: "sequence:frame", unique in the split (the label fraction ranks these).
+        sequence, frame: the frame's keys; scan_file: its scan relative to the source root.
+        shard, group, row: shard number in the split, row group in the shard, row in the group.
+    """
+
+    key: str
+    sequence: str
+    frame: int
+    scan_file: str
+    shard: int
+    group: int
+    row: int
+
+
+class LabelledSplit:
+    """One split of converted shards that hold a `label` column, read frame by frame on demand.
+
+    Reads the LiDAR channels, `label` and (when the shards hold it) `index` of the rows asked for,
+    one row group at a time, each row group checked against the manifest's digests
+    (`mf360.shards.integrity`). Decoded frames are kept in memory up to `cache_bytes`, so a
+    label-fraction subset is read from disk once.
+
+    Args:
+        root: dataset folder (manifest.json + shards).
+        split: split name.
+        manifest: the parsed manifest, if already read.
+        allow_incomplete: read the shards of an interrupted conversion.
+        cache_bytes: decoded frames kept in memory (about 0.85 MB per 64 x 1024 frame).
+    Raises:
+        LabelledDataError: no `label` column, an unknown split, a damaged or missing shard.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        manifest: dict[str, Any] | None = None,
+        allow_incomplete: bool = False,
+        cache_bytes: int = 4 << 30,
+    ) -> None:
+        self.root = Path(root)
+        try:
+            self.manifest = read_manifest(self.root) if manifest is None else manifest
+            check_complete(self.manifest, self.root, allow_incomplete)
+            self.paths = shard_paths(self.root, self.manifest, split)
+        except ValueError as err:
+            raise LabelledDataError(str(err)) from None
+        self.split = split
+        self.specs = manifest_specs(self.manifest)
+        missing = [c for c in (*LIDAR_CHANNELS, LABEL_COLUMN) if c not in self.specs]
+        if missing:
+            raise LabelledDataError(
+                f"{self.root}: the shards hold no {' / '.join(missing)} column; convert a labelled "
+                "source (SemanticKITTI, or a KITTI-360 tree with label files) to fine-tune on it"
+            )
+        self.has_index = INDEX_COLUMN in self.specs
+        self.shape = tuple(self.specs[LIDAR_CHANNELS[0]].shape)
+        self._entries = self.manifest["splits"][split]["shards"]
+        self._hint = fix_hint(self.root, self.manifest)
+        self.rows = self._scan_keys()
+        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self._cache_limit = max(int(cache_bytes) // max(self._frame_bytes(), 1), 0)
+
+    def _open(self, shard: int) -> VerifiedShard:
+        try:
+            return VerifiedShard(self.paths[shard], self._entries[shard], self._hint)
+        except IntegrityError as err:
+            raise LabelledDataError(str(err)) from None
+
+    def _scan_keys(self) -> list[FrameRow]:
+        rows: list[FrameRow] = []
+        for shard in range(len(self.paths)):
+            with self._open(shard) as opened:
+                for name in (*LIDAR_CHANNELS, LABEL_COLUMN, INDEX_COLUMN):
+                    have = read_specs(opened.file.schema_arrow).get(name)
+                    if have != self.specs.get(name):
+                        raise LabelledDataError(
+                            f"{self.paths[shard]}: column {name} is {have}, the manifest says "
+                            f"{self.specs.get(name)}"
+                        )
+                for group in range(opened.num_row_groups):
+                    table = opened.file.read_row_group(group, columns=list(_KEY_COLUMNS))
+                    for row, (seq, frame, scan) in enumerate(
+                        zip(*(table.column(c).to_pylist() for c in _KEY_COLUMNS), strict=True)
+                    ):
+                        rows.append(FrameRow(f"{seq}:{frame}", seq, frame, scan, shard, group, row))
+        keys = [r.key for r in rows]
+        if len(set(keys)) != len(keys):
+            raise LabelledDataError(f"{self.root}: split {self.split!r} holds a frame twice")
+        return rows
+
+    def _frame_bytes(self) -> int:
+        names = [*LIDAR_CHANNELS, LABEL_COLUMN] + ([INDEX_COLUMN] if self.has_index else [])
+        return sum(self.specs[n].nbytes for n in names)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def read_column(self, name: str, rows: Sequence[int]) -> np.ndarray:
+        """(len(rows), H, W) values of one tensor column, not cached (e.g. labels for statistics)."""
+        out = np.empty((len(rows), *self.specs[name].shape), dtype=self.specs[name].dtype)
+        for positions, shard, group, in_group in self._groups(rows):
+            with self._open(shard) as opened:
+                try:
+                    table = opened.read_row_group(group, columns=[name])
+                except IntegrityError as err:
+                    raise LabelledDataError(str(err)) from None
+            out[positions] = column_to_numpy(table.column(name), self.specs[name])[in_group]
+        return out
+
+    def _groups(self, rows: Sequence[int]) -> list[tuple[list[int], int, int, list[int]]]:
+        """(positions in `rows`, shard, row group, rows in the group) per row group touched."""
+        by_group: dict[tuple[int, int], tuple[list[int], list[int]]] = {}
+        for pos, r in enumerate(rows):
+            info = self.rows[r]
+            positions, in_group = by_group.setdefault((info.shard, info.group), ([], []))
+            positions.append(pos)
+            in_group.append(info.row)
+        return [(p, s, g, i) for (s, g), (p, i) in sorted(by_group.items())]
+
+    def load(self, rows: Sequence[int]) -> dict[str, np.ndarray]:
+        """Frames `rows` (indices into `self.rows`) in that order.
+
+        Returns:
+            "lidar" (B, 3, H, W) float32 in physical units, "label" (B, H, W) uint8 (the shard's
+            dtype), and "index" (B, H, W) int32 when the shards hold it.
+        """
+        todo = [r for r in dict.fromkeys(rows) if r not in self._cache]
+        names = [*LIDAR_CHANNELS, LABEL_COLUMN] + ([INDEX_COLUMN] if self.has_index else [])
+        loaded: dict[int, dict[str, np.ndarray]] = {}
+        for positions, shard, group, in_group in self._groups(todo):
+            with self._open(shard) as opened:
+                try:
+                    table = opened.read_row_group(group, columns=names)
+                except IntegrityError as err:
+                    raise LabelledDataError(str(err)) from None
+            columns = {n: column_to_numpy(table.column(n), self.specs[n])[in_group] for n in names}
+            for j, pos in enumerate(positions):
+                frame = {
+                    "lidar": np.stack([columns[n][j] for n in LIDAR_CHANNELS]),
+                    LABEL_COLUMN: columns[LABEL_COLUMN][j].copy(),
+                }
+                if self.has_index:
+                    frame[INDEX_COLUMN] = columns[INDEX_COLUMN][j].copy()
+                loaded[todo[pos]] = frame
+        frames = [self._cache.get(r) or loaded[r] for r in rows]
+        for r, frame in loaded.items():
+            if len(self._cache) < self._cache_limit:
+                self._cache[r] = frame
+        return {k: np.stack([f[k] for f in frames]) for k in frames[0]} if frames else {}
+
+
+class LazyBatch(Mapping[str, Tensor]):
+    """A batch read from the shards only when one of its tensors is first used.
+
+    A resumed run skips the batches of the epoch it already trained on without reading them.
+    Keys: "lidar" (B, 3, H, W) float32 normalised, "valid" (B, H, W) bool, "label" (B, H, W)
+    int64, "rows" (B,) int64 indices into `LabelledSplit.rows`, and "index" (B, H, W) int32 when
+    the shards hold it.
+    """
+
+    def __init__(self, data: LabelledSplit, rows: list[int], stats: NormStats) -> None:
+        self.data, self.row_ids, self.stats = data, rows, stats
+        self._tensors: dict[str, Tensor] | None = None
+        names = ["lidar", "valid", LABEL_COLUMN, "rows"]
+        self._names = names + ([INDEX_COLUMN] if data.has_index else [])
+
+    def _load(self) -> dict[str, Tensor]:
+        if self._tensors is None:
+            raw = self.data.load(self.row_ids)
+            lidar, valid = normalize_lidar(torch.from_numpy(raw["lidar"]), self.stats)
+            self._tensors = {
+                "lidar": lidar,
+                "valid": valid[:, 0],
+                LABEL_COLUMN: torch.from_numpy(raw[LABEL_COLUMN].astype(np.int64)),
+                "rows": torch.tensor(self.row_ids, dtype=torch.int64),
+            }
+            if self.data.has_index:
+                self._tensors[INDEX_COLUMN] = torch.from_numpy(raw[INDEX_COLUMN])
+        return self._tensors
+
+    def __getitem__(self, key: str) -> Tensor:
+        if key not in self._names:
+            raise KeyError(key)
+        return self._load()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+
+class ShardBatches:
+    """`batches(epoch)` over chosen frames of a `LabelledSplit`, the same on every call, split over ranks.
+
+    Training (`shuffle`, `drop_last`): each epoch permutes the frames by (seed, epoch), the same
+    permutation on every rank, keeps `B x world_size x floor(n / (B x world_size))` of them, and
+    rank r takes the batches r, r + world_size, ...: the ranks see disjoint frames and take the
+    same number of steps. Evaluation (no shuffle, no drop_last, one rank): every frame once, in
+    the order given.
+
+    Args:
+        data: the split.
+        rows: indices into `data.rows` to use (e.g. the label-fraction subset).
+        batch_size: frames per batch per rank.
+        stats: normalisation statistics (the pre-training run's).
+        seed: the order's seed.
+        shuffle, drop_last: see above.
+        rank, world_size: this process's DDP rank and the number of ranks.
+    """
+
+    def __init__(
+        self,
+        data: LabelledSplit,
+        rows: Sequence[int],
+        batch_size: int,
+        stats: NormStats,
+        seed: int = 0,
+        shuffle: bool = True,
+        drop_last: bool = True,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
+        self.data, self.rows, self.batch_size, self.stats = data, list(rows), batch_size, stats
+        self.seed, self.shuffle, self.drop_last = seed, shuffle, drop_last
+        self.rank, self.world_size = rank, world_size
+        if drop_last and self.batches_in_epoch() == 0:
+            raise LabelledDataError(
+                f"{data.root}: {len(self.rows)} training frame(s) of split {data.split!r} do not fill "
+                f"one batch of {batch_size} on each of {world_size} process(es); use a smaller "
+                "--batch-size or a larger --label-fraction"
+            )
+
+    def batches_in_epoch(self) -> int:
+        """Batches this rank yields per epoch."""
+        if self.drop_last:
+            return len(self.rows) // (self.batch_size * self.world_size)
+        mine = len(self.rows[self.rank :: self.world_size])
+        return -(-mine // self.batch_size)
+
+    def order(self, epoch: int) -> list[int]:
+        """Rows of `epoch` in training order (all ranks)."""
+        if not self.shuffle:
+            return list(self.rows)
+        state = np.random.SeedSequence([self.seed, epoch]).generate_state(1)[0]
+        perm = np.random.default_rng(int(state)).permutation(len(self.rows))
+        return [self.rows[i] for i in perm]
+
+    def __call__(self, epoch: int) -> list[LazyBatch]:
+        order = self.order(epoch)
+        b, world = self.batch_size, self.world_size
+        if self.drop_last:
+            chunks = [order[s : s + b] for s in range(0, self.batches_in_epoch() * b * world, b)]
+            mine = chunks[self.rank :: world]
+        else:
+            own = order[self.rank :: world]
+            mine = [own[s : s + b] for s in range(0, len(own), b)]
+        return [LazyBatch(self.data, chunk, self.stats) for chunk in mine]
+
+
+def class_counts(data: LabelledSplit, rows: Sequence[int], num_classes: int) -> np.ndarray:
+    """(len(rows), K) int64 labelled pixels of each class in each frame (reads only `label`).
+
+    Raises:
+        LabelledDataError: a label outside 0..K-1 (names the frame).
+    """
+    out = np.zeros((len(rows), num_classes), dtype=np.int64)
+    step = 64  # frames per read: bounded memory
+    for s in range(0, len(rows), step):
+        chunk = list(rows[s : s + step])
+        labels = data.read_column(LABEL_COLUMN, chunk)
+        for j, r in enumerate(chunk):
+            counts = np.bincount(labels[j].reshape(-1), minlength=num_classes)
+            if counts.size > num_classes:
+                raise LabelledDataError(
+                    f"{data.root}: frame {data.rows[r].key} has label {counts.size - 1}, the class "
+                    f"table has {num_classes} classes"
+                )
+            out[s + j] = counts
+    return out

@@ -1,4 +1,4 @@
-"""The fine-tuning loop: cross-entropy ignoring class 0, AdamW, cosine, exact resume.
+"""The fine-tuning loop: cross-entropy ignoring class 0, AdamW, cosine, DDP, exact resume.
 
 The data is a function `batches(epoch) -> iterable of {"lidar", "valid", "label"}` that gives the
 same batches for the same epoch every time (a seeded order), so a resumed run skips the batches
@@ -6,6 +6,12 @@ of the epoch it already trained on. The network has no randomness in training (n
 dropout); model, optimiser, scheduler, step and data position are in the checkpoint, written
 atomically. A run interrupted after a checkpoint and resumed ends with the same weights as one
 that was not (tests/test_finetune.py).
+
+DDP: with a `DistContext` of several processes the network is wrapped in
+DistributedDataParallel (gloo on CPU, NCCL on CUDA, `mf360.train.distributed`); `batches(epoch)`
+must give each rank its own share with the same number of batches (`data.ShardBatches`). The
+step loss is averaged over the ranks (so every rank stops alike on a non-finite loss) and only
+rank 0 writes the checkpoint; every rank reads it on resume.
 
 Checkpoint `RUN_DIR/finetune.pt` (weights-only loadable):
 
@@ -39,6 +45,12 @@ from mf360.finetune.head import SegmentationNet, SegNetConfig
 from mf360.finetune.optim import param_groups
 from mf360.labels.gather import IGNORE
 from mf360.train.checkpoint import CheckpointError, save_checkpoint
+from mf360.train.distributed import (
+    DistContext,
+    all_reduce_sum,
+    destroy_process_group,
+    init_process_group,
+)
 from mf360.train.loop import lr_factor
 
 FINETUNE_NAME = "finetune.pt"
@@ -158,6 +170,8 @@ def finetune(
     init: str = "scratch",
     extra: dict[str, Any] | None = None,
     hooks: FinetuneHooks | None = None,
+    ctx: DistContext | None = None,
+    init_method: str | None = None,
 ) -> FinetuneResult:
     """Fine-tune (or resume) `net` on `batches`.
 
@@ -170,12 +184,21 @@ def finetune(
         config: the run.
         init: where `net` came from, recorded in the checkpoint.
         extra: plain values stored with the checkpoint (stats, class names, label fraction, ...).
-        hooks: progress callbacks.
+        hooks: progress callbacks (called on every rank).
+        ctx: this process's rank; None = a single process.
+        init_method: process-group rendezvous (default torchrun's `env://`).
     Raises:
         FinetuneError: RUN_DIR already holds a run (without resume / overwrite), nothing to
             resume, a checkpoint of another network or schedule, or an epoch without batches.
     """
-    return _Run(net, batches, config, init, extra or {}, hooks or FinetuneHooks()).run()
+    ctx = DistContext() if ctx is None else ctx
+    device = next(net.parameters()).device
+    created = init_process_group(ctx, device, init_method)
+    try:
+        return _Run(net, batches, config, init, extra or {}, hooks or FinetuneHooks(), ctx).run()
+    finally:
+        if created:
+            destroy_process_group()
 
 
 class _Run:
@@ -187,7 +210,9 @@ class _Run:
         init: str,
         extra: dict[str, Any],
         hooks: FinetuneHooks,
+        ctx: DistContext,
     ) -> None:
+        self.ctx = ctx
         self.net, self.batches, self.cfg = net, batches, config
         self.init, self.extra, self.hooks = init, extra, hooks
         self.ckpt_path = Path(config.out_dir) / FINETUNE_NAME
@@ -220,6 +245,16 @@ class _Run:
             self.weights = torch.tensor(cfg.class_weights, dtype=torch.float32, device=self.device)
         if state is not None:
             self._restore(state)
+        self.runner: torch.nn.Module = self.net
+        if self.ctx.distributed:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # Buffers are fixed sin-cos positions: nothing to broadcast.
+            self.runner = DistributedDataParallel(
+                self.net,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                broadcast_buffers=False,
+            )
 
     def _restore(self, state: dict[str, Any]) -> None:
         if state["net_config"] != self.net.config.to_dict():
@@ -244,6 +279,8 @@ class _Run:
         torch.set_rng_state(state["rng_torch"])
 
     def _checkpoint(self) -> None:
+        if not self.ctx.is_main:
+            return
         save_checkpoint(
             self.ckpt_path,
             {
@@ -269,7 +306,7 @@ class _Run:
         valid = batch["valid"].to(self.device, non_blocking=True)
         label = batch["label"].to(self.device, non_blocking=True)
         self.net.train()
-        loss = segmentation_loss(self.net(lidar, valid), label, self.weights)
+        loss = segmentation_loss(self.runner(lidar, valid), label, self.weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.grad_clip is not None:
@@ -278,6 +315,11 @@ class _Run:
             )
         self.optimizer.step()
         self.scheduler.step()
+        if self.ctx.distributed:
+            return (
+                all_reduce_sum([float(loss.detach())], self.ctx, self.device)[0]
+                / self.ctx.world_size
+            )
         return float(loss.detach())
 
     def _after_step(self, loss: float) -> None:
