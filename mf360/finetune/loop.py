@@ -249,11 +249,11 @@ class _Run:
         if self.ctx.distributed:
             from torch.nn.parallel import DistributedDataParallel
 
-            # Buffers are fixed sin-cos positions: nothing to broadcast.
+            # Buffers are fixed sin-cos positions, the same on every rank: no sync per forward.
             self.runner = DistributedDataParallel(
                 self.net,
                 device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                broadcast_buffers=False,
+                forward_sync_buffers=False,
             )
 
     def _restore(self, state: dict[str, Any]) -> None:
