@@ -350,6 +350,8 @@ def test_user_errors_are_one_line(dataset: tuple[Path, Path], tmp_path: Path) ->
         (("--init", "scratch", "--layer-decay", "0"), shards, 2, "--layer-decay"),
         (("--init", "scratch", "--batch-size", "9"), shards, 1, "do not fill one batch"),
         (("--init", "scratch", "--resume"), shards, 1, "nothing to resume"),
+        (("--init", "scratch", "--train-split", "tset"), shards, 2, "no split 'tset'"),
+        (("--init", "scratch", "--preset", "tiny", "--init", str(shards)), shards, 2, "--preset"),
     ]
     for args, data, code, text in cases:
         result = _finetune(data, tmp_path / "run", *args)

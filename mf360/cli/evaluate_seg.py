@@ -105,7 +105,11 @@ def command(
         )
     stats = NormStats.from_dict(extra["stats"])
     classes = ClassTable.from_dict(extra["classes"])
-    data = LabelledSplit(shards_dir, split, allow_incomplete=allow_incomplete)
+    from mf360.cli.train import split_frames, warn_if_incomplete
+
+    manifest = warn_if_incomplete(shards_dir, allow_incomplete)
+    split_frames(shards_dir, manifest, split, "--split")
+    data = LabelledSplit(shards_dir, split, manifest, allow_incomplete)
     if not len(data):
         raise click.ClickException(f"{shards_dir}: split {split!r} has no frames")
     shard_classes = class_table(data.manifest, [r.scan_file for r in data.rows])

@@ -215,7 +215,11 @@ def command(
         raise click.UsageError(str(err)) from None
     say = click.echo if ctx.is_main and not quiet else (lambda *a, **k: None)
 
-    data = LabelledSplit(shards_dir, train_split, allow_incomplete=allow_incomplete)
+    from mf360.cli.train import split_frames, warn_if_incomplete
+
+    manifest = warn_if_incomplete(shards_dir, allow_incomplete)
+    split_frames(shards_dir, manifest, train_split, "--train-split")
+    data = LabelledSplit(shards_dir, train_split, manifest, allow_incomplete)
     classes = class_table(data.manifest, [r.scan_file for r in data.rows])
     k = classes.num_classes
     if init == SCRATCH:
