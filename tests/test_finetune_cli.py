@@ -135,6 +135,34 @@ def _pixel_of_points(points: np.ndarray, h: int, w: int) -> np.ndarray:
     return np.where((row >= 0) & (row < h), row * w + col, -1)
 
 
+def _check_point_scores(
+    report: dict[str, Any],
+    root: Path,
+    rows: list[dict[str, Any]],
+    preds: list[np.ndarray],
+    names: tuple[str, ...],
+) -> None:
+    """Point IoU of the report against every point of every scan taking its pixel's prediction."""
+    lookup = load_class_map().lookup
+    truth, pred, dropped = [], [], 0
+    for r, frame_pred in zip(rows, preds, strict=True):
+        scan = root / r["scan_file"]
+        points = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)
+        raw = np.fromfile(scan.parent.parent / "labels" / (scan.stem + ".label"), dtype="<u4")
+        pix = _pixel_of_points(points, *frame_pred.shape)
+        labels = lookup[raw & 0xFFFF]
+        truth.append(labels)
+        pred.append(np.where(pix >= 0, frame_pred.reshape(-1)[np.maximum(pix, 0)], 0))
+        dropped += int(np.sum((pix < 0) & (labels != 0)))
+    want = _iou_brute_force(np.concatenate(truth), np.concatenate(pred), len(names))
+    got = [report["point"]["iou"][n] for n in names[1:]]
+    assert [g is None for g in got] == [w is None for w in want]
+    np.testing.assert_allclose(
+        [g for g in got if g is not None], [w for w in want if w is not None]
+    )
+    assert report["meta"]["dropped_labelled_points"] == dropped > 0
+
+
 # -- the whole path ---------------------------------------------------------------------------
 
 
@@ -173,28 +201,7 @@ def test_finetune_then_evaluate_seg_scores_pixels_and_points(
     present = [w for w in want if w is not None]
     assert report["pixel"]["miou"] == pytest.approx(np.mean(present), rel=1e-12)
 
-    # Point level: every point of every scan takes its pixel's prediction (formula above).
-    point_truth, point_pred = [], []
-    lookup = load_class_map().lookup
-    for r, pred in zip(rows, preds, strict=True):
-        points = np.fromfile(root / r["scan_file"], dtype=np.float32).reshape(-1, 4)
-        label_file = (root / r["scan_file"]).parent.parent / "labels"
-        raw = np.fromfile(label_file / (Path(r["scan_file"]).stem + ".label"), dtype="<u4")
-        pix = _pixel_of_points(points, *truth.shape[1:])
-        point_truth.append(lookup[raw & 0xFFFF])
-        point_pred.append(np.where(pix >= 0, pred.reshape(-1)[np.maximum(pix, 0)], 0))
-    want_points = _iou_brute_force(
-        np.concatenate(point_truth), np.concatenate(point_pred), len(names)
-    )
-    got_points = [report["point"]["iou"][n] for n in names[1:]]
-    assert [g is None for g in got_points] == [w is None for w in want_points]
-    np.testing.assert_allclose(
-        [g for g in got_points if g is not None], [w for w in want_points if w is not None]
-    )
-    dropped = sum(int(np.sum((_pixel_of_points(
-        np.fromfile(root / r["scan_file"], dtype=np.float32).reshape(-1, 4), *truth.shape[1:]) < 0)
-        & (t != 0))) for r, t in zip(rows, point_truth, strict=True))  # fmt: skip
-    assert report["meta"]["dropped_labelled_points"] == dropped > 0
+    _check_point_scores(report, root, rows, preds, names)
     table = list(csv.DictReader((out / "seg_eval.csv").open()))
     assert table[-1]["class"] == "mIoU"
     assert float(table[-1]["point_iou"]) == pytest.approx(report["point"]["miou"], abs=1e-6)
@@ -428,3 +435,36 @@ def test_two_process_ddp_sees_disjoint_frames_and_ends_with_identical_weights(
     w1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     assert _equal(w0, w1)
     assert load_finetune_checkpoint(tmp_path / "run")["step"] == 4
+
+
+def test_evaluate_seg_on_the_real_semantickitti_frame(
+    semantickitti_dir: Path, tmp_path: Path
+) -> None:
+    """The real frame converted to shards: the index check holds and every point is scored."""
+    root = tmp_path / "root"
+    for kind, suffix in (("velodyne", "bin"), ("labels", "label")):
+        (root / "sequences/00" / kind).mkdir(parents=True)
+        (root / "sequences/00" / kind / f"000000.{suffix}").symlink_to(
+            semantickitti_dir / f"000000.{suffix}"
+        )
+    shards = tmp_path / "shards"
+    convert(root, shards, {"train": 1}, width=1024, rows_per_shard=1, row_group_size=1)
+    run, out = tmp_path / "run", tmp_path / "eval"
+    result = CliRunner().invoke(
+        main,
+        ["finetune", str(shards), "--out", str(run), "--init", "scratch", "--batch-size", "1",
+         "--max-steps", "3", "--lr", "3e-3", "--device", "cpu", "--quiet"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    result = _invoke(
+        "evaluate-seg", str(run), str(shards), "--out", str(out), "--split", "train",
+        "--root", str(root), "--panels", "1", "--device", "cpu",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "seg_eval.json").read_text())
+    rows = _read_split(shards, "train")
+    _check_point_scores(report, root, rows, _predict(run, rows), load_class_map().names)
+    assert report["point"]["labelled"] == int(
+        np.count_nonzero(load_class_map().lookup[
+            np.fromfile(semantickitti_dir / "000000.label", dtype="<u4") & 0xFFFF])
+    )  # fmt: skip

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import torch
 from torch import Tensor
 
@@ -191,15 +192,25 @@ class LabelledSplit:
         return len(self.rows)
 
     def read_column(self, name: str, rows: Sequence[int]) -> np.ndarray:
-        """(len(rows), H, W) values of one tensor column, not cached (e.g. labels for statistics)."""
+        """(len(rows), H, W) values of one tensor column, not cached (e.g. labels for statistics).
+
+        Reads only that column's pages: the footer is checked, the row-group digests (which
+        cover every column) are not, so counting labels does not read the whole dataset. Frames
+        trained or scored on are read through `load`, which checks them.
+        """
         out = np.empty((len(rows), *self.specs[name].shape), dtype=self.specs[name].dtype)
+        by_shard: dict[int, list[tuple[list[int], int, list[int]]]] = {}
         for positions, shard, group, in_group in self._groups(rows):
+            by_shard.setdefault(shard, []).append((positions, group, in_group))
+        for shard, groups in by_shard.items():
             with self._open(shard) as opened:
-                try:
-                    table = opened.read_row_group(group, columns=[name])
-                except IntegrityError as err:
-                    raise LabelledDataError(str(err)) from None
-            out[positions] = column_to_numpy(table.column(name), self.specs[name])[in_group]
+                for positions, group, in_group in groups:
+                    try:
+                        table = opened.file.read_row_group(group, columns=[name])
+                    except (OSError, pa.ArrowException) as err:
+                        raise LabelledDataError(f"{self.paths[shard]}: {err}") from None
+                    column = column_to_numpy(table.column(name), self.specs[name])
+                    out[positions] = column[in_group]
         return out
 
     def _groups(self, rows: Sequence[int]) -> list[tuple[list[int], int, int, list[int]]]:

@@ -58,3 +58,28 @@ def write_seg_eval(
     write_text_atomic(json_path, json.dumps(report, indent=2) + "\n")
     write_text_atomic(csv_path, seg_table(names, pixel, point))
     return json_path, csv_path
+
+
+def comparison_table(results: Mapping[str, Mapping[int, float]], column: str = "mIoU") -> str:
+    """Markdown table of one score per (init, seed): mean ± std (sample std) and every seed.
+
+    Args:
+        results: {init name: {seed: score}}; NaN scores are shown as n/a and left out of the mean.
+        column: the score's name for the header.
+    """
+    seeds = sorted({s for per_seed in results.values() for s in per_seed})
+    head = f"| init | {column} mean ± std | " + " | ".join(f"seed {s}" for s in seeds) + " |"
+    lines = [head, "|" + "---|" * (2 + len(seeds))]
+    for name, per_seed in results.items():
+        values = np.array([v for v in per_seed.values() if not np.isnan(v)], dtype=np.float64)
+        if values.size:
+            std = values.std(ddof=1) if values.size > 1 else float("nan")
+            mean = f"{values.mean():.3f}" + ("" if np.isnan(std) else f" ± {std:.3f}")
+        else:
+            mean = "n/a"
+        cells = [
+            "n/a" if s not in per_seed or np.isnan(per_seed[s]) else f"{per_seed[s]:.3f}"
+            for s in seeds
+        ]
+        lines.append(f"| {name} | {mean} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
