@@ -522,3 +522,14 @@ def test_segmentation_figure_shows_prediction_truth_and_errors() -> None:
     assert np.abs(cell(a, 0, 0) - high).max() <= 1 and np.abs(cell(a, 0, 1) - low).max() <= 1
     assert np.abs(cell(b, 0, 1) - high).max() <= 1 and np.abs(cell(b, 0, 0) - low).max() <= 1
     assert np.abs(cell(b, 3, 2) - high).max() <= 1
+
+
+def test_comparison_table_mean_std_and_seeds() -> None:
+    from mf360.finetune.report import comparison_table
+
+    table = comparison_table({"scratch": {0: 0.5, 1: 0.7, 2: float("nan")}, "fusion": {0: 0.6}})
+    lines = table.splitlines()
+    assert lines[0] == "| init | mIoU mean ± std | seed 0 | seed 1 | seed 2 |"
+    std = math.sqrt(((0.5 - 0.6) ** 2 + (0.7 - 0.6) ** 2) / 1)  # sample std of 0.5, 0.7
+    assert lines[2] == f"| scratch | 0.600 ± {std:.3f} | 0.500 | 0.700 | n/a |"
+    assert lines[3] == "| fusion | 0.600 | 0.600 | n/a | n/a |"

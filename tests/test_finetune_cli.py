@@ -468,3 +468,40 @@ def test_evaluate_seg_on_the_real_semantickitti_frame(
         np.count_nonzero(load_class_map().lookup[
             np.fromfile(semantickitti_dir / "000000.label", dtype="<u4") & 0xFFFF])
     )  # fmt: skip
+
+
+def test_compare_inits_runs_every_init_and_seed_on_one_budget(
+    dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
+) -> None:
+    from mf360.cli.finetune import ComparisonPlan, compare_inits, comparison_report
+
+    root, shards = dataset
+    plan = ComparisonPlan(label_fraction=0.5, seeds=(0, 1), max_steps=2, batch_size=2,
+                          eval_split="val", extra=("--device", "cpu"))  # fmt: skip
+    calls: list[list[str]] = []
+
+    def run(title: str, args: list[str]) -> None:
+        calls.append(args)
+        main.main(args=args, prog_name="mf360", standalone_mode=False)
+
+    inits = {"scratch": "scratch", "lidar-only MAE": str(pretrained)}
+    results = compare_inits(shards, inits, tmp_path, plan, run, root=root)
+    assert len(calls) == 8  # 2 inits x 2 seeds x (finetune + evaluate-seg)
+    subsets = {
+        (tmp_path / f"{n}-seed{s}" / "train_frames.txt").read_text() for n in inits for s in (0, 1)
+    }
+    assert len(subsets) == 1  # one label subset for every run
+    for name in inits:
+        for seed in (0, 1):
+            state = load_finetune_checkpoint(tmp_path / f"{name}-seed{seed}")
+            assert state["step"] == 2 and state["extra"]["seed"] == seed
+            assert (
+                results[name][seed]["pixel"]["miou"]
+                == json.loads(
+                    (tmp_path / f"{name}-seed{seed}" / "eval_val" / "seg_eval.json").read_text()
+                )["pixel"]["miou"]
+            )
+    report = comparison_report(results, plan)
+    values = [results["scratch"][s]["pixel"]["miou"] for s in (0, 1)]
+    assert f"| scratch | {np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} |" in report
+    assert "point mIoU" in report and "| lidar-only MAE |" in report
