@@ -505,3 +505,24 @@ def test_compare_inits_runs_every_init_and_seed_on_one_budget(
     values = [results["scratch"][s]["pixel"]["miou"] for s in (0, 1)]
     assert f"| scratch | {np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} |" in report
     assert "point mIoU" in report and "| lidar-only MAE |" in report
+
+
+def test_demo_finetune_stage_runs_on_labelled_shards_and_skips_without_labels(
+    dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
+) -> None:
+    from dataclasses import replace
+
+    from fakeshards import make_dataset as unlabelled
+
+    from mf360.cli.demo import QUICK, _finetune_stage
+
+    root, shards = dataset
+    plan = replace(QUICK, finetune=replace(QUICK.finetune, eval_split="val"))  # no test split here
+    table, seconds = _finetune_stage(plan, shards, root, pretrained, pretrained, tmp_path / "ft")
+    for name in ("scratch", "LiDAR-only MAE", "MaskedFusion360"):
+        assert f"| {name} |" in table
+    assert "point mIoU" in table and seconds > 0
+    assert (tmp_path / "ft" / "finetune_table.md").read_text() == table + "\n"
+    plain = tmp_path / "plain"
+    unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
+    assert _finetune_stage(plan, plain, root, pretrained, pretrained, tmp_path / "x") is None

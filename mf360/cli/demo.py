@@ -16,6 +16,11 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.finetune import ComparisonPlan
+
+# 10 % of the labelled train frames, 300 steps of 4 frames, 3 seeds, scored on the test split.
+FINETUNE_FULL = ComparisonPlan(max_steps=300, extra=("--device", "cpu"))
+
 
 @dataclass(frozen=True)
 class DemoPlan:
@@ -32,6 +37,8 @@ class DemoPlan:
         eval_splits: the splits evaluated (the train split is the largest and the least telling;
             leaving it out keeps the evaluation of 8 inputs x 3 seeds within the budget).
         chamfer: also compute the Chamfer distance in the evaluation (open3d, per frame and input).
+        finetune: the segmentation stage (scratch / LiDAR-only / fusion encoder, one budget);
+            it runs when the shards hold a `label` column.
     """
 
     sequences: int
@@ -51,6 +58,7 @@ class DemoPlan:
     mask_seeds: tuple[int, ...] = (0, 1, 2)
     eval_splits: tuple[str, ...] = ("val", "test")
     chamfer: bool = True
+    finetune: ComparisonPlan = FINETUNE_FULL
 
     def synth_args(self, world: Path, workers: int) -> list[str]:
         return ["synth", str(world), "--sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
@@ -92,6 +100,7 @@ QUICK = DemoPlan(
     train_extra=("--fusion-locality", "1.0"),
     eval_splits=("test",),
     chamfer=False,
+    finetune=ComparisonPlan(seeds=(0,), max_steps=3, batch_size=1, extra=("--device", "cpu")),
 )
 
 STAGES = 6
@@ -161,6 +170,9 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
     _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
     times["visualize"] = time.perf_counter() - start
+    finetune_table = _finetune_stage(plan, shards, world, run, lidar_run, out_dir / "finetune")
+    if finetune_table is not None:
+        times["finetune"] = finetune_table[1]
 
     click.secho("\n== done", bold=True)
     click.echo("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
@@ -170,6 +182,46 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     eval_json = run / "eval.json"
     if eval_json.exists():
         click.echo("\n" + result_table(json.loads(eval_json.read_text())))
+    if finetune_table is not None:
+        click.echo("\nsegmentation after fine-tuning:\n" + finetune_table[0])
+
+
+def _finetune_stage(
+    plan: DemoPlan, shards: Path, world: Path, run: Path, lidar_run: Path, out: Path
+) -> tuple[str, float] | None:
+    """Fine-tune from scratch, the LiDAR-only MAE and MaskedFusion360 on the labelled train frames.
+
+    Returns the mIoU table and the stage's seconds, or None (with a note) when the shards hold
+    no `label` column.
+    """
+    from mf360._io import write_text_atomic
+    from mf360.cli.finetune import compare_inits, comparison_report
+
+    tensors = json.loads((shards / "manifest.json").read_text()).get("tensors", {})
+    if "label" not in tensors:
+        click.secho(
+            "\n== fine-tuning skipped: the shards hold no `label` column (the synthetic world "
+            "and `mf360 convert` must write labels for it)",
+            bold=True,
+        )
+        return None
+    start = time.perf_counter()
+    inits = {
+        "scratch": "scratch",
+        "LiDAR-only MAE": str(lidar_run),
+        "MaskedFusion360": str(run),
+    }
+    results = compare_inits(
+        shards,
+        inits,
+        out,
+        plan.finetune,
+        _run,
+        root=world if "index" in tensors else None,
+    )
+    table = comparison_report(results, plan.finetune)
+    write_text_atomic(out / "finetune_table.md", table + "\n")
+    return table, time.perf_counter() - start
 
 
 def result_table(report: dict) -> str:

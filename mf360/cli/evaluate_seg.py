@@ -83,7 +83,7 @@ def command(
     from mf360.finetune.evaluate import evaluate_shards
     from mf360.finetune.loop import load_segmentation_net
     from mf360.finetune.report import write_seg_eval
-    from mf360.labels.classes import ClassTable, class_table
+    from mf360.labels.classes import ClassTable, class_table, is_semantickitti_scan
     from mf360.labels.points import read_scan_and_labels
     from mf360.shards.manifest import manifest_projection
     from mf360.shards.normalize import NormStats
@@ -132,6 +132,8 @@ def command(
         note = "no --root given (the source root the shards were converted from)"
     elif projection is None:
         note = "the shards were projected with ring rows, which point_pixels cannot redo"
+    elif not all(is_semantickitti_scan(r.scan_file) for r in data.rows):
+        note = "point-level scores read SemanticKITTI label files only so far"
 
     def point_source(row: int) -> tuple[np.ndarray, np.ndarray, str]:
         info = data.rows[row]
