@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from mf360.cameras.registry import DEFAULT_CAMERAS
+from mf360.channels import DEFAULT_STORED
+from mf360.shards.record import check_stored_channels
 
 # Options that change no byte of the output, so a resumed job may use other values.
 _RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fraction")
@@ -100,6 +102,7 @@ class ConvertConfig:
     rows: str = "elevation"
     camera_mode: str = "crop"
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    channels: tuple[str, ...] = DEFAULT_STORED  # registry channels stored (mf360/channels.py)
     camera_scale: int = 1
     assumed_depth_m: float = 10.0
     ego_mask_dir: Path | None = None
@@ -138,6 +141,10 @@ class ConvertConfig:
 
     def __post_init__(self) -> None:
         check_split_options(self.split, self.split_lists())
+        try:
+            object.__setattr__(self, "channels", check_stored_channels(self.channels))
+        except ValueError as err:
+            raise ConvertOptionError(str(err)) from None
 
 
 @dataclass(frozen=True)

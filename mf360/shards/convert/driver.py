@@ -21,9 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mf360 import __version__
+from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
 from mf360.kitti360.calibration import Calibration, CalibrationError, load_calibration
 from mf360.kitti360.layout import FrameRef, Kitti360Root, open_root
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
@@ -35,13 +34,13 @@ from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
+    frame_sums,
     read_manifest,
     skip_summary,
     stats_from_sums,
     write_manifest,
 )
 from mf360.shards.record import (
-    LIDAR_CHANNELS,
     SCHEMA_VERSION,
     FrameRecord,
     TensorSpec,
@@ -58,13 +57,11 @@ class ConvertResult:
     skipped: list[Skip]
 
 
-def _frame_sums(record: FrameRecord) -> tuple[ChannelSums, ChannelSums]:
-    lidar = ChannelSums.zeros(len(LIDAR_CHANNELS))
-    valid = record.range_m > 0
-    lidar.add(np.stack([getattr(record, c) for c in LIDAR_CHANNELS]), valid)
-    camera = ChannelSums.zeros(3)
-    camera.add(np.moveaxis(record.camera, -1, 0), record.camera_valid.astype(bool))
-    return lidar, camera
+def _frame_sums(
+    record: FrameRecord, channels: tuple[str, ...] = DEFAULT_STORED
+) -> tuple[ChannelSums, ChannelSums | None]:
+    """One record's statistics sums (`mf360.shards.manifest.frame_sums`)."""
+    return frame_sums(record.tensors, channels)
 
 
 def _reusable(
@@ -175,7 +172,7 @@ def run_conversion(
         _remove_unplanned(config.out_dir, plan)
     probe = _build_converter(config, calib)
     cam_h, cam_w = probe.camera_shape()
-    specs = tensor_specs(config.height, config.width, cam_h, cam_w)
+    specs = tensor_specs(config.height, config.width, cam_h, cam_w, config.channels)
     cameras = probe.coverage()
     entries: dict[str, dict[str, Any]] = {
         s.file: keep[s.file] for s in plan.shards if s.file in keep
@@ -298,8 +295,10 @@ def _write_shard(
     A shard whose frames were all skipped writes no file (an entry with 0 rows).
     """
     out_dir = config.out_dir
-    writer = ShardWriter(out_dir / shard.file, specs, config.row_group_size, metadata)
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    writer = ShardWriter(
+        out_dir / shard.file, specs, config.row_group_size, metadata, cameras=config.cameras
+    )
+    lidar, camera = ChannelSums.zeros(len(continuous(config.channels))), ChannelSums.zeros(3)
     skipped: list[Skip] = []
     try:
         for _ in shard.frames:
@@ -308,7 +307,7 @@ def _write_shard(
                 skipped.append(result)
             else:
                 writer.add(result)
-                frame_lidar, frame_camera = _frame_sums(result)
+                frame_lidar, frame_camera = _frame_sums(result, config.channels)
                 lidar, camera = lidar.merge(frame_lidar), camera.merge(frame_camera)
             if on_frame:
                 on_frame()
@@ -338,7 +337,7 @@ def _build_manifest(
     cameras: dict[str, Any],
 ) -> dict[str, Any]:
     splits: dict[str, Any] = {}
-    lidar, camera = ChannelSums.zeros(len(LIDAR_CHANNELS)), ChannelSums.zeros(3)
+    lidar, camera = ChannelSums.zeros(len(continuous(config.channels))), ChannelSums.zeros(3)
     skipped = [s.to_json() for s in plan.skipped]
     for split in SPLITS:
         shards = [entries[s.file] for s in plan.shards if s.split == split and s.file in entries]
@@ -358,8 +357,9 @@ def _build_manifest(
         "tensors": {
             name: {"shape": list(spec.shape), "dtype": spec.dtype} for name, spec in specs.items()
         },
+        "channels": [CHANNELS[name].describe() for name in ordered(config.channels)],
         "splits": splits,
-        "stats": stats_from_sums(lidar, camera),
+        "stats": stats_from_sums(lidar, camera, continuous(config.channels)),
         "cameras": cameras,
         "skipped": skipped,
         "planned": {

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mf360.cameras.registry import camera_spec
+from mf360.channels import gather_channels
 from mf360.kitti360.calibration import Calibration
 from mf360.kitti360.layout import FrameRef
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
@@ -115,6 +116,10 @@ class FrameConverter:
                 raise FrameError(
                     f"{ref.scan_path}: no point of the scan falls inside the panorama's field of view"
                 )
+            try:
+                tensors = gather_channels(pano, {"points": points}, self.config.channels)
+            except ValueError as err:
+                raise FrameError(f"{ref.scan_path}: {err}") from None
             images = [self._read_image(ref.images[cam.name], cam.name) for cam in self.cameras]
             if self.at_points:
                 winners = points[np.maximum(pano.index, 0), :3]
@@ -132,14 +137,10 @@ class FrameConverter:
             frame=ref.frame,
             timestamp_ns=ref.timestamp_ns,
             split=split,
-            range_m=pano.range_m,
-            intensity=pano.intensity,
-            height_m=pano.height_m,
+            tensors={**tensors, "camera": camera, "camera_valid": camera_valid.astype(np.uint8)},
             num_valid=int(pano.valid.sum()),
             num_points=int(pano.num_points),
             num_dropped=int(pano.num_dropped),
-            camera=camera,
-            camera_valid=camera_valid.astype(np.uint8),
             scan_file=ref.scan_path.relative_to(root).as_posix(),
             image_02_file=files.get("image_02", ""),
             image_03_file=files.get("image_03", ""),
