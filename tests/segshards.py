@@ -5,35 +5,25 @@
 sidewalk beyond), a wavy wall of buildings with vegetation on top, a few cars, and a few points
 above the vertical FOV (dropped by the projection) and unlabelled points. Several points fall
 into most pixels, so occluded points exist. `make_dataset` converts them the way `mf360 convert
---store-index` does (projection, winning-point gather of the learning-mapped labels) and writes
-the Parquet shards (the ShardWriter's schema plus `label` uint8 and `index` int32 tensor
-columns, with the tensor-column field metadata) and a manifest with digests, statistics and
-the class table. Until the converter writes these columns itself, this is how the tests get them.
+--store-index` would: the projection, the registry's winning-point gather of the learning-mapped
+labels (`mf360.channels.gather_channels`), the real ShardWriter with `label` uint8 and `index`
+int32 channels, and a manifest with digests, statistics and the class table. Until `mf360
+convert` reads labels itself, this is how the tests get labelled shards.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
-from mf360.labels import gather_labels
+from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, gather_channels
 from mf360.projection import SphericalProjection
 from mf360.semantickitti import load_class_map
-from mf360.shards.integrity import describe_shard
-from mf360.shards.manifest import ChannelSums, stats_from_sums, write_manifest
-from mf360.shards.record import (
-    SCHEMA_VERSION,
-    FrameRecord,
-    TensorSpec,
-    schema,
-    tensor_specs,
-    to_table,
-)
+from mf360.shards.manifest import ChannelSums, frame_sums, stats_from_sums, write_manifest
+from mf360.shards.record import SCHEMA_VERSION, FrameRecord, tensor_specs
+from mf360.shards.writer import ShardWriter
 
 FOV_UP_DEG, FOV_DOWN_DEG = 3.0, -25.0
 SENSOR_HEIGHT_M = 1.73
@@ -105,19 +95,24 @@ def convert(
     *,
     height: int = 64,
     width: int = 128,
-    camera_size: tuple[int, int] = (16, 64),
+    camera_size: tuple[int, int] | None = (16, 64),
     rows_per_shard: int = 8,
     row_group_size: int = 4,
     store_index: bool = True,
 ) -> dict[str, Any]:
-    """Shards of the frames `make_root` wrote (the first `splits[s]` of each split); the manifest."""
+    """Shards of the frames `make_root` wrote (the first `splits[s]` of each split); the manifest.
+
+    The channels are gathered by the registry's rules (`mf360.channels.gather_channels`, `label`
+    from the learning-mapped point labels) and written by the real `ShardWriter`. With a
+    `camera_size` the shards also hold a blank camera (so `mf360 train` can pre-train on them);
+    None gives LiDAR-only shards as `--cameras none` does.
+    """
     root, out_dir = Path(root), Path(out_dir)
     projection = SphericalProjection(height, width, FOV_UP_DEG, FOV_DOWN_DEG)
     class_map = load_class_map()
-    specs = tensor_specs(height, width, *camera_size)
-    extra = {"label": TensorSpec((height, width), "uint8")}
-    if store_index:
-        extra["index"] = TensorSpec((height, width), "int32")
+    channels = (*DEFAULT_STORED, "label", *(("index",) if store_index else ()))
+    specs = tensor_specs(height, width, *(camera_size or (None, None)), channels=channels)
+    cameras = ("image_02",) if camera_size else ()
     options = {
         "height": height,
         "width": width,
@@ -127,83 +122,58 @@ def convert(
         "camera_mode": "crop",
         "rows_per_shard": rows_per_shard,
         "row_group_size": row_group_size,
-        "store_index": store_index,
+        "channels": list(channels),
     }
-    base_schema = schema(specs, {"options": options})
-    fields = [
-        pa.field(n, pa.binary(s.nbytes), nullable=False,
-                 metadata={"shape": json.dumps(list(s.shape)), "dtype": s.dtype, "doc": n})
-        for n, s in extra.items()
-    ]  # fmt: skip
-    full_schema = pa.schema(list(base_schema) + fields, metadata=base_schema.metadata)
-    lidar_sums, camera_sums = ChannelSums.zeros(3), ChannelSums.zeros(3)
-    hc, wc = camera_size
+    lidar_sums, camera_sums = ChannelSums.zeros(len(continuous(channels))), None
     entries: dict[str, Any] = {}
     for split, count in splits.items():
         seq = SEQUENCES[split]
         shards = []
         for start in range(0, count, rows_per_shard):
-            records, label_blobs, index_blobs = [], [], []
+            path = out_dir / split / f"shard-{start // rows_per_shard:05d}.parquet"
+            writer = ShardWriter(path, specs, row_group_size, {"options": options}, cameras=cameras)
             for frame in range(start, min(start + rows_per_shard, count)):
                 scan_file = f"sequences/{seq}/velodyne/{frame:06d}.bin"
                 points = np.fromfile(root / scan_file, dtype=np.float32).reshape(-1, 4)
                 raw = np.fromfile(root / f"sequences/{seq}/labels/{frame:06d}.label", dtype="<u4")
                 pano = projection.project(points)
-                gathered = gather_labels(pano, class_map.to_training(raw & 0xFFFF))
-                camera = np.zeros((hc, wc, 3), np.uint8)
-                camera_valid = np.zeros((hc, wc), np.uint8)
+                attrs = {"points": points, "label": class_map.to_training(raw & 0xFFFF)}
+                tensors = gather_channels(pano, attrs, channels)
+                if camera_size:
+                    tensors["camera"] = np.zeros((*camera_size, 3), np.uint8)
+                    tensors["camera_valid"] = np.ones(camera_size, np.uint8)
                 if split == "train":
-                    lidar = np.stack([pano.range_m, pano.intensity, pano.height_m])
-                    lidar_sums.add(lidar, pano.valid)
-                    camera_sums.add(np.moveaxis(camera, -1, 0) + 128, camera_valid == 0)
-                records.append(
+                    frame_lidar, frame_camera = frame_sums(tensors, channels)
+                    lidar_sums = lidar_sums.merge(frame_lidar)
+                    if frame_camera is not None:
+                        camera_sums = (
+                            frame_camera if camera_sums is None else camera_sums.merge(frame_camera)
+                        )
+                writer.add(
                     FrameRecord(
                         sequence=seq,
                         frame=frame,
                         timestamp_ns=frame * 100_000_000,
                         split=split,
-                        range_m=pano.range_m,
-                        intensity=pano.intensity,
-                        height_m=pano.height_m,
                         num_valid=int(pano.valid.sum()),
                         num_points=pano.num_points,
                         num_dropped=pano.num_dropped,
-                        camera=camera,
-                        camera_valid=camera_valid,
                         scan_file=scan_file,
-                        image_02_file="",
-                        image_03_file="",
+                        tensors=tensors,
                     )
                 )
-                label_blobs.append(gathered.label.astype(np.uint8).tobytes())
-                index_blobs.append(gathered.index.astype(np.int32).tobytes())
-            table = to_table(records, specs, base_schema)
-            columns = {"label": label_blobs, "index": index_blobs}
-            for f in fields:
-                table = table.append_column(f, pa.array(columns[f.name], type=f.type))
-            table = table.replace_schema_metadata(full_schema.metadata)
-            path = out_dir / split / f"shard-{start // rows_per_shard:05d}.parquet"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(table, path, row_group_size=row_group_size, compression="zstd")
-            described = describe_shard(path)
-            shards.append(
-                {
-                    "file": path.relative_to(out_dir).as_posix(),
-                    "rows": len(records),
-                    "row_groups": pq.ParquetFile(path).num_row_groups,
-                    **described,
-                }
-            )
+            shards.append(writer.close(out_dir).to_json())
         entries[split] = {"frames": count, "shards": shards}
-    all_specs = {**specs, **extra}
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "mf360_version": "test",
         "source_root": str(root),
         "options": options,
-        "tensors": {n: {"shape": list(s.shape), "dtype": s.dtype} for n, s in all_specs.items()},
+        "tensors": {n: {"shape": list(s.shape), "dtype": s.dtype} for n, s in specs.items()},
+        "channels": [CHANNELS[name].describe() for name in channels],
+        "cameras": {"names": list(cameras)},
         "splits": entries,
-        "stats": stats_from_sums(lidar_sums, camera_sums),
+        "stats": stats_from_sums(lidar_sums, camera_sums, continuous(channels)),
         "classes": {"names": list(class_map.names), "colors_rgb": class_map.colors_rgb.tolist()},
         "skipped": [],
         "complete": True,

@@ -40,8 +40,8 @@ def _one_thread() -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(source root, shards) with label and index columns."""
-    return make_dataset(tmp_path_factory.mktemp("seg"), SPLITS, width=WIDTH)
+    """(source root, LiDAR-only shards as `--cameras none` writes them) with label and index columns."""
+    return make_dataset(tmp_path_factory.mktemp("seg"), SPLITS, width=WIDTH, camera_size=None)
 
 
 @pytest.fixture(scope="module")

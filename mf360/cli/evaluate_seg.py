@@ -119,10 +119,11 @@ def command(
             f"ones {checkpoint} was trained on ({', '.join(classes.names[1:4])}, ...)"
         )
     size = tuple(net.config.encoder.lidar_size)
-    if size != data.shape:
+    if size != data.shape or stats.lidar_channels != data.lidar_channels:
         raise click.ClickException(
-            f"{checkpoint}: trained on {size[0]} x {size[1]} panoramas, {shards_dir} holds "
-            f"{data.shape[0]} x {data.shape[1]}"
+            f"{checkpoint}: trained on {size[0]} x {size[1]} panoramas of "
+            f"{', '.join(stats.lidar_channels)}, {shards_dir} holds {data.shape[0]} x "
+            f"{data.shape[1]} of {', '.join(data.lidar_channels)}"
         )
     projection = manifest_projection(data.manifest)
     note = ""

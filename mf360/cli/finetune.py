@@ -225,7 +225,9 @@ def command(
     classes = class_table(data.manifest, [r.scan_file for r in data.rows])
     k = classes.num_classes
     if init == SCRATCH:
-        config = get_config(preset or "tiny", lidar_size=data.shape)
+        config = get_config(
+            preset or "tiny", lidar_size=data.shape, lidar_channels=len(data.lidar_channels)
+        )
         built = from_scratch(config, k, head=head, seed=seed)
         stats = NormStats.from_manifest(data.manifest)
         stats_from = f"{shards_dir} (scratch: the fine-tuning shards' own statistics)"
@@ -236,10 +238,12 @@ def command(
         stats = NormStats.from_dict(built.stats)
         stats_from = f"{init} (the pre-training run's statistics)"
         size = tuple(built.net.config.encoder.lidar_size)
-        if size != data.shape:
+        if size != data.shape or stats.lidar_channels != data.lidar_channels:
             raise click.ClickException(
-                f"{init}: the encoder was pre-trained on {size[0]} x {size[1]} panoramas, "
-                f"{shards_dir} holds {data.shape[0]} x {data.shape[1]}; convert with the same size"
+                f"{init}: the encoder was pre-trained on {size[0]} x {size[1]} panoramas of "
+                f"{', '.join(stats.lidar_channels)}; {shards_dir} holds {data.shape[0]} x "
+                f"{data.shape[1]} of {', '.join(data.lidar_channels)}: convert with the same "
+                "size and channels"
             )
 
     counts = class_counts(data, range(len(data)), k)

@@ -20,10 +20,11 @@ import pyarrow as pa
 import torch
 from torch import Tensor
 
+from mf360.shards.dataset import RowGroup, open_manifest, scan_row_groups
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
-from mf360.shards.manifest import check_complete, manifest_specs, read_manifest, shard_paths
+from mf360.shards.manifest import Manifest
 from mf360.shards.normalize import NormStats, normalize_lidar
-from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
+from mf360.shards.record import column_to_numpy
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -129,30 +130,37 @@ class LabelledSplit:
         self,
         root: str | Path,
         split: str,
-        manifest: dict[str, Any] | None = None,
+        manifest: Manifest | dict[str, Any] | None = None,
         allow_incomplete: bool = False,
         cache_bytes: int = 4 << 30,
     ) -> None:
         self.root = Path(root)
         try:
-            self.manifest = read_manifest(self.root) if manifest is None else manifest
-            check_complete(self.manifest, self.root, allow_incomplete)
-            self.paths = shard_paths(self.root, self.manifest, split)
+            self.manifest = open_manifest(self.root, manifest, allow_incomplete)
+            self.manifest.split_rows(split)  # an unknown split: ManifestError naming the known ones
         except ValueError as err:
             raise LabelledDataError(str(err)) from None
         self.split = split
-        self.specs = manifest_specs(self.manifest)
-        missing = [c for c in (*LIDAR_CHANNELS, LABEL_COLUMN) if c not in self.specs]
-        if missing:
+        self.specs = self.manifest.specs
+        # The model's input channels the shards hold (the MAE's LIDAR_INPUT by default).
+        self.lidar_channels = self.manifest.lidar_channels
+        if LABEL_COLUMN not in self.specs or not self.lidar_channels:
             raise LabelledDataError(
-                f"{self.root}: the shards hold no {' / '.join(missing)} column; convert a labelled "
-                "source (SemanticKITTI, or a KITTI-360 tree with label files) to fine-tune on it"
+                f"{self.root}: the shards hold no label column; convert a labelled source "
+                "(SemanticKITTI, or a KITTI-360 tree with label files) to fine-tune on it"
             )
         self.has_index = INDEX_COLUMN in self.specs
-        self.shape = tuple(self.specs[LIDAR_CHANNELS[0]].shape)
-        self._entries = self.manifest["splits"][split]["shards"]
+        self.shape = tuple(self.specs[self.lidar_channels[0]].shape)
+        self._names = [*self.lidar_channels, LABEL_COLUMN] + (
+            [INDEX_COLUMN] if self.has_index else []
+        )
+        self._entries = self.manifest.entries(split)
         self._hint = fix_hint(self.root, self.manifest)
-        self.rows = self._scan_keys()
+        try:  # sizes, footers and columns of every shard against the manifest
+            self.paths, groups = scan_row_groups(self.root, self.manifest, split)
+        except ValueError as err:
+            raise LabelledDataError(str(err)) from None
+        self.rows = self._scan_keys(groups)
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_limit = max(int(cache_bytes) // max(self._frame_bytes(), 1), 0)
 
@@ -162,18 +170,14 @@ class LabelledSplit:
         except IntegrityError as err:
             raise LabelledDataError(str(err)) from None
 
-    def _scan_keys(self) -> list[FrameRow]:
+    def _scan_keys(self, groups: Sequence[RowGroup]) -> list[FrameRow]:
         rows: list[FrameRow] = []
-        for shard in range(len(self.paths)):
+        by_shard: dict[int, list[int]] = {}
+        for g in groups:
+            by_shard.setdefault(g.shard, []).append(g.index)
+        for shard, indices in sorted(by_shard.items()):
             with self._open(shard) as opened:
-                for name in (*LIDAR_CHANNELS, LABEL_COLUMN, INDEX_COLUMN):
-                    have = read_specs(opened.file.schema_arrow).get(name)
-                    if have != self.specs.get(name):
-                        raise LabelledDataError(
-                            f"{self.paths[shard]}: column {name} is {have}, the manifest says "
-                            f"{self.specs.get(name)}"
-                        )
-                for group in range(opened.num_row_groups):
+                for group in indices:
                     table = opened.file.read_row_group(group, columns=list(_KEY_COLUMNS))
                     for row, (seq, frame, scan) in enumerate(
                         zip(*(table.column(c).to_pylist() for c in _KEY_COLUMNS), strict=True)
@@ -185,8 +189,7 @@ class LabelledSplit:
         return rows
 
     def _frame_bytes(self) -> int:
-        names = [*LIDAR_CHANNELS, LABEL_COLUMN] + ([INDEX_COLUMN] if self.has_index else [])
-        return sum(self.specs[n].nbytes for n in names)
+        return sum(self.specs[n].nbytes for n in self._names)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -227,11 +230,11 @@ class LabelledSplit:
         """Frames `rows` (indices into `self.rows`) in that order.
 
         Returns:
-            "lidar" (B, 3, H, W) float32 in physical units, "label" (B, H, W) uint8 (the shard's
+            "lidar" (B, C, H, W) float32 in physical units (`lidar_channels`), "label" (B, H, W) uint8 (the shard's
             dtype), and "index" (B, H, W) int32 when the shards hold it.
         """
         todo = [r for r in dict.fromkeys(rows) if r not in self._cache]
-        names = [*LIDAR_CHANNELS, LABEL_COLUMN] + ([INDEX_COLUMN] if self.has_index else [])
+        names = self._names
         loaded: dict[int, dict[str, np.ndarray]] = {}
         for positions, shard, group, in_group in self._groups(todo):
             with self._open(shard) as opened:
@@ -242,7 +245,7 @@ class LabelledSplit:
             columns = {n: column_to_numpy(table.column(n), self.specs[n])[in_group] for n in names}
             for j, pos in enumerate(positions):
                 frame = {
-                    "lidar": np.stack([columns[n][j] for n in LIDAR_CHANNELS]),
+                    "lidar": np.stack([columns[n][j] for n in self.lidar_channels]),
                     LABEL_COLUMN: columns[LABEL_COLUMN][j].copy(),
                 }
                 if self.has_index:
@@ -259,7 +262,7 @@ class LazyBatch(Mapping[str, Tensor]):
     """A batch read from the shards only when one of its tensors is first used.
 
     A resumed run skips the batches of the epoch it already trained on without reading them.
-    Keys: "lidar" (B, 3, H, W) float32 normalised, "valid" (B, H, W) bool, "label" (B, H, W)
+    Keys: "lidar" (B, C, H, W) float32 normalised, "valid" (B, H, W) bool, "label" (B, H, W)
     int64, "rows" (B,) int64 indices into `LabelledSplit.rows`, and "index" (B, H, W) int32 when
     the shards hold it.
     """
