@@ -194,8 +194,7 @@ def command(
 
     from mf360.finetune import FinetuneConfig, FinetuneError, FinetuneHooks, finetune
     from mf360.finetune.classweights import class_weights as weights_from_counts
-    from mf360.finetune.data import LabelledSplit, ShardBatches, class_counts
-    from mf360.finetune.fraction import select_label_fraction
+    from mf360.finetune.data import LabelledSplit, ShardBatches, choose_frames
     from mf360.finetune.init import from_checkpoint, from_scratch
     from mf360.finetune.loop import load_finetune_checkpoint
     from mf360.finetune.optim import trainable_parameters
@@ -246,22 +245,17 @@ def command(
                 "size and channels"
             )
 
-    counts = class_counts(data, range(len(data)), k)
-    labelled = [i for i in range(len(data)) if counts[i, 1:].sum() > 0]
-    if not labelled:
-        raise click.ClickException(f"{shards_dir}: split {train_split!r} has no labelled pixel")
     label_seed = seed if label_seed is None else label_seed
-    chosen_keys = select_label_fraction(
-        [data.rows[i].key for i in labelled], label_fraction, label_seed
-    )
-    chosen_set = set(chosen_keys)
-    chosen = [i for i in labelled if data.rows[i].key in chosen_set]
+    subset = choose_frames(data, k, label_fraction, label_seed)
+    if not subset.labelled:
+        raise click.ClickException(f"{shards_dir}: split {train_split!r} has no labelled pixel")
+    chosen, chosen_keys, labelled = subset.rows, subset.keys, subset.labelled
     if isinstance(class_weights, tuple):
         if len(class_weights) != k:
             raise click.UsageError(f"--class-weights: {len(class_weights)} weights for {k} classes")
         weights: tuple[float, ...] | None = class_weights
     else:
-        weights = weights_from_counts(counts[chosen].sum(axis=0), class_weights)
+        weights = weights_from_counts(subset.pixel_counts, class_weights)
 
     batches = ShardBatches(
         data, chosen, batch_size, stats, seed=seed, rank=ctx.rank, world_size=ctx.world_size

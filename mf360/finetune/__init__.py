@@ -1,8 +1,19 @@
 """Segmentation fine-tuning of a MaskedFusion360 LiDAR encoder: network, loss, loop, scores."""
 
-from mf360.finetune.data import EpochBatches
+from mf360.finetune.data import (
+    EpochBatches,
+    LabelledDataError,
+    LabelledSplit,
+    ShardBatches,
+    choose_frames,
+)
 from mf360.finetune.encoder import LidarEncoder, encoder_state
-from mf360.finetune.evaluate import PointScorer, evaluate_pixels, predict_batches
+from mf360.finetune.evaluate import (
+    PointScorer,
+    evaluate_pixels,
+    evaluate_shards,
+    predict_batches,
+)
 from mf360.finetune.fraction import select_label_fraction
 from mf360.finetune.head import (
     SegmentationNet,
@@ -32,14 +43,19 @@ __all__ = [
     "FinetuneHooks",
     "FinetuneResult",
     "InitResult",
+    "LabelledDataError",
+    "LabelledSplit",
     "LidarEncoder",
     "PointScorer",
     "SegNetConfig",
     "SegScores",
     "SegmentationNet",
+    "ShardBatches",
+    "choose_frames",
     "confusion_matrix",
     "encoder_state",
     "evaluate_pixels",
+    "evaluate_shards",
     "finetune",
     "from_checkpoint",
     "from_scratch",

@@ -391,3 +391,32 @@ def class_counts(data: LabelledSplit, rows: Sequence[int], num_classes: int) -> 
                 )
             out[s + j] = counts
     return out
+
+
+@dataclass(frozen=True)
+class FrameSubset:
+    """The labelled training frames a run uses.
+
+    Attributes:
+        labelled: rows (indices into `LabelledSplit.rows`) with at least one labelled pixel.
+        rows: the chosen ones (`select_label_fraction` of `labelled`), in split order.
+        keys: their frame keys, in the same order.
+        pixel_counts: (K,) labelled pixels of each class over the chosen frames.
+    """
+
+    labelled: list[int]
+    rows: list[int]
+    keys: list[str]
+    pixel_counts: np.ndarray
+
+
+def choose_frames(data: LabelledSplit, num_classes: int, fraction: float, seed: int) -> FrameSubset:
+    """The seeded `fraction` of the frames of `data` that hold labelled pixels (see `fraction`)."""
+    from mf360.finetune.fraction import select_label_fraction
+
+    counts = class_counts(data, range(len(data)), num_classes)
+    labelled = [i for i in range(len(data)) if counts[i, 1:].sum() > 0]
+    keys = select_label_fraction([data.rows[i].key for i in labelled], fraction, seed)
+    chosen = set(keys)
+    rows = [i for i in labelled if data.rows[i].key in chosen]
+    return FrameSubset(labelled, rows, [data.rows[i].key for i in rows], counts[rows].sum(axis=0))
