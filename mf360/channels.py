@@ -104,6 +104,12 @@ class Channel:
         """One line for pictures: "range: 3-D range of the nearest point in metres; ..."."""
         return f"{self.quantity}: {self.doc}"
 
+    @property
+    def masked_mae_metric(self) -> str:
+        """Name of its evaluation metric, the MAE over masked valid pixels: "range_mae_masked_m"."""
+        unit = f"_{self.unit}" if self.unit not in ("", "1") else ""
+        return f"{self.quantity}_mae_masked{unit}"
+
     def gather_from(self, pano: Panorama, point_attrs: Mapping[str, np.ndarray]) -> np.ndarray:
         """The (H, W) channel of one projected scan, checked against the declaration.
 

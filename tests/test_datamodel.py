@@ -101,6 +101,12 @@ def test_registry_declares_every_channel_once() -> None:
     assert not any(CHANNELS[n].model_input for n in ("label", "index"))
     assert CHANNELS["range_m"].axis_label == "range [m]"
     assert CHANNELS["intensity"].axis_label == "intensity"
+    from mf360.train.eval_scores import METRICS
+
+    # The evaluation's per-channel metrics are named from the registry, as before it.
+    maes = [CHANNELS[n].masked_mae_metric for n in LIDAR_INPUT]
+    assert maes == ["range_mae_masked_m", "intensity_mae_masked", "height_mae_masked_m"]
+    assert METRICS[1:4] == tuple(maes)
     with pytest.raises(ChannelError, match="unknown channel 'rgb'; known: range_m"):
         channel("rgb")
     with pytest.raises(ChannelError, match="reserved"):
@@ -279,6 +285,13 @@ def test_version_1_shards_and_manifests_ask_to_reconvert(
         FrameView(tmp_path / "v1shard", "train")
     with pytest.raises(DataError, match=wanted):
         ShardDataset(tmp_path / "v1shard", "train", 2)
+
+    result = CliRunner().invoke(
+        main, ["train", str(tmp_path / "v1shard"), "--out", str(tmp_path / "r")]
+    )
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(errors) == 1 and re.search(wanted, errors[0]), result.output
 
     old = tmp_path / "v1manifest"
     shutil.copytree(index_conversion, old)
@@ -520,3 +533,32 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
             - np.frombuffer(toy["camera"], np.uint8).astype(int)
         )[both]
         assert diff.max() <= 1 and np.mean(diff == 0) > 0.99  # bilinear of mirrored weights
+
+
+def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
+    import torch
+    from click.testing import CliRunner
+    from fakeshards import make_dataset
+
+    from mf360.cli import main
+    from mf360.train.checkpoint import state_digest
+    from mf360.train.config import TrainConfig
+    from mf360.train.loop import train
+
+    data = tmp_path / "data"
+    make_dataset(data, {"train": 4, "val": 2, "test": 2}, height=16, width=64, camera_size=(16, 64))
+    run = tmp_path / "run"
+    config = TrainConfig(shards_dir=str(data), out_dir=str(run), batch_size=2, epochs=1,
+                         max_steps=1, device="cpu", num_workers=0, val_split=None)  # fmt: skip
+    train(config)
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["schema_version"] = 1
+    state["content_digest"] = state_digest(state)  # an intact checkpoint of the old schema
+    torch.save(state, tmp_path / "old.pt")
+    result = CliRunner().invoke(main, ["evaluate", str(tmp_path / "old.pt"), str(data)])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(errors) == 1 and re.search(
+        rf"old\.pt: re-convert with this version \(mf360 {__version__} reads schema 2, old\.pt has 1\)",
+        errors[0],
+    ), result.output

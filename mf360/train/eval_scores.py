@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mf360.channels import CHANNELS, LIDAR_INPUT
 from mf360.shards.normalize import NormStats, denormalize_lidar, normalize_lidar
 from mf360.train.baselines import BASELINES
 from mf360.train.eval_inputs import CAMERA_INPUTS, INPUTS, camera_input
@@ -33,11 +34,13 @@ from mf360.train.metrics import (
     ms_ssim_authors,
 )
 
+# Per-channel errors of the default model inputs, named from the registry (mf360/channels.py):
+# sums "abs_range", ... and metrics "range_mae_masked_m", "intensity_mae_masked", ...
+_ABS_FIELDS = {name: f"abs_{CHANNELS[name].quantity}" for name in LIDAR_INPUT}
+MAE_METRICS = {name: CHANNELS[name].masked_mae_metric for name in LIDAR_INPUT}
 METRICS = (
     "ms_ssim_masked",
-    "range_mae_masked_m",
-    "intensity_mae_masked",
-    "height_mae_masked_m",
+    *MAE_METRICS.values(),
     "chamfer_masked_m",
     "mse_masked",
     "ms_ssim_full_image",
@@ -55,9 +58,7 @@ _FIELDS = (
     "ssim_authors_frames",
     "sq_err",
     "sq_count",
-    "abs_range",
-    "abs_intensity",
-    "abs_height",
+    *_ABS_FIELDS.values(),
     "pixels",
     "chamfer",
     "chamfer_frames",
@@ -128,9 +129,7 @@ class EvalSums:
             out[p] = {
                 "frames": self.frames,
                 "ms_ssim_masked": ratio(s["ssim_masked"], s["ssim_masked_frames"]),
-                "range_mae_masked_m": ratio(s["abs_range"], s["pixels"]),
-                "intensity_mae_masked": ratio(s["abs_intensity"], s["pixels"]),
-                "height_mae_masked_m": ratio(s["abs_height"], s["pixels"]),
+                **{MAE_METRICS[n]: ratio(s[_ABS_FIELDS[n]], s["pixels"]) for n in LIDAR_INPUT},
                 "chamfer_masked_m": ratio(s["chamfer"], s["chamfer_frames"]),
                 "mse_masked": ratio(s["sq_err"], s["sq_count"]),
                 "ms_ssim_full_image": ratio(s["ssim_full"], s["ssim_full_frames"]),
@@ -189,9 +188,9 @@ def score_reconstruction(
     recon_phys = denormalize_lidar(recon, stats, valid)
     err, count = abs_error_sums(recon_phys, lidar_phys, pixels)
     total = err.sum(dim=0)
-    s["abs_range"] += float(total[0])
-    s["abs_intensity"] += float(total[1])
-    s["abs_height"] += float(total[2])
+    for name, field in _ABS_FIELDS.items():
+        if name in stats.lidar_channels:  # a model without that input leaves it NaN
+            s[field] += float(total[stats.lidar_channels.index(name)])
     s["pixels"] += float(count.sum())
     if unprojection is not None:
         rec_r = recon_phys[:, 0].cpu().numpy()
