@@ -562,3 +562,22 @@ def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
         rf"old\.pt: re-convert with this version \(mf360 {__version__} reads schema 2, old\.pt has 1\)",
         errors[0],
     ), result.output
+
+
+def test_inspect_and_pictures_of_lidar_only_shards(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+    from fakeshards import make_dataset
+
+    from mf360.cli import main
+
+    data = tmp_path / "lidar_only"
+    make_dataset(data, {"train": 4, "val": 2, "test": 2}, height=16, width=64, cameras=False)
+    result = CliRunner().invoke(main, ["inspect", str(data)])
+    assert result.exit_code == 0, result.output
+    assert "camera    none (LiDAR-only shards)" in result.output
+    assert "channels  range_m [m], intensity, height_m [m]" in result.output
+    out = tmp_path / "png"
+    result = CliRunner().invoke(main, ["visualize", str(data), "--split", "val", "--index", "0", "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    names = sorted(re.sub(r"^\d{4}_.*_\d{10}_", "", p.name) for p in out.glob("*.png"))
+    assert names == ["height_m.png", "intensity.png", "overview.png", "range_m.png"]

@@ -18,15 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.dataset import (
+from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.manifest import Manifest
+from mf360.shards.reading import (
     KEY_COLUMNS,
     BatchLayout,
     DataError,
     open_manifest,
     scan_row_groups,
 )
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
-from mf360.shards.manifest import Manifest
 from mf360.shards.record import column_to_numpy
 
 

@@ -71,7 +71,7 @@ def reconstruct_frames(
     lidar_phys = torch.from_numpy(np.stack([f.lidar for f in frames])).to(device)  # [N, C, H, W]
     lidar, valid = normalize_lidar(lidar_phys, stats)
     camera = None  # LiDAR-only shards: only a LiDAR-only model reconstructs them
-    if all(f.has_camera for f in frames):
+    if all(getattr(f, "camera", None) is not None for f in frames):
         camera_u8 = torch.from_numpy(np.stack([f.camera for f in frames])).to(device)
         camera_ok = torch.from_numpy(np.stack([f.camera_valid for f in frames])).to(device)
         camera = normalize_camera(camera_u8, camera_ok, stats)
