@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -76,16 +76,17 @@ class Channel:
             raise ChannelError(f"{self.name}: only a continuous channel can be a model input")
         np.dtype(self.dtype)  # a TypeError for an unknown dtype name
 
-    def describe(self) -> dict[str, str]:
-        """The declaration without the rule, as the schema metadata and the manifest record it."""
+    def describe(self) -> dict[str, Any]:
+        """The declaration without the rule (JSON values), as the schema metadata and the
+        manifest record it."""
         return {
             "name": self.name,
             "unit": self.unit,
             "dtype": self.dtype,
             "kind": self.kind,
             "doc": self.doc,
-            "empty": str(self.empty),
-            "model_input": str(self.model_input).lower(),
+            "empty": self.empty,
+            "model_input": self.model_input,
         }
 
     @property

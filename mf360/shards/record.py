@@ -132,6 +132,9 @@ def check_stored_channels(names: tuple[str, ...] | list[str]) -> tuple[str, ...]
     """The channels a conversion stores, in registry order; `range_m` must be one of them (its
     0 marks an empty pixel for the statistics and the loader). Raises ChannelError otherwise."""
     stored = ordered(names)
+    clash = [n for n in stored if n in {f.name for f in SCALAR_FIELDS}]
+    if clash:
+        raise ChannelError(f"channel(s) {clash} would shadow scalar columns of the shard")
     if "range_m" not in stored:
         raise ChannelError(f"the stored channels {list(stored)} must include range_m")
     return stored
@@ -214,7 +217,7 @@ def check_schema_version(table_schema: pa.Schema, path: object) -> None:
         raise SchemaVersionError(schema_version_message(path, found))
 
 
-def schema_channels(table_schema: pa.Schema) -> list[dict[str, str]]:
+def schema_channels(table_schema: pa.Schema) -> list[dict[str, Any]]:
     """The channel declarations a shard's schema carries (name, unit, dtype, kind, doc, ...)."""
     return json.loads((table_schema.metadata or {}).get(b"mf360.channels", b"[]"))
 
