@@ -85,6 +85,23 @@ def _scan(world: Path, sequence: str, frame: int) -> np.ndarray:
     )
 
 
+def _one_step(data: Path, out: Path, **options: Any) -> Any:
+    """A one-step CPU training run of the tiny preset on `data` (no validation)."""
+    from mf360.train.config import TrainConfig
+
+    return TrainConfig(
+        shards_dir=str(data),
+        out_dir=str(out),
+        batch_size=2,
+        epochs=1,
+        max_steps=1,
+        device="cpu",
+        num_workers=0,
+        val_split=None,
+        **options,
+    )
+
+
 # -- the channel registry --------------------------------------------------------------------------
 
 
@@ -336,18 +353,7 @@ def test_lidar_only_shards_stream_without_camera_and_train_only_a_lidar_only_mod
     assert "camera" not in batch and tuple(batch["lidar"].shape) == (2, 3, 16, 64)
 
     def config(out: str, fusion: str) -> TrainConfig:
-        return TrainConfig(
-            shards_dir=str(data),
-            out_dir=str(tmp_path / out),
-            fusion=fusion,
-            batch_size=2,
-            epochs=1,
-            max_steps=1,
-            device="cpu",
-            num_workers=0,
-            val_max_batches=1,
-            val_split=None,
-        )
+        return _one_step(data, tmp_path / out, fusion=fusion)
 
     with pytest.raises(
         TrainError, match=r"no camera images .* only a LiDAR-only model .*--fusion none"
@@ -373,7 +379,6 @@ def test_recipe_add_a_channel(digest_world: Path, tmp_path: Path) -> None:
     from mf360.shards.normalize import NormStats
     from mf360.shards.view import FrameView
     from mf360.train.checkpoint import load_checkpoint
-    from mf360.train.config import TrainConfig
     from mf360.train.loop import train
 
     # 1. the declaration and its gather rule; 2. register it (a built-in one goes into CHANNELS
@@ -427,17 +432,7 @@ def test_recipe_add_a_channel(digest_world: Path, tmp_path: Path) -> None:
         assert stats["mean"] == pytest.approx(train_values.mean(), rel=1e-9)
         assert stats["std"] == pytest.approx(train_values.std(), rel=1e-6)
         assert NormStats.from_manifest(manifest).lidar_channels[-1] == "elevation_deg"
-        config = TrainConfig(
-            shards_dir=str(out),
-            out_dir=str(tmp_path / "run"),
-            batch_size=2,
-            epochs=1,
-            max_steps=1,
-            device="cpu",
-            num_workers=0,
-            val_split=None,
-        )
-        train(config)
+        train(_one_step(out, tmp_path / "run"))
         state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
         assert state["model_config"]["lidar_channels"] == 4
         assert state["stats"]["lidar_channels"][-1] == "elevation_deg"
@@ -542,15 +537,12 @@ def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
 
     from mf360.cli import main
     from mf360.train.checkpoint import state_digest
-    from mf360.train.config import TrainConfig
     from mf360.train.loop import train
 
     data = tmp_path / "data"
     make_dataset(data, {"train": 4, "val": 2, "test": 2}, height=16, width=64, camera_size=(16, 64))
     run = tmp_path / "run"
-    config = TrainConfig(shards_dir=str(data), out_dir=str(run), batch_size=2, epochs=1,
-                         max_steps=1, device="cpu", num_workers=0, val_split=None)  # fmt: skip
-    train(config)
+    train(_one_step(data, run))
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     state["schema_version"] = 1
     state["content_digest"] = state_digest(state)  # an intact checkpoint of the old schema
