@@ -1,12 +1,17 @@
 """numba kernels of the projection: one fused pass over the points, one over the pixels.
 
 Imported only through `mf360.projection.spherical._kernels()`, which falls back to the numpy path
-when numba is absent. The point pass classifies with the lookup tables of `pixels.pixel_ids` (in
-int16 / int8, `pixels.compact_tables`) and evaluates the float64 formula itself (libm `asin` /
-`atan2`, the operations of `pixels.formula_pixel_ids` in the same order) for the few points the
-tables cannot place; tests compare both paths point by point. Compiled once per machine
-(`cache=True` stores the machine code beside this file, or in `NUMBA_CACHE_DIR`); `fastmath` stays
-off so that every float operation rounds as written.
+when numba is absent. The point pass works in blocks of `_BLOCK` points: a branch-free loop that
+LLVM vectorises computes each point's range (float32 of the float64 square root, as
+`spherical._range_m`) and its two table bins (float32, the operations of `pixels.pixel_ids` in
+the same order, so the same bins), then a scalar loop looks the bins up in the int16 / int8
+tables of `pixels.compact_tables` and keeps the nearest point of each pixel. The few points the
+tables cannot place take the float64 formula (libm `asin` / `atan2`, the operations of
+`pixels.formula_pixel_ids` in the same order), only the part of it the tables left open; tests
+compare both paths point by point. Compiled once per machine (`cache=True` stores the machine code
+beside this file, or in `NUMBA_CACHE_DIR`). `fastmath` stays off so that every float operation
+rounds as written; `error_model="numpy"` drops Python's zero-division checks (a division by zero
+gives inf / NaN, which the kernel classifies itself), which is what lets LLVM vectorise.
 """
 
 from __future__ import annotations
@@ -21,26 +26,136 @@ from mf360.projection.pixels import _OUTSIDE, _UNSAFE
 _EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)  # key of an empty pixel: above every real key
 _LOW32 = np.uint64(0xFFFFFFFF)
 _SHIFT = np.uint64(32)
+_BLOCK = 512  # points per block: the block's bins stay in L1 between the two loops
+# Range bits below 2^-100 (float32 0x0D800000): the float32 quotient z / r loses its relative
+# accuracy among subnormals, so such points take the formula. Bits at or above 0x7F800000 are
+# inf / NaN. One unsigned comparison `bits - _TINY_BITS >= _RARE_SPAN` catches all three (and 0).
+_TINY_BITS = np.uint32(0x0D800000)
+_RARE_SPAN = np.uint32(0x7F800000 - 0x0D800000)
+_INF_BITS = np.uint32(0x7F800000)
+_KEPT, _FOV, _ORIGIN, _NONFINITE = 0, 1, 2, 3  # what happened to a point
+
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit
+def formula_row(z, r64, height, fov_up_rad, fov_down_rad):
+    """The row of `pixels.formula_pixel_ids` for one point (float64); -1 outside the vertical FOV.
+
+    Args:
+        z: float64 z in metres; r64: sqrt(x * x + y * y + z * z) in float64, > 0.
+    """
+    fov = fov_up_rad - fov_down_rad
+    row = math.floor((1.0 - (math.asin(z / r64) - fov_down_rad) / fov) * height)
+    return row if 0 <= row < height else -1
+
+
+@_jit
+def formula_col(x, y, width):
+    """The column of `pixels.formula_pixel_ids` for one point (float64 x, y, not both 0)."""
+    col = math.floor(0.5 * (1.0 + -math.atan2(y, x) / math.pi) * width)
+    return 0 if col == width else col  # yaw == pi: straight back, column 0
+
+
+@_jit
 def formula_pixel(x, y, z, r64, height, width, fov_up_rad, fov_down_rad):
     """`pixels.formula_pixel_ids` for one point (float64, same operations and order); -1 outside.
 
     Args:
         x, y, z: float64 coordinates in metres; r64: sqrt(x * x + y * y + z * z) in float64, > 0.
     """
-    fov = fov_up_rad - fov_down_rad
-    row = math.floor((1.0 - (math.asin(z / r64) - fov_down_rad) / fov) * height)
-    if not 0 <= row < height:
+    row = formula_row(z, r64, height, fov_up_rad, fov_down_rad)
+    if row < 0:
         return -1
-    col = math.floor(0.5 * (1.0 + -math.atan2(y, x) / math.pi) * width)
-    if col == width:  # yaw == pi: straight back, column 0
-        col = 0
-    return row * width + col
+    return row * width + formula_col(x, y, width)
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit
+def _block_bins(flat, m, bits, row_bin, col_bin):
+    """Range bits and table bins of a block of points; no branches, so LLVM vectorises it.
+
+    Args:
+        flat: (4 B,) float32 x, y, z, intensity of B points, point after point (a block of the
+            scan, flattened: constant-stride indexing is what LLVM turns into vector shuffles;
+            2-D indexing here was 3x slower).
+        m: table bins M.
+        bits: (>= B,) uint32 out: bits of float32(sqrt(x^2 + y^2 + z^2) in float64); the bits of
+            +inf where the intensity is not finite (the point is dropped as non-finite).
+        row_bin: (>= B,) int32 out: bin of s = z / r in `pixels._row_table`, as
+            `pixels.pixel_ids` computes it; always in [0, M]: float32(r) >= |z| always, and a
+            NaN s (r = 0 or non-finite coordinates; the range bits send the point to `_rare`) gives 0.
+        col_bin: (>= B,) int32 out: bin of the pseudo-angle t in `pixels._column_table`, as
+            `pixels.pixel_ids` computes it; M + 1 (an unsafe entry) where t is NaN (x = y = 0).
+    """
+    half = np.float32(m / 2)
+    minus_quarter = np.float32(-m / 4)
+    one = np.float32(1.0)
+    for k in range(flat.shape[0] // 4):
+        x = flat[4 * k]
+        y = flat[4 * k + 1]
+        z = flat[4 * k + 2]
+        x64, y64, z64 = np.float64(x), np.float64(y), np.float64(z)
+        r = np.float32(math.sqrt(x64 * x64 + y64 * y64 + z64 * z64))
+        bits[k] = r.view(np.uint32) if math.isfinite(flat[4 * k + 3]) else _INF_BITS
+        u = z / r * half + half  # s in [-1, 1] (r >= |z|), bin in [0, M] for finite r > 0
+        row_bin[k] = np.int32(u) if u >= 0 else np.int32(0)
+        t = np.float32(math.copysign(one - x / (abs(x) + abs(y)), y)) * minus_quarter + half
+        col_bin[k] = np.int32(t) if t >= 0 else np.int32(m + 1)  # t in [0, M] unless NaN
+
+
+@_jit
+def _block_pixels(size, bits, row_bin, col_bin, row_table, col_table, width, pix):
+    """Pixel id of each point of a block from the tables, -1 where `_rare` must decide.
+
+    Branch-free (one select per point), so the scalar loop after it only branches on the rare
+    points. Unsigned bins: no negative-index wraparound code.
+
+    Args:
+        size: points in the block.
+        bits, row_bin, col_bin: `_block_bins`' outputs.
+        row_table, col_table: `pixels.compact_tables`.
+        width: panorama columns W.
+        pix: (>= size,) int32 out.
+    """
+    for k in range(size):
+        row = row_table[np.uint32(row_bin[k])]
+        col = col_table[np.uint32(col_bin[k])]
+        ordinary = (np.uint32(bits[k] - _TINY_BITS) < _RARE_SPAN) & ((row | col) >= 0)
+        pix[k] = np.int32(row) * np.int32(width) + np.int32(col) if ordinary else np.int32(-1)
+
+
+@_jit
+def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
+    """(pixel or -1, what happened) for a point the tables did not place, or a dropped one.
+
+    Args:
+        points: the scan; i: the point's index.
+        bits: its range bits from `_block_bins` (+inf's where the intensity is not finite).
+        row, col: its entries in the tables (the row entry is meaningless for tiny ranges).
+    """
+    if bits >= _INF_BITS:
+        return -1, _NONFINITE  # NaN or inf anywhere, or a range beyond float32
+    if bits == 0:
+        return -1, _ORIGIN
+    if row == _OUTSIDE and bits >= _TINY_BITS:
+        return -1, _FOV
+    x = np.float64(points[i, 0])
+    y = np.float64(points[i, 1])
+    z = np.float64(points[i, 2])
+    r64 = math.sqrt(x * x + y * y + z * z)
+    if bits < _TINY_BITS:  # the float32 bins are not to be trusted: the whole formula
+        pix = formula_pixel(x, y, z, r64, height, width, fov_up_rad, fov_down_rad)
+        return pix, _FOV if pix < 0 else _KEPT
+    if row == _UNSAFE:
+        row = formula_row(z, r64, height, fov_up_rad, fov_down_rad)
+        if row < 0:
+            return -1, _FOV
+    if col == _UNSAFE:  # also x = y = 0 (straight up or down), the formula's atan2(0, 0) = 0
+        col = formula_col(x, y, width)
+    return np.int64(row) * width + col, _KEPT
+
+
+@_jit
 def project_points(
     points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, best, pano
 ):
@@ -50,11 +165,11 @@ def project_points(
     keeps the smaller key: bits of a positive float32 order like its value, so one unsigned
     comparison picks the nearest point and, among equal ranges, the lower index. Dropped points
     go to a spare slot (index H * W) and the minimum is taken without a branch, so the loop only
-    branches on rare events (drops, points the tables cannot place).
+    branches on rare events (drops, points the tables cannot place, tiny ranges).
 
     Args:
         points: (N, 4) float32 x, y, z, intensity, C-contiguous.
-        col_table, row_table: `pixels.compact_tables(H, W, ...)` (M + 1 entries each).
+        col_table, row_table: `pixels.compact_tables(H, W, ...)` (M + 2 entries each).
         m: table bins M (`pixels._LUT_BINS`).
         height, width: panorama rows H and columns W.
         fov_up_rad, fov_down_rad: the vertical field of view (for the formula).
@@ -66,62 +181,52 @@ def project_points(
     """
     range_m, intensity, height_m, index, valid = pano
     spare = height * width
-    for q in range(spare + 1):
-        best[q] = _EMPTY
-    n_fov = n_origin = n_nonfinite = 0
-    quarter = m / 4.0
-    half = m / 2.0
-    for i in range(points.shape[0]):
-        x = np.float64(points[i, 0])
-        y = np.float64(points[i, 1])
-        z = np.float64(points[i, 2])
-        # float32(sqrt(x^2 + y^2 + z^2) in float64): the stored range, as `spherical._range_m`.
-        r64 = math.sqrt(x * x + y * y + z * z)
-        r = np.float32(r64)
-        p = spare
-        if not (math.isfinite(r) and math.isfinite(points[i, 3])):
-            n_nonfinite += 1  # NaN or inf anywhere, or a range beyond float32
-        elif r == 0:
-            n_origin += 1
-        else:
-            # Table bins in float64, more accurate than the numpy path's float32 (both stay far
-            # inside the tables' margin): s = z / r for the row, the pseudo-angle t for the
-            # column. No clamp is needed: a sum of squares never rounds below z * z, so s is in
-            # [-1, 1], |x| / den is at most 1, so t is in [-2, 2]; the bins' end points are exact
-            # and rounding is monotone, so both bins lie in [0, M].
-            row = row_table[int((z / r64 + 1.0) * half)]
-            den = abs(x) + abs(y)
-            col = _UNSAFE
-            if den > 0.0:  # x = y = 0 (straight up or down): the formula decides
-                t = math.copysign(1.0 - x / den, y)
-                col = col_table[int(half - t * quarter)]
-            if row == _OUTSIDE:
-                n_fov += 1
-            elif row == _UNSAFE or col == _UNSAFE:
-                exact = formula_pixel(x, y, z, r64, height, width, fov_up_rad, fov_down_rad)
-                if exact < 0:
-                    n_fov += 1
-                else:
-                    p = exact
-            else:
-                p = np.int64(row) * width + col
-        key = (np.uint64(r.view(np.uint32)) << _SHIFT) | np.uint64(i)
-        kept = best[p]
-        best[p] = key if key < kept else kept  # a select, not a branch: winners are unpredictable
-    zero = np.float32(0.0)
+    best[:] = _EMPTY
+    counts = np.zeros(4, np.int64)
+    n = points.shape[0]
+    flat = points.reshape(-1)
+    bits = np.empty(_BLOCK, np.uint32)
+    row_bin = np.empty(_BLOCK, np.int32)
+    col_bin = np.empty(_BLOCK, np.int32)
+    pix = np.empty(_BLOCK, np.int32)
+    for start in range(0, n, _BLOCK):
+        size = min(_BLOCK, n - start)
+        _block_bins(flat[4 * start : 4 * (start + size)], m, bits, row_bin, col_bin)
+        _block_pixels(size, bits, row_bin, col_bin, row_table, col_table, width, pix)
+        for k in range(size):
+            p = np.int64(pix[k])
+            if p < 0:
+                row = row_table[row_bin[k]]
+                col = col_table[col_bin[k]]
+                exact, what = _rare(
+                    points, start + k, bits[k], row, col, height, width, fov_up_rad, fov_down_rad
+                )
+                counts[what] += 1
+                p = spare if exact < 0 else exact
+            key = (np.uint64(bits[k]) << _SHIFT) | np.uint64(start + k)
+            kept = best[p]
+            best[p] = (
+                key if key < kept else kept
+            )  # a select, not a branch: winners are unpredictable
+    # The pixels: index and range straight from the key (an empty key's low half is -1 as int32);
+    # then z and intensity of the winners, 0 where empty, in one 8-byte load per pixel: the
+    # point's second half read as a uint64 (z in the low 32 bits on a little-endian machine,
+    # which `spherical._kernels` requires). Two loops: the first one vectorises.
     for q in range(spare):
         key = best[q]
-        full = key != _EMPTY
-        i = np.int64(key & _LOW32) if full else 0
-        index[q] = i if full else -1
-        range_m[q] = np.uint32(key >> _SHIFT).view(np.float32) if full else zero
-        intensity[q] = points[i, 3] if full else zero
-        height_m[q] = points[i, 2] if full else zero
-        valid[q] = full
-    return n_fov, n_origin, n_nonfinite
+        index[q] = np.uint32(key & _LOW32).view(np.int32)
+        range_m[q] = np.uint32(key >> _SHIFT if key != _EMPTY else 0).view(np.float32)
+        valid[q] = key != _EMPTY
+    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
+    for q in range(spare):
+        i = index[q]
+        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
+        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
+        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+    return counts[_FOV], counts[_ORIGIN], counts[_NONFINITE]
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit
 def scatter(points, pix, range_m, point_index, pano):
     """Nearest wins (ties: lower point index) for points with known pixel ids; returns pix < 0 count.
 
@@ -150,7 +255,7 @@ def scatter(points, pix, range_m, point_index, pano):
     return n_fov
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit
 def sweep_rings(yaw, step, direction, max_rings, ring, past_seam):
     """`rings.unfold_rings`' sweep in one loop: the same float64 operations in the same order.
 

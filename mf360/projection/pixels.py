@@ -173,15 +173,16 @@ def pixel_ids(
 def compact_tables(
     height: int, width: int, fov_up_rad: float, fov_down_rad: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """`_column_table` and `_row_table` in the smallest integer types that hold them (int16 /
-    int8 for every usual size): a quarter of the cache footprint, for the compiled kernel."""
+    """`_column_table` and `_row_table` for the compiled kernel: in the smallest integer types that
+    hold them (int16 / int8 for every usual size, a quarter of the cache footprint), with one more
+    entry, bin M + 1, that says "unsafe" (the kernel's bin for a NaN pseudo-angle, x = y = 0)."""
     out = []
     for table, limit in (
         (_column_table(width), width),
         (_row_table(height, fov_up_rad, fov_down_rad), height),
     ):
         dtype = next(d for d in (np.int8, np.int16, np.int32) if limit <= np.iinfo(d).max)
-        small = table.astype(dtype)
+        small = np.append(table, _UNSAFE).astype(dtype)
         small.setflags(write=False)
         out.append(small)
     return out[0], out[1]

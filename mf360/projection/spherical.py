@@ -12,6 +12,8 @@ import functools
 import math
 import numbers
 import os
+import sys
+import threading
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Literal
@@ -38,6 +40,8 @@ BACKEND: str = os.environ.get("MF360_PROJECTION", "auto")
 
 @functools.cache
 def _compiled_kernels() -> ModuleType | None:
+    if sys.byteorder != "little":  # the kernel reads a point's z and intensity as one uint64
+        return None
     try:
         from mf360.projection import _compiled
     except ImportError:
@@ -229,15 +233,21 @@ class SphericalProjection:
             **counts,
         )
 
+    @functools.cached_property
+    def _tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled kernel's lookup tables (`pixels.compact_tables`), looked up once."""
+        return compact_tables(self.height, self.width, self.fov_up_rad, self.fov_down_rad)
+
     def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
         """Elevation rows with the numba kernel: one pass over the points, one over the pixels."""
         points = np.ascontiguousarray(points)
         size = self.height * self.width
-        pano = (*(np.empty(size, np.float32) for _ in range(3)), np.empty(size, np.int32))
-        valid = np.empty(size, np.bool_)
-        col_table, row_table = compact_tables(
-            self.height, self.width, self.fov_up_rad, self.fov_down_rad
+        pano = (
+            *(np.empty(size, np.float32) for _ in range(3)),
+            np.empty(size, np.int32),
+            np.empty(size, np.bool_),
         )
+        col_table, row_table = self._tables
         num_fov, num_origin, num_nonfinite = kernels.project_points(
             points,
             col_table,
@@ -247,17 +257,17 @@ class SphericalProjection:
             self.width,
             self.fov_up_rad,
             self.fov_down_rad,
-            np.empty(size + 1, np.uint64),
-            (*pano, valid),
+            _scratch_keys(size + 1),
+            pano,
         )
         counts = {
             "num_points": points.shape[0],
-            "num_dropped_origin": num_origin,
-            "num_dropped_nonfinite": num_nonfinite,
+            "num_dropped_origin": int(num_origin),
+            "num_dropped_nonfinite": int(num_nonfinite),
             "row_mode": "elevation",
             "note": "",
         }
-        return self._panorama(pano, num_fov, counts, valid)
+        return self._panorama(pano[:4], num_fov, counts, pano[4])
 
     def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(H * W,) range, intensity, height (float32 zeros) and index (int32 -1) to fill."""
@@ -341,6 +351,22 @@ class SphericalProjection:
             ],
             axis=1,
         )
+
+
+_scratch = threading.local()
+
+
+def _scratch_keys(size: int) -> np.ndarray:
+    """(size,) uint64 scratch for the kernel's per-pixel keys, kept per thread between calls.
+
+    A fresh array of this size (0.5 MB at 64 x 1024) comes from new pages, whose first touch
+    costs a page fault each; the kernel overwrites every entry, so one array per thread is reused.
+    Only the latest size is kept.
+    """
+    keys = getattr(_scratch, "keys", None)
+    if keys is None or keys.shape[0] != size:
+        keys = _scratch.keys = np.empty(size, np.uint64)
+    return keys
 
 
 def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
