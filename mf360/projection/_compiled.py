@@ -23,7 +23,6 @@ import numpy as np
 
 from mf360.projection.pixels import _OUTSIDE, _UNSAFE
 
-_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)  # key of an empty pixel: above every real key
 _LOW32 = np.uint64(0xFFFFFFFF)
 _SHIFT = np.uint64(32)
 _BLOCK = 512  # points per block: the block's bins stay in L1 between the two loops
@@ -156,16 +155,17 @@ def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
 
 
 @_jit
-def project_points(
-    points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, best, pano
-):
+def project_points(points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, pano):
     """Range, drop reason, pixel and nearest-wins for every point, then the channels per pixel.
 
     Each point offers the key (float32 range bits << 32) | point index to its pixel, and the pixel
     keeps the smaller key: bits of a positive float32 order like its value, so one unsigned
-    comparison picks the nearest point and, among equal ranges, the lower index. Dropped points
-    go to a spare slot (index H * W) and the minimum is taken without a branch, so the loop only
-    branches on rare events (drops, points the tables cannot place, tiny ranges).
+    comparison picks the nearest point and, among equal ranges, the lower index. The key of a
+    pixel lives in the output arrays themselves (range bits in `range_m`, index in `index`; an
+    empty pixel holds +inf, -1, which every kept point beats), so there is no scratch array to
+    fill and read back. Dropped points go to a spare slot (index H * W) and the minimum is taken
+    without a branch, so the loop only branches on rare events (drops, points the tables cannot
+    place, tiny ranges).
 
     Args:
         points: (N, 4) float32 x, y, z, intensity, C-contiguous.
@@ -173,15 +173,19 @@ def project_points(
         m: table bins M (`pixels._LUT_BINS`).
         height, width: panorama rows H and columns W.
         fov_up_rad, fov_down_rad: the vertical field of view (for the formula).
-        best: (H * W + 1,) uint64 scratch (any content on entry).
-        pano: (range_m, intensity, height_m, index, valid) out: (H * W,) float32 x 3, int32, bool;
-            the winning point's values per pixel, 0 / -1 / False where empty (any content on entry).
+        pano: (range_m, intensity, height_m, index, valid) out, any content on entry:
+            range_m (H * W + 1,) float32, intensity and height_m (H * W,) float32, index
+            (H * W + 1,) int32, valid (H * W,) bool. On return the first H * W entries hold the
+            winning point's values per pixel, 0 / -1 / False where empty; the last entry of
+            range_m and index is the spare slot's.
     Returns:
         (dropped outside the FOV, at the origin, non-finite).
     """
     range_m, intensity, height_m, index, valid = pano
     spare = height * width
-    best[:] = _EMPTY
+    range_bits = range_m.view(np.uint32)
+    range_bits[:] = _INF_BITS
+    index[:] = -1
     counts = np.zeros(4, np.int64)
     n = points.shape[0]
     flat = points.reshape(-1)
@@ -204,19 +208,18 @@ def project_points(
                 counts[what] += 1
                 p = spare if exact < 0 else exact
             key = (np.uint64(bits[k]) << _SHIFT) | np.uint64(start + k)
-            kept = best[p]
-            best[p] = (
-                key if key < kept else kept
-            )  # a select, not a branch: winners are unpredictable
-    # The pixels: index and range straight from the key (an empty key's low half is -1 as int32);
-    # then z and intensity of the winners, 0 where empty, in one 8-byte load per pixel: the
-    # point's second half read as a uint64 (z in the low 32 bits on a little-endian machine,
-    # which `spherical._kernels` requires). Two loops: the first one vectorises.
+            kept = (np.uint64(range_bits[p]) << _SHIFT) | np.uint64(np.uint32(index[p]))
+            key = key if key < kept else kept  # a select, not a branch: winners are unpredictable
+            range_bits[p] = np.uint32(key >> _SHIFT)
+            index[p] = np.uint32(key & _LOW32).view(np.int32)
+    # The pixels: valid and range 0 where empty; then z and intensity of the winners, 0 where
+    # empty, in one 8-byte load per pixel: the point's second half read as a uint64 (z in the low
+    # 32 bits on a little-endian machine, which `spherical._kernels` requires). Two loops: the
+    # first one vectorises.
     for q in range(spare):
-        key = best[q]
-        index[q] = np.uint32(key & _LOW32).view(np.int32)
-        range_m[q] = np.uint32(key >> _SHIFT if key != _EMPTY else 0).view(np.float32)
-        valid[q] = key != _EMPTY
+        full = index[q] >= 0
+        valid[q] = full
+        range_bits[q] = range_bits[q] if full else np.uint32(0)
     halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
     for q in range(spare):
         i = index[q]

@@ -13,7 +13,6 @@ import math
 import numbers
 import os
 import sys
-import threading
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Literal
@@ -242,11 +241,10 @@ class SphericalProjection:
         """Elevation rows with the numba kernel: one pass over the points, one over the pixels."""
         points = np.ascontiguousarray(points)
         size = self.height * self.width
-        pano = (
-            *(np.empty(size, np.float32) for _ in range(3)),
-            np.empty(size, np.int32),
-            np.empty(size, np.bool_),
-        )
+        # range_m and index carry one more entry, the kernel's slot for dropped points.
+        range_m, index = np.empty(size + 1, np.float32), np.empty(size + 1, np.int32)
+        intensity, height_m = np.empty(size, np.float32), np.empty(size, np.float32)
+        valid = np.empty(size, np.bool_)
         col_table, row_table = self._tables
         num_fov, num_origin, num_nonfinite = kernels.project_points(
             points,
@@ -257,8 +255,7 @@ class SphericalProjection:
             self.width,
             self.fov_up_rad,
             self.fov_down_rad,
-            _scratch_keys(size + 1),
-            pano,
+            (range_m, intensity, height_m, index, valid),
         )
         counts = {
             "num_points": points.shape[0],
@@ -267,7 +264,8 @@ class SphericalProjection:
             "row_mode": "elevation",
             "note": "",
         }
-        return self._panorama(pano[:4], num_fov, counts, pano[4])
+        pano = (range_m[:size], intensity, height_m, index[:size])
+        return self._panorama(pano, num_fov, counts, valid)
 
     def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(H * W,) range, intensity, height (float32 zeros) and index (int32 -1) to fill."""
@@ -351,22 +349,6 @@ class SphericalProjection:
             ],
             axis=1,
         )
-
-
-_scratch = threading.local()
-
-
-def _scratch_keys(size: int) -> np.ndarray:
-    """(size,) uint64 scratch for the kernel's per-pixel keys, kept per thread between calls.
-
-    A fresh array of this size (0.5 MB at 64 x 1024) comes from new pages, whose first touch
-    costs a page fault each; the kernel overwrites every entry, so one array per thread is reused.
-    Only the latest size is kept.
-    """
-    keys = getattr(_scratch, "keys", None)
-    if keys is None or keys.shape[0] != size:
-        keys = _scratch.keys = np.empty(size, np.uint64)
-    return keys
 
 
 def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
