@@ -103,6 +103,63 @@ def _tree(pid: int) -> dict[int, tuple[int, float]]:
     return out
 
 
+def peak_rss() -> str:
+    """'peak RSS N MB (this process), M MB (largest finished child)' from getrusage (Linux: kB)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return f"peak RSS {own:.0f} MB (this process), {child:.0f} MB (largest finished child)"
+
+
+def footer() -> str:
+    """The line every benchmark ends with: load at the end, CPU and wall time, peak RSS."""
+    return f"{load()} at the end; this process {time.process_time():.1f} s CPU; {peak_rss()}"
+
+
+class TreeSampler:
+    """Samples a process tree every 20 ms from /proc: peak summed RSS and CPU seconds per process.
+
+    Use as a context manager around work that starts processes (pool workers, DataLoader
+    workers); `pid` defaults to this process, whose own figures are included. CPU time is the
+    last value seen of each process, so a process's last < 20 ms of CPU may be missed; it counts
+    from entry (`from_zero`: from each process's start, for a command started just before).
+    """
+
+    def __init__(self, pid: int | None = None, from_zero: bool = False) -> None:
+        self.pid = os.getpid() if pid is None else pid
+        self.from_zero = from_zero
+        self.peak_rss_mb = 0.0
+        self._cpu: dict[int, float] = {}
+        self._start: dict[int, float] = {}
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        while not self._done.is_set():
+            tree = _tree(self.pid)
+            self.peak_rss_mb = max(self.peak_rss_mb, sum(rss for rss, _ in tree.values()) / 2**20)
+            for p, (_, seconds) in tree.items():
+                self._start.setdefault(p, 0.0 if self.from_zero else seconds)
+                self._cpu[p] = max(self._cpu.get(p, 0.0), seconds)
+            self._done.wait(0.02)
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds the tree spent while sampled (each process from its first sample)."""
+        return sum(self._cpu[p] - self._start[p] for p in self._cpu)
+
+    def __enter__(self) -> TreeSampler:
+        if not self.from_zero:
+            self._start = {p: cpu for p, (_, cpu) in _tree(self.pid).items()}
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join()
+
+
 @dataclass
 class RunResult:
     wall_s: float
@@ -113,31 +170,15 @@ class RunResult:
 def run_tree(cmd: Sequence[str], env: dict[str, str] | None = None) -> RunResult:
     """Run a command; wall time, CPU time and peak RSS of its whole process tree.
 
-    The tree is sampled every 20 ms from /proc: RSS summed over the live processes, CPU time as
-    the last value seen of each process (pool workers of a forkserver are not waited for by the
-    command, so getrusage would miss them); a process's last < 20 ms of CPU may be missed.
+    The tree is sampled every 20 ms from /proc (`TreeSampler`): RSS summed over the live
+    processes, CPU time as the last value seen of each process (pool workers of a forkserver are
+    not waited for by the command, so getrusage would miss them).
     """
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
-    peak = 0
-    cpu: dict[int, float] = {}
-    done = threading.Event()
-
-    def sample() -> None:
-        nonlocal peak
-        while not done.is_set():
-            tree = _tree(proc.pid)
-            peak = max(peak, sum(rss for rss, _ in tree.values()))
-            for p, (_, seconds) in tree.items():
-                cpu[p] = max(cpu.get(p, 0.0), seconds)
-            done.wait(0.02)
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    output, _ = proc.communicate()
-    wall = time.perf_counter() - start
-    done.set()
-    sampler.join()
+    with TreeSampler(proc.pid, from_zero=True) as sampler:
+        output, _ = proc.communicate()
+        wall = time.perf_counter() - start
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{output.decode(errors='replace')}")
-    return RunResult(wall, sum(cpu.values()), peak / 2**20)
+    return RunResult(wall, sampler.cpu_s, sampler.peak_rss_mb)

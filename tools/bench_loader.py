@@ -38,6 +38,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
 REAL = Path(os.environ.get("MF360_REAL_DIR", REPO.parent / "shared" / "kitti360-real"))
 H, W = 64, 1024
 FOV_UP_DEG, FOV_DOWN_DEG = 3.0, -25.0
@@ -109,11 +112,11 @@ def authors_sample(bin_path: Path, image_02: Path, image_03: Path) -> tuple[np.n
     return image, camera
 
 
-def bench_authors(
-    work: Path, scans: list[np.ndarray], image: Path | None, batch_size: int
-) -> float:
+def authors_files(
+    work: Path, scans: list[np.ndarray], image: Path | None
+) -> list[tuple[Path, Path, Path]]:
+    """The authors' inputs on disk: per sample a `.bin` and two fish-eye PNGs."""
     import cv2
-    import torch
 
     files = []
     for i, scan in enumerate(scans):
@@ -127,13 +130,18 @@ def bench_authors(
             cv2.imwrite(str(p2), noise)
             shutil.copyfile(p2, p3)
         files.append((b, p2, p3))
-    start = time.perf_counter()
+    return files
+
+
+def authors_epoch(files: list[tuple[Path, Path, Path]], batch_size: int) -> int:
+    """One pass of the authors' loader over `files`; returns the samples delivered."""
+    import torch
+
     for i in range(0, len(files) - batch_size + 1, batch_size):
         samples = [authors_sample(*f) for f in files[i : i + batch_size]]
         torch.stack([torch.from_numpy(s[0]) for s in samples])
         torch.stack([torch.from_numpy(s[1]) for s in samples])
-    done = (len(files) // batch_size) * batch_size
-    return done / (time.perf_counter() - start)
+    return (len(files) // batch_size) * batch_size
 
 
 # -- mf360 -----------------------------------------------------------------------------------
@@ -206,28 +214,47 @@ def make_shards(
     write_manifest(out, manifest)
 
 
-def bench_mf360(
-    root: Path, batch_size: int, epochs: int, verify: bool = True
-) -> tuple[float, float]:
-    """(samples/s with shuffling + normalisation, MB/s of panorama + camera tensors delivered)."""
-    from mf360.shards.dataset import ShardDataset
-    from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
+def mf360_epoch(ds, stats, epoch: int) -> tuple[int, int]:
+    """One shuffled, normalised epoch of `ShardDataset` `ds`: (samples, tensor bytes delivered)."""
+    from mf360.shards.normalize import normalize_camera, normalize_lidar
 
-    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, verify=verify)
-    stats = NormStats.from_manifest(ds.manifest)
     samples, nbytes = 0, 0
-    start = time.perf_counter()
-    for epoch in range(epochs):
-        ds.set_epoch(epoch)
-        for batch in ds:
-            normalize_lidar(batch["lidar"], stats)
-            normalize_camera(batch["camera"], batch["camera_valid"], stats)
-            samples += len(batch["sample_id"])
-            nbytes += (
-                batch["lidar"].numel() * 4 + batch["camera"].numel() + batch["camera_valid"].numel()
-            )
-    elapsed = time.perf_counter() - start
-    return samples / elapsed, nbytes / elapsed / 1e6
+    ds.set_epoch(epoch)
+    for batch in ds:
+        normalize_lidar(batch["lidar"], stats)
+        normalize_camera(batch["camera"], batch["camera_valid"], stats)
+        samples += len(batch["sample_id"])
+        nbytes += (
+            batch["lidar"].numel() * 4 + batch["camera"].numel() + batch["camera_valid"].numel()
+        )
+    return samples, nbytes
+
+
+def bench_throughput(
+    files: list[tuple[Path, Path, Path]], root: Path, batch_size: int, rounds: int
+) -> tuple[dict[str, _bench.Samples], dict[str, int], float]:
+    """Epochs of the authors' loader and of mf360's stream, interleaved round by round.
+
+    Returns (wall / CPU seconds per epoch of each, samples per epoch of each, mf360 MB/s of
+    tensors delivered, median).
+    """
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.normalize import NormStats
+
+    ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64)
+    stats = NormStats.from_manifest(ds.manifest)
+    counts: dict[str, int] = {}
+    epochs = iter(range(10**9))
+
+    def authors() -> None:
+        counts["authors"] = authors_epoch(files, batch_size)
+
+    def ours() -> None:
+        counts["mf360"], counts["bytes"] = mf360_epoch(ds, stats, next(epochs))
+
+    runs = _bench.interleave({"authors": authors, "mf360": ours}, rounds)
+    mbps = counts["bytes"] / statistics.median(runs["mf360"].wall) / 1e6
+    return runs, counts, mbps
 
 
 VERIFY_MODES = {
@@ -315,7 +342,9 @@ def main() -> None:
         "--baseline-frames", type=int, default=24, help="samples the baseline decodes"
     )
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--epochs", type=int, default=3, help="passes of the mf360 loader")
+    parser.add_argument(
+        "--epochs", type=int, default=3, help="interleaved rounds (an epoch of each loader)"
+    )
     parser.add_argument("--verify-repeats", type=int, default=5, help="epochs per verify setting")
     parser.add_argument(
         "--rss-frames",
@@ -332,21 +361,19 @@ def main() -> None:
         rss_child(args.rss_child, args.batch_size, args.rss_normalize)
         return
     one_core()
+    print(f"machine: {_bench.machine()}; {_bench.load()} at start")
     load_before, cpu_before, wall_before = os.getloadavg(), time.process_time(), time.perf_counter()
     rng = np.random.default_rng(0)
     scan, image = source_scan_and_image(rng)
     with tempfile.TemporaryDirectory(prefix="mf360-bench-loader-") as tmp:
         work = Path(tmp)
         (work / "raw").mkdir()
-        baseline = bench_authors(
-            work / "raw",
-            [rotated(scan, rng) for _ in range(args.baseline_frames)],
-            image,
-            args.batch_size,
+        files = authors_files(
+            work / "raw", [rotated(scan, rng) for _ in range(args.baseline_frames)], image
         )
         make_shards(work / "shards", [rotated(scan, rng) for _ in range(args.frames)], image, rng)
         size_mb = sum(p.stat().st_size for p in (work / "shards").rglob("*.parquet")) / 1e6
-        ours, mbps = bench_mf360(work / "shards", args.batch_size, args.epochs)
+        runs, counts, mbps = bench_throughput(files, work / "shards", args.batch_size, args.epochs)
         verify = bench_verify(work / "shards", args.batch_size, args.verify_repeats)
         big = 16 * args.rss_frames
         make_shards(
@@ -375,12 +402,25 @@ def main() -> None:
     print(
         f"\nLoader, one core, batch {args.batch_size}, 64 x 1024 panorama + 64 x 1024 camera ({'real' if image else 'synthetic'} KITTI-360 inputs)\n"
     )
-    print("| loader | samples/s | vs authors |")
-    print("|---|---:|---:|")
-    print(f"| authors: .bin + 2 PNG decode + numpy projection per sample | {baseline:.1f} | 1.0x |")
     print(
-        f"| mf360 ShardDataset (zstd Parquet, shuffle buffer 64, normalised) | {ours:.1f} | {ours / baseline:.1f}x |"
+        f"Epochs interleaved ({args.epochs} rounds: one epoch of each in turn; authors "
+        f"{counts['authors']} samples, mf360 {counts['mf360']} per epoch); median (min - max)\n"
     )
+    print(
+        "| loader | samples/s (wall) | CPU ms / sample | vs authors, wall (per round) | vs authors, CPU |"
+    )
+    print("|---|---:|---:|---:|---:|")
+    rate = {k: [counts[k] / t for t in runs[k].wall] for k in ("authors", "mf360")}
+    cpu = {k: [t / counts[k] for t in runs[k].cpu] for k in ("authors", "mf360")}
+    for key, label in (
+        ("authors", "authors: .bin + 2 PNG decode + numpy projection per sample"),
+        ("mf360", "mf360 ShardDataset (zstd Parquet, shuffle buffer 64, normalised)"),
+    ):
+        print(
+            f"| {label} | {_bench.spread(rate[key], fmt='.1f')} | {_bench.spread(cpu[key], 1e3, '.1f')} "
+            f"| {_bench.spread(_bench.ratios(rate[key], rate['authors']), fmt='.1f')}x "
+            f"| {_bench.spread(_bench.ratios(cpu['authors'], cpu[key]), fmt='.1f')}x |"
+        )
     print(
         f"\nmf360 delivers {mbps:.0f} MB/s of tensors; shards hold {size_mb / args.frames:.2f} MB per frame on disk."
     )
@@ -419,7 +459,7 @@ def main() -> None:
     print(
         f"\nload average {load_before[0]:.2f} -> {load_after[0]:.2f} (1 min); this process: "
         f"{time.process_time() - cpu_before:.1f} s CPU in {time.perf_counter() - wall_before:.1f} s wall; "
-        f"{os.cpu_count()} cores"
+        f"{os.cpu_count()} cores; {_bench.peak_rss()}"
     )
 
 
