@@ -3,13 +3,16 @@
 Usage::
 
     python tools/bench_model.py                 # every preset counted; tiny @ 8, small @ 2 timed
-    python tools/bench_model.py --paper         # also the (slow, ~8 GB) paper preset @ 1
-    python tools/bench_model.py --device cuda --bf16 --compile --threads 1
+    python tools/bench_model.py --paper         # also the (slow on a CPU) paper preset @ 1
+    python tools/bench_model.py --device cuda --dtype bf16 --paper --threads 1   # on a GPU
 
-Prints markdown tables and the machine it ran on with its load average. Forward + backward passes
-(one untimed warm-up) on random inputs with 10 % empty pixels, 1 and 2 torch threads and a
-1024^3 sgemm (this CPU's matrix-product rate) interleaved round by round; achieved FLOP/s from
-torch.utils.flop_counter plus attention counted analytically (`step_flops`).
+Prints markdown tables and the machine it ran on with its load average at both ends. Forward +
+backward passes (one untimed warm-up) on random inputs with 10 % empty pixels, each torch thread
+count, and a matrix product of the same dtype on the same device (1024^3 float32 on a CPU,
+8192^3 on a GPU: the device's measured matrix-product rate) interleaved round by round; achieved
+FLOP/s from torch.utils.flop_counter plus attention counted analytically (`step_flops`), against
+that measured rate and, on a GPU, against the vendor's dense peak for the dtype (`--peak-tflops`,
+or looked up by device name in `GPU_PEAK_TFLOPS`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,22 @@ def machine_info(device: str) -> str:
     else:
         info += "; no GPU used"
     return info
+
+
+# Vendor dense (no sparsity) tensor-core peaks, TFLOP/s, by a substring of the device name.
+GPU_PEAK_TFLOPS = {
+    "bf16": {"H100 SXM": 989.0, "H100 PCIe": 756.0, "H100": 989.0, "H200": 989.0, "A100": 312.0},
+    "fp32": {"H100 SXM": 67.0, "H100 PCIe": 51.0, "H100": 67.0, "H200": 67.0, "A100": 19.5},
+}
+
+
+def gpu_peak_tflops(device: str, dtype: str) -> float | None:
+    """The vendor's dense peak of this GPU for `dtype`, or None when the name is not listed."""
+    name = torch.cuda.get_device_name(device)
+    for key, peak in GPU_PEAK_TFLOPS[dtype].items():
+        if key in name:
+            return peak
+    return None
 
 
 def make_step(preset: str, batch: int, device: str, bf16: bool, compile_model: bool):
@@ -92,11 +111,20 @@ def step_flops(once) -> tuple[float, float]:
     return float(counter.get_total_flops()), 0.0 if counted_attention else attention
 
 
-def sgemm(n: int = 1024):
-    """One n x n x n float32 matrix product (2 n^3 FLOPs)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    out = torch.empty(n, n)
-    return lambda: torch.mm(a, b, out=out), 2.0 * n**3
+def sgemm(n: int = 1024, device: str = "cpu", dtype: torch.dtype = torch.float32):
+    """One n x n x n matrix product of `dtype` on `device` (2 n^3 FLOPs), synchronised."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    out = torch.empty(n, n, device=device, dtype=dtype)
+    cuda = device.startswith("cuda")
+
+    def once() -> None:
+        torch.mm(a, b, out=out)
+        if cuda:
+            torch.cuda.synchronize(device)
+
+    once()
+    return once, 2.0 * n**3
 
 
 def main() -> None:
@@ -105,7 +133,13 @@ def main() -> None:
     )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
-    parser.add_argument("--bf16", action="store_true", help="torch.autocast(bfloat16)")
+    parser.add_argument(
+        "--dtype", choices=("fp32", "bf16"), default="fp32", help="bf16: torch.autocast(bfloat16)"
+    )
+    parser.add_argument("--bf16", action="store_true", help="the same as --dtype bf16")
+    parser.add_argument(
+        "--peak-tflops", type=float, default=None, help="the GPU's dense peak for --dtype"
+    )
     parser.add_argument("--compile", action="store_true", help="torch.compile the model")
     parser.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to compare"
@@ -114,6 +148,11 @@ def main() -> None:
         "--paper", action="store_true", help="also time the paper preset at batch 1"
     )
     args = parser.parse_args()
+    args.bf16 = args.bf16 or args.dtype == "bf16"
+    dtype = "bf16" if args.bf16 else "fp32"
+    cuda = args.device.startswith("cuda")
+    if cuda and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device is available")
 
     print(f"machine: {machine_info(args.device)}\n")
     print("| preset | encoder (LiDAR / camera) | fusion | decoder | parameters |")
@@ -130,10 +169,16 @@ def main() -> None:
         steps[preset] = make_step(preset, batch, args.device, args.bf16, args.compile)
         counted, attention = step_flops(steps[preset])
         flops[preset] = (counted, attention)
-    mm, mm_flops = sgemm()
+    mm, mm_flops = (
+        sgemm(8192, args.device, torch.bfloat16 if args.bf16 else torch.float32)
+        if cuda
+        else sgemm()
+    )
+    mm_name = f"{'bf16' if args.bf16 and cuda else 'sgemm'} {8192 if cuda else 1024}^3"
+    peak = (args.peak_tflops or gpu_peak_tflops(args.device, dtype)) if cuda else None
     fns = {}
     for threads in args.threads:
-        for name, fn in [("sgemm", mm)] + [(p, steps[p]) for p, _ in runs]:
+        for name, fn in [("matmul", mm)] + [(p, steps[p]) for p, _ in runs]:
 
             def run(fn=fn, threads=threads) -> None:
                 torch.set_num_threads(threads)
@@ -147,6 +192,35 @@ def main() -> None:
         f"each (thing, threads) once in turn; {args.rounds} rounds; median (min - max); "
         f"{_bench.load()} at the end\n"
     )
+    if cuda:
+        # On a GPU the wall rate is the figure (CPU time is the host's); against the measured
+        # matrix product and against the vendor's peak.
+        print(
+            "| preset | batch | s / step | samples / s | GFLOP / step (of which attention, "
+            f"analytic) | TFLOP/s | of the measured {mm_name} | of the {dtype} peak "
+            f"({peak if peak else 'unknown'} TFLOP/s) |"
+        )
+        print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        gemm = results[("matmul", args.threads[0])]
+        gemm_rate = [mm_flops / t / 1e12 for t in gemm.wall]
+        print(
+            f"| {mm_name} | | {_bench.spread(gemm.wall, fmt='.4f')} | | {mm_flops / 1e9:.0f} "
+            f"| {_bench.spread(gemm_rate, fmt='.0f')} | 100 % "
+            f"| {_bench.spread(gemm_rate, 100 / peak, '.0f') + ' %' if peak else '-'} |"
+        )
+        for preset, batch in runs:
+            r = results[(preset, args.threads[0])]
+            total = sum(flops[preset])
+            rate = [total / t / 1e12 for t in r.wall]
+            print(
+                f"| {preset} | {batch} | {_bench.spread(r.wall, fmt='.3f')} "
+                f"| {_bench.spread([batch / t for t in r.wall], fmt='.1f')} "
+                f"| {total / 1e9:.1f} ({flops[preset][1] / 1e9:.1f}) | {_bench.spread(rate, fmt='.1f')} "
+                f"| {_bench.spread(_bench.ratios(rate, gemm_rate), 100, '.0f')} % "
+                f"| {_bench.spread(rate, 100 / peak, '.0f') + ' %' if peak else '-'} |"
+            )
+        print(f"\n{_bench.footer()}")
+        return
     print(
         "| preset | batch | threads | s / step | CPU s / step | samples / s | GFLOP / step "
         "(of which attention, analytic) | GFLOP/s (wall) | GFLOP per CPU-s | of sgemm's per CPU-s |"
@@ -154,7 +228,7 @@ def main() -> None:
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for threads in args.threads:
         # Rates per CPU-second do not move with the load of a shared machine; wall rates do.
-        gemm = results[("sgemm", threads)]
+        gemm = results[("matmul", threads)]
         gemm_cpu_rate = [mm_flops / t / 1e9 for t in gemm.cpu]
         print(
             f"| sgemm 1024^3 | | {threads} | {_bench.spread(gemm.wall, fmt='.4f')} | "
@@ -181,9 +255,12 @@ def main() -> None:
         a, b = args.threads
         for preset, _ in runs:
             speed = _bench.ratios(results[(preset, a)].wall, results[(preset, b)].wall)
+            cpu = _bench.ratios(results[(preset, b)].cpu, results[(preset, a)].cpu)
             print(
-                f"\n{preset}: {b} threads vs {a}: {_bench.spread(speed)}x the speed (wall, per round)"
+                f"\n{preset}: {b} threads vs {a}: {_bench.spread(speed)}x the speed (wall, per "
+                f"round), {_bench.spread(cpu)}x the CPU seconds per step"
             )
+    print(f"\n{_bench.footer()}")
 
 
 if __name__ == "__main__":
