@@ -211,6 +211,24 @@ def test_projection_near_every_border_equals_the_formula(h, w, up, down, backend
     np.testing.assert_array_equal(pano.intensity[pano.valid], points[pano.index[pano.valid], 3])
 
 
+def test_tiny_ranges_near_every_border_equal_the_formula(backend):
+    """Ranges below 2^-100 m (normal and subnormal float32): the compiled kernel's float32
+    quotients lose their accuracy there and must hand such points to the float64 formula."""
+    h, w, up, down = BORDER_CASES[0]
+    points = near_border_points(h, w, up, down, n=20_000)
+    rng = np.random.default_rng(7)
+    scale = rng.choice([1e-32, 1e-36, 1e-40, 1e-43], size=(points.shape[0], 1))
+    points[:, :3] = (
+        points[:, :3].astype(np.float64) / np.abs(points[:, :3]).max(1, keepdims=True) * scale
+    ).astype(np.float32)
+    pano = SphericalProjection(h, w, up, down).project(points)
+    np.testing.assert_array_equal(pano.index, formula_winners(points, h, w, up, down))
+    x, y, z = points[:, :3].T
+    outside = formula_pixel_ids(x, y, z, h, w, math.radians(up), math.radians(down)) < 0
+    finite_r = (points[:, :3] != 0).any(axis=1)
+    assert pano.num_dropped_fov == int((outside & finite_r).sum())
+
+
 def test_numba_and_numpy_paths_agree_on_synthetic_hdl64_scans():
     """Synthetic HDL-64E scans of a street (the shape of real scans), several sizes and both row modes."""
     if spherical._compiled_kernels() is None:
