@@ -11,8 +11,13 @@ mf360 runs twice: the numba kernels and the numpy reference path (MF360_PROJECTI
 counts the pixels where the two differ (must be 0). Scans: the real KITTI-360 sample and synthetic
 HDL-64E scans (mf360.synthetic), each timed in interleaved rounds.
 
+`--stages` adds the numba kernel's stages on the real scan (64 x 1024 and 64 x 2048), each timed
+alone and interleaved with the whole kernel: the vectorised bins loop over all points, the table
+loop, the pixel passes (the kernel on a one-point scan: fill, valid / range, gathers) and, by
+difference, the scalar nearest-wins with the rare points.
+
 Usage:
-    python tools/bench_projection.py [--synthetic 15] [--rounds 5]
+    python tools/bench_projection.py [--synthetic 15] [--rounds 5] [--stages]
 """
 
 from __future__ import annotations
@@ -86,6 +91,45 @@ def scans(num_synthetic: int) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+def stages(points: np.ndarray, rounds: int) -> None:
+    """Per-stage CPU time of the numba kernel on one scan (see the module docstring)."""
+    from mf360.projection import _compiled
+    from mf360.projection.pixels import _LUT_BINS
+
+    n = points.shape[0]
+    flat = np.ascontiguousarray(points).reshape(-1)
+    bits, row_bin, col_bin, pix = (
+        np.empty(n, t) for t in (np.uint32, np.int32, np.int32, np.int32)
+    )
+    print(
+        "\n| size | whole kernel CPU ms | bins loop | table loop | pixel passes | nearest-wins + rare (rest) |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for height, width in ((64, 1024), (64, 2048)):
+        proj = SphericalProjection(height=height, width=width)
+        col_table, row_table = proj._tables
+        spherical.BACKEND = "numba"
+        one = points[:1].copy()
+        fns = {
+            "whole": lambda p=proj: p.project(points),
+            "bins": lambda: _compiled._block_bins(flat, _LUT_BINS, bits, row_bin, col_bin),
+            "table": lambda r=row_table, c=col_table, w=width: _compiled._block_pixels(
+                n, bits, row_bin, col_bin, r, c, w, pix
+            ),
+            "pixels": lambda p=proj, o=one: p.project(o),
+        }
+        for fn in fns.values():
+            fn()
+        runs = _bench.interleave(fns, rounds)
+        med = {k: float(np.median(v.cpu)) * 1e3 for k, v in runs.items()}
+        rest = med["whole"] - med["bins"] - med["table"] - med["pixels"]
+        cells = " | ".join(
+            _bench.spread(runs[k].cpu, 1e3, ".3f") for k in ("whole", "bins", "table", "pixels")
+        )
+        print(f"| {height} x {width} | {cells} | {rest:.3f} |")
+    spherical.BACKEND = "auto"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -94,6 +138,9 @@ def main() -> None:
         "--synthetic", type=int, default=15, help="synthetic scans besides the real one"
     )
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per scan")
+    parser.add_argument(
+        "--stages", action="store_true", help="also the numba kernel's stages on the first scan"
+    )
     args = parser.parse_args()
 
     data = scans(args.synthetic)
@@ -165,12 +212,15 @@ def main() -> None:
             samples.wall += runs[k].wall
             samples.cpu += runs[k].cpu
     spherical.BACKEND = "auto"
+    if args.stages:
+        stages(data[0][1], 20 * args.rounds)
     print(
         f"\nring rows, 64 x 1024, ms: numba {_bench.spread(ring_runs['numba'].wall, 1e3)} "
         f"(CPU {_bench.spread(ring_runs['numba'].cpu, 1e3)}), numpy "
         f"{_bench.spread(ring_runs['numpy'].wall, 1e3)} (CPU {_bench.spread(ring_runs['numpy'].cpu, 1e3)}); "
         f"{_bench.load()} at the end"
     )
+    print(f"\n{_bench.footer()}")
 
 
 if __name__ == "__main__":
