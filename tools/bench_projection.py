@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -41,6 +42,7 @@ REAL_DIR = Path(
     )
 )
 DEFAULT_SCAN = REAL_DIR / "samples" / "velodyne_0000003000.bin"
+REPO = Path(__file__).resolve().parents[1]
 
 
 def conventional_projection(
@@ -128,6 +130,25 @@ def stages(points: np.ndarray, rounds: int) -> None:
         )
         print(f"| {height} x {width} | {cells} | {rest:.3f} |")
     spherical.BACKEND = "auto"
+
+
+def rss_cost() -> str:
+    """Peak RSS (VmHWM) of a fresh process that projects the real scan: numpy vs numba path."""
+    code = (
+        "import resource, sys; from mf360.kitti360.scan import read_scan; "
+        "from mf360.projection import SphericalProjection; "
+        "SphericalProjection().project(read_scan(sys.argv[1])); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    out = []
+    for backend in ("numpy", "numba"):
+        env = {**os.environ, "MF360_PROJECTION": backend, "PYTHONPATH": str(REPO)}
+        run = subprocess.run(
+            [sys.executable, "-c", code, str(DEFAULT_SCAN)],
+            env=env, capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        out.append(f"{backend} {int(run.stdout.split()[-1]) / 1024:.0f} MB")
+    return "peak RSS of a fresh process projecting the real scan: " + ", ".join(out)
 
 
 def main() -> None:
@@ -220,6 +241,8 @@ def main() -> None:
         f"{_bench.spread(ring_runs['numpy'].wall, 1e3)} (CPU {_bench.spread(ring_runs['numpy'].cpu, 1e3)}); "
         f"{_bench.load()} at the end"
     )
+    if DEFAULT_SCAN.is_file():
+        print(f"\n{rss_cost()}")
     print(f"\n{_bench.footer()}")
 
 
