@@ -183,6 +183,8 @@ def main() -> None:
         f"(median of per-round ratios {statistics.median(scaling):.2f}x)"
     )
 
+    print(f"\n{_bench.footer()}")
+
 
 if __name__ == "__main__":
     main()

@@ -72,6 +72,8 @@ def main() -> None:
         f"apply {_bench.spread(apply.wall, 1e3, '.1f')} ms"
     )
 
+    print(f"\n{_bench.footer()}")
+
 
 if __name__ == "__main__":
     main()

@@ -164,6 +164,8 @@ def main() -> None:
             f"| {_bench.spread(r.cpu, 1e3 / n, '.2f')} | {note} |"
         )
 
+    print(f"\n{_bench.footer()}")
+
 
 if __name__ == "__main__":
     main()
