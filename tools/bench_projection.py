@@ -11,14 +11,20 @@ mf360 runs twice: the numba kernels and the numpy reference path (MF360_PROJECTI
 counts the pixels where the two differ (must be 0). Scans: the real KITTI-360 sample and synthetic
 HDL-64E scans (mf360.synthetic), each timed in interleaved rounds.
 
+`--stages` adds the numba kernel's stages on the real scan (64 x 1024 and 64 x 2048), each timed
+alone and interleaved with the whole kernel: the vectorised bins loop over all points, the table
+loop, the pixel passes (the kernel on a one-point scan: fill, valid / range, gathers) and, by
+difference, the scalar nearest-wins with the rare points.
+
 Usage:
-    python tools/bench_projection.py [--synthetic 15] [--rounds 5]
+    python tools/bench_projection.py [--synthetic 15] [--rounds 5] [--stages]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -36,6 +42,7 @@ REAL_DIR = Path(
     )
 )
 DEFAULT_SCAN = REAL_DIR / "samples" / "velodyne_0000003000.bin"
+REPO = Path(__file__).resolve().parents[1]
 
 
 def conventional_projection(
@@ -86,6 +93,64 @@ def scans(num_synthetic: int) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+def stages(points: np.ndarray, rounds: int) -> None:
+    """Per-stage CPU time of the numba kernel on one scan (see the module docstring)."""
+    from mf360.projection import _compiled
+    from mf360.projection.pixels import _LUT_BINS
+
+    n = points.shape[0]
+    flat = np.ascontiguousarray(points).reshape(-1)
+    bits, row_bin, col_bin, pix = (
+        np.empty(n, t) for t in (np.uint32, np.int32, np.int32, np.int32)
+    )
+    print(
+        "\n| size | whole kernel CPU ms | bins loop | table loop | pixel passes | nearest-wins + rare (rest) |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for height, width in ((64, 1024), (64, 2048)):
+        proj = SphericalProjection(height=height, width=width)
+        col_table, row_table = proj._tables
+        spherical.BACKEND = "numba"
+        one = points[:1].copy()
+        fns = {
+            "whole": lambda p=proj: p.project(points),
+            "bins": lambda: _compiled._block_bins(flat, _LUT_BINS, bits, row_bin, col_bin),
+            "table": lambda r=row_table, c=col_table, w=width: _compiled._block_pixels(
+                n, bits, row_bin, col_bin, r, c, w, pix
+            ),
+            "pixels": lambda p=proj, o=one: p.project(o),
+        }
+        for fn in fns.values():
+            fn()
+        runs = _bench.interleave(fns, rounds)
+        med = {k: float(np.median(v.cpu)) * 1e3 for k, v in runs.items()}
+        rest = med["whole"] - med["bins"] - med["table"] - med["pixels"]
+        cells = " | ".join(
+            _bench.spread(runs[k].cpu, 1e3, ".3f") for k in ("whole", "bins", "table", "pixels")
+        )
+        print(f"| {height} x {width} | {cells} | {rest:.3f} |")
+    spherical.BACKEND = "auto"
+
+
+def rss_cost() -> str:
+    """Peak RSS (VmHWM) of a fresh process that projects the real scan: numpy vs numba path."""
+    code = (
+        "import resource, sys; from mf360.kitti360.scan import read_scan; "
+        "from mf360.projection import SphericalProjection; "
+        "SphericalProjection().project(read_scan(sys.argv[1])); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
+    out = []
+    for backend in ("numpy", "numba"):
+        env = {**os.environ, "MF360_PROJECTION": backend, "PYTHONPATH": str(REPO)}
+        run = subprocess.run(
+            [sys.executable, "-c", code, str(DEFAULT_SCAN)],
+            env=env, capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        out.append(f"{backend} {int(run.stdout.split()[-1]) / 1024:.0f} MB")
+    return "peak RSS of a fresh process projecting the real scan: " + ", ".join(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -94,6 +159,9 @@ def main() -> None:
         "--synthetic", type=int, default=15, help="synthetic scans besides the real one"
     )
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds per scan")
+    parser.add_argument(
+        "--stages", action="store_true", help="also the numba kernel's stages on the first scan"
+    )
     args = parser.parse_args()
 
     data = scans(args.synthetic)
@@ -165,12 +233,17 @@ def main() -> None:
             samples.wall += runs[k].wall
             samples.cpu += runs[k].cpu
     spherical.BACKEND = "auto"
+    if args.stages:
+        stages(data[0][1], 20 * args.rounds)
     print(
         f"\nring rows, 64 x 1024, ms: numba {_bench.spread(ring_runs['numba'].wall, 1e3)} "
         f"(CPU {_bench.spread(ring_runs['numba'].cpu, 1e3)}), numpy "
         f"{_bench.spread(ring_runs['numpy'].wall, 1e3)} (CPU {_bench.spread(ring_runs['numpy'].cpu, 1e3)}); "
         f"{_bench.load()} at the end"
     )
+    if DEFAULT_SCAN.is_file():
+        print(f"\n{rss_cost()}")
+    print(f"\n{_bench.footer()}")
 
 
 if __name__ == "__main__":
