@@ -463,7 +463,7 @@ def test_merge_config_layers_and_rules() -> None:
 
 # -- one output convention, consistent names, --quiet, inspect --json -------------------------
 
-WRITERS = ["synth", "project", "convert", "merge", "train", "evaluate", "visualize", "export-points", "demo"]  # fmt: skip
+WRITERS = ["synth", "project", "convert", "merge", "train", "evaluate", "visualize", "export-points", "demo", "finetune", "evaluate-seg"]  # fmt: skip
 
 
 def _params(name: str) -> dict[str, click.Parameter]:
@@ -548,6 +548,8 @@ def test_old_positional_outputs_work_with_a_deprecation_note(
         ["project", "{missing}", "--out", "{tmp}/o"],
         ["train", "{shards}", "--out", "{tmp}/r", "--config", "{missing}"],
         ["train", "{shards}", "--out", "{tmp}/r", "--init-from", "{missing}"],
+        ["finetune", "{missing}", "--out", "{tmp}/r"],
+        ["evaluate-seg", "{tmp}/c.pt", "{missing}", "--out", "{tmp}/r"],
     ],
 )
 def test_a_missing_input_is_a_usage_error_in_every_command(
