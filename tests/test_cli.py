@@ -482,8 +482,8 @@ def test_every_command_that_writes_names_its_output_with_out() -> None:
 def test_model_commands_take_threads_and_long_ones_quiet() -> None:
     for name in _commands_with_device():
         assert "--threads" in _params(name), name
-    for name in ("synth", "convert", "train", "evaluate", "visualize", "demo"):
-        assert "--quiet" in _params(name), name
+    for name in ("synth", "convert", "train", "evaluate", "visualize", "demo", "finetune", "evaluate-seg"):  # fmt: skip
+        assert "-q" in _params(name)["--quiet"].opts, name
 
 
 def _files(root: Path) -> dict[str, bytes]:

@@ -55,7 +55,7 @@ def _fmt(value: float) -> str:
 @device_option()
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch CPU threads.")
 @click.option("--allow-incomplete", is_flag=True, help="Score an interrupted conversion.")
-@click.option("--quiet", is_flag=True, help="Print only the mIoU line.")
+@click.option("--quiet", "-q", is_flag=True, help="Print only the mIoU line.")
 def command(
     checkpoint: Path,
     shards_dir: Path,

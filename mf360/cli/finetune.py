@@ -146,7 +146,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
 )
-@click.option("--quiet", is_flag=True, help="Print only the final line.")
+@click.option("--quiet", "-q", is_flag=True, help="Print only the final line.")
 def command(
     shards_dir: Path,
     out_dir: Path,
