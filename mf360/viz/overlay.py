@@ -139,7 +139,8 @@ def overlay_figure(
     name = points.name or f"image_{points.camera:02d}"
     title = (
         f"{name}{f' ({side} camera)' if side else ''}: {points.uv.shape[0]:,} of "
-        f"{points.num_points:,} points, coloured by range (nearest on top)"
+        f"{points.num_points:,} points"
     )
     panel = Panel(drawn, title=title, colorbar=ColorBar(*limits, "range [m]", cmap))
-    return compose([panel], caption=caption)
+    how = "points coloured by range, the nearest drawn on top"
+    return compose([panel], caption=f"{caption}\n{how}" if caption else how)
