@@ -141,9 +141,10 @@ def _display_size(frame: ShardFrame, view: View) -> tuple[int, int]:
 
 
 def _camera_title(view: View) -> str:
+    # Short enough for one line over a 256-column panorama (the demo's).
     if view.camera_mode == "panorama":
-        return "camera image resampled onto the panorama grid"
-    return "camera image: crops of both fish-eyes matched to the LiDAR's vertical FOV"
+        return "camera resampled onto the panorama grid"
+    return "camera: fish-eye crops of the LiDAR's FOV"
 
 
 def channel_figure(frame: ShardFrame, name: str, view: View) -> Figure:
