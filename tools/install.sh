@@ -18,4 +18,7 @@ fi
 python -m pip install -q --disable-pip-version-check torch==2.13.0
 extra=""
 [ "${1:-}" = "--dev" ] && extra="[dev]"
-python -m pip install -q --disable-pip-version-check -e ".${extra}"
+# editable_mode=compat puts the clone on sys.path (a .pth file) instead of an import hook, so
+# `python -m mf360` also works from the folder that holds the clone: with the hook, Python would
+# import that clone folder itself as a namespace package and fail ("cannot import name __version__").
+python -m pip install -q --disable-pip-version-check -e ".${extra}" --config-settings editable_mode=compat
