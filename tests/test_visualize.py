@@ -611,3 +611,20 @@ def test_few_epochs_get_per_step_curves(tmp_path: Path) -> None:
     invoke(["visualize", "--metrics", str(run), "--out", str(tmp_path / "png")])
     drawn = read_png(tmp_path / "png" / "training_curves.png")
     assert (np.abs(drawn.astype(int) - green).sum(axis=2) < 6).sum() > 50
+
+
+def test_a_title_too_long_for_a_narrow_panel_falls_back_to_its_short_form() -> None:
+    from mf360.viz.figures import Panel, compose
+
+    image = np.zeros((64, 256, 3), np.uint8)
+    long = "range: 3-D range of the nearest point in metres; 0 = empty pixel, no return: dark grey"
+    wrapped = compose([Panel(image, title=long)])
+    short = compose([Panel(image, title="range [m]")])
+    fallback = compose([Panel(image, title=long, short_title="range [m]")])
+    assert wrapped.image.shape[0] > short.image.shape[0]  # the long title takes two lines
+    assert fallback.image.shape == short.image.shape and np.array_equal(fallback.image, short.image)
+    # Wide enough for the long title: it is kept.
+    wide = np.zeros((64, 1024, 3), np.uint8)
+    kept = compose([Panel(wide, title=long, short_title="range [m]")])
+    assert not np.array_equal(kept.image, compose([Panel(wide, title="range [m]")]).image)
+    assert kept.image.shape == compose([Panel(wide, title="range [m]")]).image.shape

@@ -72,6 +72,8 @@ class Panel:
         xaxis: "azimuth" (panorama columns), "cameras" (crop mode: image_02 | image_03 halves),
             or "none".
         elevation: optional vertical extent for elevation ticks on the left.
+        short_title: drawn instead of `title` when `title` would not fit on one line (a narrow
+            panorama); "" wraps `title` instead.
     """
 
     image: np.ndarray
@@ -79,6 +81,7 @@ class Panel:
     colorbar: ColorBar | None = None
     xaxis: str = "none"
     elevation: Elevation | None = None
+    short_title: str = ""
 
 
 @dataclass(frozen=True)
@@ -167,7 +170,12 @@ def compose(panels: Sequence[Panel], caption: str = "") -> Figure:
     canvas, fig = new_figure(fig_w, 100)
     renderer = canvas.get_renderer()
     caption_text = wrap_text(renderer, caption, FONT_SIZE + 1, fig_w - LEFT_PX - 8)
-    titles = [wrap_text(renderer, p.title, FONT_SIZE, width + RIGHT_PX - 8) for p in panels]
+    titles = []
+    for p in panels:
+        title = wrap_text(renderer, p.title, FONT_SIZE, width + RIGHT_PX - 8)
+        if "\n" in title and p.short_title:
+            title = wrap_text(renderer, p.short_title, FONT_SIZE, width + RIGHT_PX - 8)
+        titles.append(title)
 
     caption_px = (caption_text.count("\n") + 1) * CAPTION_LINE_PX + GAP_PX if caption else GAP_PX
     boxes = []
@@ -264,7 +272,10 @@ def _decorate(
         ax.get_xticklabels()[-1].set_ha("right")
     elif panel.xaxis == "cameras":
         ax.set_xticks([w / 4, 3 * w / 4])
-        ax.set_xticklabels(["image_02 (left camera)", "image_03 (right camera)"])
+        if w >= NARROW_PX:
+            ax.set_xticklabels(["image_02 (left camera)", "image_03 (right camera)"])
+        else:
+            ax.set_xticklabels(["image_02 (left)", "image_03 (right)"])
         ax.tick_params(axis="x", length=0)
     else:
         ax.set_xticks([])

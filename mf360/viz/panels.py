@@ -77,6 +77,7 @@ def channel_panel(
     view: View,
     title: str = "",
     masked: np.ndarray | None = None,
+    short_title: str = "",
 ) -> Panel:
     """A LiDAR channel pseudo-coloured, empty pixels in `EMPTY_RGB`, with its colour bar.
 
@@ -86,6 +87,7 @@ def channel_panel(
         name: a channel name (mf360/channels.py; sets the colour-bar label and unit).
         limits: (vmin, vmax) of the colour map.
         masked: optional (H, W) bool, pixels painted `MASKED_RGB` (hidden from the model).
+        short_title: the title over a panorama too narrow for `title` (`Panel.short_title`).
     """
     rgb = colorize(values, valid, *limits, cmap=view.cmap, empty_rgb=EMPTY_RGB)
     if masked is not None:
@@ -96,6 +98,7 @@ def channel_panel(
         colorbar=ColorBar(*limits, _label(name), view.cmap),
         xaxis="azimuth",
         elevation=view.elevation,
+        short_title=short_title,
     )
 
 
@@ -157,6 +160,7 @@ def channel_figure(frame: ShardFrame, name: str, view: View) -> Figure:
         limits,
         view,
         title=f"{channel(name).description}   (no return: dark grey)",
+        short_title=f"{channel(name).axis_label}; no return: dark grey",
     )
     return compose([panel], caption=frame_caption(frame))
 
@@ -181,7 +185,13 @@ def overview_figure(frame: ShardFrame, view: View) -> Figure:
         )
     panels += [
         channel_panel(
-            getattr(frame, n), frame.valid, n, limits[n], view, title=channel(n).description
+            getattr(frame, n),
+            frame.valid,
+            n,
+            limits[n],
+            view,
+            title=channel(n).description,
+            short_title=channel(n).axis_label,
         )
         for n in limits
     ]
