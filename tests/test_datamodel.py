@@ -436,6 +436,16 @@ def test_recipe_add_a_channel(digest_world: Path, tmp_path: Path) -> None:
         state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
         assert state["model_config"]["lidar_channels"] == 4
         assert state["stats"]["lidar_channels"][-1] == "elevation_deg"
+        # A model of four inputs refuses data of three (before any shape error in the network).
+        from mf360.train.checkpoint import CheckpointError, check_data
+
+        check_data(state, manifest, "run")
+        plain = _convert(digest_world, tmp_path / "plain", height=height, width=width)
+        with pytest.raises(
+            CheckpointError,
+            match=r"elevation_deg, the data's model inputs are range_m, intensity, height_m$",
+        ):
+            check_data(state, plain, "run")
     finally:
         unregister_channel("elevation_deg")
     assert "elevation_deg" not in CHANNELS

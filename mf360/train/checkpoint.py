@@ -41,7 +41,7 @@ import torch
 import xxhash
 
 from mf360._io import atomic_path, stale_temps
-from mf360.shards.manifest import raw_manifest
+from mf360.shards.manifest import as_manifest, raw_manifest
 from mf360.shards.record import (
     CAMERA_COLUMNS,
     LIDAR_CHANNELS,
@@ -246,15 +246,22 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return state
 
 
-def check_data(state: dict[str, Any], manifest: dict[str, Any], path: str | Path) -> None:
-    """The data's schema version and tensor shapes must be the ones the checkpoint was trained on."""
+def check_data(state: dict[str, Any], manifest: Mapping[str, Any], path: str | Path) -> None:
+    """The data's schema version, model-input channels and tensor shapes must be the ones the
+    checkpoint was trained on."""
     if manifest.get("schema_version") != state["schema_version"]:
         raise CheckpointError(
             f"{path}: trained on schema version {state['schema_version']}, the data is version {manifest.get('schema_version')}"
         )
     # The model's inputs must be there with the same shapes: its LiDAR channels and, when it was
     # trained with cameras, the camera columns; other columns (label, index) do not matter.
-    channels = state["stats"].get("lidar_channels", LIDAR_CHANNELS)
+    channels = tuple(state["stats"].get("lidar_channels", LIDAR_CHANNELS))
+    inputs = as_manifest(manifest).lidar_channels
+    if inputs != channels:
+        raise CheckpointError(
+            f"{path}: trained on LiDAR channels {', '.join(channels)}, the data's model inputs are "
+            f"{', '.join(inputs)}"
+        )
     for name in (*channels, *(c for c in CAMERA_COLUMNS if c in state["tensors"])):
         want, have = state["tensors"].get(name), manifest["tensors"].get(name)
         if want != have:
