@@ -7,6 +7,7 @@ is flipped, resampled or cropped); overlay points are projected with the MEI for
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from pathlib import Path
@@ -101,13 +102,11 @@ def tensor(table: pa.Table, name: str, row: int) -> np.ndarray:
     return column_to_numpy(table.column(name), read_specs(table.schema)[name])[row]
 
 
-def viridis(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """matplotlib's viridis as a 256-entry table, values clipped to [lo, hi]."""
+def viridis(values: np.ndarray, lo: float, hi: float, cmap: str = "viridis") -> np.ndarray:
+    """matplotlib's viridis (or `cmap`) as a 256-entry table, values clipped to [lo, hi]."""
     import matplotlib
 
-    lut = np.round(matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3] * 255).astype(
-        np.uint8
-    )
+    lut = np.round(matplotlib.colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
     level = np.clip((values.astype(np.float64) - lo) / (hi - lo), 0, 1)
     return lut[np.rint(level * 255).astype(int)]
 
@@ -296,25 +295,83 @@ def test_reconstruction_pngs_share_limits_and_show_the_mask(
         values = getattr(frame, name)
         lo, hi = np.percentile(values[frame.valid].astype(np.float64), [1, 99])
 
+        # The outline, by brute force: a display pixel of a masked patch with a 4-neighbour
+        # outside the masked patches (neighbours beyond the image's edge do not count).
+        big = np.repeat(r.masked, ROW_SCALE, axis=0)
+        border = np.zeros_like(big)
+        for y, x in zip(*np.nonzero(big), strict=True):
+            for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                yy, xx = y + dy, x + dx
+                if 0 <= yy < big.shape[0] and 0 <= xx < big.shape[1] and not big[yy, xx]:
+                    border[y, x] = True
+
         def block(
-            v: np.ndarray, masked: np.ndarray | None = None, lo: float = lo, hi: float = hi
+            v: np.ndarray,
+            masked: np.ndarray | None = None,
+            shown: np.ndarray = frame.valid,
+            lo: float = lo,
+            hi: float = hi,
+            cmap: str = "viridis",
+            outline: bool = False,
+            border: np.ndarray = border,
         ) -> np.ndarray:
-            rgb = viridis(v, lo, hi)
-            rgb[~frame.valid] = EMPTY
+            rgb = viridis(v, lo, hi, cmap)
+            rgb[~shown] = EMPTY
             if masked is not None:
                 rgb[masked] = MASKED
-            return np.repeat(rgb, ROW_SCALE, axis=0)
+            rgb = np.repeat(rgb, ROW_SCALE, axis=0)
+            if outline:
+                rgb[border] = (255, 255, 255)
+            return rgb
 
-        # Target, masked input and both reconstructions, all with the target's colour limits.
+        raw = {p: r.raw[p][c] for p in ("with_camera", "without_camera")}
+        # Raw predictions: every pixel of a masked patch, also where the target has no return.
+        shown = frame.valid | r.masked
+        scored = frame.valid & r.masked
+        errors = {p: np.abs(raw[p] - values) for p in raw}
+        err_hi = np.percentile(np.concatenate([e[scored] for e in errors.values()]), 99)
+        # Masked input, both raw reconstructions, both error maps (plasma, 0 .. 99th percentile
+        # of both), the target: the LiDAR panels with the target's colour limits.
         spots = [
             find_exact(image, block(values, r.masked)),
-            find_exact(image, block(r.panoramas["with_camera"][c])),
-            find_exact(image, block(r.panoramas["without_camera"][c])),
-        ]
-        spots.append(find_exact(image, block(values)))
+            find_exact(image, block(raw["with_camera"], shown=shown, outline=True)),
+            find_exact(image, block(raw["without_camera"], shown=shown, outline=True)),
+            find_exact(image, block(errors["with_camera"], shown=scored, lo=0.0, hi=err_hi, cmap="plasma", outline=True)),
+            find_exact(image, block(errors["without_camera"], shown=scored, lo=0.0, hi=err_hi, cmap="plasma", outline=True)),
+            find_exact(image, block(values)),
+        ]  # fmt: skip
         rows = [s[0] for s in spots]
-        assert rows == sorted(rows) and len(set(rows)) == 4
+        assert rows == sorted(rows) and len(set(rows)) == len(spots)
         assert len({s[1] for s in spots}) == 1
+        # The raw prediction differs from the valid-masked one exactly off the target's returns.
+        differs = raw["with_camera"] != r.panoramas["with_camera"][c]
+        assert np.array_equal(
+            differs & r.masked, r.masked & ~frame.valid & (raw["with_camera"] != 0)
+        )
+        assert 0 < border.sum() < big.sum()
+
+
+def test_reconstruction_titles_fit_on_one_line_without_markup(recon) -> None:
+    from mf360.viz.figures import FONT_SIZE, new_figure, wrap_text
+    from mf360.viz.panels import View, reconstruction_panels
+
+    _, _, frame, r = recon
+    canvas, _ = new_figure(100, 100)
+    renderer = canvas.get_renderer()
+    # The demo's panoramas are 256 wide, the narrowest drawn: titles must fit there too.
+    for width in (WIDTH, 256):
+        cols = slice(0, width)
+        lidar = {k: frame.tensors[k][:, cols] for k in frame.channels}
+        narrow = dataclasses.replace(frame, tensors={**frame.tensors, **lidar})
+        panels = reconstruction_panels(
+            narrow, "range_m", r.masked[:, cols], r.raw["with_camera"][0][:, cols],
+            r.raw["without_camera"][0][:, cols], r.ms_ssim, View(ROW_SCALE),
+        )  # fmt: skip
+        assert len(panels) == 7
+        for panel in panels:
+            assert "`" not in panel.title and "*" not in panel.title
+            wrapped = wrap_text(renderer, panel.title, FONT_SIZE, width + RIGHT_PX - 8)
+            assert "\n" not in wrapped, (width, panel.title)
 
 
 # -- calibration overlay -------------------------------------------------------------------------
@@ -495,3 +552,62 @@ def test_export_points_reconstruction(
     xyz = np.asarray(o3d.io.read_point_cloud(str(out)).points)
     assert xyz.shape == (int(keep.sum()), 3)
     np.testing.assert_allclose(np.linalg.norm(xyz, axis=1), range_m[keep], rtol=1e-5)
+
+
+def test_fisheye_docs_api_block_runs_on_the_real_sample(
+    real_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "fisheye.md").read_text()
+    block = re.search(r"## API\n.*?```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(real_dir)
+    scope: dict = {}
+    exec(compile(block, "docs/fisheye.md", "exec"), scope)
+    # What the comments promise, checked against the formulas they name.
+    assert scope["uv"].shape == (2, 2) and scope["ok"].all()  # `valid` is reused below
+    assert np.allclose(np.linalg.norm(scope["rays"], axis=1), 1.0)
+    points = scope["points_cam"]
+    assert np.allclose(scope["rays"], points / np.linalg.norm(points, axis=1, keepdims=True), atol=1e-6)  # fmt: skip
+    assert scope["camera"].shape == (64, 1024, 3) and scope["camera"].dtype == np.uint8
+    assert scope["valid"].shape == (64, 1024) and scope["valid"].dtype == bool
+
+
+def test_few_epochs_get_per_step_curves(tmp_path: Path) -> None:
+    import csv
+
+    from fakeshards import make_dataset
+
+    from mf360.viz.curves import training_curves
+
+    shards = tmp_path / "shards"
+    make_dataset(shards, {"train": 4, "val": 0}, width=128, camera_size=(32, 128), rows_per_shard=4)
+    run = tmp_path / "run"
+    common = ["--out", str(run), "--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "--no-tensorboard", "-q", "--log-every", "1"]  # fmt: skip
+    invoke(["train", str(shards), *common, "--epochs", "2", "--max-steps", "2"])
+    # A killed run may have logged steps past its last checkpoint: a resume drops them.
+    with open(run / "steps.csv", "a", encoding="utf-8") as fh:
+        fh.write("3,1.5,9.9,0,1\n")
+    invoke(["train", *common, "--resume", "--max-steps", "4"])
+    with open(run / "steps.csv", newline="") as fh:
+        steps = list(csv.DictReader(fh))
+    with open(run / "metrics.csv", newline="") as fh:
+        epochs = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in steps] == [1, 2, 3, 4]
+    assert [float(r["epoch"]) for r in steps] == [0.5, 1.0, 1.5, 2.0]
+    # With --log-every 1 each row is one step's loss: an epoch's mean is its metrics.csv row.
+    for e, row in enumerate(epochs):
+        mean = np.mean([float(r["train_loss"]) for r in steps[2 * e : 2 * e + 2]])
+        assert mean == pytest.approx(float(row["train_loss"]), rel=1e-5)
+
+    green = np.array([0x98, 0xDF, 0x8A])  # the per-step line's colour
+    columns = {k: np.array([float(r[k]) for r in epochs]) for k in ("epoch", "train_loss")}
+    step_columns = {k: np.array([float(r[k]) for r in steps]) for k in ("epoch", "train_loss")}
+    with_steps = training_curves(columns, steps=step_columns)
+    without = training_curves(columns)
+    assert (np.abs(with_steps.astype(int) - green).sum(axis=2) < 6).sum() > 50
+    assert (np.abs(without.astype(int) - green).sum(axis=2) < 6).sum() == 0
+    # The CLI reads RUN_DIR/steps.csv beside metrics.csv.
+    invoke(["visualize", "--metrics", str(run), "--out", str(tmp_path / "png")])
+    drawn = read_png(tmp_path / "png" / "training_curves.png")
+    assert (np.abs(drawn.astype(int) - green).sum(axis=2) < 6).sum() > 50

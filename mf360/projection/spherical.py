@@ -12,6 +12,7 @@ import functools
 import math
 import numbers
 import os
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import ModuleType
@@ -40,6 +41,8 @@ BACKEND: str = os.environ.get("MF360_PROJECTION", "auto")
 
 @functools.cache
 def _compiled_kernels() -> ModuleType | None:
+    if sys.byteorder != "little":  # the kernel reads a point's z and intensity as one uint64
+        return None
     try:
         from mf360.projection import _compiled
     except ImportError:
@@ -248,15 +251,20 @@ class SphericalProjection:
             **counts,
         )
 
+    @functools.cached_property
+    def _tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled kernel's lookup tables (`pixels.compact_tables`), looked up once."""
+        return compact_tables(self.height, self.width, self.fov_up_rad, self.fov_down_rad)
+
     def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
         """Elevation rows with the numba kernel: one pass over the points, one over the pixels."""
         points = np.ascontiguousarray(points)
         size = self.height * self.width
-        pano = (*(np.empty(size, np.float32) for _ in range(3)), np.empty(size, np.int32))
+        # range_m and index carry one more entry, the kernel's slot for dropped points.
+        range_m, index = np.empty(size + 1, np.float32), np.empty(size + 1, np.int32)
+        intensity, height_m = np.empty(size, np.float32), np.empty(size, np.float32)
         valid = np.empty(size, np.bool_)
-        col_table, row_table = compact_tables(
-            self.height, self.width, self.fov_up_rad, self.fov_down_rad
-        )
+        col_table, row_table = self._tables
         num_fov, num_origin, num_nonfinite = kernels.project_points(
             points,
             col_table,
@@ -266,16 +274,16 @@ class SphericalProjection:
             self.width,
             self.fov_up_rad,
             self.fov_down_rad,
-            np.empty(size + 1, np.uint64),
-            (*pano, valid),
+            (range_m, intensity, height_m, index, valid),
         )
         counts = {
             "num_points": points.shape[0],
-            "num_dropped_origin": num_origin,
-            "num_dropped_nonfinite": num_nonfinite,
+            "num_dropped_origin": int(num_origin),
+            "num_dropped_nonfinite": int(num_nonfinite),
             "row_mode": "elevation",
             "note": "",
         }
+        pano = (range_m[:size], intensity, height_m, index[:size])
         return self._panorama(pano, num_fov, counts, valid)
 
     def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
