@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -98,7 +99,7 @@ def command(
     apply_threads(threads)
     from mf360.cli.train import split_frames, warn_if_incomplete
     from mf360.cli.visualize import frame_not_found, parse_frame_key
-    from mf360.shards.manifest import ManifestError, read_manifest
+    from mf360.shards.manifest import ManifestError, load_manifest
     from mf360.viz.frames import find_frame, read_frames
     from mf360.viz.points import panorama_points, projection_from_manifest
 
@@ -116,7 +117,7 @@ def command(
         raise click.UsageError(f"{out_path}: --out must end in .ply")
     split_frames(shards_dir, warn_if_incomplete(shards_dir, allow_incomplete), split, "--split")
     try:
-        manifest = read_manifest(shards_dir)
+        manifest = load_manifest(shards_dir)
         projection = projection_from_manifest(manifest)
         if frame_key is not None:
             sequence, frame_id = parse_frame_key(frame_key)
@@ -155,7 +156,7 @@ def command(
 def _reconstruction(
     checkpoint: Path,
     shards_dir: Path,
-    manifest: dict[str, Any],
+    manifest: Mapping[str, Any],
     frame: ShardFrame,
     seed: int,
     device: str,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,7 +38,7 @@ def parse_frame_key(value: str) -> tuple[str, int]:
 
 
 def frame_not_found(
-    shards_dir: Path, manifest: dict[str, Any], split: str, sequence: str, frame: int
+    shards_dir: Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
 ) -> str:
     """Why `SEQ:FRAME` is not in `split`, naming the split that holds it if another does."""
     from mf360.viz.frames import find_frame
@@ -165,12 +166,12 @@ def _shards(
 
     from mf360.channels import continuous
     from mf360.cli.train import split_frames, warn_if_incomplete
-    from mf360.shards.manifest import ManifestError, read_manifest, split_rows
+    from mf360.shards.manifest import ManifestError, load_manifest, split_rows
     from mf360.viz.frames import find_frame, read_frames, spread_indices
     from mf360.viz.panels import View, camera_figure, channel_figure, overview_figure
 
     try:
-        manifest = read_manifest(shards_dir)
+        manifest = load_manifest(shards_dir)
     except ManifestError as err:
         hint = ""
         if (shards_dir / "calibration").is_dir():
@@ -218,7 +219,12 @@ class _Reconstructor:
     """Checkpoint loaded once; per frame the reconstruction PNGs of every channel."""
 
     def __init__(
-        self, checkpoint: Path, shards_dir: Path, manifest: dict[str, Any], seed: int, device: str
+        self,
+        checkpoint: Path,
+        shards_dir: Path,
+        manifest: Mapping[str, Any],
+        seed: int,
+        device: str,
     ) -> None:
         from mf360.shards.normalize import NormStats
         from mf360.train.checkpoint import CheckpointError, check_data, resolve_checkpoint
