@@ -182,6 +182,14 @@ def main() -> None:
         f"\nscaling 1 -> 2 workers (steady frames/s, per round): {_bench.spread(scaling)}x "
         f"(median of per-round ratios {statistics.median(scaling):.2f}x)"
     )
+    # Load-independent bound: on C free cores, W workers cannot beat C / (tree CPU per frame), so
+    # the 1 -> 2 scaling on 2 cores is at most 2 x CPU(1 worker) / CPU(2 workers) per frame.
+    cpu = {w: [(f.cpu_s - s.cpu_s) / (n - 1) for s, f in pairs] for w, pairs in results.items()}
+    bound = [2.0 * a / b for a, b in zip(cpu[1], cpu[2], strict=True)]
+    print(
+        f"CPU bound on the 1 -> 2 worker scaling with 2 idle cores, 2 x CPU per frame (1 worker) / "
+        f"CPU per frame (2 workers), per round: {_bench.spread(bound)}x"
+    )
 
     print(f"\n{_bench.footer()}")
 

@@ -233,29 +233,69 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
 def scatter(points, pix, range_m, point_index, pano):
     """Nearest wins (ties: lower point index) for points with known pixel ids; returns pix < 0 count.
 
+    The same uint64 key minimum as `project_points`, held in the output arrays (range bits in
+    `range_m`, index in `index`), without a branch on "does it win".
+
     Args:
-        points: (N, 4) float32 scan (intensity and z of the winners are read from it).
+        points: (N, 4) float32 scan, C-contiguous (intensity and z of the winners are read from it).
         pix: (K,) int32 pixel id, -1 outside the FOV.
-        range_m: (K,) float32 range of each point.
-        point_index: (K,) integer index of each point in the scan (any order).
-        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3, 0 on entry, and int32,
-            -1 on entry; the winning point's values per pixel on return (untouched where empty).
+        range_m: (K,) float32 range of each point, finite and > 0, contiguous.
+        point_index: (K,) uint64 index of each point in the scan, increasing.
+        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3 and int32, any content
+            on entry; the winning point's values per pixel on return, 0 / -1 where empty.
     """
     best_r, intensity, height_m, best_i = pano
+    range_bits = best_r.view(np.uint32)
+    range_bits[:] = _INF_BITS
+    best_i[:] = -1
+    bits = range_m.view(np.uint32)
     n_fov = 0
     for k in range(pix.shape[0]):
         p = pix[k]
         if p < 0:
             n_fov += 1
             continue
-        r = range_m[k]
-        i = np.int32(point_index[k])
-        if best_i[p] < 0 or r < best_r[p] or (r == best_r[p] and i < best_i[p]):
-            best_r[p] = r
-            best_i[p] = i
-            intensity[p] = points[i, 3]
-            height_m[p] = points[i, 2]
+        key = (np.uint64(bits[k]) << _SHIFT) | point_index[k]
+        kept = (np.uint64(range_bits[p]) << _SHIFT) | np.uint64(np.uint32(best_i[p]))
+        key = key if key < kept else kept
+        range_bits[p] = np.uint32(key >> _SHIFT)
+        best_i[p] = np.uint32(key & _LOW32).view(np.int32)
+    for q in range(best_i.shape[0]):
+        range_bits[q] = range_bits[q] if best_i[q] >= 0 else np.uint32(0)
+    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
+    for q in range(best_i.shape[0]):
+        i = best_i[q]
+        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
+        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
+        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
     return n_fov
+
+
+@_jit
+def range_m(points, out):
+    """`spherical._range_m` in one loop: float32(sqrt(x^2 + y^2 + z^2) in float64), same order.
+
+    Args:
+        points: (N, 4) float32; out: (N,) float32.
+    """
+    for k in range(points.shape[0]):
+        x = np.float64(points[k, 0])
+        y = np.float64(points[k, 1])
+        z = np.float64(points[k, 2])
+        out[k] = np.float32(math.sqrt(x * x + y * y + z * z))
+
+
+@_jit
+def ring_pixels(ring, yaw, width, out):
+    """ring * W + `pixels.column_of_yaw(yaw, W)` as int32, the same float64 operations.
+
+    Args:
+        ring: (N,) intp ring (row) of each point; yaw: (N,) float64 azimuth; out: (N,) int32.
+    """
+    for k in range(ring.shape[0]):
+        col = math.floor(0.5 * (1.0 + yaw[k] / math.pi) * width)
+        col = 0 if col == width else col
+        out[k] = np.int32(ring[k] * width + col)
 
 
 @_jit

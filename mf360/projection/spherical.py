@@ -188,7 +188,11 @@ class SphericalProjection:
             return self._project_compiled(points, kernels)
         n, h, w = points.shape[0], self.height, self.width
         x, y, z, intensity = points.T  # (N,) strided views
-        range_m = _range_m(x, y, z)
+        if kernels is not None:  # the same float64 operations, one compiled loop
+            range_m = np.empty(n, np.float32)
+            kernels.range_m(points, range_m)
+        else:
+            range_m = _range_m(x, y, z)
         if n and range_m.min() > 0 and range_m.max() < np.inf and np.isfinite(intensity).all():
             num_nonfinite = num_origin = 0  # the common case: no copies
             point_index = np.arange(n, dtype=np.uint64)
@@ -215,7 +219,8 @@ class SphericalProjection:
             "note": note,
         }
         if kernels is not None:  # ring rows: the compiled nearest-wins and tail
-            pano = self._empty_channels()
+            size = h * w
+            pano = (*(np.empty(size, np.float32) for _ in range(3)), np.empty(size, np.int32))
             points = np.ascontiguousarray(points)
             num_fov = kernels.scatter(points, pix, range_m, point_index, pano)
             return self._panorama(pano, num_fov, counts)
@@ -286,12 +291,6 @@ class SphericalProjection:
         pano = (range_m[:size], intensity, height_m, index[:size])
         return self._panorama(pano, num_fov, counts, valid)
 
-    def _empty_channels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(H * W,) range, intensity, height (float32 zeros) and index (int32 -1) to fill."""
-        size = self.height * self.width
-        zeros = (np.zeros(size, np.float32) for _ in range(3))
-        return (*zeros, np.full(size, -1, np.int32))
-
     def _panorama(
         self, pano: tuple, num_fov: int, counts: dict, valid: np.ndarray | None = None
     ) -> Panorama:
@@ -321,6 +320,11 @@ class SphericalProjection:
         mean_sin_pitch = np.bincount(ring, weights=sin_pitch) / np.bincount(ring)
         if mean_sin_pitch[0] < mean_sin_pitch[-1]:  # scan stored bottom laser first
             ring = self.height - 1 - ring
+        kernels = _kernels()
+        if kernels is not None:  # the same float64 operations, one compiled loop
+            pix = np.empty(ring.shape[0], np.int32)
+            kernels.ring_pixels(ring, yaw, self.width, pix)
+            return pix, ""
         return (ring * self.width + column_of_yaw(yaw, self.width)).astype(np.int32), ""
 
     def unproject(self, panorama: Panorama) -> np.ndarray:
