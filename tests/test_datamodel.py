@@ -85,6 +85,23 @@ def _scan(world: Path, sequence: str, frame: int) -> np.ndarray:
     )
 
 
+def _one_step(data: Path, out: Path, **options: Any) -> Any:
+    """A one-step CPU training run of the tiny preset on `data` (no validation)."""
+    from mf360.train.config import TrainConfig
+
+    return TrainConfig(
+        shards_dir=str(data),
+        out_dir=str(out),
+        batch_size=2,
+        epochs=1,
+        max_steps=1,
+        device="cpu",
+        num_workers=0,
+        val_split=None,
+        **options,
+    )
+
+
 # -- the channel registry --------------------------------------------------------------------------
 
 
@@ -101,6 +118,12 @@ def test_registry_declares_every_channel_once() -> None:
     assert not any(CHANNELS[n].model_input for n in ("label", "index"))
     assert CHANNELS["range_m"].axis_label == "range [m]"
     assert CHANNELS["intensity"].axis_label == "intensity"
+    from mf360.train.eval_scores import METRICS
+
+    # The evaluation's per-channel metrics are named from the registry, as before it.
+    maes = [CHANNELS[n].masked_mae_metric for n in LIDAR_INPUT]
+    assert maes == ["range_mae_masked_m", "intensity_mae_masked", "height_mae_masked_m"]
+    assert METRICS[1:4] == tuple(maes)
     with pytest.raises(ChannelError, match="unknown channel 'rgb'; known: range_m"):
         channel("rgb")
     with pytest.raises(ChannelError, match="reserved"):
@@ -280,6 +303,13 @@ def test_version_1_shards_and_manifests_ask_to_reconvert(
     with pytest.raises(DataError, match=wanted):
         ShardDataset(tmp_path / "v1shard", "train", 2)
 
+    result = CliRunner().invoke(
+        main, ["train", str(tmp_path / "v1shard"), "--out", str(tmp_path / "r")]
+    )
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(errors) == 1 and re.search(wanted, errors[0]), result.output
+
     old = tmp_path / "v1manifest"
     shutil.copytree(index_conversion, old)
     manifest = json.loads((old / "manifest.json").read_text())
@@ -323,18 +353,7 @@ def test_lidar_only_shards_stream_without_camera_and_train_only_a_lidar_only_mod
     assert "camera" not in batch and tuple(batch["lidar"].shape) == (2, 3, 16, 64)
 
     def config(out: str, fusion: str) -> TrainConfig:
-        return TrainConfig(
-            shards_dir=str(data),
-            out_dir=str(tmp_path / out),
-            fusion=fusion,
-            batch_size=2,
-            epochs=1,
-            max_steps=1,
-            device="cpu",
-            num_workers=0,
-            val_max_batches=1,
-            val_split=None,
-        )
+        return _one_step(data, tmp_path / out, fusion=fusion)
 
     with pytest.raises(
         TrainError, match=r"no camera images .* only a LiDAR-only model .*--fusion none"
@@ -360,7 +379,6 @@ def test_recipe_add_a_channel(digest_world: Path, tmp_path: Path) -> None:
     from mf360.shards.normalize import NormStats
     from mf360.shards.view import FrameView
     from mf360.train.checkpoint import load_checkpoint
-    from mf360.train.config import TrainConfig
     from mf360.train.loop import train
 
     # 1. the declaration and its gather rule; 2. register it (a built-in one goes into CHANNELS
@@ -414,17 +432,7 @@ def test_recipe_add_a_channel(digest_world: Path, tmp_path: Path) -> None:
         assert stats["mean"] == pytest.approx(train_values.mean(), rel=1e-9)
         assert stats["std"] == pytest.approx(train_values.std(), rel=1e-6)
         assert NormStats.from_manifest(manifest).lidar_channels[-1] == "elevation_deg"
-        config = TrainConfig(
-            shards_dir=str(out),
-            out_dir=str(tmp_path / "run"),
-            batch_size=2,
-            epochs=1,
-            max_steps=1,
-            device="cpu",
-            num_workers=0,
-            val_split=None,
-        )
-        train(config)
+        train(_one_step(out, tmp_path / "run"))
         state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
         assert state["model_config"]["lidar_channels"] == 4
         assert state["stats"]["lidar_channels"][-1] == "elevation_deg"
@@ -520,3 +528,48 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
             - np.frombuffer(toy["camera"], np.uint8).astype(int)
         )[both]
         assert diff.max() <= 1 and np.mean(diff == 0) > 0.99  # bilinear of mirrored weights
+
+
+def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
+    import torch
+    from click.testing import CliRunner
+    from fakeshards import make_dataset
+
+    from mf360.cli import main
+    from mf360.train.checkpoint import state_digest
+    from mf360.train.loop import train
+
+    data = tmp_path / "data"
+    make_dataset(data, {"train": 4, "val": 2, "test": 2}, height=16, width=64, camera_size=(16, 64))
+    run = tmp_path / "run"
+    train(_one_step(data, run))
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    state["schema_version"] = 1
+    state["content_digest"] = state_digest(state)  # an intact checkpoint of the old schema
+    torch.save(state, tmp_path / "old.pt")
+    result = CliRunner().invoke(main, ["evaluate", str(tmp_path / "old.pt"), str(data)])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("Error")]
+    assert len(errors) == 1 and re.search(
+        rf"old\.pt: re-convert with this version \(mf360 {__version__} reads schema 2, old\.pt has 1\)",
+        errors[0],
+    ), result.output
+
+
+def test_inspect_and_pictures_of_lidar_only_shards(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+    from fakeshards import make_dataset
+
+    from mf360.cli import main
+
+    data = tmp_path / "lidar_only"
+    make_dataset(data, {"train": 4, "val": 2, "test": 2}, height=16, width=64, cameras=False)
+    result = CliRunner().invoke(main, ["inspect", str(data)])
+    assert result.exit_code == 0, result.output
+    assert "camera    none (LiDAR-only shards)" in result.output
+    assert "channels  range_m [m], intensity, height_m [m]" in result.output
+    out = tmp_path / "png"
+    result = CliRunner().invoke(main, ["visualize", str(data), "--split", "val", "--index", "0", "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    names = sorted(re.sub(r"^\d{4}_.*_\d{10}_", "", p.name) for p in out.glob("*.png"))
+    assert names == ["height_m.png", "intensity.png", "overview.png", "range_m.png"]

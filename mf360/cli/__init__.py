@@ -28,6 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "merge": ("merge", "Join datasets converted in sequence partitions."),
     "train": ("train", "Train MaskedFusion360 on converted shards (torchrun for several GPUs)."),
     "evaluate": ("evaluate", "Masked metrics: camera, controls, LiDAR-only, baselines."),
+    "finetune": (
+        "finetune",
+        "Fine-tune a LiDAR segmentation network from a checkpoint's encoder or from scratch.",
+    ),
+    "evaluate-seg": (
+        "evaluate_seg",
+        "Segmentation scores: per-class IoU and mIoU (pixels and points), confusion, panels.",
+    ),
     "visualize": (
         "visualize",
         "PNG panoramas, reconstructions, calibration overlays and training curves.",
@@ -94,8 +102,8 @@ def main() -> None:
 
     \b
     Typical run:
-      mf360 synth world/                 # or use a real KITTI-360 root
-      mf360 convert world/ shards/
+      mf360 synth --out world/           # or use a real KITTI-360 root
+      mf360 convert world/ --out shards/
       mf360 train shards/ --out run/
       mf360 evaluate run/checkpoint.pt shards/
       mf360 visualize shards/ --out png/

@@ -16,6 +16,12 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.finetune import ComparisonPlan
+from mf360.cli.options import quiet_option, threads_option
+
+# 10 % of the labelled train frames, 300 steps of 4 frames, 3 seeds, scored on the test split.
+FINETUNE_FULL = ComparisonPlan(max_steps=300, extra=("--device", "cpu"))
+
 
 @dataclass(frozen=True)
 class DemoPlan:
@@ -32,6 +38,8 @@ class DemoPlan:
         eval_splits: the splits evaluated (the train split is the largest and the least telling;
             leaving it out keeps the evaluation of 8 inputs x 3 seeds within the budget).
         chamfer: also compute the Chamfer distance in the evaluation (open3d, per frame and input).
+        finetune: the segmentation stage (scratch / LiDAR-only / fusion encoder, one budget);
+            it runs when the shards hold a `label` column.
     """
 
     sequences: int
@@ -51,12 +59,13 @@ class DemoPlan:
     mask_seeds: tuple[int, ...] = (0, 1, 2)
     eval_splits: tuple[str, ...] = ("val", "test")
     chamfer: bool = True
+    finetune: ComparisonPlan = FINETUNE_FULL
 
     def synth_args(self, world: Path, workers: int) -> list[str]:
-        return ["synth", str(world), "--sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
+        return ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
 
     def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
-        return ["convert", str(world), str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
+        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
 
     def train_args(self, shards: Path, run: Path, fusion: str) -> list[str]:
         return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--overwrite", "--device", "cpu", *self.train_extra]  # fmt: skip
@@ -92,6 +101,7 @@ QUICK = DemoPlan(
     train_extra=("--fusion-locality", "1.0"),
     eval_splits=("test",),
     chamfer=False,
+    finetune=ComparisonPlan(seeds=(0,), max_steps=3, batch_size=1, extra=("--device", "cpu")),
 )
 
 STAGES = 6
@@ -126,7 +136,11 @@ def _run(stage: str, args: list[str]) -> float:
     show_default="all cores",
     help="Processes for synth and convert.",
 )
-def command(out_dir: Path | None, quick: bool, workers: int) -> None:
+@threads_option()
+@quiet_option()
+def command(
+    out_dir: Path | None, quick: bool, workers: int, threads: int | None, quiet: bool
+) -> None:
     """Synthesise a world, convert it, train a fusion and a LiDAR-only model, evaluate, draw.
 
     Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
@@ -135,7 +149,7 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     \b
     Examples:
       mf360 demo
-      mf360 demo --quick --out /tmp/demo
+      mf360 demo --quick --out /tmp/demo --quiet
     """
     plan = QUICK if quick else FULL
     out_dir = out_dir or Path("demo-quick" if quick else "demo")
@@ -147,20 +161,26 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
         out_dir / "png",
     )
     times: dict[str, float] = {}
+    # Passed on to every stage that has them.
+    thread_args = ["--threads", str(threads)] if threads else []
+    quiet_args = ["--quiet"] if quiet else []
     synth_args = plan.synth_args(world, workers)
     if (world / "synthetic.json").exists():
         synth_args.append("--resume")
     n = STAGES
-    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", synth_args)
-    times["convert"] = _run(f"2/{n} convert to Parquet shards", plan.convert_args(world, shards, workers))  # fmt: skip
-    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", plan.train_args(shards, run, plan.fusion))  # fmt: skip
-    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", plan.train_args(shards, lidar_run, "none"))  # fmt: skip
-    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", plan.evaluate_args(run, lidar_run, shards))  # fmt: skip
+    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", [*synth_args, *quiet_args])
+    times["convert"] = _run(f"2/{n} convert to Parquet shards", [*plan.convert_args(world, shards, workers), *quiet_args])  # fmt: skip
+    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", [*plan.train_args(shards, run, plan.fusion), *thread_args, *quiet_args])  # fmt: skip
+    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", [*plan.train_args(shards, lidar_run, "none"), *thread_args, *quiet_args])  # fmt: skip
+    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", [*plan.evaluate_args(run, lidar_run, shards), *thread_args, *quiet_args])  # fmt: skip
     checkpoint = run / "checkpoint.pt"
     start = time.perf_counter()
-    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint)])  # fmt: skip
+    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint), *thread_args])  # fmt: skip
     _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png)])
     times["visualize"] = time.perf_counter() - start
+    finetune_table = _finetune_stage(plan, shards, world, run, lidar_run, out_dir / "finetune")
+    if finetune_table is not None:
+        times["finetune"] = finetune_table[1]
 
     click.secho("\n== done", bold=True)
     click.echo("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
@@ -170,6 +190,46 @@ def command(out_dir: Path | None, quick: bool, workers: int) -> None:
     eval_json = run / "eval.json"
     if eval_json.exists():
         click.echo("\n" + result_table(json.loads(eval_json.read_text())))
+    if finetune_table is not None:
+        click.echo("\nsegmentation after fine-tuning:\n" + finetune_table[0])
+
+
+def _finetune_stage(
+    plan: DemoPlan, shards: Path, world: Path, run: Path, lidar_run: Path, out: Path
+) -> tuple[str, float] | None:
+    """Fine-tune from scratch, the LiDAR-only MAE and MaskedFusion360 on the labelled train frames.
+
+    Returns the mIoU table and the stage's seconds, or None (with a note) when the shards hold
+    no `label` column.
+    """
+    from mf360._io import write_text_atomic
+    from mf360.cli.finetune import compare_inits, comparison_report
+
+    tensors = json.loads((shards / "manifest.json").read_text()).get("tensors", {})
+    if "label" not in tensors:
+        click.secho(
+            "\n== fine-tuning skipped: the shards hold no `label` column (the synthetic world "
+            "and `mf360 convert` must write labels for it)",
+            bold=True,
+        )
+        return None
+    start = time.perf_counter()
+    inits = {
+        "scratch": "scratch",
+        "LiDAR-only MAE": str(lidar_run),
+        "MaskedFusion360": str(run),
+    }
+    results = compare_inits(
+        shards,
+        inits,
+        out,
+        plan.finetune,
+        _run,
+        root=world if "index" in tensors else None,
+    )
+    table = comparison_report(results, plan.finetune)
+    write_text_atomic(out / "finetune_table.md", table + "\n")
+    return table, time.perf_counter() - start
 
 
 def result_table(report: dict) -> str:

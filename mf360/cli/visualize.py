@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from mf360.cli.options import device_option
+from mf360.cli.options import apply_threads, device_option, threads_option
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -78,12 +78,16 @@ def _save(path: Path, rgb: np.ndarray, written: list[Path]) -> None:
 
 
 def _metrics(metrics: Path, out_dir: Path, written: list[Path]) -> None:
+    from mf360.cli.train import STEP_LOG_NAME
     from mf360.viz.curves import training_curves
 
     path = metrics / "metrics.csv" if metrics.is_dir() else metrics
     columns = read_metrics_csv(path)
+    step_log = path.parent / STEP_LOG_NAME
+    logged = step_log.is_file() and len(step_log.read_text(encoding="utf-8").splitlines()) > 1
+    steps = read_metrics_csv(step_log) if logged else None
     try:
-        image = training_curves(columns, title=str(path))
+        image = training_curves(columns, title=str(path), steps=steps)
     except ValueError as err:
         raise click.ClickException(f"{path}: {err}") from None
     _save(out_dir / "training_curves.png", image, written)
@@ -232,7 +236,7 @@ class _Reconstructor:
         self.seed = seed
         self.note = (
             f"checkpoint {path} (preset {state['preset']}, step {state['step']}); mask seed {seed}, "
-            f"the mask `mf360 evaluate --mask-seeds {seed}` uses for this frame"
+            f"the mask that mf360 evaluate --mask-seeds {seed} uses for this frame"
         )
 
     def write(self, frame: ShardFrame, view: View, out_dir: Path, written: list[Path]) -> None:
@@ -247,8 +251,8 @@ class _Reconstructor:
                 frame,
                 name,
                 r.masked,
-                r.panoramas["with_camera"][c],
-                r.panoramas["without_camera"][c],
+                r.raw["with_camera"][c],
+                r.raw["without_camera"][c],
                 r.ms_ssim,
                 view,
                 note=self.note,
@@ -323,6 +327,7 @@ class _Reconstructor:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Draw from the shards of an interrupted conversion."
 )
+@threads_option()
 def command(
     source: Path | None,
     out_dir: Path,
@@ -338,6 +343,7 @@ def command(
     metrics: Path | None,
     row_scale: int,
     allow_incomplete: bool,
+    threads: int | None,
 ) -> None:
     """Write PNGs that show every stage: panoramas, camera, reconstructions, overlays, curves.
 
@@ -373,6 +379,7 @@ def command(
         raise click.UsageError("give SHARDS_DIR, KITTI360_ROOT with --overlay, or --metrics CSV")
     if overlay and source is None:
         raise click.UsageError("--overlay needs a KITTI360_ROOT")
+    apply_threads(threads)
     if overlay and (checkpoint is not None or indices or count is not None):
         raise click.UsageError(
             "--overlay draws one --frame of a KITTI-360 root; --checkpoint, "

@@ -135,6 +135,10 @@ class _Run(RunState):
                 "only a LiDAR-only model trains on them (--fusion none)"
             )
         self.model = MaskedFusion360(self.model_config).to(self.device)
+        if cfg.init_from and state is None:
+            from mf360.train.runconfig import load_init_weights
+
+            load_init_weights(self.model, cfg.init_from, self.model_config.to_dict())
         self.train_ds, self.val_ds = make_datasets(cfg, self.manifest, self.ctx)
         self.steps_per_epoch = [self.train_ds.batches_in_epoch(e) for e in range(cfg.epochs)]
         total = sum(self.steps_per_epoch)
