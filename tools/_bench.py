@@ -104,12 +104,15 @@ def _tree(pid: int) -> dict[int, tuple[int, float]]:
 
 
 def peak_rss() -> str:
-    """'peak RSS N MB (this process), M MB (largest finished child)' from getrusage (Linux: kB)."""
+    """'peak RSS N MB (this process)' from getrusage (Linux: kB).
+
+    Children are left out: a child's ru_maxrss keeps the RSS its forking parent had, across
+    exec; `TreeSampler` / `run_tree` measure process trees.
+    """
     import resource
 
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return f"peak RSS {own:.0f} MB (this process), {child:.0f} MB (largest finished child)"
+    return f"peak RSS {own:.0f} MB (this process)"
 
 
 def footer() -> str:

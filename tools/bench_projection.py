@@ -135,10 +135,11 @@ def stages(points: np.ndarray, rounds: int) -> None:
 def rss_cost() -> str:
     """Peak RSS (VmHWM) of a fresh process that projects the real scan: numpy vs numba path."""
     code = (
-        "import resource, sys; from mf360.kitti360.scan import read_scan; "
+        "import sys; from mf360.kitti360.scan import read_scan; "
         "from mf360.projection import SphericalProjection; "
         "SphericalProjection().project(read_scan(sys.argv[1])); "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        # VmHWM, not getrusage: ru_maxrss keeps the forking parent's RSS across exec
+        "print([ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM')][0])"
     )
     out = []
     for backend in ("numpy", "numba"):
