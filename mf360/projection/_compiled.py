@@ -155,6 +155,24 @@ def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
 
 
 @_jit
+def _gather_winners(points, index, size, intensity, height_m):
+    """Intensity and z of each pixel's winning point, 0 where empty, in one 8-byte load per pixel:
+    the point's second half read as a uint64 (z in the low 32 bits on a little-endian machine,
+    which `spherical._compiled_kernels` requires).
+
+    Args:
+        points: (N, 4) float32 scan, C-contiguous; index: (>= size,) int32 winner, -1 empty.
+        size: pixels; intensity, height_m: (>= size,) float32 out.
+    """
+    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
+    for q in range(size):
+        i = index[q]
+        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
+        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
+        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+
+
+@_jit
 def project_points(points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, pano):
     """Range, drop reason, pixel and nearest-wins for every point, then the channels per pixel.
 
@@ -212,20 +230,13 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
             key = key if key < kept else kept  # a select, not a branch: winners are unpredictable
             range_bits[p] = np.uint32(key >> _SHIFT)
             index[p] = np.uint32(key & _LOW32).view(np.int32)
-    # The pixels: valid and range 0 where empty; then z and intensity of the winners, 0 where
-    # empty, in one 8-byte load per pixel: the point's second half read as a uint64 (z in the low
-    # 32 bits on a little-endian machine, which `spherical._kernels` requires). Two loops: the
-    # first one vectorises.
+    # The pixels: valid and range 0 where empty (a loop that vectorises), then the winners'
+    # intensity and z.
     for q in range(spare):
         full = index[q] >= 0
         valid[q] = full
         range_bits[q] = range_bits[q] if full else np.uint32(0)
-    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
-    for q in range(spare):
-        i = index[q]
-        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
-        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
-        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+    _gather_winners(points, index, spare, intensity, height_m)
     return counts[_FOV], counts[_ORIGIN], counts[_NONFINITE]
 
 
@@ -262,12 +273,7 @@ def scatter(points, pix, range_m, point_index, pano):
         best_i[p] = np.uint32(key & _LOW32).view(np.int32)
     for q in range(best_i.shape[0]):
         range_bits[q] = range_bits[q] if best_i[q] >= 0 else np.uint32(0)
-    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
-    for q in range(best_i.shape[0]):
-        i = best_i[q]
-        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
-        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
-        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+    _gather_winners(points, best_i, best_i.shape[0], intensity, height_m)
     return n_fov
 
 
