@@ -1,11 +1,11 @@
-"""numba kernels of the projection: one fused pass over the points, one over the pixels.
+"""numba kernels of the projection: a pass over the points in blocks, then passes over the pixels.
 
 Imported only through `mf360.projection.spherical._kernels()`, which falls back to the numpy path
-when numba is absent. The point pass works in blocks of `_BLOCK` points: a branch-free loop that
-LLVM vectorises computes each point's range (float32 of the float64 square root, as
-`spherical._range_m`) and its two table bins (float32, the operations of `pixels.pixel_ids` in
-the same order, so the same bins), then a scalar loop looks the bins up in the int16 / int8
-tables of `pixels.compact_tables` and keeps the nearest point of each pixel. The few points the
+when numba is absent. Per block of `_BLOCK` points: a branch-free loop that LLVM vectorises
+computes each point's range (float32 of the float64 square root, as `spherical._range_m`) and its
+two table bins (float32, the operations of `pixels.pixel_ids` in the same order, so the same
+bins); a branch-free loop looks the bins up in the int16 / int8 tables of `pixels.compact_tables`;
+a scalar loop keeps the nearest point of each pixel (a uint64 key minimum). The few points the
 tables cannot place take the float64 formula (libm `asin` / `atan2`, the operations of
 `pixels.formula_pixel_ids` in the same order), only the part of it the tables left open; tests
 compare both paths point by point. Compiled once per machine (`cache=True` stores the machine code
