@@ -204,6 +204,15 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
     range_bits = range_m.view(np.uint32)
     range_bits[:] = _INF_BITS
     index[:] = -1
+    # Touch every cache line of both tables in order, a stream the prefetcher follows, instead of
+    # missing them one by one in the first ring's order (2 - 8 % less time after the caches were
+    # cleared by other work, e.g. the benchmark's conventional run; as fast when they are warm).
+    touched = np.int64(0)
+    for j in range(0, col_table.shape[0], 32):
+        touched += col_table[j]
+    for j in range(0, row_table.shape[0], 64):
+        touched += row_table[j]
+    index[spare] = np.int32(touched)  # kept alive; the spare slot's index is never a result
     counts = np.zeros(4, np.int64)
     n = points.shape[0]
     flat = points.reshape(-1)
