@@ -1,11 +1,11 @@
-"""numba kernels of the projection: one fused pass over the points, one over the pixels.
+"""numba kernels of the projection: a pass over the points in blocks, then passes over the pixels.
 
 Imported only through `mf360.projection.spherical._kernels()`, which falls back to the numpy path
-when numba is absent. The point pass works in blocks of `_BLOCK` points: a branch-free loop that
-LLVM vectorises computes each point's range (float32 of the float64 square root, as
-`spherical._range_m`) and its two table bins (float32, the operations of `pixels.pixel_ids` in
-the same order, so the same bins), then a scalar loop looks the bins up in the int16 / int8
-tables of `pixels.compact_tables` and keeps the nearest point of each pixel. The few points the
+when numba is absent. Per block of `_BLOCK` points: a branch-free loop that LLVM vectorises
+computes each point's range (float32 of the float64 square root, as `spherical._range_m`) and its
+two table bins (float32, the operations of `pixels.pixel_ids` in the same order, so the same
+bins); a branch-free loop looks the bins up in the int16 / int8 tables of `pixels.compact_tables`;
+a scalar loop keeps the nearest point of each pixel (a uint64 key minimum). The few points the
 tables cannot place take the float64 formula (libm `asin` / `atan2`, the operations of
 `pixels.formula_pixel_ids` in the same order), only the part of it the tables left open; tests
 compare both paths point by point. Compiled once per machine (`cache=True` stores the machine code
@@ -155,6 +155,24 @@ def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
 
 
 @_jit
+def _gather_winners(points, index, size, intensity, height_m):
+    """Intensity and z of each pixel's winning point, 0 where empty, in one 8-byte load per pixel:
+    the point's second half read as a uint64 (z in the low 32 bits on a little-endian machine,
+    which `spherical._compiled_kernels` requires).
+
+    Args:
+        points: (N, 4) float32 scan, C-contiguous; index: (>= size,) int32 winner, -1 empty.
+        size: pixels; intensity, height_m: (>= size,) float32 out.
+    """
+    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
+    for q in range(size):
+        i = index[q]
+        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
+        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
+        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+
+
+@_jit
 def project_points(points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, pano):
     """Range, drop reason, pixel and nearest-wins for every point, then the channels per pixel.
 
@@ -186,6 +204,15 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
     range_bits = range_m.view(np.uint32)
     range_bits[:] = _INF_BITS
     index[:] = -1
+    # Touch every cache line of both tables in order, a stream the prefetcher follows, instead of
+    # missing them one by one in the first ring's order (2 - 8 % less time after the caches were
+    # cleared by other work, e.g. the benchmark's conventional run; as fast when they are warm).
+    touched = np.int64(0)
+    for j in range(0, col_table.shape[0], 32):
+        touched += col_table[j]
+    for j in range(0, row_table.shape[0], 64):
+        touched += row_table[j]
+    index[spare] = np.int32(touched)  # kept alive; the spare slot's index is never a result
     counts = np.zeros(4, np.int64)
     n = points.shape[0]
     flat = points.reshape(-1)
@@ -212,20 +239,13 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
             key = key if key < kept else kept  # a select, not a branch: winners are unpredictable
             range_bits[p] = np.uint32(key >> _SHIFT)
             index[p] = np.uint32(key & _LOW32).view(np.int32)
-    # The pixels: valid and range 0 where empty; then z and intensity of the winners, 0 where
-    # empty, in one 8-byte load per pixel: the point's second half read as a uint64 (z in the low
-    # 32 bits on a little-endian machine, which `spherical._kernels` requires). Two loops: the
-    # first one vectorises.
+    # The pixels: valid and range 0 where empty (a loop that vectorises), then the winners'
+    # intensity and z.
     for q in range(spare):
         full = index[q] >= 0
         valid[q] = full
         range_bits[q] = range_bits[q] if full else np.uint32(0)
-    halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
-    for q in range(spare):
-        i = index[q]
-        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
-        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
-        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+    _gather_winners(points, index, spare, intensity, height_m)
     return counts[_FOV], counts[_ORIGIN], counts[_NONFINITE]
 
 
@@ -233,29 +253,64 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
 def scatter(points, pix, range_m, point_index, pano):
     """Nearest wins (ties: lower point index) for points with known pixel ids; returns pix < 0 count.
 
+    The same uint64 key minimum as `project_points`, held in the output arrays (range bits in
+    `range_m`, index in `index`), without a branch on "does it win".
+
     Args:
-        points: (N, 4) float32 scan (intensity and z of the winners are read from it).
+        points: (N, 4) float32 scan, C-contiguous (intensity and z of the winners are read from it).
         pix: (K,) int32 pixel id, -1 outside the FOV.
-        range_m: (K,) float32 range of each point.
-        point_index: (K,) integer index of each point in the scan (any order).
-        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3, 0 on entry, and int32,
-            -1 on entry; the winning point's values per pixel on return (untouched where empty).
+        range_m: (K,) float32 range of each point, finite and > 0, contiguous.
+        point_index: (K,) uint64 index of each point in the scan, increasing.
+        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3 and int32, any content
+            on entry; the winning point's values per pixel on return, 0 / -1 where empty.
     """
     best_r, intensity, height_m, best_i = pano
+    range_bits = best_r.view(np.uint32)
+    range_bits[:] = _INF_BITS
+    best_i[:] = -1
+    bits = range_m.view(np.uint32)
     n_fov = 0
     for k in range(pix.shape[0]):
         p = pix[k]
         if p < 0:
             n_fov += 1
             continue
-        r = range_m[k]
-        i = np.int32(point_index[k])
-        if best_i[p] < 0 or r < best_r[p] or (r == best_r[p] and i < best_i[p]):
-            best_r[p] = r
-            best_i[p] = i
-            intensity[p] = points[i, 3]
-            height_m[p] = points[i, 2]
+        key = (np.uint64(bits[k]) << _SHIFT) | point_index[k]
+        kept = (np.uint64(range_bits[p]) << _SHIFT) | np.uint64(np.uint32(best_i[p]))
+        key = key if key < kept else kept
+        range_bits[p] = np.uint32(key >> _SHIFT)
+        best_i[p] = np.uint32(key & _LOW32).view(np.int32)
+    for q in range(best_i.shape[0]):
+        range_bits[q] = range_bits[q] if best_i[q] >= 0 else np.uint32(0)
+    _gather_winners(points, best_i, best_i.shape[0], intensity, height_m)
     return n_fov
+
+
+@_jit
+def range_m(points, out):
+    """`spherical._range_m` in one loop: float32(sqrt(x^2 + y^2 + z^2) in float64), same order.
+
+    Args:
+        points: (N, 4) float32; out: (N,) float32.
+    """
+    for k in range(points.shape[0]):
+        x = np.float64(points[k, 0])
+        y = np.float64(points[k, 1])
+        z = np.float64(points[k, 2])
+        out[k] = np.float32(math.sqrt(x * x + y * y + z * z))
+
+
+@_jit
+def ring_pixels(ring, yaw, width, out):
+    """ring * W + `pixels.column_of_yaw(yaw, W)` as int32, the same float64 operations.
+
+    Args:
+        ring: (N,) intp ring (row) of each point; yaw: (N,) float64 azimuth; out: (N,) int32.
+    """
+    for k in range(ring.shape[0]):
+        col = math.floor(0.5 * (1.0 + yaw[k] / math.pi) * width)
+        col = 0 if col == width else col
+        out[k] = np.int32(ring[k] * width + col)
 
 
 @_jit
