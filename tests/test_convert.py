@@ -326,7 +326,8 @@ def _real_tree(real_dir: Path, root: Path, frames: int) -> Path:
 
 
 def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path: Path) -> None:
-    root = _real_tree(real_dir, tmp_path / "kitti360", 96)
+    # 20 shards: after the last interrupt 12 are left, so a fast or starved run is still converting.
+    root = _real_tree(real_dir, tmp_path / "kitti360", 160)
     out = tmp_path / "out"
     cmd = [
         sys.executable,
@@ -372,7 +373,7 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     assert "resuming" in result.stderr
     manifest = read_manifest(out)
-    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 96
+    assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 160
 
 
 def _children(pid: int) -> list[int]:
