@@ -615,3 +615,100 @@ def test_convert_skips_a_semantickitti_frame_whose_label_file_is_cut_short(
     assert (skip.sequence, skip.frame) == ("08", 1)
     assert skip.reason == f"{bad}: 124667 labels for a scan of 124668 points (000001.bin)"
     assert result.manifest["splits"]["val"]["frames"] == 1
+
+
+# -- the synthetic world in both layouts -------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def twin_worlds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """One synthetic world (one frame per sequence, with image_00 / image_01) written twice: in the
+    KITTI-360 layout and in the SemanticKITTI layout (`mf360 synth --layout semantickitti`)."""
+    from mf360.synthetic.world import SynthConfig, generate_world
+
+    base = tmp_path_factory.mktemp("twins")
+    roots = []
+    for layout in ("kitti360", "semantickitti"):
+        config = SynthConfig(
+            sequences=2, frames=1, image_size=200, perspective=True, workers=1, layout=layout
+        )
+        generate_world(base / layout, config)
+        roots.append(base / layout)
+    return roots[0], roots[1]
+
+
+def _kitti360_training_ids() -> dict[int, int]:
+    """KITTI-360 id -> mf360 training id, read from the data file (trainId + 1, 255 -> 0)."""
+    text = resources.files("mf360").joinpath("data/kitti360_labels.json").read_text()
+    return {
+        e["id"]: 0 if e["trainId"] == 255 else e["trainId"] + 1 for e in json.loads(text)["labels"]
+    }
+
+
+def test_synthetic_semantickitti_converts_like_its_kitti360_twin(
+    twin_worlds: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """`image_2` of the SemanticKITTI layout is `image_00` of the KITTI-360 layout: the panorama-mode
+    conversions agree byte for byte on every channel but the labels, and each label column is its
+    own dataset's map of the winning point's label (brute force)."""
+    import pyarrow.parquet as pq
+
+    from mf360.shards.convert import ConvertConfig, run_conversion
+    from mf360.shards.record import column_to_numpy, read_specs
+
+    kitti, semantic = twin_worlds
+    common = dict(width=512, camera_mode="panorama", workers=1)
+    k_out, s_out = tmp_path / "k", tmp_path / "s"
+    k_manifest = run_conversion(
+        ConvertConfig(root=kitti, out_dir=k_out, cameras=("image_00",), **common)
+    ).manifest
+    s_manifest = run_conversion(
+        ConvertConfig(root=semantic, out_dir=s_out, cameras=("image_2",), **common)
+    ).manifest
+    assert s_manifest["options"]["split"] == "official"
+    assert {k: v["frames"] for k, v in s_manifest["splits"].items()} == {
+        "train": 1,
+        "val": 1,
+        "test": 0,
+    }
+
+    def rows(out: Path, manifest: dict) -> dict[str, dict[str, np.ndarray]]:
+        """Scan file (relative to the root) -> the frame's tensors."""
+        found = {}
+        for split in manifest["splits"].values():
+            for entry in split["shards"]:
+                table = pq.read_table(out / entry["file"])
+                specs = read_specs(table.schema)
+                for i, scan in enumerate(table["scan_file"].to_pylist()):
+                    tensors = {c: column_to_numpy(table[c], specs[c])[i] for c in specs}
+                    found[scan] = tensors
+        return found
+
+    k_rows, s_rows = rows(k_out, k_manifest), rows(s_out, s_manifest)
+    assert len(k_rows) == len(s_rows) == 2
+    sk_map, k_map = _json_learning_map(), _kitti360_training_ids()
+    k_names = [n.replace(" ", "-") for n in k_manifest["classes"]["names"]]
+    s_names = s_manifest["classes"]["names"]
+    shared = {"unlabeled", "road", "sidewalk", "building", "car", "pole", "terrain", "person"}
+    for (k_scan, k), (s_scan, s) in zip(
+        sorted(k_rows.items()), sorted(s_rows.items()), strict=True
+    ):
+        assert (kitti / k_scan).read_bytes() == (semantic / s_scan).read_bytes()
+        for name in ("range_m", "intensity", "height_m", "camera", "camera_valid"):
+            np.testing.assert_array_equal(k[name], s[name], err_msg=name)
+        assert k["camera_valid"].sum() > 1000
+        points = read_scan(kitti / k_scan)
+        winners, _ = _brute_force_winners(points, 64, 512, 3.0, -25.0)
+        for root, scan, labels, mapping in (
+            (kitti, k_scan, k["label"], k_map),
+            (semantic, s_scan, s["label"], sk_map),
+        ):
+            label_file = (root / scan).parent.parent / "labels" / f"{Path(scan).stem}.label"
+            raw = np.fromfile(label_file, "<u4") & 0xFFFF
+            want = [mapping.get(int(raw[i]), 0) if i >= 0 else 0 for i in winners]
+            np.testing.assert_array_equal(labels.ravel(), want)
+        # Where both tables have the class, both columns name the same one.
+        for kk, ss in zip(k["label"].ravel(), s["label"].ravel(), strict=True):
+            if k_names[kk] in shared:
+                assert s_names[ss] == k_names[kk]
+        assert len(set(k["label"].ravel().tolist())) >= 6
