@@ -270,7 +270,7 @@ def case_merge_missing(tmp: Path, env: dict[str, Path]) -> tuple[list[str], list
         (part / "manifest.json").write_text(json.dumps(manifest))
         parts.append(part)
     (parts[1] / "train" / "shard-00001.parquet").unlink()
-    return ["merge", tmp / "merged", *parts], [tmp / "merged"]
+    return ["merge", *parts, "--out", tmp / "merged"], [tmp / "merged"]
 
 
 def _checkpoint_copy(tmp: Path, env: dict[str, Path]) -> Path:
@@ -358,7 +358,18 @@ def _world_copy(tmp: Path, env: dict[str, Path]) -> Path:
 
 
 def _convert_args(world: Path, out: Path) -> list[str]:
-    return ["convert", world, out, "--workers", "1", "--width", "512", "--rows-per-shard", "3"]
+    return [
+        "convert",
+        world,
+        "--out",
+        out,
+        "--workers",
+        "1",
+        "--width",
+        "512",
+        "--rows-per-shard",
+        "3",
+    ]
 
 
 def case_size_mismatch(tmp: Path, env: dict[str, Path]) -> tuple[list[str], list[Path]]:

@@ -458,14 +458,25 @@ def test_convert_cli_reports_camera_problems(real_dir: Path, tmp_path: Path) -> 
     root = build_real_tree(real_dir, tmp_path / "kitti360")
     runner = CliRunner()
     result = runner.invoke(
-        main, ["convert", str(root), str(tmp_path / "a"), "--cameras", "image_7"]
+        main, ["convert", str(root), "--out", str(tmp_path / "a"), "--cameras", "image_7"]
     )
     assert result.exit_code == 2 and "unknown camera 'image_7'" in result.output
     # The tree has image_00 frames only: the default fish-eyes find nothing to pair.
-    result = runner.invoke(main, ["convert", str(root), str(tmp_path / "b"), "--workers", "1"])
+    result = runner.invoke(
+        main, ["convert", str(root), "--out", str(tmp_path / "b"), "--workers", "1"]
+    )
     assert result.exit_code == 1 and "no convertible frames" in result.output
     (root / "calibration" / "perspective.txt").unlink()
-    args = ["convert", str(root), str(tmp_path / "c"), "--cameras", "image_00", "--workers", "1"]
+    args = [
+        "convert",
+        str(root),
+        "--out",
+        str(tmp_path / "c"),
+        "--cameras",
+        "image_00",
+        "--workers",
+        "1",
+    ]
     args += ["--split", "sequences", "--train", "0"]
     result = runner.invoke(main, args)
     assert result.exit_code == 1

@@ -166,7 +166,9 @@ def test_empty_val_split_warns_on_stderr(shards: Path, tmp_path: Path) -> None:
 def test_convert_split_options_are_checked_before_work(
     fake_root: Path, tmp_path: Path, options: list[str], expected: str
 ) -> None:
-    result = CliRunner().invoke(main, ["convert", str(fake_root), str(tmp_path / "out"), *options])
+    result = CliRunner().invoke(
+        main, ["convert", str(fake_root), "--out", str(tmp_path / "out"), *options]
+    )
     assert _usage_error(result) == expected
     assert not (tmp_path / "out").exists()
 

@@ -239,7 +239,16 @@ def test_bad_frames_are_skipped_with_reasons(synth_world: Path, tmp_path: Path) 
     assert sum(i["frames"] for i in manifest["splits"].values()) == 3
     # CLI: a summary, exit 0 normally and 1 under --strict.
     runner = CliRunner()
-    args = ["convert", str(world), str(tmp_path / "cli"), "--workers", "1", "--width", "512"]
+    args = [
+        "convert",
+        str(world),
+        "--out",
+        str(tmp_path / "cli"),
+        "--workers",
+        "1",
+        "--width",
+        "512",
+    ]
     ok = runner.invoke(main, args)
     assert ok.exit_code == 0, ok.output
     assert "5 frame(s) skipped" in ok.output
@@ -253,7 +262,9 @@ def test_dataset_level_errors_name_the_path(synth_world: Path, tmp_path: Path) -
     with pytest.raises(ConvertError, match=r"image_02\.yaml: missing key"):
         _convert(world, tmp_path / "o1")
     runner = CliRunner()
-    result = runner.invoke(main, ["convert", str(tmp_path / "absent"), str(tmp_path / "o2")])
+    result = runner.invoke(
+        main, ["convert", str(tmp_path / "absent"), "--out", str(tmp_path / "o2")]
+    )
     assert result.exit_code != 0 and "absent" in result.output and "not found" in result.output
     assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
 
@@ -335,6 +346,7 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
         "mf360",
         "convert",
         str(root),
+        "--out",
         str(out),
         "--workers",
         "2",

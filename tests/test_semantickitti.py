@@ -469,7 +469,7 @@ def test_convert_detects_semantickitti_and_samples_image_2_at_each_point(
 
     root = _real_tree(semantickitti_dir, tmp_path / "sk", ("08",))
     out = tmp_path / "out"
-    args = ["convert", str(root), str(out), "--width", "512", "--workers", "1"]
+    args = ["convert", str(root), "--out", str(out), "--width", "512", "--workers", "1"]
     result = CliRunner().invoke(main, [*args, "--cameras", "image_2", "--camera-mode", "panorama"])
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
@@ -521,7 +521,7 @@ def test_convert_cli_checks_semantickitti_cameras_and_sequences(tmp_path: Path) 
 
     root = tmp_path / "sk"
     _write_scan(root / "sequences" / "08" / "velodyne" / "000000.bin", 5)
-    base = ["convert", str(root), str(tmp_path / "out")]
+    base = ["convert", str(root), "--out", str(tmp_path / "out")]
     result = CliRunner().invoke(main, [*base, "--cameras", "image_02"])
     assert result.exit_code == 2
     assert "unknown camera 'image_02'; semantickitti offers: image_2 (or none)" in result.output
@@ -549,19 +549,29 @@ def test_convert_lidar_only_stores_official_training_labels_and_the_index(
 
     root = _real_tree(semantickitti_dir, tmp_path / "sk", ("08", "11"))
     out = tmp_path / "out"
-    args = ["convert", str(root), str(out), "--width", "512", "--workers", "1", "--store-index"]
+    args = [
+        "convert",
+        str(root),
+        "--out",
+        str(out),
+        "--width",
+        "512",
+        "--workers",
+        "1",
+        "--store-index",
+    ]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     # --channels chooses what is stored; --store-index adds the index to it.
     chosen = tmp_path / "chosen"
-    result = CliRunner().invoke(main, [*args[:2], str(chosen), *args[3:], "--channels", "range_m"])
+    result = CliRunner().invoke(main, [*args[:3], str(chosen), *args[4:], "--channels", "range_m"])
     assert result.exit_code == 0, result.output
     options = json.loads((chosen / "manifest.json").read_text())["options"]
     assert options["channels"] == ["range_m", "index"]
     # Worker processes get a copy of the source: the same bytes as one process.
     parallel = tmp_path / "parallel"
     result = CliRunner().invoke(
-        main, [*args[:2], str(parallel), *args[3:-3], "--workers", "2", "--store-index"]
+        main, [*args[:3], str(parallel), *args[4:-3], "--workers", "2", "--store-index"]
     )
     assert result.exit_code == 0, result.output
     shards = sorted(out.glob("*/shard-*.parquet"))

@@ -356,7 +356,18 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
     (root / "b" / "0007.npy").write_bytes(b"not a scan")
     (root / "b" / "cam" / "0007.png").write_bytes((root / "b" / "cam" / "0000.png").read_bytes())
     out = tmp_path / "out"
-    args = ["convert", str(root), str(out), "--height", "16", "--width", "256", "--workers", "1"]
+    args = [
+        "convert",
+        str(root),
+        "--out",
+        str(out),
+        "--height",
+        "16",
+        "--width",
+        "256",
+        "--workers",
+        "1",
+    ]
     result = CliRunner().invoke(main, [*args, "--camera-mode", "panorama"])
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
@@ -399,6 +410,7 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
     args = [
         "convert",
         str(root),
+        "--out",
         str(lidar_only),
         "--height",
         "16",

@@ -574,7 +574,7 @@ def test_config_validation_and_sequence_names() -> None:
         18,
     )
     for bad, pattern in (
-        (SynthConfig(sequences=0), "--sequences"),
+        (SynthConfig(sequences=0), "--num-sequences"),
         (SynthConfig(frames=0), "--frames"),
         (SynthConfig(image_size=2000), "--image-size"),
         (SynthConfig(image_size=8), "--image-size"),
@@ -594,8 +594,9 @@ def test_cli_writes_a_world_and_reports_bad_options(tmp_path: Path) -> None:
         main,
         [
             "synth",
+            "--out",
             str(tmp_path / "w"),
-            "--sequences",
+            "--num-sequences",
             "1",
             "--frames",
             "1",
@@ -608,6 +609,6 @@ def test_cli_writes_a_world_and_reports_bad_options(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "2013_05_28_drive_0000_sync" in result.output
     assert open_root(tmp_path / "w").pair_frames("2013_05_28_drive_0000_sync").frames
-    result = runner.invoke(main, ["synth", str(tmp_path / "x"), "--image-size", "5000"])
+    result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--image-size", "5000"])
     assert result.exit_code != 0 and "--image-size" in result.output
     shutil.rmtree(tmp_path / "w")

@@ -49,7 +49,7 @@ def worlds(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         sequences=2, frames=FRAMES, image_size=SIZE, seed=SEED, perspective=True, workers=1
     )
     generate_world(base / "kitti360", config)
-    args = ["synth", str(base / "sk"), "--sequences", "2", "--frames", str(FRAMES)]
+    args = ["synth", "--out", str(base / "sk"), "--num-sequences", "2", "--frames", str(FRAMES)]
     args += ["--image-size", str(SIZE), "--seed", str(SEED), "--perspective", "--workers", "1"]
     result = CliRunner().invoke(main, [*args, "--layout", "semantickitti"])
     assert result.exit_code == 0, result.output

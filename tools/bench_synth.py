@@ -115,8 +115,8 @@ def bench_world(
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(rounds):
-            cmd = [sys.executable, "-m", "mf360", "synth", str(Path(tmp) / f"world{k}")]
-            cmd += ["--sequences", str(sequences), "--frames", str(frames)]
+            cmd = [sys.executable, "-m", "mf360", "synth", "--out", str(Path(tmp) / f"world{k}")]
+            cmd += ["--num-sequences", str(sequences), "--frames", str(frames)]
             cmd += ["--image-size", str(image_size), "--workers", str(workers)]
             out.append(_bench.run_tree(cmd, env=env))
     return out

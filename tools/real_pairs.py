@@ -142,7 +142,17 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for part, refs, flag in (("train", train, "--train"), ("test", test, "--test")):
         link_tree(args.root, out / "trees" / part, refs)
-        run(["convert", str(out / "trees" / part), str(out / f"shards-{part}"), *common, flag, seq])
+        run(
+            [
+                "convert",
+                str(out / "trees" / part),
+                "--out",
+                str(out / f"shards-{part}"),
+                *common,
+                flag,
+                seq,
+            ]
+        )
 
     runs = {"fusion": "token", "lidar": "none"}
     for name, fusion in runs.items():

@@ -62,13 +62,13 @@ class SynthConfig:
     def validate(self) -> None:
         """Raise SynthError naming the bad option."""
         if self.sequences < 1:
-            raise SynthError(f"--sequences must be >= 1, got {self.sequences}")
+            raise SynthError(f"--num-sequences must be >= 1, got {self.sequences}")
         n_test = self.n_test()
         if not 0 <= n_test <= len(TEST_NUMBERS):
             raise SynthError(f"--test-sequences must be 0..{len(TEST_NUMBERS)}, got {n_test}")
         if n_test > self.sequences:
             raise SynthError(
-                f"--test-sequences ({n_test}) cannot exceed --sequences ({self.sequences})"
+                f"--test-sequences ({n_test}) cannot exceed --num-sequences ({self.sequences})"
             )
         if self.sequences - n_test > len(TRAIN_NUMBERS):
             raise SynthError(
