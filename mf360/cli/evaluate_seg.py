@@ -83,7 +83,7 @@ def command(
     from mf360.finetune.evaluate import evaluate_shards
     from mf360.finetune.loop import load_segmentation_net
     from mf360.finetune.report import write_seg_eval
-    from mf360.labels.classes import ClassTable, class_table, is_semantickitti_scan
+    from mf360.labels.classes import LabelClasses, class_table, is_semantickitti_scan
     from mf360.labels.points import read_scan_and_labels
     from mf360.shards.manifest import manifest_projection
     from mf360.shards.normalize import NormStats
@@ -104,7 +104,7 @@ def command(
             f"{checkpoint}: not written by `mf360 finetune` (no statistics / class table)"
         )
     stats = NormStats.from_dict(extra["stats"])
-    classes = ClassTable.from_dict(extra["classes"])
+    classes = LabelClasses.from_dict(extra["classes"])
     from mf360.cli.train import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)

@@ -1,4 +1,8 @@
-"""The class table of labelled shards: training-id names and colours, from the manifest.
+"""The classes of labelled shards: training-id names and colours, as the manifest records them.
+
+(The full class table of a source, with its raw -> training map, is the converter's
+`mf360.sources.ClassTable`; a conversion writes its names and colours into the manifest, and
+fine-tuning and evaluation need only those.)
 
 A conversion with labels records its classes in the manifest (`classes`: `{"names": [...],
 "colors_rgb": [[r, g, b], ...]}`, index = training id, 0 = unlabelled / ignore). Shards of a
@@ -19,12 +23,12 @@ import numpy as np
 _SEMANTICKITTI_SCAN = re.compile(r"(^|/)sequences/\d{2}/velodyne/\d{6}\.bin$")
 
 
-class ClassTableError(ValueError):
+class LabelClassesError(ValueError):
     """The class table of a dataset is missing or malformed."""
 
 
 @dataclass(frozen=True, eq=False)
-class ClassTable:
+class LabelClasses:
     """Training classes.
 
     Attributes:
@@ -49,12 +53,15 @@ class ClassTable:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> ClassTable:
+    def from_dict(cls, data: Mapping[str, Any]) -> LabelClasses:
         names = tuple(str(n) for n in data["names"])
         colors = np.asarray(data.get("colors_rgb") or default_colors(len(names)), dtype=np.uint8)
         if colors.shape != (len(names), 3):
-            raise ClassTableError(f"class table: {colors.shape} colours for {len(names)} classes")
-        return cls(names, colors, str(data.get("source", "manifest")))
+            raise LabelClassesError(f"class table: {colors.shape} colours for {len(names)} classes")
+        source = data.get("source", "manifest")
+        if isinstance(source, Mapping):  # the converter records repository, path, commit, ...
+            source = " ".join(str(source[k]) for k in ("repository", "path") if k in source)
+        return cls(names, colors, str(source) or "manifest")
 
 
 def default_colors(count: int) -> np.ndarray:
@@ -72,23 +79,23 @@ def is_semantickitti_scan(scan_file: str) -> bool:
     return bool(_SEMANTICKITTI_SCAN.search(scan_file.replace("\\", "/")))
 
 
-def class_table(manifest: Mapping[str, Any], scan_files: Sequence[str] = ()) -> ClassTable:
+def class_table(manifest: Mapping[str, Any], scan_files: Sequence[str] = ()) -> LabelClasses:
     """The class table of a labelled dataset (see the module docstring).
 
     Raises:
-        ClassTableError: the manifest records no classes and the scans are not SemanticKITTI's.
+        LabelClassesError: the manifest records no classes and the scans are not SemanticKITTI's.
     """
     recorded = manifest.get("classes")
     if isinstance(recorded, Mapping) and recorded.get("names"):
-        return ClassTable.from_dict(recorded)
+        return LabelClasses.from_dict(recorded)
     if isinstance(recorded, Sequence) and recorded and not isinstance(recorded, str):
-        return ClassTable.from_dict({"names": list(recorded)})
+        return LabelClasses.from_dict({"names": list(recorded)})
     if scan_files and all(is_semantickitti_scan(s) for s in scan_files[:16]):
         from mf360.semantickitti import load_class_map
 
         cm = load_class_map()
-        return ClassTable(cm.names, np.asarray(cm.colors_rgb), "SemanticKITTI learning map")
-    raise ClassTableError(
+        return LabelClasses(cm.names, np.asarray(cm.colors_rgb), "SemanticKITTI learning map")
+    raise LabelClassesError(
         "the manifest records no label classes ('classes') and the scans are not SemanticKITTI's, "
         "so the class names are unknown; convert again with this mf360"
     )
