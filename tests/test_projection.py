@@ -211,6 +211,24 @@ def test_projection_near_every_border_equals_the_formula(h, w, up, down, backend
     np.testing.assert_array_equal(pano.intensity[pano.valid], points[pano.index[pano.valid], 3])
 
 
+def test_tiny_ranges_near_every_border_equal_the_formula(backend):
+    """Ranges below 2^-100 m (normal and subnormal float32): the compiled kernel's float32
+    quotients lose their accuracy there and must hand such points to the float64 formula."""
+    h, w, up, down = BORDER_CASES[0]
+    points = near_border_points(h, w, up, down, n=20_000)
+    rng = np.random.default_rng(7)
+    scale = rng.choice([1e-32, 1e-36, 1e-40, 1e-43], size=(points.shape[0], 1))
+    points[:, :3] = (
+        points[:, :3].astype(np.float64) / np.abs(points[:, :3]).max(1, keepdims=True) * scale
+    ).astype(np.float32)
+    pano = SphericalProjection(h, w, up, down).project(points)
+    np.testing.assert_array_equal(pano.index, formula_winners(points, h, w, up, down))
+    x, y, z = points[:, :3].T
+    outside = formula_pixel_ids(x, y, z, h, w, math.radians(up), math.radians(down)) < 0
+    finite_r = (points[:, :3] != 0).any(axis=1)
+    assert pano.num_dropped_fov == int((outside & finite_r).sum())
+
+
 def test_numba_and_numpy_paths_agree_on_synthetic_hdl64_scans():
     """Synthetic HDL-64E scans of a street (the shape of real scans), several sizes and both row modes."""
     if spherical._compiled_kernels() is None:
@@ -462,6 +480,7 @@ def test_colorize_uses_the_colour_map_and_marks_empty_pixels():
 
 def test_cli_project_writes_npz_pngs_and_summary(real_dir, tmp_path):
     import cv2
+    import matplotlib
     from click.testing import CliRunner
 
     from mf360.cli import main
@@ -481,11 +500,23 @@ def test_cli_project_writes_npz_pngs_and_summary(real_dir, tmp_path):
         np.testing.assert_array_equal(npz["range_m"], pano.range_m)
         np.testing.assert_array_equal(npz["index"], pano.index)
     for name in ("range_m", "intensity", "height_m"):
-        image = cv2.imread(str(tmp_path / "out" / f"{name}.png"))
-        assert image.shape == (4 * 64, 1024, 3)
-        np.testing.assert_array_equal(image[0::4], image[3::4])  # rows repeated 4 times
-        row, col = np.argwhere(~pano.valid)[0]
-        assert tuple(image[4 * row, col]) == (40, 40, 40)  # empty pixels grey
+        image = cv2.cvtColor(cv2.imread(str(tmp_path / "out" / f"{name}.png")), cv2.COLOR_BGR2RGB)
+        # The panorama pixel for pixel (viridis at the 1st / 99th percentile, empty pixels grey,
+        # rows repeated 4 times), inside a figure with axes and a colour bar around it.
+        values = getattr(pano, name).astype(np.float64)
+        lo, hi = np.percentile(values[pano.valid], [1, 99])
+        lut = np.round(matplotlib.colormaps["viridis"](np.linspace(0, 1, 256))[:, :3] * 255)
+        block = lut.astype(np.uint8)[
+            np.rint(np.clip((values - lo) / (hi - lo), 0, 1) * 255).astype(int)
+        ]
+        block[~pano.valid] = (40, 40, 40)
+        block = np.repeat(block, 4, axis=0)
+        score = cv2.matchTemplate(image.astype(np.float32), block.astype(np.float32), cv2.TM_SQDIFF)
+        _, _, (col, row), _ = cv2.minMaxLoc(score)
+        np.testing.assert_array_equal(image[row : row + 256, col : col + 1024], block)
+        assert image.shape[1] > 1024 + 60 and col > 30  # room for the elevation axis and the bar
+        bar = image[row : row + 256, col + 1024 :]
+        assert len(np.unique(bar.reshape(-1, 3), axis=0)) > 50  # a colour bar, not a blank margin
     first = (tmp_path / "out" / "panorama.npz").read_bytes()
     CliRunner().invoke(
         main, ["project", str(scan), "--out", str(tmp_path / "out"), "--rows", "ring"]

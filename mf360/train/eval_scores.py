@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mf360.channels import CHANNELS, LIDAR_INPUT
 from mf360.shards.normalize import NormStats, denormalize_lidar, normalize_lidar
 from mf360.train.baselines import BASELINES
 from mf360.train.eval_inputs import CAMERA_INPUTS, INPUTS, camera_input
@@ -33,11 +34,13 @@ from mf360.train.metrics import (
     ms_ssim_authors,
 )
 
+# Per-channel errors of the default model inputs, named from the registry (mf360/channels.py):
+# sums "abs_range", ... and metrics "range_mae_masked_m", "intensity_mae_masked", ...
+_ABS_FIELDS = {name: f"abs_{CHANNELS[name].quantity}" for name in LIDAR_INPUT}
+MAE_METRICS = {name: CHANNELS[name].masked_mae_metric for name in LIDAR_INPUT}
 METRICS = (
     "ms_ssim_masked",
-    "range_mae_masked_m",
-    "intensity_mae_masked",
-    "height_mae_masked_m",
+    *MAE_METRICS.values(),
     "chamfer_masked_m",
     "mse_masked",
     "ms_ssim_full_image",
@@ -55,9 +58,7 @@ _FIELDS = (
     "ssim_authors_frames",
     "sq_err",
     "sq_count",
-    "abs_range",
-    "abs_intensity",
-    "abs_height",
+    *_ABS_FIELDS.values(),
     "pixels",
     "chamfer",
     "chamfer_frames",
@@ -128,9 +129,7 @@ class EvalSums:
             out[p] = {
                 "frames": self.frames,
                 "ms_ssim_masked": ratio(s["ssim_masked"], s["ssim_masked_frames"]),
-                "range_mae_masked_m": ratio(s["abs_range"], s["pixels"]),
-                "intensity_mae_masked": ratio(s["abs_intensity"], s["pixels"]),
-                "height_mae_masked_m": ratio(s["abs_height"], s["pixels"]),
+                **{MAE_METRICS[n]: ratio(s[_ABS_FIELDS[n]], s["pixels"]) for n in LIDAR_INPUT},
                 "chamfer_masked_m": ratio(s["chamfer"], s["chamfer_frames"]),
                 "mse_masked": ratio(s["sq_err"], s["sq_count"]),
                 "ms_ssim_full_image": ratio(s["ssim_full"], s["ssim_full_frames"]),
@@ -189,9 +188,9 @@ def score_reconstruction(
     recon_phys = denormalize_lidar(recon, stats, valid)
     err, count = abs_error_sums(recon_phys, lidar_phys, pixels)
     total = err.sum(dim=0)
-    s["abs_range"] += float(total[0])
-    s["abs_intensity"] += float(total[1])
-    s["abs_height"] += float(total[2])
+    for name, field in _ABS_FIELDS.items():
+        if name in stats.lidar_channels:  # a model without that input leaves it NaN
+            s[field] += float(total[stats.lidar_channels.index(name)])
     s["pixels"] += float(count.sum())
     if unprojection is not None:
         rec_r = recon_phys[:, 0].cpu().numpy()
@@ -241,19 +240,8 @@ def evaluate_batches(
             sees the whole panorama). The authors' patch-matrix MS-SSIM stays on whole patches.
     """
     inputs = tuple(inputs)
-    unknown = [n for n in inputs if n not in INPUTS]
-    if unknown:
-        raise ValueError(f"unknown evaluation inputs {unknown}; known: {INPUTS}")
-    ref = model if model is not None else lidar_only
-    if ref is None:
-        raise ValueError("give a model or a lidar_only model (its patch grid defines the masks)")
-    if "lidar_only" in inputs and lidar_only is None:
-        raise ValueError("input lidar_only needs a lidar_only model")
-    if any(n in CAMERA_INPUTS for n in inputs) and model is None:
-        raise ValueError("camera inputs need a model")
+    ref = _reference_model(inputs, model, lidar_only)
     cfg = ref.config
-    if model is not None and lidar_only is not None and lidar_only.num_patches != model.num_patches:
-        raise ValueError("the LiDAR-only model has another patch grid than the fusion model")
     sums = EvalSums(inputs) if sums is None else sums
     models = [m for m in (model, lidar_only) if m is not None]
     was_training = [m.training for m in models]
@@ -274,18 +262,7 @@ def evaluate_batches(
                     recon, out = BASELINES[name](lidar, masked, valid), None
                 else:
                     net = lidar_only if name == "lidar_only" else model
-                    camera = None
-                    if net.config.fusion != "none" and name != "camera_tokens_zero":
-                        camera = camera_input(name, batch, stats, device)
-                    out, recon = model_reconstruction(
-                        net,
-                        lidar,
-                        valid,
-                        camera,
-                        noise,
-                        zero_camera_tokens=name == "camera_tokens_zero",
-                        amp=amp,
-                    )
+                    out, recon = _model_input(name, net, batch, lidar, valid, noise, stats, amp)
                     if not torch.equal(out.mask, mask):
                         raise RuntimeError(f"input {name} got another mask")  # cannot happen
                 s = sums.sums[name]
@@ -304,3 +281,47 @@ def evaluate_batches(
         for m, t in zip(models, was_training, strict=True):
             m.train(t)
     return sums
+
+
+def _reference_model(
+    inputs: tuple[str, ...], model: torch.nn.Module | None, lidar_only: torch.nn.Module | None
+) -> torch.nn.Module:
+    """The model whose patch grid and mask ratio define the masks; checks `inputs` fit the models."""
+    unknown = [n for n in inputs if n not in INPUTS]
+    if unknown:
+        raise ValueError(f"unknown evaluation inputs {unknown}; known: {INPUTS}")
+    ref = model if model is not None else lidar_only
+    if ref is None:
+        raise ValueError("give a model or a lidar_only model (its patch grid defines the masks)")
+    if "lidar_only" in inputs and lidar_only is None:
+        raise ValueError("input lidar_only needs a lidar_only model")
+    if any(n in CAMERA_INPUTS for n in inputs) and model is None:
+        raise ValueError("camera inputs need a model")
+    if model is not None and lidar_only is not None and lidar_only.num_patches != model.num_patches:
+        raise ValueError("the LiDAR-only model has another patch grid than the fusion model")
+    return ref
+
+
+def _model_input(
+    name: str,
+    net: Any,
+    batch: dict[str, Any],
+    lidar: Tensor,
+    valid: Tensor,
+    noise: Tensor,
+    stats: NormStats,
+    amp: bool,
+) -> tuple[Any, Tensor]:
+    """The model pass of input `name` (a camera input or `lidar_only`) on the given mask noise."""
+    camera = None
+    if net.config.fusion != "none" and name != "camera_tokens_zero":
+        camera = camera_input(name, batch, stats, lidar.device)
+    return model_reconstruction(
+        net,
+        lidar,
+        valid,
+        camera,
+        noise,
+        zero_camera_tokens=name == "camera_tokens_zero",
+        amp=amp,
+    )
