@@ -141,9 +141,13 @@ def _check_point_scores(
     rows: list[dict[str, Any]],
     preds: list[np.ndarray],
     names: tuple[str, ...],
+    lookup: np.ndarray | None = None,
 ) -> None:
-    """Point IoU of the report against every point of every scan taking its pixel's prediction."""
-    lookup = load_class_map().lookup
+    """Point IoU of the report against every point of every scan taking its pixel's prediction.
+
+    `lookup`: raw semantic id -> training id (default: SemanticKITTI's learning map).
+    """
+    lookup = load_class_map().lookup if lookup is None else lookup
     truth, pred, dropped = [], [], 0
     for r, frame_pred in zip(rows, preds, strict=True):
         scan = root / r["scan_file"]
@@ -526,3 +530,32 @@ def test_demo_finetune_stage_runs_on_labelled_shards_and_skips_without_labels(
     plain = tmp_path / "plain"
     unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
     assert _finetune_stage(plan, plain, root, pretrained, pretrained, tmp_path / "x") is None
+
+
+def test_point_level_on_a_synthetic_kitti360_world(synth_world: Path, tmp_path: Path) -> None:
+    """KITTI-360 layout with mf360's label files: converted, fine-tuned, every point scored."""
+    from importlib import resources
+
+    shards, run, out = tmp_path / "shards", tmp_path / "run", tmp_path / "eval"
+    result = _invoke(
+        "convert", str(synth_world), "--out", str(shards), "--width", "256", "--store-index",
+        "--cameras", "none", "--workers", "1",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    result = _finetune(shards, run, "--init", "scratch", "--max-steps", "2", "--batch-size", "1")
+    assert result.exit_code == 0, result.output
+    result = _invoke(
+        "evaluate-seg", str(run), str(shards), "--out", str(out), "--split", "test",
+        "--root", str(synth_world), "--panels", "0", "--device", "cpu",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "seg_eval.json").read_text())
+    # The KITTI-360 table read here: training id = trainId + 1, trainId 255 -> 0 (ignore).
+    table = json.loads(resources.files("mf360").joinpath("data/kitti360_labels.json").read_text())
+    lookup = np.zeros(1 << 16, dtype=np.uint8)
+    for label in table["labels"]:
+        lookup[label["id"]] = 0 if label["trainId"] == 255 else label["trainId"] + 1
+    rows = _read_split(shards, "test")
+    _check_point_scores(
+        report, synth_world, rows, _predict(run, rows), tuple(report["classes"]), lookup
+    )

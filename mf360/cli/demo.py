@@ -65,7 +65,7 @@ class DemoPlan:
         return ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
 
     def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
-        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction)]  # fmt: skip
+        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction), "--store-index"]  # fmt: skip
 
     def train_args(self, shards: Path, run: Path, fusion: str) -> list[str]:
         return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--overwrite", "--device", "cpu", *self.train_extra]  # fmt: skip

@@ -15,7 +15,7 @@ from typing import Any
 import click
 import numpy as np
 
-from mf360.cli.options import device_option
+from mf360.cli.options import apply_threads, device_option, quiet_option, threads_option
 
 
 def panel_rows(count: int, frames: int) -> list[int]:
@@ -53,9 +53,9 @@ def _fmt(value: float) -> str:
     "--panels", type=click.IntRange(min=0), default=2, help="Frames to draw as panel PNGs."
 )
 @device_option()
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch CPU threads.")
+@threads_option()
 @click.option("--allow-incomplete", is_flag=True, help="Score an interrupted conversion.")
-@click.option("--quiet", is_flag=True, help="Print only the mIoU line.")
+@quiet_option()
 def command(
     checkpoint: Path,
     shards_dir: Path,
@@ -76,15 +76,14 @@ def command(
       mf360 evaluate-seg ft/ sk_shards/ --out ft/eval_val --split val
       mf360 evaluate-seg ft/ sk_shards/ --out ft/eval_val --root /data/SemanticKITTI
     """
-    import torch
 
     from mf360.cli.project import write_png
     from mf360.finetune.data import LabelledSplit, ShardBatches
     from mf360.finetune.evaluate import evaluate_shards
     from mf360.finetune.loop import load_segmentation_net
     from mf360.finetune.report import write_seg_eval
-    from mf360.labels.classes import LabelClasses, class_table, is_semantickitti_scan
-    from mf360.labels.points import read_scan_and_labels
+    from mf360.labels.classes import LabelClasses, class_table
+    from mf360.labels.points import PointReader
     from mf360.shards.manifest import manifest_projection
     from mf360.shards.normalize import NormStats
     from mf360.train.distributed import DistContext, resolve_device
@@ -92,8 +91,7 @@ def command(
     from mf360.viz.segmentation import confusion_image, segmentation_figure
 
     say = (lambda *a, **k: None) if quiet else click.echo
-    if threads:
-        torch.set_num_threads(threads)
+    apply_threads(threads)
     try:
         torch_device = resolve_device(device, DistContext())
     except ValueError as err:
@@ -133,12 +131,12 @@ def command(
         note = "no --root given (the source root the shards were converted from)"
     elif projection is None:
         note = "the shards were projected with ring rows, which point_pixels cannot redo"
-    elif not all(is_semantickitti_scan(r.scan_file) for r in data.rows):
-        note = "point-level scores read SemanticKITTI label files only so far"
+
+    reader = PointReader(root) if not note else None
 
     def point_source(row: int) -> tuple[np.ndarray, np.ndarray, str]:
         info = data.rows[row]
-        points, labels = read_scan_and_labels(root, info.scan_file)  # type: ignore[arg-type]
+        points, labels = reader.read(info.sequence, info.scan_file)  # type: ignore[union-attr]
         return points, labels, str(root / info.scan_file)  # type: ignore[operator]
 
     wanted = {data.rows[i].key: i for i in panel_rows(panels, len(data))}

@@ -20,7 +20,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import PRESET, device_option
+from mf360.cli.options import PRESET, apply_threads, device_option, quiet_option, threads_option
 
 SCRATCH = "scratch"
 
@@ -133,7 +133,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 @click.option("--seed", default=0, help="Seeds the head (and scratch encoder) init and data order.")
 @click.option("--train-split", default="train", help="Split to train on.")
 @device_option()
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch CPU threads.")
+@threads_option()
 @click.option(
     "--checkpoint-every",
     type=click.IntRange(min=1),
@@ -146,7 +146,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
 )
-@click.option("--quiet", is_flag=True, help="Print only the final line.")
+@quiet_option()
 def command(
     shards_dir: Path,
     out_dir: Path,
@@ -190,7 +190,6 @@ def command(
       mf360 finetune sk_shards/ --out probe/ --init pretrain/ --freeze-encoder --head linear
       torchrun --nproc-per-node 4 -m mf360 finetune sk_shards/ --out ft/ --init pretrain/
     """
-    import torch
 
     from mf360.finetune import FinetuneConfig, FinetuneError, FinetuneHooks, finetune
     from mf360.finetune.classweights import class_weights as weights_from_counts
@@ -207,8 +206,7 @@ def command(
         raise click.UsageError("--resume and --overwrite exclude each other")
     if init != SCRATCH and preset is not None:
         raise click.UsageError("--preset is for --init scratch; a checkpoint brings its own size")
-    if threads:
-        torch.set_num_threads(threads)
+    apply_threads(threads)
     try:
         ctx = DistContext.from_env(os.environ)
         torch_device = resolve_device(device, ctx)

@@ -1,13 +1,10 @@
 """Per-point training labels of a converted frame's scan, for point-level scores.
 
-A shard row names its scan relative to the source root (`scan_file`); the label file sits beside
-it in the dataset's layout:
-
-- SemanticKITTI: `sequences/NN/velodyne/NNNNNN.bin` -> `sequences/NN/labels/NNNNNN.label`,
-  mapped to training ids by the official learning map (`mf360.semantickitti`).
-- KITTI-360 (mf360's extension): `data_3d_raw/SEQ/velodyne_points/data/N.bin` ->
-  `data_3d_raw/SEQ/velodyne_points/labels/N.label`; its class table comes with the KITTI-360
-  source (not in this module yet: such frames are reported as unsupported).
+A shard row names its scan relative to the source root (`scan_file`). `PointReader` opens that
+root as the dataset source it is (`mf360.sources.open_source`: KITTI-360, with mf360's per-point
+label files, or SemanticKITTI), finds the frame among the source's frames by its scan path and
+reads the scan and its labels exactly as `mf360 convert` read them (`read_scan`,
+`read_point_attrs`), so the training ids come through the same class table.
 """
 
 from __future__ import annotations
@@ -16,51 +13,63 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.scan import read_scan
-from mf360.labels.classes import is_semantickitti_scan
-
 
 class PointLabelError(ValueError):
     """A frame's scan or label file cannot be used for point-level scores; names the file."""
 
 
-def label_path(scan_path: Path) -> Path:
-    """The label file beside a scan in its dataset's layout."""
-    parts = scan_path.parts
-    if len(parts) >= 2 and parts[-2] in ("velodyne", "data"):
-        folder = "labels"
-        return Path(*parts[:-2], folder, scan_path.stem + ".label")
-    raise PointLabelError(f"{scan_path}: not a SemanticKITTI or KITTI-360 scan path")
-
-
-def read_scan_and_labels(root: Path, scan_file: str) -> tuple[np.ndarray, np.ndarray]:
-    """The scan of a shard row and the training id of each of its points.
+class PointReader:
+    """Scans and per-point training labels of the frames of a source root.
 
     Args:
         root: the source root the shards were converted from.
-        scan_file: the row's `scan_file`, relative to `root`.
-    Returns:
-        (N, 4) float32 points and (N,) uint8 training ids (0 = ignore).
     Raises:
-        PointLabelError: missing or unreadable scan or label file, a count mismatch, or a layout
-            whose class table this module does not read.
+        PointLabelError: the root is no known dataset layout.
     """
-    from mf360.kitti360.scan import ScanError
-    from mf360.semantickitti.labels import LabelError, read_training_labels
 
-    scan_path = root / scan_file
-    if not is_semantickitti_scan(scan_file):
-        raise PointLabelError(
-            f"{scan_path}: point-level scores read SemanticKITTI label files only so far"
-        )
-    try:
-        points = read_scan(scan_path)
-    except ScanError as err:
-        raise PointLabelError(str(err)) from None
-    except OSError as err:
-        raise PointLabelError(f"{scan_path}: {err.strerror or err}") from None
-    try:
-        labels = read_training_labels(root / label_path(Path(scan_file)), len(points))
-    except LabelError as err:
-        raise PointLabelError(str(err)) from None
-    return points, labels
+    def __init__(self, root: str | Path) -> None:
+        from mf360.sources import SourceError, open_source
+
+        self.root = Path(root)
+        try:
+            self.source = open_source(self.root, check=False)
+        except SourceError as err:
+            raise PointLabelError(str(err)) from None
+        self._refs: dict[str, dict[Path, object]] = {}
+
+    def _ref(self, sequence: str, scan_file: str) -> object:
+        refs = self._refs.get(sequence)
+        if refs is None:
+            listing = self.source.frames(sequence, ())
+            refs = self._refs[sequence] = {
+                Path(ref.scan_path).resolve(): ref for ref in listing.frames
+            }
+        ref = refs.get((self.root / scan_file).resolve())
+        if ref is None:
+            raise PointLabelError(
+                f"{self.root / scan_file}: not a frame of sequence {sequence} of this "
+                f"{self.source.name} root (is --root the root the shards were converted from?)"
+            )
+        return ref
+
+    def read(self, sequence: str, scan_file: str) -> tuple[np.ndarray, np.ndarray]:
+        """The scan of a shard row and the training id of each of its points.
+
+        Returns:
+            (N, 4) float32 x, y, z, intensity and (N,) uint8 training ids (0 = ignore).
+        Raises:
+            PointLabelError: the frame is not in the root, has no label file, or a file is
+                unreadable or does not fit the scan (names the file).
+        """
+        from mf360.sources import SourceError
+
+        ref = self._ref(sequence, scan_file)
+        try:
+            xyz, intensity = self.source.read_scan(ref)  # type: ignore[arg-type]
+            attrs = self.source.read_point_attrs(ref, len(xyz))  # type: ignore[arg-type]
+        except (SourceError, OSError) as err:
+            raise PointLabelError(f"{self.root / scan_file}: {err}") from None
+        if "label" not in attrs:
+            raise PointLabelError(f"{self.root / scan_file}: the frame has no label file")
+        points = np.concatenate([xyz, np.asarray(intensity)[:, None]], axis=1)
+        return points.astype(np.float32, copy=False), np.asarray(attrs["label"])
