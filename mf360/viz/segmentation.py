@@ -29,7 +29,7 @@ from mf360.viz.figures import (
 
 CORRECT_RGB = (40, 170, 60)
 WRONG_RGB = (220, 40, 40)
-_LEGEND_ENTRY_PX = 150
+_LEGEND_ENTRY_PX = 120  # a class name of 8 pt fits; two columns at 256 px
 _LEGEND_ROW_PX = 20
 
 
