@@ -488,27 +488,32 @@ def test_compare_inits_runs_every_init_and_seed_on_one_budget(
         calls.append(args)
         main.main(args=args, prog_name="mf360", standalone_mode=False)
 
-    inits = {"scratch": "scratch", "lidar-only MAE": str(pretrained)}
+    inits = {"scratch": "scratch", "LiDAR-only MAE": str(pretrained)}
     results = compare_inits(shards, inits, tmp_path, plan, run, root=root)
     assert len(calls) == 8  # 2 inits x 2 seeds x (finetune + evaluate-seg)
+    dirs = {"scratch": "scratch", "LiDAR-only MAE": "lidar-only-mae"}  # names as folder names
     subsets = {
-        (tmp_path / f"{n}-seed{s}" / "train_frames.txt").read_text() for n in inits for s in (0, 1)
+        (tmp_path / f"{dirs[n]}-seed{s}" / "train_frames.txt").read_text()
+        for n in inits
+        for s in (0, 1)
     }
     assert len(subsets) == 1  # one label subset for every run
     for name in inits:
         for seed in (0, 1):
-            state = load_finetune_checkpoint(tmp_path / f"{name}-seed{seed}")
+            state = load_finetune_checkpoint(tmp_path / f"{dirs[name]}-seed{seed}")
             assert state["step"] == 2 and state["extra"]["seed"] == seed
             assert (
                 results[name][seed]["pixel"]["miou"]
                 == json.loads(
-                    (tmp_path / f"{name}-seed{seed}" / "eval_val" / "seg_eval.json").read_text()
+                    (
+                        tmp_path / f"{dirs[name]}-seed{seed}" / "eval_val" / "seg_eval.json"
+                    ).read_text()
                 )["pixel"]["miou"]
             )
     report = comparison_report(results, plan)
     values = [results["scratch"][s]["pixel"]["miou"] for s in (0, 1)]
     assert f"| scratch | {np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} |" in report
-    assert "point mIoU" in report and "| lidar-only MAE |" in report
+    assert "point mIoU" in report and "| LiDAR-only MAE |" in report
 
 
 def test_demo_finetune_stage_runs_on_labelled_shards_and_skips_without_labels(

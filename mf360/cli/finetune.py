@@ -388,7 +388,8 @@ def compare_inits(
     Args:
         shards_dir: labelled shards.
         inits: {name: `--init` value} (a checkpoint / RUN_DIR or "scratch").
-        out_dir: runs go to OUT/<name>-seed<S>/, their scores to .../eval_<split>/.
+        out_dir: runs go to OUT/<name>-seed<S>/ (the name in lower case, spaces as dashes, so
+            the printed commands can be pasted), their scores to .../eval_<split>/.
         plan: the shared budget.
         run: `run(title, argv)` runs one mf360 command (e.g. the demo's in-process runner).
         root: source root for point-level scores (None: pixel level only).
@@ -402,7 +403,7 @@ def compare_inits(
         results[name] = {}
         for seed in plan.seeds:
             done += 1
-            run_dir = out_dir / f"{name}-seed{seed}"
+            run_dir = out_dir / f"{_slug(name)}-seed{seed}"
             args = ["finetune", str(shards_dir), "--out", str(run_dir), "--init", init,
                     "--label-fraction", str(plan.label_fraction), "--label-seed", str(plan.label_seed),
                     "--seed", str(seed), "--max-steps", str(plan.max_steps), "--epochs", "1000000",
@@ -420,6 +421,10 @@ def compare_inits(
             run(f"score {done}/{total}: {name}, seed {seed}", eval_args)
             results[name][seed] = json.loads((eval_dir / "seg_eval.json").read_text())
     return results
+
+
+def _slug(name: str) -> str:
+    return "-".join(name.lower().split())
 
 
 def comparison_report(results: dict[str, dict[int, dict[str, Any]]], plan: ComparisonPlan) -> str:
