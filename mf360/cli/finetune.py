@@ -20,7 +20,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import PRESET, device_option
+from mf360.cli.options import PRESET, apply_threads, device_option, quiet_option, threads_option
 
 SCRATCH = "scratch"
 
@@ -133,7 +133,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 @click.option("--seed", default=0, help="Seeds the head (and scratch encoder) init and data order.")
 @click.option("--train-split", default="train", help="Split to train on.")
 @device_option()
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch CPU threads.")
+@threads_option()
 @click.option(
     "--checkpoint-every",
     type=click.IntRange(min=1),
@@ -146,7 +146,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 @click.option(
     "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
 )
-@click.option("--quiet", "-q", is_flag=True, help="Print only the final line.")
+@quiet_option()
 def command(
     shards_dir: Path,
     out_dir: Path,
@@ -190,7 +190,6 @@ def command(
       mf360 finetune sk_shards/ --out probe/ --init pretrain/ --freeze-encoder --head linear
       torchrun --nproc-per-node 4 -m mf360 finetune sk_shards/ --out ft/ --init pretrain/
     """
-    import torch
 
     from mf360.finetune import FinetuneConfig, FinetuneError, FinetuneHooks, finetune
     from mf360.finetune.classweights import class_weights as weights_from_counts
@@ -207,8 +206,7 @@ def command(
         raise click.UsageError("--resume and --overwrite exclude each other")
     if init != SCRATCH and preset is not None:
         raise click.UsageError("--preset is for --init scratch; a checkpoint brings its own size")
-    if threads:
-        torch.set_num_threads(threads)
+    apply_threads(threads)
     try:
         ctx = DistContext.from_env(os.environ)
         torch_device = resolve_device(device, ctx)
@@ -390,7 +388,8 @@ def compare_inits(
     Args:
         shards_dir: labelled shards.
         inits: {name: `--init` value} (a checkpoint / RUN_DIR or "scratch").
-        out_dir: runs go to OUT/<name>-seed<S>/, their scores to .../eval_<split>/.
+        out_dir: runs go to OUT/<name>-seed<S>/ (the name in lower case, spaces as dashes, so
+            the printed commands can be pasted), their scores to .../eval_<split>/.
         plan: the shared budget.
         run: `run(title, argv)` runs one mf360 command (e.g. the demo's in-process runner).
         root: source root for point-level scores (None: pixel level only).
@@ -404,7 +403,7 @@ def compare_inits(
         results[name] = {}
         for seed in plan.seeds:
             done += 1
-            run_dir = out_dir / f"{name}-seed{seed}"
+            run_dir = out_dir / f"{_slug(name)}-seed{seed}"
             args = ["finetune", str(shards_dir), "--out", str(run_dir), "--init", init,
                     "--label-fraction", str(plan.label_fraction), "--label-seed", str(plan.label_seed),
                     "--seed", str(seed), "--max-steps", str(plan.max_steps), "--epochs", "1000000",
@@ -422,6 +421,10 @@ def compare_inits(
             run(f"score {done}/{total}: {name}, seed {seed}", eval_args)
             results[name][seed] = json.loads((eval_dir / "seg_eval.json").read_text())
     return results
+
+
+def _slug(name: str) -> str:
+    return "-".join(name.lower().split())
 
 
 def comparison_report(results: dict[str, dict[int, dict[str, Any]]], plan: ComparisonPlan) -> str:
