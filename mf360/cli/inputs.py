@@ -1,7 +1,8 @@
-"""What a command reads, checked: a converted SHARDS_DIR and its splits."""
+"""What a command reads, checked: a converted SHARDS_DIR, its splits, SEQ:FRAME keys."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -34,3 +35,33 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
         return split_rows(shards_dir, manifest, split)
     except ManifestError as err:
         raise click.BadParameter(str(err), param_hint=f"'{option}'") from None
+
+
+def parse_frame_key(value: str) -> tuple[str, int]:
+    """`SEQ:FRAME` -> (sequence folder name, frame id); SEQ may be `3`, `0003` or the full name."""
+    from mf360.kitti360.layout import SEQUENCE_PATTERN, sequence_name
+
+    seq, sep, frame = value.rpartition(":")
+    if not sep or not seq or not frame.strip().isdigit():
+        raise click.BadParameter(
+            f"{value!r}: expected SEQ:FRAME, e.g. 2013_05_28_drive_0000_sync:12 or 0:12"
+        )
+    seq = seq.strip()
+    name = sequence_name(int(seq)) if seq.isdigit() else seq
+    if not SEQUENCE_PATTERN.match(name):
+        raise click.BadParameter(
+            f"{seq!r} is not a KITTI-360 sequence (2013_05_28_drive_XXXX_sync)"
+        )
+    return name, int(frame)
+
+
+def frame_not_found(
+    shards_dir: Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
+) -> str:
+    """Why `SEQ:FRAME` is not in `split`, naming the split that holds it if another does."""
+    from mf360.viz.frames import find_frame
+
+    for other in manifest["splits"]:
+        if other != split and find_frame(shards_dir, manifest, other, sequence, frame) is not None:
+            return f"{shards_dir}: {sequence}:{frame:010d} is in split {other!r}, not {split!r}: add --split {other}"
+    return f"{shards_dir}: {sequence}:{frame:010d} is in no split (skipped by the conversion, or not converted)"
