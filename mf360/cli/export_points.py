@@ -97,10 +97,9 @@ def command(
       mf360 export-points run/ shards/ --index 3 --no-camera --masked-only --out pred_nocam.ply
     """
     apply_threads(threads)
-    from mf360.cli.train import split_frames, warn_if_incomplete
-    from mf360.cli.visualize import frame_not_found, parse_frame_key
+    from mf360.cli.inputs import frame_row, split_frames, warn_if_incomplete
     from mf360.shards.manifest import ManifestError, load_manifest
-    from mf360.viz.frames import find_frame, read_frames
+    from mf360.viz.frames import read_frames
     from mf360.viz.points import panorama_points, projection_from_manifest
 
     if len(sources) == 1:
@@ -120,12 +119,7 @@ def command(
         manifest = load_manifest(shards_dir)
         projection = projection_from_manifest(manifest)
         if frame_key is not None:
-            sequence, frame_id = parse_frame_key(frame_key)
-            index = find_frame(shards_dir, manifest, split, sequence, frame_id)
-            if index is None:
-                raise click.ClickException(
-                    frame_not_found(shards_dir, manifest, split, sequence, frame_id)
-                )
+            index = frame_row(shards_dir, manifest, split, frame_key)
         (frame,) = read_frames(shards_dir, manifest, split, [0 if index is None else index])
     except (ManifestError, IndexError, ValueError) as err:
         raise click.ClickException(str(err)) from None

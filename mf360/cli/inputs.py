@@ -65,3 +65,14 @@ def frame_not_found(
         if other != split and find_frame(shards_dir, manifest, other, sequence, frame) is not None:
             return f"{shards_dir}: {sequence}:{frame:010d} is in split {other!r}, not {split!r}: add --split {other}"
     return f"{shards_dir}: {sequence}:{frame:010d} is in no split (skipped by the conversion, or not converted)"
+
+
+def frame_row(shards_dir: Path, manifest: Mapping[str, Any], split: str, key: str) -> int:
+    """The row of `split` that holds the frame `key` (`SEQ:FRAME`); a one-line error when none does."""
+    from mf360.viz.frames import find_frame
+
+    sequence, frame = parse_frame_key(key)
+    row = find_frame(shards_dir, manifest, split, sequence, frame)
+    if row is None:
+        raise click.ClickException(frame_not_found(shards_dir, manifest, split, sequence, frame))
+    return row

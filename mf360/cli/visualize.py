@@ -17,7 +17,7 @@ from mf360.cli.visualize_metrics import draw_curves
 from mf360.cli.visualize_overlay import draw_overlays
 from mf360.cli.visualize_shards import draw_shards
 
-# frame_not_found / parse_frame_key stay importable from here (mf360.cli.export_points does).
+# frame_not_found / parse_frame_key stay importable from here, their home before mf360.cli.inputs.
 
 
 @click.command(context_settings={"show_default": True})

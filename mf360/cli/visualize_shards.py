@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from mf360.cli.inputs import frame_not_found, parse_frame_key, split_frames, warn_if_incomplete
+from mf360.cli.inputs import frame_row, split_frames, warn_if_incomplete
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -40,7 +40,7 @@ def draw_shards(
 
     from mf360.channels import continuous
     from mf360.shards.manifest import ManifestError, load_manifest, split_rows
-    from mf360.viz.frames import find_frame, read_frames, spread_indices
+    from mf360.viz.frames import read_frames, spread_indices
     from mf360.viz.panels import View, camera_figure, channel_figure, overview_figure
 
     try:
@@ -54,13 +54,7 @@ def draw_shards(
     size = split_rows(shards_dir, manifest, split)
     chosen = list(indices)
     if key is not None:
-        sequence, frame = parse_frame_key(key)
-        found = find_frame(shards_dir, manifest, split, sequence, frame)
-        if found is None:
-            raise click.ClickException(
-                frame_not_found(shards_dir, manifest, split, sequence, frame)
-            )
-        chosen.append(found)
+        chosen.append(frame_row(shards_dir, manifest, split, key))
     if not chosen:
         chosen = spread_indices(size, 4 if count is None else count)
     if not chosen:
