@@ -193,10 +193,11 @@ def command(
 
     from mf360.finetune import FinetuneConfig, FinetuneError, FinetuneHooks, finetune
     from mf360.finetune.classweights import class_weights as weights_from_counts
-    from mf360.finetune.data import LabelledSplit, ShardBatches, choose_frames
+    from mf360.finetune.data import LabelledSplit, ShardBatches
     from mf360.finetune.init import from_checkpoint, from_scratch
     from mf360.finetune.loop import load_finetune_checkpoint
     from mf360.finetune.optim import trainable_parameters
+    from mf360.finetune.subset import choose_frames
     from mf360.labels.classes import class_table
     from mf360.model import get_config
     from mf360.shards.normalize import NormStats

@@ -5,7 +5,6 @@ from mf360.finetune.data import (
     LabelledDataError,
     LabelledSplit,
     ShardBatches,
-    choose_frames,
 )
 from mf360.finetune.encoder import LidarEncoder, encoder_state
 from mf360.finetune.evaluate import (
@@ -35,6 +34,7 @@ from mf360.finetune.loop import (
 from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
 from mf360.finetune.optim import layer_id, param_groups
 from mf360.finetune.report import seg_report, seg_table, write_seg_eval
+from mf360.finetune.subset import FrameSubset, choose_frames, class_counts
 
 __all__ = [
     "EpochBatches",
@@ -42,6 +42,7 @@ __all__ = [
     "FinetuneError",
     "FinetuneHooks",
     "FinetuneResult",
+    "FrameSubset",
     "InitResult",
     "LabelledDataError",
     "LabelledSplit",
@@ -52,6 +53,7 @@ __all__ = [
     "SegmentationNet",
     "ShardBatches",
     "choose_frames",
+    "class_counts",
     "confusion_matrix",
     "encoder_state",
     "evaluate_pixels",
