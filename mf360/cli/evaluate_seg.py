@@ -15,7 +15,13 @@ from typing import Any
 import click
 import numpy as np
 
-from mf360.cli.options import apply_threads, device_option, quiet_option, threads_option
+from mf360.cli.options import (
+    apply_threads,
+    device_option,
+    out_option,
+    quiet_option,
+    threads_option,
+)
 
 
 def panel_rows(count: int, frames: int) -> list[int]:
@@ -34,13 +40,7 @@ def _fmt(value: float) -> str:
 @click.command(context_settings={"show_default": True})
 @click.argument("checkpoint", type=click.Path(path_type=Path, exists=True))
 @click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(path_type=Path, file_okay=False),
-    required=True,
-    help="Folder for seg_eval.json / .csv and the PNGs.",
-)
+@out_option("Folder for seg_eval.json / .csv and the PNGs.", required=True)
 @click.option("--split", default="val", help="Split to score.")
 @click.option(
     "--root",

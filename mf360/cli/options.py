@@ -112,17 +112,19 @@ def _explicit(ctx: click.Context, name: str) -> bool:
 
 
 def out_option(
-    help_text: str, *, file_okay: bool = False, dir_okay: bool = True
+    help_text: str, *, file_okay: bool = False, dir_okay: bool = True, required: bool = False
 ) -> Callable[..., Any]:
     """`--out PATH`, the one way every command names what it writes (`out_dir` in the callback).
 
-    Defaults to None so a command can tell it was left out (see `resolve_out`).
+    Defaults to None so a command can tell it was left out (see `resolve_out`); `required`: a
+    command with no positional output form of old makes click refuse its absence.
     """
     return click.option(
         "--out",
         "out_dir",
         type=click.Path(path_type=Path, file_okay=file_okay, dir_okay=dir_okay),
         default=None,
+        required=required,
         help=help_text,
     )
 
