@@ -20,11 +20,12 @@ import pyarrow as pa
 import torch
 from torch import Tensor
 
-from mf360.shards.dataset import RowGroup, open_manifest, scan_row_groups
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.dataset import RowGroup, open_manifest
+from mf360.shards.integrity import IntegrityError, VerifiedShard
 from mf360.shards.manifest import Manifest
 from mf360.shards.normalize import NormStats, normalize_lidar
 from mf360.shards.record import column_to_numpy
+from mf360.shards.view import FrameView
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -154,19 +155,20 @@ class LabelledSplit:
         self._names = [*self.lidar_channels, LABEL_COLUMN] + (
             [INDEX_COLUMN] if self.has_index else []
         )
-        self._entries = self.manifest.entries(split)
-        self._hint = fix_hint(self.root, self.manifest)
-        try:  # sizes, footers and columns of every shard against the manifest
-            self.paths, groups = scan_row_groups(self.root, self.manifest, split)
+        try:  # sizes, footers and columns of every shard against the manifest, as open_dataset
+            self._view = FrameView(
+                self.root, split, manifest=self.manifest, allow_incomplete=allow_incomplete
+            )
         except ValueError as err:
             raise LabelledDataError(str(err)) from None
-        self.rows = self._scan_keys(groups)
+        self.paths = self._view.paths
+        self.rows = self._scan_keys(self._view.row_groups)
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_limit = max(int(cache_bytes) // max(self._frame_bytes(), 1), 0)
 
     def _open(self, shard: int) -> VerifiedShard:
         try:
-            return VerifiedShard(self.paths[shard], self._entries[shard], self._hint)
+            return self._view.open_shard(shard)
         except IntegrityError as err:
             raise LabelledDataError(str(err)) from None
 

@@ -117,10 +117,7 @@ class FrameView:
         try:
             if self._open is None or self._open[0] != group.shard:
                 self.close()
-                shard = VerifiedShard(
-                    self.paths[group.shard], self._entries[group.shard], self._hint
-                )
-                self._open = (group.shard, shard)
+                self._open = (group.shard, self.open_shard(group.shard))
             table = self._open[1].read_row_group(
                 group.index, columns=[*self.layout.columns, *KEY_COLUMNS]
             )
@@ -134,6 +131,15 @@ class FrameView:
         columns["sequence"] = table.column("sequence").to_pylist()
         self._cached = (g, columns)
         return columns
+
+    def open_shard(self, shard: int) -> VerifiedShard:
+        """Shard `shard` of the split (index into ``self.paths``), mapped and checked against the
+        manifest's digests; the caller closes it.
+
+        Raises:
+            IntegrityError: the file is missing, damaged or foreign (names it and the fix).
+        """
+        return VerifiedShard(self.paths[shard], self._entries[shard], self._hint)
 
     def iterable(self, batch_size: int, **options: Any) -> Any:
         """The streaming loader of this split: `ShardDataset` (batches, for ``DataLoader(ds, batch_size=None)``).
