@@ -20,11 +20,12 @@ import pyarrow as pa
 import torch
 from torch import Tensor
 
-from mf360.shards.dataset import RowGroup, open_manifest, scan_row_groups
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.dataset import RowGroup, open_manifest
+from mf360.shards.integrity import IntegrityError, VerifiedShard
 from mf360.shards.manifest import Manifest
 from mf360.shards.normalize import NormStats, normalize_lidar
 from mf360.shards.record import column_to_numpy
+from mf360.shards.view import FrameView
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -154,19 +155,20 @@ class LabelledSplit:
         self._names = [*self.lidar_channels, LABEL_COLUMN] + (
             [INDEX_COLUMN] if self.has_index else []
         )
-        self._entries = self.manifest.entries(split)
-        self._hint = fix_hint(self.root, self.manifest)
-        try:  # sizes, footers and columns of every shard against the manifest
-            self.paths, groups = scan_row_groups(self.root, self.manifest, split)
+        try:  # sizes, footers and columns of every shard against the manifest, as open_dataset
+            self._view = FrameView(
+                self.root, split, manifest=self.manifest, allow_incomplete=allow_incomplete
+            )
         except ValueError as err:
             raise LabelledDataError(str(err)) from None
-        self.rows = self._scan_keys(groups)
+        self.paths = self._view.paths
+        self.rows = self._scan_keys(self._view.row_groups)
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._cache_limit = max(int(cache_bytes) // max(self._frame_bytes(), 1), 0)
 
     def _open(self, shard: int) -> VerifiedShard:
         try:
-            return VerifiedShard(self.paths[shard], self._entries[shard], self._hint)
+            return self._view.open_shard(shard)
         except IntegrityError as err:
             raise LabelledDataError(str(err)) from None
 
@@ -369,54 +371,3 @@ class ShardBatches:
             own = order[self.rank :: world]
             mine = [own[s : s + b] for s in range(0, len(own), b)]
         return [LazyBatch(self.data, chunk, self.stats) for chunk in mine]
-
-
-def class_counts(data: LabelledSplit, rows: Sequence[int], num_classes: int) -> np.ndarray:
-    """(len(rows), K) int64 labelled pixels of each class in each frame (reads only `label`).
-
-    Raises:
-        LabelledDataError: a label outside 0..K-1 (names the frame).
-    """
-    out = np.zeros((len(rows), num_classes), dtype=np.int64)
-    step = 64  # frames per read: bounded memory
-    for s in range(0, len(rows), step):
-        chunk = list(rows[s : s + step])
-        labels = data.read_column(LABEL_COLUMN, chunk)
-        for j, r in enumerate(chunk):
-            counts = np.bincount(labels[j].reshape(-1), minlength=num_classes)
-            if counts.size > num_classes:
-                raise LabelledDataError(
-                    f"{data.root}: frame {data.rows[r].key} has label {counts.size - 1}, the class "
-                    f"table has {num_classes} classes"
-                )
-            out[s + j] = counts
-    return out
-
-
-@dataclass(frozen=True)
-class FrameSubset:
-    """The labelled training frames a run uses.
-
-    Attributes:
-        labelled: rows (indices into `LabelledSplit.rows`) with at least one labelled pixel.
-        rows: the chosen ones (`select_label_fraction` of `labelled`), in split order.
-        keys: their frame keys, in the same order.
-        pixel_counts: (K,) labelled pixels of each class over the chosen frames.
-    """
-
-    labelled: list[int]
-    rows: list[int]
-    keys: list[str]
-    pixel_counts: np.ndarray
-
-
-def choose_frames(data: LabelledSplit, num_classes: int, fraction: float, seed: int) -> FrameSubset:
-    """The seeded `fraction` of the frames of `data` that hold labelled pixels (see `fraction`)."""
-    from mf360.finetune.fraction import select_label_fraction
-
-    counts = class_counts(data, range(len(data)), num_classes)
-    labelled = [i for i in range(len(data)) if counts[i, 1:].sum() > 0]
-    keys = select_label_fraction([data.rows[i].key for i in labelled], fraction, seed)
-    chosen = set(keys)
-    rows = [i for i in labelled if data.rows[i].key in chosen]
-    return FrameSubset(labelled, rows, [data.rows[i].key for i in rows], counts[rows].sum(axis=0))
