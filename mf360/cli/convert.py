@@ -190,6 +190,14 @@ _OPTION_NAMES = {
     help="Also store the index channel: the scan index of each pixel's winning point (-1 empty), "
     "to carry pixel predictions back to the points.",
 )
+@click.option(
+    "--tensor-encoding",
+    type=click.Choice(["binary", "array"]),
+    default="binary",
+    show_default=True,
+    help="How tensor columns are stored: binary (fastest to load) or array (nested fixed-size "
+    "lists that HF datasets, polars and DuckDB read as arrays; docs/format.md).",
+)
 @click.option("--force", is_flag=True, help="Allow OUT_DIR inside ROOT (refused by default).")
 @click.option(
     "--overwrite", is_flag=True, help="Replace an existing conversion made with other options."

@@ -1,9 +1,17 @@
 """One shard row: the Arrow schema is derived from this dataclass and the channel registry.
 
-A tensor column is an Arrow `fixed_size_binary` holding the C-order bytes of one array; its shape and
-dtype are in the field metadata (`shape`, `dtype`), so plain pyarrow / pandas / DuckDB can read it and
-`np.frombuffer(...).reshape(shape)` recovers it (bytes little-endian). Fixed-size binary makes a whole row group one
-contiguous buffer, which the streaming loader turns into a tensor without per-row Python work.
+A tensor column is stored in one of two encodings (`TENSOR_ENCODINGS`, chosen at conversion):
+
+- ``binary`` (default): an Arrow `fixed_size_binary` holding the C-order bytes of one array,
+  little-endian; `np.frombuffer(...).reshape(shape)` recovers it. The fastest to decode: a row
+  group is one contiguous buffer with no Parquet levels.
+- ``array``: nested Arrow fixed-size lists, one level per dimension (polars `Array`, DuckDB
+  `FLOAT[W][H]`, HF `datasets` `List(..., length=...)`), so other tools read arrays of the right
+  shape. The values are still one contiguous buffer per row group, but Parquet stores lists with
+  repetition levels, which cost the loader decode time (docs/benchmarks.md).
+
+Either way the field metadata holds `shape`, `dtype`, `unit` (channels), `byte_order` and `doc`,
+and the values are the same bytes.
 """
 
 from __future__ import annotations
@@ -26,6 +34,8 @@ SCHEMA_VERSION = 2
 # The MAE's LiDAR input channels, in this order everywhere (mf360.channels.LIDAR_INPUT).
 LIDAR_CHANNELS = LIDAR_INPUT
 CAMERA_COLUMNS = ("camera", "camera_valid")
+# How tensor columns are laid out in the Parquet file (see the module docstring).
+TENSOR_ENCODINGS = ("binary", "array")
 
 
 class SchemaVersionError(ValueError):
@@ -166,15 +176,40 @@ def _tensor_doc(name: str) -> tuple[str, dict[str, str]]:
     return f"(H, W) {decl.dtype} {decl.doc}", {"unit": decl.unit, "kind": decl.kind}
 
 
+def tensor_arrow_type(spec: TensorSpec, encoding: str = "binary") -> pa.DataType:
+    """The Arrow type of a tensor column of `spec` in `encoding` (one of `TENSOR_ENCODINGS`)."""
+    if encoding == "binary":
+        return pa.binary(spec.nbytes)
+    if encoding != "array":
+        raise ValueError(f"tensor encoding {encoding!r} is not one of {TENSOR_ENCODINGS}")
+    arrow_type = pa.from_numpy_dtype(np.dtype(spec.dtype))
+    for size in reversed(spec.shape):
+        arrow_type = pa.list_(arrow_type, size)
+    return arrow_type
+
+
+def _hf_feature(arrow_type: pa.DataType) -> dict[str, Any]:
+    """The HF `datasets` feature (as `Features.to_dict()` writes it) that reads `arrow_type`."""
+    if pa.types.is_fixed_size_list(arrow_type):
+        feature = _hf_feature(arrow_type.value_type)
+        return {"feature": feature, "length": arrow_type.list_size, "_type": "List"}
+    if pa.types.is_fixed_size_binary(arrow_type):
+        return {"dtype": "binary", "_type": "Value"}
+    name = {pa.string(): "string", pa.float32(): "float32"}.get(arrow_type, str(arrow_type))
+    return {"dtype": name, "_type": "Value"}
+
+
 def schema(
     specs: dict[str, TensorSpec],
     metadata: dict[str, Any] | None = None,
     cameras: tuple[str, ...] | list[str] = (),
+    encoding: str = "binary",
 ) -> pa.Schema:
     """The Arrow schema of a shard: keys, the tensor columns of `specs`, the other scalars.
 
     The schema metadata holds the version, the declarations of the stored channels
-    (`mf360.channels`) and the camera names; `metadata` goes in as JSON (`mf360.options`).
+    (`mf360.channels`) and the camera names; `metadata` goes in as JSON (`mf360.options`). With
+    the ``array`` `encoding` it also holds the HF `datasets` features (key `huggingface`).
     """
     scalars = {f.name: f for f in SCALAR_FIELDS}
 
@@ -187,8 +222,16 @@ def schema(
     fields = [scalar(name) for name in KEY_FIELDS]
     for name, spec in specs.items():
         doc, extra = _tensor_doc(name)
-        meta = {"shape": json.dumps(list(spec.shape)), "dtype": spec.dtype, "doc": doc, **extra}
-        fields.append(pa.field(name, pa.binary(spec.nbytes), nullable=False, metadata=meta))
+        meta = {
+            "shape": json.dumps(list(spec.shape)),
+            "dtype": spec.dtype,
+            "byte_order": "little",
+            "encoding": encoding,
+            "doc": doc,
+            **extra,
+        }
+        arrow_type = tensor_arrow_type(spec, encoding)
+        fields.append(pa.field(name, arrow_type, nullable=False, metadata=meta))
     fields.extend(scalar(f.name) for f in SCALAR_FIELDS if f.name not in KEY_FIELDS)
     channels = [CHANNELS[name].describe() for name in specs if name in CHANNELS]
     meta = {
@@ -198,6 +241,9 @@ def schema(
     }
     if metadata:
         meta["mf360.options"] = json.dumps(metadata, sort_keys=True)
+    if encoding == "array":
+        features = {f.name: _hf_feature(f.type) for f in fields}
+        meta["huggingface"] = json.dumps({"info": {"features": features}})
     return pa.schema(fields, metadata=meta)
 
 
@@ -235,6 +281,7 @@ def to_table(
     for f in SCALAR_FIELDS:
         columns[f.name] = pa.array([getattr(r, f.name) for r in records], type=f.metadata["arrow"])
     for name, spec in specs.items():
+        arrow_type = table_schema.field(name).type
         blobs = []
         for r in records:
             if name not in r.tensors:
@@ -245,8 +292,13 @@ def to_table(
                 raise ValueError(
                     f"{r.sequence}:{r.frame}: {name} is {arr.dtype}{arr.shape}, schema wants {spec.dtype}{spec.shape}"
                 )
-            blobs.append(np.ascontiguousarray(arr).tobytes())
-        columns[name] = pa.array(blobs, type=pa.binary(spec.nbytes))
+            blobs.append(np.ascontiguousarray(arr))
+        if pa.types.is_fixed_size_binary(arrow_type):
+            columns[name] = pa.array([b.tobytes() for b in blobs], type=arrow_type)
+        else:
+            columns[name] = _nested_lists(
+                np.stack(blobs) if blobs else np.empty((0, *spec.shape), spec.dtype), arrow_type
+            )
     extra = {n for r in records for n in r.tensors} - set(specs)
     if extra:
         raise ValueError(f"tensors {sorted(extra)} are not columns of this schema")
@@ -265,20 +317,37 @@ def read_specs(table_schema: pa.Schema) -> dict[str, TensorSpec]:
     return out
 
 
+def _nested_lists(values: np.ndarray, arrow_type: pa.DataType) -> pa.Array:
+    """(rows, *shape) array -> nested fixed-size lists of `arrow_type` over one values buffer."""
+    sizes = []
+    t = arrow_type
+    while pa.types.is_fixed_size_list(t):
+        sizes.append(t.list_size)
+        t = t.value_type
+    out: pa.Array = pa.array(values.reshape(-1).astype(values.dtype.newbyteorder("<"), copy=False))
+    for size in reversed(sizes):
+        out = pa.FixedSizeListArray.from_arrays(out, size)
+    return out
+
+
 def column_to_numpy(column: pa.ChunkedArray | pa.Array, spec: TensorSpec) -> np.ndarray:
-    """A fixed-size-binary tensor column -> (rows, *shape) array, zero-copy where Arrow allows."""
+    """A tensor column (either encoding) -> (rows, *shape) array, zero-copy where Arrow allows."""
     chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    count = int(np.prod(spec.shape))
+    dtype = np.dtype(spec.dtype).newbyteorder("<")
     parts = []
     for chunk in chunks:
         if chunk.null_count:
             raise ValueError("tensor columns must not hold nulls")
-        data = chunk.buffers()[1]
-        start = chunk.offset * spec.nbytes
-        arr = np.frombuffer(
-            data,
-            dtype=np.dtype(spec.dtype).newbyteorder("<"),
-            count=len(chunk) * int(np.prod(spec.shape)),
-            offset=start,
-        )
-        parts.append(arr.reshape((len(chunk), *spec.shape)))
+        rows = len(chunk)
+        if pa.types.is_fixed_size_list(chunk.type):
+            while pa.types.is_fixed_size_list(chunk.type):
+                chunk = chunk.flatten()  # a zero-copy slice of the child values
+            if chunk.null_count:
+                raise ValueError("tensor columns must not hold nulls")
+            data, start = chunk.buffers()[1], chunk.offset * dtype.itemsize
+        else:
+            data, start = chunk.buffers()[1], chunk.offset * spec.nbytes
+        arr = np.frombuffer(data, dtype=dtype, count=rows * count, offset=start)
+        parts.append(arr.reshape((rows, *spec.shape)))
     return parts[0] if len(parts) == 1 else np.concatenate(parts)

@@ -52,6 +52,7 @@ class ShardWriter:
     compresses), so the caller goes on receiving rows meanwhile; at most one row group is in that
     thread while the next one fills, and row groups are written in the order they were added.
     `cameras`: the camera names the schema metadata records (when `specs` has camera columns).
+    `encoding`: how tensor columns are stored (`mf360.shards.record.TENSOR_ENCODINGS`).
     Pages carry CRC-32 checksums that readers verify.
     """
 
@@ -63,11 +64,12 @@ class ShardWriter:
         metadata: dict[str, Any] | None = None,
         compression_level: int = COMPRESSION_LEVEL,
         cameras: tuple[str, ...] | list[str] = (),
+        encoding: str = "binary",
     ) -> None:
         self.path = path
         self.specs = specs
         self.row_group_size = row_group_size
-        self.schema = schema(specs, metadata, cameras)
+        self.schema = schema(specs, metadata, cameras, encoding)
         self.rows = 0
         self.row_groups = 0
         self._pending: list[FrameRecord] = []

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from mf360.channels import DEFAULT_STORED
-from mf360.shards.record import check_stored_channels
+from mf360.shards.record import TENSOR_ENCODINGS, check_stored_channels
 from mf360.sources.base import FrameSource
 
 # Options that change no byte of the output, so a resumed job may use other values.
@@ -128,6 +128,9 @@ class ConvertConfig:
     force: bool = False
     max_skip_fraction: float = 0.5
     store_index: bool = False  # also store the `index` channel (the winning point of each pixel)
+    # How tensor columns are stored (mf360.shards.record.TENSOR_ENCODINGS): binary (fastest to
+    # load) or array (nested fixed-size lists other tools read as arrays).
+    tensor_encoding: str = "binary"
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -135,6 +138,8 @@ class ConvertConfig:
         for f in dataclasses.fields(self):
             if f.name in _RUNTIME_OPTIONS or f.name in ("root", "out_dir"):
                 continue
+            if f.name == "tensor_encoding" and self.tensor_encoding == "binary":
+                continue  # the default, unrecorded so outputs of earlier versions resume
             value = getattr(self, f.name)
             out[f.name] = (
                 list(value)
@@ -148,6 +153,10 @@ class ConvertConfig:
         return {name: getattr(self, name) for name in SPLIT_LISTS.values()}
 
     def __post_init__(self) -> None:
+        if self.tensor_encoding not in TENSOR_ENCODINGS:
+            raise ConvertOptionError(
+                f"tensor encoding {self.tensor_encoding!r} is not one of: {', '.join(TENSOR_ENCODINGS)}"
+            )
         if self.split is not None or any(self.split_lists().values()):
             check_split_options(self.split or "paper", self.split_lists())
         if self.channels is not None:

@@ -228,7 +228,12 @@ def _write_shard(
     """
     out_dir = config.out_dir
     writer = ShardWriter(
-        out_dir / shard.file, specs, config.row_group_size, metadata, cameras=config.cameras
+        out_dir / shard.file,
+        specs,
+        config.row_group_size,
+        metadata,
+        cameras=config.cameras,
+        encoding=config.tensor_encoding,
     )
     lidar = ChannelSums.zeros(len(continuous(config.channels)))
     camera = ChannelSums.zeros(3) if config.cameras else None
