@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install mf360 and everything it needs into the current Python environment.
 #   bash tools/install.sh          # the toolkit
-#   bash tools/install.sh --dev    # plus pytest, ruff, pandas, duckdb for the tests
+#   bash tools/install.sh --dev    # plus pytest, ruff, pandas, duckdb, datasets, polars for the tests
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
