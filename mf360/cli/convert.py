@@ -13,6 +13,8 @@ from mf360.cli.options import (
     out_option,
     quiet_option,
     resolve_out,
+    staged_out,
+    upload_out,
 )
 from mf360.shards.convert.config import SPLIT_RULES
 from mf360.sources import SOURCES, FrameSource
@@ -242,7 +244,7 @@ def command(
     )
     from mf360.sources import SourceError, open_source
 
-    out_dir = resolve_out("convert", out_dir, legacy_out)
+    out_dir, out_url = staged_out(resolve_out("convert", out_dir, legacy_out))
     try:
         # Only the listing here: usage errors come before any data is read; a root that is no
         # dataset root is reported as such.
@@ -300,9 +302,10 @@ def command(
     finally:
         for bar in bars:
             bar.close()
+    upload_out(out_dir, out_url)
     from mf360.cli.inspect import summary_table
 
-    click.echo(summary_table(result.manifest, out_dir))
+    click.echo(summary_table(result.manifest, out_url or out_dir))
     if result.skipped:
         click.echo(
             f"{len(result.skipped)} frame(s) skipped; reasons are in {out_dir / 'manifest.json'} under 'skipped'."

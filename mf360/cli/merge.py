@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.options import deprecation_note, out_option
+from mf360.cli.options import deprecation_note, out_option, staged_out, upload_out
 
 
 @click.command()
@@ -44,8 +44,10 @@ def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
                 else f"{part}: is a file, not a directory",
                 param_hint="'PARTS...'",
             )
+    out_dir, out_url = staged_out(out_dir)
     try:
         manifest = merge_datasets(list(parts), out_dir)
     except (MergeError, ManifestError) as err:
         raise click.ClickException(str(err)) from None
-    click.echo(summary_table(manifest, out_dir))
+    upload_out(out_dir, out_url)
+    click.echo(summary_table(manifest, out_url or out_dir))

@@ -121,7 +121,7 @@ def out_option(
     return click.option(
         "--out",
         "out_dir",
-        type=click.Path(path_type=Path, file_okay=file_okay, dir_okay=dir_okay),
+        type=OutPath(file_okay=file_okay, dir_okay=dir_okay),
         default=None,
         help=help_text,
     )
@@ -235,6 +235,15 @@ class ExistingPath(click.Path):
         super().__init__(exists=False, path_type=Path, **kwargs)
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        from mf360.shards.fs import RemoteError, is_url, localize
+
+        if is_url(value):
+            # A dataset URL (s3://, gs://, any fsspec URL): staged into the local cache here, so
+            # the command reads local shards (mf360/shards/fs.py).
+            try:
+                return localize(str(value))
+            except RemoteError as err:
+                self.fail(str(err), param, ctx)
         path = Path(value)
         if not path.exists():
             self.fail(f"{value}: not found", param, ctx)
@@ -243,3 +252,38 @@ class ExistingPath(click.Path):
         if not self.dir_okay and path.is_dir():
             self.fail(f"{value}: is a directory, not a file", param, ctx)
         return super().convert(value, param, ctx)
+
+
+class OutPath(click.Path):
+    """An output folder or file: a `Path`, or the URL itself (str) for a dataset on object storage."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(path_type=Path, **kwargs)
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        from mf360.shards.fs import is_url
+
+        if is_url(value):
+            return str(value)
+        return super().convert(value, param, ctx)
+
+
+def staged_out(out: Path | str) -> tuple[Path, str | None]:
+    """Where a command writes `out` locally, and the URL to upload it to after (None: local)."""
+    from mf360.shards.fs import cache_dir, is_url
+
+    if isinstance(out, str) and is_url(out):
+        return cache_dir(out), out
+    return Path(out), None
+
+
+def upload_out(local: Path, url: str | None) -> None:
+    """Upload a finished dataset to its URL (`staged_out`); errors become a ClickException."""
+    if url is None:
+        return
+    from mf360.shards.fs import RemoteError, upload
+
+    try:
+        upload(local, url)
+    except RemoteError as err:
+        raise click.ClickException(str(err)) from None

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from mf360.shards.fs import localize
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's public names)
@@ -196,7 +197,7 @@ class ShardDataset(IterableDataset):
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
         if shuffle_buffer < 0 or num_workers < 0:
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
-        self.root = Path(root)
+        self.root = localize(root, (split,))  # a URL: staged locally (mf360/shards/fs.py)
         self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         self.split = split
         self.verify = verify

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mf360.shards.fs import localize
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (
@@ -66,7 +67,7 @@ class FrameView:
         manifest: Manifest | dict[str, Any] | None = None,
         allow_incomplete: bool = False,
     ) -> None:
-        self.root = Path(root)
+        self.root = localize(root, (split,))  # a URL: staged locally (mf360/shards/fs.py)
         self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         known = sorted(self.manifest.get("splits", {}))
         if split not in known:

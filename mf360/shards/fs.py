@@ -1,0 +1,164 @@
+"""Shards on object storage: `s3://`, `gs://`, `hf://` or any fsspec URL, through `pyarrow.fs`.
+
+Reading stages a dataset into a local cache (`localize`): the manifest and then every shard it
+lists are copied through one filesystem into ``$MF360_CACHE_DIR/remote/<hash of the URL>``
+(default ``~/.cache/mf360``); a cached shard whose size matches the manifest is kept, and every
+reader verifies each row group against the manifest's digests as for local shards, so a stale or
+damaged copy is refused, never used. The loader then memory-maps local files as before.
+
+Writing (`upload`): `convert` and `merge` write to a local staging folder (the cache folder of
+the URL, so an interrupted job resumes) and then upload each shard as one object (an object PUT is
+atomic) and `manifest.json` last, so a reader never finds a manifest naming missing shards.
+
+S3: `pyarrow.fs.S3FileSystem` from the standard variables: `AWS_ENDPOINT_URL` (e.g. a MinIO or
+moto server; `http://` selects plain HTTP), `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`,
+`AWS_SESSION_TOKEN`, `AWS_REGION` / `AWS_DEFAULT_REGION`. Other schemes: `FileSystem.from_uri`
+(gs, hdfs, ...), else fsspec's implementation of the protocol when fsspec offers it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import pyarrow.fs as pafs
+
+MANIFEST_NAME = "manifest.json"
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+class RemoteError(OSError):
+    """A URL cannot be read or written (unknown scheme, no such object, refused); names the URL."""
+
+
+def is_url(path: str | os.PathLike[str]) -> bool:
+    """True for `scheme://...` other than `file://` (a local path stays a path)."""
+    text = os.fspath(path)
+    return bool(_URL.match(text)) and not text.startswith("file://")
+
+
+def filesystem(url: str) -> tuple[pafs.FileSystem, str]:
+    """The pyarrow filesystem of `url` and the path inside it (`bucket/key` for S3)."""
+    scheme, rest = url.split("://", 1)
+    rest = rest.rstrip("/")
+    if scheme in ("s3", "s3a"):
+        endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+        options: dict[str, Any] = {}
+        if endpoint:
+            scheme_http, _, host = endpoint.partition("://")
+            options |= {"endpoint_override": host or endpoint, "scheme": scheme_http or "https"}
+        region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+        if region:
+            options["region"] = region
+        if os.environ.get("AWS_ACCESS_KEY_ID"):
+            options |= {
+                "access_key": os.environ["AWS_ACCESS_KEY_ID"],
+                "secret_key": os.environ.get("AWS_SECRET_ACCESS_KEY", ""),
+                "session_token": os.environ.get("AWS_SESSION_TOKEN"),
+            }
+        # Delayed open: an object smaller than one upload part goes up in one PutObject.
+        return pafs.S3FileSystem(allow_delayed_open=True, **options), rest
+    try:
+        fs, path = pafs.FileSystem.from_uri(url)
+        return fs, path.rstrip("/")
+    except (pafs.ArrowInvalid, pafs.ArrowNotImplementedError, OSError) as first:
+        try:
+            import fsspec
+        except ImportError:
+            raise RemoteError(f"{url}: pyarrow cannot open {scheme}:// ({first})") from None
+        try:
+            handler = pafs.FSSpecHandler(fsspec.filesystem(scheme))
+        except (ImportError, ValueError) as err:
+            raise RemoteError(f"{url}: no filesystem for {scheme}:// ({err})") from None
+        return pafs.PyFileSystem(handler), rest
+
+
+def cache_dir(url: str) -> Path:
+    """The local folder that stages `url` (the same URL always gets the same folder)."""
+    base = Path(os.environ.get("MF360_CACHE_DIR") or Path.home() / ".cache" / "mf360")
+    digest = hashlib.sha256(url.rstrip("/").encode()).hexdigest()[:16]
+    return base / "remote" / digest
+
+
+def _join(root: str, name: str) -> str:
+    return f"{root}/{name}" if root else name
+
+
+def _download(fs: pafs.FileSystem, src: str, dst: Path, url: str) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.partial")
+    try:
+        with fs.open_input_stream(src) as fin, open(tmp, "wb") as fout:
+            while block := fin.read(1 << 22):
+                fout.write(block)
+        os.replace(tmp, dst)
+    except FileNotFoundError:
+        tmp.unlink(missing_ok=True)
+        raise RemoteError(f"{url}: no object {src}") from None
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, RemoteError):
+            raise
+        raise RemoteError(f"{url}: cannot read {src}: {err}") from None
+
+
+def localize(root: str | os.PathLike[str], splits: tuple[str, ...] | None = None) -> Path:
+    """A local folder holding the dataset at `root`: `root` itself unless it is a URL.
+
+    For a URL, the manifest and the shards of `splits` (None: every split) are copied into
+    `cache_dir(url)`; shards already there with the manifest's size are not copied again.
+
+    Raises:
+        RemoteError: the URL cannot be read (the message names it).
+    """
+    if not is_url(root):
+        return Path(root)
+    url = os.fspath(root).rstrip("/")
+    fs, base = filesystem(url)
+    local = cache_dir(url)
+    _download(fs, _join(base, MANIFEST_NAME), local / MANIFEST_NAME, url)
+    try:
+        manifest = json.loads((local / MANIFEST_NAME).read_text())
+        chosen = (
+            manifest["splits"]
+            if splits is None
+            else {s: manifest["splits"][s] for s in splits if s in manifest["splits"]}
+        )
+        entries = [e for split in chosen.values() for e in split["shards"] if e.get("rows")]
+    except (ValueError, KeyError, TypeError):
+        return local  # the manifest reader reports what is wrong with it, naming the file
+    for entry in entries:
+        dst = local / entry["file"]
+        if dst.is_file() and dst.stat().st_size == entry.get("bytes"):
+            continue
+        _download(fs, _join(base, entry["file"]), dst, url)
+    return local
+
+
+def upload(local: Path, url: str) -> None:
+    """Copy the dataset in `local` to `url`: every shard its manifest lists, then the manifest.
+
+    Raises:
+        RemoteError: an object cannot be written (the message names the URL).
+    """
+    url = url.rstrip("/")
+    fs, base = filesystem(url)
+    manifest = json.loads((local / MANIFEST_NAME).read_text())
+    files = [
+        e["file"] for split in manifest["splits"].values() for e in split["shards"] if e.get("rows")
+    ]
+    for name in [*files, MANIFEST_NAME]:  # the manifest last: it names only shards already there
+        target = _join(base, name)
+        try:
+            parent = target.rsplit("/", 1)[0]
+            if parent and parent != target:
+                fs.create_dir(parent, recursive=True)
+            with open(local / name, "rb") as fin, fs.open_output_stream(target) as fout:
+                while block := fin.read(1 << 22):
+                    fout.write(block)
+        except OSError as err:
+            raise RemoteError(f"{url}: cannot write {name}: {err}") from None

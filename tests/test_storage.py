@@ -1,0 +1,128 @@
+"""Shards on object storage: convert to `s3://`, train and evaluate from it, against a real S3 server.
+
+The server is moto's server mode (`moto.server.ThreadedMotoServer`, a local HTTP S3 endpoint that
+pyarrow's S3 client talks to as to AWS), started by the test on 127.0.0.1; no internet. The
+reference for what is read back is the same world converted to a local folder.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mf360.cli import main
+from mf360.shards import fs as shard_fs
+
+BUCKET = "mf360-test"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3_server() -> str:
+    server_mod = pytest.importorskip(
+        "moto.server", reason="moto[server] not installed (pip install .[dev])"
+    )
+    pytest.importorskip(
+        "flask", reason="moto's server mode needs flask (pip install 'moto[server]')"
+    )
+    port = _free_port()
+    server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    yield f"http://127.0.0.1:{port}"
+    server.stop()
+
+
+@pytest.fixture()
+def s3_env(s3_server: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The standard AWS variables pointing at the local server, a bucket, a private cache."""
+    for name, value in {
+        "AWS_ENDPOINT_URL": s3_server,
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "MF360_CACHE_DIR": str(tmp_path / "cache-writer"),
+    }.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+    boto3 = pytest.importorskip("boto3", reason="boto3 (a moto dependency) not installed")
+    boto3.client("s3", endpoint_url=s3_server).create_bucket(Bucket=BUCKET)
+    return f"s3://{BUCKET}"
+
+
+def _ok(args: list[str]) -> str:
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, (result.output, result.exception)
+    return result.output
+
+
+def test_convert_to_s3_then_train_and_evaluate_from_it(
+    s3_env: str, synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    url = f"{s3_env}/shards"
+    _ok(["convert", str(synth_world), "--out", url, "--workers", "1", "--quiet"])
+    _ok(
+        ["convert", str(synth_world), "--out", str(tmp_path / "local"), "--workers", "1", "--quiet"]
+    )
+
+    # Every object the manifest names is in the bucket, byte for byte the local conversion's.
+    fs, base = shard_fs.filesystem(url)
+    with fs.open_input_stream(f"{base}/manifest.json") as f:
+        manifest = json.loads(f.read())
+    local = json.loads((tmp_path / "local" / "manifest.json").read_text())
+    files = [e["file"] for s in manifest["splits"].values() for e in s["shards"] if e["rows"]]
+    assert files and files == [
+        e["file"] for s in local["splits"].values() for e in s["shards"] if e["rows"]
+    ]
+    for name in files:
+        with fs.open_input_stream(f"{base}/{name}") as f:
+            assert f.read() == (tmp_path / "local" / name).read_bytes(), name
+
+    # A reader with an empty cache: the manifest and shards come through the S3 filesystem.
+    monkeypatch.setenv("MF360_CACHE_DIR", str(tmp_path / "cache-reader"))
+    import mf360
+
+    remote, here = mf360.open_dataset(url, "train"), mf360.open_dataset(tmp_path / "local", "train")
+    assert len(remote) == len(here) > 0
+    for i in range(len(here)):
+        a, b = remote[i], here[i]
+        assert a.keys() == b.keys()
+        for key, value in b.items():
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(a[key], value, err_msg=key)
+            else:
+                assert a[key] == value
+    stream = next(iter(remote.iterable(2, shuffle=False)))
+    assert stream["lidar"].shape[0] == 2
+
+    run = tmp_path / "run"
+    smoke = ["--batch-size", "2", "--device", "cpu", "--num-workers", "0", "--no-tensorboard", "--quiet"]  # fmt: skip
+    _ok(["train", url, "--out", str(run), "--max-steps", "2", "--epochs", "1", "--val-split", "", *smoke])  # fmt: skip
+    checkpoint = run / "checkpoint.pt"
+    assert checkpoint.is_file()
+    _ok(["evaluate", str(checkpoint), url, "--no-chamfer", "--out", str(tmp_path / "eval"), "--device", "cpu"])  # fmt: skip
+    assert any((tmp_path / "eval").iterdir())
+
+
+def test_a_missing_bucket_is_one_line_naming_the_url(s3_env: str, tmp_path: Path) -> None:
+    result = CliRunner().invoke(main, ["inspect", f"{s3_env}/nothing-here"])
+    assert result.exit_code == 2
+    assert f"{s3_env}/nothing-here" in result.output and "Traceback" not in result.output
+
+
+def test_urls_and_paths() -> None:
+    assert shard_fs.is_url("s3://b/k") and shard_fs.is_url("gs://b") and shard_fs.is_url("hf://x/y")
+    assert not shard_fs.is_url("/data/shards") and not shard_fs.is_url("shards/")
+    assert not shard_fs.is_url("file:///data")
+    assert shard_fs.localize("shards") == Path("shards")
+    assert shard_fs.cache_dir("s3://b/k/") == shard_fs.cache_dir("s3://b/k")
+    assert shard_fs.cache_dir("s3://b/k") != shard_fs.cache_dir("s3://b/j")
