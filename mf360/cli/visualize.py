@@ -10,7 +10,13 @@ from typing import TYPE_CHECKING, Any
 import click
 import numpy as np
 
-from mf360.cli.options import apply_threads, device_option, quiet_option, threads_option
+from mf360.cli.options import (
+    ExistingPath,
+    apply_threads,
+    device_option,
+    quiet_option,
+    threads_option,
+)
 from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
@@ -262,7 +268,7 @@ class _Reconstructor:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("source", required=False, type=click.Path(path_type=Path, exists=True))
+@click.argument("source", required=False, type=ExistingPath())  # a shards URL is staged locally
 @click.option(
     "--out",
     "out_dir",
