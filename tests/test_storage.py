@@ -109,7 +109,7 @@ def test_convert_to_s3_then_train_and_evaluate_from_it(
     _ok(["train", url, "--out", str(run), "--max-steps", "2", "--epochs", "1", "--val-split", "", *smoke])  # fmt: skip
     checkpoint = run / "checkpoint.pt"
     assert checkpoint.is_file()
-    _ok(["evaluate", str(checkpoint), url, "--split", "test", "--no-chamfer", "--out", str(tmp_path / "eval"), "--device", "cpu"])  # fmt: skip
+    _ok(["evaluate", str(checkpoint), url, "--split", "test", "--mask-seeds", "0", "--max-frames", "2", "--batch-size", "2", "--no-chamfer", "--out", str(tmp_path / "eval"), "--device", "cpu"])  # fmt: skip
     assert any((tmp_path / "eval").iterdir())
 
 
