@@ -12,7 +12,13 @@ import click
 
 from mf360.cli.inputs import frame_not_found as frame_not_found
 from mf360.cli.inputs import parse_frame_key as parse_frame_key
-from mf360.cli.options import apply_threads, device_option, quiet_option, threads_option
+from mf360.cli.options import (
+    ExistingPath,
+    apply_threads,
+    device_option,
+    quiet_option,
+    threads_option,
+)
 from mf360.cli.visualize_metrics import draw_curves
 from mf360.cli.visualize_overlay import draw_overlays
 from mf360.cli.visualize_shards import draw_shards
@@ -21,7 +27,7 @@ from mf360.cli.visualize_shards import draw_shards
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("source", required=False, type=click.Path(path_type=Path, exists=True))
+@click.argument("source", required=False, type=ExistingPath())  # a shards URL is staged locally
 @click.option(
     "--out",
     "out_dir",
