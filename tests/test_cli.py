@@ -265,11 +265,14 @@ def test_cli_defaults_are_train_config_defaults() -> None:
 
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
     command = main.get_command(None, "train")  # type: ignore[arg-type]
+    ctx = click.Context(command)
     checked = 0
     for param in command.params:
         field = _FIELD_OF.get(param.name, param.name)
-        if isinstance(param, click.Option) and field in defaults and param.default is not None:
-            assert _field_value(param.name, param.default) == defaults[field], param.name
+        # get_default, not .default: click >= 8.5 leaves a flag's .default unset (a sentinel).
+        default = param.get_default(ctx) if isinstance(param, click.Option) else None
+        if default is not None and field in defaults:
+            assert _field_value(param.name, default) == defaults[field], param.name
             checked += 1
     assert checked >= 20
 
@@ -423,15 +426,16 @@ def test_init_from_refuses_another_architecture(
     )
 
 
-def test_train_without_out_warns_and_writes_run(shards: Path) -> None:
-    runner = CliRunner()
-    with runner.isolated_filesystem():
-        result = runner.invoke(main, ["train", str(shards), "--max-steps", "1", *SMOKE])
-        assert result.exit_code == 0, result.output
-        assert result.stderr.startswith(
-            "WARNING: no --out given, so the run is written to ./run; this default is deprecated"
-        )
-        assert Path("run/checkpoint.pt").is_file()
+def test_train_without_out_warns_and_writes_run(
+    shards: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(main, ["train", str(shards), "--max-steps", "1", *SMOKE])
+    assert result.exit_code == 0, result.output
+    assert result.stderr.startswith(
+        "WARNING: no --out given, so the run is written to ./run; this default is deprecated"
+    )
+    assert (tmp_path / "run/checkpoint.pt").is_file()
 
 
 def test_old_option_spelling_works_with_a_deprecation_note(shards: Path, tmp_path: Path) -> None:
