@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -419,7 +420,7 @@ def test_killed_worker_ends_the_conversion_with_a_message_and_the_rerun_resumes(
     # machine, gets to kill a worker.
     root = _real_tree(real_dir, tmp_path / "kitti360", 160)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "mf360", "convert", str(root), str(out), "--workers", "2",
+    cmd = [sys.executable, "-m", "mf360", "convert", str(root), "--out", str(out), "--workers", "2",
            "--rows-per-shard", "4"]  # fmt: skip
     proc = subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
@@ -440,7 +441,11 @@ def test_killed_worker_ends_the_conversion_with_a_message_and_the_rerun_resumes(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == 1
-    assert "a worker process died (killed by signal 9)" in stderr
+    # The status comes through the fork server; when it has not arrived in time the message
+    # leaves it out, but it never names a wrong one (e.g. the SIGTERM the executor sends the rest).
+    assert re.search(r"a worker process died( \(killed by signal 9\))? while converting", stderr), (
+        stderr
+    )
     assert "run the same command again to resume" in stderr and "Traceback" not in stderr
     assert not read_manifest(out)["complete"]
     done = len(list(out.glob("*/shard-*.parquet")))

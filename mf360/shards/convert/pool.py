@@ -51,8 +51,11 @@ def _ordered_results(
                 submit(task)
             yield result
     except BrokenProcessPool:
+        # Forkserver workers report their exit status through the fork server: give it a few
+        # seconds on a loaded machine (only on this failure path).
+        deadline = time.monotonic() + 5.0
         for process in seen.values():
-            process.join(timeout=1)
+            process.join(timeout=max(0.1, deadline - time.monotonic()))
         codes = sorted({p.exitcode for p in seen.values()} - {None, 0})
         # The executor SIGTERMs the surviving workers itself; report the one that died first.
         codes = [c for c in codes if c != -15] or codes
