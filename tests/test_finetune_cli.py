@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import socket
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from click.testing import CliRunner, Result
+from procs import free_port, run_ranks
 from segshards import convert, make_dataset
 
 from mf360.cli import main
@@ -403,32 +402,10 @@ def _ddp_worker(rank: int, port: int, shards: str, out: str) -> None:
     Path(f"{out}/rank{rank}.json").write_text(json.dumps(seen))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_process_ddp_sees_disjoint_frames_and_ends_with_identical_weights(
     dataset: tuple[Path, Path], tmp_path: Path
 ) -> None:
-    import torch.multiprocessing as mp
-
-    context = mp.start_processes(
-        _ddp_worker,
-        args=(_free_port(), str(dataset[1]), str(tmp_path)),
-        nprocs=2,
-        join=False,
-        start_method="fork",
-    )
-    deadline = time.monotonic() + 300
-    try:
-        while not context.join(timeout=1):
-            assert time.monotonic() < deadline, "DDP workers did not finish"
-    finally:
-        for proc in context.processes:
-            if proc.is_alive():
-                proc.kill()
+    run_ranks(_ddp_worker, (free_port(), str(dataset[1]), str(tmp_path)))
     seen = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
     # 8 frames / (2 ranks x batch 2) = 2 steps per epoch, 4 steps = 2 epochs.
     assert len(seen[0]) == len(seen[1]) == 2

@@ -8,23 +8,17 @@ reference for what is read back is the same world converted to a local folder.
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from procs import free_port
 
 from mf360.cli import main
 from mf360.shards import fs as shard_fs
 
 BUCKET = "mf360-test"
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +29,7 @@ def s3_server() -> str:
     pytest.importorskip(
         "flask", reason="moto's server mode needs flask (pip install 'moto[server]')"
     )
-    port = _free_port()
+    port = free_port()
     server = server_mod.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
     server.start()
     yield f"http://127.0.0.1:{port}"

@@ -7,7 +7,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from fakeshards import make_dataset
+from procs import free_port, run_ranks
 
 from mf360.cli import main
 from mf360.train.checkpoint import CheckpointError, load_checkpoint
@@ -236,34 +236,10 @@ def _ddp_worker(rank: int, port: int, data_dir: str, out: str) -> None:
     Path(f"{out}/rank{rank}.json").write_text(json.dumps(hooks.ids))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_process_ddp_sees_disjoint_data_and_ends_with_identical_weights(
     data_dir: Path, tmp_path: Path
 ) -> None:
-    import torch.multiprocessing as mp
-
-    # fork: the children inherit the imported modules (spawn would re-import torch in each, tens
-    # of seconds on 2 cores); they set one torch thread before any work, as DataLoader workers do.
-    context = mp.start_processes(
-        _ddp_worker,
-        args=(_free_port(), str(data_dir), str(tmp_path)),
-        nprocs=2,
-        join=False,
-        start_method="fork",
-    )
-    deadline = time.monotonic() + 300
-    try:
-        while not context.join(timeout=1):
-            assert time.monotonic() < deadline, "DDP workers did not finish"
-    finally:
-        for proc in context.processes:
-            if proc.is_alive():
-                proc.kill()
+    run_ranks(_ddp_worker, (free_port(), str(data_dir), str(tmp_path)))
     ids = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in range(2)]
     assert (
         len(ids[0]) == len(ids[1]) == 6
