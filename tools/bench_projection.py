@@ -12,9 +12,9 @@ counts the pixels where the two differ (must be 0). Scans: the real KITTI-360 sa
 HDL-64E scans (mf360.synthetic), each timed in interleaved rounds.
 
 `--stages` adds the numba kernel's stages on the real scan (64 x 1024 and 64 x 2048), each timed
-alone and interleaved with the whole kernel: the vectorised bins loop over all points, the table
-loop, the pixel passes (the kernel on a one-point scan: fill, valid / range, gathers) and, by
-difference, the scalar nearest-wins with the rare points.
+alone and interleaved with the whole kernel: the vectorised bins loop over all points, the pixel
+passes (the kernel on a one-point scan: fill the keys, unpack them, gather intensity and z) and, by
+difference, the scalar loop (table look-ups, nearest-wins, the rare points).
 
 Usage:
     python tools/bench_projection.py [--synthetic 15] [--rounds 5] [--stages]
@@ -100,33 +100,28 @@ def stages(points: np.ndarray, rounds: int) -> None:
 
     n = points.shape[0]
     flat = np.ascontiguousarray(points).reshape(-1)
-    bits, row_bin, col_bin, pix = (
-        np.empty(n, t) for t in (np.uint32, np.int32, np.int32, np.int32)
-    )
+    bits, row_bin, col_bin = (np.empty(n, t) for t in (np.uint32, np.int32, np.int32))
     print(
-        "\n| size | whole kernel CPU ms | bins loop | table loop | pixel passes | nearest-wins + rare (rest) |"
+        "\n| size | whole kernel CPU ms | bins loop | pixel passes "
+        "| look-ups + nearest-wins + rare (rest) |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: |")
     for height, width in ((64, 1024), (64, 2048)):
         proj = SphericalProjection(height=height, width=width)
-        col_table, row_table = proj._tables
         spherical.BACKEND = "numba"
         one = points[:1].copy()
         fns = {
             "whole": lambda p=proj: p.project(points),
             "bins": lambda: _compiled._block_bins(flat, _LUT_BINS, bits, row_bin, col_bin),
-            "table": lambda r=row_table, c=col_table, w=width: _compiled._block_pixels(
-                n, bits, row_bin, col_bin, r, c, w, pix
-            ),
             "pixels": lambda p=proj, o=one: p.project(o),
         }
         for fn in fns.values():
             fn()
         runs = _bench.interleave(fns, rounds)
         med = {k: float(np.median(v.cpu)) * 1e3 for k, v in runs.items()}
-        rest = med["whole"] - med["bins"] - med["table"] - med["pixels"]
+        rest = med["whole"] - med["bins"] - med["pixels"]
         cells = " | ".join(
-            _bench.spread(runs[k].cpu, 1e3, ".3f") for k in ("whole", "bins", "table", "pixels")
+            _bench.spread(runs[k].cpu, 1e3, ".3f") for k in ("whole", "bins", "pixels")
         )
         print(f"| {height} x {width} | {cells} | {rest:.3f} |")
     spherical.BACKEND = "auto"

@@ -4,10 +4,10 @@ Imported only through `mf360.projection.spherical._kernels()`, which falls back 
 when numba is absent. Per block of `_BLOCK` points: a branch-free loop that LLVM vectorises
 computes each point's range (float32 of the float64 square root, as `spherical._range_m`) and its
 two table bins (float32, the operations of `pixels.pixel_ids` in the same order, so the same
-bins); a branch-free loop looks the bins up in the int16 / int8 tables of `pixels.compact_tables`;
-a scalar loop keeps the nearest point of each pixel (a uint64 key minimum). The few points the
-tables cannot place take the float64 formula (libm `asin` / `atan2`, the operations of
-`pixels.formula_pixel_ids` in the same order), only the part of it the tables left open; tests
+bins); a scalar loop looks the bins up in the int16 / int8 tables of `pixels.compact_tables` and
+keeps the nearest point of each pixel (a uint64 key minimum in a scratch array). The
+few points the tables cannot place take the float64 formula (libm `asin` / `atan2`, the operations
+of `pixels.formula_pixel_ids` in the same order), only the part of it the tables left open; tests
 compare both paths point by point. Compiled once per machine (`cache=True` stores the machine code
 beside this file, or in `NUMBA_CACHE_DIR`). `fastmath` stays off so that every float operation
 rounds as written; `error_model="numpy"` drops Python's zero-division checks (a division by zero
@@ -24,6 +24,7 @@ import numpy as np
 from mf360.projection.pixels import _OUTSIDE, _UNSAFE
 
 _LOW32 = np.uint64(0xFFFFFFFF)
+_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)  # the key of a pixel no point reached
 _SHIFT = np.uint64(32)
 _BLOCK = 512  # points per block: the block's bins stay in L1 between the two loops
 # Range bits below 2^-100 (float32 0x0D800000): the float32 quotient z / r loses its relative
@@ -103,27 +104,6 @@ def _block_bins(flat, m, bits, row_bin, col_bin):
 
 
 @_jit
-def _block_pixels(size, bits, row_bin, col_bin, row_table, col_table, width, pix):
-    """Pixel id of each point of a block from the tables, -1 where `_rare` must decide.
-
-    Branch-free (one select per point), so the scalar loop after it only branches on the rare
-    points. Unsigned bins: no negative-index wraparound code.
-
-    Args:
-        size: points in the block.
-        bits, row_bin, col_bin: `_block_bins`' outputs.
-        row_table, col_table: `pixels.compact_tables`.
-        width: panorama columns W.
-        pix: (>= size,) int32 out.
-    """
-    for k in range(size):
-        row = row_table[np.uint32(row_bin[k])]
-        col = col_table[np.uint32(col_bin[k])]
-        ordinary = (np.uint32(bits[k] - _TINY_BITS) < _RARE_SPAN) & ((row | col) >= 0)
-        pix[k] = np.int32(row) * np.int32(width) + np.int32(col) if ordinary else np.int32(-1)
-
-
-@_jit
 def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
     """(pixel or -1, what happened) for a point the tables did not place, or a dropped one.
 
@@ -155,35 +135,82 @@ def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
 
 
 @_jit
-def _gather_winners(points, index, size, intensity, height_m):
+def _unpack(keys, size, range_m, index, valid):
+    """Range, index and valid of each pixel from its key; 0 / -1 / False where empty (no key).
+
+    Three outputs and one input: few enough that LLVM's alias checks allow it to vectorise.
+
+    Args:
+        keys: (>= size,) uint64 (range bits << 32) | index of each pixel's winner, all ones empty.
+        size: pixels; range_m: (>= size,) float32 out; index: (>= size,) int32 out;
+        valid: (>= size,) bool out.
+    """
+    range_bits = range_m.view(np.uint32)
+    for q in range(size):
+        key = keys[q]
+        full = key != _EMPTY
+        index[q] = np.uint32(key & _LOW32).view(np.int32)  # empty: all ones, -1
+        range_bits[q] = np.uint32(key >> _SHIFT) if full else np.uint32(0)
+        valid[q] = full
+
+
+@_jit
+def _gather(points, index, size, intensity, height_m):
     """Intensity and z of each pixel's winning point, 0 where empty, in one 8-byte load per pixel:
     the point's second half read as a uint64 (z in the low 32 bits on a little-endian machine,
     which `spherical._compiled_kernels` requires).
 
+    Empty pixels read point 0 and mask the result with an all-zeros mask made from the index's
+    sign bit: arithmetic, not a select, because LLVM turns a select around a load into a branch,
+    and whether a pixel is empty is a coin toss on a sparse panorama (64 x 2048: a third empty).
+
     Args:
-        points: (N, 4) float32 scan, C-contiguous; index: (>= size,) int32 winner, -1 empty.
+        points: (N >= 1, 4) float32 scan, C-contiguous; index: (>= size,) int32 winner, -1 empty.
         size: pixels; intensity, height_m: (>= size,) float32 out.
     """
     halves = points.view(np.uint64).reshape(-1)  # (2 N,): x | y, z | intensity of each point
+    intensity_bits = intensity.view(np.uint32)
+    height_bits = height_m.view(np.uint32)
     for q in range(size):
-        i = index[q]
-        zi = halves[2 * np.int64(i) + 1] if i >= 0 else np.uint64(0)
-        height_m[q] = np.uint32(zi & _LOW32).view(np.float32)
-        intensity[q] = np.uint32(zi >> _SHIFT).view(np.float32)
+        i = np.int64(index[q])
+        mask = ~(i >> np.int64(63))  # 0 where i = -1, all ones otherwise
+        zi = halves[np.uint64(2) * np.uint64(i & mask) + np.uint64(1)]
+        mask32 = np.uint32(np.uint64(mask) & _LOW32)
+        height_bits[q] = np.uint32(zi & _LOW32) & mask32
+        intensity_bits[q] = np.uint32(zi >> _SHIFT) & mask32
 
 
 @_jit
-def project_points(points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, pano):
+def _channels(points, keys, pano):
+    """The panorama's channels from the winners' keys (`_unpack`, then `_gather`).
+
+    Args:
+        points: (N, 4) float32 scan, C-contiguous; keys: (>= H * W,) uint64 from the scatter.
+        pano: (range_m, intensity, height_m, index, valid) out, (H, W) each, C-contiguous.
+    """
+    range_m, intensity, height_m, index, valid = pano
+    size = index.size
+    _unpack(keys, size, range_m.reshape(size), index.reshape(size), valid.reshape(size))
+    if points.shape[0]:
+        _gather(points, index.reshape(size), size, intensity.reshape(size), height_m.reshape(size))
+    else:  # no point 0 to read: every pixel is empty
+        intensity[:] = 0
+        height_m[:] = 0
+
+
+@_jit
+def project_points(
+    points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, keys, pano
+):
     """Range, drop reason, pixel and nearest-wins for every point, then the channels per pixel.
 
     Each point offers the key (float32 range bits << 32) | point index to its pixel, and the pixel
     keeps the smaller key: bits of a positive float32 order like its value, so one unsigned
-    comparison picks the nearest point and, among equal ranges, the lower index. The key of a
-    pixel lives in the output arrays themselves (range bits in `range_m`, index in `index`; an
-    empty pixel holds +inf, -1, which every kept point beats), so there is no scratch array to
-    fill and read back. Dropped points go to a spare slot (index H * W) and the minimum is taken
-    without a branch, so the loop only branches on rare events (drops, points the tables cannot
-    place, tiny ranges).
+    comparison picks the nearest point and, among equal ranges, the lower index. The keys live in
+    a scratch array of 8 bytes per pixel (one cache line per point; the range and index arrays
+    as the key took two), filled with all ones (empty: every kept point beats it). Dropped points
+    go to a spare slot (index H * W) and the minimum is taken without a branch, so the loop only
+    branches on rare events (drops, points the tables cannot place, tiny ranges).
 
     Args:
         points: (N, 4) float32 x, y, z, intensity, C-contiguous.
@@ -191,19 +218,15 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
         m: table bins M (`pixels._LUT_BINS`).
         height, width: panorama rows H and columns W.
         fov_up_rad, fov_down_rad: the vertical field of view (for the formula).
-        pano: (range_m, intensity, height_m, index, valid) out, any content on entry:
-            range_m (H * W + 1,) float32, intensity and height_m (H * W,) float32, index
-            (H * W + 1,) int32, valid (H * W,) bool. On return the first H * W entries hold the
-            winning point's values per pixel, 0 / -1 / False where empty; the last entry of
-            range_m and index is the spare slot's.
+        keys: (H * W + 1,) uint64 scratch, any content on entry.
+        pano: (range_m, intensity, height_m, index, valid) out, (H, W) each, C-contiguous, any
+            content on entry: float32 x 3, int32, bool. On return the winning point's values
+            per pixel, 0 / -1 / False where empty.
     Returns:
         (dropped outside the FOV, at the origin, non-finite).
     """
-    range_m, intensity, height_m, index, valid = pano
     spare = height * width
-    range_bits = range_m.view(np.uint32)
-    range_bits[:] = _INF_BITS
-    index[:] = -1
+    keys[:] = _EMPTY
     # Touch every cache line of both tables in order, a stream the prefetcher follows, instead of
     # missing them one by one in the first ring's order (2 - 8 % less time after the caches were
     # cleared by other work, e.g. the benchmark's conventional run; as fast when they are warm).
@@ -212,62 +235,55 @@ def project_points(points, col_table, row_table, m, height, width, fov_up_rad, f
         touched += col_table[j]
     for j in range(0, row_table.shape[0], 64):
         touched += row_table[j]
-    index[spare] = np.int32(touched)  # kept alive; the spare slot's index is never a result
+    keys[spare] = np.uint64(touched)  # kept alive; the spare slot's key is never a result
     counts = np.zeros(4, np.int64)
     n = points.shape[0]
     flat = points.reshape(-1)
     bits = np.empty(_BLOCK, np.uint32)
     row_bin = np.empty(_BLOCK, np.int32)
     col_bin = np.empty(_BLOCK, np.int32)
-    pix = np.empty(_BLOCK, np.int32)
     for start in range(0, n, _BLOCK):
         size = min(_BLOCK, n - start)
         _block_bins(flat[4 * start : 4 * (start + size)], m, bits, row_bin, col_bin)
-        _block_pixels(size, bits, row_bin, col_bin, row_table, col_table, width, pix)
         for k in range(size):
-            p = np.int64(pix[k])
-            if p < 0:
-                row = row_table[row_bin[k]]
-                col = col_table[col_bin[k]]
+            # Unsigned bins: no negative-index wraparound code.
+            row = row_table[np.uint32(row_bin[k])]
+            col = col_table[np.uint32(col_bin[k])]
+            b = bits[k]
+            p = np.uint64(np.int64(row) * np.int64(width) + np.int64(col))
+            # The tables place the point unless an entry is unsafe / outside or the range is
+            # rare (0, tiny, inf or NaN): one unsigned comparison catches the four.
+            if not ((np.uint32(b - _TINY_BITS) < _RARE_SPAN) & ((row | col) >= 0)):
                 exact, what = _rare(
-                    points, start + k, bits[k], row, col, height, width, fov_up_rad, fov_down_rad
+                    points, start + k, b, row, col, height, width, fov_up_rad, fov_down_rad
                 )
                 counts[what] += 1
-                p = spare if exact < 0 else exact
-            key = (np.uint64(bits[k]) << _SHIFT) | np.uint64(start + k)
-            kept = (np.uint64(range_bits[p]) << _SHIFT) | np.uint64(np.uint32(index[p]))
-            key = key if key < kept else kept  # a select, not a branch: winners are unpredictable
-            range_bits[p] = np.uint32(key >> _SHIFT)
-            index[p] = np.uint32(key & _LOW32).view(np.int32)
-    # The pixels: valid and range 0 where empty (a loop that vectorises), then the winners'
-    # intensity and z.
-    for q in range(spare):
-        full = index[q] >= 0
-        valid[q] = full
-        range_bits[q] = range_bits[q] if full else np.uint32(0)
-    _gather_winners(points, index, spare, intensity, height_m)
+                p = np.uint64(spare) if exact < 0 else np.uint64(exact)
+            key = (np.uint64(b) << _SHIFT) | np.uint64(start + k)
+            kept = keys[p]
+            keys[p] = (
+                key if key < kept else kept
+            )  # a select, not a branch: winners are unpredictable
+    _channels(points, keys, pano)
     return counts[_FOV], counts[_ORIGIN], counts[_NONFINITE]
 
 
 @_jit
-def scatter(points, pix, range_m, point_index, pano):
+def scatter(points, pix, range_m, point_index, keys, pano):
     """Nearest wins (ties: lower point index) for points with known pixel ids; returns pix < 0 count.
 
-    The same uint64 key minimum as `project_points`, held in the output arrays (range bits in
-    `range_m`, index in `index`), without a branch on "does it win".
+    The same uint64 key minimum as `project_points`, in the same scratch array, without a branch
+    on "does it win", and the same passes over the pixels.
 
     Args:
         points: (N, 4) float32 scan, C-contiguous (intensity and z of the winners are read from it).
         pix: (K,) int32 pixel id, -1 outside the FOV.
         range_m: (K,) float32 range of each point, finite and > 0, contiguous.
         point_index: (K,) uint64 index of each point in the scan, increasing.
-        pano: (range_m, intensity, height_m, index): (H * W,) float32 x 3 and int32, any content
-            on entry; the winning point's values per pixel on return, 0 / -1 where empty.
+        keys: (H * W,) uint64 scratch, any content on entry.
+        pano: (range_m, intensity, height_m, index, valid) out, as in `project_points`.
     """
-    best_r, intensity, height_m, best_i = pano
-    range_bits = best_r.view(np.uint32)
-    range_bits[:] = _INF_BITS
-    best_i[:] = -1
+    keys[:] = _EMPTY
     bits = range_m.view(np.uint32)
     n_fov = 0
     for k in range(pix.shape[0]):
@@ -276,13 +292,9 @@ def scatter(points, pix, range_m, point_index, pano):
             n_fov += 1
             continue
         key = (np.uint64(bits[k]) << _SHIFT) | point_index[k]
-        kept = (np.uint64(range_bits[p]) << _SHIFT) | np.uint64(np.uint32(best_i[p]))
-        key = key if key < kept else kept
-        range_bits[p] = np.uint32(key >> _SHIFT)
-        best_i[p] = np.uint32(key & _LOW32).view(np.int32)
-    for q in range(best_i.shape[0]):
-        range_bits[q] = range_bits[q] if best_i[q] >= 0 else np.uint32(0)
-    _gather_winners(points, best_i, best_i.shape[0], intensity, height_m)
+        kept = keys[p]
+        keys[p] = key if key < kept else kept
+    _channels(points, keys, pano)
     return n_fov
 
 

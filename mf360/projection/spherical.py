@@ -219,11 +219,11 @@ class SphericalProjection:
             "note": note,
         }
         if kernels is not None:  # ring rows: the compiled nearest-wins and tail
-            size = h * w
-            pano = (*(np.empty(size, np.float32) for _ in range(3)), np.empty(size, np.int32))
+            pano = _empty_channels(h, w)
             points = np.ascontiguousarray(points)
-            num_fov = kernels.scatter(points, pix, range_m, point_index, pano)
-            return self._panorama(pano, num_fov, counts)
+            keys = np.empty(h * w, np.uint64)
+            num_fov = kernels.scatter(points, pix, range_m, point_index, keys, pano)
+            return Panorama(*pano, num_dropped_fov=num_fov, **counts)
 
         num_fov = int(np.count_nonzero(pix < 0))
         # Nearest wins, ties to the lower index: minimise (float32 range bits, index) packed in a
@@ -261,49 +261,33 @@ class SphericalProjection:
         """The compiled kernel's lookup tables (`pixels.compact_tables`), looked up once."""
         return compact_tables(self.height, self.width, self.fov_up_rad, self.fov_down_rad)
 
-    def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
-        """Elevation rows with the numba kernel: one pass over the points, one over the pixels."""
-        points = np.ascontiguousarray(points)
-        size = self.height * self.width
-        # range_m and index carry one more entry, the kernel's slot for dropped points.
-        range_m, index = np.empty(size + 1, np.float32), np.empty(size + 1, np.int32)
-        intensity, height_m = np.empty(size, np.float32), np.empty(size, np.float32)
-        valid = np.empty(size, np.bool_)
-        col_table, row_table = self._tables
-        num_fov, num_origin, num_nonfinite = kernels.project_points(
-            points,
-            col_table,
-            row_table,
-            _LUT_BINS,
-            self.height,
-            self.width,
-            self.fov_up_rad,
-            self.fov_down_rad,
-            (range_m, intensity, height_m, index, valid),
-        )
-        counts = {
-            "num_points": points.shape[0],
-            "num_dropped_origin": int(num_origin),
-            "num_dropped_nonfinite": int(num_nonfinite),
-            "row_mode": "elevation",
-            "note": "",
-        }
-        pano = (range_m[:size], intensity, height_m, index[:size])
-        return self._panorama(pano, num_fov, counts, valid)
+    @functools.cached_property
+    def _kernel_args(self) -> tuple:
+        """`_compiled.project_points`' arguments after the points, worked out once."""
+        h, w = self.height, self.width
+        return (*self._tables, _LUT_BINS, h, w, self.fov_up_rad, self.fov_down_rad)
 
-    def _panorama(
-        self, pano: tuple, num_fov: int, counts: dict, valid: np.ndarray | None = None
-    ) -> Panorama:
-        shape = (self.height, self.width)
-        range_m, intensity, height_m, index = (a.reshape(shape) for a in pano)
+    def _project_compiled(self, points: np.ndarray, kernels: ModuleType) -> Panorama:
+        """Elevation rows with the numba kernel: one pass over the points, two over the pixels.
+
+        As little Python as possible: between the scans of a conversion or a benchmark other
+        work evicts the interpreter's data from the caches, and each Python step then costs
+        microseconds (tens of them in all, against ~1 ms of kernel).
+        """
+        points = np.ascontiguousarray(points)
+        h, w = self.height, self.width
+        pano = _empty_channels(h, w)
+        keys = np.empty(h * w + 1, np.uint64)  # + the slot for dropped points
+        num_fov, num_origin, num_nonfinite = kernels.project_points(
+            points, *self._kernel_args, keys, pano
+        )
         return Panorama(
-            range_m=range_m,
-            intensity=intensity,
-            height_m=height_m,
-            index=index,
-            valid=index >= 0 if valid is None else valid.reshape(shape),
-            num_dropped_fov=int(num_fov),
-            **counts,
+            *pano,
+            num_points=points.shape[0],
+            num_dropped_fov=num_fov,
+            num_dropped_origin=num_origin,
+            num_dropped_nonfinite=num_nonfinite,
+            row_mode="elevation",
         )
 
     def _ring_pixels(
@@ -391,13 +375,39 @@ def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
         return acc.astype(np.float32)
 
 
+def _empty_channels(height: int, width: int) -> tuple[np.ndarray, ...]:
+    """(H, W) range_m, intensity, height_m (float32), index (int32), valid (bool), to be filled
+    (`Panorama`'s field order)."""
+    shape = (height, width)
+    f32 = np.float32
+    return (
+        np.empty(shape, f32),
+        np.empty(shape, f32),
+        np.empty(shape, f32),
+        np.empty(shape, np.int32),
+        np.empty(shape, np.bool_),
+    )
+
+
+_FLOAT32 = np.dtype(np.float32)
+_MAX_POINTS = np.iinfo(np.int32).max
+
+
 def _as_points(points: np.ndarray) -> np.ndarray:
     """Check a scan's shape and dtype; returns (N, 4) float32."""
+    if (  # the usual scan, checked with few steps (see `_project_compiled`)
+        type(points) is np.ndarray
+        and points.dtype is _FLOAT32
+        and points.ndim == 2
+        and points.shape[1] == 4
+        and points.shape[0] <= _MAX_POINTS
+    ):
+        return points
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 4:
         raise ValueError(f"points must be (N, 4) x, y, z, intensity, got shape {points.shape}")
     if points.dtype.kind not in "fiu":
         raise ValueError(f"points must be real numbers, got dtype {points.dtype}")
-    if points.shape[0] > np.iinfo(np.int32).max:
+    if points.shape[0] > _MAX_POINTS:
         raise ValueError(f"{points.shape[0]} points exceed int32 point indices")
     return points.astype(np.float32, copy=False)
