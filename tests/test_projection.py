@@ -257,6 +257,33 @@ def test_numba_and_numpy_paths_agree_on_synthetic_hdl64_scans():
                 np.testing.assert_array_equal(a.index, formula_winners(points, h, w, 3.0, -25.0))
 
 
+def test_compiled_panorama_has_the_fields_and_layout_of_a_checked_one():
+    """The kernel's panorama skips `__post_init__`: it must still carry every field, each channel
+    (H, W), C-contiguous, of the dtype the checked numpy-path panorama has."""
+    if spherical._compiled_kernels() is None:
+        pytest.skip("numba is not installed")
+    from mf360.channels import panorama_fields
+
+    assert set(panorama_fields()) | {"valid"} == set(spherical._CHANNEL_FIELDS)
+    points = np.random.default_rng(5).normal(size=(500, 4)).astype(np.float32)
+    panos = {}
+    for name in ("numpy", "numba"):
+        spherical.BACKEND = name
+        try:
+            panos[name] = SphericalProjection(16, 64, 10.0, -30.0).project(points)
+        finally:
+            spherical.BACKEND = "auto"
+    a, b = vars(panos["numpy"]), vars(panos["numba"])
+    assert a.keys() == b.keys()
+    for key, value in a.items():
+        if isinstance(value, np.ndarray):
+            assert (b[key].shape, b[key].dtype) == ((16, 64), value.dtype), key
+            assert b[key].flags.c_contiguous and b[key].flags.writeable, key
+            np.testing.assert_array_equal(b[key], value)
+        else:
+            assert b[key] == value and type(b[key]) is type(value), key
+
+
 def test_backend_falls_back_to_numpy_without_numba(monkeypatch, real_points):
     monkeypatch.setattr(spherical, "_compiled_kernels", lambda: None)
     monkeypatch.setattr(spherical, "BACKEND", "auto")

@@ -108,6 +108,21 @@ class Panorama:
                     f"Panorama.{name} has shape {getattr(self, name).shape}, valid has {shape}"
                 )
 
+    @classmethod
+    def _filled(cls, channels: tuple[np.ndarray, ...], **counts: int | str) -> Panorama:
+        """A panorama of `_empty_channels` arrays, filled by the kernel: one (H, W) shape by
+        construction, so without `__post_init__`'s check (it walks the channel registry: tens of
+        microseconds per scan when other work has left the caches cold, as between scans).
+
+        Args:
+            channels: range_m, intensity, height_m, index, valid (`_empty_channels`' order).
+            counts: num_points, num_dropped_fov, num_dropped_origin, num_dropped_nonfinite,
+                row_mode.
+        """
+        pano = object.__new__(cls)
+        pano.__dict__.update(zip(_CHANNEL_FIELDS, channels, strict=True), note="", **counts)
+        return pano
+
     def channels(
         self, names: Iterable[str], point_attrs: Mapping[str, np.ndarray] | None = None
     ) -> dict[str, np.ndarray]:
@@ -281,8 +296,8 @@ class SphericalProjection:
         num_fov, num_origin, num_nonfinite = kernels.project_points(
             points, *self._kernel_args, keys, pano
         )
-        return Panorama(
-            *pano,
+        return Panorama._filled(
+            pano,
             num_points=points.shape[0],
             num_dropped_fov=num_fov,
             num_dropped_origin=num_origin,
@@ -373,6 +388,9 @@ def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     np.sqrt(acc, out=acc)
     with np.errstate(over="ignore"):
         return acc.astype(np.float32)
+
+
+_CHANNEL_FIELDS = ("range_m", "intensity", "height_m", "index", "valid")
 
 
 def _empty_channels(height: int, width: int) -> tuple[np.ndarray, ...]:
