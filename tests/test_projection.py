@@ -264,7 +264,6 @@ def test_compiled_panorama_has_the_fields_and_layout_of_a_checked_one():
         pytest.skip("numba is not installed")
     from mf360.channels import panorama_fields
 
-    assert set(panorama_fields()) | {"valid"} == set(spherical._CHANNEL_FIELDS)
     points = np.random.default_rng(5).normal(size=(500, 4)).astype(np.float32)
     panos = {}
     for name in ("numpy", "numba"):
@@ -274,7 +273,7 @@ def test_compiled_panorama_has_the_fields_and_layout_of_a_checked_one():
         finally:
             spherical.BACKEND = "auto"
     a, b = vars(panos["numpy"]), vars(panos["numba"])
-    assert a.keys() == b.keys()
+    assert a.keys() == b.keys() and set(panorama_fields()) <= b.keys()
     for key, value in a.items():
         if isinstance(value, np.ndarray):
             assert (b[key].shape, b[key].dtype) == ((16, 64), value.dtype), key

@@ -109,18 +109,39 @@ class Panorama:
                 )
 
     @classmethod
-    def _filled(cls, channels: tuple[np.ndarray, ...], **counts: int | str) -> Panorama:
-        """A panorama of `_empty_channels` arrays, filled by the kernel: one (H, W) shape by
-        construction, so without `__post_init__`'s check (it walks the channel registry: tens of
-        microseconds per scan when other work has left the caches cold, as between scans).
+    def _filled(
+        cls,
+        channels: tuple[np.ndarray, ...],
+        num_points: int,
+        num_dropped_fov: int,
+        num_dropped_origin: int,
+        num_dropped_nonfinite: int,
+    ) -> Panorama:
+        """An elevation-row panorama of `_empty_channels` arrays, filled by the kernel: one (H, W)
+        shape by construction, so without `__post_init__`'s check, which walks the channel
+        registry (with a dict literal: tens of microseconds less per scan when other work has left
+        the caches cold, as it does between scans).
 
         Args:
             channels: range_m, intensity, height_m, index, valid (`_empty_channels`' order).
-            counts: num_points, num_dropped_fov, num_dropped_origin, num_dropped_nonfinite,
-                row_mode.
+            num_points, num_dropped_fov, num_dropped_origin, num_dropped_nonfinite: the counts.
         """
+        range_m, intensity, height_m, index, valid = channels
         pano = object.__new__(cls)
-        pano.__dict__.update(zip(_CHANNEL_FIELDS, channels, strict=True), note="", **counts)
+        fields = {
+            "range_m": range_m,
+            "intensity": intensity,
+            "height_m": height_m,
+            "index": index,
+            "valid": valid,
+            "num_points": num_points,
+            "num_dropped_fov": num_dropped_fov,
+            "num_dropped_origin": num_dropped_origin,
+            "num_dropped_nonfinite": num_dropped_nonfinite,
+            "row_mode": "elevation",
+            "note": "",
+        }
+        object.__setattr__(pano, "__dict__", fields)  # frozen: the dataclass' own way in
         return pano
 
     def channels(
@@ -296,14 +317,7 @@ class SphericalProjection:
         num_fov, num_origin, num_nonfinite = kernels.project_points(
             points, *self._kernel_args, keys, pano
         )
-        return Panorama._filled(
-            pano,
-            num_points=points.shape[0],
-            num_dropped_fov=num_fov,
-            num_dropped_origin=num_origin,
-            num_dropped_nonfinite=num_nonfinite,
-            row_mode="elevation",
-        )
+        return Panorama._filled(pano, points.shape[0], num_fov, num_origin, num_nonfinite)
 
     def _ring_pixels(
         self, x: np.ndarray, y: np.ndarray, z: np.ndarray, range_m: np.ndarray
@@ -388,9 +402,6 @@ def _range_m(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     np.sqrt(acc, out=acc)
     with np.errstate(over="ignore"):
         return acc.astype(np.float32)
-
-
-_CHANNEL_FIELDS = ("range_m", "intensity", "height_m", "index", "valid")
 
 
 def _empty_channels(height: int, width: int) -> tuple[np.ndarray, ...]:
