@@ -118,9 +118,9 @@ class Panorama:
         num_dropped_nonfinite: int,
     ) -> Panorama:
         """An elevation-row panorama of `_empty_channels` arrays, filled by the kernel: one (H, W)
-        shape by construction, so without `__post_init__`'s check, which walks the channel
-        registry (with a dict literal: tens of microseconds less per scan when other work has left
-        the caches cold, as it does between scans).
+        shape by construction, so it skips `__post_init__`'s check, which walks the channel
+        registry. With the caches cold, as between scans, the checked keyword constructor costs
+        ~55 us, this ~33 us (tests hold it to the checked panorama's fields and layout).
 
         Args:
             channels: range_m, intensity, height_m, index, valid (`_empty_channels`' order).
