@@ -576,14 +576,18 @@ def test_a_point_is_dropped_for_one_reason_only(backend) -> None:
 
 
 def test_compiled_ring_sweep_equals_numpy(real_points):
-    """`unfold_rings` with the numba sweep gives the numpy sweep's rings, reasons and refusals."""
+    """`unfold_rings` with the numba loops (sweep, steps, seam) gives the numpy path's rings,
+    reasons and refusals: also stored bottom laser first (the seam moves back past the bonnet)
+    and shuffled (refused: steps go backwards)."""
     kernels = spherical._compiled_kernels()
     if kernels is None:
         pytest.skip("numba is not installed")
     from mf360.synthetic.render import render_scan
     from mf360.synthetic.scene import build_scene
 
-    scans = [real_points, real_points[::-1], real_points[5000:60000]]
+    bottom_first = real_points[np.argsort(63 - real_rings(real_points), kind="stable")]
+    shuffled = real_points[np.random.default_rng(0).permutation(real_points.shape[0])]
+    scans = [real_points, real_points[::-1], real_points[5000:60000], bottom_first, shuffled]
     scans.append(
         render_scan(
             build_scene(seed=1, sequence=0, duration_s=1.0), 0.0, np.random.default_rng(1)
@@ -602,3 +606,22 @@ def test_compiled_ring_sweep_equals_numpy(real_points):
             else:
                 np.testing.assert_array_equal(a, b)
     assert unfold_rings(yaw, sin_pitch, 30, kernels)[1] == "found more than 30 rings"
+    # The two added cases reach the paths they are there for: a refusal, a seam that moves.
+    from mf360.projection import rings
+
+    def angles(points):
+        xyz = points[:, :3].astype(np.float64)
+        return -np.arctan2(xyz[:, 1], xyz[:, 0]), xyz[:, 2] / np.linalg.norm(xyz, axis=1)
+
+    why = unfold_rings(*angles(shuffled), 64, kernels)[1]
+    assert why.startswith("scan is not stored ring by ring")
+    yaw, sin_pitch = angles(bottom_first)
+    step = np.empty(yaw.size - 1)
+    kernels.wrapped_steps(yaw, step)
+    ring, past_seam = np.empty(yaw.size, np.intp), np.empty(yaw.size)
+    assert (
+        kernels.sweep_rings(yaw, step, 1.0 if step.sum() >= 0 else -1.0, 64, ring, past_seam) == 64
+    )
+    move = rings._refine_seam(ring, past_seam, sin_pitch, kernels)
+    assert move.any()
+    np.testing.assert_array_equal(move, rings._refine_seam(ring, past_seam, sin_pitch))

@@ -358,3 +358,85 @@ def sweep_rings(yaw, step, direction, max_rings, ring, past_seam):
             rotation_at_start = rotation
         ring[i] = rings - 1
     return rings
+
+
+@_jit
+def wrapped_steps(yaw, step):
+    """`rings.unfold_rings`' azimuth steps: np.diff(yaw), then -2 pi above pi, then +2 pi below -pi
+    (the same float64 operations in the same order).
+
+    Args:
+        yaw: (N,) float64; step: (N - 1,) float64 out.
+    """
+    two_pi = 2.0 * np.pi
+    for i in range(step.shape[0]):
+        s = yaw[i + 1] - yaw[i]
+        if s > np.pi:
+            s -= two_pi
+        if s < -np.pi:
+            s += two_pi
+        step[i] = s
+
+
+@_jit
+def count_backward(step, direction):
+    """How many steps go against the sweep: `np.count_nonzero(direction * step < 0)`."""
+    count = 0
+    for i in range(step.shape[0]):
+        count += direction * step[i] < 0
+    return count
+
+
+@_jit
+def seam_candidates(ring, past_seam, sin_pitch, clip, movable, gain):
+    """`rings._refine_seam`'s candidate points and the gain of moving the seam past each.
+
+    Candidates: i > 0 later in rotation than the last point and not in the last ring; the gain
+    is jump[i - 1] - jump[i], jump[j] = min(|sin_pitch[j + 1] - sin_pitch[j]|, clip) (the numpy
+    operations; a candidate is never the last point, so jump[i] exists).
+
+    Args:
+        ring: (N,) intp; past_seam, sin_pitch: (N,) float64; clip: float64.
+        movable: (N,) intp out; gain: (N,) float64 out.
+    Returns:
+        The number of candidates (the first entries of `movable` and `gain`).
+    """
+    last_past, last_ring = past_seam[-1], ring[-1]
+    count = 0
+    for i in range(1, ring.shape[0]):
+        if past_seam[i] > last_past and ring[i] < last_ring:
+            before = min(abs(sin_pitch[i] - sin_pitch[i - 1]), clip)
+            after = min(abs(sin_pitch[i + 1] - sin_pitch[i]), clip)
+            movable[count] = i
+            gain[count] = before - after
+            count += 1
+    return count
+
+
+@_jit
+def seam_move(ring, past_seam, threshold, move):
+    """1 where the point joins the next ring (past `threshold`, not in the last ring), else 0.
+
+    Args:
+        ring: (N,) intp; past_seam: (N,) float64; threshold: float64; move: (N,) intp out.
+    """
+    last_ring = ring[-1]
+    for i in range(ring.shape[0]):
+        move[i] = (past_seam[i] >= threshold) & (ring[i] != last_ring)
+
+
+@_jit
+def end_ring_means(ring, sin_pitch):
+    """Mean sin(pitch) of ring 0 and of the last ring (`ring[-1]`), summed in scan order as
+    `np.bincount(ring, weights=sin_pitch) / np.bincount(ring)` sums them."""
+    last = ring[-1]
+    first_sum = last_sum = 0.0
+    first_count = last_count = 0
+    for i in range(ring.shape[0]):
+        if ring[i] == 0:
+            first_sum += sin_pitch[i]
+            first_count += 1
+        if ring[i] == last:
+            last_sum += sin_pitch[i]
+            last_count += 1
+    return first_sum / first_count, last_sum / last_count

@@ -43,11 +43,19 @@ def unfold_rings(
     n = yaw.shape[0]
     if n < 2:
         return None, f"{n} points are too few to find rings"
-    step = np.diff(yaw)  # wrapped to [-pi, pi] below (np.mod is slow)
-    step[step > np.pi] -= 2.0 * np.pi
-    step[step < -np.pi] += 2.0 * np.pi
+    if kernels is not None:  # the same float64 operations, compiled loops
+        step = np.empty(n - 1)
+        kernels.wrapped_steps(yaw, step)
+    else:
+        step = np.diff(yaw)  # wrapped to [-pi, pi] below (np.mod is slow)
+        step[step > np.pi] -= 2.0 * np.pi
+        step[step < -np.pi] += 2.0 * np.pi
+    # numpy's sum on both paths: its pairwise order is the one of record
     direction = 1.0 if step.sum() >= 0 else -1.0  # rotation sense of the sweep in scan order
-    backward = np.count_nonzero(direction * step < 0) / step.size
+    if kernels is not None:
+        backward = kernels.count_backward(step, direction) / step.size
+    else:
+        backward = np.count_nonzero(direction * step < 0) / step.size
     if backward > MAX_BACKWARD_STEP_FRACTION:
         return (
             None,
@@ -74,11 +82,16 @@ def unfold_rings(
         ring[starts[1:]] = 1
         ring = np.cumsum(ring)
     if len(starts) > 1:
-        ring += _refine_seam(ring, past_seam, sin_pitch)
+        ring += _refine_seam(ring, past_seam, sin_pitch, kernels)
     return ring, ""
 
 
-def _refine_seam(ring: np.ndarray, past_seam: np.ndarray, sin_pitch: np.ndarray) -> np.ndarray:
+def _refine_seam(
+    ring: np.ndarray,
+    past_seam: np.ndarray,
+    sin_pitch: np.ndarray,
+    kernels: ModuleType | None = None,
+) -> np.ndarray:
     """Move the seam back to where consecutive points jump from one laser's elevation to the next.
 
     With the seam at the first point, a cut that really lies `b` radians earlier leaves the first
@@ -88,24 +101,37 @@ def _refine_seam(ring: np.ndarray, past_seam: np.ndarray, sin_pitch: np.ndarray)
     boundaries have the largest summed jump of sin(pitch) between the two points they separate
     (jumps clipped, so that a few object edges cannot outweigh 63 ring changes).
 
+    Args:
+        ring, past_seam, sin_pitch: as `unfold_rings` has them.
+        kernels: `mf360.projection._compiled` for the passes over all points (the same
+            operations), or None for numpy.
     Returns:
         (N,) intp 0 or 1 to add to `ring`.
     """
-    jump = np.minimum(np.abs(np.diff(sin_pitch)), _CLIP)  # jump[i - 1]: between points i - 1 and i
     # Candidates: points later in rotation than the scan's last point, not in the last ring; within
-    # a ring they form its tail (rotation increases along a ring).
-    movable = np.flatnonzero(
-        (past_seam > past_seam[-1]) & (ring < ring[-1]) & (np.arange(ring.size) > 0)
-    )
+    # a ring they form its tail (rotation increases along a ring). Lowering the threshold past
+    # point i moves its ring's boundary from (i, i + 1) to (i - 1, i): gain jump[i - 1] - jump[i].
+    if kernels is not None:
+        movable, gain = np.empty(ring.shape[0], np.intp), np.empty(ring.shape[0])
+        count = kernels.seam_candidates(ring, past_seam, sin_pitch, _CLIP, movable, gain)
+        movable, gain = movable[:count], gain[:count]
+    else:
+        jump = np.minimum(np.abs(np.diff(sin_pitch)), _CLIP)  # jump[i - 1]: points i - 1 and i
+        movable = np.flatnonzero(
+            (past_seam > past_seam[-1]) & (ring < ring[-1]) & (np.arange(ring.size) > 0)
+        )
+        gain = jump[movable - 1] - jump[movable]
     move = np.zeros(ring.shape[0], dtype=np.intp)
     if movable.size == 0:
         return move
-    # Lowering the threshold past point i moves its ring's boundary from (i, i + 1) to (i - 1, i).
-    gain = jump[movable - 1] - jump[movable]
     order = np.argsort(-past_seam[movable], kind="stable")  # farthest past the seam first
     total = np.cumsum(gain[order])
     m = int(np.argmax(total))
     if total[m] > 0:
-        move[past_seam >= past_seam[movable[order[m]]]] = 1
-        move[ring == ring[-1]] = 0
+        threshold = past_seam[movable[order[m]]]
+        if kernels is not None:
+            kernels.seam_move(ring, past_seam, threshold, move)
+        else:
+            move[past_seam >= threshold] = 1
+            move[ring == ring[-1]] = 0
     return move

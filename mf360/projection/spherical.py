@@ -330,10 +330,14 @@ class SphericalProjection:
             ring, reason = None, f"found {ring[-1] + 1} rings, expected {self.height}"
         if ring is None:
             return None, f"ring rows unavailable: {reason}; rows from elevation"
-        mean_sin_pitch = np.bincount(ring, weights=sin_pitch) / np.bincount(ring)
-        if mean_sin_pitch[0] < mean_sin_pitch[-1]:  # scan stored bottom laser first
-            ring = self.height - 1 - ring
         kernels = _kernels()
+        if kernels is not None:  # the same sums in the same order
+            first, last = kernels.end_ring_means(ring, sin_pitch)
+        else:
+            mean_sin_pitch = np.bincount(ring, weights=sin_pitch) / np.bincount(ring)
+            first, last = mean_sin_pitch[0], mean_sin_pitch[-1]
+        if first < last:  # scan stored bottom laser first
+            ring = self.height - 1 - ring
         if kernels is not None:  # the same float64 operations, one compiled loop
             pix = np.empty(ring.shape[0], np.int32)
             kernels.ring_pixels(ring, yaw, self.width, pix)
