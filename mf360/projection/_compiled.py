@@ -82,8 +82,9 @@ def _block_bins(flat, m, bits, row_bin, col_bin):
         bits: (>= B,) uint32 out: bits of float32(sqrt(x^2 + y^2 + z^2) in float64); the bits of
             +inf where the intensity is not finite (the point is dropped as non-finite).
         row_bin: (>= B,) int32 out: bin of s = z / r in `pixels._row_table`, as
-            `pixels.pixel_ids` computes it; always in [0, M]: float32(r) >= |z| always, and a
-            NaN s (r = 0 or non-finite coordinates; the range bits send the point to `_rare`) gives 0.
+            `pixels.pixel_ids` computes it, in [0, M] (float32(r) >= |z| always; a NaN s gives
+            0); M + 1 (an unsafe entry) where the range bits are rare (0, below 2^-100, inf or
+            NaN), which sends the point to `_rare`.
         col_bin: (>= B,) int32 out: bin of the pseudo-angle t in `pixels._column_table`, as
             `pixels.pixel_ids` computes it; M + 1 (an unsafe entry) where t is NaN (x = y = 0).
     """
@@ -96,9 +97,13 @@ def _block_bins(flat, m, bits, row_bin, col_bin):
         z = flat[4 * k + 2]
         x64, y64, z64 = np.float64(x), np.float64(y), np.float64(z)
         r = np.float32(math.sqrt(x64 * x64 + y64 * y64 + z64 * z64))
-        bits[k] = r.view(np.uint32) if math.isfinite(flat[4 * k + 3]) else _INF_BITS
+        b = r.view(np.uint32) if math.isfinite(flat[4 * k + 3]) else _INF_BITS
+        bits[k] = b
         u = z / r * half + half  # s in [-1, 1] (r >= |z|), bin in [0, M] for finite r > 0
-        row_bin[k] = np.int32(u) if u >= 0 else np.int32(0)
+        row = np.int32(u) if u >= 0 else np.int32(0)
+        # A rare range (0, tiny, inf or NaN: one unsigned comparison) takes the unsafe bin, so
+        # that the scalar loop tests only the table entries.
+        row_bin[k] = row if np.uint32(b - _TINY_BITS) < _RARE_SPAN else np.int32(m + 1)
         t = np.float32(math.copysign(one - x / (abs(x) + abs(y)), y)) * minus_quarter + half
         col_bin[k] = np.int32(t) if t >= 0 else np.int32(m + 1)  # t in [0, M] unless NaN
 
@@ -110,7 +115,7 @@ def _rare(points, i, bits, row, col, height, width, fov_up_rad, fov_down_rad):
     Args:
         points: the scan; i: the point's index.
         bits: its range bits from `_block_bins` (+inf's where the intensity is not finite).
-        row, col: its entries in the tables (the row entry is meaningless for tiny ranges).
+        row, col: its entries in the tables (the row entry is the unsafe one for a rare range).
     """
     if bits >= _INF_BITS:
         return -1, _NONFINITE  # NaN or inf anywhere, or a range beyond float32
@@ -251,9 +256,9 @@ def project_points(
             col = col_table[np.uint32(col_bin[k])]
             b = bits[k]
             p = np.uint64(np.int64(row) * np.int64(width) + np.int64(col))
-            # The tables place the point unless an entry is unsafe / outside or the range is
-            # rare (0, tiny, inf or NaN): one unsigned comparison catches the four.
-            if not ((np.uint32(b - _TINY_BITS) < _RARE_SPAN) & ((row | col) >= 0)):
+            # The tables place the point unless an entry is unsafe / outside (also for a rare
+            # range: `_block_bins` gave it the unsafe bin).
+            if (row | col) < 0:
                 exact, what = _rare(
                     points, start + k, b, row, col, height, width, fov_up_rad, fov_down_rad
                 )
