@@ -266,9 +266,8 @@ def project_points(
                 p = np.uint64(spare) if exact < 0 else np.uint64(exact)
             key = (np.uint64(b) << _SHIFT) | np.uint64(start + k)
             kept = keys[p]
-            keys[p] = (
-                key if key < kept else kept
-            )  # a select, not a branch: winners are unpredictable
+            # A select, not a branch: winners are unpredictable.
+            keys[p] = key if key < kept else kept
     _channels(points, keys, pano)
     return counts[_FOV], counts[_ORIGIN], counts[_NONFINITE]
 
