@@ -204,9 +204,7 @@ def _channels(points, keys, pano):
 
 
 @_jit
-def project_points(
-    points, col_table, row_table, m, height, width, fov_up_rad, fov_down_rad, keys, pano
-):
+def project_points(points, setup, keys, pano):
     """Range, drop reason, pixel and nearest-wins for every point, then the channels per pixel.
 
     Each point offers the key (float32 range bits << 32) | point index to its pixel, and the pixel
@@ -219,10 +217,10 @@ def project_points(
 
     Args:
         points: (N, 4) float32 x, y, z, intensity, C-contiguous.
-        col_table, row_table: `pixels.compact_tables(H, W, ...)` (M + 2 entries each).
-        m: table bins M (`pixels._LUT_BINS`).
-        height, width: panorama rows H and columns W.
-        fov_up_rad, fov_down_rad: the vertical field of view (for the formula).
+        setup: (col_table, row_table, m, height, width, fov_up_rad, fov_down_rad), one tuple
+            (a numba call's cost grows with its arguments: ~10 us less with the caches cold):
+            `pixels.compact_tables(H, W, ...)` (M + 2 entries each), the table bins M
+            (`pixels._LUT_BINS`), panorama rows H and columns W, the vertical field of view.
         keys: (H * W + 1,) uint64 scratch, any content on entry.
         pano: (range_m, intensity, height_m, index, valid) out, (H, W) each, C-contiguous, any
             content on entry: float32 x 3, int32, bool. On return the winning point's values
@@ -230,6 +228,7 @@ def project_points(
     Returns:
         (dropped outside the FOV, at the origin, non-finite).
     """
+    col_table, row_table, m, height, width, fov_up_rad, fov_down_rad = setup
     spare = height * width
     keys[:] = _EMPTY
     # Touch every cache line of both tables in order, a stream the prefetcher follows, instead of

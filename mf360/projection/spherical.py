@@ -299,7 +299,7 @@ class SphericalProjection:
 
     @functools.cached_property
     def _kernel_args(self) -> tuple:
-        """`_compiled.project_points`' arguments after the points, worked out once."""
+        """`_compiled.project_points`' `setup` tuple, worked out once."""
         h, w = self.height, self.width
         return (*self._tables, _LUT_BINS, h, w, self.fov_up_rad, self.fov_down_rad)
 
@@ -315,7 +315,7 @@ class SphericalProjection:
         pano = _empty_channels(h, w)
         keys = np.empty(h * w + 1, np.uint64)  # + the slot for dropped points
         num_fov, num_origin, num_nonfinite = kernels.project_points(
-            points, *self._kernel_args, keys, pano
+            points, self._kernel_args, keys, pano
         )
         return Panorama._filled(pano, points.shape[0], num_fov, num_origin, num_nonfinite)
 
