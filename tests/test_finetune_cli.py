@@ -265,9 +265,66 @@ def test_resume_through_the_cli_gives_the_same_weights(
     assert result.exit_code == 0, result.output
     assert load_finetune_checkpoint(tmp_path / "part")["step"] == 12
     assert _equal(_weights(tmp_path / "full"), _weights(tmp_path / "part"))
-    # Another label subset is not the same run.
+    # Another label subset is not the same run: refused by option name before any work.
     result = _finetune(shards, tmp_path / "part", *args, "--resume", "--label-fraction", "0.5")
-    assert result.exit_code == 1 and "changed: train_frames_sha256" in result.output
+    assert result.exit_code == 2, result.output
+    assert "changed: --label-fraction 0.5 (the run has 1.0)" in result.output
+    # The stored options are read back: --resume alone (no SHARDS_DIR, no --init) is the same run.
+    result = _invoke("finetune", "--out", str(tmp_path / "part"), "--resume", "--quiet")
+    assert result.exit_code == 0, result.output
+    assert _equal(_weights(tmp_path / "full"), _weights(tmp_path / "part"))
+
+
+def test_config_file_sets_options_and_the_command_line_wins(
+    dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    shards = dataset[1]
+    first = tmp_path / "first"
+    args = ("--init", "scratch", "--max-steps", "2", "--seed", "3", "--label-fraction", "0.5")
+    assert _finetune(shards, first, *args).exit_code == 0
+    stored = json.loads((first / "config.json").read_text())["options"]
+    assert stored["shards_dir"] == str(shards.absolute()) and stored["label_fraction"] == 0.5
+
+    # A run's config.json as --config repeats the run (same frames, same weights) elsewhere.
+    again = tmp_path / "again"
+    result = _invoke("finetune", "--out", str(again), "--config", str(first / "config.json"))
+    assert result.exit_code == 0, result.output
+    assert _equal(_weights(first), _weights(again))
+    assert (first / "train_frames.txt").read_text() == (again / "train_frames.txt").read_text()
+
+    # A flat file of option names; an option on the command line wins over the file.
+    flat = tmp_path / "flat.json"
+    flat.write_text(json.dumps({"init": "scratch", "max_steps": 1, "seed": 3, "lr": 1e-3}))
+    result = _finetune(shards, tmp_path / "flat", "--config", str(flat), "--max-steps", "3")
+    assert result.exit_code == 0, result.output
+    options = json.loads((tmp_path / "flat" / "config.json").read_text())["options"]
+    assert (options["max_steps"], options["lr"], options["seed"]) == (3, 3e-3, 3)
+    assert load_finetune_checkpoint(tmp_path / "flat")["step"] == 3
+
+
+def test_config_file_errors_name_the_file_and_the_option(
+    dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    shards = dataset[1]
+    cases = [
+        ({"init": "scratch", "label_fracton": 0.5}, "unknown option 'label_fracton'", "label_fraction"),
+        ({"init": "scratch", "label_fraction": 2}, "'--label-fraction'", "(in "),
+        ({"init": "scratch", "head": "mlp"}, "'--head'", "(in "),
+        ([1, 2], "holds a JSON object of options", ""),
+    ]  # fmt: skip
+    for content, text, more in cases:
+        path = tmp_path / "c.json"
+        path.write_text(json.dumps(content))
+        result = _finetune(shards, tmp_path / "run", "--config", str(path))
+        assert result.exit_code == 2 and text in result.output and more in result.output, (
+            content,
+            result.output,
+        )
+        assert str(path) in result.output and "Traceback" not in result.output
+    result = _invoke("finetune", "--out", str(tmp_path / "run"))
+    assert result.exit_code == 2 and "Missing argument 'SHARDS_DIR'" in result.output
+    result = _finetune(shards, tmp_path / "run")
+    assert result.exit_code == 2 and "Missing option '--init'" in result.output
 
 
 def test_freeze_encoder_keeps_the_pretrained_encoder_bitwise(

@@ -120,3 +120,38 @@ def test_urls_and_paths() -> None:
     assert shard_fs.localize("shards") == Path("shards")
     assert shard_fs.cache_dir("s3://b/k/") == shard_fs.cache_dir("s3://b/k")
     assert shard_fs.cache_dir("s3://b/k") != shard_fs.cache_dir("s3://b/j")
+
+
+def test_any_fsspec_url_round_trips_through_merge_and_the_loader(
+    synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A scheme pyarrow lacks (`memory://`, fsspec's in-process store) goes through fsspec."""
+    fsspec = pytest.importorskip("fsspec", reason="fsspec not installed (pip install .[dev])")
+    monkeypatch.setenv("MF360_CACHE_DIR", str(tmp_path / "cache"))
+    url = "memory://mf360-test/merged"
+    parts = []
+    for seq in ("0", "8"):
+        part = tmp_path / f"part{seq}"
+        _ok(["convert", str(synth_world), "--out", str(part), "--sequences", seq, "--width", "128", "--workers", "1", "--quiet"])  # fmt: skip
+        parts.append(str(part))
+    _ok(["merge", *parts, "--out", url])
+    _ok(["merge", *parts, "--out", str(tmp_path / "local")])
+
+    memory = fsspec.filesystem("memory")
+    local = json.loads((tmp_path / "local" / "manifest.json").read_text())
+    files = [e["file"] for s in local["splits"].values() for e in s["shards"] if e["rows"]]
+    stored = {p.split("/mf360-test/merged/", 1)[1] for p in memory.find("/mf360-test/merged")}
+    assert files and stored == {*files, "manifest.json"}
+    for name in files:
+        assert memory.cat(f"/mf360-test/merged/{name}") == (tmp_path / "local" / name).read_bytes()
+
+    monkeypatch.setenv("MF360_CACHE_DIR", str(tmp_path / "cache-reader"))
+    import mf360
+
+    remote, here = mf360.open_dataset(url, "train"), mf360.open_dataset(tmp_path / "local", "train")
+    assert len(remote) == len(here) > 0
+    np.testing.assert_array_equal(remote[len(here) - 1]["lidar"], here[len(here) - 1]["lidar"])
+    result = CliRunner().invoke(main, ["inspect", url, "--json"])
+    assert result.exit_code == 0 and json.loads(result.output)["splits"]["train"]["frames"] == len(
+        here
+    )

@@ -18,6 +18,7 @@ from typing import Any
 
 import click
 
+from mf360.cli.option_layers import layer_params, read_options, stored_options
 from mf360.cli.options import (
     PRESET,
     apply_threads,
@@ -30,8 +31,8 @@ from mf360.cli.options import (
 SCRATCH = "scratch"
 
 
-def _check_init(ctx: click.Context, param: click.Parameter, value: str) -> str:
-    if value != SCRATCH and not Path(value).exists():
+def _check_init(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value is not None and value != SCRATCH and not Path(value).exists():
         raise click.BadParameter(
             f"{value!r}: no such checkpoint or run folder (or pass 'scratch')", ctx=ctx, param=param
         )
@@ -43,6 +44,9 @@ def _check_weights(ctx: click.Context, param: click.Parameter, value: str) -> st
 
     if value in MODES:
         return value
+    # A --config / stored run gives the weights as a JSON list, which click's string type renders
+    # as "[w1, w2, ...]".
+    value = value.strip("[]")
     try:
         weights = tuple(float(v) for v in value.split(","))
     except ValueError:
@@ -69,14 +73,16 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
+@click.argument(
+    "shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), required=False
+)
 @out_option("RUN_DIR for finetune.pt, config.json, train_frames.txt, history.csv.", required=True)
 @click.option(
     "--init",
     "init",
-    required=True,
     callback=_check_init,
-    help="A `mf360 train` checkpoint or RUN_DIR (fusion or LiDAR-only), or 'scratch'.",
+    help="A `mf360 train` checkpoint or RUN_DIR (fusion or LiDAR-only), or 'scratch' (required, "
+    "unless --config or --resume gives it).",
 )
 @click.option("--task", type=click.Choice(["segment"]), default="segment", help="Downstream task.")
 @click.option(
@@ -140,13 +146,87 @@ def _history_csv(history: list[dict[str, float]]) -> str:
     help="Also checkpoint every N steps (always at the end).",
 )
 @click.option("--log-every", type=click.IntRange(min=1), default=10, help="Steps per log line.")
-@click.option("--resume", is_flag=True, help="Continue RUN_DIR/finetune.pt exactly.")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help='JSON of options (a fine-tuning run\'s config.json, or {"lr": 1e-4, ...} in this '
+    "command's option names, - as _); options given here win.",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="Continue RUN_DIR/finetune.pt exactly, with the options of RUN_DIR/config.json.",
+)
 @click.option("--overwrite", is_flag=True, help="Start afresh over RUN_DIR/finetune.pt.")
 @click.option(
     "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
 )
 @quiet_option()
-def command(
+def command(**params: Any) -> None:
+    """Fine-tune a LiDAR segmentation network on the labelled shards in SHARDS_DIR.
+
+    The panoramas are normalised with the statistics of the pre-training run (stored in its
+    checkpoint); from scratch, with those of SHARDS_DIR. One process trains on one device;
+    torchrun gives DistributedDataParallel as for `mf360 train`. Options come from, each
+    winning over the one before: the defaults, a resumed run (--resume reads RUN_DIR/config.json,
+    SHARDS_DIR and --init included), --config FILE, the command line.
+
+    \b
+    Examples:
+      mf360 finetune sk_shards/ --out ft/ --init pretrain/ --label-fraction 0.1
+      mf360 finetune sk_shards/ --out ft0/ --init scratch --preset tiny --epochs 20
+      mf360 finetune sk_shards/ --out probe/ --init pretrain/ --freeze-encoder --head linear
+      mf360 finetune --out ft2/ --config ft/config.json --label-fraction 0.5
+      mf360 finetune --out ft/ --resume
+      torchrun --nproc-per-node 4 -m mf360 finetune sk_shards/ --out ft/ --init pretrain/
+    """
+    ctx = click.get_current_context()
+    params = _layered(ctx, params)
+    _finetune(**params, run_options=stored_options(ctx, params))
+
+
+# Options a resumed run may change: where and how it runs and logs, not what it computes.
+_RESUME_FREE = ("out_dir", "device", "threads", "checkpoint_every", "log_every", "quiet")
+
+
+def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
+    """The options after --resume's stored run and --config FILE (mf360.cli.option_layers)."""
+    out_dir: Path = params["out_dir"]
+    stored, stored_path = None, out_dir / "config.json"
+    if params["resume"] and params["overwrite"]:
+        raise click.UsageError("--resume and --overwrite exclude each other")
+    if params["resume"] and stored_path.is_file():
+        stored = read_options(stored_path, ctx.command, what="run config", run_only=True)
+        if stored is None:  # a run of an older version
+            click.echo(
+                f"WARNING: {stored_path} holds no options, so they are not read back: give them "
+                "again (the checkpoint still refuses a different run)",
+                err=True,
+            )
+    params = layer_params(
+        ctx,
+        params,
+        config_file=params["config_file"],
+        stored=stored,
+        stored_path=stored_path,
+        free=_RESUME_FREE,
+    )
+    if params["shards_dir"] is None:
+        raise click.UsageError(
+            "Missing argument 'SHARDS_DIR' (or a --config FILE / --resume run that names it)."
+        )
+    if params["init"] is None:
+        raise click.UsageError(
+            "Missing option '--init' (or a --config FILE / --resume run that names it)."
+        )
+    if params["init"] != SCRATCH:
+        params["init"] = str(Path(params["init"]).absolute())
+    return params
+
+
+def _finetune(
     shards_dir: Path,
     out_dir: Path,
     init: str,
@@ -175,20 +255,10 @@ def command(
     overwrite: bool,
     allow_incomplete: bool,
     quiet: bool,
+    config_file: Path | None,
+    run_options: dict[str, Any],
 ) -> None:
-    """Fine-tune a LiDAR segmentation network on the labelled shards in SHARDS_DIR.
-
-    The panoramas are normalised with the statistics of the pre-training run (stored in its
-    checkpoint); from scratch, with those of SHARDS_DIR. One process trains on one device;
-    torchrun gives DistributedDataParallel as for `mf360 train`.
-
-    \b
-    Examples:
-      mf360 finetune sk_shards/ --out ft/ --init pretrain/ --label-fraction 0.1
-      mf360 finetune sk_shards/ --out ft0/ --init scratch --preset tiny --epochs 20
-      mf360 finetune sk_shards/ --out probe/ --init pretrain/ --freeze-encoder --head linear
-      torchrun --nproc-per-node 4 -m mf360 finetune sk_shards/ --out ft/ --init pretrain/
-    """
+    """The fine-tuning run of `command`, its options merged."""
 
     from mf360.finetune import FinetuneConfig, FinetuneError, FinetuneHooks, finetune
     from mf360.finetune.classweights import class_weights as weights_from_counts
@@ -202,8 +272,6 @@ def command(
     from mf360.shards.normalize import NormStats
     from mf360.train.distributed import DistContext, resolve_device
 
-    if resume and overwrite:
-        raise click.UsageError("--resume and --overwrite exclude each other")
     if init != SCRATCH and preset is not None:
         raise click.UsageError("--preset is for --init scratch; a checkpoint brings its own size")
     apply_threads(threads)
@@ -323,6 +391,7 @@ def command(
         out_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(out_dir / "train_frames.txt", "\n".join(chosen_keys) + "\n")
         info = {
+            "options": run_options,
             "init": built.source,
             "net": net.config.to_dict(),
             "finetune": config_ft.to_dict(),

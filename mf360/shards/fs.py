@@ -25,6 +25,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.fs as pafs
 
 MANIFEST_NAME = "manifest.json"
@@ -65,7 +66,7 @@ def filesystem(url: str) -> tuple[pafs.FileSystem, str]:
     try:
         fs, path = pafs.FileSystem.from_uri(url)
         return fs, path.rstrip("/")
-    except (pafs.ArrowInvalid, pafs.ArrowNotImplementedError, OSError) as first:
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, OSError) as first:
         try:
             import fsspec
         except ImportError:
