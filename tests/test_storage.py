@@ -125,15 +125,15 @@ def test_urls_and_paths() -> None:
 def test_any_fsspec_url_round_trips_through_merge_and_the_loader(
     synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A scheme pyarrow lacks (`memory://`, fsspec's in-process store) goes through fsspec."""
+    """A scheme pyarrow lacks (`memory://`, fsspec's in-process store) goes through fsspec:
+    convert writes to it, merge reads a part from it and writes to it, the loader and inspect read."""
     fsspec = pytest.importorskip("fsspec", reason="fsspec not installed (pip install .[dev])")
     monkeypatch.setenv("MF360_CACHE_DIR", str(tmp_path / "cache"))
     url = "memory://mf360-test/merged"
-    parts = []
-    for seq in ("0", "8"):
-        part = tmp_path / f"part{seq}"
-        _ok(["convert", str(synth_world), "--out", str(part), "--sequences", seq, "--width", "128", "--workers", "1", "--quiet"])  # fmt: skip
-        parts.append(str(part))
+    # One part converted straight to the store, one locally; merge reads both.
+    parts = ["memory://mf360-test/part0", str(tmp_path / "part8")]
+    for seq, part in zip(("0", "8"), parts, strict=True):
+        _ok(["convert", str(synth_world), "--out", part, "--sequences", seq, "--width", "128", "--workers", "1", "--quiet"])  # fmt: skip
     _ok(["merge", *parts, "--out", url])
     _ok(["merge", *parts, "--out", str(tmp_path / "local")])
 

@@ -16,6 +16,7 @@ import click
 import numpy as np
 
 from mf360.cli.options import (
+    ExistingPath,
     apply_threads,
     device_option,
     out_option,
@@ -38,8 +39,8 @@ def _fmt(value: float) -> str:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("checkpoint", type=click.Path(path_type=Path, exists=True))
-@click.argument("shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True))
+@click.argument("checkpoint", type=ExistingPath())
+@click.argument("shards_dir", type=ExistingPath(file_okay=False))
 @out_option("Folder for seg_eval.json / .csv and the PNGs.", required=True)
 @click.option("--split", default="val", help="Split to score.")
 @click.option(

@@ -10,7 +10,7 @@ import click
 import numpy as np
 
 from mf360._io import atomic_path
-from mf360.cli.options import apply_threads, device_option, threads_option
+from mf360.cli.options import ExistingPath, apply_threads, device_option, threads_option
 from mf360.viz.points import color_channels
 
 if TYPE_CHECKING:
@@ -29,7 +29,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument("sources", nargs=-1, required=True, type=click.Path(path_type=Path, exists=True))
+@click.argument("sources", nargs=-1, required=True, type=ExistingPath())
 @click.option(
     "--out",
     "out_path",

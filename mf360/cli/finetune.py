@@ -21,6 +21,7 @@ import click
 from mf360.cli.option_layers import layer_params, read_options, stored_options
 from mf360.cli.options import (
     PRESET,
+    ExistingPath,
     apply_threads,
     device_option,
     out_option,
@@ -73,9 +74,7 @@ def _history_csv(history: list[dict[str, float]]) -> str:
 
 
 @click.command(context_settings={"show_default": True})
-@click.argument(
-    "shards_dir", type=click.Path(path_type=Path, file_okay=False, exists=True), required=False
-)
+@click.argument("shards_dir", type=ExistingPath(file_okay=False), required=False)
 @out_option("RUN_DIR for finetune.pt, config.json, train_frames.txt, history.csv.", required=True)
 @click.option(
     "--init",

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.options import deprecation_note, out_option, staged_out, upload_out
+from mf360.cli.options import OutPath, deprecation_note, out_option, staged_out, upload_out
 
 
 @click.command()
-@click.argument("parts", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.argument("parts", nargs=-1, required=True, type=OutPath())  # a URL part stays a str
 @out_option("OUT_DIR for the joined dataset.")
-def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
+def command(parts: tuple[Path | str, ...], out_dir: Path | str | None) -> None:
     """Join datasets converted with `mf360 convert --sequences ...` into OUT_DIR.
 
     Shards are hard-linked (or copied) and renumbered; checksums and statistics stay exact.
@@ -24,6 +24,7 @@ def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
       mf360 merge part-a/ part-b/ --out shards/
     """
     from mf360.cli.inspect import summary_table
+    from mf360.shards.fs import RemoteError, localize
     from mf360.shards.manifest import ManifestError
     from mf360.shards.merge import MergeError, merge_datasets
 
@@ -36,7 +37,14 @@ def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
             "`mf360 merge OUT_DIR PART...`",
             f"`mf360 merge {' '.join(map(str, parts))} --out {out_dir}`",
         )
+    local_parts = []
     for part in parts:  # checked here, not by click: the old form's first argument is the output
+        if isinstance(part, str):  # a part on object storage, staged into the local cache
+            try:
+                part = localize(part)
+            except RemoteError as err:
+                raise click.BadParameter(str(err), param_hint="'PARTS...'") from None
+        local_parts.append(part)
         if not part.is_dir():
             raise click.BadParameter(
                 f"{part}: not found"
@@ -46,7 +54,7 @@ def command(parts: tuple[Path, ...], out_dir: Path | None) -> None:
             )
     out_dir, out_url = staged_out(out_dir)
     try:
-        manifest = merge_datasets(list(parts), out_dir)
+        manifest = merge_datasets(local_parts, out_dir)
     except (MergeError, ManifestError) as err:
         raise click.ClickException(str(err)) from None
     upload_out(out_dir, out_url)
