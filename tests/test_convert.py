@@ -18,7 +18,7 @@ import pytest
 from click.testing import CliRunner
 
 from mf360.cli import main
-from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion, val_draw
+from mf360.shards.convert import ConvertConfig, ConvertError, driver, run_conversion, val_draw
 from mf360.shards.manifest import read_manifest
 from mf360.shards.record import column_to_numpy, read_specs
 from tests.conftest import copy_world
@@ -143,13 +143,51 @@ def test_plain_readers(converted: tuple[Path, dict]) -> None:
     )  # 3 rows, groups of 2
 
 
+def _count_shard_parallel(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Record each use of the shard-parallel strategy (workers writing whole shards)."""
+    calls: list[int] = []
+    original = driver._parallel_shards
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        yield from original(*args, **kwargs)
+
+    monkeypatch.setattr(driver, "_parallel_shards", counted)
+    return calls
+
+
 def test_bytes_do_not_depend_on_workers(
-    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path
+    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out, manifest = converted
+    calls = _count_shard_parallel(monkeypatch)
     again = _convert(synth_world, tmp_path / "w2", val_fraction=0.3, workers=2)
+    assert calls, "with more shards than workers, the workers write whole shards"
     assert _checksums(tmp_path / "w2") == _checksums(out)
     assert again["stats"] == manifest["stats"]
+    assert again["skipped"] == manifest["skipped"]
+    assert not list((tmp_path / "w2").glob("*/.*")), "no staged or partial file is left"
+
+
+def test_frame_parallel_with_fewer_shards_than_workers(
+    synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # One shard (the test sequence's 4 frames), 2 workers: the workers convert frames and this
+    # process writes the shard; same bytes and statistics as 1 worker.
+    one = _convert(synth_world, tmp_path / "w1", sequences=(SEQ_TEST,), rows_per_shard=8)
+    assert len(one["splits"]["test"]["shards"]) == 1
+    # A killed shard-parallel run's leftovers: staged shard and its writer's temporary file.
+    leftovers = [tmp_path / "w2" / "test" / n for n in (".shard-00000.parquet.staged",
+                 "..shard-00000.parquet.staged.partial")]  # fmt: skip
+    for path in leftovers:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"left by a killed run")
+    calls = _count_shard_parallel(monkeypatch)
+    two = _convert(synth_world, tmp_path / "w2", sequences=(SEQ_TEST,), rows_per_shard=8, workers=2)
+    assert not calls
+    assert _checksums(tmp_path / "w2") == _checksums(tmp_path / "w1")
+    assert two["stats"] == one["stats"] and two["splits"] == one["splits"]
+    assert not any(p.exists() for p in leftovers)
 
 
 def _recorded_shards(out: Path) -> int:
@@ -163,11 +201,11 @@ def _recorded_shards(out: Path) -> int:
 
 def test_kill_and_resume_gives_identical_dataset(synth_world: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), str(out), "--workers", "1",
+    cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), "--out", str(out), "--workers", "1",
            "--rows-per-shard", "1", "--row-group-size", "1", "--width", "512", "--val-fraction", "0.3"]  # fmt: skip
     # Reference with the same shard size, uninterrupted.
     ref = tmp_path / "ref"
-    subprocess.run([*cmd[:5], str(ref), *cmd[6:]], check=True, capture_output=True)
+    subprocess.run([*cmd[:6], str(ref), *cmd[7:]], check=True, capture_output=True)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     # Wait for two shards recorded in the manifest: a shard file renamed into place but killed

@@ -4,7 +4,9 @@ How it stays deterministic and resumable:
 - The plan (which frame goes to which split and shard) is a pure function of the dataset listing and
   the options (`plan.py`). A frame's split is drawn from a hash of (seed, sequence, frame), so
   converting sequences in separate jobs gives the same split as one job.
-- Workers only compute rows (`frame.py`); the parent writes them in plan order, so bytes do not
+- Shard boundaries are the plan's; a shard is written by one process from its frames in plan order
+  (`shard.py`): by a worker converting whole shards when there are at least as many shards to do
+  as workers, else by the parent from the frames the workers convert. Either way the bytes do not
   depend on `--workers`. Each shard is written under a temporary name and renamed when complete.
 - After every shard, `manifest.json` (with `"complete": false`) records it with its checksum, its
   skipped frames and its statistics sums. A rerun keeps every recorded shard whose file still has
@@ -13,6 +15,7 @@ How it stays deterministic and resumable:
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterator
@@ -23,7 +26,7 @@ from typing import Any
 from mf360 import __version__
 from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
-from mf360.shards.convert.frame import FrameConverter, _init_worker
+from mf360.shards.convert.frame import FrameConverter, _init_worker, _work, _work_shard
 from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
@@ -31,6 +34,7 @@ from mf360.shards.convert.outdir import (
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import _ordered_results, _stop_executor
+from mf360.shards.convert.shard import staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
     ChannelSums,
@@ -45,8 +49,7 @@ from mf360.shards.record import (
     TensorSpec,
     tensor_specs,
 )
-from mf360.shards.writer import ShardWriter
-from mf360.sources import FrameRef, FrameSource, SourceError, open_source
+from mf360.sources import FrameSource, SourceError, open_source
 
 
 @dataclass
@@ -131,16 +134,13 @@ def run_conversion(
         return _build_manifest(config, plan, specs, entries, complete, cameras, classes)
 
     write_manifest(config.out_dir, manifest(complete=False))
-    tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
-    executor, results = _start_results(config, probe, tasks)
     metadata = _shard_metadata(config, classes)
-    try:
-        for shard in todo:
-            entries[shard.file] = _write_shard(config, shard, specs, metadata, results, on_frame)
+    with contextlib.closing(
+        _shard_entries(config, probe, todo, specs, metadata, on_frame)
+    ) as finished:
+        for shard, entry in finished:
+            entries[shard.file] = entry
             write_manifest(config.out_dir, manifest(complete=False))
-    finally:
-        if executor is not None:
-            _stop_executor(executor)
     final = manifest(complete=True)
     write_manifest(config.out_dir, final)
     check_skips(final, config.max_skip_fraction)
@@ -172,20 +172,80 @@ def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> 
         ) from None
 
 
-def _start_results(
-    config: ConvertConfig, probe: FrameConverter, tasks: list[tuple[FrameRef, str]]
-) -> tuple[ProcessPoolExecutor | None, Iterator[FrameRecord | Skip]]:
-    """The results of `tasks` in plan order: from worker processes, or in this one with 1 worker."""
+def _shard_entries(
+    config: ConvertConfig,
+    probe: FrameConverter,
+    todo: list[PlannedShard],
+    specs: dict[str, TensorSpec],
+    metadata: dict[str, Any],
+    on_frame: Callable[[], None] | None,
+) -> Iterator[tuple[PlannedShard, dict[str, Any]]]:
+    """Convert and write the shards `todo`, in plan order; yields each with its manifest entry.
+
+    - 1 worker: everything in this process (the shard writer's thread compresses meanwhile).
+    - At least as many shards as workers: shard-parallel. Each worker converts and writes whole
+      shards (statistics, encoding and compression included) under a staged name and returns only
+      the entry; this process renames each file into place before it is recorded. Shard
+      boundaries are the plan's, so the bytes do not depend on `--workers`.
+    - Fewer shards than workers: frame-parallel. Workers convert frames, this process writes them.
+    """
+    if not todo:
+        return
     if config.workers <= 1:
-        return None, (probe(ref, split) for ref, split in tasks)
+        results = (probe(ref, shard.split) for shard in todo for ref in shard.frames)
+        for shard in todo:
+            yield shard, write_shard(config, shard, specs, metadata, results, on_frame)
+        return
+    ctx = mp.get_context("spawn" if os.name == "nt" else "forkserver")
+    stop, done = ctx.Event(), ctx.Value("q", 0)
     # The converter is built once here and sent to the workers: its camera matcher costs seconds.
     executor = ProcessPoolExecutor(
-        config.workers,
-        mp_context=mp.get_context("spawn" if os.name == "nt" else "forkserver"),
-        initializer=_init_worker,
-        initargs=(probe,),
+        config.workers, mp_context=ctx, initializer=_init_worker, initargs=(probe, stop, done)
     )
-    return executor, _ordered_results(executor, tasks, max(4, 4 * config.workers))
+    try:
+        if len(todo) >= config.workers:
+            yield from _parallel_shards(config, executor, todo, specs, metadata, done, on_frame)
+            return
+        tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
+        window = max(4, 4 * config.workers)
+        results = _ordered_results(executor, _work, tasks, window, lambda task: task[0])
+        for shard in todo:
+            yield shard, write_shard(config, shard, specs, metadata, results, on_frame)
+    finally:
+        _stop_executor(executor, stop)
+
+
+def _parallel_shards(
+    config: ConvertConfig,
+    executor: ProcessPoolExecutor,
+    todo: list[PlannedShard],
+    specs: dict[str, TensorSpec],
+    metadata: dict[str, Any],
+    done: Any,
+    on_frame: Callable[[], None] | None,
+) -> Iterator[tuple[PlannedShard, dict[str, Any]]]:
+    """The shard-parallel strategy of `_shard_entries`; `done` counts the workers' frames."""
+    reported = 0
+
+    def progress() -> None:
+        nonlocal reported
+        if on_frame is None:
+            return
+        now = done.value
+        for _ in range(now - reported):
+            on_frame()
+        reported = max(reported, now)
+
+    tasks = [(shard, specs, metadata) for shard in todo]
+    # Two shards per worker in flight: the next one is queued while a worker finishes its own.
+    entries = _ordered_results(
+        executor, _work_shard, tasks, 2 * config.workers, lambda t: t[0].frames[0], progress
+    )
+    for shard, entry in zip(todo, entries, strict=True):
+        if entry["rows"]:
+            os.replace(staged_path(config.out_dir, shard.file), config.out_dir / shard.file)
+        progress()
+        yield shard, entry
 
 
 def _class_table(config: ConvertConfig, source: FrameSource) -> dict[str, Any] | None:
@@ -212,60 +272,6 @@ def _shard_metadata(config: ConvertConfig, classes: dict[str, Any] | None) -> di
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
     extra = {} if classes is None else {"classes": classes}
     return {"options": content_options, "mf360_version": __version__, **extra}
-
-
-def _write_shard(
-    config: ConvertConfig,
-    shard: PlannedShard,
-    specs: dict[str, TensorSpec],
-    metadata: dict[str, Any],
-    results: Iterator[FrameRecord | Skip],
-    on_frame: Callable[[], None] | None,
-) -> dict[str, Any]:
-    """Write one planned shard from the next results; returns its manifest entry.
-
-    A shard whose frames were all skipped writes no file (an entry with 0 rows).
-    """
-    out_dir = config.out_dir
-    writer = ShardWriter(
-        out_dir / shard.file,
-        specs,
-        config.row_group_size,
-        metadata,
-        cameras=config.cameras,
-        encoding=config.tensor_encoding,
-    )
-    lidar = ChannelSums.zeros(len(continuous(config.channels)))
-    camera = ChannelSums.zeros(3) if config.cameras else None
-    skipped: list[Skip] = []
-    try:
-        for _ in shard.frames:
-            result = next(results)
-            if isinstance(result, Skip):
-                skipped.append(result)
-            else:
-                writer.add(result)
-                frame_lidar, frame_camera = _frame_sums(result, config.channels)
-                lidar = lidar.merge(frame_lidar)
-                if camera is not None and frame_camera is not None:
-                    camera = camera.merge(frame_camera)
-            if on_frame:
-                on_frame()
-    except BaseException:
-        writer.abort()
-        raise
-    if writer.num_rows == 0:
-        writer.abort()
-        info = None
-    else:
-        info = writer.close(relative_to=out_dir).to_json()
-    return {
-        **(info or {"file": shard.file, "rows": 0, "row_groups": 0, "bytes": 0, "sha256": ""}),
-        "frames_digest": shard.frames_digest,
-        "skipped": [s.to_json() for s in skipped],
-        "lidar_sums": lidar.to_json(),
-        "camera_sums": None if camera is None else camera.to_json(),
-    }
 
 
 def _build_manifest(

@@ -7,7 +7,7 @@ its calibration group.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,7 +16,8 @@ import numpy as np
 from mf360.channels import CHANNELS, WinningPoint, gather_channels
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
-from mf360.shards.record import FrameRecord
+from mf360.shards.convert.plan import PlannedShard
+from mf360.shards.record import FrameRecord, TensorSpec
 from mf360.sources.base import FrameRef, FrameSkip, FrameSource
 
 if TYPE_CHECKING:
@@ -157,10 +158,25 @@ class FrameConverter:
 
 
 _WORKER: FrameConverter | None = None
+# Shard-parallel conversion: set by the parent to stop the workers between two frames (Ctrl-C, an
+# error); and the count of frames this pool has finished, which the parent's progress bar reads.
+_STOP: Any = None
+_DONE: Any = None
 
 
-def _init_worker(converter: FrameConverter) -> None:
-    global _WORKER
+class Stopped(Exception):
+    """A worker's shard was abandoned because the parent is stopping the conversion."""
+
+
+def _init_worker(converter: FrameConverter, stop: Any = None, done: Any = None) -> None:
+    """Set up a pool worker: the converter, and for shard tasks the parent's stop event and counter.
+
+    Args:
+        converter: built once in the parent (its camera matcher costs seconds).
+        stop: a `multiprocessing.Event`; once set, `_work_shard` abandons its shard.
+        done: a `multiprocessing.Value("q")` counting the frames finished by every worker.
+    """
+    global _WORKER, _STOP, _DONE
     import signal
 
     import cv2
@@ -171,9 +187,38 @@ def _init_worker(converter: FrameConverter) -> None:
 
     # One thread per worker process: the workers already use every core.
     cv2.setNumThreads(1)
-    _WORKER = converter
+    _WORKER, _STOP, _DONE = converter, stop, done
 
 
 def _work(task: tuple[FrameRef, str]) -> FrameRecord | Skip:
     assert _WORKER is not None
     return _WORKER(*task)
+
+
+def _work_shard(task: tuple[PlannedShard, dict[str, TensorSpec], dict[str, Any]]) -> dict[str, Any]:
+    """Convert and write one whole shard under its staged name; returns its manifest entry.
+
+    Only the small entry goes back to the parent: no frame crosses the process boundary, and the
+    statistics sums, encoding and compression run here, in parallel.
+
+    Raises:
+        Stopped: the parent set the stop event (the staged file is removed).
+    """
+    from mf360.shards.convert.shard import write_shard
+
+    assert _WORKER is not None
+    converter = _WORKER
+    shard, specs, metadata = task
+
+    def results() -> Iterator[FrameRecord | Skip]:
+        for ref in shard.frames:
+            if _STOP is not None and _STOP.is_set():
+                raise Stopped(shard.file)
+            yield converter(ref, shard.split)
+
+    def count() -> None:
+        if _DONE is not None:
+            with _DONE.get_lock():
+                _DONE.value += 1
+
+    return write_shard(converter.config, shard, specs, metadata, results(), count, staged=True)

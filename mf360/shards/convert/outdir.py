@@ -11,6 +11,7 @@ from typing import Any
 
 from mf360.shards.convert.config import ConvertConfig, ConvertError
 from mf360.shards.convert.plan import Plan
+from mf360.shards.convert.shard import stale_staged
 from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import MANIFEST_NAME, read_manifest
 
@@ -62,7 +63,7 @@ def _prepare_out_dir(config: ConvertConfig) -> dict[str, Any] | None:
     except OSError as err:
         raise ConvertError(f"{out_dir}: cannot create the output folder: {err.strerror}") from None
     previous = _check_previous(config, out_dir)
-    for stale in out_dir.glob("*/.shard-*.parquet.partial"):
+    for stale in [*out_dir.glob("*/.shard-*.parquet.partial"), *stale_staged(out_dir)]:
         stale.unlink()  # leftovers of a killed run; never valid
     return previous
 

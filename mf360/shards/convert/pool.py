@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import collections
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
+from typing import Any, TypeVar
 
 from mf360.kitti360.layout import FrameRef
-from mf360.shards.convert.config import ConvertError, Skip
-from mf360.shards.convert.frame import _work
-from mf360.shards.record import FrameRecord
+from mf360.shards.convert.config import ConvertError
+
+Task = TypeVar("Task")
 
 
 class WorkerDied(ConvertError):
@@ -20,22 +20,32 @@ class WorkerDied(ConvertError):
 
 
 def _ordered_results(
-    executor: ProcessPoolExecutor, tasks: list[tuple[FrameRef, str]], window: int
-) -> Iterator[FrameRecord | Skip]:
-    """Results of `tasks` in order, with at most `window` frames in flight (bounded memory).
+    executor: ProcessPoolExecutor,
+    work: Callable[[Task], Any],
+    tasks: list[Task],
+    window: int,
+    first_ref: Callable[[Task], FrameRef],
+    poll: Callable[[], None] | None = None,
+) -> Iterator[Any]:
+    """`work(task)` for every task, in order, with at most `window` tasks in flight (bounded memory).
 
     A worker that dies loses its task; `ProcessPoolExecutor` notices (unlike `multiprocessing.Pool`,
     which replaces the worker and waits for the lost result forever) and fails every pending future
     with BrokenProcessPool.
+
+    Args:
+        work: a module-level function (it is pickled by reference).
+        first_ref: the (first) frame of a task, for the report of a dead worker.
+        poll: called about every 0.2 s while waiting for a result (progress).
     """
     pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
     it = iter(tasks)
-    ref = tasks[0][0] if tasks else None
+    ref = first_ref(tasks[0]) if tasks else None
     # The executor forgets its processes once broken; keep them to report how one ended.
     seen: dict[int, Any] = {}
 
-    def submit(task: tuple[FrameRef, str]) -> None:
-        pending.append((task[0], executor.submit(_work, task)))
+    def submit(task: Task) -> None:
+        pending.append((first_ref(task), executor.submit(work, task)))
         seen.update(getattr(executor, "_processes", None) or {})
 
     try:
@@ -45,7 +55,7 @@ def _ordered_results(
                 break
         while pending:
             ref, future = pending.popleft()
-            result = _result_or_death(future, seen)
+            result = _result_or_death(future, seen, poll)
             task = next(it, None)
             if task is not None:
                 submit(task)
@@ -67,7 +77,9 @@ def _ordered_results(
         ) from None
 
 
-def _result_or_death(future: Future, processes: dict[int, Any]) -> Any:
+def _result_or_death(
+    future: Future, processes: dict[int, Any], poll: Callable[[], None] | None = None
+) -> Any:
     """`future.result()`, or BrokenProcessPool as soon as a worker is seen dead.
 
     The executor notices a dead worker by itself, except when the worker died halfway through
@@ -75,14 +87,19 @@ def _result_or_death(future: Future, processes: dict[int, Any]) -> Any:
     """
     while True:
         try:
-            return future.result(timeout=1.0)
+            return future.result(timeout=0.2 if poll else 1.0)
         except TimeoutError:
+            if poll:
+                poll()
             if any(p.exitcode not in (None, 0) for p in processes.values()):
                 raise BrokenProcessPool("a worker process died") from None
 
 
-def _stop_executor(executor: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
+def _stop_executor(executor: ProcessPoolExecutor, stop: Any = None, grace_s: float = 10.0) -> None:
     """Stop the workers: frames not started are cancelled, the ones in hand finish (a second or so).
+
+    `stop` (a `multiprocessing.Event` the workers were given) is set first, so that a worker
+    converting a whole shard abandons it after its current frame.
 
     Terminating a worker at once could kill it halfway through sending a result; the executor's
     reader thread would then wait for the rest of that message forever (the parent holds the
@@ -90,6 +107,8 @@ def _stop_executor(executor: ProcessPoolExecutor, grace_s: float = 10.0) -> None
     their frame and exit; only one that does not is terminated, and the pipe's write end in this
     process is closed so that the reader thread sees end-of-file.
     """
+    if stop is not None:
+        stop.set()
     processes = list((getattr(executor, "_processes", None) or {}).values())
     result_queue = getattr(executor, "_result_queue", None)
     executor.shutdown(wait=False, cancel_futures=True)
