@@ -143,29 +143,32 @@ def test_plain_readers(converted: tuple[Path, dict]) -> None:
     )  # 3 rows, groups of 2
 
 
-def _count_shard_parallel(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Record each use of the shard-parallel strategy (workers writing whole shards)."""
-    calls: list[int] = []
-    original = driver._parallel_shards
+def _record_split(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """Record each (shards to do, shards converted whole by workers) the driver chose."""
+    chosen: list[tuple[int, int]] = []
+    original = driver._worker_shards
 
-    def counted(*args, **kwargs):
-        calls.append(1)
-        yield from original(*args, **kwargs)
+    def recorded(shards, workers):
+        whole = original(shards, workers)
+        chosen.append((len(shards), whole))
+        return whole
 
-    monkeypatch.setattr(driver, "_parallel_shards", counted)
-    return calls
+    monkeypatch.setattr(driver, "_worker_shards", recorded)
+    return chosen
 
 
 def test_bytes_do_not_depend_on_workers(
     synth_world: Path, converted: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out, manifest = converted
-    calls = _count_shard_parallel(monkeypatch)
+    chosen = _record_split(monkeypatch)
     again = _convert(synth_world, tmp_path / "w2", val_fraction=0.3, workers=2)
-    assert calls, "with more shards than workers, the workers write whole shards"
+    # Both ways of splitting the work: whole shards in workers, then the rest frame by frame.
+    [(shards, whole)] = chosen
+    assert 0 < whole < shards
     assert _checksums(tmp_path / "w2") == _checksums(out)
     assert again["stats"] == manifest["stats"]
-    assert again["skipped"] == manifest["skipped"]
+    assert again["splits"] == manifest["splits"] and again["skipped"] == manifest["skipped"]
     assert not list((tmp_path / "w2").glob("*/.*")), "no staged or partial file is left"
 
 
@@ -176,18 +179,41 @@ def test_frame_parallel_with_fewer_shards_than_workers(
     # process writes the shard; same bytes and statistics as 1 worker.
     one = _convert(synth_world, tmp_path / "w1", sequences=(SEQ_TEST,), rows_per_shard=8)
     assert len(one["splits"]["test"]["shards"]) == 1
-    # A killed shard-parallel run's leftovers: staged shard and its writer's temporary file.
+    # A killed run's leftovers: a staged shard and its writer's temporary file.
     leftovers = [tmp_path / "w2" / "test" / n for n in (".shard-00000.parquet.staged",
                  "..shard-00000.parquet.staged.partial")]  # fmt: skip
     for path in leftovers:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"left by a killed run")
-    calls = _count_shard_parallel(monkeypatch)
+    chosen = _record_split(monkeypatch)
     two = _convert(synth_world, tmp_path / "w2", sequences=(SEQ_TEST,), rows_per_shard=8, workers=2)
-    assert not calls
+    assert chosen == [(1, 0)]
     assert _checksums(tmp_path / "w2") == _checksums(tmp_path / "w1")
     assert two["stats"] == one["stats"] and two["splits"] == one["splits"]
     assert not any(p.exists() for p in leftovers)
+
+
+# Worked out by hand: shard i goes whole to a worker while the frames after it are at least
+# (workers - 1) x its own, and from the first that fails all go frame by frame.
+@pytest.mark.parametrize(
+    ("sizes", "workers", "whole"),
+    [
+        ([8] * 10, 2, 9),  # the last shard is shared while a worker converts the 9th
+        ([8] * 10, 4, 7),  # 24 frames after the 7th; the last 3 shards are shared by 4 workers
+        ([58, 6], 2, 0),  # one big shard: whole, it would leave a worker idle after 6 frames
+        ([8] * 7 + [2, 6], 2, 8),  # the bench's plan: the small val shard is shared
+        ([6, 2, 2, 2], 2, 3),  # 6, 4 and 2 frames after the first three; the last is shared
+        ([5, 3, 1], 1, 3),  # one worker never waits for another
+        ([4], 3, 0),
+    ],
+)
+def test_whole_shards_only_while_the_other_workers_have_as_much_work(
+    sizes: list[int], workers: int, whole: int
+) -> None:
+    from mf360.shards.convert import PlannedShard
+
+    shards = [PlannedShard("train", i, tuple(range(n))) for i, n in enumerate(sizes)]  # type: ignore[arg-type]
+    assert driver._worker_shards(shards, workers) == whole
 
 
 def _recorded_shards(out: Path) -> int:

@@ -152,6 +152,10 @@ class TreeSampler:
         """CPU seconds the tree spent while sampled (each process from its first sample)."""
         return sum(self._cpu[p] - self._start[p] for p in self._cpu)
 
+    def cpu_of(self, pid: int) -> float:
+        """CPU seconds one process of the tree spent while sampled (0 if never seen)."""
+        return self._cpu.get(pid, 0.0) - self._start.get(pid, 0.0)
+
     def __enter__(self) -> TreeSampler:
         if not self.from_zero:
             self._start = {p: cpu for p, (_, cpu) in _tree(self.pid).items()}
@@ -168,6 +172,7 @@ class RunResult:
     wall_s: float
     cpu_s: float  # user + system of the whole process tree (sampled; see `run_tree`)
     peak_tree_rss_mb: float  # largest sum of RSS over the tree
+    root_cpu_s: float = 0.0  # user + system of the command's own process (the tree's root)
 
 
 def run_tree(cmd: Sequence[str], env: dict[str, str] | None = None) -> RunResult:
@@ -184,4 +189,4 @@ def run_tree(cmd: Sequence[str], env: dict[str, str] | None = None) -> RunResult
         wall = time.perf_counter() - start
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{output.decode(errors='replace')}")
-    return RunResult(wall, sampler.cpu_s, sampler.peak_rss_mb)
+    return RunResult(wall, sampler.cpu_s, sampler.peak_rss_mb, sampler.cpu_of(proc.pid))

@@ -1,36 +1,41 @@
-"""Converter cost at full KITTI-360 size against the floor of just reading the inputs.
+"""Converter cost at full KITTI-360 size against the floor of just reading the inputs, and its scaling.
 
-Builds a KITTI-360 tree of N frames from the real sample (1400 x 1400 fish-eyes, a 111,883-point
-scan; files hard-linked, so the page cache serves them as it would on a warm disk), then:
+Builds a KITTI-360 tree of N frames from the real sample: the 1400 x 1400 fish-eyes hard-linked (the
+page cache serves them as it would on a warm disk), and N distinct scans, the real 111,883-point
+scan turned by a different yaw per frame with 1 cm of noise (identical frames would let zstd
+compress a row group's LiDAR columns to one frame's worth, far below the real cost). Then:
 
 1. CPU per frame, in this process, interleaved round by round (every round: the floor, then each
    variant over the same N frames):
    - floor: `read_scan` + `cv2.imread` of both fish-eyes + BGR -> RGB (what any converter must do);
-   - a conversion's per-frame work: what a worker does (`FrameConverter`: read, project, decode,
-     match) plus the record's pickle round trip (the pool's transport) plus what the parent does
-     (statistics sums, `ShardWriter.add`, closing the shard), with the image decoder forced to
-     cv2, pyspng whole images, or the default (pyspng stopping after the last row the camera
-     matcher reads), and the zstd level of the shards.
+   - a conversion's per-frame work, as one worker of a shard-parallel conversion does it
+     (`FrameConverter`: read, project, decode, match; statistics sums; `ShardWriter.add` and
+     closing the shard), with the image decoder forced to cv2, pyspng whole images, or the
+     default (pyspng stopping after the last row the camera matcher reads), and the zstd level.
    CPU time counts every thread (the shard writer's too).
-2. `mf360 convert` with 1 and 2 workers as subprocesses, interleaved: wall time (start-up removed
-   with a 1-frame run in the same round), CPU seconds of the process tree per frame, peak RSS of
-   the whole tree, scaling 1 -> 2 workers.
+2. `mf360 convert` as subprocesses, interleaved: 1 worker, 2 workers shard-parallel (shards of
+   `--rows-per-shard` frames, at least 2 per worker), 2 workers frame-parallel (one shard).
+   Each is run on N frames and on a short tree of N / 4 frames that starts every worker too; the
+   difference is the cost of the extra frames without start-up (imports, the converter sent to
+   every worker, compiled kernels loaded). Printed: wall time, steady frames / s, CPU ms per frame
+   of the whole process tree (parent, fork server, workers; sampled from /proc) and of the parent
+   alone, peak RSS of the tree; the 1 -> 2 worker wall scaling and its load-independent bound,
+   2 x CPU per frame (1 worker) / CPU per frame (2 workers), per round.
 
-    python tools/bench_convert.py [--frames 24] [--rounds 3]
+    python tools/bench_convert.py [--frames 64] [--rounds 3] [--rows-per-shard 8]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import shutil
-import statistics
 import sys
 import tempfile
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
@@ -48,11 +53,22 @@ SEQ = "2013_05_28_drive_0000_sync"
 
 
 def build_tree(root: Path, frames: int) -> None:
+    """A KITTI-360 tree of `frames` frames: the real fish-eyes hard-linked, distinct turned scans."""
     shutil.copytree(REAL / "calibration", root / "calibration")
     velo = root / "data_3d_raw" / SEQ / "velodyne_points"
     (velo / "data").mkdir(parents=True)
+    scan = read_scan(REAL / "samples" / "velodyne_0000003000.bin")
+    rng = np.random.default_rng(0)
     for f in range(frames):
-        os.link(REAL / "samples" / "velodyne_0000003000.bin", velo / "data" / f"{f:010d}.bin")
+        yaw = 2 * np.pi * f / frames
+        c, s = np.cos(yaw), np.sin(yaw)
+        turned = scan.copy()
+        turned[:, 0], turned[:, 1] = (
+            c * scan[:, 0] - s * scan[:, 1],
+            s * scan[:, 0] + c * scan[:, 1],
+        )
+        turned[:, :3] += rng.normal(0.0, 0.01, (len(scan), 3)).astype(np.float32)
+        turned.astype("<f4").tofile(velo / "data" / f"{f:010d}.bin")
     (velo / "timestamps.txt").write_text(
         "".join(f"2013-05-28 10:00:00.{f:09d}\n" for f in range(frames))
     )
@@ -86,7 +102,7 @@ def conversion(root: Path, out: Path, decoder: str, level: int):
             out / "bench.parquet", specs, config.row_group_size, compression_level=level
         )
         for ref in refs:
-            record = pickle.loads(pickle.dumps(converter(ref, "train"), protocol=5))
+            record = converter(ref, "train")
             _frame_sums(record)
             w.add(record)
         w.close(relative_to=out)
@@ -101,8 +117,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rows-per-shard", type=int, default=8)
     args = parser.parse_args()
     n = args.frames
     cv2.setNumThreads(1)  # as in the converter's workers
@@ -145,51 +162,58 @@ def main() -> None:
                 f"| **{_bench.spread(_bench.ratios(r.cpu, base.cpu))}x** | {sizes[name] / n / 1e3:.0f} |"
             )
 
-        one = tmp_path / "one"
-        build_tree(one, 1)
-        results: dict[int, list] = {1: [], 2: []}
+        short = tmp_path / "short"
+        n_short = max(2 * args.rows_per_shard, n // 4)
+        build_tree(short, n_short)
+        modes = {
+            "1 worker": (1, args.rows_per_shard),
+            "2 workers, shard-parallel": (2, args.rows_per_shard),
+            "2 workers, frame-parallel (1 shard)": (2, n),
+        }
+        runs2: dict[str, list[tuple[_bench.RunResult, _bench.RunResult]]] = {m: [] for m in modes}
         for r in range(args.rounds):
-            for workers in (1, 2):
+            for mode, (workers, rows) in modes.items():
 
-                def convert(root: Path, out: str, w: int = workers) -> _bench.RunResult:
-                    cmd = [sys.executable, "-m", "mf360", "convert", str(root), str(tmp_path / out)]
-                    return _bench.run_tree([*cmd, "--workers", str(w), "--overwrite"])
+                def convert(root: Path, out: str, w: int = workers, k: int = rows):
+                    cmd = [sys.executable, "-m", "mf360", "convert", str(root)]
+                    cmd += ["--out", str(tmp_path / out), "--workers", str(w)]
+                    return _bench.run_tree([*cmd, "--rows-per-shard", str(k), "--overwrite"])
 
-                startup = convert(one, f"one-{workers}-{r}")
-                full = convert(tree, f"full-{workers}-{r}")
-                results[workers].append((startup, full))
+                tag = f"{workers}-{rows}-{r}"
+                runs2[mode].append((convert(short, f"short-{tag}"), convert(tree, f"full-{tag}")))
+    extra = n - n_short
     print(
-        f"\n`mf360 convert`, {args.rounds} interleaved rounds (1 worker, 2 workers); "
-        f"{_bench.load()} at the end\n"
+        f"\n`mf360 convert`, {args.rounds} interleaved rounds, {n} frames minus {n_short} "
+        f"(start-up); --rows-per-shard {args.rows_per_shard}; {_bench.load()} at the end\n"
     )
     print(
-        "| workers | wall s | start-up s | steady frames / s | CPU ms / frame (tree) "
+        "| what | wall s | steady frames / s | CPU ms / frame (tree) | of which parent "
         "| peak tree RSS MB |"
     )
-    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
-    steady: dict[int, list[float]] = {}
-    for workers, pairs in results.items():
-        steady[workers] = [(n - 1) / (f.wall_s - s.wall_s) for s, f in pairs]
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    steady: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
+    for mode, pairs in runs2.items():
+        steady[mode] = [extra / (f.wall_s - s.wall_s) for s, f in pairs]
+        cpu[mode] = [(f.cpu_s - s.cpu_s) / extra for s, f in pairs]
+        parent = [(f.root_cpu_s - s.root_cpu_s) / extra for s, f in pairs]
         print(
-            f"| {workers} | {_bench.spread([f.wall_s for _, f in pairs], fmt='.1f')} "
-            f"| {_bench.spread([s.wall_s for s, _ in pairs], fmt='.1f')} "
-            f"| {_bench.spread(steady[workers], fmt='.1f')} "
-            f"| {_bench.spread([(f.cpu_s - s.cpu_s) / (n - 1) for s, f in pairs], 1e3, '.0f')} "
+            f"| {mode} | {_bench.spread([f.wall_s for _, f in pairs], fmt='.1f')} "
+            f"| {_bench.spread(steady[mode], fmt='.1f')} "
+            f"| {_bench.spread(cpu[mode], 1e3, '.0f')} | {_bench.spread(parent, 1e3, '.0f')} "
             f"| {_bench.spread([f.peak_tree_rss_mb for _, f in pairs], fmt='.0f')} |"
         )
-    scaling = _bench.ratios(steady[2], steady[1])
-    print(
-        f"\nscaling 1 -> 2 workers (steady frames/s, per round): {_bench.spread(scaling)}x "
-        f"(median of per-round ratios {statistics.median(scaling):.2f}x)"
-    )
-    # Load-independent bound: on C free cores, W workers cannot beat C / (tree CPU per frame), so
-    # the 1 -> 2 scaling on 2 cores is at most 2 x CPU(1 worker) / CPU(2 workers) per frame.
-    cpu = {w: [(f.cpu_s - s.cpu_s) / (n - 1) for s, f in pairs] for w, pairs in results.items()}
-    bound = [2.0 * a / b for a, b in zip(cpu[1], cpu[2], strict=True)]
-    print(
-        f"CPU bound on the 1 -> 2 worker scaling with 2 idle cores, 2 x CPU per frame (1 worker) / "
-        f"CPU per frame (2 workers), per round: {_bench.spread(bound)}x"
-    )
+    print()
+    for mode in list(modes)[1:]:
+        # On 2 free cores, 2 workers cannot beat 2 / (tree CPU per frame): the bound below is
+        # what idle cores would give; the wall scaling is what this machine's load gave.
+        bound = [2.0 * a / b for a, b in zip(cpu["1 worker"], cpu[mode], strict=True)]
+        scaling = _bench.ratios(steady[mode], steady["1 worker"])
+        print(
+            f"{mode}: CPU bound on the 1 -> 2 worker scaling (2 idle cores), 2 x CPU per frame "
+            f"(1 worker) / CPU per frame (2 workers): {_bench.spread(bound)}x; wall scaling "
+            f"(steady frames / s): {_bench.spread(scaling)}x"
+        )
 
     print(f"\n{_bench.footer()}")
 

@@ -15,25 +15,22 @@ How it stays deterministic and resumable:
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing as mp
 import os
-from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from mf360 import __version__
 from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
-from mf360.shards.convert.frame import FrameConverter, _init_worker, _work, _work_shard
+from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
 from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
     _reusable,
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
-from mf360.shards.convert.pool import _ordered_results, _stop_executor
+from mf360.shards.convert.pool import WorkerPool
 from mf360.shards.convert.shard import staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
@@ -135,12 +132,12 @@ def run_conversion(
 
     write_manifest(config.out_dir, manifest(complete=False))
     metadata = _shard_metadata(config, classes)
-    with contextlib.closing(
-        _shard_entries(config, probe, todo, specs, metadata, on_frame)
-    ) as finished:
-        for shard, entry in finished:
-            entries[shard.file] = entry
-            write_manifest(config.out_dir, manifest(complete=False))
+
+    def record(shard: PlannedShard, entry: dict[str, Any]) -> None:
+        entries[shard.file] = entry
+        write_manifest(config.out_dir, manifest(complete=False))
+
+    _convert_shards(config, probe, todo, specs, metadata, on_frame, record)
     final = manifest(complete=True)
     write_manifest(config.out_dir, final)
     check_skips(final, config.max_skip_fraction)
@@ -172,80 +169,82 @@ def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> 
         ) from None
 
 
-def _shard_entries(
+def _worker_shards(shards: Sequence[PlannedShard], workers: int) -> int:
+    """How many of `shards` (from the first) workers convert whole; the rest go frame by frame.
+
+    A shard goes to one worker only while the frames after it keep the other `workers - 1` busy
+    at least as long (frames after shard i >= (workers - 1) x its frames). From the first shard
+    that fails, the shards' frames are shared by all workers: the end of a conversion keeps every
+    worker busy, and a conversion of few shards is as parallel as its frames.
+    """
+    after = sum(len(s.frames) for s in shards)
+    for i, shard in enumerate(shards):
+        after -= len(shard.frames)
+        if after < (workers - 1) * len(shard.frames):
+            return i
+    return len(shards)
+
+
+def _convert_shards(
     config: ConvertConfig,
     probe: FrameConverter,
     todo: list[PlannedShard],
     specs: dict[str, TensorSpec],
     metadata: dict[str, Any],
     on_frame: Callable[[], None] | None,
-) -> Iterator[tuple[PlannedShard, dict[str, Any]]]:
-    """Convert and write the shards `todo`, in plan order; yields each with its manifest entry.
+    record: Callable[[PlannedShard, dict[str, Any]], None],
+) -> None:
+    """Convert and write the shards `todo`; `record(shard, entry)` as each one is in place.
 
     - 1 worker: everything in this process (the shard writer's thread compresses meanwhile).
-    - At least as many shards as workers: shard-parallel. Each worker converts and writes whole
-      shards (statistics, encoding and compression included) under a staged name and returns only
-      the entry; this process renames each file into place before it is recorded. Shard
-      boundaries are the plan's, so the bytes do not depend on `--workers`.
-    - Fewer shards than workers: frame-parallel. Workers convert frames, this process writes them.
+    - Else the first `_worker_shards` shards are whole-shard tasks: a worker converts and writes
+      the shard (statistics, encoding and compression included) under a staged name and returns
+      only its entry; this process renames the file into place and records it, in whatever order
+      they finish. The remaining shards are written by this process from frames that the workers
+      convert (in plan order, at most 4 per worker in flight), queued after the shard tasks.
+    Shard boundaries are the plan's and each shard is written from its frames in order by one
+    process, so the bytes do not depend on `--workers`.
     """
     if not todo:
         return
     if config.workers <= 1:
         results = (probe(ref, shard.split) for shard in todo for ref in shard.frames)
         for shard in todo:
-            yield shard, write_shard(config, shard, specs, metadata, results, on_frame)
+            record(shard, write_shard(config, shard, specs, metadata, results, on_frame))
         return
-    ctx = mp.get_context("spawn" if os.name == "nt" else "forkserver")
-    stop, done = ctx.Event(), ctx.Value("q", 0)
-    # The converter is built once here and sent to the workers: its camera matcher costs seconds.
-    executor = ProcessPoolExecutor(
-        config.workers, mp_context=ctx, initializer=_init_worker, initargs=(probe, stop, done)
-    )
-    try:
-        if len(todo) >= config.workers:
-            yield from _parallel_shards(config, executor, todo, specs, metadata, done, on_frame)
-            return
-        tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
+    whole = _worker_shards(todo, config.workers)
+    with WorkerPool(config.workers, probe) as pool:
+        running = {
+            shard.file: (shard, pool.submit(_work_shard, (shard, specs, metadata), shard.frames[0]))
+            for shard in todo[:whole]
+        }
+        reported = 0
+
+        def poll() -> None:
+            """Record the finished whole-shard tasks; progress of their frames."""
+            nonlocal reported
+            for file, (shard, future) in list(running.items()):
+                if future.done():
+                    entry = pool.result(future, shard.frames[0])
+                    if entry["rows"]:
+                        os.replace(staged_path(config.out_dir, file), config.out_dir / file)
+                    del running[file]
+                    record(shard, entry)
+            if on_frame is not None:
+                now = pool.frames_done
+                for _ in range(now - reported):
+                    on_frame()
+                reported = max(reported, now)
+
+        tail = [(ref, shard.split) for shard in todo[whole:] for ref in shard.frames]
         window = max(4, 4 * config.workers)
-        results = _ordered_results(executor, _work, tasks, window, lambda task: task[0])
-        for shard in todo:
-            yield shard, write_shard(config, shard, specs, metadata, results, on_frame)
-    finally:
-        _stop_executor(executor, stop)
-
-
-def _parallel_shards(
-    config: ConvertConfig,
-    executor: ProcessPoolExecutor,
-    todo: list[PlannedShard],
-    specs: dict[str, TensorSpec],
-    metadata: dict[str, Any],
-    done: Any,
-    on_frame: Callable[[], None] | None,
-) -> Iterator[tuple[PlannedShard, dict[str, Any]]]:
-    """The shard-parallel strategy of `_shard_entries`; `done` counts the workers' frames."""
-    reported = 0
-
-    def progress() -> None:
-        nonlocal reported
-        if on_frame is None:
-            return
-        now = done.value
-        for _ in range(now - reported):
-            on_frame()
-        reported = max(reported, now)
-
-    tasks = [(shard, specs, metadata) for shard in todo]
-    # Two shards per worker in flight: the next one is queued while a worker finishes its own.
-    entries = _ordered_results(
-        executor, _work_shard, tasks, 2 * config.workers, lambda t: t[0].frames[0], progress
-    )
-    for shard, entry in zip(todo, entries, strict=True):
-        if entry["rows"]:
-            os.replace(staged_path(config.out_dir, shard.file), config.out_dir / shard.file)
-        progress()
-        yield shard, entry
+        results = pool.ordered(_work, tail, window, lambda task: task[0], poll)
+        for shard in todo[whole:]:
+            record(shard, write_shard(config, shard, specs, metadata, results, on_frame))
+        while running:
+            shard, future = next(iter(running.values()))
+            pool.result(future, shard.frames[0], poll)
+            poll()
 
 
 def _class_table(config: ConvertConfig, source: FrameSource) -> dict[str, Any] | None:

@@ -1,8 +1,10 @@
-"""The worker pool of a conversion: results in plan order, a dead worker reported, a clean stop."""
+"""The worker pool of a conversion: tasks' results, a dead worker reported, a clean stop."""
 
 from __future__ import annotations
 
 import collections
+import multiprocessing as mp
+import os
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -11,6 +13,7 @@ from typing import Any, TypeVar
 
 from mf360.kitti360.layout import FrameRef
 from mf360.shards.convert.config import ConvertError
+from mf360.shards.convert.frame import FrameConverter, _init_worker
 
 Task = TypeVar("Task")
 
@@ -19,62 +22,112 @@ class WorkerDied(ConvertError):
     """A worker process ended abruptly (killed, e.g. by the out-of-memory killer, or crashed)."""
 
 
-def _ordered_results(
-    executor: ProcessPoolExecutor,
-    work: Callable[[Task], Any],
-    tasks: list[Task],
-    window: int,
-    first_ref: Callable[[Task], FrameRef],
-    poll: Callable[[], None] | None = None,
-) -> Iterator[Any]:
-    """`work(task)` for every task, in order, with at most `window` tasks in flight (bounded memory).
+class WorkerPool:
+    """`workers` processes, each holding the converter; use as a context manager (a clean stop).
 
     A worker that dies loses its task; `ProcessPoolExecutor` notices (unlike `multiprocessing.Pool`,
     which replaces the worker and waits for the lost result forever) and fails every pending future
-    with BrokenProcessPool.
+    with BrokenProcessPool, which `result` turns into `WorkerDied` naming the frames.
 
-    Args:
-        work: a module-level function (it is pickled by reference).
-        first_ref: the (first) frame of a task, for the report of a dead worker.
-        poll: called about every 0.2 s while waiting for a result (progress).
+    Workers get a stop event (`frame._work_shard` abandons its shard once it is set, which the
+    stop does first) and a shared count of the frames their shard tasks finished (`frames_done`).
     """
-    pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
-    it = iter(tasks)
-    ref = first_ref(tasks[0]) if tasks else None
-    # The executor forgets its processes once broken; keep them to report how one ended.
-    seen: dict[int, Any] = {}
 
-    def submit(task: Task) -> None:
-        pending.append((first_ref(task), executor.submit(work, task)))
-        seen.update(getattr(executor, "_processes", None) or {})
+    def __init__(self, workers: int, converter: FrameConverter) -> None:
+        ctx = mp.get_context("spawn" if os.name == "nt" else "forkserver")
+        self._stop, self._done = ctx.Event(), ctx.Value("q", 0)
+        # The converter is built once in the parent and sent to the workers: its camera matcher
+        # costs seconds.
+        self.executor = ProcessPoolExecutor(
+            workers,
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(converter, self._stop, self._done),
+        )
+        # The executor forgets its processes once broken; keep them to report how one ended.
+        self._seen: dict[int, Any] = {}
 
-    try:
+    @property
+    def frames_done(self) -> int:
+        """Frames finished so far by the workers' shard tasks (converted or skipped)."""
+        return int(self._done.value)
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        _stop_executor(self.executor, self._stop)
+
+    def submit(self, work: Callable[[Task], Any], task: Task, ref: FrameRef | None) -> Future:
+        """`work(task)` in a worker; `work` is a module-level function (pickled by reference).
+
+        Raises:
+            WorkerDied: the pool is broken (`ref`: a frame of the task, for the message).
+        """
+        try:
+            future = self.executor.submit(work, task)
+        except BrokenProcessPool:
+            raise self._died(ref) from None
+        self._seen.update(getattr(self.executor, "_processes", None) or {})
+        return future
+
+    def result(
+        self, future: Future, ref: FrameRef | None, poll: Callable[[], None] | None = None
+    ) -> Any:
+        """`future.result()`, calling `poll` about every 0.2 s while waiting.
+
+        Raises:
+            WorkerDied: a worker died (`ref`: a frame of the task waited for, for the message).
+        """
+        try:
+            return _result_or_death(future, self._seen, poll)
+        except BrokenProcessPool:
+            raise self._died(ref) from None
+
+    def ordered(
+        self,
+        work: Callable[[Task], Any],
+        tasks: list[Task],
+        window: int,
+        first_ref: Callable[[Task], FrameRef],
+        poll: Callable[[], None] | None = None,
+    ) -> Iterator[Any]:
+        """`work(task)` for every task, in order, with at most `window` in flight (bounded memory).
+
+        `first_ref`: a frame of a task, for the report of a dead worker; `poll` is also called
+        after each result.
+        """
+        pending: collections.deque[tuple[FrameRef, Future]] = collections.deque()
+        it = iter(tasks)
         for task in it:
-            submit(task)
+            pending.append((first_ref(task), self.submit(work, task, first_ref(task))))
             if len(pending) >= window:
                 break
         while pending:
             ref, future = pending.popleft()
-            result = _result_or_death(future, seen, poll)
+            result = self.result(future, ref, poll)
             task = next(it, None)
             if task is not None:
-                submit(task)
+                pending.append((first_ref(task), self.submit(work, task, first_ref(task))))
+            if poll:
+                poll()
             yield result
-    except BrokenProcessPool:
+
+    def _died(self, ref: FrameRef | None) -> WorkerDied:
         # Forkserver workers report their exit status through the fork server: give it a few
         # seconds on a loaded machine (only on this failure path).
         deadline = time.monotonic() + 5.0
-        for process in seen.values():
+        for process in self._seen.values():
             process.join(timeout=max(0.1, deadline - time.monotonic()))
-        codes = sorted({p.exitcode for p in seen.values()} - {None, 0})
+        codes = sorted({p.exitcode for p in self._seen.values()} - {None, 0})
         # The executor SIGTERMs the surviving workers itself; report the one that died first.
         codes = [c for c in codes if c != -15] or codes
         how = ", ".join(f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes)
         where = f" while converting frames around {ref.scan_path}" if ref is not None else ""
-        raise WorkerDied(
+        return WorkerDied(
             f"a worker process died{f' ({how})' if how else ''}{where}; out of memory? The finished "
             "shards are kept: run the same command again to resume (fewer --workers need less memory)"
-        ) from None
+        )
 
 
 def _result_or_death(
