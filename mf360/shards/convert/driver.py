@@ -5,9 +5,10 @@ How it stays deterministic and resumable:
   the options (`plan.py`). A frame's split is drawn from a hash of (seed, sequence, frame), so
   converting sequences in separate jobs gives the same split as one job.
 - Shard boundaries are the plan's; a shard is written by one process from its frames in plan order
-  (`shard.py`): by a worker converting whole shards when there are at least as many shards to do
-  as workers, else by the parent from the frames the workers convert. Either way the bytes do not
-  depend on `--workers`. Each shard is written under a temporary name and renamed when complete.
+  (`shard.py`): by a worker converting the whole shard (while later shards keep the other workers
+  busy, `_worker_shards`), else by the parent from the frames the workers convert. Either way the
+  bytes do not depend on `--workers`. Each shard is written under a temporary name and renamed
+  when complete.
 - After every shard, `manifest.json` (with `"complete": false`) records it with its checksum, its
   skipped frames and its statistics sums. A rerun keeps every recorded shard whose file still has
   that checksum and redoes the rest.
