@@ -119,7 +119,8 @@ class WorkerPool:
         deadline = time.monotonic() + 5.0
         for process in self._seen.values():
             process.join(timeout=max(0.1, deadline - time.monotonic()))
-        codes = sorted({p.exitcode for p in self._seen.values()} - {None, 0})
+        # 255: the fork server could not tell the status (multiprocessing.popen_forkserver).
+        codes = sorted({p.exitcode for p in self._seen.values()} - {None, 0, 255})
         # The executor SIGTERMs the surviving workers itself; report the one that died first.
         codes = [c for c in codes if c != -15] or codes
         how = ", ".join(f"killed by signal {-c}" if c < 0 else f"exit status {c}" for c in codes)
