@@ -13,14 +13,19 @@ compress a row group's LiDAR columns to one frame's worth, far below the real co
      closing the shard), with the image decoder forced to cv2, pyspng whole images, or the
      default (pyspng stopping after the last row the camera matcher reads), and the zstd level.
    CPU time counts every thread (the shard writer's too).
-2. `mf360 convert` as subprocesses, interleaved: 1 worker, 2 workers shard-parallel (shards of
+2. The same `FrameConverter` work in this process and in a forkserver pool worker (set up as the
+   converter sets its workers up, and without its malloc setting), interleaved: CPU and minor
+   page faults per frame.
+3. `mf360 convert` as subprocesses, interleaved: 1 worker, 2 workers shard-parallel (shards of
    `--rows-per-shard` frames, at least 2 per worker), 2 workers frame-parallel (one shard).
    Each is run on N frames and on a short tree of N / 4 frames that starts every worker too; the
    difference is the cost of the extra frames without start-up (imports, the converter sent to
    every worker, compiled kernels loaded). Printed: wall time, steady frames / s, CPU ms per frame
    of the whole process tree (parent, fork server, workers; sampled from /proc) and of the parent
    alone, peak RSS of the tree; the 1 -> 2 worker wall scaling and its load-independent bound,
-   2 x CPU per frame (1 worker) / CPU per frame (2 workers), per round.
+   2 x CPU per frame (1 worker) / CPU per frame (2 workers), per round. The control: two
+   1-worker conversions at the same time (what two independent processes give on this machine
+   at this load; frames / s counts both).
 
     python tools/bench_convert.py [--frames 64] [--rounds 3] [--rows-per-shard 8]
 """
@@ -28,10 +33,14 @@ compress a row group's LiDAR columns to one frame's worth, far below the real co
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
+import resource
 import shutil
 import sys
 import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -45,7 +54,8 @@ from mf360.kitti360.calibration import load_calibration
 from mf360.kitti360.layout import open_root
 from mf360.kitti360.scan import read_scan
 from mf360.shards import writer as shard_writer
-from mf360.shards.convert import ConvertConfig, FrameConverter, _frame_sums, make_plan
+from mf360.shards.convert import ConvertConfig, FrameConverter, frame, make_plan
+from mf360.shards.convert.shard import convert_frame
 from mf360.shards.record import tensor_specs
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "kitti360-real"
@@ -102,15 +112,81 @@ def conversion(root: Path, out: Path, decoder: str, level: int):
             out / "bench.parquet", specs, config.row_group_size, compression_level=level
         )
         for ref in refs:
-            record = converter(ref, "train")
-            _frame_sums(record)
-            w.add(record)
+            w.add(convert_frame(converter, ref, "train").record)  # with its statistics sums
         w.close(relative_to=out)
         _imageio.DECODER = "auto"
         return (out / "bench.parquet").stat().st_size
 
     run()  # warm: compiled kernels, page cache
     return run
+
+
+def _side_by_side(commands: list[list[str]]) -> _bench.RunResult:
+    """Run commands at the same time: the longest wall time, summed CPU, RSS and root CPU."""
+    with ThreadPoolExecutor(len(commands)) as threads:
+        results = list(threads.map(_bench.run_tree, commands))
+    return _bench.RunResult(
+        max(r.wall_s for r in results),
+        sum(r.cpu_s for r in results),
+        sum(r.peak_tree_rss_mb for r in results),
+        sum(r.root_cpu_s for r in results),
+    )
+
+
+_REFS: list = []
+
+
+def _init_control(converter: FrameConverter, refs: list, tuned: bool) -> None:
+    """A pool worker as the converter sets one up (`tuned`), or without its malloc setting."""
+    global _REFS
+    if tuned:
+        frame._init_worker(converter)
+    else:
+        cv2.setNumThreads(1)
+        frame._WORKER = converter
+    _REFS = refs
+
+
+def _convert_refs() -> tuple[float, int]:
+    """CPU seconds and minor page faults of converting every frame of `_REFS` in this process."""
+    assert frame._WORKER is not None
+    before, cpu = resource.getrusage(resource.RUSAGE_SELF), time.process_time()
+    for ref in _REFS:
+        frame._WORKER(ref, "train")
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return time.process_time() - cpu, after.ru_minflt - before.ru_minflt
+
+
+def worker_control(root: Path, rounds: int) -> None:
+    """Per-frame CPU of `FrameConverter` in this process vs in a forkserver pool worker, interleaved."""
+    config = ConvertConfig(root=root, out_dir=root.parent / "unused", workers=1)
+    converter = FrameConverter(config, load_calibration(root / "calibration"))
+    refs = [ref for shard in make_plan(config, open_root(root)).shards for ref in shard.frames]
+    _init_control(converter, refs, tuned=False)
+    ctx = mp.get_context("forkserver")
+    pools = {
+        name: ProcessPoolExecutor(1, ctx, _init_control, (converter, refs, tuned))
+        for name, tuned in (("pool worker, malloc as glibc left it", False), ("pool worker", True))
+    }
+    samples: dict[str, list[tuple[float, int]]] = {"this process": [], **{n: [] for n in pools}}
+    for pool in pools.values():
+        pool.submit(_convert_refs).result()  # warm: compiled kernels loaded, page cache
+    _convert_refs()
+    for _ in range(rounds):
+        samples["this process"].append(_convert_refs())
+        for name, pool in pools.items():
+            samples[name].append(pool.submit(_convert_refs).result())
+    for pool in pools.values():
+        pool.shutdown()
+    n = len(refs)
+    print(f"\n`FrameConverter` per frame, this process vs a pool worker; {_bench.load()}\n")
+    print("| where | CPU ms / frame | minor page faults / frame |")
+    print("| --- | ---: | ---: |")
+    for name, runs in samples.items():
+        print(
+            f"| {name} | {_bench.spread([c for c, _ in runs], 1e3 / n, '.1f')} "
+            f"| {_bench.spread([f for _, f in runs], 1 / n, '.0f')} |"
+        )
 
 
 def main() -> None:
@@ -162,6 +238,8 @@ def main() -> None:
                 f"| **{_bench.spread(_bench.ratios(r.cpu, base.cpu))}x** | {sizes[name] / n / 1e3:.0f} |"
             )
 
+        worker_control(tree, args.rounds)
+
         short = tmp_path / "short"
         n_short = max(2 * args.rows_per_shard, n // 4)
         build_tree(short, n_short)
@@ -169,15 +247,21 @@ def main() -> None:
             "1 worker": (1, args.rows_per_shard),
             "2 workers, shard-parallel": (2, args.rows_per_shard),
             "2 workers, frame-parallel (1 shard)": (2, n),
+            "control: two 1-worker conversions at once": (0, args.rows_per_shard),
         }
         runs2: dict[str, list[tuple[_bench.RunResult, _bench.RunResult]]] = {m: [] for m in modes}
         for r in range(args.rounds):
             for mode, (workers, rows) in modes.items():
 
                 def convert(root: Path, out: str, w: int = workers, k: int = rows):
-                    cmd = [sys.executable, "-m", "mf360", "convert", str(root)]
-                    cmd += ["--out", str(tmp_path / out), "--workers", str(w)]
-                    return _bench.run_tree([*cmd, "--rows-per-shard", str(k), "--overwrite"])
+                    def command(out: str, w: int) -> list[str]:
+                        cmd = [sys.executable, "-m", "mf360", "convert", str(root), "--out"]
+                        cmd += [str(tmp_path / out), "--workers", str(w), "--rows-per-shard"]
+                        return [*cmd, str(k), "--overwrite"]
+
+                    if w == 0:  # the control: two independent 1-worker conversions side by side
+                        return _side_by_side([command(f"{out}-a", 1), command(f"{out}-b", 1)])
+                    return _bench.run_tree(command(out, w))
 
                 tag = f"{workers}-{rows}-{r}"
                 runs2[mode].append((convert(short, f"short-{tag}"), convert(tree, f"full-{tag}")))
@@ -194,9 +278,10 @@ def main() -> None:
     steady: dict[str, list[float]] = {}
     cpu: dict[str, list[float]] = {}
     for mode, pairs in runs2.items():
-        steady[mode] = [extra / (f.wall_s - s.wall_s) for s, f in pairs]
-        cpu[mode] = [(f.cpu_s - s.cpu_s) / extra for s, f in pairs]
-        parent = [(f.root_cpu_s - s.root_cpu_s) / extra for s, f in pairs]
+        frames = extra * (2 if modes[mode][0] == 0 else 1)  # the control converts twice
+        steady[mode] = [frames / (f.wall_s - s.wall_s) for s, f in pairs]
+        cpu[mode] = [(f.cpu_s - s.cpu_s) / frames for s, f in pairs]
+        parent = [(f.root_cpu_s - s.root_cpu_s) / frames for s, f in pairs]
         print(
             f"| {mode} | {_bench.spread([f.wall_s for _, f in pairs], fmt='.1f')} "
             f"| {_bench.spread(steady[mode], fmt='.1f')} "
@@ -204,7 +289,7 @@ def main() -> None:
             f"| {_bench.spread([f.peak_tree_rss_mb for _, f in pairs], fmt='.0f')} |"
         )
     print()
-    for mode in list(modes)[1:]:
+    for mode in list(modes)[1:]:  # the 2-worker modes and the control
         # On 2 free cores, 2 workers cannot beat 2 / (tree CPU per frame): the bound below is
         # what idle cores would give; the wall scaling is what this machine's load gave.
         bound = [2.0 * a / b for a, b in zip(cpu["1 worker"], cpu[mode], strict=True)]

@@ -15,7 +15,7 @@ from mf360.shards.convert.config import (
     Skip,
     check_split_options,
 )
-from mf360.shards.convert.driver import ConvertResult, _frame_sums, check_skips, run_conversion
+from mf360.shards.convert.driver import ConvertResult, check_skips, run_conversion
 from mf360.shards.convert.frame import FrameConverter, FrameError, load_ego_masks
 from mf360.shards.convert.outdir import check_out_dir
 from mf360.shards.convert.plan import Plan, PlannedShard, assign_split, make_plan, val_draw
@@ -34,7 +34,6 @@ __all__ = [
     "PlannedShard",
     "Skip",
     "WorkerDied",
-    "_frame_sums",
     "assign_split",
     "check_out_dir",
     "check_skips",

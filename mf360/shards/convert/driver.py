@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mf360 import __version__
-from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
+from mf360.channels import CHANNELS, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
 from mf360.shards.convert.outdir import (
@@ -32,18 +32,16 @@ from mf360.shards.convert.outdir import (
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import WorkerPool
-from mf360.shards.convert.shard import staged_path, write_shard
+from mf360.shards.convert.shard import convert_frame, staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
     ChannelSums,
-    frame_sums,
     skip_summary,
     stats_from_sums,
     write_manifest,
 )
 from mf360.shards.record import (
     SCHEMA_VERSION,
-    FrameRecord,
     TensorSpec,
     tensor_specs,
 )
@@ -56,13 +54,6 @@ class ConvertResult:
     shards_written: int
     shards_kept: int
     skipped: list[Skip]
-
-
-def _frame_sums(
-    record: FrameRecord, channels: tuple[str, ...] = DEFAULT_STORED
-) -> tuple[ChannelSums, ChannelSums | None]:
-    """One record's statistics sums (`mf360.shards.manifest.frame_sums`)."""
-    return frame_sums(record.tensors, channels)
 
 
 def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
@@ -209,7 +200,7 @@ def _convert_shards(
     if not todo:
         return
     if config.workers <= 1:
-        results = (probe(ref, shard.split) for shard in todo for ref in shard.frames)
+        results = (convert_frame(probe, ref, shard.split) for shard in todo for ref in shard.frames)
         for shard in todo:
             record(shard, write_shard(config, shard, specs, metadata, results, on_frame))
         return

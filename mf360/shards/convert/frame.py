@@ -19,6 +19,7 @@ from mf360.channels import CHANNELS, WinningPoint, gather_channels
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
+from mf360.shards.convert.shard import Converted, convert_frame, write_shard
 from mf360.shards.record import FrameRecord, TensorSpec
 from mf360.sources.base import FrameRef, FrameSkip, FrameSource
 
@@ -215,9 +216,10 @@ def _keep_freed_memory() -> None:
     mallopt(m_trim_threshold, 64 * 2**20)
 
 
-def _work(task: tuple[FrameRef, str]) -> FrameRecord | Skip:
+def _work(task: tuple[FrameRef, str]) -> Converted | Skip:
+    """One frame for the parent to write, with its statistics sums computed here."""
     assert _WORKER is not None
-    return _WORKER(*task)
+    return convert_frame(_WORKER, *task)
 
 
 def _work_shard(task: tuple[PlannedShard, dict[str, TensorSpec], dict[str, Any]]) -> dict[str, Any]:
@@ -229,17 +231,15 @@ def _work_shard(task: tuple[PlannedShard, dict[str, TensorSpec], dict[str, Any]]
     Raises:
         Stopped: the parent set the stop event (the staged file is removed).
     """
-    from mf360.shards.convert.shard import write_shard
-
     assert _WORKER is not None
     converter = _WORKER
     shard, specs, metadata = task
 
-    def results() -> Iterator[FrameRecord | Skip]:
+    def results() -> Iterator[Converted | Skip]:
         for ref in shard.frames:
             if _STOP is not None and _STOP.is_set():
                 raise Stopped(shard.file)
-            yield converter(ref, shard.split)
+            yield convert_frame(converter, ref, shard.split)
 
     def count() -> None:
         if _DONE is not None:

@@ -9,8 +9,9 @@ it records the shard in the manifest, so a shard file in place is always one the
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mf360.channels import continuous
 from mf360.shards.convert.config import ConvertConfig, Skip
@@ -18,6 +19,28 @@ from mf360.shards.convert.plan import PlannedShard
 from mf360.shards.record import FrameRecord, TensorSpec
 from mf360.shards.stats import ChannelSums, frame_sums
 from mf360.shards.writer import ShardWriter
+from mf360.sources.base import FrameRef
+
+if TYPE_CHECKING:
+    from mf360.shards.convert.frame import FrameConverter
+
+
+@dataclass(frozen=True)
+class Converted:
+    """A converted frame and its statistics sums, computed where it was converted (a worker)."""
+
+    record: FrameRecord
+    lidar: ChannelSums  # the stored continuous channels over pixels with a point
+    camera: ChannelSums | None  # R, G, B over `camera_valid`; None without cameras
+
+
+def convert_frame(converter: FrameConverter, ref: FrameRef, split: str) -> Converted | Skip:
+    """One frame converted, with its sums (`mf360.shards.stats.frame_sums`), or its skip."""
+    result = converter(ref, split)
+    if isinstance(result, Skip):
+        return result
+    lidar, camera = frame_sums(result.tensors, converter.config.channels)
+    return Converted(result, lidar, camera)
 
 
 def staged_path(out_dir: Path, file: str) -> Path:
@@ -39,7 +62,7 @@ def write_shard(
     shard: PlannedShard,
     specs: dict[str, TensorSpec],
     metadata: dict[str, Any],
-    results: Iterator[FrameRecord | Skip],
+    results: Iterator[Converted | Skip],
     on_frame: Callable[[], None] | None,
     staged: bool = False,
 ) -> dict[str, Any]:
@@ -67,11 +90,10 @@ def write_shard(
             if isinstance(result, Skip):
                 skipped.append(result)
             else:
-                writer.add(result)
-                frame_lidar, frame_camera = frame_sums(result.tensors, config.channels)
-                lidar = lidar.merge(frame_lidar)
-                if camera is not None and frame_camera is not None:
-                    camera = camera.merge(frame_camera)
+                writer.add(result.record)
+                lidar = lidar.merge(result.lidar)
+                if camera is not None and result.camera is not None:
+                    camera = camera.merge(result.camera)
             if on_frame:
                 on_frame()
     except BaseException:
