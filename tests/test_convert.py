@@ -302,6 +302,11 @@ def test_bad_frames_are_skipped_with_reasons(synth_world: Path, tmp_path: Path) 
     assert "missing image_03" in reasons[SEQ_TEST, 1]
     assert "timestamps.txt" in reasons[SEQ_TEST, 3]
     assert sum(i["frames"] for i in manifest["splits"].values()) == 3
+    # 2 workers, whole shards in workers (1 frame each): the same skips, reasons and shards.
+    two = _convert(world, tmp_path / "out2", rows_per_shard=1, workers=2)
+    one = _convert(world, tmp_path / "out1", rows_per_shard=1)
+    assert two["skipped"] == one["skipped"] and two["splits"] == one["splits"]
+    assert {(s["sequence"], s["frame"]): s["reason"] for s in two["skipped"]} == reasons
     # CLI: a summary, exit 0 normally and 1 under --strict.
     runner = CliRunner()
     args = [
