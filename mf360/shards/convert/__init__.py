@@ -1,8 +1,9 @@
 """`mf360 convert`: a dataset root (KITTI-360, SemanticKITTI, ...) -> Parquet shards + manifest.json (parallel, resumable, deterministic).
 
 `config` holds the options and errors, `plan` the frame -> split -> shard plan, `frame` the
-per-frame work of the workers (`cameras`: the camera matcher of one calibration), `pool` the
-worker pool, `outdir` the output folder and resume, `driver` the conversion itself. The dataset
+per-frame work of the workers (`cameras`: the camera matcher of one calibration), `shard` the
+writing of one shard (in the parent or in a worker), `pool` the worker pool, `outdir` the output
+folder and resume, `driver` the conversion itself. The dataset
 is read through a `mf360.sources.FrameSource`.
 """
 
