@@ -198,9 +198,9 @@ def _keep_freed_memory() -> None:
     """Let glibc's malloc reuse freed frame buffers in this process instead of unmapping them.
 
     In a fresh pool worker, glibc kept serving the frame's multi-MB buffers (decoded fish-eyes,
-    point arrays) with mmap and returned them to the kernel on free: about 4,000 page faults and
-    10 ms of system time per frame, 15 % of a frame's CPU, that the parent process (where the
-    threshold had adapted) did not pay (tools/bench_convert.py). Fixing the mmap threshold at
+    point arrays) with mmap and returned them to the kernel on free: about 4,600 page faults and
+    8 - 10 ms of CPU per frame (13 - 15 %), which the parent process (where the threshold had
+    adapted) did not pay (tools/bench_convert.py). Fixing the mmap threshold at
     32 MB (the most glibc's own dynamic threshold reaches) and the trim threshold at twice that
     (its own ratio) keeps them in the heap; a worker then holds at most 64 MB of freed memory.
     Other C libraries are left alone.
