@@ -229,7 +229,7 @@ def _work_shard(task: tuple[PlannedShard, dict[str, TensorSpec], dict[str, Any]]
     statistics sums, encoding and compression run here, in parallel.
 
     Raises:
-        Stopped: the parent set the stop event (the staged file is removed).
+        Stopped: the parent set the stop event (the shard writer removes its partial file).
     """
     assert _WORKER is not None
     converter = _WORKER
