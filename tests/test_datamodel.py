@@ -530,12 +530,12 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
     finally:
         unregister_camera("toy_mirror")
     for ref, toy in zip(got["image_00"], got["toy_mirror"], strict=True):
-        ref_valid, toy_valid = (np.frombuffer(r["camera_valid"], np.uint8) for r in (ref, toy))
+        ref_valid, toy_valid = (np.asarray(r["camera_valid"], np.uint8).ravel() for r in (ref, toy))
         assert ref_valid.any() and np.mean(ref_valid == toy_valid) > 0.999
         both = np.repeat((ref_valid & toy_valid).astype(bool), 3)
         diff = np.abs(
-            np.frombuffer(ref["camera"], np.uint8).astype(int)
-            - np.frombuffer(toy["camera"], np.uint8).astype(int)
+            np.asarray(ref["camera"], np.uint8).astype(int).ravel()
+            - np.asarray(toy["camera"], np.uint8).astype(int).ravel()
         )[both]
         assert diff.max() <= 1 and np.mean(diff == 0) > 0.99  # bilinear of mirrored weights
 

@@ -34,7 +34,7 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def reference(data_dir: Path) -> dict[str, np.ndarray]:
-    """Every train row read independently: pyarrow tables, np.frombuffer row by row."""
+    """Every train row read independently: pyarrow tables, row by row as Python lists."""
     manifest = json.loads((data_dir / "manifest.json").read_text())
     rows: dict[str, list] = {
         k: [] for k in ("range_m", "intensity", "height_m", "camera", "camera_valid", "frame")
@@ -43,10 +43,10 @@ def reference(data_dir: Path) -> dict[str, np.ndarray]:
         table = pq.read_table(data_dir / entry["file"]).to_pydict()
         for i in range(len(table["frame"])):
             for name in ("range_m", "intensity", "height_m"):
-                rows[name].append(np.frombuffer(table[name][i], np.float32).reshape(64, 128))
-            rows["camera"].append(np.frombuffer(table["camera"][i], np.uint8).reshape(32, 128, 3))
+                rows[name].append(np.asarray(table[name][i], np.float32).reshape(64, 128))
+            rows["camera"].append(np.asarray(table["camera"][i], np.uint8).reshape(32, 128, 3))
             rows["camera_valid"].append(
-                np.frombuffer(table["camera_valid"][i], np.uint8).reshape(32, 128)
+                np.asarray(table["camera_valid"][i], np.uint8).reshape(32, 128)
             )
             rows["frame"].append(table["frame"][i])
     return {k: np.stack(v) if k != "frame" else np.array(v) for k, v in rows.items()}

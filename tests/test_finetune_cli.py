@@ -86,7 +86,7 @@ def _read_split(shards: Path, split: str) -> list[dict[str, Any]]:
         for r in table.to_pylist():
             h, w = manifest["tensors"]["label"]["shape"]
             pano = {
-                n: np.frombuffer(r[n], dtype=manifest["tensors"][n]["dtype"]).reshape(h, w)
+                n: np.asarray(r[n], dtype=manifest["tensors"][n]["dtype"]).reshape(h, w)
                 for n in ("range_m", "intensity", "height_m", "label", "index")
             }
             rows.append({**pano, "scan_file": r["scan_file"]})

@@ -9,8 +9,9 @@ It was written with the code of commit 8cddba9 (schema version 1), before the ch
 
     PYTHONPATH=. python tools/make_convert_digests.py tests/data/convert_digests_v1.json
 
-Only the tensor columns are pinned: the world's label files, the schema metadata and the
-manifest may change between versions, the panorama and camera bytes must not.
+Only the tensor columns are pinned: the world's label files, the schema metadata, the tensor
+encoding and the manifest may change between versions, the panorama and camera values (their
+C-order little-endian bytes) must not.
 """
 
 from __future__ import annotations
@@ -37,14 +38,18 @@ def tensor_digests(out_dir: Path) -> dict[str, dict[str, str]]:
     """{"SEQ:FRAME": {column: sha256 of the value's bytes}} of every row of every shard in `out_dir`."""
     import pyarrow.parquet as pq
 
+    from mf360.shards.record import column_to_numpy, read_specs
+
     rows: dict[str, dict[str, str]] = {}
     for path in sorted(out_dir.glob("*/shard-*.parquet")):
         table = pq.read_table(path)
-        tensors = [f.name for f in table.schema if f.metadata and b"shape" in f.metadata]
+        # The values' C-order little-endian bytes, whichever tensor encoding holds them.
+        tensors = {n: column_to_numpy(table[n], s) for n, s in read_specs(table.schema).items()}
         keys = zip(table["sequence"].to_pylist(), table["frame"].to_pylist(), strict=True)
         for i, (sequence, frame) in enumerate(keys):
             rows[f"{sequence}:{frame}"] = {
-                name: hashlib.sha256(table[name][i].as_py()).hexdigest() for name in tensors
+                name: hashlib.sha256(values[i].tobytes()).hexdigest()
+                for name, values in tensors.items()
             }
     return rows
 

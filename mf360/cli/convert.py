@@ -17,6 +17,7 @@ from mf360.cli.options import (
     upload_out,
 )
 from mf360.shards.convert.config import SPLIT_RULES
+from mf360.shards.record import DEFAULT_TENSOR_ENCODING, TENSOR_ENCODINGS
 from mf360.sources import SOURCES, FrameSource
 
 
@@ -194,11 +195,12 @@ _OPTION_NAMES = {
 )
 @click.option(
     "--tensor-encoding",
-    type=click.Choice(["binary", "array"]),
-    default="binary",
+    type=click.Choice(list(TENSOR_ENCODINGS)),
+    default=DEFAULT_TENSOR_ENCODING,
     show_default=True,
-    help="How tensor columns are stored: binary (fastest to load) or array (nested fixed-size "
-    "lists that HF datasets, polars and DuckDB read as arrays; docs/format.md).",
+    help="How tensor columns are stored: array (nested fixed-size lists that HF datasets, polars "
+    "and DuckDB read as arrays) or binary (fixed_size_binary bytes); mf360 loads both as fast "
+    "(docs/format.md).",
 )
 @click.option("--force", is_flag=True, help="Allow OUT_DIR inside ROOT (refused by default).")
 @click.option(

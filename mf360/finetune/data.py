@@ -241,10 +241,10 @@ class LabelledSplit:
         for positions, shard, group, in_group in self._groups(todo):
             with self._open(shard) as opened:
                 try:
-                    table = opened.read_row_group(group, columns=names)
+                    _, tensors = opened.read_frames(group, {n: self.specs[n] for n in names})
                 except IntegrityError as err:
                     raise LabelledDataError(str(err)) from None
-            columns = {n: column_to_numpy(table.column(n), self.specs[n])[in_group] for n in names}
+            columns = {n: tensors[n][in_group] for n in names}
             for j, pos in enumerate(positions):
                 frame = {
                     "lidar": np.stack([columns[n][j] for n in self.lidar_channels]),

@@ -15,9 +15,9 @@ the Parquet row group:
   workers and skips ids without reading row groups that hold only skipped rows.
 
 The whole stream is a pure function of (seed, epoch, world_size, num_workers, batch_size,
-shuffle_buffer) and the shards. Tensor columns go from Arrow buffers to numpy without Python
-per-row decoding (`column_to_numpy`), are copied once into a slot pool (the shuffle buffer) and
-gathered once into each batch.
+shuffle_buffer) and the shards. Tensor columns are decoded from the Parquet data pages into numpy
+without Python per-row work (`VerifiedShard.read_frames`), copied once into a slot pool (the
+shuffle buffer) and gathered once into each batch.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's publ
     open_manifest,
     scan_row_groups,
 )
-from mf360.shards.record import TensorSpec, column_to_numpy
+from mf360.shards.record import TensorSpec
 from mf360.shards.sampling import assign_row_groups, shuffle_buffer_order
 
 
@@ -296,7 +296,7 @@ class ShardDataset(IterableDataset):
             if needed[group.first_id : group.first_id + group.rows].any():
                 last_read[group.shard] = pos
         files: dict[int, VerifiedShard] = {}
-        columns = [*layout.columns, *KEY_COLUMNS]
+        specs = {name: self.specs[name] for name in layout.columns}
         next_pos = 0
         try:
             for batch in batches:
@@ -318,21 +318,17 @@ class ShardDataset(IterableDataset):
                                 self.verify,
                                 self.page_checksums,
                             )
-                        table = files[group.shard].read_row_group(
-                            group.index, columns=columns, use_threads=self.use_threads
+                        table, tensors = files[group.shard].read_frames(
+                            group.index, specs, KEY_COLUMNS, use_threads=self.use_threads
                         )
                     except IntegrityError as err:
                         raise DataError(str(err)) from None
                     slots = pool.take(int(keep.sum()))
                     rows = slice(None) if keep.all() else np.flatnonzero(keep)
                     for c, name in enumerate(layout.lidar):
-                        pool.arrays["lidar"][slots, c] = column_to_numpy(
-                            table.column(name), self.specs[name]
-                        )[rows]
+                        pool.arrays["lidar"][slots, c] = tensors[name][rows]
                     for name in layout.others:
-                        pool.arrays[name][slots] = column_to_numpy(
-                            table.column(name), self.specs[name]
-                        )[rows]
+                        pool.arrays[name][slots] = tensors[name][rows]
                     pool.frames[slots] = table.column("frame").to_numpy()[rows]
                     sequences = table.column("sequence").to_pylist()
                     for slot, row in zip(
@@ -340,7 +336,7 @@ class ShardDataset(IterableDataset):
                     ):
                         pool.sequences[slot] = sequences[row]
                     slot_of_id[ids[keep]] = slots
-                    del table
+                    del table, tensors
                     if last_read[group.shard] == pos:
                         files.pop(group.shard).close()
                 slots = slot_of_id[batch]

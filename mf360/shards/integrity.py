@@ -30,14 +30,22 @@ import hashlib
 import itertools
 import mmap
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
 
-from mf360.shards.record import SchemaVersionError, check_schema_version
+from mf360.shards.pages import decode_tensor_chunk
+from mf360.shards.record import (
+    SchemaVersionError,
+    TensorSpec,
+    check_schema_version,
+    column_to_numpy,
+)
 
 DIGEST_ALGORITHM = "xxh3_128"
 _CHUNK_BYTES = 1 << 22
@@ -138,6 +146,8 @@ class VerifiedShard:
         self.hint = hint
         self.verify = verify
         self.file: pq.ParquetFile | None = None
+        self._check_crc = False  # set by _open
+        self._leaf_index: dict[str, tuple[int, int, int]] | None = None
         self._buffer: pa.Buffer | None = None
         self._map: mmap.mmap | None = None
         try:
@@ -185,6 +195,7 @@ class VerifiedShard:
                 raise self._error("Parquet footer differs from the one the manifest recorded")
         if page_checksums is None:
             page_checksums = digests is None
+        self._check_crc = verify and page_checksums
         try:
             self._buffer = pa.py_buffer(self._map)
             self.file = pq.ParquetFile(
@@ -211,10 +222,71 @@ class VerifiedShard:
         self, index: int, columns: list[str] | None = None, use_threads: bool = False
     ) -> pa.Table:
         """Decode row group `index` after checking its digest; its pages leave the process after."""
+        start, stop = self._check_group(index)
+        table = self._arrow_group(index, columns, use_threads)
+        self._release(start, stop)
+        return table
+
+    def read_frames(
+        self,
+        index: int,
+        tensors: Mapping[str, TensorSpec],
+        columns: Sequence[str] = (),
+        use_threads: bool = False,
+    ) -> tuple[pa.Table, dict[str, np.ndarray]]:
+        """Row group `index` after its digest check: the `columns` as an Arrow table and the
+        `tensors` as (rows, *shape) arrays, decoded from the data pages (`mf360.shards.pages`)
+        where the layout allows (both encodings as mf360 writes them), else by Arrow."""
+        start, stop = self._check_group(index)
+        meta = self.file.metadata
+        rows = meta.row_group(index).num_rows
+        out: dict[str, np.ndarray] = {}
+        with memoryview(self._map) as data:
+            for name, spec in tensors.items():
+                leaf = self._leaves().get(name)
+                if leaf is not None:
+                    column, max_rep, max_def = leaf
+                    try:
+                        value = decode_tensor_chunk(
+                            data,
+                            meta.row_group(index).column(column),
+                            max_rep,
+                            max_def,
+                            spec,
+                            rows,
+                            self._check_crc,
+                        )
+                    except (ValueError, OSError, pa.ArrowException) as err:  # CRC, zstd
+                        raise self._error(f"row group {index} unreadable: {err}") from None
+                    if value is not None:
+                        out[name] = value
+        rest = [n for n in tensors if n not in out]
+        table = self._arrow_group(index, [*columns, *rest], use_threads)
+        for name in rest:
+            out[name] = column_to_numpy(table.column(name), tensors[name])
+        self._release(start, stop)
+        return table.select(list(columns)), out
+
+    def _leaves(self) -> dict[str, tuple[int, int, int]]:
+        """Top-level column -> (leaf column index, max repetition, max definition level), for
+        the columns that have one leaf (every tensor column)."""
+        if self._leaf_index is None:
+            by_top: dict[str, list[tuple[int, int, int]]] = {}
+            parquet_schema = self.file.schema
+            for i in range(len(parquet_schema)):
+                leaf = parquet_schema.column(i)
+                by_top.setdefault(leaf.path.split(".")[0], []).append(
+                    (i, leaf.max_repetition_level, leaf.max_definition_level)
+                )
+            self._leaf_index = {k: v[0] for k, v in by_top.items() if len(v) == 1}
+        return self._leaf_index
+
+    def _check_group(self, index: int) -> tuple[int, int]:
+        """Check row group `index` against the manifest's digest; its byte range."""
         digests = self.entry.get("digests")
         ends = digests["row_group_ends"] if digests else None
         start = (ends[index - 1] if index else 0) if ends else 0
-        stop = ends[index] if ends else len(self._map)
+        stop = ends[index] if ends else 0
         if self.verify and digests is not None:
             if index >= len(ends):
                 raise self._error(f"row group {index} is not in the manifest")
@@ -224,18 +296,18 @@ class VerifiedShard:
                 raise self._error("its manifest entry holds malformed digests") from None
             if _digest(memoryview(self._map)[start:stop]) != want:
                 raise self._error(f"row group {index} differs from the manifest's digest")
+        return start, stop
+
+    def _arrow_group(self, index: int, columns: list[str] | None, use_threads: bool) -> pa.Table:
         try:
-            table = self.file.read_row_group(index, columns=columns, use_threads=use_threads)
+            return self.file.read_row_group(index, columns=columns, use_threads=use_threads)
         except (OSError, pa.ArrowException) as err:
             raise self._error(f"row group {index} unreadable: {err}") from None
-        if ends is not None:
-            self._release(start, stop)
-        return table
 
     def _release(self, start: int, stop: int) -> None:
         # Decoded columns are new buffers (zstd), so the mapped pages are not needed any more;
         # dropping them keeps resident memory bounded (they stay in the page cache).
-        if hasattr(self._map, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
+        if stop > start and hasattr(self._map, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
             first = start // _PAGE * _PAGE
             self._map.madvise(mmap.MADV_DONTNEED, first, stop - first)
 

@@ -2,13 +2,13 @@
 
 A tensor column is stored in one of two encodings (`TENSOR_ENCODINGS`, chosen at conversion):
 
-- ``binary`` (default): an Arrow `fixed_size_binary` holding the C-order bytes of one array,
-  little-endian; `np.frombuffer(...).reshape(shape)` recovers it. The fastest to decode: a row
-  group is one contiguous buffer with no Parquet levels.
-- ``array``: nested Arrow fixed-size lists, one level per dimension (polars `Array`, DuckDB
-  `FLOAT[W][H]`, HF `datasets` `List(..., length=...)`), so other tools read arrays of the right
-  shape. The values are still one contiguous buffer per row group, but Parquet stores lists with
-  repetition levels, which cost the loader decode time (docs/benchmarks.md).
+- ``array`` (default): nested fixed-size lists, one level per dimension, outermost first, typed
+  as HF `datasets`' `Array2D` / `Array3D` extension type (`HFArrayType`), so HF `datasets`,
+  polars, DuckDB and pyarrow read arrays of the right shape (docs/format.md). uint8 leaves are
+  stored BYTE_STREAM_SPLIT (Parquet keeps them as INT32). mf360 decodes the values straight from
+  the data pages, skipping the list levels (`mf360.shards.pages`), as fast as ``binary``.
+- ``binary``: an Arrow `fixed_size_binary` holding the C-order bytes of one array,
+  little-endian; `np.frombuffer(...).reshape(shape)` recovers it. Other tools see bytes.
 
 Either way the field metadata holds `shape`, `dtype`, `unit` (channels), `byte_order` and `doc`,
 and the values are the same bytes.
@@ -35,7 +35,8 @@ SCHEMA_VERSION = 2
 LIDAR_CHANNELS = LIDAR_INPUT
 CAMERA_COLUMNS = ("camera", "camera_valid")
 # How tensor columns are laid out in the Parquet file (see the module docstring).
-TENSOR_ENCODINGS = ("binary", "array")
+TENSOR_ENCODINGS = ("array", "binary")
+DEFAULT_TENSOR_ENCODING = "array"
 
 
 class SchemaVersionError(ValueError):
@@ -176,20 +177,61 @@ def _tensor_doc(name: str) -> tuple[str, dict[str, str]]:
     return f"(H, W) {decl.dtype} {decl.doc}", {"unit": decl.unit, "kind": decl.kind}
 
 
-def tensor_arrow_type(spec: TensorSpec, encoding: str = "binary") -> pa.DataType:
+class HFArrayType(pa.ExtensionType):
+    """HF `datasets`' `Array2D` .. `Array5D` type, under its extension name and serialization.
+
+    `datasets` takes a column's feature from the schema metadata (key ``huggingface``) only when
+    the file's Arrow type equals the feature's, and its `ArrayND` features are this extension
+    type: so the shard carries it. Storage: nested fixed-size lists of nullable items (the
+    nullability `datasets` compares; mf360 never writes a null). Never registered with pyarrow
+    (`datasets` registers its own class under the name); without `datasets` pyarrow and polars
+    read the storage (polars as an `Array` of the shape), DuckDB nested lists.
+    """
+
+    def __init__(self, shape: tuple[int, ...], dtype: str) -> None:
+        self.shape, self.value_dtype = tuple(shape), dtype
+        storage = pa.from_numpy_dtype(np.dtype(dtype))
+        for size in reversed(self.shape):
+            storage = pa.list_(storage, size)
+        super().__init__(storage, f"datasets.features.features.Array{len(shape)}DExtensionType")
+
+    def __arrow_ext_serialize__(self) -> bytes:
+        return json.dumps((list(self.shape), self.value_dtype)).encode()
+
+    @classmethod
+    def __arrow_ext_deserialize__(cls, storage_type: pa.DataType, serialized: bytes) -> HFArrayType:
+        shape, dtype = json.loads(serialized)
+        return cls(tuple(shape), dtype)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return HFArrayType, (self.shape, self.value_dtype)
+
+
+def tensor_arrow_type(spec: TensorSpec, encoding: str = DEFAULT_TENSOR_ENCODING) -> pa.DataType:
     """The Arrow type of a tensor column of `spec` in `encoding` (one of `TENSOR_ENCODINGS`)."""
     if encoding == "binary":
         return pa.binary(spec.nbytes)
     if encoding != "array":
         raise ValueError(f"tensor encoding {encoding!r} is not one of {TENSOR_ENCODINGS}")
+    if 2 <= len(spec.shape) <= 5:  # the ranks HF has ArrayND features for
+        return HFArrayType(spec.shape, spec.dtype)
     arrow_type = pa.from_numpy_dtype(np.dtype(spec.dtype))
     for size in reversed(spec.shape):
         arrow_type = pa.list_(arrow_type, size)
     return arrow_type
 
 
+def leaf_path(name: str, spec: TensorSpec, encoding: str) -> str:
+    """The Parquet column path of tensor column `name`'s values (what writer options name)."""
+    return name + ".list.element" * len(spec.shape) if encoding == "array" else name
+
+
 def _hf_feature(arrow_type: pa.DataType) -> dict[str, Any]:
     """The HF `datasets` feature (as `Features.to_dict()` writes it) that reads `arrow_type`."""
+    if isinstance(arrow_type, HFArrayType):
+        rank = len(arrow_type.shape)
+        shape, dtype = list(arrow_type.shape), arrow_type.value_dtype
+        return {"shape": shape, "dtype": dtype, "_type": f"Array{rank}D"}
     if pa.types.is_fixed_size_list(arrow_type):
         feature = _hf_feature(arrow_type.value_type)
         return {"feature": feature, "length": arrow_type.list_size, "_type": "List"}
@@ -203,7 +245,7 @@ def schema(
     specs: dict[str, TensorSpec],
     metadata: dict[str, Any] | None = None,
     cameras: tuple[str, ...] | list[str] = (),
-    encoding: str = "binary",
+    encoding: str = DEFAULT_TENSOR_ENCODING,
 ) -> pa.Schema:
     """The Arrow schema of a shard: keys, the tensor columns of `specs`, the other scalars.
 
@@ -231,7 +273,9 @@ def schema(
             **extra,
         }
         arrow_type = tensor_arrow_type(spec, encoding)
-        fields.append(pa.field(name, arrow_type, nullable=False, metadata=meta))
+        # Nullable for `datasets` (its features' fields are); no tensor is ever null.
+        nullable = isinstance(arrow_type, pa.ExtensionType)
+        fields.append(pa.field(name, arrow_type, nullable=nullable, metadata=meta))
     fields.extend(scalar(f.name) for f in SCALAR_FIELDS if f.name not in KEY_FIELDS)
     channels = [CHANNELS[name].describe() for name in specs if name in CHANNELS]
     meta = {
@@ -319,32 +363,42 @@ def read_specs(table_schema: pa.Schema) -> dict[str, TensorSpec]:
 
 def _nested_lists(values: np.ndarray, arrow_type: pa.DataType) -> pa.Array:
     """(rows, *shape) array -> nested fixed-size lists of `arrow_type` over one values buffer."""
-    sizes = []
+    if isinstance(arrow_type, pa.ExtensionType):
+        return pa.ExtensionArray.from_storage(
+            arrow_type, _nested_lists(values, arrow_type.storage_type)
+        )
+    types = []
     t = arrow_type
     while pa.types.is_fixed_size_list(t):
-        sizes.append(t.list_size)
+        types.append(t)
         t = t.value_type
     out: pa.Array = pa.array(values.reshape(-1).astype(values.dtype.newbyteorder("<"), copy=False))
-    for size in reversed(sizes):
-        out = pa.FixedSizeListArray.from_arrays(out, size)
+    for list_type in reversed(types):
+        out = pa.FixedSizeListArray.from_arrays(out, type=list_type)
     return out
 
 
 def column_to_numpy(column: pa.ChunkedArray | pa.Array, spec: TensorSpec) -> np.ndarray:
-    """A tensor column (either encoding) -> (rows, *shape) array, zero-copy where Arrow allows."""
+    """A tensor column (either encoding) -> (rows, *shape) array, zero-copy where Arrow allows.
+
+    Lists may be fixed-size (as stored) or variable (HF `datasets`' `ArrayND` type, which pyarrow
+    uses for ``array`` shards once `datasets` is imported); either way dense, without nulls.
+    """
     chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
     count = int(np.prod(spec.shape))
     dtype = np.dtype(spec.dtype).newbyteorder("<")
     parts = []
     for chunk in chunks:
+        if isinstance(chunk, pa.ExtensionArray):
+            chunk = chunk.storage
         if chunk.null_count:
             raise ValueError("tensor columns must not hold nulls")
         rows = len(chunk)
-        if pa.types.is_fixed_size_list(chunk.type):
-            while pa.types.is_fixed_size_list(chunk.type):
+        if pa.types.is_fixed_size_list(chunk.type) or pa.types.is_list(chunk.type):
+            while pa.types.is_fixed_size_list(chunk.type) or pa.types.is_list(chunk.type):
                 chunk = chunk.flatten()  # a zero-copy slice of the child values
-            if chunk.null_count:
-                raise ValueError("tensor columns must not hold nulls")
+            if chunk.null_count or len(chunk) != rows * count:
+                raise ValueError(f"a tensor column holds nulls or lists not of shape {spec.shape}")
             data, start = chunk.buffers()[1], chunk.offset * dtype.itemsize
         else:
             data, start = chunk.buffers()[1], chunk.offset * spec.nbytes

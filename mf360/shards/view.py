@@ -28,7 +28,6 @@ from mf360.shards.reading import (
     open_manifest,
     scan_row_groups,
 )
-from mf360.shards.record import column_to_numpy
 
 
 class FrameView:
@@ -119,15 +118,11 @@ class FrameView:
             if self._open is None or self._open[0] != group.shard:
                 self.close()
                 self._open = (group.shard, self.open_shard(group.shard))
-            table = self._open[1].read_row_group(
-                group.index, columns=[*self.layout.columns, *KEY_COLUMNS]
-            )
+            specs = {name: self.specs[name] for name in self.layout.columns}
+            table, tensors = self._open[1].read_frames(group.index, specs, KEY_COLUMNS)
         except IntegrityError as err:
             raise DataError(str(err)) from None
-        columns: dict[str, Any] = {
-            name: column_to_numpy(table.column(name), self.specs[name])
-            for name in self.layout.columns
-        }
+        columns: dict[str, Any] = dict(tensors)
         columns["frame"] = table.column("frame").to_numpy()
         columns["sequence"] = table.column("sequence").to_pylist()
         self._cached = (g, columns)

@@ -8,15 +8,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mf360.shards.integrity import describe_shard
-from mf360.shards.record import FrameRecord, TensorSpec, schema, to_table
+from mf360.shards.record import (
+    DEFAULT_TENSOR_ENCODING,
+    FrameRecord,
+    TensorSpec,
+    leaf_path,
+    schema,
+    to_table,
+)
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
 # levels at a fraction of the write time; tensors skip dictionary encoding and min/max statistics,
-# which only cost space for multi-kB binary values.
+# which only cost space and decode time for millions of distinct values. A 1-byte leaf of the array
+# encoding is stored BYTE_STREAM_SPLIT: Parquet widens it to INT32, and split into byte streams the
+# value bytes stay one contiguous run (what `mf360.shards.pages` copies) and the three zero
+# streams compress to nothing.
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 3
 
@@ -64,7 +75,7 @@ class ShardWriter:
         metadata: dict[str, Any] | None = None,
         compression_level: int = COMPRESSION_LEVEL,
         cameras: tuple[str, ...] | list[str] = (),
-        encoding: str = "binary",
+        encoding: str = DEFAULT_TENSOR_ENCODING,
     ) -> None:
         self.path = path
         self.specs = specs
@@ -84,6 +95,12 @@ class ShardWriter:
             use_dictionary=[f.name for f in self.schema if f.name not in specs],
             write_statistics=[f.name for f in self.schema if f.name not in specs],
             write_page_checksum=True,
+            column_encoding={
+                leaf_path(name, spec, encoding): "BYTE_STREAM_SPLIT"
+                for name, spec in specs.items()
+                if encoding == "array" and np.dtype(spec.dtype).itemsize == 1
+            }
+            or None,
         )
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
 

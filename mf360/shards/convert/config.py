@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from mf360.channels import DEFAULT_STORED
-from mf360.shards.record import TENSOR_ENCODINGS, check_stored_channels
+from mf360.shards.record import DEFAULT_TENSOR_ENCODING, TENSOR_ENCODINGS, check_stored_channels
 from mf360.sources.base import FrameSource
 
 # Options that change no byte of the output, so a resumed job may use other values.
@@ -128,9 +128,9 @@ class ConvertConfig:
     force: bool = False
     max_skip_fraction: float = 0.5
     store_index: bool = False  # also store the `index` channel (the winning point of each pixel)
-    # How tensor columns are stored (mf360.shards.record.TENSOR_ENCODINGS): binary (fastest to
-    # load) or array (nested fixed-size lists other tools read as arrays).
-    tensor_encoding: str = "binary"
+    # How tensor columns are stored (mf360.shards.record.TENSOR_ENCODINGS): array (nested
+    # fixed-size lists other tools read as arrays; the default) or binary (fixed_size_binary).
+    tensor_encoding: str = DEFAULT_TENSOR_ENCODING
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -139,7 +139,7 @@ class ConvertConfig:
             if f.name in _RUNTIME_OPTIONS or f.name in ("root", "out_dir"):
                 continue
             if f.name == "tensor_encoding" and self.tensor_encoding == "binary":
-                continue  # the default, unrecorded so outputs of earlier versions resume
+                continue  # unrecorded: outputs of versions where binary was the default resume
             value = getattr(self, f.name)
             out[f.name] = (
                 list(value)

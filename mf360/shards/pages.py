@@ -1,0 +1,200 @@
+"""Decoding a tensor column chunk straight from its Parquet data pages (the loader's fast path).
+
+Arrow's Parquet reader rebuilds a list column from one repetition and one definition level per
+value, which costs the `array` encoding about twice the CPU of `fixed_size_binary`, and a uint8
+leaf is stored as INT32 (Parquet has no 8-bit type), ten times (docs/benchmarks.md). A tensor
+column is dense, so its levels say nothing the shape does not: this module skips them. For each
+data page (v1: ``[rep levels][def levels][values]`` after decompression, each level run prefixed
+by its byte length) it checks the page holds exactly its values (a null would leave fewer) and
+copies them into one (rows, *shape) array:
+
+- PLAIN: the little-endian values (FLOAT, INT32, INT64, or the bytes of a FIXED_LEN_BYTE_ARRAY);
+- BYTE_STREAM_SPLIT: byte k of every value in stream k; for a 1-byte dtype stored as INT32 (the
+  writer's choice for uint8 leaves) stream 0 is the array and the three zero streams cost zstd
+  almost nothing.
+
+Anything else (dictionary pages, v2 pages, other codecs or encodings, a page with nulls) returns
+None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
+matched (`mf360.shards.integrity`); page CRC-32s are checked on request.
+"""
+
+from __future__ import annotations
+
+import zlib
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from mf360.shards.record import TensorSpec
+
+# Thrift compact protocol type ids (the encoding of Parquet page headers).
+_TRUE, _FALSE, _BYTE, _I16, _I32, _I64, _DOUBLE, _BINARY, _LIST, _SET, _MAP, _STRUCT = range(1, 13)
+_DATA_PAGE = 0  # PageType
+_PLAIN, _RLE, _BYTE_STREAM_SPLIT = 0, 3, 9  # Encoding
+_CODECS = {"ZSTD": pa.Codec("zstd"), "UNCOMPRESSED": None}
+_WIDTH = {"FLOAT": 4, "DOUBLE": 8, "INT32": 4, "INT64": 8}
+
+
+class _Unsupported(Exception):
+    """A layout this module does not decode (the caller falls back to Arrow)."""
+
+
+def _varint(data: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _skip(data: memoryview, pos: int, kind: int) -> int:
+    if kind in (_TRUE, _FALSE):
+        return pos
+    if kind == _BYTE:
+        return pos + 1
+    if kind in (_I16, _I32, _I64):
+        return _varint(data, pos)[1]
+    if kind == _DOUBLE:
+        return pos + 8
+    if kind == _BINARY:
+        size, pos = _varint(data, pos)
+        return pos + size
+    if kind in (_LIST, _SET):
+        head = data[pos]
+        pos += 1
+        size = head >> 4
+        if size == 15:
+            size, pos = _varint(data, pos)
+        for _ in range(size):
+            pos = _skip(data, pos, head & 0x0F)
+        return pos
+    if kind == _STRUCT:
+        return _struct(data, pos)[1]
+    raise _Unsupported(f"thrift type {kind}")  # maps never occur in page headers
+
+
+def _struct(data: memoryview, pos: int) -> tuple[dict[int, Any], int]:
+    """One compact-protocol struct at `pos` -> ({field id: int, bool or nested dict}, end)."""
+    out: dict[int, Any] = {}
+    field_id = 0
+    while True:
+        head = data[pos]
+        pos += 1
+        if head == 0:
+            return out, pos
+        kind, delta = head & 0x0F, head >> 4
+        if delta:
+            field_id += delta
+        else:
+            raw, pos = _varint(data, pos)
+            field_id = (raw >> 1) ^ -(raw & 1)
+        if kind in (_I16, _I32, _I64):
+            raw, pos = _varint(data, pos)
+            out[field_id] = (raw >> 1) ^ -(raw & 1)
+        elif kind in (_TRUE, _FALSE):
+            out[field_id] = kind == _TRUE
+        elif kind == _STRUCT:
+            out[field_id], pos = _struct(data, pos)
+        else:
+            pos = _skip(data, pos, kind)
+
+
+def _skip_levels(page: memoryview, pos: int, max_level: int, encoding: int) -> int:
+    if max_level == 0:
+        return pos
+    if encoding != _RLE:
+        raise _Unsupported("levels not RLE")
+    return pos + 4 + int.from_bytes(page[pos : pos + 4], "little")
+
+
+def decode_tensor_chunk(
+    data: memoryview,
+    column: Any,
+    max_repetition: int,
+    max_definition: int,
+    spec: TensorSpec,
+    rows: int,
+    check_crc: bool = False,
+) -> np.ndarray | None:
+    """The (rows, *shape) array of one tensor column chunk, or None for a layout decoded by Arrow.
+
+    Args:
+        data: the whole shard file (verified).
+        column: its `pyarrow.parquet.ColumnChunkMetaData` (the leaf of the tensor column).
+        max_repetition, max_definition: the leaf's Parquet level maxima.
+        spec: shape and dtype of one row's tensor.
+        rows: rows in the row group.
+        check_crc: verify each page's CRC-32 (raises ValueError on a mismatch).
+    """
+    try:
+        return _decode(data, column, max_repetition, max_definition, spec, rows, check_crc)
+    except _Unsupported:
+        return None
+
+
+def _decode(
+    data: memoryview,
+    column: Any,
+    max_repetition: int,
+    max_definition: int,
+    spec: TensorSpec,
+    rows: int,
+    check_crc: bool,
+) -> np.ndarray:
+    if column.has_dictionary_page or column.compression not in _CODECS:
+        raise _Unsupported("dictionary page or codec")
+    codec = _CODECS[column.compression]
+    dtype = np.dtype(spec.dtype).newbyteorder("<")
+    physical = column.physical_type
+    out = np.empty(rows * int(np.prod(spec.shape)), dtype=dtype)
+    # `widened`: a 1-byte dtype stored as INT32; else a Parquet value is `width` bytes of `out`.
+    widened = physical == "INT32" and dtype.itemsize == 1
+    if physical == "FIXED_LEN_BYTE_ARRAY":  # the binary encoding: one value per row
+        width, total = spec.nbytes, rows
+    elif _WIDTH.get(physical) == dtype.itemsize or widened:
+        width, total = _WIDTH[physical], out.size
+    else:
+        raise _Unsupported(f"{physical} for {dtype}")
+    raw = out.view(np.uint8)
+    pos, end, filled = (
+        column.data_page_offset,
+        column.data_page_offset + column.total_compressed_size,
+        0,
+    )
+    while pos < end:
+        header, body_start = _struct(data, pos)
+        if header.get(1) != _DATA_PAGE or 5 not in header:
+            raise _Unsupported("not a v1 data page")
+        size, stored = header[2], header[3]
+        body = data[body_start : body_start + stored]
+        pos = body_start + stored
+        if check_crc and 4 in header and zlib.crc32(body) != header[4] & 0xFFFFFFFF:
+            raise ValueError(f"page at byte {body_start}: CRC-32 mismatch")
+        page_info = header[5]
+        count, encoding = page_info[1], page_info[2]
+        page = memoryview(codec.decompress(body, decompressed_size=size)) if codec else body
+        start = _skip_levels(page, 0, max_repetition, page_info.get(4))
+        start = _skip_levels(page, start, max_definition, page_info.get(3))
+        if len(page) - start != count * width or filled + count > total:
+            raise _Unsupported("a page with nulls or a foreign layout")
+        values = np.frombuffer(page, dtype=np.uint8, count=count * width, offset=start)
+        if encoding == _PLAIN and not widened:
+            raw[filled * width : (filled + count) * width] = values
+        elif encoding == _PLAIN:
+            out[filled : filled + count] = values.view("<i4")
+        elif encoding == _BYTE_STREAM_SPLIT:
+            streams = values.reshape(width, count)  # stream k: byte k of every value
+            if widened:  # stream 0 holds the values (little-endian), the others are zero
+                raw[filled : filled + count] = streams[0]
+            else:
+                raw.reshape(-1, width)[filled : filled + count] = streams.T
+        else:
+            raise _Unsupported(f"encoding {encoding}")
+        filled += count
+    if filled != total:
+        raise _Unsupported(f"{filled} values, {total} expected")
+    return out.reshape((rows, *spec.shape))
