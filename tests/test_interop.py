@@ -137,7 +137,8 @@ def test_array_columns_are_nested_lists_in_parquet(array_shards: Path) -> None:
 
 def test_pyarrow_without_datasets_reads_fixed_size_lists(array_shards: Path) -> None:
     """A fresh interpreter (no `datasets` extension types registered): fixed-size lists of the
-    shape, HF's extension name kept in the field metadata, values equal to mf360's."""
+    shape, HF's extension name kept in the field metadata, values (docs/format.md's recipe)
+    equal to mf360's."""
     path = _shard_files(array_shards)[0]
     code = """
 import json, sys, numpy as np, pyarrow.parquet as pq
@@ -151,7 +152,10 @@ for field in table.schema:
         sizes.append(t.list_size)
         t = t.value_type
     dtype = np.dtype(t.to_pandas_dtype())
-    values = np.array(table[field.name].to_pylist(), dtype=dtype)
+    values = table[field.name].combine_chunks()  # docs/format.md's pyarrow recipe
+    while hasattr(values.type, "list_size"):
+        values = values.flatten()
+    values = values.to_numpy().reshape(-1, *json.loads(field.metadata[b"shape"]))
     ext = field.metadata[b"ARROW:extension:name"].decode()
     out[field.name] = [sizes, dtype.name, ext, values.tobytes().hex()]
 keys = list(zip(table["sequence"].to_pylist(), table["frame"].to_pylist()))
@@ -284,3 +288,23 @@ def test_duckdb_recipe(array_shards: Path) -> None:
         np.testing.assert_array_equal(
             np.array(camera, dtype=np.uint8), ref[(sequence, frame)]["camera"]
         )
+
+
+def test_resuming_a_binary_conversion_without_the_option_names_it(
+    synth_world: Path, binary_shards: Path
+) -> None:
+    """A conversion of an earlier version (binary, then the default, unrecorded) is not mixed
+    with array shards: the message says how to resume it."""
+    manifest = json.loads((binary_shards / "manifest.json").read_text())
+    assert "tensor_encoding" not in manifest["options"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    result = subprocess.run(
+        [sys.executable, "-m", "mf360", "convert", str(synth_world), "--out", str(binary_shards)],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 1, result.stderr
+    assert "tensor_encoding: None -> 'array'" in result.stderr
+    assert "--tensor-encoding binary to resume" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -1,21 +1,28 @@
 """Loader cost of the tensor encodings, and of this code against a baseline checkout.
 
-One synthetic world (`mf360 synth`) converted twice, with `--tensor-encoding binary` (default)
-and `--tensor-encoding array`. Each measurement is a fresh `python` process that streams the
+One synthetic world (`mf360 synth`) converted twice, with `--tensor-encoding array` (the default)
+and `--tensor-encoding binary`. Each measurement is a fresh `python` process that streams the
 train split through `ShardDataset` (shuffling, verified reading, batch 8) for `--epochs` epochs
 and prints its CPU seconds per sample; the processes run one after another, their order
 rotating each round, so load changes hit every variant alike:
 
-- `baseline binary`: the code at `--baseline` (e.g. /work/main) reading the binary shards;
-- `this binary`: this checkout reading the same shards;
-- `this array`: this checkout reading the array shards.
+- `baseline binary`: the code at `--baseline` (a checkout of 89dfde2, before the encodings,
+  binary only) reading the binary shards;
+- `before array` (with `--before`): the code at `--before` (e.g. a checkout of 178a335, where
+  Arrow decoded the lists) reading array shards it converted itself;
+- `this binary` / `this array`: this checkout reading its binary / array shards.
 
-    python tools/bench_encoding.py --baseline /work/main [--frames 32] [--epochs 4] [--rounds 5]
+    python tools/bench_encoding.py --baseline BASE [--before BEFORE] [--frames 32] [--epochs 4] [--rounds 5]
+    python tools/bench_encoding.py --real-size   # bytes per frame of the real sample
+
+It prints the load average before and after, CPU ms per sample (median, min - max over rounds)
+and the per-round ratios against `baseline binary`, and the shard bytes per frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -55,20 +62,93 @@ def _run(code_root: Path, shards: Path, epochs: int) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+_MF360 = [sys.executable, "-m", "mf360"]
+
+
+def _convert(code_root: Path, world: Path, out: Path, encoding: str) -> Path:
+    """`world` converted by the code at `code_root` with `--tensor-encoding encoding`."""
+    subprocess.run(
+        [
+            *_MF360,
+            "convert",
+            world,
+            "--out",
+            out,
+            "--workers",
+            "1",
+            "-q",
+            "--tensor-encoding",
+            encoding,
+            "--rows-per-shard",
+            "16",
+        ],
+        env={**os.environ, "PYTHONPATH": str(code_root)},
+        cwd=code_root,
+        check=True,
+        capture_output=True,
+    )
+    return out
+
+
+def real_frame_bytes(tmp: Path) -> None:
+    """Compressed bytes per frame of each tensor column: the real scan and fish-eye (one frame,
+    its own row group, so nothing is shared between frames), converted in both encodings."""
+    import pyarrow.parquet as pq
+    from bench_convert import build_tree
+
+    root = tmp / "real"
+    build_tree(root, 1)
+    sizes = {}
+    for encoding in ("array", "binary"):
+        out = _convert(REPO, root, tmp / f"real-{encoding}", encoding)
+        (path,) = sorted(out.glob("*/shard-*.parquet"))
+        meta = pq.read_metadata(path)
+        group = meta.row_group(0)
+        by_column: dict[str, int] = {}
+        for c in range(group.num_columns):
+            column = group.column(c)
+            name = column.path_in_schema.split(".")[0]
+            by_column[name] = by_column.get(name, 0) + column.total_compressed_size
+        sizes[encoding] = (by_column, path.stat().st_size)
+    names = list(sizes["array"][0])
+    print("real sample, kB per frame (compressed column chunks):")
+    print("| column | array | binary |\n|---|---:|---:|")
+    for name in names:
+        print(
+            f"| {name} | {sizes['array'][0][name] / 1e3:.1f} | {sizes['binary'][0][name] / 1e3:.1f} |"
+        )
+    for encoding, (by_column, file_bytes) in sizes.items():
+        print(
+            f"{encoding}: {sum(by_column.values()) / 1e3:.1f} kB of columns, file {file_bytes / 1e3:.1f} kB"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--baseline", type=Path, required=True, help="checkout to compare with")
+    parser.add_argument("--baseline", type=Path, help="checkout to compare with (required)")
+    parser.add_argument(
+        "--before",
+        type=Path,
+        help="checkout whose own array shards (converted by it) it reads too, e.g. 178a335",
+    )
+    parser.add_argument(
+        "--real-size", action="store_true", help="only print the real sample's bytes per frame"
+    )
     parser.add_argument("--frames", type=int, default=32, help="frames per sequence")
     parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args()
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    if args.real_size:
+        with tempfile.TemporaryDirectory() as tmp:
+            real_frame_bytes(Path(tmp))
+        return
+    if args.baseline is None:
+        parser.error("--baseline is required")
     with tempfile.TemporaryDirectory() as tmp:
-        world, shards = Path(tmp) / "world", {e: Path(tmp) / e for e in ("binary", "array")}
-        mf360 = [sys.executable, "-m", "mf360"]
+        world = Path(tmp) / "world"
         subprocess.run(
             [
-                *mf360,
+                *_MF360,
                 "synth",
                 "--out",
                 world,
@@ -80,35 +160,23 @@ def main() -> None:
                 "350",
                 "-q",
             ],
-            env=env,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
             check=True,
             capture_output=True,
         )
+        shards = {e: _convert(REPO, world, Path(tmp) / e, e) for e in ("binary", "array")}
+        variants = {"baseline binary": (args.baseline, shards["binary"])}
+        if args.before is not None:
+            before = _convert(args.before, world, Path(tmp) / "before-array", "array")
+            variants["before array"] = (args.before, before)
+            shards["before array"] = before
+        variants |= {"this binary": (REPO, shards["binary"]), "this array": (REPO, shards["array"])}
         for encoding, out in shards.items():
-            subprocess.run(
-                [
-                    *mf360,
-                    "convert",
-                    world,
-                    "--out",
-                    out,
-                    "--workers",
-                    "1",
-                    "-q",
-                    "--tensor-encoding",
-                    encoding,
-                    "--rows-per-shard",
-                    "16",
-                ],
-                env=env,
-                check=True,
-                capture_output=True,
-            )
-        variants = {
-            "baseline binary": (args.baseline, shards["binary"]),
-            "this binary": (REPO, shards["binary"]),
-            "this array": (REPO, shards["array"]),
-        }
+            manifest = json.loads((out / "manifest.json").read_text())
+            splits = manifest["splits"].values()
+            size = sum(e["bytes"] for s in splits for e in s["shards"])
+            frames = sum(s["frames"] for s in splits)
+            print(f"{encoding} shards: {size / frames / 1e6:.3f} MB per frame ({frames} frames)")
         names = list(variants)
         times: dict[str, list[float]] = {n: [] for n in names}
         print(f"{machine()}; load at start: {load()}")
@@ -117,6 +185,7 @@ def main() -> None:
                 times[name].append(_run(*variants[name], args.epochs))
         print(f"load at end: {load()}")
         base = times["baseline binary"]
+        print(f"CPU ms per sample, {args.rounds} rounds of {args.epochs} epochs")
         print("| reading | CPU ms / sample | vs baseline binary (per round) |")
         print("|---|---:|---:|")
         for name in names:
@@ -126,6 +195,8 @@ def main() -> None:
         print(
             f"median ratios: {[round(statistics.median(ratios(times[n], base)), 3) for n in names]}"
         )
+        own = ratios(times["this array"], times["this binary"])
+        print(f"this array / this binary per round: {spread(own, 1, '.3f')}")
 
 
 if __name__ == "__main__":

@@ -43,8 +43,14 @@ def _check_previous(config: ConvertConfig, out_dir: Path) -> dict[str, Any] | No
             ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed)
             or "the source root"
         )
+        hint = (
+            " or --tensor-encoding binary to resume one made with it (the default of earlier versions)"
+            if "tensor_encoding" in changed and old.get("tensor_encoding") is None
+            else ""
+        )
         raise ConvertError(
-            f"{out_dir} holds a conversion made with other options ({what}); pass --overwrite to replace it"
+            f"{out_dir} holds a conversion made with other options ({what}); pass --overwrite to "
+            f"replace it{hint}"
         )
     return previous
 
