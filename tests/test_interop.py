@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from mf360.channels import CHANNELS
-from mf360.shards.record import read_specs
+from mf360.shards.record import column_to_numpy, read_specs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -231,6 +231,18 @@ def test_hf_datasets_builds_array_features_from_the_schema_metadata(
             np.testing.assert_array_equal(got, ref[key][name], err_msg=f"{key} {name}")
     batch = as_float[:]["range_m"]
     assert batch.shape == (len(ref), *spec["range_m"].shape) and batch.dtype == np.float32
+    # With `datasets` imported pyarrow gives its extension type (variable-size lists): mf360's
+    # Arrow fallback and its page decoder still read the same values.
+    table = pq.read_table(files[0])
+    assert isinstance(
+        table.schema.field("camera").type, datasets.features.features.Array3DExtensionType
+    )
+    keys = list(zip(table["sequence"].to_pylist(), table["frame"].to_pylist(), strict=True))
+    for name, s in spec.items():
+        values = column_to_numpy(table[name], s)
+        for i, key in enumerate(keys):
+            np.testing.assert_array_equal(values[i], ref[key][name], err_msg=f"{key} {name}")
+    assert _reference(array_shards).keys() == ref.keys()
 
 
 def test_hf_features_in_schema_metadata_describe_the_columns(array_shards: Path) -> None:

@@ -110,16 +110,21 @@ def real_frame_bytes(tmp: Path) -> None:
             name = column.path_in_schema.split(".")[0]
             by_column[name] = by_column.get(name, 0) + column.total_compressed_size
         sizes[encoding] = (by_column, path.stat().st_size)
-    names = list(sizes["array"][0])
+    names = [n for n in sizes["array"][0] if sizes["array"][0][n] > 1000]  # the tensors
     print("real sample, kB per frame (compressed column chunks):")
     print("| column | array | binary |\n|---|---:|---:|")
-    for name in names:
-        print(
-            f"| {name} | {sizes['array'][0][name] / 1e3:.1f} | {sizes['binary'][0][name] / 1e3:.1f} |"
-        )
+    for name in [*names, "other columns"]:
+        got = [
+            sum(v for n, v in by_column.items() if n not in names)
+            if name == "other columns"
+            else by_column[name]
+            for by_column, _ in sizes.values()
+        ]
+        print(f"| {name} | {got[0] / 1e3:.1f} | {got[1] / 1e3:.1f} |")
     for encoding, (by_column, file_bytes) in sizes.items():
         print(
-            f"{encoding}: {sum(by_column.values()) / 1e3:.1f} kB of columns, file {file_bytes / 1e3:.1f} kB"
+            f"{encoding}: {sum(by_column.values()) / 1e3:.1f} kB of columns, "
+            f"{file_bytes / 1e3:.1f} kB file (with the footer)"
         )
 
 

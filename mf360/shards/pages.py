@@ -128,12 +128,17 @@ def decode_tensor_chunk(
         max_repetition, max_definition: the leaf's Parquet level maxima.
         spec: shape and dtype of one row's tensor.
         rows: rows in the row group.
-        check_crc: verify each page's CRC-32 (raises ValueError on a mismatch).
+        check_crc: verify each page's CRC-32.
+
+    Raises:
+        ValueError: a CRC-32 mismatch or a malformed page header.
     """
     try:
         return _decode(data, column, max_repetition, max_definition, spec, rows, check_crc)
     except _Unsupported:
         return None
+    except IndexError:  # a header running past the file: only unverified bytes can do that
+        raise ValueError("malformed page header") from None
 
 
 def _decode(
