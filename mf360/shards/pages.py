@@ -134,7 +134,7 @@ def decode_tensor_chunk(
         ValueError: a CRC-32 mismatch or a malformed page header.
     """
     try:
-        return _decode(data, column, max_repetition, max_definition, spec, rows, check_crc)
+        return _decode(data, column, (max_repetition, max_definition), spec, rows, check_crc)
     except _Unsupported:
         return None
     except IndexError:  # a header running past the file: only unverified bytes can do that
@@ -144,8 +144,7 @@ def decode_tensor_chunk(
 def _decode(
     data: memoryview,
     column: Any,
-    max_repetition: int,
-    max_definition: int,
+    levels: tuple[int, int],
     spec: TensorSpec,
     rows: int,
     check_crc: bool,
@@ -182,8 +181,8 @@ def _decode(
         page_info = header[5]
         count, encoding = page_info[1], page_info[2]
         page = memoryview(codec.decompress(body, decompressed_size=size)) if codec else body
-        start = _skip_levels(page, 0, max_repetition, page_info.get(4))
-        start = _skip_levels(page, start, max_definition, page_info.get(3))
+        start = _skip_levels(page, 0, levels[0], page_info.get(4))  # repetition, then definition
+        start = _skip_levels(page, start, levels[1], page_info.get(3))
         if len(page) - start != count * width or filled + count > total:
             raise _Unsupported("a page with nulls or a foreign layout")
         values = np.frombuffer(page, dtype=np.uint8, count=count * width, offset=start)
