@@ -15,8 +15,9 @@ rotating each round, so load changes hit every variant alike:
     python tools/bench_encoding.py --baseline BASE [--before BEFORE] [--frames 32] [--epochs 4] [--rounds 5]
     python tools/bench_encoding.py --real-size   # bytes per frame of the real sample
 
-It prints the load average before and after, CPU ms per sample (median, min - max over rounds)
-and the per-round ratios against `baseline binary`, and the shard bytes per frame.
+It prints, per tensor column, the CPU of Arrow's reading and of mf360's page decoder (in this
+process), the shard bytes per frame, the load average before and after, CPU ms per sample
+(median, min - max over rounds) and the per-round ratios against `baseline binary`.
 """
 
 from __future__ import annotations
@@ -28,10 +29,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
+sys.path.insert(0, str(REPO))
 
 from _bench import load, machine, ratios, spread  # noqa: E402
 
@@ -128,6 +131,55 @@ def real_frame_bytes(tmp: Path) -> None:
         )
 
 
+def column_costs(shards: dict[str, Path], repeats: int = 5, rounds: int = 7) -> None:
+    """CPU ms to decode each tensor column of the first row group (16 frames): Arrow's
+    `read_row_group` and mf360's page decoder, per set of shards, median over `rounds`."""
+    import pyarrow.parquet as pq
+
+    from mf360.shards.pages import decode_tensor_chunk
+    from mf360.shards.record import read_specs
+
+    files = {k: sorted(v.glob("train/shard-*.parquet"))[0] for k, v in shards.items()}
+    specs = read_specs(pq.read_schema(files["binary"]))
+    times: dict[tuple[str, str], list[float]] = {}
+    for _ in range(rounds):
+        for kind, path in files.items():
+            parquet, data = pq.ParquetFile(path), memoryview(path.read_bytes())
+            group = parquet.metadata.row_group(0)
+            leaves = {
+                parquet.schema.column(i).path.split(".")[0]: i for i in range(group.num_columns)
+            }
+            for name, spec in specs.items():
+                leaf = parquet.schema.column(leaves[name])
+                levels = leaf.max_repetition_level, leaf.max_definition_level
+                start = time.process_time()
+                for _ in range(repeats):
+                    parquet.read_row_group(0, columns=[name], use_threads=False)
+                times.setdefault((f"Arrow, {kind}", name), []).append(
+                    (time.process_time() - start) / repeats
+                )
+                start = time.process_time()
+                for _ in range(repeats):
+                    value = decode_tensor_chunk(
+                        data, group.column(leaves[name]), *levels, spec, group.num_rows
+                    )
+                    assert value is not None, f"{kind} {name}: not decoded from the pages"
+                times.setdefault((f"pages, {kind}", name), []).append(
+                    (time.process_time() - start) / repeats
+                )
+    readers = list(dict.fromkeys(k for k, _ in times))
+    print(f"CPU ms per column of one {group.num_rows}-frame row group, median of {rounds}:")
+    print(f"| column | {' | '.join(readers)} |\n|---|{'---:|' * len(readers)}")
+    for name in [*specs, "all"]:
+        cells = [
+            sum(statistics.median(times[(r, n)]) for n in specs)
+            if name == "all"
+            else statistics.median(times[(r, name)])
+            for r in readers
+        ]
+        print(f"| {name} | {' | '.join(f'{c * 1e3:.2f}' for c in cells)} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", type=Path, help="checkout to compare with (required)")
@@ -176,6 +228,7 @@ def main() -> None:
             variants["before array"] = (args.before, before)
             shards["before array"] = before
         variants |= {"this binary": (REPO, shards["binary"]), "this array": (REPO, shards["array"])}
+        column_costs(shards)
         for encoding, out in shards.items():
             manifest = json.loads((out / "manifest.json").read_text())
             splits = manifest["splits"].values()
