@@ -164,3 +164,19 @@ def test_page_checksums_catch_a_changed_byte(encoding: str, tmp_path: Path) -> N
     data[chunk.data_page_offset + chunk.total_compressed_size - 1] ^= 0xFF  # in the last page
     with pytest.raises(ValueError, match="CRC-32"):
         decode_tensor_chunk(memoryview(data), chunk, max_rep, max_def, SPECS["camera"], GROUP, True)
+
+
+def test_a_dtype_the_column_does_not_store_is_left_to_arrow(tmp_path: Path) -> None:
+    """int32 values are not reinterpreted as the float32 of the same width."""
+    stored = TensorSpec((4, 8), "int32")
+    column = _nested_lists(
+        np.arange(64, dtype=np.int32).reshape(2, 4, 8), tensor_arrow_type(stored)
+    )
+    path = tmp_path / "int.parquet"
+    pq.write_table(pa.table({"x": column}), path, use_dictionary=False)
+    (chunk, max_rep, max_def) = next(iter(_leaf_chunks_any(path).values()))
+    data = memoryview(path.read_bytes())
+    wrong = TensorSpec((4, 8), "float32")
+    assert decode_tensor_chunk(data, chunk, max_rep, max_def, wrong, 2) is None
+    right = decode_tensor_chunk(data, chunk, max_rep, max_def, stored, 2)
+    np.testing.assert_array_equal(right, np.arange(64, dtype=np.int32).reshape(2, 4, 8))

@@ -159,7 +159,9 @@ def _decode(
     widened = physical == "INT32" and dtype.itemsize == 1
     if physical == "FIXED_LEN_BYTE_ARRAY":  # the binary encoding: one value per row
         width, total = spec.nbytes, rows
-    elif _WIDTH.get(physical) == dtype.itemsize or widened:
+    elif (_WIDTH.get(physical) == dtype.itemsize or widened) and (
+        physical in ("FLOAT", "DOUBLE")
+    ) == (dtype.kind == "f"):
         width, total = _WIDTH[physical], out.size
     else:
         raise _Unsupported(f"{physical} for {dtype}")
