@@ -139,7 +139,7 @@ def test_a_page_with_nulls_is_left_to_arrow(tmp_path: Path) -> None:
     flat = pa.array(values.reshape(-1), mask=np.arange(64) == 5)  # one null value
     column = pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(flat, 8), 4)
     path = tmp_path / "nulls.parquet"
-    pq.write_table(pa.table({"x": column}), path, use_dictionary=False)
+    pq.write_table(pa.table({"x": column}), path, use_dictionary=False, compression="zstd")
     (chunk, max_rep, max_def) = next(iter(_leaf_chunks_any(path).values()))
     assert (
         decode_tensor_chunk(memoryview(path.read_bytes()), chunk, max_rep, max_def, spec, 2) is None
@@ -173,7 +173,7 @@ def test_a_dtype_the_column_does_not_store_is_left_to_arrow(tmp_path: Path) -> N
         np.arange(64, dtype=np.int32).reshape(2, 4, 8), tensor_arrow_type(stored)
     )
     path = tmp_path / "int.parquet"
-    pq.write_table(pa.table({"x": column}), path, use_dictionary=False)
+    pq.write_table(pa.table({"x": column}), path, use_dictionary=False, compression="zstd")
     (chunk, max_rep, max_def) = next(iter(_leaf_chunks_any(path).values()))
     data = memoryview(path.read_bytes())
     wrong = TensorSpec((4, 8), "float32")
