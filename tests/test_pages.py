@@ -124,10 +124,17 @@ def test_other_layouts_fall_back_to_arrow_with_the_same_values(
     table = pa.table({"range_m": column}).replace_schema_metadata(
         {"mf360.schema_version": str(SCHEMA_VERSION)}
     )
-    pq.write_table(table, path, row_group_size=ROWS, **options)
+    # Each case differs from what the writer does in the one property named.
+    base = {"compression": "zstd", "use_dictionary": False}
+    pq.write_table(table, path, row_group_size=ROWS, **{**base, **options})
     (chunk, max_rep, max_def) = _leaf_chunks(path, 0)["range_m"]
     data = memoryview(path.read_bytes())
     assert decode_tensor_chunk(data, chunk, max_rep, max_def, spec, ROWS) is None
+    control = tmp_path / "control.parquet"  # the same without that property: decoded
+    pq.write_table(table, control, row_group_size=ROWS, **base)
+    (chunk, max_rep, max_def) = _leaf_chunks(control, 0)["range_m"]
+    got = decode_tensor_chunk(memoryview(control.read_bytes()), chunk, max_rep, max_def, spec, ROWS)
+    np.testing.assert_array_equal(got, arrays["range_m"])
     with VerifiedShard(path, describe_shard(path), "hint") as shard:
         _, tensors = shard.read_frames(0, {"range_m": spec})
     np.testing.assert_array_equal(tensors["range_m"], arrays["range_m"])
