@@ -154,7 +154,10 @@ def _decode(
     codec = _CODECS[column.compression]
     dtype = np.dtype(spec.dtype).newbyteorder("<")
     physical = column.physical_type
-    out = np.empty(rows * int(np.prod(spec.shape)), dtype=dtype)
+    # Arrow's memory pool, not numpy's malloc: it keeps freed blocks, where a fresh multi-MB
+    # malloc is mapped anew and page-faulted in for every row group (twice the loader's faults).
+    count_all = rows * int(np.prod(spec.shape))
+    out = np.frombuffer(pa.allocate_buffer(count_all * dtype.itemsize), dtype=dtype)
     # `widened`: a 1-byte dtype stored as INT32; else a Parquet value is `width` bytes of `out`.
     widened = physical == "INT32" and dtype.itemsize == 1
     if physical == "FIXED_LEN_BYTE_ARRAY":  # the binary encoding: one value per row
