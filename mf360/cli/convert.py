@@ -199,8 +199,8 @@ _OPTION_NAMES = {
     default=DEFAULT_TENSOR_ENCODING,
     show_default=True,
     help="How tensor columns are stored: array (nested fixed-size lists that HF datasets, polars "
-    "and DuckDB read as arrays) or binary (fixed_size_binary bytes); mf360 loads both as fast "
-    "(docs/format.md).",
+    "and DuckDB read as arrays) or binary (fixed_size_binary bytes, which other tools see as "
+    "bytes); mf360 loads both at about the same CPU cost (docs/format.md).",
 )
 @click.option("--force", is_flag=True, help="Allow OUT_DIR inside ROOT (refused by default).")
 @click.option(

@@ -6,7 +6,7 @@ A tensor column is stored in one of two encodings (`TENSOR_ENCODINGS`, chosen at
   as HF `datasets`' `Array2D` / `Array3D` extension type (`HFArrayType`), so HF `datasets`,
   polars, DuckDB and pyarrow read arrays of the right shape (docs/format.md). uint8 leaves are
   stored BYTE_STREAM_SPLIT (Parquet keeps them as INT32). mf360 decodes the values straight from
-  the data pages, skipping the list levels (`mf360.shards.pages`), as fast as ``binary``.
+  the data pages, skipping the list levels (`mf360.shards.pages`), within ~4 % of ``binary``.
 - ``binary``: an Arrow `fixed_size_binary` holding the C-order bytes of one array,
   little-endian; `np.frombuffer(...).reshape(shape)` recovers it. Other tools see bytes.
 
