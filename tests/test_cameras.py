@@ -91,8 +91,11 @@ def test_default_fisheye_conversion_gives_the_tensor_bytes_of_the_previous_code(
     )
     manifest = run_conversion(config).manifest
     table = pq.read_table(tmp_path / "out" / manifest["splits"]["train"]["shards"][0]["file"])
+    specs = read_specs(table.schema)
     for column in ("range_m", "intensity", "height_m", "camera", "camera_valid"):
-        digest = hashlib.sha256(table[column][0].as_py()).hexdigest()
+        # The value's C-order little-endian bytes, whichever tensor encoding holds them.
+        value = column_to_numpy(table[column], specs[column])[0]
+        digest = hashlib.sha256(value.tobytes()).hexdigest()
         assert digest == expected[f"{mode}/{column}"], column
     assert manifest["cameras"]["names"] == ["image_02", "image_03"]
     assert manifest["cameras"]["panorama_lookup"] == "assumed_depth"
