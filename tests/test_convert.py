@@ -18,7 +18,7 @@ import pytest
 from click.testing import CliRunner
 
 from mf360.cli import main
-from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion, val_draw
+from mf360.shards.convert import ConvertConfig, ConvertError, driver, run_conversion, val_draw
 from mf360.shards.manifest import read_manifest
 from mf360.shards.record import column_to_numpy, read_specs
 from tests.conftest import copy_world
@@ -143,13 +143,77 @@ def test_plain_readers(converted: tuple[Path, dict]) -> None:
     )  # 3 rows, groups of 2
 
 
+def _record_split(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """Record each (shards to do, shards converted whole by workers) the driver chose."""
+    chosen: list[tuple[int, int]] = []
+    original = driver._worker_shards
+
+    def recorded(shards, workers):
+        whole = original(shards, workers)
+        chosen.append((len(shards), whole))
+        return whole
+
+    monkeypatch.setattr(driver, "_worker_shards", recorded)
+    return chosen
+
+
 def test_bytes_do_not_depend_on_workers(
-    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path
+    synth_world: Path, converted: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out, manifest = converted
+    chosen = _record_split(monkeypatch)
     again = _convert(synth_world, tmp_path / "w2", val_fraction=0.3, workers=2)
+    # Both ways of splitting the work: whole shards in workers, then the rest frame by frame.
+    [(shards, whole)] = chosen
+    assert 0 < whole < shards
     assert _checksums(tmp_path / "w2") == _checksums(out)
     assert again["stats"] == manifest["stats"]
+    assert again["splits"] == manifest["splits"] and again["skipped"] == manifest["skipped"]
+    assert not list((tmp_path / "w2").glob("*/.*")), "no staged or partial file is left"
+
+
+def test_frame_parallel_with_fewer_shards_than_workers(
+    synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # One shard (the test sequence's 4 frames), 2 workers: the workers convert frames and this
+    # process writes the shard; same bytes and statistics as 1 worker.
+    one = _convert(synth_world, tmp_path / "w1", sequences=(SEQ_TEST,), rows_per_shard=8)
+    assert len(one["splits"]["test"]["shards"]) == 1
+    # A killed run's leftovers: a staged shard and its writer's temporary file.
+    leftovers = [tmp_path / "w2" / "test" / n for n in (".shard-00000.parquet.staged",
+                 "..shard-00000.parquet.staged.partial")]  # fmt: skip
+    for path in leftovers:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"left by a killed run")
+    chosen = _record_split(monkeypatch)
+    two = _convert(synth_world, tmp_path / "w2", sequences=(SEQ_TEST,), rows_per_shard=8, workers=2)
+    assert chosen == [(1, 0)]
+    assert _checksums(tmp_path / "w2") == _checksums(tmp_path / "w1")
+    assert two["stats"] == one["stats"] and two["splits"] == one["splits"]
+    assert not any(p.exists() for p in leftovers)
+
+
+# Worked out by hand: shard i goes whole to a worker while the frames after it are at least
+# (workers - 1) x its own, and from the first that fails all go frame by frame.
+@pytest.mark.parametrize(
+    ("sizes", "workers", "whole"),
+    [
+        ([8] * 10, 2, 9),  # the last shard is shared while a worker converts the 9th
+        ([8] * 10, 4, 7),  # 24 frames after the 7th; the last 3 shards are shared by 4 workers
+        ([58, 6], 2, 0),  # one big shard: whole, it would leave a worker idle after 6 frames
+        ([8] * 7 + [2, 6], 2, 8),  # the bench's plan: the small val shard is shared
+        ([6, 2, 2, 2], 2, 3),  # 6, 4 and 2 frames after the first three; the last is shared
+        ([5, 3, 1], 1, 3),  # one worker never waits for another
+        ([4], 3, 0),
+    ],
+)
+def test_whole_shards_only_while_the_other_workers_have_as_much_work(
+    sizes: list[int], workers: int, whole: int
+) -> None:
+    from mf360.shards.convert import PlannedShard
+
+    shards = [PlannedShard("train", i, tuple(range(n))) for i, n in enumerate(sizes)]  # type: ignore[arg-type]
+    assert driver._worker_shards(shards, workers) == whole
 
 
 def _recorded_shards(out: Path) -> int:
@@ -163,11 +227,11 @@ def _recorded_shards(out: Path) -> int:
 
 def test_kill_and_resume_gives_identical_dataset(synth_world: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), str(out), "--workers", "1",
+    cmd = [sys.executable, "-m", "mf360", "convert", str(synth_world), "--out", str(out), "--workers", "1",
            "--rows-per-shard", "1", "--row-group-size", "1", "--width", "512", "--val-fraction", "0.3"]  # fmt: skip
     # Reference with the same shard size, uninterrupted.
     ref = tmp_path / "ref"
-    subprocess.run([*cmd[:5], str(ref), *cmd[6:]], check=True, capture_output=True)
+    subprocess.run([*cmd[:6], str(ref), *cmd[7:]], check=True, capture_output=True)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     # Wait for two shards recorded in the manifest: a shard file renamed into place but killed
@@ -238,6 +302,11 @@ def test_bad_frames_are_skipped_with_reasons(synth_world: Path, tmp_path: Path) 
     assert "missing image_03" in reasons[SEQ_TEST, 1]
     assert "timestamps.txt" in reasons[SEQ_TEST, 3]
     assert sum(i["frames"] for i in manifest["splits"].values()) == 3
+    # 2 workers, whole shards in workers (1 frame each): the same skips, reasons and shards.
+    two = _convert(world, tmp_path / "out2", rows_per_shard=1, workers=2)
+    one = _convert(world, tmp_path / "out1", rows_per_shard=1)
+    assert two["skipped"] == one["skipped"] and two["splits"] == one["splits"]
+    assert {(s["sequence"], s["frame"]): s["reason"] for s in two["skipped"]} == reasons
     # CLI: a summary, exit 0 normally and 1 under --strict.
     runner = CliRunner()
     args = [

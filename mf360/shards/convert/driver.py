@@ -4,8 +4,11 @@ How it stays deterministic and resumable:
 - The plan (which frame goes to which split and shard) is a pure function of the dataset listing and
   the options (`plan.py`). A frame's split is drawn from a hash of (seed, sequence, frame), so
   converting sequences in separate jobs gives the same split as one job.
-- Workers only compute rows (`frame.py`); the parent writes them in plan order, so bytes do not
-  depend on `--workers`. Each shard is written under a temporary name and renamed when complete.
+- Shard boundaries are the plan's; a shard is written by one process from its frames in plan order
+  (`shard.py`): by a worker converting the whole shard (while later shards keep the other workers
+  busy, `_worker_shards`), else by the parent from the frames the workers convert. Either way the
+  bytes do not depend on `--workers`. Each shard is written under a temporary name and renamed
+  when complete.
 - After every shard, `manifest.json` (with `"complete": false`) records it with its checksum, its
   skipped frames and its statistics sums. A rerun keeps every recorded shard whose file still has
   that checksum and redoes the rest.
@@ -13,40 +16,36 @@ How it stays deterministic and resumable:
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from mf360 import __version__
-from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, ordered
+from mf360.channels import CHANNELS, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
-from mf360.shards.convert.frame import FrameConverter, _init_worker
+from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
 from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
     _reusable,
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
-from mf360.shards.convert.pool import _ordered_results, _stop_executor
+from mf360.shards.convert.pool import WorkerPool
+from mf360.shards.convert.shard import convert_frame, staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
     ChannelSums,
-    frame_sums,
     skip_summary,
     stats_from_sums,
     write_manifest,
 )
 from mf360.shards.record import (
     SCHEMA_VERSION,
-    FrameRecord,
     TensorSpec,
     tensor_specs,
 )
-from mf360.shards.writer import ShardWriter
-from mf360.sources import FrameRef, FrameSource, SourceError, open_source
+from mf360.sources import FrameSource, SourceError, open_source
 
 
 @dataclass
@@ -55,13 +54,6 @@ class ConvertResult:
     shards_written: int
     shards_kept: int
     skipped: list[Skip]
-
-
-def _frame_sums(
-    record: FrameRecord, channels: tuple[str, ...] = DEFAULT_STORED
-) -> tuple[ChannelSums, ChannelSums | None]:
-    """One record's statistics sums (`mf360.shards.manifest.frame_sums`)."""
-    return frame_sums(record.tensors, channels)
 
 
 def check_skips(manifest: dict[str, Any], max_fraction: float) -> None:
@@ -131,16 +123,13 @@ def run_conversion(
         return _build_manifest(config, plan, specs, entries, complete, cameras, classes)
 
     write_manifest(config.out_dir, manifest(complete=False))
-    tasks = [(ref, shard.split) for shard in todo for ref in shard.frames]
-    executor, results = _start_results(config, probe, tasks)
     metadata = _shard_metadata(config, classes)
-    try:
-        for shard in todo:
-            entries[shard.file] = _write_shard(config, shard, specs, metadata, results, on_frame)
-            write_manifest(config.out_dir, manifest(complete=False))
-    finally:
-        if executor is not None:
-            _stop_executor(executor)
+
+    def record(shard: PlannedShard, entry: dict[str, Any]) -> None:
+        entries[shard.file] = entry
+        write_manifest(config.out_dir, manifest(complete=False))
+
+    _convert_shards(config, probe, todo, specs, metadata, on_frame, record)
     final = manifest(complete=True)
     write_manifest(config.out_dir, final)
     check_skips(final, config.max_skip_fraction)
@@ -172,20 +161,82 @@ def _build_converter(config: ConvertConfig, source: FrameSource, plan: Plan) -> 
         ) from None
 
 
-def _start_results(
-    config: ConvertConfig, probe: FrameConverter, tasks: list[tuple[FrameRef, str]]
-) -> tuple[ProcessPoolExecutor | None, Iterator[FrameRecord | Skip]]:
-    """The results of `tasks` in plan order: from worker processes, or in this one with 1 worker."""
+def _worker_shards(shards: Sequence[PlannedShard], workers: int) -> int:
+    """How many of `shards` (from the first) workers convert whole; the rest go frame by frame.
+
+    A shard goes to one worker only while the frames after it keep the other `workers - 1` busy
+    at least as long (frames after shard i >= (workers - 1) x its frames). From the first shard
+    that fails, the shards' frames are shared by all workers: the end of a conversion keeps every
+    worker busy, and a conversion of few shards is as parallel as its frames.
+    """
+    after = sum(len(s.frames) for s in shards)
+    for i, shard in enumerate(shards):
+        after -= len(shard.frames)
+        if after < (workers - 1) * len(shard.frames):
+            return i
+    return len(shards)
+
+
+def _convert_shards(
+    config: ConvertConfig,
+    probe: FrameConverter,
+    todo: list[PlannedShard],
+    specs: dict[str, TensorSpec],
+    metadata: dict[str, Any],
+    on_frame: Callable[[], None] | None,
+    record: Callable[[PlannedShard, dict[str, Any]], None],
+) -> None:
+    """Convert and write the shards `todo`; `record(shard, entry)` as each one is in place.
+
+    - 1 worker: everything in this process (the shard writer's thread compresses meanwhile).
+    - Else the first `_worker_shards` shards are whole-shard tasks: a worker converts and writes
+      the shard (statistics, encoding and compression included) under a staged name and returns
+      only its entry; this process renames the file into place and records it, in whatever order
+      they finish. The remaining shards are written by this process from frames that the workers
+      convert (in plan order, at most 4 per worker in flight), queued after the shard tasks.
+    Shard boundaries are the plan's and each shard is written from its frames in order by one
+    process, so the bytes do not depend on `--workers`.
+    """
+    if not todo:
+        return
     if config.workers <= 1:
-        return None, (probe(ref, split) for ref, split in tasks)
-    # The converter is built once here and sent to the workers: its camera matcher costs seconds.
-    executor = ProcessPoolExecutor(
-        config.workers,
-        mp_context=mp.get_context("spawn" if os.name == "nt" else "forkserver"),
-        initializer=_init_worker,
-        initargs=(probe,),
-    )
-    return executor, _ordered_results(executor, tasks, max(4, 4 * config.workers))
+        results = (convert_frame(probe, ref, shard.split) for shard in todo for ref in shard.frames)
+        for shard in todo:
+            record(shard, write_shard(config, shard, specs, metadata, results, on_frame))
+        return
+    whole = _worker_shards(todo, config.workers)
+    with WorkerPool(config.workers, probe) as pool:
+        running = {
+            shard.file: (shard, pool.submit(_work_shard, (shard, specs, metadata), shard.frames[0]))
+            for shard in todo[:whole]
+        }
+        reported = 0
+
+        def poll() -> None:
+            """Record the finished whole-shard tasks; progress of their frames."""
+            nonlocal reported
+            for file, (shard, future) in list(running.items()):
+                if future.done():
+                    entry = pool.result(future, shard.frames[0])
+                    if entry["rows"]:
+                        os.replace(staged_path(config.out_dir, file), config.out_dir / file)
+                    del running[file]
+                    record(shard, entry)
+            if on_frame is not None:
+                now = pool.frames_done
+                for _ in range(now - reported):
+                    on_frame()
+                reported = max(reported, now)
+
+        tail = [(ref, shard.split) for shard in todo[whole:] for ref in shard.frames]
+        window = max(4, 4 * config.workers)
+        results = pool.ordered(_work, tail, window, lambda task: task[0], poll)
+        for shard in todo[whole:]:
+            record(shard, write_shard(config, shard, specs, metadata, results, on_frame))
+        while running:
+            shard, future = next(iter(running.values()))
+            pool.result(future, shard.frames[0], poll)
+            poll()
 
 
 def _class_table(config: ConvertConfig, source: FrameSource) -> dict[str, Any] | None:
@@ -212,60 +263,6 @@ def _shard_metadata(config: ConvertConfig, classes: dict[str, Any] | None) -> di
     content_options = {k: v for k, v in config.recorded_options().items() if k != "sequences"}
     extra = {} if classes is None else {"classes": classes}
     return {"options": content_options, "mf360_version": __version__, **extra}
-
-
-def _write_shard(
-    config: ConvertConfig,
-    shard: PlannedShard,
-    specs: dict[str, TensorSpec],
-    metadata: dict[str, Any],
-    results: Iterator[FrameRecord | Skip],
-    on_frame: Callable[[], None] | None,
-) -> dict[str, Any]:
-    """Write one planned shard from the next results; returns its manifest entry.
-
-    A shard whose frames were all skipped writes no file (an entry with 0 rows).
-    """
-    out_dir = config.out_dir
-    writer = ShardWriter(
-        out_dir / shard.file,
-        specs,
-        config.row_group_size,
-        metadata,
-        cameras=config.cameras,
-        encoding=config.tensor_encoding,
-    )
-    lidar = ChannelSums.zeros(len(continuous(config.channels)))
-    camera = ChannelSums.zeros(3) if config.cameras else None
-    skipped: list[Skip] = []
-    try:
-        for _ in shard.frames:
-            result = next(results)
-            if isinstance(result, Skip):
-                skipped.append(result)
-            else:
-                writer.add(result)
-                frame_lidar, frame_camera = _frame_sums(result, config.channels)
-                lidar = lidar.merge(frame_lidar)
-                if camera is not None and frame_camera is not None:
-                    camera = camera.merge(frame_camera)
-            if on_frame:
-                on_frame()
-    except BaseException:
-        writer.abort()
-        raise
-    if writer.num_rows == 0:
-        writer.abort()
-        info = None
-    else:
-        info = writer.close(relative_to=out_dir).to_json()
-    return {
-        **(info or {"file": shard.file, "rows": 0, "row_groups": 0, "bytes": 0, "sha256": ""}),
-        "frames_digest": shard.frames_digest,
-        "skipped": [s.to_json() for s in skipped],
-        "lidar_sums": lidar.to_json(),
-        "camera_sums": None if camera is None else camera.to_json(),
-    }
 
 
 def _build_manifest(
