@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -97,10 +98,20 @@ def real_frame_bytes(tmp: Path) -> None:
     """Compressed bytes per frame of each tensor column: the real scan and fish-eye (one frame,
     its own row group, so nothing is shared between frames), converted in both encodings."""
     import pyarrow.parquet as pq
-    from bench_convert import build_tree
 
-    root = tmp / "real"
-    build_tree(root, 1)
+    real = REPO.parent / "shared" / "kitti360-real"
+    root, seq = tmp / "real", "2013_05_28_drive_0000_sync"
+    shutil.copytree(real / "calibration", root / "calibration")
+    velo = root / "data_3d_raw" / seq / "velodyne_points"
+    (velo / "data").mkdir(parents=True)
+    shutil.copy(real / "samples" / "velodyne_0000003000.bin", velo / "data" / "0000000000.bin")
+    (velo / "timestamps.txt").write_text("2013-05-28 10:00:00.000000000\n")
+    for cam in ("image_02", "image_03"):  # the one real fish-eye as both
+        (root / "data_2d_raw" / seq / cam / "data_rgb").mkdir(parents=True)
+        shutil.copy(
+            real / "samples" / "fisheye_image_02.png",
+            root / "data_2d_raw" / seq / cam / "data_rgb" / "0000000000.png",
+        )
     sizes = {}
     for encoding in ("array", "binary"):
         out = _convert(REPO, root, tmp / f"real-{encoding}", encoding)
