@@ -102,3 +102,26 @@ def test_unreadable_point_cloud_names_file(tmp_path, name):
     path.write_bytes(b"this is not a point cloud\n")
     with pytest.raises(ScanError, match=re.escape(name)):
         read_scan(path)
+
+
+def test_check_intensity_refuses_exactly_what_the_masks_refuse() -> None:
+    """The fast path (min / max of all intensities) against the masked rule, brute force."""
+    from mf360.kitti360.scan import INTENSITY_RANGE, ScanError, check_intensity
+
+    low, high = INTENSITY_RANGE
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        points = rng.uniform(low, high, (50, 4)).astype(np.float32)
+        k = rng.integers(0, 4)
+        rows = rng.choice(50, k, replace=False)
+        points[rows, 3] = rng.choice([np.nan, np.inf, -0.5, high + 1.0, 3e38], k)
+        broken = rng.choice(50, rng.integers(0, 4), replace=False)
+        points[broken, rng.integers(0, 3)] = rng.choice([np.nan, np.inf], len(broken))
+        finite = [all(np.isfinite(p[:3])) for p in points]
+        expected = sum(f and not (low <= p[3] <= high) for f, p in zip(finite, points, strict=True))
+        if expected:
+            with pytest.raises(ScanError, match=f"{expected} point\\(s\\) have an intensity"):
+                check_intensity(points, f"trial{trial}.bin")
+        else:
+            check_intensity(points, f"trial{trial}.bin")
+    check_intensity(np.zeros((0, 4), np.float32), "empty.bin")

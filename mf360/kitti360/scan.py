@@ -60,6 +60,11 @@ def check_intensity(points: np.ndarray, path: str | os.PathLike[str]) -> None:
         points: (N, 4) float32 x, y, z, intensity.
     """
     low, high = INTENSITY_RANGE
+    column = points[:, 3]
+    # Every intensity in range (NaN fails both comparisons): nothing to refuse, whatever x, y, z
+    # are. Two reductions, 15x cheaper than the masks below, which only a bad scan needs.
+    if len(column) == 0 or (column.min() >= low and column.max() <= high):
+        return
     finite = np.isfinite(points[:, :3]).all(axis=1)
     value = points[finite, 3]
     bad = ~((value >= low) & (value <= high))  # NaN counts as bad
