@@ -356,19 +356,11 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
     (root / "b" / "0007.npy").write_bytes(b"not a scan")
     (root / "b" / "cam" / "0007.png").write_bytes((root / "b" / "cam" / "0000.png").read_bytes())
     out = tmp_path / "out"
-    args = [
-        "convert",
-        str(root),
-        "--out",
-        str(out),
-        "--height",
-        "16",
-        "--width",
-        "256",
-        "--workers",
-        "1",
-    ]
-    result = CliRunner().invoke(main, [*args, "--camera-mode", "panorama"])
+
+    def convert_args(dest: Path) -> list[str]:
+        return ["convert", str(root), "--out", str(dest), "--height", "16", "--width", "256", "--workers", "1"]  # fmt: skip
+
+    result = CliRunner().invoke(main, [*convert_args(out), "--camera-mode", "panorama"])
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["options"]["dataset"] == "toy" and manifest["options"]["cameras"] == ["cam"]
@@ -407,19 +399,7 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
 
     # The same source without its camera: LiDAR-only shards, the same range channel.
     lidar_only = tmp_path / "lidar"
-    args = [
-        "convert",
-        str(root),
-        "--out",
-        str(lidar_only),
-        "--height",
-        "16",
-        "--width",
-        "256",
-        "--workers",
-        "1",
-    ]
-    result = CliRunner().invoke(main, [*args, "--cameras", "none"])
+    result = CliRunner().invoke(main, [*convert_args(lidar_only), "--cameras", "none"])
     assert result.exit_code == 0, result.output
     entry = json.loads((lidar_only / "manifest.json").read_text())["splits"]["train"]["shards"][0]
     other = pq.read_table(lidar_only / entry["file"])

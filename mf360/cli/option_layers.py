@@ -49,7 +49,7 @@ def read_options(
     """
     from mf360.cli import did_you_mean
 
-    hint = "'--config'"
+    hint = "'--resume'" if run_only else "'--config'"
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
