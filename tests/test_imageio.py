@@ -1,4 +1,5 @@
-"""Image decoders (mf360/_imageio.py): every path gives cv2.imread's pixels, shards do not depend on it."""
+"""Image decoders (mf360/_imageio.py, mf360/_png.py): every path gives cv2.imread's pixels, shards
+do not depend on it."""
 
 from __future__ import annotations
 
@@ -10,10 +11,16 @@ import cv2
 import numpy as np
 import pytest
 
-from mf360 import _imageio
+from mf360 import _imageio, _png
 from mf360._imageio import ImageError, read_rgb
 
 needs_spng = pytest.mark.skipif(_imageio._pyspng() is None, reason="pyspng is not installed")
+needs_numba = pytest.mark.skipif(_png.unfilter_kernel() is None, reason="numba is not installed")
+DECODERS = ["auto", "mf360", "spng", "cv2"]
+
+
+def available(name: str) -> bool:
+    return {"mf360": _png.unfilter_kernel(), "spng": _imageio._pyspng()}.get(name, True) is not None
 
 
 def cv2_rgb(path: Path) -> np.ndarray:
@@ -34,50 +41,56 @@ def fisheye(real_dir) -> Path:
     return real_dir / "samples" / "fisheye_image_02.png"
 
 
-@pytest.mark.parametrize("name", ["auto", "spng", "cv2"])
+@pytest.mark.parametrize("name", DECODERS)
 def test_every_decoder_gives_cv2_pixels_on_the_real_fisheye(fisheye, decoder, name):
-    if name != "cv2" and _imageio._pyspng() is None:
-        pytest.skip("pyspng is not installed")
+    if not available(name):
+        pytest.skip(f"the {name} decoder's package is not installed")
     decoder(name)
     image = read_rgb(fisheye)
     assert image.dtype == np.uint8 and image.shape == (1400, 1400, 3)
     np.testing.assert_array_equal(image, cv2_rgb(fisheye))
 
 
-@needs_spng
+@needs_numba
 @pytest.mark.parametrize("rows", [1, 672, 1013, 1399, 1400, 5000])
-def test_early_stop_decodes_the_top_rows_exactly(fisheye, decoder, rows):
-    decoder("auto")
+def test_early_stop_decodes_the_top_rows_exactly(fisheye, decoder, inflate_with, rows):
     reference = cv2_rgb(fisheye)
-    image = read_rgb(fisheye, rows=rows)
-    top = min(rows, 1400)
-    assert image.shape == reference.shape
-    np.testing.assert_array_equal(image[:top], reference[:top])
-    assert not image[top:].any()  # rows below were never decoded
-    decoder("spng")  # forced whole-image decoding ignores `rows`
-    np.testing.assert_array_equal(read_rgb(fisheye, rows=rows), reference)
+    for name in ("auto", "mf360"):
+        decoder(name)
+        image = read_rgb(fisheye, rows=rows)
+        top = min(rows, 1400)
+        assert image.shape == reference.shape
+        np.testing.assert_array_equal(image[:top], reference[:top])
+        assert not image[top:].any()  # rows below were never decoded
+    if available("spng"):
+        decoder("spng")  # whole images only: `rows` is ignored
+        np.testing.assert_array_equal(read_rgb(fisheye, rows=rows), reference)
 
 
-def _filtered_png(path: Path, image: np.ndarray, kind: int) -> None:
-    """Write an RGB PNG whose every row uses filter `kind` (ISO 15948 sec. 9), built here."""
+def _paeth_spec(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The Paeth predictor as ISO 15948 sec. 9.4 writes it."""
+    p = a + b - c
+    pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+
+
+def _filtered_png(
+    path: Path, image: np.ndarray, kind: int | np.ndarray, idat: bytes | None = None
+) -> None:
+    """Write an RGB PNG whose rows use filter `kind` (one for all, or one per row; ISO 15948
+    sec. 9), built here; `idat`: image data to write instead of the compressed scanlines."""
     h, w, _ = image.shape
+    kinds = np.broadcast_to(np.asarray(kind), (h,))[:, None]
     x = image.reshape(h, w * 3).astype(np.int32)
     left = np.pad(x, ((0, 0), (3, 0)))[:, :-3]
     up = np.pad(x, ((1, 0), (0, 0)))[:-1]
     upleft = np.pad(x, ((1, 0), (3, 0)))[:-1, :-3]
-    if kind == 0:
-        pred = np.zeros_like(x)
-    elif kind == 1:
-        pred = left
-    elif kind == 2:
-        pred = up
-    elif kind == 3:
-        pred = (left + up) // 2
-    else:
-        p = left + up - upleft
-        pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - upleft)
-        pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, upleft))
-    rows = np.concatenate([np.full((h, 1), kind), (x - pred) % 256], axis=1).astype(np.uint8)
+    pred = np.select(
+        [kinds == 1, kinds == 2, kinds == 3, kinds == 4],
+        [left, up, (left + up) // 2, _paeth_spec(left, up, upleft)],
+        0,
+    )
+    rows = np.concatenate([kinds, (x - pred) % 256], axis=1).astype(np.uint8)
 
     def chunk(kind_: bytes, body: bytes) -> bytes:
         return (
@@ -88,7 +101,8 @@ def _filtered_png(path: Path, image: np.ndarray, kind: int) -> None:
         )
 
     ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
-    idat = zlib.compress(rows.tobytes(), 6)
+    if idat is None:
+        idat = zlib.compress(rows.tobytes(), 6)
     path.write_bytes(
         b"\x89PNG\r\n\x1a\n"
         + chunk(b"IHDR", ihdr)
@@ -98,7 +112,6 @@ def _filtered_png(path: Path, image: np.ndarray, kind: int) -> None:
     )
 
 
-@needs_spng
 @pytest.mark.parametrize("kind", [0, 1, 2, 3, 4])
 def test_every_png_filter_type(tmp_path, decoder, kind):
     rng = np.random.default_rng(kind)
@@ -107,11 +120,110 @@ def test_every_png_filter_type(tmp_path, decoder, kind):
     path = tmp_path / f"filter{kind}.png"
     _filtered_png(path, image, kind)
     np.testing.assert_array_equal(cv2_rgb(path), image)  # the test's encoder is right
-    for name, rows in [("auto", None), ("auto", 17), ("spng", None), ("cv2", None)]:
+    for name, rows in [("auto", None), ("auto", 17), ("mf360", 1), ("spng", None), ("cv2", None)]:
+        if not available(name):
+            continue
         decoder(name)
         out = read_rgb(path, rows=rows)
         top = rows or 37
         np.testing.assert_array_equal(out[:top], image[:top])
+
+
+@needs_numba
+def test_paeth_choice_matches_the_spec_for_every_byte_triple():
+    values = np.arange(256, dtype=np.int32)
+    a, b, c = np.meshgrid(values, values, values, indexing="ij", sparse=True)
+    np.testing.assert_array_equal(_png.unfilter_kernel().paeth_table(values), _paeth_spec(a, b, c))
+
+
+@needs_numba
+@pytest.mark.parametrize("shape", [(1, 1), (2, 1), (1, 7), (64, 2), (41, 333)])
+def test_mixed_filters_and_odd_sizes(tmp_path, decoder, shape):
+    """Rows of random filter types (as real encoders mix them), 1-pixel rows and columns."""
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    h, w = shape
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    image[h // 2 :] //= 4  # small values too: Paeth then picks each neighbour
+    path = tmp_path / "mixed.png"
+    _filtered_png(path, image, rng.integers(0, 5, h))
+    decoder("mf360")
+    np.testing.assert_array_equal(read_rgb(path), image)
+    np.testing.assert_array_equal(read_rgb(path), cv2_rgb(path))
+    top = max(1, h // 2)
+    np.testing.assert_array_equal(read_rgb(path, rows=top)[:top], image[:top])
+
+
+@pytest.fixture(params=["isal", "zlib"])
+def inflate_with(request, monkeypatch):
+    """mf360's decoder inflating with ISA-L, then with Python's zlib."""
+    if request.param == "isal":
+        module = pytest.importorskip("isal.isal_zlib", reason="isal is not installed")
+    else:
+        module = zlib
+    monkeypatch.setattr(_png, "_inflate_module", lambda: module)
+    return module
+
+
+@needs_numba
+def test_own_decoder_says_what_is_wrong(tmp_path, decoder, inflate_with):
+    decoder("mf360")
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (12, 10, 3), dtype=np.uint8)
+    kinds = np.full(12, 4)
+    kinds[5] = 2
+
+    def write(name: str, **kw) -> Path:
+        path = tmp_path / name
+        _filtered_png(path, image, kinds, **kw)
+        return path
+
+    rows = write("good.png").read_bytes()  # its scanlines, to damage below
+    good = zlib.decompress(
+        b"".join(
+            rows[i + 8 : i + 8 + int.from_bytes(rows[i : i + 4], "big")]
+            for i in _chunk_offsets(rows, b"IDAT")
+        )
+    )
+    bad_filter = bytearray(good)
+    bad_filter[5 * 31] = 7  # row 5's filter type byte
+    stream = zlib.compress(good, 6)
+    bad_adler = stream[:-4] + bytes(b ^ 0xFF for b in stream[-4:])
+    cases = {
+        write("filter.png", idat=zlib.compress(bytes(bad_filter))): "row 5 has filter type 7",
+        write("short.png", idat=zlib.compress(good[: 7 * 31])): "ends after 7 of 12 rows",
+        write("adler.png", idat=bad_adler): "does not inflate",
+        write(
+            "extra.png", idat=zlib.compress(good + b"\0" * 31)
+        ): "does not end after the last row",
+        write("garbage.png", idat=b"not a zlib stream"): "does not inflate",
+    }
+    for path, message in cases.items():
+        with pytest.raises(ImageError, match=rf"{path.name}: .*corrupt PNG: .*{message}"):
+            read_rgb(path)
+    # Stopping early reads neither the rows below nor the end of the stream.
+    top = read_rgb(tmp_path / "adler.png", rows=6)
+    np.testing.assert_array_equal(top[:6], image[:6])
+    np.testing.assert_array_equal(read_rgb(tmp_path / "filter.png", rows=5)[:5], image[:5])
+
+
+def _chunk_offsets(data: bytes, kind: bytes) -> list[int]:
+    """Byte offsets of the chunks of type `kind` in a PNG file."""
+    pos, found = 8, []
+    while pos < len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        if data[pos + 4 : pos + 8] == kind:
+            found.append(pos)
+        pos += 12 + length
+    return found
+
+
+def test_without_numba_png_goes_to_pyspng_or_cv2(monkeypatch, fisheye, decoder):
+    monkeypatch.setattr(_png, "unfilter_kernel", lambda: None)
+    decoder("auto")
+    np.testing.assert_array_equal(read_rgb(fisheye, rows=1013), cv2_rgb(fisheye))
+    decoder("mf360")
+    with pytest.raises(ValueError, match="needs numba"):
+        read_rgb(fisheye)
 
 
 def test_other_png_layouts_and_jpeg_take_cv2(tmp_path, decoder):
@@ -127,15 +239,19 @@ def test_other_png_layouts_and_jpeg_take_cv2(tmp_path, decoder):
     for name, array in images.items():
         path = tmp_path / name
         assert cv2.imwrite(str(path), array)
-        for dec in ("auto", "spng", "cv2"):
+        for dec in DECODERS:
+            if not available(dec):
+                continue
             decoder(dec)
             out = read_rgb(path, rows=5)
             assert out.dtype == np.uint8 and out.shape == (20, 30, 3)
             np.testing.assert_array_equal(out, cv2_rgb(path))
 
 
-@pytest.mark.parametrize("name", ["auto", "spng", "cv2"])
+@pytest.mark.parametrize("name", DECODERS)
 def test_bad_images_raise_image_error_naming_the_file(tmp_path, fisheye, decoder, name):
+    if not available(name):
+        pytest.skip(f"the {name} decoder's package is not installed")
     decoder(name)
     data = fisheye.read_bytes()
     truncated = tmp_path / "truncated.png"
@@ -159,7 +275,7 @@ def test_converted_shards_do_not_depend_on_the_decoder(synth_world, tmp_path, de
     from mf360.shards.convert import ConvertConfig, run_conversion
 
     sums = {}
-    for name in ("cv2", "auto"):
+    for name in ("cv2", "auto", "spng"):
         decoder(name)
         out = tmp_path / name
         for mode in ("crop", "panorama"):
@@ -177,4 +293,4 @@ def test_converted_shards_do_not_depend_on_the_decoder(synth_world, tmp_path, de
             p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(out.glob("*/*/shard-*.parquet"))
         }
-    assert len(sums["cv2"]) >= 4 and sums["cv2"] == sums["auto"]
+    assert len(sums["cv2"]) >= 4 and sums["cv2"] == sums["auto"] == sums["spng"]

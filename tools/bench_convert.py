@@ -10,8 +10,10 @@ compress a row group's LiDAR columns to one frame's worth, far below the real co
    - floor: `read_scan` + `cv2.imread` of both fish-eyes + BGR -> RGB (what any converter must do);
    - a conversion's per-frame work, as one worker of a shard-parallel conversion does it
      (`FrameConverter`: read, project, decode, match; statistics sums; `ShardWriter.add` and
-     closing the shard), with the image decoder forced to cv2, pyspng whole images, or the
-     default (pyspng stopping after the last row the camera matcher reads), and the zstd level.
+     closing the shard), with the image decoder forced to cv2, pyspng whole images, pyspng
+     stopping after the last row the camera matcher reads (the previous default), mf360's own
+     decoder inflating with Python's zlib, or the default (mf360's decoder with ISA-L, stopping
+     after that row; `tools/bench_decode.py` times the decoders alone), and the zstd level.
    CPU time counts every thread (the shard writer's too).
 2. The same `FrameConverter` work in this process and in a forkserver pool worker (set up as the
    converter sets its workers up, and without its malloc setting), interleaved: CPU and minor
@@ -40,6 +42,7 @@ import shutil
 import sys
 import tempfile
 import time
+import zlib
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 
@@ -49,7 +52,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
-from mf360 import _imageio
+from mf360 import _imageio, _png
 from mf360.kitti360.calibration import load_calibration
 from mf360.kitti360.layout import open_root
 from mf360.kitti360.scan import read_scan
@@ -97,6 +100,30 @@ def floor(root: Path, frames: int) -> None:
             cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def _spng_top_rows(path, rows=None):
+    """The previous default: pyspng told the image has only `rows` rows (IHDR height), so it
+    stops there (`tools/bench_decode.py`'s variant)."""
+    import pyspng
+    from bench_decode import _with_height
+
+    data = Path(path).read_bytes()
+    size = _png.rgb8_size(data)
+    if rows is None or size is None or rows >= size[1]:
+        return pyspng.load(data, format="RGB")
+    image = np.zeros((size[1], size[0], 3), np.uint8)
+    image[:rows] = pyspng.load(_with_height(data, rows), format="RGB")
+    return image
+
+
+DECODERS = {  # variant -> (MF360_IMAGE_DECODER, read_rgb replacement, inflate module)
+    "cv2": ("cv2", None, None),
+    "spng": ("spng", None, None),
+    "spng top rows": ("spng", _spng_top_rows, None),
+    "mf360 zlib": ("mf360", None, zlib),
+    "auto": ("auto", None, None),
+}
+
+
 def conversion(root: Path, out: Path, decoder: str, level: int):
     """A function doing the per-frame work of a conversion of every frame of `root`."""
     config = ConvertConfig(root=root, out_dir=out, workers=1)
@@ -106,8 +133,15 @@ def conversion(root: Path, out: Path, decoder: str, level: int):
     cam_h, cam_w = converter.camera_shape()
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
 
+    name, replacement, inflate = DECODERS[decoder]
+    read_rgb, inflate_module = _imageio.read_rgb, _png._inflate_module
+
     def run() -> int:
-        _imageio.DECODER = decoder
+        _imageio.DECODER = name
+        if replacement is not None:
+            _imageio.read_rgb = replacement
+        if inflate is not None:
+            _png._inflate_module = lambda: inflate
         w = shard_writer.ShardWriter(
             out / "bench.parquet", specs, config.row_group_size, compression_level=level
         )
@@ -115,6 +149,7 @@ def conversion(root: Path, out: Path, decoder: str, level: int):
             w.add(convert_frame(converter, ref, "train").record)  # with its statistics sums
         w.close(relative_to=out)
         _imageio.DECODER = "auto"
+        _imageio.read_rgb, _png._inflate_module = read_rgb, inflate_module
         return (out / "bench.parquet").stat().st_size
 
     run()  # warm: compiled kernels, page cache
@@ -207,7 +242,14 @@ def main() -> None:
         build_tree(tree, n)
         variants = {
             f"{dec} decoder, zstd-{level}": (dec, level)
-            for dec, level in (("cv2", 3), ("spng", 3), ("auto", 3), ("auto", 1))
+            for dec, level in (
+                ("cv2", 3),
+                ("spng", 3),
+                ("spng top rows", 3),
+                ("mf360 zlib", 3),
+                ("auto", 3),
+                ("auto", 1),
+            )
         }
         fns = {"floor": lambda: floor(tree, n)}
         sizes: dict[str, int] = {}
