@@ -36,8 +36,8 @@ def unfilter_kernel() -> ModuleType | None:
 
 @functools.cache
 def _inflate_module() -> ModuleType:
-    """ISA-L's zlib-compatible module when installed (2.7x faster than Python's zlib at
-    inflating here, tools/bench_decode.py), else zlib."""
+    """ISA-L's zlib-compatible module when installed (2.6x faster than Python's zlib at
+    inflating the fish-eyes, tools/bench_decode.py), else zlib."""
     try:
         from isal import isal_zlib
     except ImportError:
@@ -58,7 +58,7 @@ def rgb8_size(data: bytes) -> tuple[int, int] | None:
 
 def _image_data(data: bytes) -> bytes:
     """The concatenated IDAT payloads, every chunk's CRC checked up to IEND."""
-    crc32 = _inflate_module().crc32  # ISA-L's: 3.5x zlib's here
+    crc32 = _inflate_module().crc32  # ISA-L's is the faster one
     view = memoryview(data)
     parts: list[memoryview] = []
     pos = len(SIGNATURE)

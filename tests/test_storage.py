@@ -107,6 +107,27 @@ def test_convert_to_s3_then_train_and_evaluate_from_it(
     assert any((tmp_path / "eval").iterdir())
 
 
+def test_a_shard_larger_than_an_upload_part_goes_up_in_parts(
+    s3_env: str, s3_server: str, tmp_path: Path
+) -> None:
+    """Real shards (~130 MB) are larger than one S3 upload part: the object must arrive whole."""
+    import boto3
+
+    local = tmp_path / "big"
+    (local / "train").mkdir(parents=True)
+    data = np.random.default_rng(0).bytes(30 * 2**20)  # pyarrow's parts are 10 MB at first
+    (local / "train" / "shard-00000.parquet").write_bytes(data)
+    manifest = {"splits": {"train": {"shards": [{"file": "train/shard-00000.parquet", "rows": 1}]}}}
+    (local / "manifest.json").write_text(json.dumps(manifest))
+    shard_fs.upload(local, f"{s3_env}/big")
+    client = boto3.client("s3", endpoint_url=s3_server)
+    obj = client.get_object(Bucket=BUCKET, Key="big/train/shard-00000.parquet")
+    assert obj["Body"].read() == data
+    assert obj["ETag"].strip('"').endswith("-3")  # S3's ETag of a 3-part multipart upload
+    listed = client.get_object(Bucket=BUCKET, Key="big/manifest.json")["Body"].read()
+    assert json.loads(listed) == manifest
+
+
 def test_a_missing_bucket_is_one_line_naming_the_url(s3_env: str, tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["inspect", f"{s3_env}/nothing-here"])
     assert result.exit_code == 2
