@@ -67,12 +67,17 @@ def read_rgb(path: str | os.PathLike[str], rows: int | None = None) -> np.ndarra
             raise ImageError(f"{path}: cannot read the image: {err.strerror or err}") from None
         if _png.rgb8_size(data) is not None:
             try:
-                if own:
-                    return _png.decode_rgb8(data, rows)
-                return spng.load(data, format="RGB")
-            except Exception as err:  # _png.PngError; libspng reports errors as plain exceptions
+                return _png.decode_rgb8(data, rows) if own else _spng_rgb(spng, data)
+            except _png.PngError as err:
                 raise ImageError(f"{path}: cannot decode the image (corrupt PNG: {err})") from None
     return _read_cv2(path)
+
+
+def _spng_rgb(spng: ModuleType, data: bytes) -> np.ndarray:
+    try:
+        return spng.load(data, format="RGB")
+    except Exception as err:  # libspng reports errors as plain exceptions
+        raise _png.PngError(str(err)) from None
 
 
 def _read_cv2(path: Path) -> np.ndarray:
