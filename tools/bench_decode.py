@@ -2,12 +2,17 @@
 
 Every round runs each decoder once on the same file bytes (read once; the page cache would serve
 them anyway); CPU and wall ms per image, median (min - max) over rounds, and the ratio to
-`cv2.imread` + BGR -> RGB of the same round. Decoders:
+`cv2.imread` + BGR -> RGB of the same round. The process's malloc is set up as the converter's
+workers set theirs (`frame._keep_freed_memory`): freed image buffers are reused, not returned to
+the kernel and faulted in again, which would add 1 - 3 ms per image depending on what ran before.
+Decoders:
 - cv2 (libpng), pyspng (libspng) whole images, and pyspng stopped after the last row the crop
   camera mode reads (its IHDR height set to 1014, the previous default);
 - mf360's decoder (`mf360._png`), whole and stopped after row 1013, inflating with ISA-L (`isal`)
   and with Python's zlib;
-- its two stages alone, on the top 1014 rows: inflating (ISA-L, zlib) and reversing the filters.
+- its two stages alone, on the top 1014 rows: inflating (ISA-L, zlib) and reversing the filters,
+  beside the filters reversed as the PNG specification writes them (`spec_unfilter`: one byte at
+  a time, Paeth with its three absolute values; compiled with numba as well).
 
     python tools/bench_decode.py [--rounds 15]
 """
@@ -42,6 +47,32 @@ def _with_height(data: bytes, rows: int) -> bytes:
     return data[:12] + bytes(ihdr) + struct.pack(">I", zlib.crc32(ihdr)) + data[33:]
 
 
+def spec_unfilter(raw, out):
+    """The baseline filter loop, as ISO 15948 sec. 9 writes it (jitted in `main`)."""
+    rows, line = raw.shape
+    flat = out.reshape(-1)
+    stride = line - 1
+    for r in range(rows):
+        kind = raw[r, 0]
+        for i in range(stride):
+            a = np.int32(flat[r * stride + i - 3]) if i >= 3 else 0
+            b = np.int32(flat[(r - 1) * stride + i]) if r > 0 else 0
+            c = np.int32(flat[(r - 1) * stride + i - 3]) if r > 0 and i >= 3 else 0
+            if kind == 0:
+                pred = 0
+            elif kind == 1:
+                pred = a
+            elif kind == 2:
+                pred = b
+            elif kind == 3:
+                pred = (a + b) // 2
+            else:
+                p = a + b - c
+                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+            flat[r * stride + i] = (np.int32(raw[r, 1 + i]) + pred) & 0xFF
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -51,13 +82,19 @@ def main() -> None:
     import pyspng
     from isal import isal_zlib
 
+    from mf360.shards.convert.frame import _keep_freed_memory
+
     cv2.setNumThreads(1)
+    _keep_freed_memory()
     data = FISHEYE.read_bytes()
     width = _png.rgb8_size(data)[0]
     line = 1 + 3 * width
     idat = _png._image_data(data)
     scanlines = np.frombuffer(zlib.decompressobj().decompress(idat, ROWS * line), np.uint8)
     kernel = _png.unfilter_kernel()
+    import numba
+
+    spec = numba.njit(error_model="numpy")(spec_unfilter)
     buf = np.frombuffer(data, np.uint8)
 
     def own(module, rows):
@@ -88,13 +125,20 @@ def main() -> None:
         f"stage: unfilter {ROWS} rows (numba)": lambda: kernel.unfilter_rgb8(
             scanlines.reshape(ROWS, line), np.empty((ROWS, width, 3), np.uint8)
         ),
+        f"stage: unfilter {ROWS} rows, the spec's formula (numba)": lambda: spec(
+            scanlines.reshape(ROWS, line), np.zeros((ROWS, width, 3), np.uint8)
+        ),
     }
     reference = fns["cv2.imdecode + BGR -> RGB, whole"]()
-    for name, fn in fns.items():  # warm (compiled kernel loaded) and check the pixels
+    for name, fn in fns.items():  # warm (compiled kernels loaded) and check the pixels
         out = fn()
         if isinstance(out, np.ndarray) and out.ndim == 3 and not name.startswith("stage"):
             top = ROWS if str(ROWS) in name else len(reference)
             assert np.array_equal(out[:top], reference[:top]), name
+    for unfilter in (kernel.unfilter_rgb8, spec):
+        out = np.zeros((ROWS, width, 3), np.uint8)
+        unfilter(scanlines.reshape(ROWS, line), out)
+        assert np.array_equal(out, reference[:ROWS]), unfilter
     print(f"machine: {_bench.machine()}; {_bench.load()} at start")
     print(f"{FISHEYE.name}: {width} x {len(reference)} RGB, {len(data) / 1e6:.2f} MB")
     runs = _bench.interleave(fns, args.rounds)
