@@ -36,7 +36,7 @@ def unfilter_kernel() -> ModuleType | None:
 
 @functools.cache
 def _inflate_module() -> ModuleType:
-    """ISA-L's zlib-compatible module when installed (2.6x faster than Python's zlib at
+    """ISA-L's zlib-compatible module when installed (2.5x faster than Python's zlib at
     inflating the fish-eyes, tools/bench_decode.py), else zlib."""
     try:
         from isal import isal_zlib
