@@ -42,13 +42,17 @@ def fisheye(real_dir) -> Path:
 
 
 @pytest.mark.parametrize("name", DECODERS)
-def test_every_decoder_gives_cv2_pixels_on_the_real_fisheye(fisheye, decoder, name):
+def test_every_decoder_gives_cv2_pixels_on_the_real_images(fisheye, real_dir, decoder, name):
     if not available(name):
         pytest.skip(f"the {name} decoder's package is not installed")
     decoder(name)
     image = read_rgb(fisheye)
     assert image.dtype == np.uint8 and image.shape == (1400, 1400, 3)
     np.testing.assert_array_equal(image, cv2_rgb(fisheye))
+    perspective = real_dir / "samples" / "image_00_0000003000.png"  # the rectified image_00
+    image = read_rgb(perspective)
+    assert image.shape == (376, 1408, 3)
+    np.testing.assert_array_equal(image, cv2_rgb(perspective))
 
 
 @needs_numba
