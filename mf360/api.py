@@ -17,13 +17,19 @@ from typing import Any
 import numpy as np
 
 
-def open_dataset(path: str | Path, split: str, *, allow_incomplete: bool = False) -> Any:
+def open_dataset(
+    path: str | Path, split: str, *, allow_incomplete: bool = False, remote: str | None = None
+) -> Any:
     """A converted split as a map-style dataset (`mf360.shards.view.FrameView`).
 
     Args:
-        path: dataset folder (manifest.json + shards), the output of `mf360 convert`.
+        path: dataset folder (manifest.json + shards), the output of `mf360 convert`, or its URL
+            (``s3://bucket/prefix``, any fsspec URL).
         split: "train", "val" or "test" (any split of the manifest).
         allow_incomplete: read the shards of an interrupted conversion.
+        remote: for a URL, "stage" (copy the split into the local cache, then read it) or
+            "stream" (read row groups by byte ranges, no local copy); None:
+            ``$MF360_REMOTE_READ``, else "stage".
 
     Returns:
         A `FrameView`: ``len(view)``, ``view[i]`` -> dict of numpy arrays of one frame,
@@ -31,7 +37,7 @@ def open_dataset(path: str | Path, split: str, *, allow_incomplete: bool = False
     """
     from mf360.shards.view import FrameView
 
-    return FrameView(path, split, allow_incomplete=allow_incomplete)
+    return FrameView(path, split, allow_incomplete=allow_incomplete, remote=remote)
 
 
 def load_model(checkpoint: str | Path, device: Any = "cpu") -> tuple[Any, Any, Any]:

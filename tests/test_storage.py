@@ -8,6 +8,7 @@ reference for what is read back is the same world converted to a local folder.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -172,7 +173,69 @@ def test_any_fsspec_url_round_trips_through_merge_and_the_loader(
     remote, here = mf360.open_dataset(url, "train"), mf360.open_dataset(tmp_path / "local", "train")
     assert len(remote) == len(here) > 0
     np.testing.assert_array_equal(remote[len(here) - 1]["lidar"], here[len(here) - 1]["lidar"])
+    streamed = mf360.open_dataset(url, "train", remote="stream")  # byte ranges through fsspec
+    np.testing.assert_array_equal(streamed[len(here) - 1]["camera"], here[len(here) - 1]["camera"])
     result = CliRunner().invoke(main, ["inspect", url, "--json"])
     assert result.exit_code == 0 and json.loads(result.output)["splits"]["train"]["frames"] == len(
         here
     )
+
+
+def _batches(ds) -> list[dict]:
+    return [{k: v for k, v in b.items() if k != "sequence"} for b in ds]
+
+
+def test_streaming_by_byte_ranges_reads_what_staging_reads(
+    s3_env: str, synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`remote="stream"`: the same frames and batches as the local conversion, no shard copied."""
+    from mf360.shards.dataset import DataError, ShardDataset
+
+    url = f"{s3_env}/streamed"
+    local = tmp_path / "local"
+    _ok(["convert", str(synth_world), "--out", url, "--workers", "1", "--rows-per-shard", "2", "--row-group-size", "1", "--quiet"])  # fmt: skip
+    _ok(["convert", str(synth_world), "--out", str(local), "--workers", "1", "--rows-per-shard", "2", "--row-group-size", "1", "--quiet"])  # fmt: skip
+    cache = tmp_path / "cache-stream"
+    monkeypatch.setenv("MF360_CACHE_DIR", str(cache))
+    import mf360
+
+    remote = mf360.open_dataset(url, "train", remote="stream")
+    here = mf360.open_dataset(local, "train")
+    assert len(remote) == len(here) >= 4 and str(remote.paths[0]).startswith(url)
+    for i in (len(here) - 1, 0, 2):  # out of order: row groups of several shards
+        for key, value in here[i].items():
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(remote[i][key], value, err_msg=key)
+    options = {"shuffle": True, "seed": 3, "shuffle_buffer": 2}
+    streamed = _batches(ShardDataset(url, "train", 2, remote="stream", **options))
+    staged = _batches(ShardDataset(local, "train", 2, **options))
+    assert len(streamed) == len(staged) > 1
+    for a, b in zip(streamed, staged, strict=True):
+        for key in b:
+            np.testing.assert_array_equal(a[key].numpy(), b[key].numpy(), err_msg=key)
+    # Only the manifest came to local disk.
+    assert [p.name for p in cache.rglob("*") if p.is_file()] == ["manifest.json"]
+
+    # A damaged object: refused by its row group's digest, naming the URL.
+    import boto3
+
+    client = boto3.client("s3", endpoint_url=os.environ["AWS_ENDPOINT_URL"])
+    name = json.loads((local / "manifest.json").read_text())["splits"]["train"]["shards"][0]
+    key = f"streamed/{name['file']}"
+    data = bytearray(client.get_object(Bucket=BUCKET, Key=key)["Body"].read())
+    data[100] ^= 0xFF  # inside row group 0
+    client.put_object(Bucket=BUCKET, Key=key, Body=bytes(data))
+    with pytest.raises(DataError, match=rf"{url}/{name['file']}: row group 0 differs"):
+        _batches(ShardDataset(url, "train", 2, remote="stream", shuffle=False))
+
+
+def test_remote_read_mode_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("MF360_REMOTE_READ", raising=False)
+    assert shard_fs.remote_read_mode() == "stage"
+    assert shard_fs.remote_read_mode("stream") == "stream"
+    monkeypatch.setenv("MF360_REMOTE_READ", "stream")
+    assert shard_fs.remote_read_mode() == "stream"
+    with pytest.raises(ValueError, match="stage"):
+        shard_fs.remote_read_mode("download")
+    assert shard_fs.shard_location("s3://b/k/", "train/x.parquet") == "s3://b/k/train/x.parquet"
+    assert shard_fs.shard_location("data", "train/x.parquet") == Path("data/train/x.parquet")

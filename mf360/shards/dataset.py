@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from mf360.shards.fs import localize
+from mf360.shards.fs import reading_root
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's public names)
@@ -119,6 +119,9 @@ class ShardDataset(IterableDataset):
         verify: check every row group against the manifest's digests before decoding it (off
             only to measure its cost: tools/bench_loader.py).
         page_checksums: also verify the Parquet page CRC-32s (see `mf360.shards.integrity`).
+        remote: for a dataset URL, "stage" (copy the split into the local cache first) or
+            "stream" (read row groups by byte ranges, no local copy); None: ``$MF360_REMOTE_READ``,
+            else "stage" (`mf360.shards.fs`).
 
     Raises:
         DataError: incomplete conversion, missing, damaged or foreign shard (names the file and
@@ -143,6 +146,7 @@ class ShardDataset(IterableDataset):
         allow_incomplete: bool = False,
         verify: bool = True,
         page_checksums: bool | None = None,
+        remote: str | None = None,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -151,8 +155,10 @@ class ShardDataset(IterableDataset):
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
         if shuffle_buffer < 0 or num_workers < 0:
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
-        self.root = localize(root, (split,))  # a URL: staged locally (mf360/shards/fs.py)
-        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
+        # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
+        self.root, manifest_dir = reading_root(root, (split,), remote)
+        self.remote = remote
+        self.manifest = open_manifest(manifest_dir, manifest, allow_incomplete)
         self.split = split
         self.verify = verify
         self.page_checksums = page_checksums

@@ -1,10 +1,18 @@
 """Shards on object storage: `s3://`, `gs://`, `hf://` or any fsspec URL, through `pyarrow.fs`.
 
-Reading stages a dataset into a local cache (`localize`): the manifest and then every shard it
-lists are copied through one filesystem into ``$MF360_CACHE_DIR/remote/<hash of the URL>``
-(default ``~/.cache/mf360``); a cached shard whose size matches the manifest is kept, and every
-reader verifies each row group against the manifest's digests as for local shards, so a stale or
-damaged copy is refused, never used. The loader then memory-maps local files as before.
+Reading (`reading_root`), two ways, chosen by the readers' `remote` argument or the variable
+``MF360_REMOTE_READ``:
+
+- ``stage`` (the default, and what the CLI does): `localize` copies the manifest and then every
+  shard of the splits read through one filesystem into ``$MF360_CACHE_DIR/remote/<hash of the
+  URL>`` (default ``~/.cache/mf360``); a cached shard whose size matches the manifest is kept.
+  The loader then memory-maps local files; later epochs read the local copies.
+- ``stream``: only the manifest is copied; shards are read by byte ranges (each shard's footer,
+  then each row group as the loader reaches it: `mf360.shards.integrity.VerifiedShard`), so no
+  local disk is needed, and every epoch reads the objects again.
+
+Either way every reader verifies each row group against the manifest's digests as for local
+shards, so a stale or damaged copy or object is refused, never used.
 
 Writing (`upload`): `convert` and `merge` write to a local staging folder (the cache folder of
 the URL, so an interrupted job resumes) and then upload each shard as one object (an object PUT is
@@ -29,6 +37,7 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 MANIFEST_NAME = "manifest.json"
+REMOTE_READS = ("stage", "stream")
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
@@ -40,6 +49,14 @@ def is_url(path: str | os.PathLike[str]) -> bool:
     """True for `scheme://...` other than `file://` (a local path stays a path)."""
     text = os.fspath(path)
     return bool(_URL.match(text)) and not text.startswith("file://")
+
+
+def shard_location(root: str | os.PathLike[str], file: str) -> str | Path:
+    """Where shard `file` (relative, as the manifest names it) of the dataset at `root` lies: a
+    URL for a URL, else a path."""
+    if is_url(root):
+        return f"{os.fspath(root).rstrip('/')}/{file}"
+    return Path(root) / file
 
 
 def filesystem(url: str) -> tuple[pafs.FileSystem, str]:
@@ -138,6 +155,39 @@ def localize(root: str | os.PathLike[str], splits: tuple[str, ...] | None = None
             continue
         _download(fs, _join(base, entry["file"]), dst, url)
     return local
+
+
+def remote_read_mode(remote: str | None = None) -> str:
+    """`remote`, else ``$MF360_REMOTE_READ``, else "stage"; one of `REMOTE_READS` (ValueError)."""
+    mode = remote or os.environ.get("MF360_REMOTE_READ") or "stage"
+    if mode not in REMOTE_READS:
+        raise ValueError(f"remote reading must be one of {REMOTE_READS}, got {mode!r}")
+    return mode
+
+
+def reading_root(
+    root: str | os.PathLike[str], splits: tuple[str, ...] | None, remote: str | None = None
+) -> tuple[str | Path, Path]:
+    """Where a reader finds the shards of the dataset at `root`, and the folder of its manifest.
+
+    A local `root`: itself, twice. A URL: staged (`localize`), the cache folder twice; or streamed,
+    the URL and the cache folder holding only the manifest (`remote_read_mode`).
+
+    Raises:
+        RemoteError: the URL cannot be read (the message names it).
+        ValueError: an unknown `remote` mode.
+    """
+    mode = remote_read_mode(remote)
+    if not is_url(root):
+        return Path(root), Path(root)
+    if mode == "stage":
+        local = localize(root, splits)
+        return local, local
+    url = os.fspath(root).rstrip("/")
+    fs, base = filesystem(url)
+    local = cache_dir(url)
+    _download(fs, _join(base, MANIFEST_NAME), local / MANIFEST_NAME, url)
+    return url, local
 
 
 def upload(local: Path, url: str) -> None:

@@ -22,6 +22,11 @@ DuckDB); mf360 verifies them in `inspect --verify`, where a manifest has no dige
 The shard is memory-mapped; after each row group its pages are dropped from the process
 (`MADV_DONTNEED`, the page cache keeps them) and the map is closed with the shard, so the
 loader's resident memory does not grow with the number of shards read.
+
+A shard given by URL (`s3://...`; `mf360.shards.fs`) is read by byte ranges instead: an anonymous
+map of the shard's size (no memory until written) receives the footer when the shard opens and
+each row group's bytes just before their digest is checked, and gives them back after the row
+group as for a local file. Everything downstream reads the map as it reads a local shard's.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
 
+from mf360.shards.fs import RemoteError, filesystem, is_url
 from mf360.shards.pages import decode_tensor_chunk
 from mf360.shards.record import (
     SchemaVersionError,
@@ -141,7 +147,7 @@ class VerifiedShard:
         verify: bool = True,
         page_checksums: bool | None = None,
     ) -> None:
-        self.path = Path(path)
+        self.path: str | Path = os.fspath(path) if is_url(path) else Path(path)
         self.entry = entry
         self.hint = hint
         self.verify = verify
@@ -150,28 +156,69 @@ class VerifiedShard:
         self._leaf_index: dict[str, tuple[int, int, int]] | None = None
         self._buffer: pa.Buffer | None = None
         self._map: mmap.mmap | None = None
+        self._remote: pa.NativeFile | None = None  # a shard read by byte ranges
+        if isinstance(self.path, str):
+            size = self._open_remote()
+        else:
+            size = self._open_local()
+        if verify and size != entry.get("bytes"):
+            self.close()
+            raise self._error(f"{size} bytes, the manifest says {entry.get('bytes')}")
+        if self._map is None:
+            raise self._error("the file is empty")
+        try:
+            if self._remote is not None:
+                # The footer (its digest is checked next); without digests, the whole file.
+                ends = (entry.get("digests") or {}).get("row_group_ends")
+                self._fetch(int(ends[-1]) if ends and verify else 0, size)
+            self._open(entry, verify, page_checksums)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_local(self) -> int:
         try:
             fd = os.open(self.path, os.O_RDONLY)
         except FileNotFoundError:
             raise IntegrityError(
-                f"{self.path}: shard listed in the manifest is missing; {hint}"
+                f"{self.path}: shard listed in the manifest is missing; {self.hint}"
             ) from None
         except OSError as err:
             raise IntegrityError(f"{self.path}: cannot open the shard: {err.strerror}") from None
         try:
             size = os.fstat(fd).st_size
-            if verify and size != entry.get("bytes"):
-                raise self._error(f"{size} bytes, the manifest says {entry.get('bytes')}")
             self._map = mmap.mmap(fd, 0, access=mmap.ACCESS_READ) if size else None
         finally:
             os.close(fd)
-        if self._map is None:
-            raise self._error("the file is empty")
+        return size
+
+    def _open_remote(self) -> int:
         try:
-            self._open(entry, verify, page_checksums)
-        except BaseException:
-            self.close()
-            raise
+            fs, path = filesystem(str(self.path))
+            self._remote = fs.open_input_file(path)
+            size = self._remote.size()
+        except FileNotFoundError:
+            raise IntegrityError(
+                f"{self.path}: shard listed in the manifest is missing; {self.hint}"
+            ) from None
+        except (OSError, pa.ArrowException) as err:
+            if isinstance(err, RemoteError):
+                raise IntegrityError(str(err)) from None
+            raise IntegrityError(f"{self.path}: cannot open the shard: {err}") from None
+        self._map = mmap.mmap(-1, size) if size else None  # anonymous: pages appear when written
+        return size
+
+    def _fetch(self, start: int, stop: int) -> None:
+        """Copy bytes [start, stop) of a remote shard into its map (one range request)."""
+        if self._remote is None or stop <= start:
+            return
+        try:
+            data = self._remote.read_at(stop - start, start)
+        except (OSError, pa.ArrowException) as err:
+            raise IntegrityError(f"{self.path}: cannot read bytes {start}-{stop}: {err}") from None
+        if len(data) != stop - start:
+            raise self._error(f"bytes {start}-{stop} came back as {len(data)}")
+        self._map[start:stop] = data
 
     def _open(self, entry: dict[str, Any], verify: bool, page_checksums: bool | None) -> None:
         digests = entry.get("digests")
@@ -287,6 +334,8 @@ class VerifiedShard:
         ends = digests["row_group_ends"] if digests else None
         start = (ends[index - 1] if index else 0) if ends else 0
         stop = ends[index] if ends else 0
+        if self.verify and ends is not None and index < len(ends):
+            self._fetch(start, stop)
         if self.verify and digests is not None:
             if index >= len(ends):
                 raise self._error(f"row group {index} is not in the manifest")
@@ -308,13 +357,21 @@ class VerifiedShard:
         # Decoded columns are new buffers (zstd), so the mapped pages are not needed any more;
         # dropping them keeps resident memory bounded (they stay in the page cache).
         if stop > start and hasattr(self._map, "madvise") and hasattr(mmap, "MADV_DONTNEED"):
-            first = start // _PAGE * _PAGE
-            self._map.madvise(mmap.MADV_DONTNEED, first, stop - first)
+            if self._remote is None:
+                first = start // _PAGE * _PAGE
+                self._map.madvise(mmap.MADV_DONTNEED, first, stop - first)
+            else:  # only whole pages: dropped anonymous pages read back as zeros (the footer)
+                first, last = -(-start // _PAGE) * _PAGE, stop // _PAGE * _PAGE
+                if last > first:
+                    self._map.madvise(mmap.MADV_DONTNEED, first, last - first)
 
     def close(self) -> None:
         """Unmap the shard (idempotent)."""
         self.file = None
         self._buffer = None
+        if self._remote is not None:
+            self._remote.close()
+            self._remote = None
         if self._map is not None:
             try:
                 self._map.close()

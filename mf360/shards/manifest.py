@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 from mf360._io import write_text_atomic
 from mf360.channels import CHANNELS, model_inputs
+from mf360.shards.fs import shard_location
 from mf360.shards.record import (
     SCHEMA_VERSION,
     TensorSpec,
@@ -267,10 +268,12 @@ def split_rows(out_dir: str | Path, manifest: Mapping[str, Any], split: str) -> 
     return as_manifest(manifest).split_rows(split)
 
 
-def shard_paths(out_dir: str | Path, manifest: Mapping[str, Any], split: str) -> list[Path]:
-    """Absolute paths of the shards of `split`, in order."""
+def shard_paths(
+    out_dir: str | Path, manifest: Mapping[str, Any], split: str
+) -> list[Path] | list[str]:
+    """Absolute paths of the shards of `split`, in order (URLs for a dataset URL)."""
     split_rows(out_dir, manifest, split)
-    return [Path(out_dir) / e.file for e in as_manifest(manifest).entries(split)]
+    return [shard_location(out_dir, e.file) for e in as_manifest(manifest).entries(split)]  # type: ignore[return-value]
 
 
 def manifest_projection(manifest: Mapping[str, Any]) -> SphericalProjection | None:

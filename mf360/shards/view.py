@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.fs import localize
+from mf360.shards.fs import reading_root
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (
@@ -51,6 +51,8 @@ class FrameView:
         split: a split of the manifest ("train", "val", "test").
         manifest: the parsed manifest, if already read.
         allow_incomplete: read the shards of an interrupted conversion (off: DataError).
+        remote: for a dataset URL, "stage" or "stream" (`ShardDataset`; None:
+            ``$MF360_REMOTE_READ``, else "stage").
 
     Raises:
         DataError: unknown split, incomplete conversion, missing, damaged or foreign shard
@@ -65,9 +67,12 @@ class FrameView:
         *,
         manifest: Manifest | dict[str, Any] | None = None,
         allow_incomplete: bool = False,
+        remote: str | None = None,
     ) -> None:
-        self.root = localize(root, (split,))  # a URL: staged locally (mf360/shards/fs.py)
-        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
+        # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
+        self.root, manifest_dir = reading_root(root, (split,), remote)
+        self.remote = remote
+        self.manifest = open_manifest(manifest_dir, manifest, allow_incomplete)
         known = sorted(self.manifest.get("splits", {}))
         if split not in known:
             raise DataError(f"{self.root}: no split {split!r}; the manifest has {known}")
@@ -147,6 +152,7 @@ class FrameView:
         """
         from mf360.shards.dataset import ShardDataset
 
+        options.setdefault("remote", self.remote)
         return ShardDataset(self.root, self.split, batch_size, manifest=self.manifest, **options)
 
     def close(self) -> None:
