@@ -30,6 +30,7 @@ import hashlib
 import json
 import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ import pyarrow.fs as pafs
 
 MANIFEST_NAME = "manifest.json"
 REMOTE_READS = ("stage", "stream")
+PARALLEL_DOWNLOADS = 8  # objects staged at the same time
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
@@ -128,7 +130,8 @@ def localize(root: str | os.PathLike[str], splits: tuple[str, ...] | None = None
     """A local folder holding the dataset at `root`: `root` itself unless it is a URL.
 
     For a URL, the manifest and the shards of `splits` (None: every split) are copied into
-    `cache_dir(url)`; shards already there with the manifest's size are not copied again.
+    `cache_dir(url)`, `PARALLEL_DOWNLOADS` at a time; shards already there with the manifest's
+    size are not copied again.
 
     Raises:
         RemoteError: the URL cannot be read (the message names it).
@@ -149,11 +152,17 @@ def localize(root: str | os.PathLike[str], splits: tuple[str, ...] | None = None
         entries = [e for split in chosen.values() for e in split["shards"] if e.get("rows")]
     except (ValueError, KeyError, TypeError):
         return local  # the manifest reader reports what is wrong with it, naming the file
-    for entry in entries:
-        dst = local / entry["file"]
-        if dst.is_file() and dst.stat().st_size == entry.get("bytes"):
-            continue
-        _download(fs, _join(base, entry["file"]), dst, url)
+    todo = [
+        e["file"]
+        for e in entries
+        if not (
+            (local / e["file"]).is_file() and (local / e["file"]).stat().st_size == e.get("bytes")
+        )
+    ]
+    # Several objects at once, as object-store clients do: one stream rarely fills the link.
+    with ThreadPoolExecutor(max_workers=min(PARALLEL_DOWNLOADS, max(len(todo), 1))) as pool:
+        for done in [pool.submit(_download, fs, _join(base, f), local / f, url) for f in todo]:
+            done.result()  # the first failure is raised; the others finish or fail on their own
     return local
 
 

@@ -6,10 +6,13 @@ Shared by the streaming loader (`mf360.shards.dataset.ShardDataset`) and the map
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mf360.shards.fs import PARALLEL_DOWNLOADS, is_url
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import (
     Manifest,
@@ -19,7 +22,7 @@ from mf360.shards.manifest import (
     load_manifest,
     shard_paths,
 )
-from mf360.shards.record import CAMERA_COLUMNS, read_specs
+from mf360.shards.record import CAMERA_COLUMNS, TensorSpec, read_specs
 
 KEY_COLUMNS = ("sequence", "frame")
 
@@ -92,13 +95,22 @@ def scan_row_groups(
     hint = fix_hint(root, manifest)
     groups: list[RowGroup] = []
     first_id = 0
-    for shard, (path, entry) in enumerate(zip(paths, entries, strict=True)):
+
+    def footer(path: Path | str, entry: Any) -> tuple[Any, dict[str, TensorSpec]]:
         try:
             with VerifiedShard(path, entry, hint, verify) as opened:
-                meta = opened.file.metadata
-                file_specs = read_specs(opened.file.schema_arrow)
+                return opened.file.metadata, read_specs(opened.file.schema_arrow)
         except IntegrityError as err:
             raise DataError(str(err)) from None
+
+    if is_url(root):  # one round trip per footer: several at once
+        with ThreadPoolExecutor(max_workers=PARALLEL_DOWNLOADS) as pool:
+            footers: Iterable[Any] = list(pool.map(footer, paths, entries))
+    else:
+        footers = map(footer, paths, entries)
+    for shard, (path, entry, (meta, file_specs)) in enumerate(
+        zip(paths, entries, footers, strict=True)
+    ):
         for name in {**specs, **file_specs}:
             if file_specs.get(name) != specs.get(name):
                 raise DataError(
