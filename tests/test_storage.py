@@ -213,8 +213,19 @@ def test_streaming_by_byte_ranges_reads_what_staging_reads(
     for a, b in zip(streamed, staged, strict=True):
         for key in b:
             np.testing.assert_array_equal(a[key].numpy(), b[key].numpy(), err_msg=key)
-    # Only the manifest came to local disk.
-    assert [p.name for p in cache.rglob("*") if p.is_file()] == ["manifest.json"]
+    # Only the manifest came to local disk, beside the marker naming the URL.
+    assert sorted(p.name for p in cache.rglob("*") if p.is_file()) == [
+        shard_fs.STREAM_MARKER,
+        "manifest.json",
+    ]
+    # The CLI streams too when the variable says so: every byte checked, none copied.
+    monkeypatch.setenv("MF360_REMOTE_READ", "stream")
+    verified = json.loads(_ok(["inspect", url, "--verify", "--json"]))["verified"]
+    assert verified["shards"] >= 2 and verified["damaged"] == []
+    smoke = ["--batch-size", "2", "--device", "cpu", "--num-workers", "0", "--no-tensorboard", "--quiet"]  # fmt: skip
+    _ok(["train", url, "--out", str(tmp_path / "run"), "--max-steps", "1", "--epochs", "1", "--val-split", "", *smoke])  # fmt: skip
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()
+    assert not list(cache.rglob("*.parquet"))
 
     # A damaged object: refused by its row group's digest, naming the URL.
     import boto3
@@ -227,6 +238,12 @@ def test_streaming_by_byte_ranges_reads_what_staging_reads(
     client.put_object(Bucket=BUCKET, Key=key, Body=bytes(data))
     with pytest.raises(DataError, match=rf"{url}/{name['file']}: row group 0 differs"):
         _batches(ShardDataset(url, "train", 2, remote="stream", shuffle=False))
+    result = CliRunner().invoke(main, ["inspect", url, "--verify"])
+    assert result.exit_code == 1 and f"{url}/{name['file']}" in result.output
+    # Staging the same URL again replaces the marker with local copies.
+    here_again = mf360.open_dataset(url, "train", remote="stage")
+    assert not list(cache.rglob(shard_fs.STREAM_MARKER))
+    assert all(isinstance(p, Path) and p.is_file() for p in here_again.paths)
 
 
 def test_remote_read_mode_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -237,5 +254,7 @@ def test_remote_read_mode_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     assert shard_fs.remote_read_mode() == "stream"
     with pytest.raises(ValueError, match="stage"):
         shard_fs.remote_read_mode("download")
-    assert shard_fs.shard_location("s3://b/k/", "train/x.parquet") == "s3://b/k/train/x.parquet"
-    assert shard_fs.shard_location("data", "train/x.parquet") == Path("data/train/x.parquet")
+    base = shard_fs.shard_base("s3://b/k/")
+    assert shard_fs.shard_location(base, "train/x.parquet") == "s3://b/k/train/x.parquet"
+    base = shard_fs.shard_base("data")
+    assert shard_fs.shard_location(base, "train/x.parquet") == Path("data/train/x.parquet")

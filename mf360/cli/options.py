@@ -272,10 +272,10 @@ class OutPath(click.Path):
 
 def staged_out(out: Path | str) -> tuple[Path, str | None]:
     """Where a command writes `out` locally, and the URL to upload it to after (None: local)."""
-    from mf360.shards.fs import cache_dir, is_url
+    from mf360.shards.fs import is_url, writing_dir
 
     if isinstance(out, str) and is_url(out):
-        return cache_dir(out), out
+        return writing_dir(out), out
     return Path(out), None
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
-from mf360.shards.fs import reading_root
+from mf360.shards.fs import localize
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's public names)
@@ -156,9 +156,9 @@ class ShardDataset(IterableDataset):
         if shuffle_buffer < 0 or num_workers < 0:
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
         # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
-        self.root, manifest_dir = reading_root(root, (split,), remote)
+        self.root = localize(root, (split,), remote)
         self.remote = remote
-        self.manifest = open_manifest(manifest_dir, manifest, allow_incomplete)
+        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         self.split = split
         self.verify = verify
         self.page_checksums = page_checksums

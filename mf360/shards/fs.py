@@ -1,15 +1,16 @@
 """Shards on object storage: `s3://`, `gs://`, `hf://` or any fsspec URL, through `pyarrow.fs`.
 
-Reading (`reading_root`), two ways, chosen by the readers' `remote` argument or the variable
-``MF360_REMOTE_READ``:
+Reading (`localize`), two ways, chosen by the readers' `remote` argument or the variable
+``MF360_REMOTE_READ`` (the CLI commands take the variable):
 
-- ``stage`` (the default, and what the CLI does): `localize` copies the manifest and then every
-  shard of the splits read through one filesystem into ``$MF360_CACHE_DIR/remote/<hash of the
-  URL>`` (default ``~/.cache/mf360``); a cached shard whose size matches the manifest is kept.
-  The loader then memory-maps local files; later epochs read the local copies.
-- ``stream``: only the manifest is copied; shards are read by byte ranges (each shard's footer,
-  then each row group as the loader reaches it: `mf360.shards.integrity.VerifiedShard`), so no
-  local disk is needed, and every epoch reads the objects again.
+- ``stage`` (the default): the manifest and then every shard of the splits read are copied,
+  `PARALLEL_DOWNLOADS` at a time, into ``$MF360_CACHE_DIR/remote/<hash of the URL>`` (default
+  ``~/.cache/mf360``); a cached shard whose size matches the manifest is kept. The loader then
+  memory-maps local files; later epochs read the local copies.
+- ``stream``: only the manifest is copied, beside a marker file (`STREAM_MARKER`) holding the URL;
+  `shard_location` then names the shards by URL and they are read by byte ranges (each shard's
+  footer, then each row group as the loader reaches it: `mf360.shards.integrity.VerifiedShard`).
+  No local disk is needed, and every epoch reads the objects again.
 
 Either way every reader verifies each row group against the manifest's digests as for local
 shards, so a stale or damaged copy or object is refused, never used.
@@ -39,7 +40,8 @@ import pyarrow.fs as pafs
 
 MANIFEST_NAME = "manifest.json"
 REMOTE_READS = ("stage", "stream")
-PARALLEL_DOWNLOADS = 8  # objects staged at the same time
+PARALLEL_DOWNLOADS = 8  # objects staged (or footers read) at the same time
+STREAM_MARKER = ".mf360-stream"  # in a cache folder: its shards are read from the URL inside
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
@@ -53,12 +55,18 @@ def is_url(path: str | os.PathLike[str]) -> bool:
     return bool(_URL.match(text)) and not text.startswith("file://")
 
 
-def shard_location(root: str | os.PathLike[str], file: str) -> str | Path:
-    """Where shard `file` (relative, as the manifest names it) of the dataset at `root` lies: a
-    URL for a URL, else a path."""
+def shard_base(root: str | os.PathLike[str]) -> str | Path:
+    """Where the shards of the dataset at `root` lie: the URL of a URL or of a streamed cache
+    folder (`STREAM_MARKER`), else the folder."""
     if is_url(root):
-        return f"{os.fspath(root).rstrip('/')}/{file}"
-    return Path(root) / file
+        return os.fspath(root).rstrip("/")
+    marker = Path(root) / STREAM_MARKER
+    return marker.read_text().strip() if marker.is_file() else Path(root)
+
+
+def shard_location(base: str | Path, file: str) -> str | Path:
+    """Shard `file` (relative, as the manifest names it) under `shard_base`'s answer."""
+    return f"{base}/{file}" if isinstance(base, str) else base / file
 
 
 def filesystem(url: str) -> tuple[pafs.FileSystem, str]:
@@ -126,22 +134,33 @@ def _download(fs: pafs.FileSystem, src: str, dst: Path, url: str) -> None:
         raise RemoteError(f"{url}: cannot read {src}: {err}") from None
 
 
-def localize(root: str | os.PathLike[str], splits: tuple[str, ...] | None = None) -> Path:
-    """A local folder holding the dataset at `root`: `root` itself unless it is a URL.
+def localize(
+    root: str | os.PathLike[str], splits: tuple[str, ...] | None = None, remote: str | None = None
+) -> Path:
+    """A local folder holding the dataset at `root` (its manifest, and its shards when staged):
+    `root` itself unless it is a URL.
 
-    For a URL, the manifest and the shards of `splits` (None: every split) are copied into
-    `cache_dir(url)`, `PARALLEL_DOWNLOADS` at a time; shards already there with the manifest's
-    size are not copied again.
+    For a URL, the manifest is copied into `cache_dir(url)`. Staged (`remote_read_mode`), the
+    shards of `splits` (None: every split) follow, `PARALLEL_DOWNLOADS` at a time; shards already
+    there with the manifest's size are not copied again. Streamed, the folder gets the
+    `STREAM_MARKER` instead, and readers of it read the shards from the URL.
 
     Raises:
         RemoteError: the URL cannot be read (the message names it).
+        ValueError: an unknown `remote` mode.
     """
+    mode = remote_read_mode(remote)
     if not is_url(root):
         return Path(root)
     url = os.fspath(root).rstrip("/")
     fs, base = filesystem(url)
     local = cache_dir(url)
     _download(fs, _join(base, MANIFEST_NAME), local / MANIFEST_NAME, url)
+    marker = local / STREAM_MARKER
+    if mode == "stream":
+        marker.write_text(url + "\n")
+        return local
+    marker.unlink(missing_ok=True)
     try:
         manifest = json.loads((local / MANIFEST_NAME).read_text())
         chosen = (
@@ -174,29 +193,12 @@ def remote_read_mode(remote: str | None = None) -> str:
     return mode
 
 
-def reading_root(
-    root: str | os.PathLike[str], splits: tuple[str, ...] | None, remote: str | None = None
-) -> tuple[str | Path, Path]:
-    """Where a reader finds the shards of the dataset at `root`, and the folder of its manifest.
-
-    A local `root`: itself, twice. A URL: staged (`localize`), the cache folder twice; or streamed,
-    the URL and the cache folder holding only the manifest (`remote_read_mode`).
-
-    Raises:
-        RemoteError: the URL cannot be read (the message names it).
-        ValueError: an unknown `remote` mode.
-    """
-    mode = remote_read_mode(remote)
-    if not is_url(root):
-        return Path(root), Path(root)
-    if mode == "stage":
-        local = localize(root, splits)
-        return local, local
-    url = os.fspath(root).rstrip("/")
-    fs, base = filesystem(url)
+def writing_dir(url: str) -> Path:
+    """The local folder `convert` and `merge` write a dataset for `url` into before uploading it
+    (the URL's cache folder, no longer a streamed one)."""
     local = cache_dir(url)
-    _download(fs, _join(base, MANIFEST_NAME), local / MANIFEST_NAME, url)
-    return url, local
+    (local / STREAM_MARKER).unlink(missing_ok=True)
+    return local
 
 
 def upload(local: Path, url: str) -> None:

@@ -44,7 +44,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
 
-from mf360.shards.fs import RemoteError, filesystem, is_url
+from mf360.shards.fs import RemoteError, filesystem, is_url, shard_base
 from mf360.shards.pages import decode_tensor_chunk
 from mf360.shards.record import (
     SchemaVersionError,
@@ -115,6 +115,8 @@ def describe_shard(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 def fix_hint(root: str | os.PathLike[str] | None, manifest: dict[str, Any] | None) -> str:
     """What to do about a damaged or foreign shard: re-run the conversion that made the folder."""
+    if root is not None:
+        root = shard_base(root)  # a streamed cache folder: its URL
     source = (manifest or {}).get("source_root", "KITTI360_ROOT")
     if (manifest or {}).get("merged_from"):
         return (
@@ -392,6 +394,11 @@ def verify_shard_bytes(path: str | os.PathLike[str], entry: dict[str, Any], hint
     Raises:
         IntegrityError: the first mismatch found.
     """
+    if is_url(path):  # streamed: the digests tile the object, so reading every group checks all
+        with VerifiedShard(path, entry, hint, page_checksums=True) as shard:
+            for g in range(shard.num_row_groups):
+                shard.read_row_group(g)
+        return
     path = Path(path)
     if not path.is_file():
         raise IntegrityError(f"{path}: shard listed in the manifest is missing; {hint}")

@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 from mf360._io import write_text_atomic
 from mf360.channels import CHANNELS, model_inputs
-from mf360.shards.fs import shard_location
+from mf360.shards.fs import shard_base, shard_location
 from mf360.shards.record import (
     SCHEMA_VERSION,
     TensorSpec,
@@ -271,9 +271,11 @@ def split_rows(out_dir: str | Path, manifest: Mapping[str, Any], split: str) -> 
 def shard_paths(
     out_dir: str | Path, manifest: Mapping[str, Any], split: str
 ) -> list[Path] | list[str]:
-    """Absolute paths of the shards of `split`, in order (URLs for a dataset URL)."""
+    """Absolute paths of the shards of `split`, in order (URLs for a dataset URL or a streamed
+    cache folder: `mf360.shards.fs.shard_base`)."""
     split_rows(out_dir, manifest, split)
-    return [shard_location(out_dir, e.file) for e in as_manifest(manifest).entries(split)]  # type: ignore[return-value]
+    base = shard_base(out_dir)
+    return [shard_location(base, e.file) for e in as_manifest(manifest).entries(split)]  # type: ignore[return-value]
 
 
 def manifest_projection(manifest: Mapping[str, Any]) -> SphericalProjection | None:

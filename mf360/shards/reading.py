@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mf360.shards.fs import PARALLEL_DOWNLOADS, is_url
+from mf360.shards.fs import PARALLEL_DOWNLOADS
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import (
     Manifest,
@@ -103,7 +103,7 @@ def scan_row_groups(
         except IntegrityError as err:
             raise DataError(str(err)) from None
 
-    if is_url(root):  # one round trip per footer: several at once
+    if any(isinstance(p, str) for p in paths):  # URLs: a round trip per footer, several at once
         with ThreadPoolExecutor(max_workers=PARALLEL_DOWNLOADS) as pool:
             footers: Iterable[Any] = list(pool.map(footer, paths, entries))
     else:

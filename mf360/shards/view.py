@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mf360.shards.fs import reading_root
+from mf360.shards.fs import localize
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (
@@ -70,9 +70,9 @@ class FrameView:
         remote: str | None = None,
     ) -> None:
         # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
-        self.root, manifest_dir = reading_root(root, (split,), remote)
+        self.root = localize(root, (split,), remote)
         self.remote = remote
-        self.manifest = open_manifest(manifest_dir, manifest, allow_incomplete)
+        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         known = sorted(self.manifest.get("splits", {}))
         if split not in known:
             raise DataError(f"{self.root}: no split {split!r}; the manifest has {known}")
