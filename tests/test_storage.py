@@ -202,10 +202,13 @@ def test_streaming_by_byte_ranges_reads_what_staging_reads(
     remote = mf360.open_dataset(url, "train", remote="stream")
     here = mf360.open_dataset(local, "train")
     assert len(remote) == len(here) >= 4 and str(remote.paths[0]).startswith(url)
-    for i in (len(here) - 1, 0, 2):  # out of order: row groups of several shards
+    # Out of order, row groups of several shards, and a row group read again after another of
+    # its shard (its pages were given back in between and are fetched again).
+    for i in (len(here) - 1, 0, 1, 0, 2):
+        got = remote[i]
         for key, value in here[i].items():
             if isinstance(value, np.ndarray):
-                np.testing.assert_array_equal(remote[i][key], value, err_msg=key)
+                np.testing.assert_array_equal(got[key], value, err_msg=key)
     options = {"shuffle": True, "seed": 3, "shuffle_buffer": 2}
     streamed = _batches(ShardDataset(url, "train", 2, remote="stream", **options))
     staged = _batches(ShardDataset(local, "train", 2, **options))

@@ -167,6 +167,7 @@ class VerifiedShard:
             self.close()
             raise self._error(f"{size} bytes, the manifest says {entry.get('bytes')}")
         if self._map is None:
+            self.close()
             raise self._error("the file is empty")
         try:
             if self._remote is not None:
@@ -362,7 +363,8 @@ class VerifiedShard:
             if self._remote is None:
                 first = start // _PAGE * _PAGE
                 self._map.madvise(mmap.MADV_DONTNEED, first, stop - first)
-            else:  # only whole pages: dropped anonymous pages read back as zeros (the footer)
+            elif self.verify:  # fetched again before each use; without checks, never again
+                # Only whole pages: dropped anonymous pages read back as zeros (the footer's).
                 first, last = -(-start // _PAGE) * _PAGE, stop // _PAGE * _PAGE
                 if last > first:
                     self._map.madvise(mmap.MADV_DONTNEED, first, last - first)
