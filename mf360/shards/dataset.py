@@ -157,7 +157,6 @@ class ShardDataset(IterableDataset):
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
         # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
         self.root = localize(root, (split,), remote)
-        self.remote = remote
         self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         self.split = split
         self.verify = verify

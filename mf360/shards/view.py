@@ -71,7 +71,6 @@ class FrameView:
     ) -> None:
         # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
         self.root = localize(root, (split,), remote)
-        self.remote = remote
         self.manifest = open_manifest(self.root, manifest, allow_incomplete)
         known = sorted(self.manifest.get("splits", {}))
         if split not in known:
@@ -152,7 +151,6 @@ class FrameView:
         """
         from mf360.shards.dataset import ShardDataset
 
-        options.setdefault("remote", self.remote)
         return ShardDataset(self.root, self.split, batch_size, manifest=self.manifest, **options)
 
     def close(self) -> None:
