@@ -15,7 +15,9 @@ the Parquet page checksums (the default) and without (`verify=False`), alternate
 in this process; wall and CPU time per epoch, median with min / max.
 
 Memory: peak RSS of one epoch in a fresh process over 1x, 4x and 16x the shard bytes (shards of
-`--rows-per-shard` frames each, so the shard count grows too); in-process loader, shuffle buffer 64.
+`--rows-per-shard` frames each, so the shard count grows too); in-process loader, shuffle buffer 64;
+the loader alone, with the CPU normalisation in the loop, and with it and each way of keeping
+glibc's heap flat (`RSS_VARIANTS`), with the child's CPU seconds.
 
     python tools/bench_loader.py [--frames 128] [--baseline-frames 24] [--batch-size 8]
                                  [--verify-repeats 5] [--rss-frames 96] [--rows-per-shard 32]
@@ -24,6 +26,7 @@ Memory: peak RSS of one epoch in a fresh process over 1x, 4x and 16x the shard b
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import math
 import os
@@ -264,10 +267,27 @@ VERIFY_MODES = {
 }
 
 
+# The peak-RSS children: extra arguments and environment of each.
+RSS_VARIANTS = {
+    "loader": ([], {}),
+    "+ CPU normalisation": (["--rss-normalize"], {}),
+    "+ CPU normalisation, MALLOC_MMAP_THRESHOLD_=131072": (
+        ["--rss-normalize"],
+        {"MALLOC_MMAP_THRESHOLD_": "131072"},
+    ),
+    "+ CPU normalisation, malloc_trim every 16 batches": (
+        ["--rss-normalize", "--rss-trim", "16"],
+        {},
+    ),
+    "+ CPU normalisation, malloc_trim every batch": (["--rss-normalize", "--rss-trim", "1"], {}),
+}
+
+
 def epoch_times(
-    root: Path, batch_size: int, mode: str, epoch: int, normalize: bool = True
+    root: Path, batch_size: int, mode: str, epoch: int, normalize: bool = True, trim_every: int = 0
 ) -> tuple[float, float]:
-    """(wall s, CPU s) of one shuffled epoch (dataset set-up included: it verifies footers)."""
+    """(wall s, CPU s) of one shuffled epoch (dataset set-up included: it verifies footers);
+    `trim_every` > 0: glibc's `malloc_trim(0)` after every that many batches."""
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 
@@ -275,10 +295,13 @@ def epoch_times(
     ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, **VERIFY_MODES[mode])
     stats = NormStats.from_manifest(ds.manifest)
     ds.set_epoch(epoch)
-    for batch in ds:
+    trim = ctypes.CDLL("libc.so.6").malloc_trim if trim_every else None
+    for i, batch in enumerate(ds):
         if normalize:
             normalize_lidar(batch["lidar"], stats)
             normalize_camera(batch["camera"], batch["camera_valid"], stats)
+        if trim is not None and i % trim_every == trim_every - 1:
+            trim(0)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -304,7 +327,7 @@ def _status_mb(key: str) -> float:
     raise RuntimeError(f"no {key} in /proc/self/status")
 
 
-def rss_child(root: Path, batch_size: int, normalize: bool) -> None:
+def rss_child(root: Path, batch_size: int, normalize: bool, trim_every: int = 0) -> None:
     """One epoch in this (fresh) process; prints its RSS after imports and its peak as JSON."""
     import torch  # noqa: F401  (imported before the baseline: its pages are not the loader's)
 
@@ -312,7 +335,7 @@ def rss_child(root: Path, batch_size: int, normalize: bool) -> None:
 
     one_core()
     start = _status_mb("VmRSS")
-    wall, cpu = epoch_times(root, batch_size, "digests", 0, normalize)
+    wall, cpu = epoch_times(root, batch_size, "digests", 0, normalize, trim_every)
     peak = _status_mb("VmHWM")
     print(json.dumps({"peak_rss_mb": peak, "start_rss_mb": start, "wall_s": wall, "cpu_s": cpu}))
 
@@ -355,10 +378,11 @@ def main() -> None:
     parser.add_argument("--rows-per-shard", type=int, default=32, help="frames per shard (memory)")
     parser.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--rss-normalize", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--rss-trim", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     if args.rss_child is not None:
-        rss_child(args.rss_child, args.batch_size, args.rss_normalize)
+        rss_child(args.rss_child, args.batch_size, args.rss_normalize, args.rss_trim)
         return
     one_core()
     print(f"machine: {_bench.machine()}; {_bench.load()} at start")
@@ -386,12 +410,9 @@ def main() -> None:
             nbytes = subset(work / "rss", folder, -(-frames // args.rows_per_shard))
             row = []
             # Loader alone; with CPU normalisation in the loop; the same with glibc's mmap
-            # threshold fixed (by default it adapts upwards and large temporaries fragment the heap).
-            for extra, malloc in (
-                ([], {}),
-                (["--rss-normalize"], {}),
-                (["--rss-normalize"], {"MALLOC_MMAP_THRESHOLD_": "131072"}),
-            ):
+            # threshold fixed (by default it adapts upwards and large temporaries fragment the
+            # heap), or with the heap trimmed every 16 batches or every batch.
+            for extra, malloc in RSS_VARIANTS.values():
                 child = subprocess.run(
                     [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size), *extra],
                     capture_output=True, text=True, check=True,
@@ -441,14 +462,15 @@ def main() -> None:
         "shuffle buffer 64, batch 8, verified reading)\n"
     )
     print(
-        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | peak RSS MB: loader | "
-        "+ CPU normalisation | + CPU normalisation, MALLOC_MMAP_THRESHOLD_=131072 |"
+        "| shard bytes | frames | shards | MB on disk | RSS after imports MB | "
+        + " | ".join(f"peak RSS MB (CPU s): {name}" for name in RSS_VARIANTS)
+        + " |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|" + "---:|" * len(RSS_VARIANTS))
     base = [r["peak_rss_mb"] for r in rss[0][3]]
     for factor, frames, nbytes, runs in rss:
         cells = " | ".join(
-            f"{r['peak_rss_mb']:.0f} ({r['peak_rss_mb'] / b:.3f}x)"
+            f"{r['peak_rss_mb']:.0f} ({r['peak_rss_mb'] / b:.3f}x; {r['cpu_s']:.2f} s)"
             for r, b in zip(runs, base, strict=True)
         )
         print(
