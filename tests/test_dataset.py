@@ -268,3 +268,20 @@ def test_shards_are_released_after_their_last_row_group(data_dir: Path) -> None:
         assert held <= allowed, f"batch {t}: {sorted(held - allowed)} still open"
     assert t == len(batches) - 1 and seen_open > 0
     assert _open_shards(root) == set()
+
+
+def test_the_loader_trims_the_heap_every_trim_every_batches(
+    data_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mf360 import _malloc
+
+    calls: list[int] = []
+    monkeypatch.setattr(_malloc, "trim", lambda: calls.append(1))
+    monkeypatch.setattr(_malloc, "TRIM_EVERY", 3)
+    batches = list(ShardDataset(data_dir, "train", 2, shuffle=False, drop_last=False))
+    assert len(batches) >= 6 and len(calls) == len(batches) // 3
+    calls.clear()
+    monkeypatch.setattr(_malloc, "TRIM_EVERY", 0)  # off
+    assert list(ShardDataset(data_dir, "train", 2, shuffle=False)) and not calls
+    monkeypatch.undo()
+    _malloc.trim()  # the real one runs anywhere (a no-op off glibc)

@@ -3,7 +3,7 @@
 Every round runs each decoder once on the same file bytes (read once; the page cache would serve
 them anyway); CPU and wall ms per image, median (min - max) over rounds, and the ratio to
 `cv2.imread` + BGR -> RGB of the same round. The process's malloc is set up as the converter's
-workers set theirs (`frame._keep_freed_memory`): freed image buffers are reused, not returned to
+workers set theirs (`mf360._malloc.keep_freed_memory`): freed image buffers are reused, not returned to
 the kernel and faulted in again, which would add 1 - 3 ms per image depending on what ran before.
 Decoders:
 - cv2 (libpng), pyspng (libspng) whole images, and pyspng stopped after the last row the crop
@@ -82,10 +82,10 @@ def main() -> None:
     import pyspng
     from isal import isal_zlib
 
-    from mf360.shards.convert.frame import _keep_freed_memory
+    from mf360._malloc import keep_freed_memory
 
     cv2.setNumThreads(1)
-    _keep_freed_memory()
+    keep_freed_memory()
     data = FISHEYE.read_bytes()
     width = _png.rgb8_size(data)[0]
     line = 1 + 3 * width

@@ -26,7 +26,6 @@ glibc's heap flat (`RSS_VARIANTS`), with the child's CPU seconds.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
 import os
@@ -268,26 +267,23 @@ VERIFY_MODES = {
 
 
 # The peak-RSS children: extra arguments and environment of each.
+# The loader trims glibc's heap every `mf360._malloc.TRIM_EVERY` batches; "no trim" turns it off.
 RSS_VARIANTS = {
     "loader": ([], {}),
     "+ CPU normalisation": (["--rss-normalize"], {}),
-    "+ CPU normalisation, MALLOC_MMAP_THRESHOLD_=131072": (
-        ["--rss-normalize"],
+    "+ CPU normalisation, no trim": (["--rss-normalize", "--rss-trim", "0"], {}),
+    "+ CPU normalisation, no trim, MALLOC_MMAP_THRESHOLD_=131072": (
+        ["--rss-normalize", "--rss-trim", "0"],
         {"MALLOC_MMAP_THRESHOLD_": "131072"},
     ),
-    "+ CPU normalisation, malloc_trim every 16 batches": (
-        ["--rss-normalize", "--rss-trim", "16"],
-        {},
-    ),
-    "+ CPU normalisation, malloc_trim every batch": (["--rss-normalize", "--rss-trim", "1"], {}),
+    "+ CPU normalisation, trim every batch": (["--rss-normalize", "--rss-trim", "1"], {}),
 }
 
 
 def epoch_times(
-    root: Path, batch_size: int, mode: str, epoch: int, normalize: bool = True, trim_every: int = 0
+    root: Path, batch_size: int, mode: str, epoch: int, normalize: bool = True
 ) -> tuple[float, float]:
-    """(wall s, CPU s) of one shuffled epoch (dataset set-up included: it verifies footers);
-    `trim_every` > 0: glibc's `malloc_trim(0)` after every that many batches."""
+    """(wall s, CPU s) of one shuffled epoch (dataset set-up included: it verifies footers)."""
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 
@@ -295,13 +291,10 @@ def epoch_times(
     ds = ShardDataset(root, "train", batch_size, seed=0, shuffle_buffer=64, **VERIFY_MODES[mode])
     stats = NormStats.from_manifest(ds.manifest)
     ds.set_epoch(epoch)
-    trim = ctypes.CDLL("libc.so.6").malloc_trim if trim_every else None
-    for i, batch in enumerate(ds):
+    for batch in ds:
         if normalize:
             normalize_lidar(batch["lidar"], stats)
             normalize_camera(batch["camera"], batch["camera_valid"], stats)
-        if trim is not None and i % trim_every == trim_every - 1:
-            trim(0)
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -327,7 +320,7 @@ def _status_mb(key: str) -> float:
     raise RuntimeError(f"no {key} in /proc/self/status")
 
 
-def rss_child(root: Path, batch_size: int, normalize: bool, trim_every: int = 0) -> None:
+def rss_child(root: Path, batch_size: int, normalize: bool, trim_every: int | None) -> None:
     """One epoch in this (fresh) process; prints its RSS after imports and its peak as JSON."""
     import torch  # noqa: F401  (imported before the baseline: its pages are not the loader's)
 
@@ -335,7 +328,11 @@ def rss_child(root: Path, batch_size: int, normalize: bool, trim_every: int = 0)
 
     one_core()
     start = _status_mb("VmRSS")
-    wall, cpu = epoch_times(root, batch_size, "digests", 0, normalize, trim_every)
+    if trim_every is not None:  # the loader trims glibc's heap every TRIM_EVERY batches
+        from mf360 import _malloc
+
+        _malloc.TRIM_EVERY = trim_every
+    wall, cpu = epoch_times(root, batch_size, "digests", 0, normalize)
     peak = _status_mb("VmHWM")
     print(json.dumps({"peak_rss_mb": peak, "start_rss_mb": start, "wall_s": wall, "cpu_s": cpu}))
 
@@ -378,7 +375,7 @@ def main() -> None:
     parser.add_argument("--rows-per-shard", type=int, default=32, help="frames per shard (memory)")
     parser.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--rss-normalize", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--rss-trim", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--rss-trim", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(REPO))
     if args.rss_child is not None:
@@ -409,9 +406,9 @@ def main() -> None:
             folder = work / f"rss-{factor}x"
             nbytes = subset(work / "rss", folder, -(-frames // args.rows_per_shard))
             row = []
-            # Loader alone; with CPU normalisation in the loop; the same with glibc's mmap
-            # threshold fixed (by default it adapts upwards and large temporaries fragment the
-            # heap), or with the heap trimmed every 16 batches or every batch.
+            # Loader alone; with CPU normalisation in the loop (by default glibc's mmap threshold
+            # adapts upwards and large temporaries fragment the heap, which the loader's trim
+            # undoes); without the trim; with glibc's threshold fixed instead; trimmed every batch.
             for extra, malloc in RSS_VARIANTS.values():
                 child = subprocess.run(
                     [sys.executable, __file__, "--rss-child", str(folder), "--batch-size", str(args.batch_size), *extra],

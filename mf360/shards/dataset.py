@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from mf360 import _malloc
 from mf360.shards.fs import localize
 from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
@@ -302,7 +303,7 @@ class ShardDataset(IterableDataset):
                 last_read[group.shard] = pos
         files: dict[int, VerifiedShard] = {}
         specs = {name: self.specs[name] for name in layout.columns}
-        next_pos = 0
+        next_pos = yielded = 0
         try:
             for batch in batches:
                 last = int(position[self._group_of_id[batch]].max())
@@ -357,6 +358,9 @@ class ShardDataset(IterableDataset):
                 }
                 slot_of_id[batch] = -1
                 pool.release(slots)
+                yielded += 1
+                if _malloc.TRIM_EVERY and yielded % _malloc.TRIM_EVERY == 0:
+                    _malloc.trim()  # the heap the batches and their consumers share (mf360/_malloc.py)
                 yield out
         finally:
             for opened in files.values():

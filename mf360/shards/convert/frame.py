@@ -6,15 +6,14 @@ its calibration group.
 
 from __future__ import annotations
 
-import ctypes
 import json
-import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mf360._malloc import keep_freed_memory
 from mf360.channels import CHANNELS, WinningPoint, gather_channels
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
@@ -190,30 +189,8 @@ def _init_worker(converter: FrameConverter, stop: Any = None, done: Any = None) 
 
     # One thread per worker process: the workers already use every core.
     cv2.setNumThreads(1)
-    _keep_freed_memory()
+    keep_freed_memory()
     _WORKER, _STOP, _DONE = converter, stop, done
-
-
-def _keep_freed_memory() -> None:
-    """Let glibc's malloc reuse freed frame buffers in this process instead of unmapping them.
-
-    In a fresh pool worker, glibc kept serving the frame's multi-MB buffers (decoded fish-eyes,
-    point arrays) with mmap and returned them to the kernel on free: about 4,600 page faults and
-    8 - 10 ms of CPU per frame (13 - 15 %), which the parent process (where the threshold had
-    adapted) did not pay (tools/bench_convert.py). Fixing the mmap threshold at
-    32 MB (the most glibc's own dynamic threshold reaches) and the trim threshold at twice that
-    (its own ratio) keeps them in the heap; a worker then holds at most 64 MB of freed memory.
-    Other C libraries are left alone.
-    """
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        mallopt = ctypes.CDLL("libc.so.6").mallopt
-    except (OSError, AttributeError):  # not glibc (e.g. musl)
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h>
-    mallopt(m_mmap_threshold, 32 * 2**20)
-    mallopt(m_trim_threshold, 64 * 2**20)
 
 
 def _work(task: tuple[FrameRef, str]) -> Converted | Skip:
