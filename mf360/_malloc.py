@@ -6,9 +6,9 @@ Both are no-ops off glibc (musl, macOS, Windows).
   frame instead of being unmapped and faulted in again.
 - `trim`, called by the loader every `TRIM_EVERY` batches: a loader's batches and the
   normalisation temporaries of whoever consumes them, interleaved in one heap, fragment it, and
-  the process's resident memory then grew with the epoch (2.8x over 6144 frames of CPU
-  normalisation); `malloc_trim(0)` returns the free pages, at no measurable CPU cost every 16
-  batches (every batch: +42 %).
+  the process's resident memory then grew with the epoch (2.4x over 6144 frames of CPU
+  normalisation, 1.1x with the trim); `malloc_trim(0)` returns the free pages, at no measurable
+  CPU cost every 16 batches (every batch: +36 %; tools/bench_loader.py).
 """
 
 from __future__ import annotations
