@@ -70,6 +70,7 @@ def read_rgb(path: str | os.PathLike[str], rows: int | None = None) -> np.ndarra
                 return _png.decode_rgb8(data, rows) if own else _spng_rgb(spng, data)
             except _png.PngError as err:
                 raise ImageError(f"{path}: cannot decode the image (corrupt PNG: {err})") from None
+        return _read_cv2(path, data)  # the bytes already read
     return _read_cv2(path)
 
 
@@ -80,10 +81,13 @@ def _spng_rgb(spng: ModuleType, data: bytes) -> np.ndarray:
         raise _png.PngError(str(err)) from None
 
 
-def _read_cv2(path: Path) -> np.ndarray:
+def _read_cv2(path: Path, data: bytes | None = None) -> np.ndarray:
     import cv2
 
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if data is None:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    else:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None:
         raise ImageError(f"{path}: cannot decode the image (missing, empty or corrupt)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
