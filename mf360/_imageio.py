@@ -41,6 +41,16 @@ def _pyspng() -> ModuleType | None:
     return pyspng
 
 
+def check_decoder() -> None:
+    """Raise ValueError (naming MF360_IMAGE_DECODER) for an unknown or unusable `DECODER`."""
+    if DECODER not in DECODERS:
+        raise ValueError(
+            f"MF360_IMAGE_DECODER must be one of {', '.join(DECODERS)}, got {DECODER!r}"
+        )
+    if DECODER == "mf360" and _png.unfilter_kernel() is None:
+        raise ValueError("MF360_IMAGE_DECODER=mf360 needs numba, which cannot be imported")
+
+
 def read_rgb(path: str | os.PathLike[str], rows: int | None = None) -> np.ndarray:
     """Read an image as RGB.
 
@@ -53,10 +63,7 @@ def read_rgb(path: str | os.PathLike[str], rows: int | None = None) -> np.ndarra
         ImageError: missing, unreadable, empty or corrupt file.
         ValueError: an unknown `DECODER`, or "mf360" without numba.
     """
-    if DECODER not in DECODERS:
-        raise ValueError(f"MF360_IMAGE_DECODER must be one of {DECODERS}, got {DECODER!r}")
-    if DECODER == "mf360" and _png.unfilter_kernel() is None:
-        raise ValueError("MF360_IMAGE_DECODER=mf360 needs numba, which cannot be imported")
+    check_decoder()
     path = Path(path)
     own = DECODER in ("auto", "mf360") and _png.unfilter_kernel() is not None
     spng = _pyspng() if DECODER in ("auto", "spng") and not own else None

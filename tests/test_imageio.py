@@ -181,11 +181,11 @@ def test_own_decoder_says_what_is_wrong(tmp_path, decoder, inflate_with):
         _filtered_png(path, image, kinds, **kw)
         return path
 
-    rows = write("good.png").read_bytes()  # its scanlines, to damage below
+    png = write("good.png").read_bytes()  # its scanlines, to damage below
     good = zlib.decompress(
         b"".join(
-            rows[i + 8 : i + 8 + int.from_bytes(rows[i : i + 4], "big")]
-            for i in _chunk_offsets(rows, b"IDAT")
+            png[i + 8 : i + 8 + int.from_bytes(png[i : i + 4], "big")]
+            for i in _chunk_offsets(png, b"IDAT")
         )
     )
     bad_filter = bytearray(good)
@@ -298,3 +298,17 @@ def test_converted_shards_do_not_depend_on_the_decoder(synth_world, tmp_path, de
             for p in sorted(out.glob("*/*/shard-*.parquet"))
         }
     assert len(sums["cv2"]) >= 4 and sums["cv2"] == sums["auto"] == sums["spng"]
+
+
+def test_a_bad_decoder_choice_stops_a_conversion_with_one_line(synth_world, tmp_path, decoder):
+    from click.testing import CliRunner
+
+    from mf360.cli import main
+
+    decoder("nonsense")  # what MF360_IMAGE_DECODER=nonsense gives
+    result = CliRunner().invoke(main, ["convert", str(synth_world), "--out", str(tmp_path / "o")])
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert (
+        "MF360_IMAGE_DECODER must be one of auto, mf360, spng, cv2, got 'nonsense'" in result.output
+    )
+    assert not (tmp_path / "o" / "manifest.json").exists()

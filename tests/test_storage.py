@@ -249,6 +249,20 @@ def test_streaming_by_byte_ranges_reads_what_staging_reads(
     assert all(isinstance(p, Path) and p.is_file() for p in here_again.paths)
 
 
+def test_a_bad_remote_read_mode_is_a_usage_error_and_local_readers_ignore_it(
+    s3_env: str, synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mf360.shards.view import FrameView
+
+    local = tmp_path / "local"
+    _ok(["convert", str(synth_world), "--out", str(local), "--workers", "1", "--quiet"])
+    monkeypatch.setenv("MF360_REMOTE_READ", "download")
+    result = CliRunner().invoke(main, ["inspect", f"{s3_env}/anything"])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "MF360_REMOTE_READ must be one of stage, stream, got 'download'" in result.output
+    assert len(FrameView(local, "train")) > 0  # a local folder: the variable does not apply
+
+
 def test_remote_read_mode_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("MF360_REMOTE_READ", raising=False)
     assert shard_fs.remote_read_mode() == "stage"

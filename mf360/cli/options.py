@@ -244,7 +244,7 @@ class ExistingPath(click.Path):
             # the command reads local shards (mf360/shards/fs.py).
             try:
                 return localize(str(value))
-            except RemoteError as err:
+            except (RemoteError, ValueError) as err:  # ValueError: a bad MF360_REMOTE_READ
                 self.fail(str(err), param, ctx)
         path = Path(value)
         if not path.exists():

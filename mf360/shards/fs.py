@@ -147,11 +147,11 @@ def localize(
 
     Raises:
         RemoteError: the URL cannot be read (the message names it).
-        ValueError: an unknown `remote` mode.
+        ValueError: an unknown `remote` mode (for a URL).
     """
-    mode = remote_read_mode(remote)
     if not is_url(root):
         return Path(root)
+    mode = remote_read_mode(remote)
     url = os.fspath(root).rstrip("/")
     fs, base = filesystem(url)
     local = cache_dir(url)
@@ -189,7 +189,8 @@ def remote_read_mode(remote: str | None = None) -> str:
     """`remote`, else ``$MF360_REMOTE_READ``, else "stage"; one of `REMOTE_READS` (ValueError)."""
     mode = remote or os.environ.get("MF360_REMOTE_READ") or "stage"
     if mode not in REMOTE_READS:
-        raise ValueError(f"remote reading must be one of {REMOTE_READS}, got {mode!r}")
+        where = "remote" if remote else "MF360_REMOTE_READ"
+        raise ValueError(f"{where} must be one of {', '.join(REMOTE_READS)}, got {mode!r}")
     return mode
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mf360 import __version__
+from mf360._imageio import check_decoder
 from mf360.channels import CHANNELS, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
@@ -90,6 +91,10 @@ def run_conversion(
         on_frame: called once per frame finished (converted or skipped), for progress bars.
         on_plan: called once with (frames to do now, frames already done in kept shards).
     """
+    try:
+        check_decoder()  # the environment's choice, before any work
+    except ValueError as err:
+        raise ConvertError(str(err)) from None
     source = _open_source(config)
     config = config.for_source(source)
     previous = _prepare_out_dir(config)
