@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -172,16 +173,16 @@ def test_shard_with_other_shapes_than_the_manifest_is_named(data_dir: Path, tmp_
     make_dataset(
         other, {"train": 4}, width=64, camera_size=(32, 64), rows_per_shard=4, row_group_size=4
     )
-    manifest = read_manifest(data_dir)
+    data = tmp_path / "data"
+    shutil.copytree(data_dir, data)
+    shutil.copyfile(other / "train" / "shard-00000.parquet", data / "train" / "other.parquet")
+    manifest = read_manifest(data)
     # The manifest describes the other file exactly (digests included): only the shapes differ.
     manifest["splits"]["train"]["shards"] = [
-        {
-            **read_manifest(other)["splits"]["train"]["shards"][0],
-            "file": str(other / "train" / "shard-00000.parquet"),
-        }
+        {**read_manifest(other)["splits"]["train"]["shards"][0], "file": "train/other.parquet"}
     ]
-    with pytest.raises(DataError, match=r"shard-00000\.parquet: column range_m"):
-        ShardDataset(data_dir, "train", 2, manifest=manifest)
+    with pytest.raises(DataError, match=r"other\.parquet: column range_m"):
+        ShardDataset(data, "train", 2, manifest=manifest)
 
 
 # -- normalisation --------------------------------------------------------------------------

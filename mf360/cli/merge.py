@@ -42,6 +42,8 @@ def command(parts: tuple[Path | str, ...], out_dir: Path | str | None) -> None:
         if isinstance(part, str):  # a part on object storage, staged into the local cache
             try:
                 part = localize(part)
+            except ManifestError as err:  # bad data, not bad usage: exit 1
+                raise click.ClickException(str(err)) from None
             except RemoteError as err:
                 raise click.BadParameter(str(err), param_hint="'PARTS...'") from None
         local_parts.append(part)

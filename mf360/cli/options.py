@@ -238,12 +238,15 @@ class ExistingPath(click.Path):
 
     def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
         from mf360.shards.fs import RemoteError, is_url, localize
+        from mf360.shards.manifest import ManifestError
 
         if is_url(value):
             # A dataset URL (s3://, gs://, any fsspec URL): staged into the local cache here, so
             # the command reads local shards (mf360/shards/fs.py).
             try:
                 return localize(str(value))
+            except ManifestError as err:  # bad data, not bad usage: exit 1
+                raise click.ClickException(str(err)) from None
             except (RemoteError, ValueError) as err:  # ValueError: a bad MF360_REMOTE_READ
                 self.fail(str(err), param, ctx)
         path = Path(value)

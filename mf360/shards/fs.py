@@ -161,28 +161,63 @@ def localize(
         marker.write_text(url + "\n")
         return local
     marker.unlink(missing_ok=True)
+    where = f"{url}/{MANIFEST_NAME}"
     try:
         manifest = json.loads((local / MANIFEST_NAME).read_text())
-        chosen = (
-            manifest["splits"]
-            if splits is None
-            else {s: manifest["splits"][s] for s in splits if s in manifest["splits"]}
-        )
-        entries = [e for split in chosen.values() for e in split["shards"] if e.get("rows")]
-    except (ValueError, KeyError, TypeError):
+    except ValueError:
         return local  # the manifest reader reports what is wrong with it, naming the file
-    todo = [
-        e["file"]
-        for e in entries
-        if not (
-            (local / e["file"]).is_file() and (local / e["file"]).stat().st_size == e.get("bytes")
-        )
+    if not _checked(manifest, where):
+        return local
+    chosen = (
+        manifest["splits"]
+        if splits is None
+        else {s: manifest["splits"][s] for s in splits if s in manifest["splits"]}
+    )
+    entries = [
+        (f"{where}: splits.{name}.shards[{i}].file", e)
+        for name, split in chosen.items()
+        for i, e in enumerate(split["shards"])
+        if e["rows"]
     ]
+    todo = []
+    for field, e in entries:
+        # Every name is checked before the first byte is written; none leads out of the cache.
+        target = _inside(local, e["file"], field)
+        if not (target.is_file() and target.stat().st_size == e.get("bytes")):
+            todo.append(e["file"])
     # Several objects at once, as object-store clients do: one stream rarely fills the link.
     with ThreadPoolExecutor(max_workers=min(PARALLEL_DOWNLOADS, max(len(todo), 1))) as pool:
         for done in [pool.submit(_download, fs, _join(base, f), local / f, url) for f in todo]:
             done.result()  # the first failure is raised; the others finish or fail on their own
     return local
+
+
+def _checked(manifest: Any, where: str) -> bool:
+    """Whether `manifest` is one of this schema with every field sound (`check_manifest`);
+    ManifestError naming `where` and the field when a field is wrong. False for another schema
+    or a non-object: the manifest reader then refuses it with its own message."""
+    from mf360.shards.manifest import ManifestError
+    from mf360.shards.manifest_check import ManifestFieldError, check_manifest
+    from mf360.shards.record import SCHEMA_VERSION
+
+    if not isinstance(manifest, dict) or manifest.get("schema_version") != SCHEMA_VERSION:
+        return False
+    try:
+        check_manifest(manifest)
+    except ManifestFieldError as err:
+        raise ManifestError(f"{where}: {err}") from None
+    return True
+
+
+def _inside(local: Path, name: str, field: str) -> Path:
+    """`local / name`, refused (ManifestError) when it would lie outside `local`."""
+    from mf360.shards.manifest import ManifestError
+    from mf360.shards.paths import UnsafePathError, resolve_member
+
+    try:
+        return resolve_member(local, name, field)
+    except UnsafePathError as err:
+        raise ManifestError(str(err)) from None
 
 
 def remote_read_mode(remote: str | None = None) -> str:
@@ -211,8 +246,13 @@ def upload(local: Path, url: str) -> None:
     url = url.rstrip("/")
     fs, base = filesystem(url)
     manifest = json.loads((local / MANIFEST_NAME).read_text())
+    where = f"{local / MANIFEST_NAME}"
+    _checked(manifest, where)
     files = [
-        e["file"] for split in manifest["splits"].values() for e in split["shards"] if e.get("rows")
+        e["file"]
+        for name, split in manifest["splits"].items()
+        for i, e in enumerate(split["shards"])
+        if e.get("rows") and _inside(local, e["file"], f"{where}: splits.{name}.shards[{i}].file")
     ]
     for name in [*files, MANIFEST_NAME]:  # the manifest last: it names only shards already there
         target = _join(base, name)

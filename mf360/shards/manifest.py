@@ -44,6 +44,8 @@ from typing import TYPE_CHECKING, Any
 from mf360._io import write_text_atomic
 from mf360.channels import CHANNELS, model_inputs
 from mf360.shards.fs import shard_base, shard_location
+from mf360.shards.manifest_check import ManifestFieldError, check_manifest
+from mf360.shards.paths import UnsafePathError, check_member, resolve_member
 from mf360.shards.record import (
     SCHEMA_VERSION,
     TensorSpec,
@@ -250,6 +252,10 @@ def load_manifest(out_dir: str | Path) -> Manifest:
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise ManifestError(schema_version_message(path, version))
+    try:
+        check_manifest(manifest)
+    except ManifestFieldError as err:
+        raise ManifestError(f"{path}: {err}") from None
     return Manifest(manifest, path)
 
 
@@ -275,7 +281,19 @@ def shard_paths(
     cache folder: `mf360.shards.fs.shard_base`)."""
     split_rows(out_dir, manifest, split)
     base = shard_base(out_dir)
-    return [shard_location(base, e.file) for e in as_manifest(manifest).entries(split)]  # type: ignore[return-value]
+    typed = as_manifest(manifest)
+    where = typed.path or Path(out_dir) / MANIFEST_NAME
+    entries = typed.entries(split)
+    try:  # no name and no symlink leads out of the folder (`mf360.shards.paths`)
+        for i, e in enumerate(entries):
+            field = f"{where}: splits.{split}.shards[{i}].file"
+            if isinstance(base, Path):
+                resolve_member(base, e.file, field)
+            else:
+                check_member(e.file, field)
+    except UnsafePathError as err:
+        raise ManifestError(str(err)) from None
+    return [shard_location(base, e.file) for e in entries]  # type: ignore[return-value]
 
 
 def manifest_projection(manifest: Mapping[str, Any]) -> SphericalProjection | None:

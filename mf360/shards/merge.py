@@ -27,6 +27,7 @@ from mf360.shards.manifest import (
     stats_from_sums,
     write_manifest,
 )
+from mf360.shards.paths import UnsafePathError, resolve_member
 
 
 class MergeError(ValueError):
@@ -67,9 +68,9 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
 
     manifests.sort(key=lambda pm: min(_sequences(pm[1]), default=""))
     for part, manifest in manifests:
-        for entries in manifest.splits.values():
-            for entry in entries:
-                _check_source(part, manifest, entry)
+        for split, entries in manifest.splits.items():
+            for i, entry in enumerate(entries):
+                _check_source(part, manifest, entry, f"splits.{split}.shards[{i}].file")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / MANIFEST_NAME).unlink(missing_ok=True)  # it would describe the old files
     splits: dict[str, Any] = {}
@@ -120,9 +121,13 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
     return merged
 
 
-def _check_source(part: Path, manifest: Manifest, entry: ShardEntry) -> None:
-    """A part's shard must be the file its manifest describes (size and sha256 of every byte)."""
-    path = part / entry.file
+def _check_source(part: Path, manifest: Manifest, entry: ShardEntry, field: str) -> None:
+    """A part's shard must be the file its manifest describes (size and sha256 of every byte),
+    inside the part's folder (no symlink out of it: it would be hard-linked into OUT)."""
+    try:
+        path = resolve_member(part, entry.file, f"{part / MANIFEST_NAME}: {field}")
+    except UnsafePathError as err:
+        raise MergeError(str(err)) from None
     hint = fix_hint(part, manifest)
     if not path.is_file():
         raise MergeError(f"{path}: shard listed in {part / MANIFEST_NAME} is missing; {hint}")

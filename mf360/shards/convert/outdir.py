@@ -91,6 +91,7 @@ def _reusable(
             if (
                 planned.get(entry["file"]) == entry.get("frames_digest")
                 and path.is_file()
+                and not path.is_symlink()  # kept shards are the folder's own files
                 and path.stat().st_size == entry["bytes"]
             ):
                 try:
