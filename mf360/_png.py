@@ -6,6 +6,11 @@ The decoder KITTI-360's fish-eyes and perspective images need, and faster than l
 Python's zlib; with `rows`, inflating stops after the last scanline needed. Every chunk's CRC-32 is
 checked, the image data's Adler-32 too when the whole image is decoded. Anything but an 8-bit RGB
 non-interlaced PNG is left to the caller (`decode_rgb8` returns None).
+
+Before any decoder allocates, `png_size` reads the width and height of any PNG from its IHDR,
+so the caller can refuse an image whose header disagrees with its calibration (a 52 kB file may
+declare 60000 x 60000 pixels); `check_chunks` refuses, as libpng does, a critical chunk this
+decoder does not know (its first letter upper case: the image cannot be shown without it).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ from types import ModuleType
 import numpy as np
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
+KNOWN_CRITICAL = (b"IHDR", b"PLTE", b"IDAT", b"IEND")
+MAX_CHUNK_BYTES = (1 << 31) - 1  # the PNG specification's limit on a chunk's length
 
 
 class PngError(ValueError):
@@ -45,6 +52,45 @@ def _inflate_module() -> ModuleType:
     return isal_zlib
 
 
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from the IHDR of any PNG (any colour type or depth), None for a file that
+    does not start like a PNG (another format)."""
+    if len(data) < 33 or not data.startswith(SIGNATURE) or data[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height
+
+
+def _chunk_at(data: bytes, pos: int) -> tuple[bytes, int]:
+    """(type, end of payload) of the chunk at `pos`; PngError when it is truncated or unknown
+    and critical."""
+    if pos + 8 > len(data):
+        raise PngError("the file ends before its IEND chunk (truncated)")
+    (length,) = struct.unpack_from(">I", data, pos)
+    kind = bytes(data[pos + 4 : pos + 8])
+    name = kind.decode("latin-1")
+    if length > MAX_CHUNK_BYTES:
+        raise PngError(f"its {name!r} chunk at byte {pos} declares {length:,} bytes")
+    if not kind.isalpha():
+        raise PngError(f"the chunk at byte {pos} has no valid type ({kind!r})")
+    if kind[0:1].isupper() and kind not in KNOWN_CRITICAL:
+        raise PngError(f"it has an unknown critical chunk {name!r} (libpng refuses it too)")
+    end = pos + 8 + length
+    if end + 4 > len(data):
+        raise PngError(f"the file ends inside its {name} chunk (truncated)")
+    return kind, end
+
+
+def check_chunks(data: bytes) -> None:
+    """Walk a PNG's chunks up to IEND (PngError: truncated, or an unknown critical chunk)."""
+    pos = len(SIGNATURE)
+    while True:
+        kind, end = _chunk_at(data, pos)
+        if kind == b"IEND":
+            return
+        pos = end + 4
+
+
 def rgb8_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) of an 8-bit RGB non-interlaced PNG, else None."""
     if len(data) < 33 or not data.startswith(SIGNATURE) or data[12:16] != b"IHDR":
@@ -63,14 +109,8 @@ def _image_data(data: bytes) -> bytes:
     parts: list[memoryview] = []
     pos = len(SIGNATURE)
     while True:
-        if pos + 8 > len(data):
-            raise PngError("the file ends before its IEND chunk (truncated)")
-        (length,) = struct.unpack_from(">I", data, pos)
-        kind = bytes(view[pos + 4 : pos + 8])
+        kind, end = _chunk_at(data, pos)
         name = kind.decode("latin-1")
-        end = pos + 8 + length
-        if end + 4 > len(data):
-            raise PngError(f"the file ends inside its {name} chunk (truncated)")
         (crc,) = struct.unpack_from(">I", data, end)
         if crc32(view[pos + 4 : end]) != crc:
             raise PngError(f"the CRC of its {name} chunk at byte {pos} does not match")

@@ -8,6 +8,8 @@ they are trusted, one writer per output folder, and no traceback anywhere.
 from __future__ import annotations
 
 import json
+import math
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -303,3 +305,317 @@ def test_manifest_types_give_one_line_and_exit_1_in_every_command(
 def test_the_limits_admit_every_manifest_mf360_writes(data: Path) -> None:
     # The reference: the real writer's manifest passes unchanged.
     assert load_manifest(data).split_rows("train") == 8
+
+
+# -- images and scans are bounded before they are trusted ------------------------------------------
+
+
+def _chunk(kind: bytes, payload: bytes) -> bytes:
+    import struct
+    import zlib
+
+    return (
+        struct.pack(">I", len(payload))
+        + kind
+        + payload
+        + struct.pack(">I", zlib.crc32(kind + payload))
+    )
+
+
+def _png_bytes(image: Any) -> bytes:
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", image[..., ::-1] if image.ndim == 3 else image)
+    assert ok
+    return encoded.tobytes()
+
+
+def _huge_header_png(colour_type: int, width: int = 60000, height: int = 60000) -> bytes:
+    """A PNG of ~52 kB whose IHDR declares `width` x `height`: deflate of zero rows."""
+    import struct
+    import zlib
+
+    from mf360._png import SIGNATURE
+
+    channels = {0: 1, 2: 3}[colour_type]
+    row = b"\x00" + bytes(channels * width)
+    body = zlib.compressobj(9)
+    data = b"".join(body.compress(row) for _ in range(64)) + body.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, colour_type, 0, 0, 0)
+    return SIGNATURE + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", data) + _chunk(b"IEND", b"")
+
+
+DECODERS = ["mf360", "spng", "cv2"]
+
+
+@pytest.fixture(params=DECODERS)
+def decoder(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    from mf360 import _imageio, _png
+
+    if request.param == "mf360" and _png.unfilter_kernel() is None:
+        pytest.skip("numba not installed")
+    if request.param == "spng" and _imageio._pyspng() is None:
+        pytest.skip("pyspng not installed")
+    monkeypatch.setattr(_imageio, "DECODER", request.param)
+    return request.param
+
+
+@pytest.mark.parametrize("colour_type", [2, 0], ids=["rgb", "grey"])
+def test_a_huge_png_header_is_refused_before_any_decoder_allocates(
+    tmp_path: Path, decoder: str, colour_type: int
+) -> None:
+    import tracemalloc
+
+    from mf360._imageio import ImageSizeError, read_rgb
+
+    path = tmp_path / "bomb.png"
+    path.write_bytes(_huge_header_png(colour_type))
+    assert path.stat().st_size < 100_000
+    tracemalloc.start()
+    try:
+        with pytest.raises(ImageSizeError, match=r"image is 60000x60000, expected 350x350") as err:
+            read_rgb(path, size=(350, 350))
+        with pytest.raises(ImageSizeError, match=r"declares 60000x60000 pixels"):
+            read_rgb(path)  # no expected size: the pixel cap
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert (err.value.width, err.value.height) == (60000, 60000)
+    assert peak < 20 * 2**20  # the file and a little; decoding would take 10.8 GB
+
+
+def test_every_decoder_refuses_an_unknown_critical_chunk_and_skips_an_unknown_ancillary_one(
+    tmp_path: Path, decoder: str
+) -> None:
+    import numpy as np
+
+    from mf360._imageio import ImageError, read_rgb
+
+    image = np.random.default_rng(0).integers(0, 256, (12, 10, 3), dtype=np.uint8)
+    png = _png_bytes(image)
+    iend = png.rindex(b"IEND") - 4
+    (tmp_path / "critical.png").write_bytes(png[:iend] + _chunk(b"ZZZZ", b"x") + png[iend:])
+    (tmp_path / "ancillary.png").write_bytes(png[:iend] + _chunk(b"zzZz", b"x") + png[iend:])
+    with pytest.raises(ImageError, match=r"critical\.png: .*unknown critical chunk 'ZZZZ'"):
+        read_rgb(tmp_path / "critical.png")
+    np.testing.assert_array_equal(read_rgb(tmp_path / "ancillary.png"), image)
+
+
+def test_a_cv2_error_becomes_an_image_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import cv2
+    import numpy as np
+
+    from mf360 import _imageio
+    from mf360._imageio import ImageError, read_rgb
+
+    path = tmp_path / "grey.png"
+    path.write_bytes(_png_bytes(np.zeros((4, 4), np.uint8)))  # grey: always the cv2 path
+
+    def fail(*args: Any) -> None:
+        raise cv2.error(
+            "OpenCV(4.x) loadsave.cpp:77: error: (-215:Assertion failed) pixels <= CV_IO_MAX_IMAGE_PIXELS"
+        )
+
+    monkeypatch.setattr(cv2, "imdecode", fail)
+    monkeypatch.setattr(_imageio, "DECODER", "cv2")
+    with pytest.raises(
+        ImageError, match=r"grey\.png: cannot decode the image \(OpenCV: .*CV_IO_MAX"
+    ):
+        read_rgb(path)
+
+
+def _alarm(seconds: int) -> Any:
+    """Fail instead of hanging forever (a FIFO read blocks without a writer)."""
+    import contextlib
+    import signal
+
+    @contextlib.contextmanager
+    def guard() -> Any:
+        def boom(*_: Any) -> None:
+            raise TimeoutError(f"blocked for {seconds} s")
+
+        old = signal.signal(signal.SIGALRM, boom)
+        signal.alarm(seconds)
+        try:
+            yield
+        finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, old)
+
+    return guard()
+
+
+def test_images_and_scans_must_be_regular_files_of_bounded_size(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import numpy as np
+
+    from mf360 import _imageio
+    from mf360._imageio import ImageError, read_rgb
+    from mf360.kitti360.scan import ScanError, read_scan
+    from mf360.semantickitti.labels import LabelError, read_labels
+
+    (tmp_path / "zero.png").symlink_to("/dev/zero")
+    os.mkfifo(tmp_path / "fifo.bin")
+    os.mkfifo(tmp_path / "fifo.pcd")
+    os.mkfifo(tmp_path / "fifo.label")
+    with _alarm(10):
+        with pytest.raises(ImageError, match=r"zero\.png: the image is a character device"):
+            read_rgb(tmp_path / "zero.png")
+        with pytest.raises(ScanError, match=r"fifo\.bin: the scan is a FIFO"):
+            read_scan(tmp_path / "fifo.bin")
+        with pytest.raises(ScanError, match=r"fifo\.pcd: the scan is a FIFO"):
+            read_scan(tmp_path / "fifo.pcd")
+        with pytest.raises(LabelError, match=r"fifo\.label: the label file is a FIFO"):
+            read_labels(tmp_path / "fifo.label")
+        with pytest.raises(ImageError, match=r"folder: the image is a directory"):
+            (tmp_path / "folder").mkdir()
+            read_rgb(tmp_path / "folder")
+    big = tmp_path / "big.png"
+    big.write_bytes(_png_bytes(np.random.default_rng(0).integers(0, 256, (32, 32, 3), np.uint8)))
+    assert big.stat().st_size > 1000
+    monkeypatch.setattr(_imageio, "MAX_IMAGE_BYTES", 1000)
+    with pytest.raises(
+        ImageError, match=r"big\.png: the image is [\d,]+ bytes, over the limit of 1,000"
+    ):
+        read_rgb(big)
+
+
+def test_points_beyond_the_range_are_dropped_in_place_and_counted_as_a_brute_force_does() -> None:
+    import numpy as np
+
+    from mf360.projection import range_limit
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-100, 100, (5000, 4)).astype(np.float32)
+    points[:7, 0] = 1e30
+    points[7, 1] = np.inf  # non-finite: left for the projection to count as such
+    points[8, 2] = np.nan
+    points[9, :3] = (120.0, 0.0, 0.0)  # exactly the limit: kept
+    reference = np.array(
+        [math.isfinite(r) and r > 120.0 for r in (math.hypot(*map(float, p[:3])) for p in points)]
+    )
+    for count in (range_limit._count_far(), range_limit._count_far_numpy):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(range_limit, "_count_far", lambda c=count: c)
+            kept, dropped = range_limit.drop_beyond_range(points, 120.0)
+        assert dropped == int(reference.sum()) > 7
+        assert kept.shape == points.shape  # in place: indices and labels stay aligned
+        assert np.isnan(kept[reference, :3]).all()
+        np.testing.assert_array_equal(kept[~reference], points[~reference])
+    near = points[~reference & np.isfinite(points).all(axis=1)]
+    same, none = range_limit.drop_beyond_range(near, 120.0)
+    assert none == 0 and same is near  # nothing to drop: no copy
+
+
+def _world(synth_world: Path, tmp: Path) -> Path:
+    return _copy(synth_world, tmp / "world")
+
+
+def _convert(world: Path, out: Path, *extra: str) -> tuple[int, str, bool]:
+    return run_cli(["convert", world, "--out", out, "--workers", "1", "--width", "512",
+                    "--rows-per-shard", "3", "--quiet", *extra])  # fmt: skip
+
+
+def test_a_bad_image_skips_its_frame_with_the_reason_in_every_decoder_path(
+    synth_world: Path, tmp_path: Path
+) -> None:
+    world = _world(synth_world, tmp_path)
+    images = sorted(world.rglob("image_02/**/*.png"))
+    images[0].write_bytes(_huge_header_png(2))  # the fast decoders' path
+    images[1].write_bytes(_huge_header_png(0))  # grey: the cv2 path (a traceback before)
+    (images[2]).unlink()
+    images[2].symlink_to("/dev/zero")
+    code, output, escaped = _convert(world, tmp_path / "out")
+    assert code == 0 and not escaped, output
+    manifest = load_manifest(tmp_path / "out")
+    reasons = {(s["frame"], s["reason"]) for s in manifest["skipped"]}
+    frames = [int(p.stem) for p in images[:3]]
+    assert len(reasons) == 3, reasons
+    by_frame = dict(reasons)
+    for frame in frames[:2]:
+        assert "image is 60000x60000, the calibration of image_02 says 350x350" in by_frame[frame]
+    assert "the image is a character device" in by_frame[frames[2]]
+
+
+def test_points_beyond_the_maximum_range_are_dropped_and_counted_in_the_manifest(
+    synth_world: Path, tmp_path: Path
+) -> None:
+    import numpy as np
+
+    world = _world(synth_world, tmp_path)
+    reference = tmp_path / "reference"
+    assert _convert(world, reference)[0] == 0
+    scan = sorted(world.rglob("velodyne_points/data/*.bin"))[0]
+    points = np.fromfile(scan, "<f4").reshape(-1, 4)
+    points[:100, 0] = 1e30
+    points.tofile(scan)
+    code, output, escaped = _convert(world, tmp_path / "out", "--overwrite")
+    assert code == 0 and not escaped, output
+    manifest, before = load_manifest(tmp_path / "out"), load_manifest(reference)
+    assert manifest["dropped_points"] == {"beyond_max_range": 100}
+    assert before["dropped_points"] == {"beyond_max_range": 0}
+    assert manifest["options"]["max_range_m"] == 120.0
+    # The statistics stay those of a real scene (before: std 4.4e27).
+    std, ref_std = manifest["stats"]["range_m"]["std"], before["stats"]["range_m"]["std"]
+    assert std < 100 and abs(std - ref_std) < 0.05 * ref_std
+    code, output, _ = run_cli(["inspect", tmp_path / "out"])
+    assert code == 0 and "dropped   100 point(s) beyond the maximum range (120.0 m)" in output
+    code, output, _ = _convert(world, tmp_path / "all", "--max-range-m", "1e31")
+    assert load_manifest(tmp_path / "all")["dropped_points"] == {"beyond_max_range": 0}
+    assert load_manifest(tmp_path / "all")["stats"]["range_m"]["std"] > 1e20  # what it was
+
+
+@pytest.mark.parametrize(
+    ("file", "pattern", "value", "message"),
+    [
+        (
+            "image_02.yaml",
+            r"gamma1: \S+",
+            "gamma1: 1e300",
+            "focal length fx = 1e+300 px is outside",
+        ),
+        ("image_02.yaml", r"k1: \S+", "k1: 1e300", "k1 = 1e+300 is outside -100..100"),
+        ("image_03.yaml", r"xi: \S+", "xi: 1e3", "xi = 1000 is outside 0..100"),
+        ("image_03.yaml", r"u0: \S+", "u0: 1e9", "principal point cx = 1e+09 px is outside"),
+        (
+            "image_02.yaml",
+            r"image_width: \d+",
+            "image_width: 99999",
+            "image width 99999 is outside",
+        ),
+    ],
+)
+def test_calibration_values_get_physical_bounds(
+    synth_world: Path, tmp_path: Path, file: str, pattern: str, value: str, message: str
+) -> None:
+    import re
+
+    world = _world(synth_world, tmp_path)
+    path = world / "calibration" / file
+    path.write_text(re.sub(pattern, value, path.read_text(), count=1))
+    code, output, escaped = _convert(world, tmp_path / "out")
+    _one_line_error(code, output, escaped, str(path), message, "not a physical camera")
+
+
+def test_a_perspective_camera_gets_physical_bounds(synth_world: Path, tmp_path: Path) -> None:
+    import numpy as np
+
+    from mf360.kitti360.calibration import CalibrationError, read_pinhole_cameras
+
+    path = _world(synth_world, tmp_path) / "calibration" / "perspective.txt"
+    if not path.is_file():
+        pytest.skip("the synthetic world has no perspective.txt")
+    lines = path.read_text().splitlines()
+    out = []
+    for line in lines:
+        if line.startswith("P_rect_00:"):
+            numbers = np.array(line.split(":")[1].split(), float)
+            numbers[0] = 1e300
+            line = "P_rect_00: " + " ".join(f"{v:.6e}" for v in numbers)
+        out.append(line)
+    path.write_text("\n".join(out) + "\n")
+    with pytest.raises(CalibrationError, match=r"'P_rect_00': focal length fx = 1e\+300 px"):
+        read_pinhole_cameras(path)

@@ -108,6 +108,14 @@ _OPTION_NAMES = {
     "perspective cameras in panorama mode: pixels without a LiDAR point).",
 )
 @click.option(
+    "--max-range-m",
+    type=click.FloatRange(min=0, min_open=True),
+    default=120.0,
+    help="Points farther than this (3-D range, metres) are dropped before the projection and "
+    "counted in the manifest's dropped_points; the default is the Velodyne HDL-64E's range "
+    "(KITTI, KITTI-360, SemanticKITTI).",
+)
+@click.option(
     "--ego-masks",
     "ego_mask_dir",
     type=click.Path(path_type=Path, file_okay=False, exists=True),

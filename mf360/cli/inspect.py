@@ -32,7 +32,8 @@ def _camera_line(manifest: Mapping[str, Any]) -> str:
 
 def summary_table(manifest: Mapping[str, Any], out_dir: Path) -> str:
     """Plain-text summary: options, channels, per-split counts, statistics, skipped frames."""
-    opts = manifest["options"]
+    opts = {"height": "?", "width": "?", "fov_up_deg": "?", "fov_down_deg": "?", "rows": "?"}
+    opts |= manifest["options"]
     channels = as_manifest(manifest).channels
     lines = [
         f"dataset   {out_dir}  (schema v{manifest['schema_version']}, mf360 {manifest['mf360_version']}"
@@ -67,6 +68,10 @@ def summary_table(manifest: Mapping[str, Any], out_dir: Path) -> str:
     lines += ["", f"skipped   {len(skipped)} frame(s)"]
     for reason, count in skip_summary(skipped):
         lines.append(f"  {count:>5} x {reason}")
+    beyond = (manifest.get("dropped_points") or {}).get("beyond_max_range", 0)
+    if beyond:
+        limit = manifest["options"].get("max_range_m")
+        lines.append(f"dropped   {beyond} point(s) beyond the maximum range ({limit} m)")
     return "\n".join(lines)
 
 
@@ -98,6 +103,7 @@ def summary_json(manifest: Mapping[str, Any], out_dir: Path) -> dict[str, Any]:
         "tensors": manifest.get("tensors", {}),
         "splits": splits,
         "stats": manifest.get("stats"),
+        "dropped_points": manifest.get("dropped_points", {}),
         "skipped": {
             "count": len(skipped),
             "reasons": [{"reason": r, "count": c} for r, c in skip_summary(skipped)],

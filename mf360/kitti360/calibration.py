@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360.cameras.limits import image_size_problem, pinhole_problem
 from mf360.kitti360.calib_text import (
     CalibrationError,
     _is_float,
@@ -196,6 +197,11 @@ def read_pinhole_cameras(path: str | Path) -> dict[int, PinholeIntrinsics]:
             raise CalibrationError(
                 f"{path}: 'P_rect_{k:02d}' needs positive focal lengths and P[2, 2] > 0"
             )
+        problem = image_size_problem(*size) or pinhole_problem(
+            (projection[0, 0], projection[1, 1]), (projection[0, 2], projection[1, 2]), *size
+        )
+        if problem:
+            raise CalibrationError(f"{path}: 'P_rect_{k:02d}': {problem}: not a physical camera")
         out[k] = PinholeIntrinsics(
             camera_name=f"image_{k:02d}",
             width=int(size[0]),

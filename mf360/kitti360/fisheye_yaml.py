@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from mf360.cameras.limits import image_size_problem, mei_problem, pinhole_problem
 from mf360.kitti360.calib_text import CalibrationError, _read_text
 
 
@@ -162,6 +163,19 @@ def read_fisheye_yaml(path: str | Path) -> FisheyeIntrinsics:
             raise CalibrationError(
                 f"{path}:{raw[name][1]}: '{name}' is {raw[name][0]}, it must be {need}"
             )
+    # Physical bounds (mf360.cameras.limits): finite and positive is not yet a lens.
+    w, h = float(out["image_width"]), float(out["image_height"])  # type: ignore[arg-type]
+    f = (float(out["gamma1"]), float(out["gamma2"]))  # type: ignore[arg-type]
+    c = (float(out["u0"]), float(out["v0"]))  # type: ignore[arg-type]
+    k = (float(out["k1"]), float(out["k2"]))  # type: ignore[arg-type]
+    pt = (float(out["p1"]), float(out["p2"]))  # type: ignore[arg-type]
+    problem = (
+        image_size_problem(w, h)
+        or pinhole_problem(f, c, w, h)
+        or mei_problem(float(out["xi"]), k, pt)  # type: ignore[arg-type]
+    )
+    if problem:
+        raise CalibrationError(f"{path}: {problem}: not a physical camera")
     return FisheyeIntrinsics(
         camera_name=str(out["camera_name"]),
         width=int(out["image_width"]),

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360._files import MAX_SCAN_BYTES, open_regular
+
 _POINT_BYTES = 16  # 4 little-endian float32 per point
 # The Velodyne's reflectance as KITTI / KITTI-360 store it (the real scan: 0 to 0.992, steps of 1/256).
 INTENSITY_RANGE = (0.0, 1.0)
@@ -78,10 +80,12 @@ def check_intensity(points: np.ndarray, path: str | os.PathLike[str]) -> None:
 
 def _check_point_cloud_header(path: Path) -> None:
     """The payload of a `.pcd` / `.ply` must hold the points its header declares."""
+    if not path.exists():
+        raise ScanError(f"{path}: no such file")
+    fh, size = open_regular(path, MAX_SCAN_BYTES, "scan", ScanError)  # no FIFO, no /dev/zero
     try:
-        with open(path, "rb") as fh:
+        with fh:
             head = fh.read(_HEADER_BYTES)
-        size = path.stat().st_size
     except FileNotFoundError:
         raise ScanError(f"{path}: no such file") from None
     except OSError as err:
@@ -191,14 +195,18 @@ def _ply_payload(path: Path, head: bytes, size: int) -> tuple[int, int, str]:
 
 
 def _read_bin(path: Path) -> np.ndarray:
+    fh, size = open_regular(path, MAX_SCAN_BYTES, "scan", ScanError)  # no FIFO, no /dev/zero
     try:
-        size = path.stat().st_size
-        if size % _POINT_BYTES:
-            raise ScanError(
-                f"{path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
-                "(4 float32 x, y, z, intensity per point); the file is truncated or not a KITTI scan"
-            )
-        return np.fromfile(path, dtype="<f4").astype(np.float32, copy=False).reshape(-1, 4)
+        with fh:
+            if size % _POINT_BYTES:
+                raise ScanError(
+                    f"{path}: size {size} bytes is not a multiple of {_POINT_BYTES} "
+                    "(4 float32 x, y, z, intensity per point); the file is truncated or not a KITTI scan"
+                )
+            points = np.fromfile(fh, dtype="<f4", count=size // 4)
+        if points.size * 4 != size:
+            raise ScanError(f"{path}: the scan shrank while it was read")
+        return points.astype(np.float32, copy=False).reshape(-1, 4)
     except OSError as err:
         raise ScanError(f"{path}: cannot read scan: {err.strerror or err}") from err
 

@@ -81,14 +81,18 @@ def read_labels(path: str | os.PathLike[str], num_points: int | None = None) -> 
             differs from `num_points` (the message names the file and both counts).
     """
     path = Path(path)
+    from mf360._files import MAX_SCAN_BYTES, open_regular
+
+    fh, size = open_regular(path, MAX_SCAN_BYTES // 4, "label file", LabelError)
     try:
-        size = path.stat().st_size
-        if size % _LABEL_BYTES:
-            raise LabelError(
-                f"{path}: size {size} bytes is not a multiple of {_LABEL_BYTES} "
-                "(one uint32 per point); the file is truncated or not a SemanticKITTI label file"
-            )
-        labels = np.fromfile(path, dtype="<u4").astype(np.uint32, copy=False)
+        with fh:
+            if size % _LABEL_BYTES:
+                raise LabelError(
+                    f"{path}: size {size} bytes is not a multiple of {_LABEL_BYTES} "
+                    "(one uint32 per point); the file is truncated or not a SemanticKITTI label file"
+                )
+            labels = np.fromfile(fh, dtype="<u4", count=size // _LABEL_BYTES)
+            labels = labels.astype(np.uint32, copy=False)
     except OSError as err:
         raise LabelError(f"{path}: cannot read labels: {err.strerror or err}") from err
     if num_points is not None and labels.size != num_points:

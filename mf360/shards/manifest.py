@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import re
 from collections import Counter
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,6 +58,18 @@ if TYPE_CHECKING:
 
 MANIFEST_NAME = "manifest.json"
 SPLITS = ("train", "val", "test")
+# In each shard entry and at the top: points of the converted frames dropped, by reason. The
+# projection's own drops (outside the FOV, at the origin, non-finite) are per frame in the
+# `num_dropped` column; a point beyond `max_range_m` is in `num_dropped` and counted here too.
+DROPPED_KEY = "dropped_points"
+
+
+def dropped_points(entries: Iterable[Mapping[str, Any]]) -> dict[str, int]:
+    """The `DROPPED_KEY` counts of shard entries added up (reason -> points)."""
+    total: Counter[str] = Counter()
+    for entry in entries:
+        total.update(entry.get(DROPPED_KEY) or {})
+    return dict(sorted(total.items())) or {"beyond_max_range": 0}
 
 
 class ManifestError(ValueError):

@@ -112,6 +112,11 @@ def _sums(value: Any, field: str) -> None:
         _dict(value, field)
 
 
+def _dropped(value: Any, field: str) -> None:
+    for reason, count in _dict(value, field).items():
+        _int(count, f"{field}.{reason}")
+
+
 def _entry(value: Any, field: str) -> str:
     _dict(value, field)
     if "file" not in value:
@@ -122,14 +127,18 @@ def _entry(value: Any, field: str) -> str:
     if "rows" not in value:
         raise _fail(f"{field}.rows", "is missing")
     _int(value["rows"], f"{field}.rows", 0, MAX_SHARD_ROWS)
-    _optional(value, "row_groups", lambda v, f: _int(v, f, 0, MAX_SHARD_ROWS), field)
-    _optional(value, "bytes", _int, field)
+    for key in ("row_groups", "bytes"):
+        if key not in value:
+            raise _fail(f"{field}.{key}", "is missing")
+    _int(value["row_groups"], f"{field}.row_groups", 0, MAX_SHARD_ROWS)
+    _int(value["bytes"], f"{field}.bytes")
     _optional(value, "sha256", _str, field)
     _optional(value, "frames_digest", _str, field)
     _optional(value, "digests", _digests, field)
-    _optional(value, "skipped", _list, field)
+    _optional(value, "skipped", _skipped, field)
     _optional(value, "lidar_sums", _sums, field)
     _optional(value, "camera_sums", _sums, field)
+    _optional(value, "dropped_points", _dropped, field)
     return value["file"]
 
 
@@ -144,7 +153,9 @@ def _splits(value: Any, field: str) -> None:
         if "shards" not in split:
             raise _fail(f"{where}.shards", "is missing")
         shards = _list(split["shards"], f"{where}.shards")
-        _optional(split, "frames", _int, where)
+        if "frames" not in split:
+            raise _fail(f"{where}.frames", "is missing")
+        _int(split["frames"], f"{where}.frames")
         for i, entry in enumerate(shards):
             at = f"{where}.shards[{i}]"
             file = _entry(entry, at)
@@ -156,8 +167,12 @@ def _splits(value: Any, field: str) -> None:
 
 def _skipped(value: Any, field: str) -> None:
     for i, item in enumerate(_list(value, field)):
-        _dict(item, f"{field}[{i}]")
-        _optional(item, "reason", _str, f"{field}[{i}]")
+        at = f"{field}[{i}]"
+        _dict(item, at)
+        for key, check in (("sequence", _str), ("frame", _int), ("reason", _str)):
+            if key not in item:
+                raise _fail(f"{at}.{key}", "is missing")
+            check(item[key], f"{at}.{key}")
 
 
 def _cameras(value: Any, field: str) -> None:
@@ -173,6 +188,22 @@ def _planned(value: Any, field: str) -> None:
         _optional(value, key, _int, field)
 
 
+def _number(value: Any, field: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise _fail(field, f"is {_shown(value)}, expected a finite number")
+
+
+def _options(value: Any, field: str) -> None:
+    _dict(value, field)
+    for key in ("height", "width"):
+        _optional(value, key, lambda v, f: _int(v, f, 1, MAX_DIM), field)
+    for key in ("fov_up_deg", "fov_down_deg", "max_range_m"):
+        if value.get(key) is not None:
+            _number(value[key], f"{field}.{key}")
+    for key in ("rows", "camera_mode"):
+        _optional(value, key, _str, field)
+
+
 def _bool(value: Any, field: str) -> None:
     if not isinstance(value, bool):
         raise _fail(field, f"is {_shown(value)}, expected true or false")
@@ -184,7 +215,7 @@ def check_manifest(raw: dict[str, Any]) -> None:
     Raises:
         ManifestFieldError: the first field that is wrong, named as in the JSON.
     """
-    for key in ("tensors", "splits"):
+    for key in ("mf360_version", "source_root", "options", "tensors", "splits", "skipped"):
         if key not in raw:
             raise _fail(key, "is missing")
     tensors = _dict(raw["tensors"], "tensors")
@@ -195,11 +226,12 @@ def check_manifest(raw: dict[str, Any]) -> None:
     if len(tensors["range_m"]["shape"]) != 2:
         raise _fail("tensors.range_m.shape", f"is {tensors['range_m']['shape']}, expected [H, W]")
     _splits(raw["splits"], "splits")
-    _optional(raw, "options", _dict, "")
+    _options(raw["options"], "options")
     _optional(raw, "stats", _dict, "")
     _optional(raw, "skipped", _skipped, "")
     _optional(raw, "cameras", _cameras, "")
     _optional(raw, "planned", _planned, "")
     _optional(raw, "complete", _bool, "")
+    _optional(raw, "dropped_points", _dropped, "")
     _optional(raw, "source_root", _str, "")
     _optional(raw, "mf360_version", _str, "")

@@ -18,11 +18,13 @@ from typing import Any
 from mf360.channels import continuous
 from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
+    DROPPED_KEY,
     MANIFEST_NAME,
     SPLITS,
     ChannelSums,
     Manifest,
     ShardEntry,
+    dropped_points,
     load_manifest,
     stats_from_sums,
     write_manifest,
@@ -107,6 +109,7 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
         "merged_from": [str(p) for p, _ in manifests],
         "splits": splits,
         "stats": stats_from_sums(lidar, camera, stats_channels),
+        DROPPED_KEY: dropped_points(e for v in splits.values() for e in v["shards"]),
         "skipped": sorted(
             (s for _, m in manifests for s in m["skipped"]),
             key=lambda s: (s["sequence"], s["frame"]),

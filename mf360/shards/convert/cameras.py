@@ -66,18 +66,17 @@ class CameraSet:
 
     def read_image(self, path: Path, cam: RigCamera) -> np.ndarray:
         """The (H_img, W_img, 3) uint8 RGB image of `cam` (FrameError: unreadable or wrong size)."""
-        from mf360._imageio import ImageError, read_rgb
+        from mf360._imageio import ImageError, ImageSizeError, read_rgb
 
-        try:
-            image = read_rgb(path, rows=self.source_rows[cam.name])
+        size = cam.image_size
+        try:  # the header is checked against the calibration before anything is decoded
+            return read_rgb(path, rows=self.source_rows[cam.name], size=size)
+        except ImageSizeError as err:
+            raise FrameError(
+                f"{path}: image is {err.width}x{err.height}, the calibration of {cam.name} says {size[1]}x{size[0]}"
+            ) from None
         except ImageError as err:
             raise FrameError(str(err)) from None
-        size = cam.image_size
-        if image.shape[:2] != size:
-            raise FrameError(
-                f"{path}: image is {image.shape[1]}x{image.shape[0]}, the calibration of {cam.name} says {size[1]}x{size[0]}"
-            )
-        return image
 
     def match(
         self, images: Mapping[str, Path], points: np.ndarray, index: np.ndarray, valid: np.ndarray

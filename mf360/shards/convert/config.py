@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from mf360.channels import DEFAULT_STORED
+from mf360.projection.range_limit import DEFAULT_MAX_RANGE_M
 from mf360.shards.record import DEFAULT_TENSOR_ENCODING, TENSOR_ENCODINGS, check_stored_channels
 from mf360.sources.base import FrameSource
 
@@ -131,6 +132,9 @@ class ConvertConfig:
     # How tensor columns are stored (mf360.shards.record.TENSOR_ENCODINGS): array (nested
     # fixed-size lists other tools read as arrays; the default) or binary (fixed_size_binary).
     tensor_encoding: str = DEFAULT_TENSOR_ENCODING
+    # Points farther than this (3-D range, metres) are dropped before the projection and counted
+    # in the manifest's `dropped_points` (mf360.projection.range_limit); None keeps them all.
+    max_range_m: float | None = DEFAULT_MAX_RANGE_M
 
     def recorded_options(self) -> dict[str, Any]:
         """The options that define the output, as JSON-able values."""
@@ -153,6 +157,8 @@ class ConvertConfig:
         return {name: getattr(self, name) for name in SPLIT_LISTS.values()}
 
     def __post_init__(self) -> None:
+        if self.max_range_m is not None and not 0 < self.max_range_m < float("inf"):
+            raise ConvertOptionError(f"max_range_m must be > 0 metres, got {self.max_range_m!r}")
         if self.tensor_encoding not in TENSOR_ENCODINGS:
             raise ConvertOptionError(
                 f"tensor encoding {self.tensor_encoding!r} is not one of: {', '.join(TENSOR_ENCODINGS)}"

@@ -23,6 +23,7 @@ from typing import Any
 
 from mf360 import __version__
 from mf360._imageio import check_decoder
+from mf360._lock import exclusive_folder
 from mf360.channels import CHANNELS, continuous, ordered
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
@@ -30,13 +31,16 @@ from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
     _reusable,
+    check_out_dir,
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import WorkerPool
 from mf360.shards.convert.shard import convert_frame, staged_path, write_shard
 from mf360.shards.manifest import (
+    DROPPED_KEY,
     SPLITS,
     ChannelSums,
+    dropped_points,
     skip_summary,
     stats_from_sums,
     write_manifest,
@@ -97,6 +101,24 @@ def run_conversion(
         raise ConvertError(str(err)) from None
     source = _open_source(config)
     config = config.for_source(source)
+    check_out_dir(config)  # not inside the root: checked before the lock creates the folder
+    try:
+        config.out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConvertError(
+            f"{config.out_dir}: cannot create the output folder: {err.strerror}"
+        ) from None
+    # One writer per folder, before anything in it is read, removed or replaced (--overwrite).
+    with exclusive_folder(config.out_dir, "convert"):
+        return _convert(config, source, on_frame, on_plan)
+
+
+def _convert(
+    config: ConvertConfig,
+    source: FrameSource,
+    on_frame: Callable[[], None] | None,
+    on_plan: Callable[[int, int], None] | None,
+) -> ConvertResult:
     previous = _prepare_out_dir(config)
     try:
         plan = make_plan(config, source)
@@ -308,6 +330,7 @@ def _build_manifest(
         "cameras": cameras,
         **({} if classes is None else {"classes": classes}),
         "skipped": skipped,
+        DROPPED_KEY: dropped_points(e for split in splits.values() for e in split["shards"]),
         "planned": {
             "shards": len(plan.shards),
             "frames": sum(len(s.frames) for s in plan.shards),

@@ -124,11 +124,21 @@ class FrameConverter:
             raise FrameError(f"{ref.scan_path}: {err}") from None
 
     def __call__(self, ref: FrameRef, split: str) -> FrameRecord | Skip:
+        return self.convert(ref, split)[0]
+
+    def convert(self, ref: FrameRef, split: str) -> tuple[FrameRecord | Skip, int]:
+        """The frame's record (or skip) and the number of its points beyond `max_range_m`
+        (dropped before the projection: `mf360.projection.range_limit`)."""
+        from mf360.projection.range_limit import drop_beyond_range
+
+        beyond = 0
         try:
             points, intensity = self.source.read_scan(ref)
             if points.shape[0] == 0:
                 raise FrameError(f"{ref.scan_path}: the scan is empty")
             scan = np.concatenate([points, intensity[:, None]], axis=1, dtype=np.float32)
+            scan, beyond = drop_beyond_range(scan, self.config.max_range_m)
+            points = scan[:, :3]
             pano = self.projection.project(scan)
             if not pano.valid.any():
                 raise FrameError(
@@ -140,10 +150,10 @@ class FrameConverter:
                 camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
                 tensors.update(camera=camera, camera_valid=camera_valid.astype(np.uint8))
         except (FrameSkip, FrameError) as err:
-            return Skip(ref.sequence, ref.frame, str(err))
+            return Skip(ref.sequence, ref.frame, str(err)), beyond
         root = self.config.root
         files = {name: path.relative_to(root).as_posix() for name, path in ref.images.items()}
-        return FrameRecord(
+        record = FrameRecord(
             sequence=ref.sequence,
             frame=ref.frame,
             timestamp_ns=ref.timestamp_ns,
@@ -157,6 +167,7 @@ class FrameConverter:
             image_03_file=files.get("image_03", ""),
             image_files=json.dumps(files, sort_keys=True),
         )
+        return record, beyond
 
 
 _WORKER: FrameConverter | None = None

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 from mf360.channels import continuous
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
+from mf360.shards.manifest import DROPPED_KEY
 from mf360.shards.record import FrameRecord, TensorSpec
 from mf360.shards.stats import ChannelSums, frame_sums
 from mf360.shards.writer import ShardWriter
@@ -32,15 +33,16 @@ class Converted:
     record: FrameRecord
     lidar: ChannelSums  # the stored continuous channels over pixels with a point
     camera: ChannelSums | None  # R, G, B over `camera_valid`; None without cameras
+    beyond_range: int = 0  # points dropped beyond `ConvertConfig.max_range_m`
 
 
 def convert_frame(converter: FrameConverter, ref: FrameRef, split: str) -> Converted | Skip:
     """One frame converted, with its sums (`mf360.shards.stats.frame_sums`), or its skip."""
-    result = converter(ref, split)
+    result, beyond = converter.convert(ref, split)
     if isinstance(result, Skip):
         return result
     lidar, camera = frame_sums(result.tensors, converter.config.channels)
-    return Converted(result, lidar, camera)
+    return Converted(result, lidar, camera, beyond)
 
 
 def staged_path(out_dir: Path, file: str) -> Path:
@@ -84,6 +86,7 @@ def write_shard(
     lidar = ChannelSums.zeros(len(continuous(config.channels)))
     camera = ChannelSums.zeros(3) if config.cameras else None
     skipped: list[Skip] = []
+    beyond = 0
     try:
         for _ in shard.frames:
             result = next(results)
@@ -91,6 +94,7 @@ def write_shard(
                 skipped.append(result)
             else:
                 writer.add(result.record)
+                beyond += result.beyond_range
                 lidar = lidar.merge(result.lidar)
                 if camera is not None and result.camera is not None:
                     camera = camera.merge(result.camera)
@@ -108,6 +112,7 @@ def write_shard(
         **(info or {"file": shard.file, "rows": 0, "row_groups": 0, "bytes": 0, "sha256": ""}),
         "frames_digest": shard.frames_digest,
         "skipped": [s.to_json() for s in skipped],
+        DROPPED_KEY: {"beyond_max_range": beyond},
         "lidar_sums": lidar.to_json(),
         "camera_sums": None if camera is None else camera.to_json(),
     }
