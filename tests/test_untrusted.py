@@ -619,3 +619,110 @@ def test_a_perspective_camera_gets_physical_bounds(synth_world: Path, tmp_path: 
     path.write_text("\n".join(out) + "\n")
     with pytest.raises(CalibrationError, match=r"'P_rect_00': focal length fx = 1e\+300 px"):
         read_pinhole_cameras(path)
+
+
+# -- one writer per output folder ------------------------------------------------------------------
+
+
+def _holder(folder: Path, command: str = "convert") -> Any:
+    """A process holding `folder`'s lock until killed (it prints its pid when it holds it)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, time\n"
+        "from mf360._lock import exclusive_folder\n"
+        f"with exclusive_folder({str(folder)!r}, {command!r}):\n"
+        "    print('held', flush=True)\n"
+        "    time.sleep(600)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".mf360.lock"
+    }
+
+
+def test_a_second_writer_is_refused_at_once_by_every_command(
+    data: Path, synth_world: Path, tmp_path: Path
+) -> None:
+    import time
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("the first run's output")
+    holder = _holder(out)
+    try:
+        commands = {
+            "convert": _convert_args(synth_world, out),
+            "convert --overwrite": [*_convert_args(synth_world, out), "--overwrite"],
+            "merge": ["merge", data, "--out", out],
+            "train": ["train", data, "--out", out, "--max-steps", "1", "--batch-size", "2",
+                      "--device", "cpu", "--val-split", "", "--no-tensorboard"],
+            "synth": ["synth", "--out", out, "--num-sequences", "1", "--frames", "1",
+                      "--workers", "1", "--overwrite"],
+        }  # fmt: skip
+        for name, args in commands.items():
+            start = time.monotonic()
+            code, output, escaped = run_cli(args)
+            _one_line_error(
+                code,
+                output,
+                escaped,
+                f"{out} is in use by another mf360 convert (pid {holder.pid})",
+            )
+            assert time.monotonic() - start < 30, name  # at once, not after waiting
+            assert _tree(out) == {"keep.txt": b"the first run's output"}, name
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def _convert_args(world: Path, out: Path) -> list[Any]:
+    return ["convert", world, "--out", out, "--workers", "1", "--width", "512",
+            "--rows-per-shard", "3", "--quiet"]  # fmt: skip
+
+
+def test_a_lock_left_by_a_killed_process_never_blocks(synth_world: Path, tmp_path: Path) -> None:
+    import signal
+
+    out = tmp_path / "out"
+    holder = _holder(out)
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert (out / ".mf360.lock").exists()  # the file stays; the kernel dropped the lock
+    code, output, escaped = run_cli(_convert_args(synth_world, out))
+    assert code == 0 and not escaped, output
+
+
+def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
+    synth_world: Path, tmp_path: Path
+) -> None:
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "mf360", *map(str, _convert_args(synth_world, out))]
+    first = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (out / ".mf360.lock").exists() or not (out / ".mf360.lock").read_text():
+        assert time.monotonic() < deadline and first.poll() is None, first.communicate()
+        time.sleep(0.05)
+    second = subprocess.run([*args, "--overwrite"], capture_output=True, text=True, timeout=120)
+    _, err1 = first.communicate(timeout=300)
+    assert first.returncode == 0, err1
+    assert second.returncode == 1, second.stderr
+    assert second.stderr.strip() == (
+        f"Error: {out} is in use by another mf360 convert (pid {first.pid}); wait for it to "
+        "finish or choose another folder (nothing was changed)"
+    )
+    assert "Traceback" not in second.stderr + err1
+    code, output, _ = run_cli(["inspect", out, "--verify"])
+    assert code == 0, output

@@ -30,6 +30,7 @@ extra                        caller's plain values (normalisation stats, class n
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Callable, Iterable, Mapping
@@ -41,6 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from mf360._lock import exclusive_folder
 from mf360.finetune.head import SegmentationNet, SegNetConfig
 from mf360.finetune.optim import param_groups
 from mf360.labels.gather import IGNORE
@@ -194,8 +196,13 @@ def finetune(
     ctx = DistContext() if ctx is None else ctx
     device = next(net.parameters()).device
     created = init_process_group(ctx, device, init_method)
+    # One writer per RUN_DIR (mf360._lock); rank 0 is the one that writes.
+    lock = exclusive_folder(config.out_dir, "finetune") if ctx.is_main else contextlib.nullcontext()
     try:
-        return _Run(net, batches, config, init, extra or {}, hooks or FinetuneHooks(), ctx).run()
+        with lock:
+            return _Run(
+                net, batches, config, init, extra or {}, hooks or FinetuneHooks(), ctx
+            ).run()
     finally:
         if created:
             destroy_process_group()

@@ -15,6 +15,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from mf360._lock import exclusive_folder
 from mf360.channels import continuous
 from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
@@ -73,7 +74,18 @@ def merge_datasets(parts: list[Path], out_dir: Path) -> dict[str, Any]:
         for split, entries in manifest.splits.items():
             for i, entry in enumerate(entries):
                 _check_source(part, manifest, entry, f"splits.{split}.shards[{i}].file")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # One writer per folder (mf360._lock), taken once the parts are known good.
+    with exclusive_folder(out_dir, "merge"):
+        return _write_merged(manifests, base, seen, out_dir)
+
+
+def _write_merged(
+    manifests: list[tuple[Path, Manifest]],
+    base: Manifest,
+    seen: dict[str, Path],
+    out_dir: Path,
+) -> dict[str, Any]:
+    """Link the checked parts' shards into `out_dir` and write the merged manifest last."""
     (out_dir / MANIFEST_NAME).unlink(missing_ok=True)  # it would describe the old files
     splits: dict[str, Any] = {}
     stats_channels = continuous(base.channels)

@@ -15,10 +15,13 @@ import multiprocessing
 import os
 import shutil
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mf360._io import write_text_atomic
+from mf360._lock import exclusive_folder
 from mf360.synthetic.config import (
     MIN_IMAGE_SIZE,
     TEST_NUMBERS,
@@ -179,8 +182,20 @@ def generate_world(
     """
     config.validate()
     root = Path(root)
-    prepare_root(root, config, overwrite, resume)
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_dir():
+        raise SynthError(f"{root}: exists and is not a directory")
+    # One writer per folder (mf360._lock): before the root is checked, emptied or written.
+    with exclusive_folder(root, "synth"):
+        prepare_root(root, config, overwrite, resume)
+        return _generate(root, config, progress, resume)
+
+
+def _generate(
+    root: Path,
+    config: SynthConfig,
+    progress: Callable[[int, int], None] | None,
+    resume: bool,
+) -> WorldSummary:
     numbers = config.sequence_numbers()
     layout = LAYOUTS[config.layout]
 
@@ -211,13 +226,27 @@ def generate_world(
             if progress:
                 progress(len(counts), len(tasks))
     elif todo:
-        # spawn, not fork: Embree's thread pool does not survive a fork.
+        # spawn, not fork: Embree's thread pool does not survive a fork. ProcessPoolExecutor,
+        # not multiprocessing.Pool: a worker that dies (killed, out of memory) fails the pending
+        # futures at once, where Pool replaced it and waited forever for its lost task.
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(str(root), config)) as pool:
-            for number, frame, n in pool.imap_unordered(_work, todo):
+        pool = ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker, initargs=(str(root), config)
+        )
+        try:
+            for done in as_completed([pool.submit(_work, task) for task in todo]):
+                number, frame, n = done.result()
                 counts[(number, frame)] = n
                 if progress:
                     progress(len(counts), len(tasks))
+        except BrokenProcessPool:
+            raise SynthError(
+                f"{root}: a worker process died while rendering frames ({len(counts)} of "
+                f"{len(tasks)} finished); out of memory? Run the same command with --resume to "
+                "keep the finished frames (fewer --workers need less memory)"
+            ) from None
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     _write_marker(root, config, numbers, complete=True)
     return WorldSummary(

@@ -22,6 +22,7 @@ checkpoint too, so a resumed run rewrites the same file.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from mf360._lock import exclusive_folder
 from mf360.shards.manifest import MANIFEST_NAME, ManifestError, manifest_specs, read_manifest
 from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 from mf360.train.assemble import lr_factor, make_datasets, make_optimizer, wrap_model
@@ -75,8 +77,11 @@ def train(
     ctx = DistContext() if ctx is None else ctx
     device = resolve_device(config.device, ctx)
     created = init_process_group(ctx, device, init_method)
+    # One writer per RUN_DIR (mf360._lock); rank 0 is the one that writes.
+    lock = exclusive_folder(config.out_dir, "train") if ctx.is_main else contextlib.nullcontext()
     try:
-        return _Run(config, ctx, device, hooks or TrainHooks()).run()
+        with lock:
+            return _Run(config, ctx, device, hooks or TrainHooks()).run()
     finally:
         if created:
             destroy_process_group()
