@@ -726,3 +726,135 @@ def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
     assert "Traceback" not in second.stderr + err1
     code, output, _ = run_cli(["inspect", out, "--verify"])
     assert code == 0, output
+
+
+# -- no traceback anywhere ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def run_dir(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 1-step training run on `data` (checkpoint.pt, config.json)."""
+    from tests.faultcases import small_checkpoint
+
+    return small_checkpoint(data, tmp_path_factory.mktemp("run") / "run").parent
+
+
+def _train_args(data: Path, out: Path, *extra: Any) -> list[Any]:
+    return ["train", data, "--out", out, "--max-steps", "4", "--batch-size", "2", "--device",
+            "cpu", "--val-split", "", "--no-tensorboard", "--quiet", *extra]  # fmt: skip
+
+
+@pytest.mark.parametrize("failure", ["oserror", "torch-runtime-error"])
+def test_a_full_disk_in_train_is_one_line_and_the_checkpoint_stays_intact(
+    data: Path, run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, failure: str
+) -> None:
+    import errno
+
+    import torch
+
+    from mf360.train import checkpoint
+
+    run = _copy(run_dir, tmp_path / "run")
+    before = (run / "checkpoint.pt").read_bytes()
+
+    def full(state: Any, path: Any) -> None:
+        Path(path).write_bytes(b"half a checkpoint")
+        if failure == "oserror":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        raise RuntimeError("[enforce fail at inline_container.cc:626] . unexpected pos 64 vs 0; PytorchStreamWriter failed writing file data/0: file write failed")  # fmt: skip
+
+    monkeypatch.setattr(torch, "save", full)
+    monkeypatch.setattr(
+        checkpoint.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(1, 1, 0)
+    )
+    code, output, escaped = run_cli(_train_args(data, run, "--resume"))
+    _one_line_error(code, output, escaped, f"{run / 'checkpoint.pt'}: No space left on device")
+    assert "free some space" in output
+    assert (run / "checkpoint.pt").read_bytes() == before
+    assert not [p for p in run.iterdir() if ".tmp" in p.name]  # no half-written temp
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("preset", "gigantic", "preset='gigantic' is not one of tiny, small"),
+        ("batch_size", -3, "batch_size must be >= 1"),
+        ("device", "tpu", "device='tpu' is not one of"),
+        ("lr", "fast", "lr='fast' is not a number"),
+    ],
+)
+def test_a_bad_value_in_a_resumed_runs_config_is_a_usage_error_naming_the_file(
+    run_dir: Path, tmp_path: Path, key: str, value: Any, message: str
+) -> None:
+    run = _copy(run_dir, tmp_path / "run")
+    config = json.loads((run / "config.json").read_text())
+    config["train"][key] = value
+    (run / "config.json").write_text(json.dumps(config))
+    code, output, escaped = run_cli(["train", "--out", run, "--resume", "--max-steps", "3"])
+    assert not escaped, output
+    assert code == 2, output
+    error = [line for line in output.splitlines() if line.startswith("Error:")]
+    assert len(error) == 1 and str(run / "config.json") in error[0] and message in error[0], output
+
+
+def test_a_required_out_is_enforced(data: Path, run_dir: Path) -> None:
+    # click >= 8.2 ignored `required` on an option with an explicit default of None.
+    for args in (["evaluate-seg", run_dir, data], ["finetune", data, "--init", "scratch"]):
+        code, output, escaped = run_cli(args)
+        assert not escaped and code == 2, output
+        assert "Missing option '--out'" in output
+
+
+def test_synth_ends_within_seconds_when_a_worker_dies(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def children(pid: int) -> list[int]:
+        out = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(stat.parent.name))
+        return out
+
+    def workers(pid: int) -> list[int]:
+        found = []
+        for child in children(pid):
+            try:
+                cmdline = (Path("/proc") / str(child) / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+                found.append(child)
+        return found
+
+    world = tmp_path / "world"
+    cmd = [sys.executable, "-m", "mf360", "synth", "--out", str(world), "--num-sequences", "1",
+           "--frames", "40", "--workers", "2", "--quiet"]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(workers(proc.pid)) < 2:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        found = workers(proc.pid)
+        assert found, "no pool worker found"
+        os.kill(found[0], signal.SIGKILL)  # what the out-of-memory killer does
+        killed = time.monotonic()
+        _, stderr = proc.communicate(timeout=60)
+        assert time.monotonic() - killed < 60
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 1, stderr
+    lines = [line for line in stderr.strip().splitlines() if line.strip()]
+    assert lines[-1].startswith("Error: ") and "a worker process died" in lines[-1], stderr
+    assert "Traceback" not in stderr, stderr

@@ -119,12 +119,13 @@ def out_option(
     Defaults to None so a command can tell it was left out (see `resolve_out`); `required`: a
     command with no positional output form of old makes click refuse its absence.
     """
+    # No explicit `default=None` with `required`: click >= 8.2 counts an explicit None default as
+    # a value, so the required option would go unenforced (evaluate-seg ran with out_dir None).
     return click.option(
         "--out",
         "out_dir",
         type=OutPath(file_okay=file_okay, dir_okay=dir_okay),
-        default=None,
-        required=required,
+        **({"required": True} if required else {"default": None}),
         help=help_text,
     )
 

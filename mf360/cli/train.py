@@ -187,8 +187,16 @@ def command(
         ctx = DistContext.from_env(os.environ)
         config = TrainConfig(**values)
     except (TypeError, ValueError) as err:
-        origin = f" (options from {config_file} and the command line)" if config_file else ""
-        raise click.UsageError(f"{err}{origin}") from None
+        # Name the files the options came from: a bad value in a resumed run's config.json or
+        # in --config FILE is a usage error naming that file (docs/cli.md).
+        from mf360.train.runconfig import run_config_path
+
+        files = [
+            *([str(run_config_path(out_dir))] if params.get("resume") else []),
+            *([str(config_file)] if config_file else []),
+        ]
+        origin = f"{' and '.join(files)}: " if files else ""
+        raise click.UsageError(f"{origin}{err}") from None
     hooks: Any = ProgressHooks(out_dir, tensorboard, quiet) if ctx.is_main else TrainHooks()
     try:
         result = train(config, ctx, hooks)

@@ -122,8 +122,8 @@ def run_values(params: dict[str, Any], config_file: Path | None) -> tuple[dict[s
         if stored_path.is_file():
             try:
                 stored = read_config_file(stored_path, TrainConfig)
-            except RunConfigError as err:
-                raise click.ClickException(str(err)) from None
+            except RunConfigError as err:  # a bad config file: a usage error, as for --config
+                raise click.BadParameter(str(err), param_hint="'--resume'") from None
         elif (out_dir / "checkpoint.pt").is_file():
             click.echo(
                 f"WARNING: {stored_path} is missing, so the run's options are not read back: "

@@ -26,6 +26,7 @@ sizes (before any network is allocated).
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
@@ -118,7 +119,7 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     path = Path(path)
     state = {**state, DIGEST_KEY: state_digest(state)}
     with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+        _save(state, tmp, path)
         if path.is_file():
             previous = path.with_name(PREVIOUS_NAME)
             with atomic_path(previous) as keep:
@@ -128,6 +129,27 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
                 except OSError:  # no hard links on this file system
                     shutil.copyfile(path, keep)
     return path
+
+
+def _save(state: dict[str, Any], tmp: Path, path: Path) -> None:
+    """`torch.save` to `tmp`; a failed write becomes one line naming `path` (OSError: the CLI
+    adds what to do for a full disk) instead of torch's RuntimeError and its traceback."""
+    try:
+        torch.save(state, tmp)
+    except OSError as err:
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from None
+    except RuntimeError as err:  # torch reports a failed write (a full disk) as RuntimeError
+        text = " ".join(str(err).split())[-200:]
+        if "write" not in text.lower():
+            raise
+        try:
+            free = shutil.disk_usage(path.parent).free
+        except OSError:
+            free = None
+        written = tmp.stat().st_size if tmp.exists() else 0
+        if free is not None and free <= max(written, 1 << 20):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from None
+        raise CheckpointError(f"{path}: cannot write the checkpoint ({text})") from None
 
 
 def remove_stale_temps(run_dir: str | Path) -> list[Path]:

@@ -125,6 +125,10 @@ class TrainConfig:
             problems.append(f"device={self.device!r} is not one of auto, cpu, cuda, mps")
         if self.resume and self.overwrite:
             problems.append("resume and overwrite exclude each other")
+        from mf360.model.presets import PRESETS  # torch: a TrainConfig is built to train
+
+        if not isinstance(self.preset, str) or self.preset not in PRESETS:
+            problems.append(f"preset={self.preset!r} is not one of {', '.join(PRESETS)}")
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
 
