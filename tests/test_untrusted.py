@@ -235,24 +235,24 @@ def _set(path: str, value: Any) -> Any:
 _DELETE = object()
 
 BAD_FIELDS = {
-    "shards null": ("splits.train.shards", None, "splits.train.shards is None, expected a list"),
-    "rows a word": ("splits.train.shards.0.rows", "four", "splits.train.shards[0].rows is 'four'"),
+    "shards null": ("splits.train.shards", None, "splits.train.shards is null, expected a list"),
+    "rows a word": ("splits.train.shards.0.rows", "four", 'splits.train.shards[0].rows is "four"'),
     "rows negative": ("splits.train.shards.0.rows", -1, "splits.train.shards[0].rows is -1"),
-    "rows a bool": ("splits.train.shards.0.rows", True, "splits.train.shards[0].rows is True"),
+    "rows a bool": ("splits.train.shards.0.rows", True, "splits.train.shards[0].rows is true"),
     "file a number": ("splits.train.shards.0.file", 12345, "splits.train.shards[0].file must be"),
     "file missing": ("splits.train.shards.0.file", _DELETE, "splits.train.shards[0].file is missing"),
-    "shape a word": ("tensors.range_m.shape", "abc", "tensors.range_m.shape is 'abc'"),
+    "shape a word": ("tensors.range_m.shape", "abc", 'tensors.range_m.shape is "abc"'),
     "shape huge": ("tensors.range_m.shape", [2**20, 2**20], "tensors.range_m.shape[0] is 1048576"),
     "shape too many": ("tensors.camera.shape", [4096, 4096, 3, 2], "tensors.camera.shape is"),
     "shape zero": ("tensors.range_m.shape", [0, 128], "tensors.range_m.shape[0] is 0"),
     "dtype": ("tensors.range_m.dtype", "object", "tensors.range_m.dtype is 'object'"),
     "splits a list": ("splits", [], "splits is [], expected an object"),
     "split no shards": ("splits.val.shards", _DELETE, "splits.val.shards is missing"),
-    "complete a word": ("complete", "no", "complete is 'no', expected true or false"),
+    "complete a word": ("complete", "no", 'complete is "no", expected true or false'),
     "frames a float": ("splits.train.frames", 8.5, "splits.train.frames is 8.5"),
-    "digests": ("splits.train.shards.0.digests.row_group_ends", "x", "row_group_ends is 'x'"),
+    "digests": ("splits.train.shards.0.digests.row_group_ends", "x", 'row_group_ends is "x"'),
     "tensors missing": ("tensors", _DELETE, "tensors is missing"),
-    "skipped": ("skipped", {"a": 1}, "skipped is {'a': 1}, expected a list"),
+    "skipped": ("skipped", {"a": 1}, 'skipped is {"a": 1}, expected a list'),
     "options": ("options", 3, "options is 3, expected an object"),
 }  # fmt: skip
 

@@ -14,6 +14,7 @@ Bounds keep absurd values out of allocations: a tensor has at most `MAX_TENSOR_D
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from typing import Any
 
@@ -39,7 +40,11 @@ def _fail(field: str, what: str) -> ManifestFieldError:
 
 
 def _shown(value: Any) -> str:
-    text = repr(value)
+    """`value` as the JSON spells it (null, true, "four"), cut to 40 characters."""
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
 
 
