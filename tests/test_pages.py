@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from mf360.shards.integrity import VerifiedShard, describe_shard
-from mf360.shards.pages import decode_tensor_chunk
+from mf360.shards.pages import _struct, decode_tensor_chunk
 from mf360.shards.record import (
     SCHEMA_VERSION,
     TENSOR_ENCODINGS,
@@ -18,6 +18,7 @@ from mf360.shards.record import (
     TensorSpec,
     _nested_lists,
     column_to_numpy,
+    leaf_path,
     tensor_arrow_type,
 )
 from mf360.shards.writer import ShardWriter
@@ -105,14 +106,91 @@ def test_pages_decode_every_tensor_column_of_both_encodings(encoding: str, tmp_p
         np.testing.assert_array_equal(column_to_numpy(table[name], spec), arrays[name])
 
 
+def _page_types(path: Path, name: str) -> set[int]:
+    """The PageType of every page in `name`'s first column chunk (0: v1 data, 3: v2 data)."""
+    chunk = _leaf_chunks_any(path, name)[0]
+    data, pos, end = memoryview(path.read_bytes()), chunk.data_page_offset, 0
+    end = chunk.data_page_offset + chunk.total_compressed_size
+    types = set()
+    while pos < end:
+        header, body = _struct(data, pos)
+        types.add(header[1])
+        pos = body + header[3]
+    return types
+
+
+def test_the_writer_pins_v1_pages_whatever_pyarrow_defaults_to(tmp_path: Path) -> None:
+    path = tmp_path / "shard.parquet"
+    _write(path, _arrays(), "array")
+    assert _page_types(path, "range_m") == {0}  # v1 data pages: the golden digests' layout
+
+
 @pytest.mark.parametrize(
     "options",
-    [
-        {"use_dictionary": True},
-        {"data_page_version": "2.0"},
-        {"compression": "snappy"},
-    ],
-    ids=["dictionary", "page-v2", "snappy"],
+    [{"data_page_version": "1.0"}, {"data_page_version": "2.0"}, {}],
+    ids=["page-v1", "page-v2", "installed-pyarrow-defaults"],
+)
+@pytest.mark.parametrize("split", [False, True], ids=["plain", "byte-stream-split"])
+def test_v1_v2_and_default_pages_take_the_fast_path_with_crcs_checked(
+    options: dict, split: bool, tmp_path: Path
+) -> None:
+    """Shards written by any pyarrow's defaults decode on the fast path, CRC-32s checked."""
+    arrays = _arrays(3)
+    for name in ("range_m", "label"):
+        spec = SPECS[name]
+        column = _nested_lists(arrays[name], tensor_arrow_type(spec, "array"))
+        path = tmp_path / f"{name}.parquet"
+        encoding = {"column_encoding": {leaf_path(name, spec, "array"): "BYTE_STREAM_SPLIT"}}
+        pq.write_table(
+            pa.table({name: column}),
+            path,
+            row_group_size=ROWS,
+            compression="zstd",
+            use_dictionary=False,
+            write_page_checksum=True,
+            data_page_size=16 << 10,  # several pages per chunk
+            **(encoding if split else {}),
+            **options,
+        )
+        expected = {"1.0": {0}, "2.0": {3}}.get(options.get("data_page_version"))
+        if expected:
+            assert _page_types(path, name) == expected
+        chunk, max_rep, max_def = _leaf_chunks_any(path, name)
+        data = memoryview(path.read_bytes())
+        got = decode_tensor_chunk(data, chunk, max_rep, max_def, spec, ROWS, True)
+        assert got is not None, "must take the fast path"
+        np.testing.assert_array_equal(got, arrays[name])
+        damaged = bytearray(data)  # a byte in the last page's values: its CRC-32 must catch it
+        damaged[chunk.data_page_offset + chunk.total_compressed_size - 1] ^= 0xFF
+        with pytest.raises(ValueError, match="CRC-32"):
+            decode_tensor_chunk(memoryview(damaged), chunk, max_rep, max_def, spec, ROWS, True)
+
+
+def test_an_uncompressed_v2_page_in_a_compressed_chunk_is_decoded(tmp_path: Path) -> None:
+    """v2 pages may store values uncompressed (`is_compressed` false) inside a zstd chunk."""
+    spec = TensorSpec((64, 256), "float32")
+    values = np.random.default_rng(4).random(
+        (ROWS, *spec.shape), dtype=np.float32
+    )  # incompressible
+    column = _nested_lists(values, tensor_arrow_type(spec, "array"))
+    path = tmp_path / "v2-raw.parquet"
+    options = {"data_page_version": "2.0", "compression": "zstd", "use_dictionary": False}
+    try:
+        pq.write_table(pa.table({"x": column}), path, min_compression_savings=0.5, **options)
+    except TypeError:
+        pytest.skip("this pyarrow always compresses v2 pages (no min_compression_savings)")
+    chunk, max_rep, max_def = _leaf_chunks_any(path, "x")
+    data = memoryview(path.read_bytes())
+    header, _ = _struct(data, chunk.data_page_offset)
+    assert header[1] == 3 and header[8][7] is False  # a v2 page that says "not compressed"
+    got = decode_tensor_chunk(data, chunk, max_rep, max_def, spec, ROWS)
+    np.testing.assert_array_equal(got, values)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"use_dictionary": True}, {"compression": "snappy"}],
+    ids=["dictionary", "snappy"],
 )
 def test_other_layouts_fall_back_to_arrow_with_the_same_values(
     options: dict, tmp_path: Path
@@ -147,7 +225,7 @@ def test_a_page_with_nulls_is_left_to_arrow(tmp_path: Path) -> None:
     column = pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(flat, 8), 4)
     path = tmp_path / "nulls.parquet"
     pq.write_table(pa.table({"x": column}), path, use_dictionary=False, compression="zstd")
-    (chunk, max_rep, max_def) = next(iter(_leaf_chunks_any(path).values()))
+    (chunk, max_rep, max_def) = _leaf_chunks_any(path)
     assert (
         decode_tensor_chunk(memoryview(path.read_bytes()), chunk, max_rep, max_def, spec, 2) is None
     )
@@ -155,11 +233,17 @@ def test_a_page_with_nulls_is_left_to_arrow(tmp_path: Path) -> None:
         column_to_numpy(pq.read_table(path)["x"], spec)
 
 
-def _leaf_chunks_any(path: Path) -> dict[str, tuple]:
+def _leaf_chunks_any(path: Path, name: str | None = None) -> tuple:
+    """(chunk, max repetition, max definition) of the first leaf (of column `name`), group 0."""
     parquet = pq.ParquetFile(path)
-    leaf = parquet.schema.column(0)
-    chunk = parquet.metadata.row_group(0).column(0)
-    return {leaf.path: (chunk, leaf.max_repetition_level, leaf.max_definition_level)}
+    i = next(
+        i
+        for i in range(len(parquet.schema))
+        if name is None or parquet.schema.column(i).path.split(".")[0] == name
+    )
+    leaf = parquet.schema.column(i)
+    chunk = parquet.metadata.row_group(0).column(i)
+    return chunk, leaf.max_repetition_level, leaf.max_definition_level
 
 
 @pytest.mark.parametrize("encoding", TENSOR_ENCODINGS)
@@ -181,7 +265,7 @@ def test_a_dtype_the_column_does_not_store_is_left_to_arrow(tmp_path: Path) -> N
     )
     path = tmp_path / "int.parquet"
     pq.write_table(pa.table({"x": column}), path, use_dictionary=False, compression="zstd")
-    (chunk, max_rep, max_def) = next(iter(_leaf_chunks_any(path).values()))
+    (chunk, max_rep, max_def) = _leaf_chunks_any(path)
     data = memoryview(path.read_bytes())
     wrong = TensorSpec((4, 8), "float32")
     assert decode_tensor_chunk(data, chunk, max_rep, max_def, wrong, 2) is None

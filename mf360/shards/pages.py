@@ -13,8 +13,10 @@ copies them into one (rows, *shape) array:
   writer's choice for uint8 leaves) stream 0 is the array and the three zero streams cost zstd
   almost nothing.
 
-Anything else (dictionary pages, v2 pages, other codecs or encodings, a page with nulls) returns
-None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
+v2 data pages (pyarrow 27's default; mf360's writer pins v1) store the levels uncompressed before
+the values, their byte lengths in the page header, and may leave a page's values uncompressed; they
+take the same path. Anything else (dictionary pages, other codecs or encodings, a page with nulls)
+returns None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
 matched (`mf360.shards.integrity`); page CRC-32s are checked on request.
 """
 
@@ -30,7 +32,7 @@ from mf360.shards.record import TensorSpec
 
 # Thrift compact protocol type ids (the encoding of Parquet page headers).
 _TRUE, _FALSE, _BYTE, _I16, _I32, _I64, _DOUBLE, _BINARY, _LIST, _SET, _MAP, _STRUCT = range(1, 13)
-_DATA_PAGE = 0  # PageType
+_DATA_PAGE, _DATA_PAGE_V2 = 0, 3  # PageType (a v2 header is field 8)
 _PLAIN, _RLE, _BYTE_STREAM_SPLIT = 0, 3, 9  # Encoding
 _CODECS = {"ZSTD": pa.Codec("zstd"), "UNCOMPRESSED": None}
 _WIDTH = {"FLOAT": 4, "DOUBLE": 8, "INT32": 4, "INT64": 8}
@@ -111,6 +113,32 @@ def _skip_levels(page: memoryview, pos: int, max_level: int, encoding: int) -> i
     return pos + 4 + int.from_bytes(page[pos : pos + 4], "little")
 
 
+def _page_values(
+    header: dict[int, Any],
+    body: memoryview,
+    size: int,
+    codec: pa.Codec | None,
+    levels: tuple[int, int],
+) -> tuple[memoryview, int, int, int]:
+    """A data page's (uncompressed bytes, offset of its values, value count, value encoding)."""
+    if header.get(1) == _DATA_PAGE and 5 in header:
+        info = header[5]  # DataPageHeader: levels and values compressed together
+        page = memoryview(codec.decompress(body, decompressed_size=size)) if codec else body
+        start = _skip_levels(page, 0, levels[0], info.get(4))  # repetition, then definition
+        start = _skip_levels(page, start, levels[1], info.get(3))
+        return page, start, info[1], info[2]
+    if header.get(1) == _DATA_PAGE_V2 and 8 in header:
+        info = header[8]  # DataPageHeaderV2: the levels come first, uncompressed, lengths given
+        if info.get(2, 0):
+            raise _Unsupported("a page with nulls")
+        skip = info.get(5, 0) + info.get(6, 0)
+        values = body[skip:]
+        if codec and info.get(7, True):  # is_compressed defaults to true
+            values = memoryview(codec.decompress(values, decompressed_size=size - skip))
+        return values, 0, info[1], info[4]
+    raise _Unsupported("not a data page")
+
+
 def decode_tensor_chunk(
     data: memoryview,
     column: Any,
@@ -176,18 +204,12 @@ def _decode(
     )
     while pos < end:
         header, body_start = _struct(data, pos)
-        if header.get(1) != _DATA_PAGE or 5 not in header:
-            raise _Unsupported("not a v1 data page")
         size, stored = header[2], header[3]
         body = data[body_start : body_start + stored]
         pos = body_start + stored
         if check_crc and 4 in header and zlib.crc32(body) != header[4] & 0xFFFFFFFF:
             raise ValueError(f"page at byte {body_start}: CRC-32 mismatch")
-        page_info = header[5]
-        count, encoding = page_info[1], page_info[2]
-        page = memoryview(codec.decompress(body, decompressed_size=size)) if codec else body
-        start = _skip_levels(page, 0, levels[0], page_info.get(4))  # repetition, then definition
-        start = _skip_levels(page, start, levels[1], page_info.get(3))
+        page, start, count, encoding = _page_values(header, body, size, codec, levels)
         if len(page) - start != count * width or filled + count > total:
             raise _Unsupported("a page with nulls or a foreign layout")
         values = np.frombuffer(page, dtype=np.uint8, count=count * width, offset=start)

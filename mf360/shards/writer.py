@@ -30,6 +30,20 @@ from mf360.shards.record import (
 # streams compress to nothing.
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 3
+# Every writer option whose default shapes the bytes is pinned, so a new pyarrow cannot change the
+# shards (same inputs, same bytes) or push them off the loader's fast path: pyarrow 27 switched the
+# default data pages to v2, which `mf360.shards.pages` decodes too, but the golden digests and
+# every shard written so far are v1.
+PINNED_WRITER_OPTIONS: dict[str, Any] = {
+    "version": "2.6",  # the file format (logical types); not the data page version
+    "data_page_version": "1.0",
+    "data_page_size": 1 << 20,
+    "write_batch_size": 1024,
+    "dictionary_pagesize_limit": 1 << 20,
+    "use_compliant_nested_type": True,
+    "store_schema": True,
+    "write_page_index": False,
+}
 
 
 @dataclass(frozen=True)
@@ -95,6 +109,7 @@ class ShardWriter:
             use_dictionary=[f.name for f in self.schema if f.name not in specs],
             write_statistics=[f.name for f in self.schema if f.name not in specs],
             write_page_checksum=True,
+            **PINNED_WRITER_OPTIONS,
             column_encoding={
                 leaf_path(name, spec, encoding): "BYTE_STREAM_SPLIT"
                 for name, spec in specs.items()
