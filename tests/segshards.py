@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from mf360.channels import CHANNELS, DEFAULT_STORED, continuous, gather_channels
+from mf360.datasets.semantickitti.labels import load_class_map
 from mf360.projection import SphericalProjection
-from mf360.semantickitti import load_class_map
 from mf360.shards.manifest import ChannelSums, frame_sums, stats_from_sums, write_manifest
 from mf360.shards.record import SCHEMA_VERSION, FrameRecord, tensor_specs
 from mf360.shards.writer import ShardWriter

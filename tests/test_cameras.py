@@ -16,7 +16,9 @@ from realpair import FRAME, SEQUENCE, build_real_tree
 
 from mf360.cameras.model import RigCamera, in_image
 from mf360.cameras.modes import CropPlan, PanoramaRemap, band_box, build_matcher
-from mf360.cameras.registry import (
+from mf360.datasets.calib_text import CalibrationError
+from mf360.datasets.kitti360.calibration import load_calibration, read_pinhole_cameras
+from mf360.datasets.kitti360.cameras import (
     CAMERAS,
     CameraSpec,
     camera_spec,
@@ -25,7 +27,6 @@ from mf360.cameras.registry import (
     rig_cameras,
     unregister_camera,
 )
-from mf360.kitti360.calibration import CalibrationError, load_calibration, read_pinhole_cameras
 from mf360.projection.spherical import SphericalProjection
 from mf360.shards.record import column_to_numpy, read_specs
 

@@ -53,8 +53,8 @@ def converted(synth_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
 def test_rows_match_independent_projection_and_images(
     synth_world: Path, converted: tuple[Path, dict]
 ) -> None:
+    from mf360.datasets.kitti360.calibration import load_calibration
     from mf360.fisheye.matching import build_matcher
-    from mf360.kitti360.calibration import load_calibration
     from mf360.projection.spherical import SphericalProjection
 
     out, manifest = converted

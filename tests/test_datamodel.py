@@ -78,7 +78,7 @@ def _convert(world: Path, out: Path, **options: Any) -> Manifest:
 
 
 def _scan(world: Path, sequence: str, frame: int) -> np.ndarray:
-    from mf360.kitti360.scan import read_scan
+    from mf360.datasets.scan import read_scan
 
     return read_scan(
         world / "data_3d_raw" / sequence / "velodyne_points" / "data" / f"{frame:010d}.bin"
@@ -499,7 +499,7 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
     import pyarrow.parquet as pq
 
     from mf360.cameras.model import RigCamera
-    from mf360.cameras.registry import CameraSpec, register_camera, unregister_camera
+    from mf360.datasets.kitti360.cameras import CameraSpec, register_camera, unregister_camera
 
     # The toy camera sees what image_00 sees, mirrored: its images are image_00's flipped.
     world = tmp_path / "world"

@@ -313,7 +313,8 @@ def test_flips_outside_the_pages_are_caught_too(
 def test_calibration_values_that_make_no_camera_are_refused(
     real_dir: Path, tmp_path: Path, key: str, value: str, message: str
 ) -> None:
-    from mf360.kitti360.calibration import CalibrationError, read_fisheye_yaml
+    from mf360.datasets.calib_text import CalibrationError
+    from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
 
     text = (real_dir / "calibration" / "image_03.yaml").read_text()
     bad = tmp_path / "image_03.yaml"

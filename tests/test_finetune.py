@@ -378,10 +378,10 @@ def test_resume_refuses_another_schedule_and_overwrite_rules(tmp_path: Path) -> 
 
 def test_real_frame_pixel_and_point_scores_agree(semantickitti_dir: Path) -> None:
     """On the winning points, point-level scoring must equal pixel-level scoring exactly."""
-    from mf360.kitti360.scan import read_scan
+    from mf360.datasets.scan import read_scan
+    from mf360.datasets.semantickitti.labels import load_class_map, read_training_labels
     from mf360.labels import gather_labels, point_pixels
     from mf360.projection import SphericalProjection
-    from mf360.semantickitti import load_class_map, read_training_labels
 
     points = read_scan(semantickitti_dir / "000000.bin")
     train = read_training_labels(semantickitti_dir / "000000.label", len(points))
@@ -465,7 +465,7 @@ def test_seg_eval_files(tmp_path: Path) -> None:
 
 
 def test_segmentation_figure_shows_prediction_truth_and_errors() -> None:
-    from mf360.semantickitti import load_class_map
+    from mf360.datasets.semantickitti.labels import load_class_map
     from mf360.viz.figures import EMPTY_RGB, MASKED_RGB
     from mf360.viz.segmentation import (
         CORRECT_RGB,

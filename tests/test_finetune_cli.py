@@ -18,10 +18,10 @@ from procs import free_port, run_ranks
 from segshards import convert, make_dataset
 
 from mf360.cli import main
+from mf360.datasets.semantickitti.labels import load_class_map
 from mf360.finetune.data import LabelledSplit, ShardBatches
 from mf360.finetune.encoder import encoder_state
 from mf360.finetune.loop import load_finetune_checkpoint
-from mf360.semantickitti import load_class_map
 from mf360.shards.normalize import NormStats
 from mf360.train.checkpoint import load_checkpoint
 

@@ -9,8 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from mf360.datasets.calib_text import CalibrationError
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
 from mf360.fisheye.mei import MEICamera, angle_off_axis_deg
-from mf360.kitti360.calibration import CalibrationError, load_calibration, read_fisheye_yaml
 
 CAMERAS = (2, 3)
 
@@ -152,7 +154,7 @@ def test_fold_back_angle(intr):
 @pytest.mark.parametrize("xi, k1, k2", [(0.9, -0.3, 0.0), (1.8, 0.05, -0.6), (0.0, 0.0, 0.0)])
 def test_fold_back_from_distortion_or_pinhole(xi, k1, k2):
     """Synthetic cameras where the distortion (or the pinhole's 90 deg) sets the fold-back."""
-    from mf360.kitti360.calibration import FisheyeIntrinsics
+    from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics
 
     intr = FisheyeIntrinsics(
         "synthetic", 1400, 1400, xi, k1, k2, 0.0, 0.0, 300.0, 300.0, 700.0, 700.0
@@ -225,7 +227,7 @@ def test_non_finite_and_origin_input():
 
 def synthetic_intrinsics():
     """A synthetic MEI camera (no file needed) with the real image_02's parameters rounded."""
-    from mf360.kitti360.calibration import FisheyeIntrinsics
+    from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics
 
     return FisheyeIntrinsics(
         "synthetic", 1400, 1400, 2.2, 0.017, 1.65, 4e-4, 4e-4, 1336.0, 1336.0, 717.0, 706.0

@@ -8,17 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mf360.kitti360.calibration import (
-    CalibrationError,
-    format_fisheye_yaml,
+from mf360.datasets.base import SourceError
+from mf360.datasets.calib_text import CalibrationError
+from mf360.datasets.kitti360.calibration import (
     load_calibration,
     read_cam_to_pose,
-    read_fisheye_yaml,
     read_perspective,
     read_single_transform,
 )
-from mf360.kitti360.layout import (
-    DatasetError,
+from mf360.datasets.kitti360.fisheye_yaml import format_fisheye_yaml, read_fisheye_yaml
+from mf360.datasets.kitti360.layout import (
     format_timestamp_ns,
     open_root,
     parse_timestamp_ns,
@@ -241,13 +240,13 @@ def test_pairing_the_perspective_camera(tmp_path: Path) -> None:
 
 
 def test_open_root_errors(tmp_path: Path) -> None:
-    with pytest.raises(DatasetError, match="not found"):
+    with pytest.raises(SourceError, match="not found"):
         open_root(tmp_path / "nope")
-    with pytest.raises(DatasetError, match="no calibration directory"):
+    with pytest.raises(SourceError, match="no calibration directory"):
         open_root(tmp_path)
     (tmp_path / "calibration").mkdir()
     (tmp_path / "data_3d_raw" / "something_else").mkdir(parents=True)
-    with pytest.raises(DatasetError, match="no sequences found"):
+    with pytest.raises(SourceError, match="no sequences found"):
         open_root(tmp_path)
     _touch_tree(tmp_path, "2013_05_28_drive_0000_sync", [0], [0], [0])
     _touch_tree(tmp_path, "2013_05_28_drive_0008_sync", [0], [0], [0])

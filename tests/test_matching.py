@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from mf360.datasets.kitti360.calibration import load_calibration
 from mf360.fisheye.matching import (
     CropPlan,
     PanoramaRemap,
@@ -16,7 +17,6 @@ from mf360.fisheye.matching import (
     panorama_rays,
 )
 from mf360.fisheye.mei import MEICamera
-from mf360.kitti360.calibration import load_calibration
 
 H, W, FOV_UP, FOV_DOWN = 32, 256, 3.0, -25.0
 DEPTH_M = 10.0

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mf360.kitti360.scan import read_scan
+from mf360.datasets.scan import read_scan
 from mf360.projection import Panorama, SphericalProjection, spherical
 from mf360.projection.pixels import formula_pixel_ids, pixel_ids
 from mf360.projection.rings import unfold_rings

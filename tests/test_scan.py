@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from mf360.kitti360.scan import ScanError, read_scan
+from mf360.datasets.scan import ScanError, read_scan
 
 
 def random_points(n: int, seed: int = 0) -> np.ndarray:
@@ -106,7 +106,7 @@ def test_unreadable_point_cloud_names_file(tmp_path, name):
 
 def test_check_intensity_refuses_exactly_what_the_masks_refuse() -> None:
     """The fast path (min / max of all intensities) against the masked rule, brute force."""
-    from mf360.kitti360.scan import INTENSITY_RANGE, ScanError, check_intensity
+    from mf360.datasets.scan import INTENSITY_RANGE, ScanError, check_intensity
 
     low, high = INTENSITY_RANGE
     rng = np.random.default_rng(7)

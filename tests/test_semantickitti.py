@@ -16,25 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mf360.detect import detect_dataset
-from mf360.kitti360.calibration import CalibrationError
-from mf360.kitti360.layout import DatasetError
-from mf360.kitti360.scan import read_scan
+from mf360.datasets import detect_dataset
+from mf360.datasets.base import SourceError
+from mf360.datasets.calib_text import CalibrationError
+from mf360.datasets.scan import LabelError, read_labels, read_scan, split_label
+from mf360.datasets.semantickitti.calibration import read_calib
+from mf360.datasets.semantickitti.frames import read_frame
+from mf360.datasets.semantickitti.labels import load_class_map, read_training_labels
+from mf360.datasets.semantickitti.layout import official_split, open_root, read_poses, read_times
 from mf360.labels import carry_to_points, gather_labels, point_pixels
 from mf360.projection import SphericalProjection
-from mf360.semantickitti import (
-    LabelError,
-    load_class_map,
-    official_split,
-    open_root,
-    read_calib,
-    read_frame,
-    read_labels,
-    read_poses,
-    read_times,
-    read_training_labels,
-    split_label,
-)
 
 # From the semantic-kitti-api README / yaml, written out by hand: (raw id, training id, name).
 KNOWN_MAP = [
@@ -182,10 +173,10 @@ def test_pairing_reports_every_skipped_frame(tmp_path: Path) -> None:
 
 
 def test_open_root_errors(tmp_path: Path) -> None:
-    with pytest.raises(DatasetError, match="not found"):
+    with pytest.raises(SourceError, match="not found"):
         open_root(tmp_path / "none")
     root = _semantickitti_tree(tmp_path / "sk")
-    with pytest.raises(DatasetError, match="not at a sequence"):
+    with pytest.raises(SourceError, match="not at a sequence"):
         open_root(root / "sequences")
 
 
@@ -203,7 +194,7 @@ def test_times_and_poses(tmp_path: Path) -> None:
     assert out.shape == (2, 4, 4)
     assert np.array_equal(out[1][:3].ravel(), second) and np.array_equal(out[1][3], [0, 0, 0, 1])
     poses.write_text("1 0 0 0 0 1 0 0 0 0 1\n")
-    with pytest.raises(DatasetError, match=r"poses.txt:1: expected 12"):
+    with pytest.raises(SourceError, match=r"poses.txt:1: expected 12"):
         read_poses(poses)
 
 
@@ -259,10 +250,10 @@ def test_detect_dataset(tmp_path: Path) -> None:
     kitti = tmp_path / "k360"
     (kitti / "data_3d_raw" / "2013_05_28_drive_0000_sync").mkdir(parents=True)
     assert detect_dataset(kitti) == "kitti360"
-    with pytest.raises(DatasetError, match="not a known dataset layout"):
+    with pytest.raises(SourceError, match="not a known dataset layout"):
         detect_dataset(tmp_path / "sk" / "sequences")
     shutil.copytree(sk / "sequences", kitti / "sequences")
-    with pytest.raises(DatasetError, match="--dataset"):
+    with pytest.raises(SourceError, match="--dataset"):
         detect_dataset(kitti)
 
 
@@ -392,8 +383,8 @@ def _real_tree(semantickitti_dir: Path, root: Path, sequences: tuple[str, ...]) 
 
 
 def test_source_lists_the_official_split_and_skips_bad_label_files(tmp_path: Path) -> None:
+    from mf360.datasets import open_source
     from mf360.shards.convert import ConvertConfig, make_plan
-    from mf360.sources import open_source
 
     root = tmp_path / "sk"
     for sequence, frames in (("00", 3), ("08", 2), ("11", 2)):
@@ -429,7 +420,7 @@ def test_source_lists_the_official_split_and_skips_bad_label_files(tmp_path: Pat
 
 
 def test_image_2_from_calib_is_the_p2_tr_projection(tmp_path: Path) -> None:
-    from mf360.sources.semantickitti import image_2_camera
+    from mf360.datasets.semantickitti.source import image_2_camera
 
     calib = read_calib(_write_calib(tmp_path))
     cam = image_2_camera(calib.projections["P2"], calib.velo_to_cam0, 1241, 376)

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mf360.sources import FrameRef, FrameSkip, FrameSource, SourceError, open_source
-from mf360.sources.kitti360 import Kitti360Source
-from mf360.sources.kitti360_labels import load_kitti360_classes
+from mf360.datasets import open_source
+from mf360.datasets.base import FrameRef, FrameSkip, FrameSource, SourceError
+from mf360.datasets.kitti360.labels import load_kitti360_classes
+from mf360.datasets.kitti360.source import Kitti360Source
 
 SEQ_TRAIN = "2013_05_28_drive_0000_sync"
 
@@ -254,7 +255,7 @@ class ToySource:
         return "pinhole"
 
     def frames(self, sequence: str, cameras):
-        from mf360.sources import SequenceListing, UnpairedFrame
+        from mf360.datasets.base import SequenceListing, UnpairedFrame
 
         frames, unpaired = [], []
         for scan in sorted((self.root / sequence).glob("*.npy")):
@@ -328,7 +329,7 @@ def _toy_root(root: Path) -> Path:
 
 @pytest.fixture()
 def toy_source():
-    from mf360.sources import SourceSpec, register_source, unregister_source
+    from mf360.datasets import SourceSpec, register_source, unregister_source
 
     spec = register_source(
         SourceSpec(
@@ -347,7 +348,7 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
     from click.testing import CliRunner
 
     from mf360.cli import main
-    from mf360.detect import detect_dataset
+    from mf360.datasets import detect_dataset
     from mf360.shards.record import column_to_numpy, read_specs
 
     root = _toy_root(tmp_path / "toy")
@@ -408,7 +409,7 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
 
 
 def test_split_rules_and_defaults_come_from_the_source(synth_world: Path, tmp_path: Path) -> None:
-    from mf360.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
+    from mf360.datasets.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
     from mf360.shards.convert import ConvertConfig, make_plan, val_draw
 
     source = open_source(synth_world)

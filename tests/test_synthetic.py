@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
+from mf360.datasets.kitti360.layout import open_root, parse_timestamp_ns, read_timestamps
+from mf360.datasets.scan import read_scan
 from mf360.fisheye.mei import MEICamera
-from mf360.kitti360.calibration import load_calibration, read_fisheye_yaml
-from mf360.kitti360.layout import open_root, parse_timestamp_ns, read_timestamps
-from mf360.kitti360.scan import read_scan
 from mf360.projection.spherical import SphericalProjection
 from mf360.synthetic import rig
 from mf360.synthetic.camera import fisheye_view

@@ -6,7 +6,7 @@ class follows from that object's kind and the triangle's own geometry (a sign's 
 triangles are `pole`, its panel `traffic sign`; a tree's full-height trunk triangles are trunk;
 a cyclist's thin centre-plane triangles are the bicycle); road and terrain points lie on the
 ground plane, things inside the box of their instance's object. The SemanticKITTI layout is read
-back with `mf360.semantickitti` and compared with the KITTI-360 layout of the same world.
+back with `mf360.datasets.semantickitti` and compared with the KITTI-360 layout of the same world.
 """
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from mf360.kitti360.calibration import load_calibration
-from mf360.kitti360.layout import read_timestamps
-from mf360.kitti360.scan import read_scan
-from mf360.semantickitti.calibration import read_calib
-from mf360.semantickitti.frames import read_frame
-from mf360.semantickitti.labels import load_class_map, read_labels, split_label
-from mf360.semantickitti.layout import open_root, read_poses, read_times
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.layout import read_timestamps
+from mf360.datasets.scan import read_labels, read_scan, split_label
+from mf360.datasets.semantickitti.calibration import read_calib
+from mf360.datasets.semantickitti.frames import read_frame
+from mf360.datasets.semantickitti.labels import load_class_map
+from mf360.datasets.semantickitti.layout import open_root, read_poses, read_times
 from mf360.synthetic.frame import sequence_scene
 from mf360.synthetic.world import SynthConfig, SynthError, generate_world
 

@@ -391,8 +391,8 @@ def mei_reference(points_cam: np.ndarray, intr) -> np.ndarray:
 def test_overlay_points_are_projected_by_the_mei_model_and_fall_inside_the_image(
     synth_world: Path,
 ) -> None:
-    from mf360.kitti360.calibration import load_calibration
-    from mf360.kitti360.scan import read_scan
+    from mf360.datasets.kitti360.calibration import load_calibration
+    from mf360.datasets.scan import read_scan
     from mf360.viz.overlay import draw_points, fisheye_points
 
     calib = load_calibration(synth_world / "calibration")

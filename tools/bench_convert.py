@@ -53,9 +53,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
 from mf360 import _imageio, _png
-from mf360.kitti360.calibration import load_calibration
-from mf360.kitti360.layout import open_root
-from mf360.kitti360.scan import read_scan
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.layout import open_root
+from mf360.datasets.scan import read_scan
 from mf360.shards import writer as shard_writer
 from mf360.shards.convert import ConvertConfig, FrameConverter, frame, make_plan
 from mf360.shards.convert.shard import convert_frame

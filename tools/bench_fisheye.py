@@ -18,9 +18,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
+from mf360.datasets.kitti360.calibration import load_calibration
 from mf360.fisheye.matching import PanoramaRemap
 from mf360.fisheye.mei import MEICamera
-from mf360.kitti360.calibration import load_calibration
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "kitti360-real"
 

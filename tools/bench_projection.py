@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
-from mf360.kitti360.scan import read_scan
+from mf360.datasets.scan import read_scan
 from mf360.projection import SphericalProjection, spherical
 
 REAL_DIR = Path(
@@ -130,7 +130,7 @@ def stages(points: np.ndarray, rounds: int) -> None:
 def rss_cost() -> str:
     """Peak RSS (VmHWM) of a fresh process that projects the real scan: numpy vs numba path."""
     code = (
-        "import sys; from mf360.kitti360.scan import read_scan; "
+        "import sys; from mf360.datasets.scan import read_scan; "
         "from mf360.projection import SphericalProjection; "
         "SphericalProjection().project(read_scan(sys.argv[1])); "
         # VmHWM, not getrusage: ru_maxrss keeps the forking parent's RSS across exec

@@ -25,9 +25,9 @@ import pyarrow.parquet as pq
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.scan import read_scan
 from mf360.fisheye.matching import build_matcher
-from mf360.kitti360.calibration import load_calibration
-from mf360.kitti360.scan import read_scan
 from mf360.projection.spherical import SphericalProjection
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "kitti360-real"

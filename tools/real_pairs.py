@@ -29,7 +29,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from mf360.kitti360.layout import IMAGE_FOLDERS, FrameRef, open_root, sequence_name
+from mf360.datasets.base import FrameRef
+from mf360.datasets.kitti360.layout import IMAGE_FOLDERS, open_root, sequence_name
 
 CAMERA = "image_00"
 

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mf360.datasets.scan import read_scan
+from mf360.datasets.semantickitti.labels import load_class_map, read_training_labels
 from mf360.finetune import (
     FinetuneConfig,
     PointScorer,
@@ -31,11 +33,9 @@ from mf360.finetune import (
     from_scratch,
     predict,
 )
-from mf360.kitti360.scan import read_scan
 from mf360.labels import gather_labels, point_pixels
 from mf360.model import get_config
 from mf360.projection import SphericalProjection
-from mf360.semantickitti import load_class_map, read_training_labels
 
 
 def frame_batch(directory: Path, projection: SphericalProjection):

@@ -18,9 +18,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mf360.datasets.kitti360.calibration import (
+    load_calibration,
+    read_perspective,
+    read_single_transform,
+)
+from mf360.datasets.scan import read_scan
 from mf360.fisheye.mei import MEICamera
-from mf360.kitti360.calibration import load_calibration, read_perspective, read_single_transform
-from mf360.kitti360.scan import read_scan
 from mf360.projection.spherical import SphericalProjection
 
 LUMA = np.array([0.299, 0.587, 0.114])

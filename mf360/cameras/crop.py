@@ -29,7 +29,7 @@ from mf360.cameras.geometry import (
 from mf360.cameras.model import RigCamera
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 from mf360.cameras.model import RigCamera
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
 # Depth at which panorama rays meet the scene when looked up in a camera. The fish-eyes sit
 # b ~ 0.51 m from the LiDAR, so a point at true depth D appears off by about
@@ -48,10 +48,10 @@ def panorama_rays(height: int, width: int, fov_up_deg: float, fov_down_deg: floa
 
 def as_rig(cameras: Calibration | Sequence[RigCamera]) -> tuple[RigCamera, ...]:
     """A calibration stands for its default cameras (the two fish-eyes); a sequence is kept."""
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
     if isinstance(cameras, Calibration):
-        from mf360.cameras.registry import DEFAULT_CAMERAS, rig_cameras
+        from mf360.datasets.kitti360.cameras import DEFAULT_CAMERAS, rig_cameras
 
         return rig_cameras(cameras, DEFAULT_CAMERAS)
     rig = tuple(cameras)

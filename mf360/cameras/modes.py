@@ -34,7 +34,7 @@ from mf360.cameras.model import RigCamera
 from mf360.cameras.panorama import PanoramaRemap, bilinear, column_runs, seen_columns
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
 __all__ = [
     "ASSUMED_DEPTH_M",

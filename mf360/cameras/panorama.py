@@ -28,7 +28,7 @@ from mf360.cameras.geometry import (
 from mf360.cameras.model import RigCamera, angle_off_axis_deg
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
 _OUTSIDE = -1e4  # remap coordinate far outside any image: BORDER_CONSTANT gives 0 there
 

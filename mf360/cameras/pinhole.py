@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mf360.cameras.model import in_image
-from mf360.kitti360.calibration import PinholeIntrinsics
+from mf360.datasets.kitti360.calibration import PinholeIntrinsics
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,9 +16,10 @@ from mf360.cli.options import (
     staged_out,
     upload_out,
 )
+from mf360.datasets import SOURCES
+from mf360.datasets.base import FrameSource
 from mf360.shards.convert.config import SPLIT_RULES
 from mf360.shards.record import DEFAULT_TENSOR_ENCODING, TENSOR_ENCODINGS
-from mf360.sources import SOURCES, FrameSource
 
 
 def _csv(value: str | None, source: FrameSource) -> tuple[str, ...]:
@@ -237,6 +238,8 @@ def command(
     """
     from tqdm import tqdm
 
+    from mf360.datasets import open_source
+    from mf360.datasets.base import SourceError
     from mf360.shards.convert import (
         ConvertConfig,
         ConvertError,
@@ -244,7 +247,6 @@ def command(
         check_split_options,
         run_conversion,
     )
-    from mf360.sources import SourceError, open_source
 
     out_dir, out_url = staged_out(resolve_out("convert", out_dir, legacy_out))
     try:

@@ -39,7 +39,7 @@ def split_frames(shards_dir: Path, manifest: dict[str, Any], split: str, option:
 
 def parse_frame_key(value: str) -> tuple[str, int]:
     """`SEQ:FRAME` -> (sequence folder name, frame id); SEQ may be `3`, `0003` or the full name."""
-    from mf360.kitti360.layout import SEQUENCE_PATTERN, sequence_name
+    from mf360.datasets.kitti360.layout import SEQUENCE_PATTERN, sequence_name
 
     seq, sep, frame = value.rpartition(":")
     if not sep or not seq or not frame.strip().isdigit():

@@ -98,7 +98,7 @@ def command(
       mf360 project velodyne_points/data/0000003000.bin --out pano/ --width 2048
     """
     from mf360.channels import channel
-    from mf360.kitti360.scan import ScanError, read_scan
+    from mf360.datasets.scan import ScanError, read_scan
     from mf360.projection import SphericalProjection
     from mf360.viz.figures import Elevation, compose, robust_limits
     from mf360.viz.panels import View, channel_panel

@@ -157,7 +157,7 @@ def command(
         raise click.UsageError("--index and --count exclude each other")
     if overlay_cameras is not None and not overlay:
         raise click.UsageError("--camera chooses the cameras of --overlay")
-    from mf360.cameras.registry import DEFAULT_CAMERAS, parse_camera_list
+    from mf360.datasets.kitti360.cameras import DEFAULT_CAMERAS, parse_camera_list
 
     try:
         cameras = parse_camera_list(overlay_cameras) if overlay_cameras else DEFAULT_CAMERAS

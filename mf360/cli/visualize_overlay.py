@@ -19,10 +19,12 @@ def draw_overlays(
     """
     import cv2
 
-    from mf360.cameras.registry import camera_spec, rig_cameras
-    from mf360.kitti360.calibration import CalibrationError, load_calibration
-    from mf360.kitti360.layout import DatasetError, open_root
-    from mf360.kitti360.scan import ScanError, read_scan
+    from mf360.datasets.base import SourceError
+    from mf360.datasets.calib_text import CalibrationError
+    from mf360.datasets.kitti360.calibration import load_calibration
+    from mf360.datasets.kitti360.cameras import camera_spec, rig_cameras
+    from mf360.datasets.kitti360.layout import open_root
+    from mf360.datasets.scan import ScanError, read_scan
     from mf360.viz.overlay import camera_points, overlay_figure
 
     if key is None:
@@ -32,7 +34,7 @@ def draw_overlays(
         dataset = open_root(root)
         calib = load_calibration(dataset.calibration_dir)
         rig = rig_cameras(calib, cameras)
-    except (DatasetError, CalibrationError) as err:
+    except (SourceError, CalibrationError) as err:
         raise click.ClickException(str(err)) from None
     pairing = dataset.pair_frames(sequence, {c: camera_spec(c).folder for c in cameras})
     ref = next((f for f in pairing.frames if f.frame == frame), None)

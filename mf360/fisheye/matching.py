@@ -30,7 +30,7 @@ from mf360.cameras.modes import (
     panorama_rays,
     sector_box,
 )
-from mf360.kitti360.calibration import FISHEYE_CAMERAS, Calibration
+from mf360.datasets.kitti360.calibration import FISHEYE_CAMERAS, Calibration
 
 __all__ = [
     "ASSUMED_DEPTH_M",
@@ -68,7 +68,7 @@ def fov_box(
     """
     if k not in FISHEYE_CAMERAS:
         raise ValueError(f"fish-eye camera must be 2 or 3, got {k}")
-    from mf360.cameras.registry import camera_spec
+    from mf360.datasets.kitti360.cameras import camera_spec
 
     cam = camera_spec(f"image_{k:02d}").build(calib)
     assert cam.azimuth_sector_rad is not None

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from mf360.cameras.model import angle_off_axis_deg, as_points, in_image, unit_sphere
-from mf360.kitti360.calibration import FisheyeIntrinsics, read_fisheye_yaml
+from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics, read_fisheye_yaml
 
 __all__ = ["MEICamera", "angle_off_axis_deg"]
 

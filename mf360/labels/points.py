@@ -1,7 +1,7 @@
 """Per-point training labels of a converted frame's scan, for point-level scores.
 
 A shard row names its scan relative to the source root (`scan_file`). `PointReader` opens that
-root as the dataset source it is (`mf360.sources.open_source`: KITTI-360, with mf360's per-point
+root as the dataset source it is (`mf360.datasets.open_source`: KITTI-360, with mf360's per-point
 label files, or SemanticKITTI), finds the frame among the source's frames by its scan path and
 reads the scan and its labels exactly as `mf360 convert` read them (`read_scan`,
 `read_point_attrs`), so the training ids come through the same class table.
@@ -28,7 +28,8 @@ class PointReader:
     """
 
     def __init__(self, root: str | Path) -> None:
-        from mf360.sources import SourceError, open_source
+        from mf360.datasets import open_source
+        from mf360.datasets.base import SourceError
 
         self.root = Path(root)
         try:
@@ -61,7 +62,7 @@ class PointReader:
             PointLabelError: the frame is not in the root, has no label file, or a file is
                 unreadable or does not fit the scan (names the file).
         """
-        from mf360.sources import SourceError
+        from mf360.datasets.base import SourceError
 
         ref = self._ref(sequence, scan_file)
         try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mf360.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
+from mf360.datasets.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
 from mf360.synthetic import rig
 
 TRAIN_NUMBERS = tuple(int(s.split("_")[4]) for s in TRAIN_SEQUENCES)

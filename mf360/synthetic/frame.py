@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mf360.kitti360.calibration import PERSPECTIVE_CAMERAS
+from mf360.datasets.kitti360.calibration import PERSPECTIVE_CAMERAS
 from mf360.synthetic import perspective
 from mf360.synthetic.config import SynthConfig
 from mf360.synthetic.render import FisheyeImage, Scan, render_fisheye, render_scan

@@ -23,8 +23,9 @@ import json
 from pathlib import Path
 
 from mf360._io import write_bytes_atomic, write_text_atomic
-from mf360.kitti360.calibration import PERSPECTIVE_CAMERAS, format_matrix_line
-from mf360.kitti360.layout import sequence_name
+from mf360.datasets.calib_text import format_matrix_line
+from mf360.datasets.kitti360.calibration import PERSPECTIVE_CAMERAS
+from mf360.datasets.kitti360.layout import sequence_name
 from mf360.synthetic import perspective, rig
 from mf360.synthetic.config import SynthConfig
 from mf360.synthetic.encode import encode_png, label_bytes, npy_bytes, scan_bytes

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mf360._io import write_bytes_atomic, write_text_atomic
-from mf360.kitti360.calibration import PERSPECTIVE_CAMERAS
+from mf360.datasets.kitti360.calibration import PERSPECTIVE_CAMERAS
 from mf360.synthetic import perspective, rig
 from mf360.synthetic.config import TEST_NUMBERS, TRAIN_NUMBERS, SynthConfig
 from mf360.synthetic.encode import encode_png, label_bytes, scan_bytes

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mf360.kitti360.layout import format_timestamp_ns, parse_timestamp_ns
+from mf360.datasets.kitti360.layout import format_timestamp_ns, parse_timestamp_ns
 
 FRAME_PERIOD_NS = 100_000_000  # 10 Hz
 # Camera trigger delay after the Velodyne's timestamp (the real rig triggers the cameras from the

@@ -1,7 +1,7 @@
 """A scan's points drawn into a camera image, coloured by range: the picture that checks calibration.
 
 The points go through exactly what `mf360 convert` uses: the registry's `RigCamera`
-(`mf360.cameras.registry`), i.e. its Velodyne -> camera transform and its model's `project`
+(`mf360.datasets.kitti360.cameras`), i.e. its Velodyne -> camera transform and its model's `project`
 (the MEI fish-eye, or the rectified pinhole `P_rect @ R_rect @ velo_to_cam`). If the calibration
 (or the camera model) were wrong, poles, façades, hedges and the kerb would not sit on their points.
 """
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mf360.cameras.model import RigCamera
-from mf360.kitti360.calibration import Calibration
+from mf360.datasets.kitti360.calibration import Calibration
 from mf360.viz.colormap import colorize
 from mf360.viz.figures import ColorBar, Figure, Panel, compose, robust_limits
 
@@ -64,7 +64,7 @@ def camera_points(points: np.ndarray, cam: RigCamera) -> CameraPoints:
 
 def fisheye_points(points: np.ndarray, calib: Calibration, k: int) -> CameraPoints:
     """`camera_points` for fish-eye camera `k` (2 or 3) of `calib`."""
-    from mf360.cameras.registry import camera_spec
+    from mf360.datasets.kitti360.cameras import camera_spec
 
     return camera_points(points, camera_spec(f"image_{k:02d}").build(calib))
 

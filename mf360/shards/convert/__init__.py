@@ -4,7 +4,7 @@
 per-frame work of the workers (`cameras`: the camera matcher of one calibration), `shard` the
 writing of one shard (in the parent or in a worker), `pool` the worker pool, `outdir` the output
 folder and resume, `driver` the conversion itself. The dataset
-is read through a `mf360.sources.FrameSource`.
+is read through a `mf360.datasets.FrameSource`.
 """
 
 from mf360.shards.convert.config import (

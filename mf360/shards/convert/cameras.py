@@ -141,7 +141,7 @@ def load_ego_masks(
     import cv2
 
     if kind is None:
-        from mf360.cameras.registry import camera_spec
+        from mf360.datasets.kitti360.cameras import camera_spec
 
         def kind(name: str) -> str:
             return camera_spec(name).kind

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from mf360.channels import DEFAULT_STORED
+from mf360.datasets.base import FrameSource
 from mf360.shards.record import DEFAULT_TENSOR_ENCODING, TENSOR_ENCODINGS, check_stored_channels
-from mf360.sources.base import FrameSource
 
 # Options that change no byte of the output, so a resumed job may use other values.
 _RUNTIME_OPTIONS = ("workers", "strict", "overwrite", "force", "max_skip_fraction")
@@ -99,7 +99,7 @@ class ConvertConfig:
 
     root: Path
     out_dir: Path
-    dataset: str = "auto"  # a name of `mf360.sources.SOURCES`, or auto: detected from the layout
+    dataset: str = "auto"  # a name of `mf360.datasets.SOURCES`, or auto: detected from the layout
     height: int = 64
     width: int = 1024
     fov_up_deg: float = 3.0

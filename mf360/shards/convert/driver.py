@@ -24,6 +24,8 @@ from typing import Any
 from mf360 import __version__
 from mf360._imageio import check_decoder
 from mf360.channels import CHANNELS, continuous, ordered
+from mf360.datasets import open_source
+from mf360.datasets.base import FrameSource, SourceError
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
 from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
 from mf360.shards.convert.outdir import (
@@ -46,7 +48,6 @@ from mf360.shards.record import (
     TensorSpec,
     tensor_specs,
 )
-from mf360.sources import FrameSource, SourceError, open_source
 
 
 @dataclass

@@ -15,15 +15,15 @@ import numpy as np
 
 from mf360._malloc import keep_freed_memory
 from mf360.channels import CHANNELS, WinningPoint, gather_channels
+from mf360.datasets.base import FrameRef, FrameSkip, FrameSource
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
 from mf360.shards.convert.shard import Converted, convert_frame, write_shard
 from mf360.shards.record import FrameRecord, TensorSpec
-from mf360.sources.base import FrameRef, FrameSkip, FrameSource
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
     from mf360.projection.spherical import Panorama
 
 __all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
@@ -56,7 +56,7 @@ class FrameConverter:
         from mf360.projection.spherical import SphericalProjection
 
         if not isinstance(source, FrameSource):
-            from mf360.sources.kitti360 import Kitti360Source
+            from mf360.datasets.kitti360.source import Kitti360Source
 
             source = Kitti360Source(Path(config.root), source)
         config = config.for_source(source)

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mf360.datasets.base import FrameRef, FrameSource
 from mf360.shards.convert.config import ConvertConfig, Skip, check_split_options
 from mf360.shards.manifest import SPLITS
-from mf360.sources.base import FrameRef, FrameSource
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ def as_source(dataset: Any, root: Path) -> FrameSource:
     """`dataset` if it is a `FrameSource`; a bare `Kitti360Root` (older callers) becomes one."""
     if isinstance(dataset, FrameSource):
         return dataset
-    from mf360.sources import open_source
+    from mf360.datasets import open_source
 
     return open_source(root, "kitti360")
 

@@ -11,7 +11,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
-from mf360.kitti360.layout import FrameRef
+from mf360.datasets.base import FrameRef
 from mf360.shards.convert.config import ConvertError
 from mf360.shards.convert.frame import FrameConverter, _init_worker
 

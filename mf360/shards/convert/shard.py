@@ -14,12 +14,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mf360.channels import continuous
+from mf360.datasets.base import FrameRef
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
 from mf360.shards.record import FrameRecord, TensorSpec
 from mf360.shards.stats import ChannelSums, frame_sums
 from mf360.shards.writer import ShardWriter
-from mf360.sources.base import FrameRef
 
 if TYPE_CHECKING:
     from mf360.shards.convert.frame import FrameConverter

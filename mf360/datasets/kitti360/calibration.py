@@ -22,21 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.calib_text import (
+from mf360.datasets.calib_text import (
     CalibrationError,
-    _is_float,
-    _parse_numbers,
-    _read_text,
-    _rigid,
-    format_matrix_line,
+    parse_numbers,
     read_keyed_lines,
+    read_text,
+    rigid_transform,
 )
-from mf360.kitti360.fisheye_yaml import (
+from mf360.datasets.kitti360.fisheye_yaml import (
     FisheyeIntrinsics,
-    format_fisheye_yaml,
-    parse_opencv_yaml,
     read_fisheye_yaml,
-    write_fisheye_yaml,
 )
 
 FISHEYE_CAMERAS = (2, 3)
@@ -54,7 +49,7 @@ def read_cam_to_pose(path: str | Path) -> dict[int, np.ndarray]:
         if key not in entries:
             raise CalibrationError(f"{path}: missing line '{key}:'")
         text, lineno = entries[key]
-        out[k] = _rigid(path, lineno, _parse_numbers(path, lineno, text, 12))
+        out[k] = rigid_transform(path, lineno, parse_numbers(path, lineno, text, 12))
     return out
 
 
@@ -62,14 +57,14 @@ def read_single_transform(path: str | Path) -> np.ndarray:
     """A file holding one line of 12 floats (`calib_cam_to_velo.txt`) -> (4,4)."""
     path = Path(path)
     lines = [
-        (i, line) for i, line in enumerate(_read_text(path).splitlines(), start=1) if line.strip()
+        (i, line) for i, line in enumerate(read_text(path).splitlines(), start=1) if line.strip()
     ]
     if not lines:
         raise CalibrationError(f"{path}: file is empty, expected one line of 12 numbers")
     if len(lines) > 1:
         raise CalibrationError(f"{path}:{lines[1][0]}: expected a single line of 12 numbers")
     lineno, text = lines[0]
-    return _rigid(path, lineno, _parse_numbers(path, lineno, text, 12))
+    return rigid_transform(path, lineno, parse_numbers(path, lineno, text, 12))
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,7 +157,7 @@ def read_perspective(path: str | Path) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for key, (text, lineno) in read_keyed_lines(path).items():
         if _PERSPECTIVE_KEY.match(key):
-            out[key] = _parse_numbers(path, lineno, text, None)
+            out[key] = parse_numbers(path, lineno, text, None)
     return out
 
 
@@ -213,22 +208,10 @@ __all__ = [
     "PERSPECTIVE_FILE",
     "REQUIRED_FILES",
     "Calibration",
-    "CalibrationError",
-    "FisheyeIntrinsics",
     "PinholeIntrinsics",
-    "_is_float",
-    "_parse_numbers",
-    "_read_text",
-    "_rigid",
-    "format_fisheye_yaml",
-    "format_matrix_line",
     "load_calibration",
-    "parse_opencv_yaml",
     "read_cam_to_pose",
-    "read_fisheye_yaml",
-    "read_keyed_lines",
     "read_perspective",
     "read_pinhole_cameras",
     "read_single_transform",
-    "write_fisheye_yaml",
 ]

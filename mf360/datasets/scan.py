@@ -1,4 +1,10 @@
-"""Read one LiDAR scan: KITTI `.bin` (float32 x, y, z, intensity) or a `.pcd` / `.ply` point cloud."""
+"""The scan and label files of the KITTI family, shared by the datasets.
+
+A scan is KITTI `.bin` (float32 x, y, z, intensity) or a `.pcd` / `.ply` point cloud. A `.label`
+file holds one little-endian uint32 per point of the scan of the same name, in the scan's order:
+the lower 16 bits the semantic id, the upper 16 the instance id (SemanticKITTI's format, which
+mf360 also uses for KITTI-360).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360.datasets.base import ClassTable, FrameRef, FrameSkip, SourceError
+
 _POINT_BYTES = 16  # 4 little-endian float32 per point
+_LABEL_BYTES = 4  # one uint32 per point
 # The Velodyne's reflectance as KITTI / KITTI-360 store it (the real scan: 0 to 0.992, steps of 1/256).
 INTENSITY_RANGE = (0.0, 1.0)
 _HEADER_BYTES = 1 << 16  # .pcd / .ply headers are short text
@@ -16,8 +25,12 @@ _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort"
               "double": 8, "float64": 8}  # fmt: skip
 
 
-class ScanError(ValueError):
+class ScanError(SourceError):
     """A scan file that cannot be read; the message names the file."""
+
+
+class LabelError(SourceError):
+    """A label file that cannot be used for its scan; the message names the file."""
 
 
 def read_scan(path: str | os.PathLike[str]) -> np.ndarray:
@@ -225,3 +238,70 @@ def _read_open3d(path: Path) -> np.ndarray:
         scale = np.iinfo(red.dtype).max if np.issubdtype(red.dtype, np.integer) else 1.0
         points[:, 3] = red / scale
     return points
+
+
+def read_labels(path: str | os.PathLike[str], num_points: int | None = None) -> np.ndarray:
+    """Read a SemanticKITTI `.label` file.
+
+    Args:
+        path: the label file.
+        num_points: points of the scan it belongs to; checked when given.
+    Returns:
+        (N,) uint32 raw labels: `& 0xFFFF` semantic id, `>> 16` instance id (see `split_label`).
+    Raises:
+        LabelError: unreadable file, a size that is not a multiple of 4 bytes, or a count that
+            differs from `num_points` (the message names the file and both counts).
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size % _LABEL_BYTES:
+            raise LabelError(
+                f"{path}: size {size} bytes is not a multiple of {_LABEL_BYTES} "
+                "(one uint32 per point); the file is truncated or not a SemanticKITTI label file"
+            )
+        labels = np.fromfile(path, dtype="<u4").astype(np.uint32, copy=False)
+    except OSError as err:
+        raise LabelError(f"{path}: cannot read labels: {err.strerror or err}") from err
+    if num_points is not None and labels.size != num_points:
+        raise LabelError(
+            f"{path}: {labels.size} labels for a scan of {num_points} points "
+            "(a label file must hold one label per point, in the scan's order)"
+        )
+    return labels
+
+
+def split_label(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) uint32 raw labels -> ((N,) uint16 semantic id, (N,) uint16 instance id)."""
+    labels = np.asarray(labels, dtype=np.uint32)
+    return (labels & 0xFFFF).astype(np.uint16), (labels >> 16).astype(np.uint16)
+
+
+def read_scan_file(ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3) float32, intensity (N,) float32) of `ref.scan_path`.
+
+    Raises:
+        FrameSkip: unreadable or malformed scan (names the file).
+    """
+    try:
+        scan = read_scan(ref.scan_path)
+    except ScanError as err:
+        raise FrameSkip(str(err)) from None
+    return scan[:, :3], scan[:, 3]
+
+
+def read_label_attrs(
+    ref: FrameRef, num_points: int, class_map: ClassTable
+) -> dict[str, np.ndarray]:
+    """{"label": (N,) uint8 training ids} of a uint32-per-point label file, {} when `ref` has none.
+
+    Raises:
+        FrameSkip: the file is unreadable or its count is not the scan's (names the file).
+    """
+    if ref.label_path is None:
+        return {}
+    try:
+        semantic, _ = split_label(read_labels(ref.label_path, num_points))
+    except LabelError as err:
+        raise FrameSkip(str(err)) from None
+    return {"label": class_map.to_training(semantic)}

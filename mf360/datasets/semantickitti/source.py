@@ -1,6 +1,6 @@
 """SemanticKITTI as a `FrameSource`: scans, official labels and split, the `image_2` camera.
 
-Wraps `mf360.semantickitti` (layout, label files, official class map and split, `calib.txt`).
+Wraps `mf360.datasets.semantickitti` (layout, label files, official class map and split, `calib.txt`).
 Each sequence is its own calibration group: its `calib.txt` places `image_2`, a rectified pinhole
 camera (`mf360.cameras.pinhole`), with `K = P2[:, :3]` and the Velodyne -> camera-2 transform
 `translate(K^-1 P2[:, 3]) @ Tr`, so that `K @ (that transform) @ x = P2 @ Tr @ x` exactly (the
@@ -19,18 +19,18 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from mf360.sources.base import (
+from mf360.datasets.base import (
+    ClassTable,
     FrameRef,
     SequenceListing,
     SourceError,
     UnpairedFrame,
 )
-from mf360.sources.classes import ClassTable
-from mf360.sources.kitti360 import read_label_attrs, read_scan_file
+from mf360.datasets.scan import read_label_attrs, read_scan_file
 
 if TYPE_CHECKING:
     from mf360.cameras.model import RigCamera
-    from mf360.semantickitti.layout import SemanticKittiRoot
+    from mf360.datasets.semantickitti.layout import SemanticKittiRoot
 
 CAMERA = "image_2"  # the left colour camera, the one SemanticKITTI's image-based work uses
 CAMERA_ID = 2
@@ -48,12 +48,12 @@ class SemanticKittiSource:
     @property
     def class_map(self) -> ClassTable:
         """The official class table (`semantic_kitti.json`, semantic-kitti-api's learning map)."""
-        from mf360.semantickitti.labels import load_class_map
+        from mf360.datasets.semantickitti.labels import load_class_map
 
         return load_class_map()
 
     def _root(self) -> SemanticKittiRoot:
-        from mf360.semantickitti.layout import SemanticKittiRoot
+        from mf360.datasets.semantickitti.layout import SemanticKittiRoot
 
         return SemanticKittiRoot(self.root)
 
@@ -98,7 +98,7 @@ class SemanticKittiSource:
 
     def official_split(self, sequence: str) -> str | None:
         """Train 00-07, 09, 10; val 08; test 11-21."""
-        from mf360.semantickitti.layout import official_split
+        from mf360.datasets.semantickitti.layout import official_split
 
         return official_split(sequence)
 
@@ -118,7 +118,7 @@ class SemanticKittiSource:
         if not names:
             return ()
         from mf360._imageio import read_rgb
-        from mf360.semantickitti.calibration import read_calib
+        from mf360.datasets.semantickitti.calibration import read_calib
 
         try:
             calib = read_calib(self.calibration_path(group))
@@ -168,9 +168,16 @@ def image_2_camera(
     )
 
 
-def open_semantickitti(root: str | Path, check: bool = True) -> SemanticKittiSource:
+def is_root(root: Path) -> bool:
+    """Whether `root` holds `sequences/NN/velodyne/` (listing only)."""
+    from mf360.datasets.semantickitti.layout import is_semantickitti_root
+
+    return is_semantickitti_root(root)
+
+
+def open_source(root: str | Path, check: bool = True) -> SemanticKittiSource:
     """Open a SemanticKITTI root (raises SourceError when it holds no `sequences/NN/velodyne/`)."""
-    from mf360.semantickitti.layout import open_root
+    from mf360.datasets.semantickitti.layout import open_root
 
     if not check:
         return SemanticKittiSource(Path(root))

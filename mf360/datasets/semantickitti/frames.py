@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mf360.kitti360.scan import read_scan
-from mf360.semantickitti.labels import ClassMap, load_class_map, read_labels, split_label
-from mf360.semantickitti.layout import SemanticKittiFrame
+from mf360.datasets.scan import read_labels, read_scan, split_label
+from mf360.datasets.semantickitti.labels import ClassMap, load_class_map
+from mf360.datasets.semantickitti.layout import SemanticKittiFrame
 
 
 @dataclass(frozen=True, eq=False)

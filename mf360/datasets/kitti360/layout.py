@@ -9,7 +9,7 @@ ROOT/
   data_2d_raw/<seq>/image_00/data_rect/0000000000.png     (rectified perspective, image_01 alike)
   data_poses/<seq>/poses.txt                              (optional)
   data_3d_raw/<seq>/velodyne_points/labels/0000000000.label  (mf360's extension, optional; see
-                                                          mf360/sources/kitti360_labels.py)
+                                                          mf360/datasets/kitti360/labels.py)
 ```
 
 `<seq>` is `2013_05_28_drive_%04d_sync`. Frames are paired by their 10-digit id, never by the
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.calibration import FISHEYE_CAMERAS
-from mf360.sources.base import FrameRef, SequenceListing, UnpairedFrame
+from mf360.datasets.base import FrameRef, SequenceListing, SourceError, UnpairedFrame
+from mf360.datasets.kitti360.calibration import FISHEYE_CAMERAS
 
 SEQUENCE_PATTERN = re.compile(r"^2013_05_28_drive_(\d{4})_sync$")
 FRAME_PATTERN = re.compile(r"^(\d{10})\.(bin|png|label)$")
@@ -45,10 +45,6 @@ IMAGE_FOLDERS = {
     "image_02": "data_rgb",
     "image_03": "data_rgb",
 }
-
-
-class DatasetError(ValueError):
-    """The dataset as a whole cannot be used (no calibration, no sequences, ...); names the path."""
 
 
 def sequence_name(number: int) -> str:
@@ -120,10 +116,6 @@ def read_timestamps(path: str | Path) -> Timestamps:
         except ValueError:
             problems.append(f"{path}:{i + 1}: malformed timestamp {line.strip()[:40]!r}")
     return Timestamps(path, ns, tuple(problems))
-
-
-# Result of pairing one sequence: complete frames, every frame id missing a sensor, timestamp problems.
-SequencePairing = SequenceListing
 
 
 def _frame_files(directory: Path, suffix: str) -> dict[int, Path]:
@@ -210,18 +202,18 @@ def open_root(root: str | Path) -> Kitti360Root:
     """Check that `root` looks like a KITTI-360 root and return it.
 
     Raises:
-        DatasetError: `root` does not exist, has no `calibration/`, or no sequences.
+        SourceError: `root` does not exist, has no `calibration/`, or no sequences.
     """
     root = Path(root)
     if not root.is_dir():
-        raise DatasetError(f"{root}: KITTI-360 root not found")
+        raise SourceError(f"{root}: KITTI-360 root not found")
     dataset = Kitti360Root(root)
     if not dataset.calibration_dir.is_dir():
-        raise DatasetError(
+        raise SourceError(
             f"{dataset.calibration_dir}: no calibration directory (unzip calibration.zip into the root)"
         )
     if not dataset.sequences():
-        raise DatasetError(
+        raise SourceError(
             f"{root}: no sequences found under data_3d_raw/ or data_2d_raw/ "
             "(expected folders named 2013_05_28_drive_XXXX_sync)"
         )

@@ -25,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.layout import DatasetError
-from mf360.semantickitti.labels import load_class_map
-from mf360.sources.base import UnpairedFrame
+from mf360.datasets.base import SourceError, UnpairedFrame
+from mf360.datasets.semantickitti.labels import load_class_map
 
 SEQUENCE_PATTERN = re.compile(r"^\d{2}$")
 FRAME_DIGITS = 6
@@ -142,13 +141,13 @@ def read_poses(path: str | Path) -> np.ndarray:
     """`poses.txt` -> (M, 4, 4) float64 pose of camera 0 per frame, in frame 0's camera 0 frame.
 
     Raises:
-        DatasetError: missing or unreadable file, or a line that is not 12 numbers (names the line).
+        SourceError: missing or unreadable file, or a line that is not 12 numbers (names the line).
     """
     path = Path(path)
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path}: cannot read poses: {err}") from None
+        raise SourceError(f"{path}: cannot read poses: {err}") from None
     poses = []
     for i, line in enumerate(lines):
         if not line.strip():
@@ -156,9 +155,9 @@ def read_poses(path: str | Path) -> np.ndarray:
         try:
             values = [float(v) for v in line.split()]
         except ValueError:
-            raise DatasetError(f"{path}:{i + 1}: not a line of numbers") from None
+            raise SourceError(f"{path}:{i + 1}: not a line of numbers") from None
         if len(values) != 12 or not all(map(math.isfinite, values)):
-            raise DatasetError(f"{path}:{i + 1}: expected 12 finite numbers, found {len(values)}")
+            raise SourceError(f"{path}:{i + 1}: expected 12 finite numbers, found {len(values)}")
         pose = np.eye(4)
         pose[:3, :4] = np.reshape(values, (3, 4))
         poses.append(pose)
@@ -253,17 +252,17 @@ def open_root(root: str | Path) -> SemanticKittiRoot:
     """Check that `root` looks like a SemanticKITTI root and return it.
 
     Raises:
-        DatasetError: `root` does not exist or holds no `sequences/NN/velodyne/`.
+        SourceError: `root` does not exist or holds no `sequences/NN/velodyne/`.
     """
     root = Path(root)
     if not root.is_dir():
-        raise DatasetError(f"{root}: SemanticKITTI root not found")
+        raise SourceError(f"{root}: SemanticKITTI root not found")
     dataset = SemanticKittiRoot(root)
     if not dataset.sequences():
         hint = ""
         if root.name == "sequences" or (root / "velodyne").is_dir():
             hint = " (point at the folder that holds sequences/, not at a sequence)"
-        raise DatasetError(
+        raise SourceError(
             f"{root}: no sequences found (expected sequences/NN/velodyne/NNNNNN.bin){hint}"
         )
     return dataset

@@ -1,6 +1,6 @@
 """SemanticKITTI point labels and the official map from raw ids to the 19 training classes.
 
-A `.label` file holds one little-endian uint32 per point of the scan of the same name, in the
+A `.label` file (read by `mf360.datasets.scan.read_labels`) holds one little-endian uint32 per point of the scan of the same name, in the
 scan's order: the lower 16 bits are the semantic id (`labels` of the class table: 10 car, 40 road,
 252 moving-car, ...), the upper 16 bits the instance id. Training uses the 19 classes of the
 official `learning_map` plus 0 = unlabelled / ignore (outlier, other-structure, other-object and
@@ -17,17 +17,11 @@ import json
 import os
 from dataclasses import dataclass, field
 from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
-from mf360.sources.classes import ClassTable
-
-_LABEL_BYTES = 4  # one uint32 per point
-
-
-class LabelError(ValueError):
-    """A label file that cannot be used for its scan; the message names the file."""
+from mf360.datasets.base import ClassTable
+from mf360.datasets.scan import read_labels, split_label
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,43 +60,6 @@ def load_class_map() -> ClassMap:
         split={k: tuple(int(s) for s in v) for k, v in data["split"].items()},
         source=dict(data["source"]),
     )
-
-
-def read_labels(path: str | os.PathLike[str], num_points: int | None = None) -> np.ndarray:
-    """Read a SemanticKITTI `.label` file.
-
-    Args:
-        path: the label file.
-        num_points: points of the scan it belongs to; checked when given.
-    Returns:
-        (N,) uint32 raw labels: `& 0xFFFF` semantic id, `>> 16` instance id (see `split_label`).
-    Raises:
-        LabelError: unreadable file, a size that is not a multiple of 4 bytes, or a count that
-            differs from `num_points` (the message names the file and both counts).
-    """
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size % _LABEL_BYTES:
-            raise LabelError(
-                f"{path}: size {size} bytes is not a multiple of {_LABEL_BYTES} "
-                "(one uint32 per point); the file is truncated or not a SemanticKITTI label file"
-            )
-        labels = np.fromfile(path, dtype="<u4").astype(np.uint32, copy=False)
-    except OSError as err:
-        raise LabelError(f"{path}: cannot read labels: {err.strerror or err}") from err
-    if num_points is not None and labels.size != num_points:
-        raise LabelError(
-            f"{path}: {labels.size} labels for a scan of {num_points} points "
-            "(a label file must hold one label per point, in the scan's order)"
-        )
-    return labels
-
-
-def split_label(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) uint32 raw labels -> ((N,) uint16 semantic id, (N,) uint16 instance id)."""
-    labels = np.asarray(labels, dtype=np.uint32)
-    return (labels & 0xFFFF).astype(np.uint16), (labels >> 16).astype(np.uint16)
 
 
 def read_training_labels(

@@ -16,15 +16,15 @@ import numpy as np
 
 from mf360.cameras.model import RigCamera
 from mf360.cameras.pinhole import PinholeCamera
-from mf360.fisheye.mei import MEICamera
-from mf360.kitti360.calibration import (
+from mf360.datasets.calib_text import CalibrationError
+from mf360.datasets.kitti360.calibration import (
     FISHEYE_CAMERAS,
     PERSPECTIVE_CAMERAS,
     PERSPECTIVE_FILE,
     Calibration,
-    CalibrationError,
 )
-from mf360.kitti360.layout import FISHEYE_NAMES, IMAGE_FOLDERS
+from mf360.datasets.kitti360.layout import FISHEYE_NAMES, IMAGE_FOLDERS
+from mf360.fisheye.mei import MEICamera
 
 
 @dataclass(frozen=True)

@@ -14,12 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.calibration import (
-    CalibrationError,
-    _parse_numbers,
-    _rigid,
-    read_keyed_lines,
-)
+from mf360.datasets.calib_text import CalibrationError, read_keyed_lines
+from mf360.datasets.kitti360.calibration import parse_numbers, rigid_transform
 
 PROJECTION_KEYS = ("P0", "P1", "P2", "P3")
 
@@ -57,10 +53,10 @@ def read_calib(path: str | Path) -> OdometryCalibration:
         if key not in entries:
             raise CalibrationError(f"{path}: missing line '{key}:'")
         text, lineno = entries[key]
-        values[key] = (_parse_numbers(path, lineno, text, 12), lineno)
+        values[key] = (parse_numbers(path, lineno, text, 12), lineno)
     tr, tr_line = values.pop("Tr")
     return OdometryCalibration(
         projections={k: v.reshape(3, 4) for k, (v, _) in values.items()},
-        velo_to_cam0=_rigid(path, tr_line, tr),
+        velo_to_cam0=rigid_transform(path, tr_line, tr),
         source=path,
     )

@@ -1,9 +1,9 @@
 """KITTI-360 as a `FrameSource`: scans, the fish-eye and perspective cameras, mf360's label files.
 
-Wraps `mf360.kitti360` (layout, calibration, scan reader) and the camera registry
-(`mf360.cameras.registry`: each camera's model, calibration and image folder). One calibration
+Wraps `mf360.datasets.kitti360` (layout, calibration, scan reader) and the camera registry
+(`mf360.datasets.kitti360.cameras`: each camera's model, calibration and image folder). One calibration
 serves the whole root. Per-point labels are mf360's extension of the layout
-(`velodyne_points/labels/NNNNNNNNNN.label`, see `mf360.sources.kitti360_labels`), mapped to the
+(`velodyne_points/labels/NNNNNNNNNN.label`, see `mf360.datasets.kitti360.labels`), mapped to the
 training ids of `mf360/data/kitti360_labels.json`.
 """
 
@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from mf360.sources.base import FrameRef, FrameSkip, SequenceListing, SourceError
-from mf360.sources.classes import ClassTable
+from mf360.datasets.base import ClassTable, FrameRef, SequenceListing, SourceError
+from mf360.datasets.scan import read_label_attrs, read_scan_file
 
 if TYPE_CHECKING:
     from mf360.cameras.model import RigCamera
-    from mf360.kitti360.calibration import Calibration
+    from mf360.datasets.kitti360.calibration import Calibration
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +43,7 @@ class Kitti360Source:
     def calibration(self) -> Calibration:
         """The root's `calibration/` folder, read once (raises CalibrationError naming the file)."""
         if self.preloaded is None:
-            from mf360.kitti360.calibration import load_calibration
+            from mf360.datasets.kitti360.calibration import load_calibration
 
             object.__setattr__(self, "preloaded", load_calibration(self.root / "calibration"))
         assert self.preloaded is not None
@@ -52,44 +52,44 @@ class Kitti360Source:
     @property
     def default_cameras(self) -> tuple[str, ...]:
         """The two fish-eyes, as the paper."""
-        from mf360.cameras.registry import DEFAULT_CAMERAS
+        from mf360.datasets.kitti360.cameras import DEFAULT_CAMERAS
 
         return DEFAULT_CAMERAS
 
     @property
     def class_map(self) -> ClassTable:
         """KITTI-360's classes (`kitti360_labels.json`)."""
-        from mf360.sources.kitti360_labels import load_kitti360_classes
+        from mf360.datasets.kitti360.labels import load_kitti360_classes
 
         return load_kitti360_classes()
 
     def sequences(self) -> list[str]:
         """Sequences with raw scans or camera images, sorted."""
-        from mf360.kitti360.layout import Kitti360Root
+        from mf360.datasets.kitti360.layout import Kitti360Root
 
         return Kitti360Root(self.root).sequences()
 
     def sequence_name(self, text: str) -> str:
         """ "3", "0003" or the full folder name -> `2013_05_28_drive_0003_sync`."""
-        from mf360.kitti360.layout import sequence_name
+        from mf360.datasets.kitti360.layout import sequence_name
 
         return sequence_name(int(text)) if text.isdigit() else text
 
     def cameras(self) -> tuple[str, ...]:
         """Every camera of the registry (`image_00`, `image_01`, the fish-eyes `image_02`, `image_03`)."""
-        from mf360.cameras.registry import CAMERAS
+        from mf360.datasets.kitti360.cameras import CAMERAS
 
         return tuple(CAMERAS)
 
     def camera_kind(self, name: str) -> str:
-        from mf360.cameras.registry import camera_spec
+        from mf360.datasets.kitti360.cameras import camera_spec
 
         return camera_spec(name).kind
 
     def frames(self, sequence: str, cameras: Sequence[str]) -> SequenceListing:
         """Scans paired with an image of every camera (and a label file where the sequence has them)."""
-        from mf360.cameras.registry import camera_spec
-        from mf360.kitti360.layout import Kitti360Root
+        from mf360.datasets.kitti360.cameras import camera_spec
+        from mf360.datasets.kitti360.layout import Kitti360Root
 
         folders = {name: camera_spec(name).folder for name in cameras}
         pairing = Kitti360Root(self.root).pair_frames(sequence, folders)
@@ -99,7 +99,7 @@ class Kitti360Source:
 
     def official_split(self, sequence: str) -> str | None:
         """KITTI-360's split of the sequences with raw data (no val sequences: `paper` draws val)."""
-        from mf360.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
+        from mf360.datasets.kitti360.layout import TEST_SEQUENCES, TRAIN_SEQUENCES
 
         if sequence in TEST_SEQUENCES:
             return "test"
@@ -114,7 +114,7 @@ class Kitti360Source:
         return ""
 
     def rig_cameras(self, names: Sequence[str], group: str = "") -> tuple[RigCamera, ...]:
-        from mf360.cameras.registry import rig_cameras
+        from mf360.datasets.kitti360.cameras import rig_cameras
 
         return rig_cameras(self.calibration, names)
 
@@ -124,7 +124,7 @@ class Kitti360Source:
 
     def has_labels(self, sequences: Sequence[str]) -> bool:
         """Whether a sequence has mf360's `velodyne_points/labels/` folder."""
-        from mf360.kitti360.layout import scan_dir
+        from mf360.datasets.kitti360.layout import scan_dir
 
         return any((scan_dir(self.root, s) / "labels").is_dir() for s in sequences)
 
@@ -137,48 +137,21 @@ class Kitti360Source:
         return read_label_attrs(ref, num_points, self.class_map)
 
 
-def read_scan_file(ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3) float32, intensity (N,) float32) of `ref.scan_path` (`mf360.kitti360.scan`).
+def is_root(root: Path) -> bool:
+    """Whether `root` holds KITTI-360 sequences (`data_3d_raw/` or `data_2d_raw/`); listing only."""
+    from mf360.datasets.kitti360.layout import Kitti360Root
 
-    Raises:
-        FrameSkip: unreadable or malformed scan (names the file).
-    """
-    from mf360.kitti360.scan import ScanError, read_scan
-
-    try:
-        scan = read_scan(ref.scan_path)
-    except ScanError as err:
-        raise FrameSkip(str(err)) from None
-    return scan[:, :3], scan[:, 3]
+    return bool(Kitti360Root(root).sequences())
 
 
-def read_label_attrs(
-    ref: FrameRef, num_points: int, class_map: ClassTable
-) -> dict[str, np.ndarray]:
-    """{"label": (N,) uint8 training ids} of a uint32-per-point label file, {} when `ref` has none.
-
-    Raises:
-        FrameSkip: the file is unreadable or its count is not the scan's (names the file).
-    """
-    from mf360.semantickitti.labels import LabelError, read_labels, split_label
-
-    if ref.label_path is None:
-        return {}
-    try:
-        semantic, _ = split_label(read_labels(ref.label_path, num_points))
-    except LabelError as err:
-        raise FrameSkip(str(err)) from None
-    return {"label": class_map.to_training(semantic)}
-
-
-def open_kitti360(root: str | Path, check: bool = True) -> Kitti360Source:
+def open_source(root: str | Path, check: bool = True) -> Kitti360Source:
     """Open a KITTI-360 root and read its calibration (`check`; else only on first use).
 
     Raises:
         SourceError: not a KITTI-360 root, or a calibration file is missing or malformed.
     """
-    from mf360.kitti360.calibration import load_calibration
-    from mf360.kitti360.layout import open_root
+    from mf360.datasets.kitti360.calibration import load_calibration
+    from mf360.datasets.kitti360.layout import open_root
 
     if not check:
         return Kitti360Source(Path(root))

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from mf360.kitti360.calib_text import CalibrationError, _read_text
+from mf360.datasets.calib_text import CalibrationError, read_text
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ def parse_opencv_yaml(path: str | Path) -> dict[str, tuple[str, int]]:
     sections opened by `name:` and continued by indented lines, `#` comments, optional `---`.
     """
     path = Path(path)
-    text = _read_text(path)
+    text = read_text(path)
     values: dict[str, tuple[str, int]] = {}
     section: str | None = None
     for lineno, raw in enumerate(text.splitlines(), start=1):

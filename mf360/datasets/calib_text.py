@@ -1,4 +1,5 @@
-"""The text formats of KITTI-360 calibration files: reading, numbers, rigid transforms.
+"""The `KEY: numbers` calibration text of the KITTI family (KITTI-360, SemanticKITTI): reading,
+numbers, rigid transforms.
 
 Every error is a `CalibrationError` naming the file and, where one is at fault, the line.
 """
@@ -9,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360.datasets.base import SourceError
 
-class CalibrationError(ValueError):
+
+class CalibrationError(SourceError):
     """A calibration file is missing or malformed; the message names the file (and line)."""
 
 
@@ -19,7 +22,8 @@ def format_matrix_line(matrix: np.ndarray) -> str:
     return " ".join(f"{v:.10f}" for v in np.asarray(matrix, dtype=np.float64)[:3, :4].ravel())
 
 
-def _read_text(path: Path) -> str:
+def read_text(path: Path) -> str:
+    """The file as UTF-8 text (CalibrationError naming the file when it is missing or unreadable)."""
     try:
         return path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -28,7 +32,8 @@ def _read_text(path: Path) -> str:
         raise CalibrationError(f"{path}: cannot read calibration file: {err}") from None
 
 
-def _parse_numbers(path: Path, lineno: int, text: str, count: int | None) -> np.ndarray:
+def parse_numbers(path: Path, lineno: int, text: str, count: int | None) -> np.ndarray:
+    """Line `lineno` of `path`, `text`, as (count,) float64 finite numbers (any count when None)."""
     try:
         numbers = np.array([float(tok) for tok in text.split()], dtype=np.float64)
     except ValueError:
@@ -49,7 +54,7 @@ def _is_float(token: str) -> bool:
     return True
 
 
-def _rigid(path: Path, lineno: int, numbers: np.ndarray) -> np.ndarray:
+def rigid_transform(path: Path, lineno: int, numbers: np.ndarray) -> np.ndarray:
     """(12,) row-major 3x4 -> (4,4), checked to be a rotation (within calibration rounding)."""
     transform = np.eye(4)
     transform[:3, :4] = numbers.reshape(3, 4)
@@ -63,7 +68,7 @@ def read_keyed_lines(path: str | Path) -> dict[str, tuple[str, int]]:
     """`KEY: values` lines (calib_cam_to_pose.txt, perspective.txt) -> {KEY: (values text, line)}."""
     path = Path(path)
     out: dict[str, tuple[str, int]] = {}
-    for lineno, raw in enumerate(_read_text(path).splitlines(), start=1):
+    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
         if not raw.strip():
             continue
         if ":" not in raw:
