@@ -18,19 +18,33 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from mf360.projection.spherical import Panorama
+
+class Panorama(Protocol):
+    """What a gather rule reads of a projected scan; `mf360.projection.spherical.Panorama` is one.
+
+    Declared here, not imported, because the projection reads the channel list from this module.
+
+    Attributes:
+        valid: (H, W) bool, pixels with a point.
+        index: (H, W) int64, the winning point of each pixel (-1 where empty).
+        num_points: points of the scan that was projected.
+    """
+
+    valid: np.ndarray
+    index: np.ndarray
+    num_points: int
+
 
 ChannelKind = Literal["continuous", "categorical"]
 # gather(panorama, point_attrs) -> (H, W) array of the channel's dtype, `empty` where no point
 # landed. `point_attrs` holds per-point arrays of the scan (one value per input point, in scan
 # order): "points" (N, 4) x, y, z, intensity as projected, and whatever the source reads
 # (e.g. "label": training ids).
-GatherRule = Callable[["Panorama", Mapping[str, np.ndarray]], np.ndarray]
+GatherRule = Callable[[Panorama, Mapping[str, np.ndarray]], np.ndarray]
 
 # Names a channel cannot take: the other columns of a shard and the keys of a loader batch.
 RESERVED_NAMES = frozenset(

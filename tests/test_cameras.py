@@ -14,14 +14,17 @@ import pyarrow.parquet as pq
 import pytest
 from realpair import FRAME, SEQUENCE, build_real_tree
 
+from mf360.cameras.crop import CropPlan, band_box
 from mf360.cameras.model import RigCamera, in_image
-from mf360.cameras.modes import CropPlan, PanoramaRemap, band_box, build_matcher
+from mf360.cameras.modes import build_matcher
+from mf360.cameras.panorama import PanoramaRemap
 from mf360.datasets.calib_text import CalibrationError
 from mf360.datasets.kitti360.calibration import load_calibration, read_pinhole_cameras
 from mf360.datasets.kitti360.cameras import (
     CAMERAS,
     CameraSpec,
     camera_spec,
+    fisheye_rig,
     parse_camera_list,
     register_camera,
     rig_cameras,
@@ -62,7 +65,7 @@ def test_fisheye_matchers_give_the_bytes_of_the_previous_code(tmp_path: Path, si
     for mode in ("crop", "panorama"):
         for h, w, scale, masks in ((64, 1024, 1, None), (32, 256, 2, ego)):
             matcher = build_matcher(
-                mode, calib, h, w, FOV_UP, FOV_DOWN, scale=scale, ego_masks=masks
+                mode, fisheye_rig(calib), h, w, FOV_UP, FOV_DOWN, scale=scale, ego_masks=masks
             )
             camera, valid = matcher.apply(*images)
             key = f"{size}/{mode}/{h}x{w}/s{scale}/{'ego' if masks else 'noego'}"

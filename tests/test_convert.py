@@ -53,8 +53,9 @@ def converted(synth_world: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
 def test_rows_match_independent_projection_and_images(
     synth_world: Path, converted: tuple[Path, dict]
 ) -> None:
+    from mf360.cameras.modes import build_matcher
     from mf360.datasets.kitti360.calibration import load_calibration
-    from mf360.fisheye.matching import build_matcher
+    from mf360.datasets.kitti360.cameras import fisheye_rig
     from mf360.projection.spherical import SphericalProjection
 
     out, manifest = converted
@@ -66,7 +67,7 @@ def test_rows_match_independent_projection_and_images(
     assert counts["val"] == expected_val
 
     calib = load_calibration(synth_world / "calibration")
-    matcher = build_matcher("crop", calib, 64, 512, 3.0, -25.0)
+    matcher = build_matcher("crop", fisheye_rig(calib), 64, 512, 3.0, -25.0)
     projection = SphericalProjection(width=512)
     table = pq.read_table(out / manifest["splits"]["test"]["shards"][0]["file"])
     specs = read_specs(table.schema)

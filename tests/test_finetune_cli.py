@@ -511,7 +511,7 @@ def test_evaluate_seg_on_the_real_semantickitti_frame(
 def test_compare_inits_runs_every_init_and_seed_on_one_budget(
     dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
 ) -> None:
-    from mf360.cli.finetune import ComparisonPlan, compare_inits, comparison_report
+    from mf360.cli.finetune_compare import ComparisonPlan, compare_inits, comparison_report
 
     root, shards = dataset
     plan = ComparisonPlan(label_fraction=0.5, seeds=(0, 1), max_steps=2, batch_size=2,

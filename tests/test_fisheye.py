@@ -9,10 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
+from mf360.cameras.model import angle_off_axis_deg
 from mf360.datasets.calib_text import CalibrationError
 from mf360.datasets.kitti360.calibration import load_calibration
 from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
-from mf360.fisheye.mei import MEICamera, angle_off_axis_deg
+from mf360.fisheye.mei import MEICamera
 
 CAMERAS = (2, 3)
 
@@ -154,7 +155,7 @@ def test_fold_back_angle(intr):
 @pytest.mark.parametrize("xi, k1, k2", [(0.9, -0.3, 0.0), (1.8, 0.05, -0.6), (0.0, 0.0, 0.0)])
 def test_fold_back_from_distortion_or_pinhole(xi, k1, k2):
     """Synthetic cameras where the distortion (or the pinhole's 90 deg) sets the fold-back."""
-    from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics
+    from mf360.cameras.intrinsics import FisheyeIntrinsics
 
     intr = FisheyeIntrinsics(
         "synthetic", 1400, 1400, xi, k1, k2, 0.0, 0.0, 300.0, 300.0, 700.0, 700.0
@@ -227,7 +228,7 @@ def test_non_finite_and_origin_input():
 
 def synthetic_intrinsics():
     """A synthetic MEI camera (no file needed) with the real image_02's parameters rounded."""
-    from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics
+    from mf360.cameras.intrinsics import FisheyeIntrinsics
 
     return FisheyeIntrinsics(
         "synthetic", 1400, 1400, 2.2, 0.017, 1.65, 4e-4, 4e-4, 1336.0, 1336.0, 717.0, 706.0
@@ -240,10 +241,10 @@ def test_angle_off_axis_matches_arccos():
     np.testing.assert_allclose(angle_off_axis_deg(points), expected, atol=1e-9)
 
 
-def test_from_yaml_errors_name_the_file(tmp_path, real_dir):
+def test_read_fisheye_yaml_errors_name_the_file(tmp_path, real_dir):
     with pytest.raises(CalibrationError, match=r"missing\.yaml"):
-        MEICamera.from_yaml(tmp_path / "missing.yaml")
-    cam = MEICamera.from_yaml(real_dir / "calibration" / "image_03.yaml", tangential=False)
+        MEICamera(read_fisheye_yaml(tmp_path / "missing.yaml"))
+    cam = MEICamera(read_fisheye_yaml(real_dir / "calibration" / "image_03.yaml"), tangential=False)
     assert cam.intrinsics.camera_name == "image_03" and cam.tangential is False
 
 
@@ -263,7 +264,7 @@ def test_ego_mask_rays_point_below_the_camera(real_dir, k):
 
 def test_fold_back_circle_lies_outside_the_lens_image(real_dir):
     """Beyond the fold-back circle the real image_02 is dark (the lens's image circle is smaller)."""
-    cam = MEICamera.from_yaml(real_dir / "calibration" / "image_02.yaml")
+    cam = MEICamera(read_fisheye_yaml(real_dir / "calibration" / "image_02.yaml"))
     image = cv2.imread(str(real_dir / "samples" / "fisheye_image_02.png"), cv2.IMREAD_COLOR)
     grey = image.mean(axis=2)
     inside = cam.valid_pixel_mask()

@@ -8,14 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from mf360.cameras.crop import CropPlan
+from mf360.cameras.geometry import panorama_rays
+from mf360.cameras.modes import build_matcher
+from mf360.cameras.panorama import PanoramaRemap
 from mf360.datasets.kitti360.calibration import load_calibration
-from mf360.fisheye.matching import (
-    CropPlan,
-    PanoramaRemap,
-    build_matcher,
-    fov_box,
-    panorama_rays,
-)
+from mf360.datasets.kitti360.cameras import fisheye_rig, fov_box
 from mf360.fisheye.mei import MEICamera
 
 H, W, FOV_UP, FOV_DOWN = 32, 256, 3.0, -25.0
@@ -34,7 +32,7 @@ def ego(real_dir):
 
 @pytest.fixture(scope="module")
 def crop_plan(calib, ego):
-    return CropPlan.build(calib, H, W, FOV_UP, FOV_DOWN, ego_masks=ego)
+    return CropPlan.build(fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN, ego_masks=ego)
 
 
 def hand_ray(row: float, col: float, height: int, width: int) -> np.ndarray:
@@ -97,7 +95,7 @@ def test_panorama_rays_land_in_their_pixel_of_spherical_projection():
 
 
 def test_panorama_remap_lands_where_the_model_says(calib):
-    remap = PanoramaRemap.build(calib, H, W, FOV_UP, FOV_DOWN, scale=2)
+    remap = PanoramaRemap.build(fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN, scale=2)
     size = (calib.fisheye[2].height, calib.fisheye[2].width)
     out, valid = remap.apply(coordinate_image(size), coordinate_image(size) + np.float32([0, 0, 1]))
     assert out.shape == (2 * H, 2 * W, 3) and out.dtype == np.float32
@@ -128,8 +126,8 @@ def test_panorama_uint8_and_ego_mask(calib, ego, real_dir):
     import cv2
 
     image = cv2.imread(str(real_dir / "samples" / "fisheye_image_02.png"))[:, :, ::-1].copy()
-    plain = build_matcher("panorama", calib, H, W, FOV_UP, FOV_DOWN)
-    masked = build_matcher("panorama", calib, H, W, FOV_UP, FOV_DOWN, ego_masks=ego)
+    plain = build_matcher("panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN)
+    masked = build_matcher("panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN, ego_masks=ego)
     assert isinstance(masked, PanoramaRemap)
     out, valid = masked.apply(image, image)
     assert out.shape == (H, W, 3) and out.dtype == np.uint8 and valid.dtype == np.bool_
@@ -143,7 +141,7 @@ def test_panorama_uint8_and_ego_mask(calib, ego, real_dir):
         assert not ego[k][uv[:, 1], uv[:, 0]].any()
     # A camera masked out entirely: every ray is taken from the other one or dropped.
     all_masked = build_matcher(
-        "panorama", calib, H, W, FOV_UP, FOV_DOWN, ego_masks={3: np.ones_like(ego[3])}
+        "panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN, ego_masks={3: np.ones_like(ego[3])}
     )
     assert set(np.unique(all_masked.camera)) <= {-1, 2}
     assert np.all(all_masked.valid == (all_masked.camera == 2))
@@ -215,7 +213,7 @@ def test_crop_output_places_image_02_then_image_03(calib, crop_plan):
 
 
 def test_crop_ego_mask_zeroes_and_invalidates(calib, ego, crop_plan):
-    plain = build_matcher("crop", calib, H, W, FOV_UP, FOV_DOWN)
+    plain = build_matcher("crop", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN)
     assert isinstance(plain, CropPlan)
     white = np.full((calib.fisheye[2].height, calib.fisheye[2].width, 3), 255, np.uint8)
     out, valid = crop_plan.apply(white, white)
@@ -248,24 +246,30 @@ def test_no_scan_input_and_deterministic(calib):
     ):
         names = set(inspect.signature(fn).parameters)
         assert not names & {"scan", "points", "range_m", "lidar", "panorama"}, fn
-    a = build_matcher("panorama", calib, H, W, FOV_UP, FOV_DOWN)
-    b = build_matcher("panorama", calib, H, W, FOV_UP, FOV_DOWN)
+    a = build_matcher("panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN)
+    b = build_matcher("panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN)
     assert all(a.maps[k].tobytes() == b.maps[k].tobytes() for k in (2, 3))
     assert a.camera.tobytes() == b.camera.tobytes()
 
 
 def test_bad_input_is_reported(calib, crop_plan):
     with pytest.raises(ValueError, match="camera mode"):
-        build_matcher("fisheye", calib, H, W, FOV_UP, FOV_DOWN)  # type: ignore[arg-type]
+        build_matcher("fisheye", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="even output width"):
-        build_matcher("crop", calib, H, W + 1, FOV_UP, FOV_DOWN)
+        build_matcher("crop", fisheye_rig(calib), H, W + 1, FOV_UP, FOV_DOWN)
     with pytest.raises(ValueError, match="fov_up_deg"):
-        build_matcher("panorama", calib, H, W, -25.0, 3.0)
+        build_matcher("panorama", fisheye_rig(calib), H, W, -25.0, 3.0)
     with pytest.raises(ValueError, match="scale"):
-        build_matcher("panorama", calib, H, W, FOV_UP, FOV_DOWN, scale=0)
+        build_matcher("panorama", fisheye_rig(calib), H, W, FOV_UP, FOV_DOWN, scale=0)
     with pytest.raises(ValueError, match="image_03"):
         crop_plan.apply(np.zeros((1400, 1400, 3), np.uint8), np.zeros((700, 700, 3), np.uint8))
     with pytest.raises(ValueError, match="ego mask of image_02"):
         build_matcher(
-            "panorama", calib, H, W, FOV_UP, FOV_DOWN, ego_masks={2: np.zeros((10, 10), bool)}
+            "panorama",
+            fisheye_rig(calib),
+            H,
+            W,
+            FOV_UP,
+            FOV_DOWN,
+            ego_masks={2: np.zeros((10, 10), bool)},
         )

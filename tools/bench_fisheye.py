@@ -18,8 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
+from mf360.cameras.panorama import PanoramaRemap
 from mf360.datasets.kitti360.calibration import load_calibration
-from mf360.fisheye.matching import PanoramaRemap
+from mf360.datasets.kitti360.cameras import fisheye_rig
+from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
 from mf360.fisheye.mei import MEICamera
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "kitti360-real"
@@ -34,7 +36,9 @@ def main() -> None:
     cams, fns = {}, {}
     for k in (2, 3):
         for tangential in (True, False):
-            cam = MEICamera.from_yaml(calib_dir / f"image_{k:02d}.yaml", tangential=tangential)
+            cam = MEICamera(
+                read_fisheye_yaml(calib_dir / f"image_{k:02d}.yaml"), tangential=tangential
+            )
             v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
             uv = np.stack([u.ravel(), v.ravel()], axis=1)
             rays, ok = cam.unproject(uv)
@@ -44,8 +48,8 @@ def main() -> None:
             fns[(*key, "unproject")] = lambda cam=cam, uv=uv: cam.unproject(uv)
             fns[(*key, "project")] = lambda cam=cam, rays=rays[ok]: cam.project(rays)
     calib = load_calibration(calib_dir)
-    fns[("remap", "build")] = lambda: PanoramaRemap.build(calib, 64, 1024, 3.0, -25.0)
-    remap = PanoramaRemap.build(calib, 64, 1024, 3.0, -25.0)
+    fns[("remap", "build")] = lambda: PanoramaRemap.build(fisheye_rig(calib), 64, 1024, 3.0, -25.0)
+    remap = PanoramaRemap.build(fisheye_rig(calib), 64, 1024, 3.0, -25.0)
     image = np.random.default_rng(0).integers(0, 255, (1400, 1400, 3), dtype=np.uint8)
     fns[("remap", "apply")] = lambda: remap.apply(image, image)
     runs = _bench.interleave(fns, args.rounds)

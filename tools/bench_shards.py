@@ -25,9 +25,10 @@ import pyarrow.parquet as pq
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench
 
+from mf360.cameras.modes import build_matcher
 from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.cameras import fisheye_rig
 from mf360.datasets.scan import read_scan
-from mf360.fisheye.matching import build_matcher
 from mf360.projection.spherical import SphericalProjection
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "kitti360-real"
@@ -39,7 +40,7 @@ def make_rows(n: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
     image = cv2.cvtColor(
         cv2.imread(str(REAL / "samples" / "fisheye_image_02.png")), cv2.COLOR_BGR2RGB
     )
-    camera, _ = build_matcher("crop", calib, 64, 1024, 3.0, -25.0).apply(
+    camera, _ = build_matcher("crop", fisheye_rig(calib), 64, 1024, 3.0, -25.0).apply(
         image, image[:, ::-1].copy()
     )
     rng = np.random.default_rng(0)

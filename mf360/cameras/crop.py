@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -27,9 +26,6 @@ from mf360.cameras.geometry import (
     check_scale,
 )
 from mf360.cameras.model import RigCamera
-
-if TYPE_CHECKING:
-    from mf360.datasets.kitti360.calibration import Calibration
 
 
 @dataclass(frozen=True)
@@ -73,7 +69,7 @@ class CropPlan:
     @classmethod
     def build(
         cls,
-        cameras: Calibration | Sequence[RigCamera],
+        cameras: Sequence[RigCamera],
         height: int,
         width: int,
         fov_up_deg: float,

@@ -10,14 +10,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mf360.cameras.model import RigCamera
-
-if TYPE_CHECKING:
-    from mf360.datasets.kitti360.calibration import Calibration
 
 # Depth at which panorama rays meet the scene when looked up in a camera. The fish-eyes sit
 # b ~ 0.51 m from the LiDAR, so a point at true depth D appears off by about
@@ -46,14 +42,8 @@ def panorama_rays(height: int, width: int, fov_up_deg: float, fov_down_deg: floa
     return rays
 
 
-def as_rig(cameras: Calibration | Sequence[RigCamera]) -> tuple[RigCamera, ...]:
-    """A calibration stands for its default cameras (the two fish-eyes); a sequence is kept."""
-    from mf360.datasets.kitti360.calibration import Calibration
-
-    if isinstance(cameras, Calibration):
-        from mf360.datasets.kitti360.cameras import DEFAULT_CAMERAS, rig_cameras
-
-        return rig_cameras(cameras, DEFAULT_CAMERAS)
+def as_rig(cameras: Sequence[RigCamera]) -> tuple[RigCamera, ...]:
+    """The cameras as a tuple, checked: at least one, and no two with the same id."""
     rig = tuple(cameras)
     if not rig:
         raise ValueError("need at least one camera")

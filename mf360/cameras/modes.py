@@ -24,37 +24,16 @@ columns increase through the left (W/4), forwards (W/2) and the right (3W/4).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
-from mf360.cameras.crop import CropPlan, PixelBox, band_box, blank_invalid, sector_box
-from mf360.cameras.geometry import ASSUMED_DEPTH_M, as_rig, panorama_rays
+from mf360.cameras.crop import CropPlan
+from mf360.cameras.geometry import ASSUMED_DEPTH_M
 from mf360.cameras.model import RigCamera
-from mf360.cameras.panorama import PanoramaRemap, bilinear, column_runs, seen_columns
+from mf360.cameras.panorama import PanoramaRemap
 
-if TYPE_CHECKING:
-    from mf360.datasets.kitti360.calibration import Calibration
-
-__all__ = [
-    "ASSUMED_DEPTH_M",
-    "CAMERA_MODES",
-    "CameraMatcher",
-    "CameraMode",
-    "CropPlan",
-    "PanoramaRemap",
-    "PixelBox",
-    "apply_named",
-    "as_rig",
-    "band_box",
-    "bilinear",
-    "blank_invalid",
-    "build_matcher",
-    "column_runs",
-    "panorama_rays",
-    "sector_box",
-    "seen_columns",
-]
+__all__ = ["CAMERA_MODES", "CameraMatcher", "CameraMode", "apply_named", "build_matcher"]
 
 CameraMode = Literal["crop", "panorama"]
 CAMERA_MODES: tuple[str, ...] = ("crop", "panorama")
@@ -106,7 +85,7 @@ def apply_named(
 
 def build_matcher(
     mode: CameraMode,
-    cameras: Calibration | Sequence[RigCamera],
+    cameras: Sequence[RigCamera],
     height: int,
     width: int,
     fov_up_deg: float,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -26,9 +25,6 @@ from mf360.cameras.geometry import (
     panorama_rays,
 )
 from mf360.cameras.model import RigCamera, angle_off_axis_deg
-
-if TYPE_CHECKING:
-    from mf360.datasets.kitti360.calibration import Calibration
 
 _OUTSIDE = -1e4  # remap coordinate far outside any image: BORDER_CONSTANT gives 0 there
 
@@ -67,7 +63,7 @@ class PanoramaRemap:
     @classmethod
     def build(
         cls,
-        cameras: Calibration | Sequence[RigCamera],
+        cameras: Sequence[RigCamera],
         height: int,
         width: int,
         fov_up_deg: float,
@@ -80,7 +76,7 @@ class PanoramaRemap:
         """Build the remap for a `height` x `width` panorama with vertical FOV [fov_down, fov_up].
 
         Args:
-            cameras: the rig cameras (a `Calibration`: its two fish-eyes).
+            cameras: the rig cameras.
             height, width, fov_up_deg, fov_down_deg: the panorama geometry.
             assumed_depth_m: every ray is looked up at this depth (never at a scan's).
             scale: integer multiple of the panorama's resolution for the camera image.

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mf360.cameras.intrinsics import PinholeIntrinsics
 from mf360.cameras.model import in_image
-from mf360.datasets.kitti360.calibration import PinholeIntrinsics
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.finetune import ComparisonPlan
+from mf360.cli.finetune_compare import ComparisonPlan
 from mf360.cli.options import quiet_option, threads_option
 
 # 10 % of the labelled train frames, 300 steps of 4 frames, 3 seeds, scored on the test split.
@@ -203,7 +203,7 @@ def _finetune_stage(
     no `label` column.
     """
     from mf360._io import write_text_atomic
-    from mf360.cli.finetune import compare_inits, comparison_report
+    from mf360.cli.finetune_compare import compare_inits, comparison_report
 
     tensors = json.loads((shards / "manifest.json").read_text()).get("tensors", {})
     if "label" not in tensors:

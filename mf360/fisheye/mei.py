@@ -30,14 +30,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 
-from mf360.cameras.model import angle_off_axis_deg, as_points, in_image, unit_sphere
-from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics, read_fisheye_yaml
-
-__all__ = ["MEICamera", "angle_off_axis_deg"]
+from mf360.cameras.intrinsics import FisheyeIntrinsics
+from mf360.cameras.model import as_points, in_image, unit_sphere
 
 # Undistortion: Newton steps are bounded; each stops early once every point has converged.
 _MAX_NEWTON_STEPS = 30
@@ -59,11 +56,6 @@ class MEICamera:
 
     intrinsics: FisheyeIntrinsics
     tangential: bool = True
-
-    @classmethod
-    def from_yaml(cls, path: str | Path, tangential: bool = True) -> MEICamera:
-        """Read `image_02.yaml` / `image_03.yaml` (raises `CalibrationError` naming the file)."""
-        return cls(read_fisheye_yaml(path), tangential=tangential)
 
     @property
     def width(self) -> int:

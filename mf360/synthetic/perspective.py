@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mf360.cameras.intrinsics import PinholeIntrinsics
 from mf360.cameras.pinhole import PinholeCamera
-from mf360.datasets.kitti360.calibration import PERSPECTIVE_CAMERAS, PinholeIntrinsics
+from mf360.datasets.kitti360.calibration import PERSPECTIVE_CAMERAS
 from mf360.synthetic import rig
 from mf360.synthetic.camera import FisheyeView, camera_view
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mf360.datasets.kitti360.fisheye_yaml import FisheyeIntrinsics, format_fisheye_yaml
+from mf360.cameras.intrinsics import FisheyeIntrinsics
+from mf360.datasets.kitti360.fisheye_yaml import format_fisheye_yaml
 
 # calib_cam_to_pose.txt: camera k -> GPS/IMU pose frame, 3x4 row-major.
 CAM_TO_POSE: dict[int, tuple[float, ...]] = {

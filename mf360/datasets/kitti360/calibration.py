@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mf360.cameras.intrinsics import FisheyeIntrinsics, PinholeIntrinsics
 from mf360.datasets.calib_text import (
     CalibrationError,
     parse_numbers,
@@ -29,10 +30,7 @@ from mf360.datasets.calib_text import (
     read_text,
     rigid_transform,
 )
-from mf360.datasets.kitti360.fisheye_yaml import (
-    FisheyeIntrinsics,
-    read_fisheye_yaml,
-)
+from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
 
 FISHEYE_CAMERAS = (2, 3)
 PERSPECTIVE_CAMERAS = (0, 1)
@@ -65,24 +63,6 @@ def read_single_transform(path: str | Path) -> np.ndarray:
         raise CalibrationError(f"{path}:{lines[1][0]}: expected a single line of 12 numbers")
     lineno, text = lines[0]
     return rigid_transform(path, lineno, parse_numbers(path, lineno, text, 12))
-
-
-@dataclass(frozen=True, eq=False)
-class PinholeIntrinsics:
-    """One rectified perspective camera of `perspective.txt` (`S_rect_0k`, `R_rect_0k`, `P_rect_0k`).
-
-    Attributes:
-        camera_name: `image_00` or `image_01`.
-        width, height: rectified image size in pixels (`S_rect_0k`).
-        rect: (3, 3) float64 `R_rect_0k`, unrectified camera k frame -> rectified frame.
-        projection: (3, 4) float64 `P_rect_0k`, rectified frame -> homogeneous pixels.
-    """
-
-    camera_name: str
-    width: int
-    height: int
-    rect: np.ndarray
-    projection: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -208,7 +188,6 @@ __all__ = [
     "PERSPECTIVE_FILE",
     "REQUIRED_FILES",
     "Calibration",
-    "PinholeIntrinsics",
     "load_calibration",
     "read_cam_to_pose",
     "read_perspective",

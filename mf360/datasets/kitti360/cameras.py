@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mf360.cameras.crop import PixelBox, sector_box
+from mf360.cameras.geometry import ASSUMED_DEPTH_M
 from mf360.cameras.model import RigCamera
 from mf360.cameras.pinhole import PinholeCamera
 from mf360.datasets.calib_text import CalibrationError
@@ -150,3 +152,37 @@ for _k in FISHEYE_CAMERAS:
 
 # What `mf360 convert` uses without --cameras: the two fish-eyes, as the paper.
 DEFAULT_CAMERAS: tuple[str, ...] = FISHEYE_NAMES
+
+
+def fisheye_rig(calib: Calibration) -> tuple[RigCamera, ...]:
+    """The paper's set-up: the two fish-eyes `image_02` (looking left) then `image_03` (right)."""
+    return rig_cameras(calib, DEFAULT_CAMERAS)
+
+
+def velo_to_camera_points(calib: Calibration, k: int, points_velo: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 Velodyne-frame points -> (N, 3) float64 in (unrectified) camera k's frame."""
+    transform = calib.velo_to_cam(k)
+    return points_velo @ transform[:3, :3].T + transform[:3, 3]
+
+
+def fov_box(
+    calib: Calibration,
+    k: int,
+    fov_up_deg: float,
+    fov_down_deg: float,
+    *,
+    assumed_depth_m: float = ASSUMED_DEPTH_M,
+    samples_per_deg: int = 4,
+) -> PixelBox:
+    """Fish-eye pixel box of camera k (2 or 3) covering the LiDAR's FOV band over its azimuth half.
+
+    `mf360.cameras.crop.sector_box` over yaw [-pi, 0] (image_02) or [0, pi] (image_03): the crop
+    of `--camera-mode crop` for the default cameras.
+    """
+    if k not in FISHEYE_CAMERAS:
+        raise ValueError(f"fish-eye camera must be 2 or 3, got {k}")
+    cam = camera_spec(f"image_{k:02d}").build(calib)
+    assert cam.azimuth_sector_rad is not None
+    return sector_box(
+        cam, cam.azimuth_sector_rad, fov_up_deg, fov_down_deg, assumed_depth_m, samples_per_deg
+    )

@@ -12,8 +12,9 @@ import numpy as np
 from mf360.shards.convert.config import ConvertConfig, ConvertError
 
 if TYPE_CHECKING:
+    from mf360.cameras.crop import CropPlan
     from mf360.cameras.model import RigCamera
-    from mf360.cameras.modes import CropPlan, PanoramaRemap
+    from mf360.cameras.panorama import PanoramaRemap
 
 
 class FrameError(ValueError):
@@ -41,7 +42,8 @@ class CameraSet:
         cls, config: ConvertConfig, cameras: tuple[RigCamera, ...], kind: Callable[[str], str]
     ) -> CameraSet:
         """Build the matcher of `config.camera_mode` for `cameras` (raises ValueError if impossible)."""
-        from mf360.cameras.modes import PanoramaRemap, build_matcher
+        from mf360.cameras.modes import build_matcher
+        from mf360.cameras.panorama import PanoramaRemap
 
         matcher = build_matcher(
             config.camera_mode,  # type: ignore[arg-type]
@@ -99,7 +101,7 @@ class CameraSet:
 
     def coverage(self, config: ConvertConfig, kind: Callable[[str], str]) -> dict[str, Any]:
         """The panorama columns the cameras see (at the assumed depth), for the manifest."""
-        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
+        from mf360.cameras.panorama import PanoramaRemap, column_runs, seen_columns
 
         remap = (
             self.matcher

@@ -27,7 +27,7 @@ from mf360.channels import CHANNELS, continuous, ordered
 from mf360.datasets import open_source
 from mf360.datasets.base import FrameSource, SourceError
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
-from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
+from mf360.shards.convert.frame import FrameConverter, _work, _work_shard, convert_frame
 from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
@@ -35,7 +35,7 @@ from mf360.shards.convert.outdir import (
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import WorkerPool
-from mf360.shards.convert.shard import convert_frame, staged_path, write_shard
+from mf360.shards.convert.shard import staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
     ChannelSums,

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,11 +18,11 @@ from mf360.datasets.base import FrameRef, FrameSkip, FrameSource
 from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
-from mf360.shards.convert.shard import Converted, convert_frame, write_shard
+from mf360.shards.convert.shard import Converted, write_shard
 from mf360.shards.record import FrameRecord, TensorSpec
+from mf360.shards.stats import frame_sums
 
 if TYPE_CHECKING:
-    from mf360.datasets.kitti360.calibration import Calibration
     from mf360.projection.spherical import Panorama
 
 __all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
@@ -39,7 +38,7 @@ class FrameConverter:
 
     Args:
         config: the conversion's options (dataset-dependent defaults are filled from `source`).
-        source: the dataset (a KITTI-360 `Calibration` is accepted too, for older callers).
+        source: the dataset.
         groups: the calibration groups of the frames to convert (`FrameSource.calibration_group`);
             one camera matcher is built per group.
 
@@ -50,15 +49,11 @@ class FrameConverter:
     def __init__(
         self,
         config: ConvertConfig,
-        source: FrameSource | Calibration,
+        source: FrameSource,
         groups: Sequence[str] = ("",),
     ) -> None:
         from mf360.projection.spherical import SphericalProjection
 
-        if not isinstance(source, FrameSource):
-            from mf360.datasets.kitti360.source import Kitti360Source
-
-            source = Kitti360Source(Path(config.root), source)
         config = config.for_source(source)
         assert config.cameras is not None
         self.config = config
@@ -191,6 +186,15 @@ def _init_worker(converter: FrameConverter, stop: Any = None, done: Any = None) 
     cv2.setNumThreads(1)
     keep_freed_memory()
     _WORKER, _STOP, _DONE = converter, stop, done
+
+
+def convert_frame(converter: FrameConverter, ref: FrameRef, split: str) -> Converted | Skip:
+    """One frame converted, with its sums (`mf360.shards.stats.frame_sums`), or its skip."""
+    result = converter(ref, split)
+    if isinstance(result, Skip):
+        return result
+    lidar, camera = frame_sums(result.tensors, converter.config.channels)
+    return Converted(result, lidar, camera)
 
 
 def _work(task: tuple[FrameRef, str]) -> Converted | Skip:

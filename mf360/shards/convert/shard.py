@@ -11,18 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from mf360.channels import continuous
-from mf360.datasets.base import FrameRef
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
 from mf360.shards.record import FrameRecord, TensorSpec
-from mf360.shards.stats import ChannelSums, frame_sums
+from mf360.shards.stats import ChannelSums
 from mf360.shards.writer import ShardWriter
-
-if TYPE_CHECKING:
-    from mf360.shards.convert.frame import FrameConverter
 
 
 @dataclass(frozen=True)
@@ -32,15 +28,6 @@ class Converted:
     record: FrameRecord
     lidar: ChannelSums  # the stored continuous channels over pixels with a point
     camera: ChannelSums | None  # R, G, B over `camera_valid`; None without cameras
-
-
-def convert_frame(converter: FrameConverter, ref: FrameRef, split: str) -> Converted | Skip:
-    """One frame converted, with its sums (`mf360.shards.stats.frame_sums`), or its skip."""
-    result = converter(ref, split)
-    if isinstance(result, Skip):
-        return result
-    lidar, camera = frame_sums(result.tensors, converter.config.channels)
-    return Converted(result, lidar, camera)
 
 
 def staged_path(out_dir: Path, file: str) -> Path:
