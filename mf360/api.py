@@ -55,7 +55,7 @@ def load_model(checkpoint: str | Path, device: Any = "cpu") -> tuple[Any, Any, A
 
     from mf360.shards.normalize import NormStats
     from mf360.train.checkpoint import resolve_checkpoint
-    from mf360.train.evaluate import load_model as _load
+    from mf360.train.eval.evaluate import load_model as _load
 
     model, state = _load(resolve_checkpoint(checkpoint), torch.device(device))
     return model, NormStats.from_dict(state["stats"]), model.config

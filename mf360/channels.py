@@ -16,6 +16,8 @@ to carry predictions back to points) are optional.
 
 from __future__ import annotations
 
+import importlib
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -264,12 +266,16 @@ def channel(name: str) -> Channel:
 def register_channel(declaration: Channel) -> Channel:
     """Add a channel to the registry (after the declared ones); refuses a name already taken.
 
-    A channel registered at run time exists in this process only: a conversion with worker
-    processes needs the declaration in an imported module (mf360/channels.py itself).
+    The module that calls this (a plugin module, registering its channels when imported) is
+    recorded: conversion workers import it by name when they start (`plugin_modules`), so its
+    channels exist there too. A channel registered from `__main__` exists in this process only.
     """
     if declaration.name in CHANNELS:
         raise ChannelError(f"channel {declaration.name!r} is already declared")
     CHANNELS[declaration.name] = declaration
+    module = sys._getframe(1).f_globals.get("__name__", "__main__")
+    if module != "__main__":
+        _PLUGINS[declaration.name] = module
     return declaration
 
 
@@ -278,6 +284,26 @@ def unregister_channel(name: str) -> None:
     if name in _DECLARED:
         raise ChannelError(f"channel {name!r} is declared in mf360/channels.py; it cannot go")
     CHANNELS.pop(name, None)
+    _PLUGINS.pop(name, None)
+
+
+def plugin_modules(names: Iterable[str]) -> tuple[str, ...]:
+    """The modules that registered the channels `names` (sorted, each once; none for declared ones).
+
+    A worker process imports them by name before its first frame (`import_plugins`).
+    """
+    return tuple(sorted({_PLUGINS[n] for n in names if n in _PLUGINS}))
+
+
+def import_plugins(modules: Iterable[str]) -> None:
+    """Import the plugin modules `modules` by name (each registers its channels when imported)."""
+    for module in modules:
+        if module not in sys.modules:
+            importlib.import_module(module)
+
+
+# Channel name -> the module that registered it at run time.
+_PLUGINS: dict[str, str] = {}
 
 
 _DECLARED = frozenset(CHANNELS)

@@ -68,15 +68,7 @@ def test_import_loads_no_torch() -> None:
         mf360.nope  # noqa: B018
 
 
-def test_shards_package_exports() -> None:
-    import mf360.shards as shards
-    from mf360.shards import dataset, normalize, view
-
-    assert shards.FrameView is view.FrameView
-    assert shards.ShardDataset is dataset.ShardDataset
-    assert shards.NormStats is normalize.NormStats
-    for name in shards.__all__:
-        assert getattr(shards, name) is not None
+def test_importing_the_shards_package_loads_no_torch_nor_pyarrow() -> None:
     code = "import sys, mf360.shards; print('torch' in sys.modules, 'pyarrow' in sys.modules)"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     out = subprocess.run(

@@ -417,7 +417,8 @@ def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
 
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats
-    from mf360.train.evaluate import camera_columns, evaluate_batches, load_model
+    from mf360.train.eval.evaluate import camera_columns, load_model
+    from mf360.train.eval.scores import evaluate_batches
 
     root = build_real_tree(real_dir, tmp_path / "kitti360", frames=(FRAME, FRAME + 1))
     out = tmp_path / "out"

@@ -260,7 +260,7 @@ def test_cli_defaults_are_train_config_defaults() -> None:
     # The CLI fills only what was given; TrainConfig's defaults do the rest, so they must agree.
     import dataclasses
 
-    from mf360.cli.train import _FIELD_OF, _field_value
+    from mf360.cli.train_config import _FIELD_OF, _field_value
     from mf360.train.config import TrainConfig
 
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
@@ -583,7 +583,7 @@ def test_absent_tensorboard_is_said_not_silent(
     shards: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails: as if absent
-    from mf360.cli.train import TENSORBOARD_ABSENT
+    from mf360.cli.train_progress import TENSORBOARD_ABSENT
 
     args = [str(shards), "--out", str(tmp_path / "r"), "--max-steps", "1", "--batch-size", "2", "--device", "cpu", "--workers", "0", "--val-split", "", "-q"]  # fmt: skip
     result = _train(*args)

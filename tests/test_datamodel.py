@@ -118,7 +118,7 @@ def test_registry_declares_every_channel_once() -> None:
     assert not any(CHANNELS[n].model_input for n in ("label", "index"))
     assert CHANNELS["range_m"].axis_label == "range [m]"
     assert CHANNELS["intensity"].axis_label == "intensity"
-    from mf360.train.eval_scores import METRICS
+    from mf360.train.eval.scores import METRICS
 
     # The evaluation's per-channel metrics are named from the registry, as before it.
     maes = [CHANNELS[n].masked_mae_metric for n in LIDAR_INPUT]
@@ -269,7 +269,7 @@ def _as_version_1(src: Path, dst: Path) -> Path:
     """A copy of a conversion whose shard says schema 1 (and whose manifest lists that shard)."""
     import pyarrow.parquet as pq
 
-    from mf360.shards.integrity import describe_shard
+    from mf360.shards.verified_shard import describe_shard
 
     shutil.copytree(src, dst)
     (path,) = sorted(dst.glob("train/*.parquet"))

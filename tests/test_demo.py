@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mf360.train.evaluate import INPUTS
+from mf360.train.eval.inputs import INPUTS
 
 
 def test_demo_quick_end_to_end(tmp_path: Path) -> None:

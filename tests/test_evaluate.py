@@ -22,15 +22,9 @@ from mf360.shards.dataset import ShardDataset
 from mf360.shards.normalize import NormStats
 from mf360.train.baselines import copy_baseline, interp_baseline
 from mf360.train.config import TrainConfig
-from mf360.train.evaluate import (
-    CAMERA_INPUTS,
-    INPUTS,
-    Unprojection,
-    evaluate_batches,
-    masked_patch_matrix,
-    paired_batches,
-    sample_noise,
-)
+from mf360.train.eval.inputs import CAMERA_INPUTS, INPUTS, paired_batches
+from mf360.train.eval.passes import masked_patch_matrix, sample_noise
+from mf360.train.eval.scores import Unprojection, evaluate_batches
 from mf360.train.loop import train
 from mf360.train.metrics import (
     chamfer_m,

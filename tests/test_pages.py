@@ -9,7 +9,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from mf360.shards.integrity import VerifiedShard, describe_shard
 from mf360.shards.pages import decode_tensor_chunk
 from mf360.shards.record import (
     SCHEMA_VERSION,
@@ -20,6 +19,7 @@ from mf360.shards.record import (
     column_to_numpy,
     tensor_arrow_type,
 )
+from mf360.shards.verified_shard import VerifiedShard, describe_shard
 from mf360.shards.writer import ShardWriter
 
 SPECS = {

@@ -78,7 +78,7 @@ def checkpoint(shards: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def recon(shards: Path, checkpoint: Path):
     """Test frame 0 reconstructed with mask seed 0 (the CLI's default), and the model."""
     from mf360.shards.normalize import NormStats
-    from mf360.train.evaluate import load_model
+    from mf360.train.eval.evaluate import load_model
     from mf360.viz.frames import read_frames
     from mf360.viz.recon import reconstruct_frames
 
@@ -242,7 +242,7 @@ def test_visualize_refuses_bad_input_with_clear_messages(
 
 
 def test_reconstruction_matches_evaluation_and_keeps_the_visible_patches(recon) -> None:
-    from mf360.train.evaluate import evaluate_batches
+    from mf360.train.eval.scores import evaluate_batches
 
     model, stats, frame, r = recon
     # The same frame scored by the evaluation code, as one batch of the loader's layout.

@@ -54,7 +54,6 @@ import _bench
 
 from mf360 import _imageio, _png
 from mf360.datasets.kitti360.calibration import load_calibration
-from mf360.datasets.kitti360.layout import open_root
 from mf360.datasets.kitti360.source import Kitti360Source
 from mf360.datasets.scan import read_scan
 from mf360.shards import writer as shard_writer
@@ -129,7 +128,7 @@ def conversion(root: Path, out: Path, decoder: str, level: int):
     """A function doing the per-frame work of a conversion of every frame of `root`."""
     config = ConvertConfig(root=root, out_dir=out, workers=1)
     converter = FrameConverter(config, Kitti360Source(root, load_calibration(root / "calibration")))
-    refs = [ref for shard in make_plan(config, open_root(root)).shards for ref in shard.frames]
+    refs = [ref for shard in make_plan(config, converter.source).shards for ref in shard.frames]
     cam_h, cam_w = converter.camera_shape()
     specs = tensor_specs(config.height, config.width, cam_h, cam_w)
 
@@ -196,7 +195,7 @@ def worker_control(root: Path, rounds: int) -> None:
     """Per-frame CPU of `FrameConverter` in this process vs in a forkserver pool worker, interleaved."""
     config = ConvertConfig(root=root, out_dir=root.parent / "unused", workers=1)
     converter = FrameConverter(config, Kitti360Source(root, load_calibration(root / "calibration")))
-    refs = [ref for shard in make_plan(config, open_root(root)).shards for ref in shard.frames]
+    refs = [ref for shard in make_plan(config, converter.source).shards for ref in shard.frames]
     _init_control(converter, refs, tuned=False)
     ctx = mp.get_context("forkserver")
     pools = {

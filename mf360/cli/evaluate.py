@@ -56,7 +56,7 @@ def summary_table(
     report: Any, metrics: tuple[str, ...] = ("ms_ssim_masked", "range_mae_masked_m")
 ) -> str:
     """One table: a row per (metric, input), a column per split, cells mean ± std over seeds."""
-    from mf360.train.evaluate import INPUTS
+    from mf360.train.eval.inputs import INPUTS
 
     results, std = report.results, report.std
     splits = list(results)
@@ -195,7 +195,7 @@ def command(
     from mf360.shards.manifest import ManifestError
     from mf360.train.checkpoint import CheckpointError, resolve_checkpoint
     from mf360.train.distributed import DistContext, resolve_device
-    from mf360.train.evaluate import evaluate_checkpoint
+    from mf360.train.eval.evaluate import evaluate_checkpoint
 
     try:
         seeds = tuple(int(v) for v in mask_seeds.split(",") if v.strip())
@@ -206,7 +206,7 @@ def command(
     if not seeds:
         raise click.BadParameter("give at least one seed", param_hint="--mask-seeds")
     apply_threads(threads)
-    from mf360.cli.train import split_frames, warn_if_incomplete
+    from mf360.cli.inputs import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)
     for split in splits:

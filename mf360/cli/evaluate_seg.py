@@ -104,7 +104,7 @@ def command(
         )
     stats = NormStats.from_dict(extra["stats"])
     classes = LabelClasses.from_dict(extra["classes"])
-    from mf360.cli.train import split_frames, warn_if_incomplete
+    from mf360.cli.inputs import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)
     split_frames(shards_dir, manifest, split, "--split")

@@ -160,7 +160,7 @@ def _reconstruction(
     from mf360.shards.normalize import NormStats
     from mf360.train.checkpoint import CheckpointError, check_data, resolve_checkpoint
     from mf360.train.distributed import DistContext, resolve_device
-    from mf360.train.evaluate import load_model
+    from mf360.train.eval.evaluate import load_model
     from mf360.viz.recon import reconstruct_frames
 
     path = resolve_checkpoint(checkpoint)

@@ -281,7 +281,7 @@ def _finetune(
         raise click.UsageError(str(err)) from None
     say = click.echo if ctx.is_main and not quiet else (lambda *a, **k: None)
 
-    from mf360.cli.train import split_frames, warn_if_incomplete
+    from mf360.cli.inputs import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)
     split_frames(shards_dir, manifest, train_split, "--train-split")

@@ -118,8 +118,8 @@ def _finite(value: Any) -> Any:
 
 def verify_dataset(manifest: Mapping[str, Any], out_dir: Path) -> list[str]:
     """Check every byte of every shard against the manifest; one line per damaged shard."""
-    from mf360.shards.integrity import IntegrityError, fix_hint, verify_shard_bytes
     from mf360.shards.manifest import shard_paths
+    from mf360.shards.verified_shard import IntegrityError, fix_hint, verify_shard_bytes
 
     hint = fix_hint(out_dir, manifest)
     problems = []

@@ -8,8 +8,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.inputs import split_frames as split_frames
-from mf360.cli.inputs import warn_if_incomplete as warn_if_incomplete
+from mf360.cli.inputs import split_frames, warn_if_incomplete
 from mf360.cli.options import (
     PRESET,
     ExistingPath,
@@ -19,15 +18,8 @@ from mf360.cli.options import (
     renamed_option,
     threads_option,
 )
-from mf360.cli.train_config import _FIELD_OF as _FIELD_OF
-from mf360.cli.train_config import _field_value as _field_value
 from mf360.cli.train_config import run_values
-from mf360.cli.train_progress import STEP_LOG_NAME as STEP_LOG_NAME
-from mf360.cli.train_progress import TENSORBOARD_ABSENT as TENSORBOARD_ABSENT
 from mf360.cli.train_progress import ProgressHooks
-
-# The `X as X` imports above keep names importable from mf360.cli.train, where the other
-# commands and the tests import them since before train_config / train_progress / inputs.
 
 
 @click.command(context_settings={"show_default": True})

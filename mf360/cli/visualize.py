@@ -10,8 +10,6 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.inputs import frame_not_found as frame_not_found
-from mf360.cli.inputs import parse_frame_key as parse_frame_key
 from mf360.cli.options import (
     ExistingPath,
     apply_threads,
@@ -22,8 +20,6 @@ from mf360.cli.options import (
 from mf360.cli.visualize_metrics import draw_curves
 from mf360.cli.visualize_overlay import draw_overlays
 from mf360.cli.visualize_shards import draw_shards
-
-# frame_not_found / parse_frame_key stay importable from here, their home before mf360.cli.inputs.
 
 
 @click.command(context_settings={"show_default": True})

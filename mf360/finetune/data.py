@@ -21,10 +21,10 @@ import torch
 from torch import Tensor
 
 from mf360.shards.dataset import RowGroup, open_manifest
-from mf360.shards.integrity import IntegrityError, VerifiedShard
 from mf360.shards.manifest import Manifest
 from mf360.shards.normalize import NormStats, normalize_lidar
 from mf360.shards.record import column_to_numpy
+from mf360.shards.verified_shard import IntegrityError, VerifiedShard
 from mf360.shards.view import FrameView
 
 BATCH_KEYS = ("lidar", "valid", "label")
@@ -114,7 +114,7 @@ class LabelledSplit:
 
     Reads the LiDAR channels, `label` and (when the shards hold it) `index` of the rows asked for,
     one row group at a time, each row group checked against the manifest's digests
-    (`mf360.shards.integrity`). Decoded frames are kept in memory up to `cache_bytes`, so a
+    (`mf360.shards.verified_shard`). Decoded frames are kept in memory up to `cache_bytes`, so a
     label-fraction subset is read from disk once.
 
     Args:

@@ -32,7 +32,6 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from mf360 import _malloc
 from mf360.shards.fs import localize
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's public names)
     KEY_COLUMNS,
@@ -44,6 +43,7 @@ from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's publ
 )
 from mf360.shards.record import TensorSpec
 from mf360.shards.sampling import assign_row_groups, shuffle_buffer_order
+from mf360.shards.verified_shard import IntegrityError, VerifiedShard, fix_hint
 
 
 class _SlotPool:
@@ -119,7 +119,7 @@ class ShardDataset(IterableDataset):
         allow_incomplete: stream the shards of an interrupted conversion (off: DataError).
         verify: check every row group against the manifest's digests before decoding it (off
             only to measure its cost: tools/bench_loader.py).
-        page_checksums: also verify the Parquet page CRC-32s (see `mf360.shards.integrity`).
+        page_checksums: also verify the Parquet page CRC-32s (see `mf360.shards.verified_shard`).
         remote: for a dataset URL, "stage" (copy the split into the local cache first) or
             "stream" (read row groups by byte ranges, no local copy); None: ``$MF360_REMOTE_READ``,
             else "stage" (`mf360.shards.fs`).

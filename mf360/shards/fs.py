@@ -9,7 +9,7 @@ Reading (`localize`), two ways, chosen by the readers' `remote` argument or the 
   memory-maps local files; later epochs read the local copies.
 - ``stream``: only the manifest is copied, beside a marker file (`STREAM_MARKER`) holding the URL;
   `shard_location` then names the shards by URL and they are read by byte ranges (each shard's
-  footer, then each row group as the loader reaches it: `mf360.shards.integrity.VerifiedShard`).
+  footer, then each row group as the loader reaches it: `mf360.shards.verified_shard.VerifiedShard`).
   No local disk is needed, and every epoch reads the objects again.
 
 Either way every reader verifies each row group against the manifest's digests as for local

@@ -23,7 +23,7 @@
 readers use (`load_manifest`, `as_manifest`); they also answer `manifest["key"]` like the JSON
 dict they wrap (`.raw`), which `read_manifest` returns for code that edits it.
 
-Each shard entry also holds `digests` (per row group and footer, see mf360/shards/integrity.py),
+Each shard entry also holds `digests` (per row group and footer, see mf360/shards/verified_shard.py),
 which every reader checks. Readers use only complete conversions unless told otherwise
 (`check_complete`).
 
@@ -94,7 +94,7 @@ class ShardEntry(_RawView):
     Attributes:
         file: path relative to the dataset folder.
         rows, row_groups, bytes: counts of the file.
-        sha256: of the whole file; `digests`: per row group and footer (mf360.shards.integrity).
+        sha256: of the whole file; `digests`: per row group and footer (mf360.shards.verified_shard).
         frames_digest: fingerprint of the frames planned into it (resume).
         skipped: frames of its plan that were not converted, with the reasons.
         raw: the JSON dict.

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from mf360.channels import continuous
-from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
     MANIFEST_NAME,
     SPLITS,
@@ -27,6 +26,7 @@ from mf360.shards.manifest import (
     stats_from_sums,
     write_manifest,
 )
+from mf360.shards.verified_shard import describe_shard, fix_hint
 
 
 class MergeError(ValueError):

@@ -15,7 +15,7 @@ copies them into one (rows, *shape) array:
 
 Anything else (dictionary pages, v2 pages, other codecs or encodings, a page with nulls) returns
 None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
-matched (`mf360.shards.integrity`); page CRC-32s are checked on request.
+matched (`mf360.shards.verified_shard`); page CRC-32s are checked on request.
 """
 
 from __future__ import annotations

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 from mf360.shards.fs import PARALLEL_DOWNLOADS
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import (
     Manifest,
     ManifestError,
@@ -23,6 +22,7 @@ from mf360.shards.manifest import (
     shard_paths,
 )
 from mf360.shards.record import CAMERA_COLUMNS, TensorSpec, read_specs
+from mf360.shards.verified_shard import IntegrityError, VerifiedShard, fix_hint
 
 KEY_COLUMNS = ("sequence", "frame")
 
@@ -84,7 +84,7 @@ def scan_row_groups(
 ) -> tuple[list[Path], list[RowGroup]]:
     """Shard paths of `split` and their row groups, from the Parquet footers (no data read).
 
-    Each shard's size and footer must match its manifest entry (digests, `mf360.shards.integrity`),
+    Each shard's size and footer must match its manifest entry (digests, `mf360.shards.verified_shard`),
     its schema must hold exactly the manifest's tensor columns and shapes and its row count the
     manifest's.
     """

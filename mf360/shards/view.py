@@ -7,7 +7,7 @@ streaming loader (`mf360.shards.dataset.ShardDataset`, rows numbered in manifest
 ``view.iterable(batch_size)`` builds that loader for the same split.
 
 Every row group is checked against the manifest's digests before it is decoded
-(`mf360.shards.integrity.VerifiedShard`), as in the streaming loader. A read decodes a whole row
+(`mf360.shards.verified_shard.VerifiedShard`), as in the streaming loader. A read decodes a whole row
 group; the last one decoded is kept, so reading frames in order costs one decode per row group.
 """
 
@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 
 from mf360.shards.fs import localize
-from mf360.shards.integrity import IntegrityError, VerifiedShard, fix_hint
 from mf360.shards.manifest import Manifest
 from mf360.shards.reading import (
     KEY_COLUMNS,
@@ -28,6 +27,7 @@ from mf360.shards.reading import (
     open_manifest,
     scan_row_groups,
 )
+from mf360.shards.verified_shard import IntegrityError, VerifiedShard, fix_hint
 
 
 class FrameView:

@@ -12,7 +12,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mf360.shards.integrity import describe_shard
 from mf360.shards.record import (
     DEFAULT_TENSOR_ENCODING,
     FrameRecord,
@@ -21,6 +20,7 @@ from mf360.shards.record import (
     schema,
     to_table,
 )
+from mf360.shards.verified_shard import describe_shard
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
 # levels at a fraction of the write time; tensors skip dictionary encoding and min/max statistics,
@@ -41,7 +41,7 @@ class ShardInfo:
     row_groups: int
     bytes: int
     sha256: str
-    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.integrity)
+    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.verified_shard)
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -8,7 +8,7 @@ from torch.utils.data import DataLoader
 from mf360.shards.dataset import ShardDataset
 from mf360.shards.normalize import NormStats
 from mf360.train.distributed import DistContext, all_reduce_sum
-from mf360.train.evaluate import EvalSums, evaluate_batches
+from mf360.train.eval.scores import EvalSums, evaluate_batches
 
 
 def validate(

@@ -96,7 +96,7 @@ def read_frames(
         ManifestError: no such split; IndexError: an index outside the split (the message says
             how many rows it has); IntegrityError: a missing, damaged or foreign shard.
     """
-    from mf360.shards.integrity import VerifiedShard, fix_hint
+    from mf360.shards.verified_shard import VerifiedShard, fix_hint
 
     size = split_rows(shards_dir, manifest, split)
     bad = [i for i in indices if not 0 <= i < size]
@@ -152,7 +152,7 @@ def find_frame(
     shards_dir: str | Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
 ) -> int | None:
     """The row index of (`sequence`, `frame`) in `split`, or None (decodes only the key columns)."""
-    from mf360.shards.integrity import VerifiedShard, fix_hint
+    from mf360.shards.verified_shard import VerifiedShard, fix_hint
 
     hint = fix_hint(shards_dir, manifest)
     entries = as_manifest(manifest).entries(split)

@@ -1,6 +1,6 @@
 """Reconstructions of single frames for pictures, done exactly as `mf360 evaluate` scores them (torch).
 
-Each frame gets the evaluation mask (`mf360.train.evaluate.sample_noise` of (seed, split row)), the
+Each frame gets the evaluation mask (`mf360.train.eval.passes.sample_noise` of (seed, split row)), the
 model runs with the camera image and again with the camera input replaced by zeros and the same
 mask, and the shown panorama is `mf360.model.reconstruct`: input in visible patches, prediction in
 masked ones, mapped back to physical units with the checkpoint's statistics. MS-SSIM is
@@ -56,7 +56,7 @@ def reconstruct_frames(
     """Reconstruct frames with the evaluation masks of (seed, `frame.index`).
 
     Args:
-        model: a `mf360.model.MaskedFusion360` (e.g. from `mf360.train.evaluate.load_model`).
+        model: a `mf360.model.MaskedFusion360` (e.g. from `mf360.train.eval.evaluate.load_model`).
         stats: the `NormStats` the model was trained with (the checkpoint's `stats`).
         frames: frames of one split (their `index` is the sample id of `mf360 evaluate`).
         seed: the mask seed (one of `mf360 evaluate --mask-seeds`).
@@ -65,7 +65,7 @@ def reconstruct_frames(
     import torch
 
     from mf360.shards.normalize import denormalize_lidar, normalize_camera, normalize_lidar
-    from mf360.train.evaluate import reconstruct_passes, sample_noise
+    from mf360.train.eval.passes import reconstruct_passes, sample_noise
     from mf360.train.metrics import abs_error_sums, mask_to_pixels, ms_ssim_masked
 
     if not frames:

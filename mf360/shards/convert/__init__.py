@@ -4,9 +4,10 @@
 per-frame work of the workers (`cameras`: the camera matcher of one calibration), `shard` the
 writing of one shard (in the parent or in a worker), `pool` the worker pool, `outdir` the output
 folder and resume, `driver` the conversion itself. The dataset
-is read through a `mf360.datasets.FrameSource`.
+is read through a `mf360.datasets.base.FrameSource`.
 """
 
+from mf360.shards.convert.cameras import FrameError, load_ego_masks
 from mf360.shards.convert.config import (
     FIELD_NAMES,
     SPLIT_LISTS,
@@ -17,7 +18,7 @@ from mf360.shards.convert.config import (
     check_split_options,
 )
 from mf360.shards.convert.driver import ConvertResult, check_skips, run_conversion
-from mf360.shards.convert.frame import FrameConverter, FrameError, load_ego_masks
+from mf360.shards.convert.frame import FrameConverter
 from mf360.shards.convert.outdir import check_out_dir
 from mf360.shards.convert.plan import Plan, PlannedShard, assign_split, make_plan, val_draw
 from mf360.shards.convert.pool import WorkerDied

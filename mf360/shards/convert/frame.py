@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mf360._malloc import keep_freed_memory
-from mf360.channels import CHANNELS, WinningPoint, gather_channels
+from mf360.channels import CHANNELS, WinningPoint, gather_channels, import_plugins, plugin_modules
 from mf360.datasets.base import FrameRef, FrameSkip, FrameSource
-from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
+from mf360.shards.convert.cameras import CameraSet, FrameError
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
 from mf360.shards.convert.shard import Converted, write_shard
@@ -25,7 +25,7 @@ from mf360.shards.stats import frame_sums
 if TYPE_CHECKING:
     from mf360.projection.spherical import Panorama
 
-__all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
+__all__ = ["FrameConverter", "convert_frame"]
 
 
 class FrameConverter:
@@ -58,6 +58,8 @@ class FrameConverter:
         assert config.cameras is not None
         self.config = config
         self.source = source
+        # Modules that registered channels at run time: the workers import them when they start.
+        self.plugins = plugin_modules(config.channels or ())
         # Stored channels that need a per-point attribute of the source (not the scan itself).
         self.point_attrs = tuple(
             name
@@ -185,6 +187,7 @@ def _init_worker(converter: FrameConverter, stop: Any = None, done: Any = None) 
     # One thread per worker process: the workers already use every core.
     cv2.setNumThreads(1)
     keep_freed_memory()
+    import_plugins(converter.plugins)
     _WORKER, _STOP, _DONE = converter, stop, done
 
 

@@ -12,8 +12,8 @@ from typing import Any
 from mf360.shards.convert.config import ConvertConfig, ConvertError
 from mf360.shards.convert.plan import Plan
 from mf360.shards.convert.shard import stale_staged
-from mf360.shards.integrity import describe_shard
 from mf360.shards.manifest import MANIFEST_NAME, read_manifest
+from mf360.shards.verified_shard import describe_shard
 
 
 def check_out_dir(config: ConvertConfig) -> None:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 from mf360.datasets.base import FrameRef, FrameSource
 from mf360.shards.convert.config import ConvertConfig, Skip, check_split_options
@@ -67,18 +65,8 @@ def assign_split(
     return None
 
 
-def as_source(dataset: Any, root: Path) -> FrameSource:
-    """`dataset` if it is a `FrameSource`; a bare `Kitti360Root` (older callers) becomes one."""
-    if isinstance(dataset, FrameSource):
-        return dataset
-    from mf360.datasets import open_source
-
-    return open_source(root, "kitti360")
-
-
-def make_plan(config: ConvertConfig, dataset: FrameSource) -> Plan:
+def make_plan(config: ConvertConfig, source: FrameSource) -> Plan:
     """List every frame, give it a split, and cut each split into shards of `rows_per_shard` frames."""
-    source = as_source(dataset, config.root)
     config = config.for_source(source)
     assert config.split is not None and config.cameras is not None
     sequences = source.sequences()

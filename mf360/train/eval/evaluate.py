@@ -39,28 +39,15 @@ from torch import Tensor
 
 from mf360.shards.normalize import NormStats
 from mf360.train.baselines import BASELINES
-from mf360.train.eval_inputs import (
+from mf360.train.eval.inputs import (
     CAMERA_INPUTS,
-    INPUT_LABELS,
-    INPUTS,
-    camera_input,
     paired_batches,
 )
-from mf360.train.eval_passes import (
-    mask_from_noise,
-    masked_patch_matrix,
-    model_reconstruction,
-    reconstruct_passes,
-    sample_noise,
-    unnormalise_patches,
-)
-from mf360.train.eval_report import BENEFIT_METRICS, BENEFIT_PAIRS, EvalReport, mean_std
-from mf360.train.eval_scores import (
+from mf360.train.eval.report import EvalReport
+from mf360.train.eval.scores import (
     METRICS,
-    EvalSums,
     Unprojection,
     evaluate_batches,
-    score_reconstruction,
 )
 
 
@@ -318,27 +305,7 @@ def _tap(batches: Iterable[dict[str, Any]], fn: Any) -> Iterator[dict[str, Any]]
 
 
 __all__ = [
-    "BENEFIT_METRICS",
-    "BENEFIT_PAIRS",
-    "CAMERA_INPUTS",
-    "INPUTS",
-    "INPUT_LABELS",
-    "METRICS",
-    "EvalReport",
-    "EvalSums",
-    "Unprojection",
     "camera_columns",
-    "camera_input",
-    "evaluate_batches",
     "evaluate_checkpoint",
     "load_model",
-    "mask_from_noise",
-    "masked_patch_matrix",
-    "mean_std",
-    "model_reconstruction",
-    "paired_batches",
-    "reconstruct_passes",
-    "sample_noise",
-    "score_reconstruction",
-    "unnormalise_patches",
 ]

@@ -1,6 +1,6 @@
 """The evaluation inputs: the frame's camera, its controls, a LiDAR-only model and baselines.
 
-`INPUTS` names every input `mf360.train.evaluate` scores (see its docstring); `camera_input`
+`INPUTS` names every input `mf360.train.eval.evaluate` scores (see its docstring); `camera_input`
 makes the camera tensor of a camera input and `paired_batches` the derangement that
 `camera_shuffled` needs.
 """

@@ -1,6 +1,6 @@
 """Scoring reconstructions: per-input sums over frames and the masked metrics they give.
 
-`evaluate_batches` scores every input of `mf360.train.eval_inputs.INPUTS` on the same masks;
+`evaluate_batches` scores every input of `mf360.train.eval.inputs.INPUTS` on the same masks;
 `EvalSums` holds the sums (all-reduce its `values()` across ranks) and turns them into the
 metrics of `METRICS` (see `mf360.train.metrics` and docs/evaluation.md).
 """
@@ -19,8 +19,8 @@ from torch import Tensor
 from mf360.channels import CHANNELS, LIDAR_INPUT
 from mf360.shards.normalize import NormStats, denormalize_lidar, normalize_lidar
 from mf360.train.baselines import BASELINES
-from mf360.train.eval_inputs import CAMERA_INPUTS, INPUTS, camera_input
-from mf360.train.eval_passes import (
+from mf360.train.eval.inputs import CAMERA_INPUTS, INPUTS, camera_input
+from mf360.train.eval.passes import (
     mask_from_noise,
     masked_patch_matrix,
     model_reconstruction,
