@@ -281,7 +281,7 @@ def _finetune(
         raise click.UsageError(str(err)) from None
     say = click.echo if ctx.is_main and not quiet else (lambda *a, **k: None)
 
-    from mf360.cli.train import split_frames, warn_if_incomplete
+    from mf360.cli.inputs import split_frames, warn_if_incomplete
 
     manifest = warn_if_incomplete(shards_dir, allow_incomplete)
     split_frames(shards_dir, manifest, train_split, "--train-split")
@@ -413,13 +413,3 @@ def _finetune(
         write_text_atomic(out_dir / "history.csv", _history_csv(result.history))
         last = result.history[-1]["loss"] if result.history else float("nan")
         click.echo(f"step {result.step}: loss {last:.4f}; wrote {result.checkpoint}")
-
-
-def __getattr__(name: str) -> Any:
-    # The pre-training comparison of `mf360 demo` lives in `mf360.cli.finetune_compare` (which
-    # imports SCRATCH from here); its names stay importable from this module.
-    if name in ("ComparisonPlan", "compare_inits", "comparison_report"):
-        from mf360.cli import finetune_compare
-
-        return getattr(finetune_compare, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

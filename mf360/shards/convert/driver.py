@@ -24,8 +24,10 @@ from typing import Any
 from mf360 import __version__
 from mf360._imageio import check_decoder
 from mf360.channels import CHANNELS, continuous, ordered
+from mf360.datasets import open_source
+from mf360.datasets.base import FrameSource, SourceError
 from mf360.shards.convert.config import ConvertConfig, ConvertError, Skip
-from mf360.shards.convert.frame import FrameConverter, _work, _work_shard
+from mf360.shards.convert.frame import FrameConverter, _work, _work_shard, convert_frame
 from mf360.shards.convert.outdir import (
     _prepare_out_dir,
     _remove_unplanned,
@@ -33,7 +35,7 @@ from mf360.shards.convert.outdir import (
 )
 from mf360.shards.convert.plan import Plan, PlannedShard, make_plan
 from mf360.shards.convert.pool import WorkerPool
-from mf360.shards.convert.shard import convert_frame, staged_path, write_shard
+from mf360.shards.convert.shard import staged_path, write_shard
 from mf360.shards.manifest import (
     SPLITS,
     ChannelSums,
@@ -46,7 +48,6 @@ from mf360.shards.record import (
     TensorSpec,
     tensor_specs,
 )
-from mf360.sources import FrameSource, SourceError, open_source
 
 
 @dataclass

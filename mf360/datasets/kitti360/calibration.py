@@ -22,22 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.kitti360.calib_text import (
+from mf360.cameras.intrinsics import FisheyeIntrinsics, PinholeIntrinsics
+from mf360.datasets.calib_text import (
     CalibrationError,
-    _is_float,
-    _parse_numbers,
-    _read_text,
-    _rigid,
-    format_matrix_line,
+    parse_numbers,
     read_keyed_lines,
+    read_text,
+    rigid_transform,
 )
-from mf360.kitti360.fisheye_yaml import (
-    FisheyeIntrinsics,
-    format_fisheye_yaml,
-    parse_opencv_yaml,
-    read_fisheye_yaml,
-    write_fisheye_yaml,
-)
+from mf360.datasets.kitti360.fisheye_yaml import read_fisheye_yaml
 
 FISHEYE_CAMERAS = (2, 3)
 PERSPECTIVE_CAMERAS = (0, 1)
@@ -54,7 +47,7 @@ def read_cam_to_pose(path: str | Path) -> dict[int, np.ndarray]:
         if key not in entries:
             raise CalibrationError(f"{path}: missing line '{key}:'")
         text, lineno = entries[key]
-        out[k] = _rigid(path, lineno, _parse_numbers(path, lineno, text, 12))
+        out[k] = rigid_transform(path, lineno, parse_numbers(path, lineno, text, 12))
     return out
 
 
@@ -62,32 +55,14 @@ def read_single_transform(path: str | Path) -> np.ndarray:
     """A file holding one line of 12 floats (`calib_cam_to_velo.txt`) -> (4,4)."""
     path = Path(path)
     lines = [
-        (i, line) for i, line in enumerate(_read_text(path).splitlines(), start=1) if line.strip()
+        (i, line) for i, line in enumerate(read_text(path).splitlines(), start=1) if line.strip()
     ]
     if not lines:
         raise CalibrationError(f"{path}: file is empty, expected one line of 12 numbers")
     if len(lines) > 1:
         raise CalibrationError(f"{path}:{lines[1][0]}: expected a single line of 12 numbers")
     lineno, text = lines[0]
-    return _rigid(path, lineno, _parse_numbers(path, lineno, text, 12))
-
-
-@dataclass(frozen=True, eq=False)
-class PinholeIntrinsics:
-    """One rectified perspective camera of `perspective.txt` (`S_rect_0k`, `R_rect_0k`, `P_rect_0k`).
-
-    Attributes:
-        camera_name: `image_00` or `image_01`.
-        width, height: rectified image size in pixels (`S_rect_0k`).
-        rect: (3, 3) float64 `R_rect_0k`, unrectified camera k frame -> rectified frame.
-        projection: (3, 4) float64 `P_rect_0k`, rectified frame -> homogeneous pixels.
-    """
-
-    camera_name: str
-    width: int
-    height: int
-    rect: np.ndarray
-    projection: np.ndarray
+    return rigid_transform(path, lineno, parse_numbers(path, lineno, text, 12))
 
 
 @dataclass(frozen=True)
@@ -162,7 +137,7 @@ def read_perspective(path: str | Path) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for key, (text, lineno) in read_keyed_lines(path).items():
         if _PERSPECTIVE_KEY.match(key):
-            out[key] = _parse_numbers(path, lineno, text, None)
+            out[key] = parse_numbers(path, lineno, text, None)
     return out
 
 
@@ -213,22 +188,9 @@ __all__ = [
     "PERSPECTIVE_FILE",
     "REQUIRED_FILES",
     "Calibration",
-    "CalibrationError",
-    "FisheyeIntrinsics",
-    "PinholeIntrinsics",
-    "_is_float",
-    "_parse_numbers",
-    "_read_text",
-    "_rigid",
-    "format_fisheye_yaml",
-    "format_matrix_line",
     "load_calibration",
-    "parse_opencv_yaml",
     "read_cam_to_pose",
-    "read_fisheye_yaml",
-    "read_keyed_lines",
     "read_perspective",
     "read_pinhole_cameras",
     "read_single_transform",
-    "write_fisheye_yaml",
 ]
