@@ -454,8 +454,7 @@ def test_images_and_scans_must_be_regular_files_of_bounded_size(
 
     from mf360 import _imageio
     from mf360._imageio import ImageError, read_rgb
-    from mf360.kitti360.scan import ScanError, read_scan
-    from mf360.semantickitti.labels import LabelError, read_labels
+    from mf360.datasets.scan import LabelError, ScanError, read_labels, read_scan
 
     (tmp_path / "zero.png").symlink_to("/dev/zero")
     os.mkfifo(tmp_path / "fifo.bin")
@@ -603,7 +602,7 @@ def test_calibration_values_get_physical_bounds(
 def test_a_perspective_camera_gets_physical_bounds(synth_world: Path, tmp_path: Path) -> None:
     import numpy as np
 
-    from mf360.kitti360.calibration import CalibrationError, read_pinhole_cameras
+    from mf360.datasets.kitti360.calibration import CalibrationError, read_pinhole_cameras
 
     path = _world(synth_world, tmp_path) / "calibration" / "perspective.txt"
     if not path.is_file():

@@ -9,7 +9,7 @@ Reading (`localize`), two ways, chosen by the readers' `remote` argument or the 
   memory-maps local files; later epochs read the local copies.
 - ``stream``: only the manifest is copied, beside a marker file (`STREAM_MARKER`) holding the URL;
   `shard_location` then names the shards by URL and they are read by byte ranges (each shard's
-  footer, then each row group as the loader reaches it: `mf360.shards.integrity.VerifiedShard`).
+  footer, then each row group as the loader reaches it: `mf360.shards.verified_shard.VerifiedShard`).
   No local disk is needed, and every epoch reads the objects again.
 
 Either way every reader verifies each row group against the manifest's digests as for local
@@ -196,8 +196,7 @@ def _checked(manifest: Any, where: str) -> bool:
     """Whether `manifest` is one of this schema with every field sound (`check_manifest`);
     ManifestError naming `where` and the field when a field is wrong. False for another schema
     or a non-object: the manifest reader then refuses it with its own message."""
-    from mf360.shards.manifest import ManifestError
-    from mf360.shards.manifest_check import ManifestFieldError, check_manifest
+    from mf360.shards.manifest_check import ManifestError, ManifestFieldError, check_manifest
     from mf360.shards.record import SCHEMA_VERSION
 
     if not isinstance(manifest, dict) or manifest.get("schema_version") != SCHEMA_VERSION:
@@ -211,7 +210,7 @@ def _checked(manifest: Any, where: str) -> bool:
 
 def _inside(local: Path, name: str, field: str) -> Path:
     """`local / name`, refused (ManifestError) when it would lie outside `local`."""
-    from mf360.shards.manifest import ManifestError
+    from mf360.shards.manifest_check import ManifestError
     from mf360.shards.paths import UnsafePathError, resolve_member
 
     try:

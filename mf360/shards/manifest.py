@@ -23,7 +23,7 @@
 readers use (`load_manifest`, `as_manifest`); they also answer `manifest["key"]` like the JSON
 dict they wrap (`.raw`), which `read_manifest` returns for code that edits it.
 
-Each shard entry also holds `digests` (per row group and footer, see mf360/shards/integrity.py),
+Each shard entry also holds `digests` (per row group and footer, see mf360/shards/verified_shard.py),
 which every reader checks. Readers use only complete conversions unless told otherwise
 (`check_complete`).
 
@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any
 from mf360._io import write_text_atomic
 from mf360.channels import CHANNELS, model_inputs
 from mf360.shards.fs import shard_base, shard_location
-from mf360.shards.manifest_check import ManifestFieldError, check_manifest
+from mf360.shards.manifest_check import ManifestError, ManifestFieldError, check_manifest
 from mf360.shards.paths import UnsafePathError, check_member, resolve_member
 from mf360.shards.record import (
     SCHEMA_VERSION,
@@ -70,10 +70,6 @@ def dropped_points(entries: Iterable[Mapping[str, Any]]) -> dict[str, int]:
     for entry in entries:
         total.update(entry.get(DROPPED_KEY) or {})
     return dict(sorted(total.items())) or {"beyond_max_range": 0}
-
-
-class ManifestError(ValueError):
-    """A manifest is missing, unreadable, or from an incompatible schema version; names the file."""
 
 
 def write_manifest(out_dir: str | Path, manifest: Mapping[str, Any]) -> Path:
@@ -108,7 +104,7 @@ class ShardEntry(_RawView):
     Attributes:
         file: path relative to the dataset folder.
         rows, row_groups, bytes: counts of the file.
-        sha256: of the whole file; `digests`: per row group and footer (mf360.shards.integrity).
+        sha256: of the whole file; `digests`: per row group and footer (mf360.shards.verified_shard).
         frames_digest: fingerprint of the frames planned into it (resume).
         skipped: frames of its plan that were not converted, with the reasons.
         raw: the JSON dict.

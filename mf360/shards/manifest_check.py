@@ -31,6 +31,14 @@ MAX_SPLITS = 64
 DTYPES = ("float16", "float32", "float64", "uint8", "int8", "uint16", "int16", "int32", "int64")
 
 
+class ManifestError(ValueError):
+    """A manifest is missing, unreadable, or from an incompatible schema version; names the file.
+
+    (Defined here, below `mf360.shards.manifest` and `mf360.shards.fs`, so that both raise it;
+    `mf360.shards.manifest.ManifestError` is this class.)
+    """
+
+
 class ManifestFieldError(ValueError):
     """A manifest field has the wrong type or an absurd value; the text names the field."""
 

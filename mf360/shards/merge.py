@@ -17,7 +17,6 @@ from typing import Any
 
 from mf360._lock import exclusive_folder
 from mf360.channels import continuous
-from mf360.shards.integrity import describe_shard, fix_hint
 from mf360.shards.manifest import (
     DROPPED_KEY,
     MANIFEST_NAME,
@@ -31,6 +30,7 @@ from mf360.shards.manifest import (
     write_manifest,
 )
 from mf360.shards.paths import UnsafePathError, resolve_member
+from mf360.shards.verified_shard import describe_shard, fix_hint
 
 
 class MergeError(ValueError):

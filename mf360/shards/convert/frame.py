@@ -8,25 +8,24 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mf360._malloc import keep_freed_memory
-from mf360.channels import CHANNELS, WinningPoint, gather_channels
-from mf360.shards.convert.cameras import CameraSet, FrameError, load_ego_masks
+from mf360.channels import CHANNELS, WinningPoint, gather_channels, import_plugins, plugin_modules
+from mf360.datasets.base import FrameRef, FrameSkip, FrameSource
+from mf360.shards.convert.cameras import CameraSet, FrameError
 from mf360.shards.convert.config import ConvertConfig, Skip
 from mf360.shards.convert.plan import PlannedShard
-from mf360.shards.convert.shard import Converted, convert_frame, write_shard
+from mf360.shards.convert.shard import Converted, write_shard
 from mf360.shards.record import FrameRecord, TensorSpec
-from mf360.sources.base import FrameRef, FrameSkip, FrameSource
+from mf360.shards.stats import frame_sums
 
 if TYPE_CHECKING:
-    from mf360.kitti360.calibration import Calibration
     from mf360.projection.spherical import Panorama
 
-__all__ = ["FrameConverter", "FrameError", "load_ego_masks"]
+__all__ = ["FrameConverter", "convert_frame"]
 
 
 class FrameConverter:
@@ -39,7 +38,7 @@ class FrameConverter:
 
     Args:
         config: the conversion's options (dataset-dependent defaults are filled from `source`).
-        source: the dataset (a KITTI-360 `Calibration` is accepted too, for older callers).
+        source: the dataset.
         groups: the calibration groups of the frames to convert (`FrameSource.calibration_group`);
             one camera matcher is built per group.
 
@@ -50,19 +49,17 @@ class FrameConverter:
     def __init__(
         self,
         config: ConvertConfig,
-        source: FrameSource | Calibration,
+        source: FrameSource,
         groups: Sequence[str] = ("",),
     ) -> None:
         from mf360.projection.spherical import SphericalProjection
 
-        if not isinstance(source, FrameSource):
-            from mf360.sources.kitti360 import Kitti360Source
-
-            source = Kitti360Source(Path(config.root), source)
         config = config.for_source(source)
         assert config.cameras is not None
         self.config = config
         self.source = source
+        # Modules that registered channels at run time: the workers import them when they start.
+        self.plugins = plugin_modules(config.channels or ())
         # Stored channels that need a per-point attribute of the source (not the scan itself).
         self.point_attrs = tuple(
             name
@@ -201,7 +198,17 @@ def _init_worker(converter: FrameConverter, stop: Any = None, done: Any = None) 
     # One thread per worker process: the workers already use every core.
     cv2.setNumThreads(1)
     keep_freed_memory()
+    import_plugins(converter.plugins)
     _WORKER, _STOP, _DONE = converter, stop, done
+
+
+def convert_frame(converter: FrameConverter, ref: FrameRef, split: str) -> Converted | Skip:
+    """One frame converted, with its sums (`mf360.shards.stats.frame_sums`), or its skip."""
+    result, beyond = converter.convert(ref, split)
+    if isinstance(result, Skip):
+        return result
+    lidar, camera = frame_sums(result.tensors, converter.config.channels)
+    return Converted(result, lidar, camera, beyond)
 
 
 def _work(task: tuple[FrameRef, str]) -> Converted | Skip:
