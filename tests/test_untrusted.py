@@ -469,6 +469,13 @@ def test_images_and_scans_must_be_regular_files_of_bounded_size(
             read_scan(tmp_path / "fifo.pcd")
         with pytest.raises(LabelError, match=r"fifo\.label: the label file is a FIFO"):
             read_labels(tmp_path / "fifo.label")
+        from mf360.datasets.calib_text import CalibrationError, read_text
+
+        (tmp_path / "image_02.yaml").symlink_to("/dev/zero")
+        with pytest.raises(
+            CalibrationError, match=r"image_02\.yaml: the calibration file is a char"
+        ):
+            read_text(tmp_path / "image_02.yaml")
         with pytest.raises(ImageError, match=r"folder: the image is a directory"):
             (tmp_path / "folder").mkdir()
             read_rgb(tmp_path / "folder")
@@ -653,6 +660,9 @@ def test_a_second_writer_is_refused_at_once_by_every_command(
 ) -> None:
     import time
 
+    from tests.segshards import make_dataset as make_labelled
+
+    _, seg = make_labelled(tmp_path / "seg", {"train": 4, "val": 2}, width=128, camera_size=None)
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("the first run's output")
@@ -666,6 +676,8 @@ def test_a_second_writer_is_refused_at_once_by_every_command(
                       "--device", "cpu", "--val-split", "", "--no-tensorboard"],
             "synth": ["synth", "--out", out, "--num-sequences", "1", "--frames", "1",
                       "--workers", "1", "--overwrite"],
+            "finetune": ["finetune", seg, "--out", out, "--init", "scratch", "--batch-size", "2",
+                         "--device", "cpu", "--quiet", "--overwrite"],
         }  # fmt: skip
         for name, args in commands.items():
             start = time.monotonic()

@@ -8,6 +8,7 @@ docs/finetune.md.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -384,32 +385,37 @@ def _finetune(
         f"(fraction {label_fraction}, seed {label_seed}), {k - 1} classes, {total} steps "
         f"({per_epoch} per epoch)"
     )
-    if ctx.is_main:
-        from mf360._io import write_text_atomic
+    # One writer per RUN_DIR (mf360._lock): from the first file written to the last.
+    from mf360._lock import exclusive_folder
 
-        out_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out_dir / "train_frames.txt", "\n".join(chosen_keys) + "\n")
-        info = {
-            "options": run_options,
-            "init": built.source,
-            "net": net.config.to_dict(),
-            "finetune": config_ft.to_dict(),
-            "extra": extra,
-        }
-        write_text_atomic(out_dir / "config.json", json.dumps(info, indent=2) + "\n")
+    held = exclusive_folder(out_dir, "finetune") if ctx.is_main else contextlib.nullcontext()
+    with held:
+        if ctx.is_main:
+            from mf360._io import write_text_atomic
 
-    class Progress(FinetuneHooks):
-        def on_step(self, step: int, loss: float) -> None:
-            if step % log_every == 0 or step == total:
-                say(f"step {step}/{total}  loss {loss:.4f}")
+            out_dir.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(out_dir / "train_frames.txt", "\n".join(chosen_keys) + "\n")
+            info = {
+                "options": run_options,
+                "init": built.source,
+                "net": net.config.to_dict(),
+                "finetune": config_ft.to_dict(),
+                "extra": extra,
+            }
+            write_text_atomic(out_dir / "config.json", json.dumps(info, indent=2) + "\n")
 
-    try:
-        result = finetune(net, batches, config_ft, built.source, extra, Progress(), ctx)
-    except FinetuneError as err:
-        raise click.ClickException(str(err)) from None
-    if ctx.is_main:
-        from mf360._io import write_text_atomic
+        class Progress(FinetuneHooks):
+            def on_step(self, step: int, loss: float) -> None:
+                if step % log_every == 0 or step == total:
+                    say(f"step {step}/{total}  loss {loss:.4f}")
 
-        write_text_atomic(out_dir / "history.csv", _history_csv(result.history))
-        last = result.history[-1]["loss"] if result.history else float("nan")
-        click.echo(f"step {result.step}: loss {last:.4f}; wrote {result.checkpoint}")
+        try:
+            result = finetune(net, batches, config_ft, built.source, extra, Progress(), ctx)
+        except FinetuneError as err:
+            raise click.ClickException(str(err)) from None
+        if ctx.is_main:
+            from mf360._io import write_text_atomic
+
+            write_text_atomic(out_dir / "history.csv", _history_csv(result.history))
+            last = result.history[-1]["loss"] if result.history else float("nan")
+            click.echo(f"step {result.step}: loss {last:.4f}; wrote {result.checkpoint}")

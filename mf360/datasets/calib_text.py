@@ -22,12 +22,19 @@ def format_matrix_line(matrix: np.ndarray) -> str:
     return " ".join(f"{v:.10f}" for v in np.asarray(matrix, dtype=np.float64)[:3, :4].ravel())
 
 
+MAX_CALIBRATION_BYTES = 16 << 20  # KITTI-360's largest calibration file has 2 kB
+
+
 def read_text(path: Path) -> str:
     """The file as UTF-8 text (CalibrationError naming the file when it is missing or unreadable)."""
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file not found") from None
+    from mf360._files import read_regular
+
+    if not path.exists():
+        raise CalibrationError(f"{path}: calibration file not found")
+    try:  # a regular file of bounded size: a link to /dev/zero or a FIFO would never end
+        return read_regular(
+            path, MAX_CALIBRATION_BYTES, "calibration file", CalibrationError
+        ).decode("utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise CalibrationError(f"{path}: cannot read calibration file: {err}") from None
 

@@ -77,11 +77,10 @@ def train(
     ctx = DistContext() if ctx is None else ctx
     device = resolve_device(config.device, ctx)
     created = init_process_group(ctx, device, init_method)
-    # One writer per RUN_DIR (mf360._lock); rank 0 is the one that writes.
-    lock = exclusive_folder(config.out_dir, "train") if ctx.is_main else contextlib.nullcontext()
     try:
-        with lock:
-            return _Run(config, ctx, device, hooks or TrainHooks()).run()
+        run = _Run(config, ctx, device, hooks or TrainHooks())
+        with run.held:  # RUN_DIR's lock, from the run's first write (`_start`) to its end
+            return run.run()
     finally:
         if created:
             destroy_process_group()
@@ -103,6 +102,7 @@ class _Run(RunState):
         self.cfg = config
         self.ctx = ctx
         self.device = device
+        self.held = contextlib.ExitStack()  # what `train` releases at the end (RUN_DIR's lock)
         self.hooks = hooks
         self.out_dir = Path(config.out_dir)
         self.ckpt_path = self.out_dir / CHECKPOINT_NAME
@@ -253,7 +253,9 @@ class _Run(RunState):
     def _start(self) -> None:
         """Rank 0 prepares RUN_DIR and writes config.json; every rank tells its hooks the plan."""
         if self.ctx.is_main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
+            # One writer per RUN_DIR (mf360._lock), taken once the data and checkpoint are
+            # known good and before the first write; held until `train` returns.
+            self.held.enter_context(exclusive_folder(self.out_dir, "train"))
             remove_stale_temps(self.out_dir)  # left by a run killed while writing
             self._write_config()
         self.hooks.on_start(
