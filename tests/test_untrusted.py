@@ -869,3 +869,28 @@ def test_synth_ends_within_seconds_when_a_worker_dies(tmp_path: Path) -> None:
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
     assert lines[-1].startswith("Error: ") and "a worker process died" in lines[-1], stderr
     assert "Traceback" not in stderr, stderr
+
+
+def test_evaluate_refuses_a_shard_outside_the_dataset_too(
+    data: Path, run_dir: Path, tmp_path: Path
+) -> None:
+    root = _outside_copy(data, tmp_path)
+    (root / SHARD).symlink_to(tmp_path / "elsewhere" / "x.parquet")
+    args = ["evaluate", run_dir / "checkpoint.pt", root, "--split", "train", "--no-chamfer",
+            "--out", tmp_path / "e", "--device", "cpu"]  # fmt: skip
+    code, output, escaped = run_cli(args)
+    _one_line_error(code, output, escaped, "splits.train.shards[0].file", "outside the dataset")
+    _edit(root, _set_file("../elsewhere/x.parquet"))
+    code, output, escaped = run_cli(args)
+    _one_line_error(code, output, escaped, "splits.train.shards[0].file", "'..' component")
+
+
+def test_a_manifest_that_is_a_device_or_fifo_is_refused_at_once(tmp_path: Path) -> None:
+    (tmp_path / "zero").mkdir()
+    (tmp_path / "zero" / "manifest.json").symlink_to("/dev/zero")
+    (tmp_path / "fifo").mkdir()
+    os.mkfifo(tmp_path / "fifo" / "manifest.json")
+    with _alarm(10):
+        for name, kind in (("zero", "a character device"), ("fifo", "a FIFO")):
+            code, output, escaped = run_cli(["inspect", tmp_path / name])
+            _one_line_error(code, output, escaped, f"manifest.json: the manifest is {kind}")

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from mf360._files import read_regular
 from mf360._io import write_text_atomic
 from mf360.channels import CHANNELS, model_inputs
 from mf360.shards.fs import shard_base, shard_location
@@ -58,6 +59,7 @@ if TYPE_CHECKING:
 
 MANIFEST_NAME = "manifest.json"
 SPLITS = ("train", "val", "test")
+MAX_MANIFEST_BYTES = 256 << 20  # ~2 kB a shard entry: 100k shards fit
 # In each shard entry and at the top: points of the converted frames dropped, by reason. The
 # projection's own drops (outside the FOV, at the origin, non-finite) are per frame in the
 # `num_dropped` column; a point beyond `max_range_m` is in `num_dropped` and counted here too.
@@ -247,13 +249,12 @@ def load_manifest(out_dir: str | Path) -> Manifest:
     path = Path(out_dir)
     if path.is_dir():
         path = path / MANIFEST_NAME
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ManifestError(
-            f"{path}: no manifest (is this the output folder of `mf360 convert`?)"
-        ) from None
-    except (OSError, json.JSONDecodeError) as err:
+    if not path.exists():
+        raise ManifestError(f"{path}: no manifest (is this the output folder of `mf360 convert`?)")
+    try:  # a regular file of bounded size (a link to /dev/zero would be read forever)
+        text = read_regular(path, MAX_MANIFEST_BYTES, "manifest", ManifestError)
+        manifest = json.loads(text.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ManifestError(f"{path}: unreadable manifest: {err}") from None
     if not isinstance(manifest, dict):
         raise ManifestError(f"{path}: not a manifest (the JSON is not an object)")
