@@ -9,9 +9,12 @@ options (`--overwrite` included).
 
 `flock` belongs to the open file: the kernel releases it when the holder exits, however it dies
 (SIGKILL, out of memory), so a lock left by a crashed run never blocks the next one. The lock file
-(`LOCK_NAME`, hidden) stays in the folder: removing it on exit would let a third process lock a
-new file while a second still holds the old one. Its text names the holder for the message;
-the lock itself is the `flock`, not the text. `flock` works on local file systems; on NFS it is
+(`LOCK_NAME`, hidden) is removed by its holder when it is done, while still holding the lock, so a
+finished folder holds only its outputs; a process that locked the file just removed (it opened it
+before the removal) sees that the path no longer names its file and tries again, so two
+processes never hold the folder at once. A crashed holder leaves the file, unlocked; the next
+run takes it and removes it. Its text names the holder for the message; the lock itself is the
+`flock`, not the text. `flock` works on local file systems; on NFS it is
 emulated with byte-range locks (Linux >= 2.6.12), which also die with their process.
 """
 
@@ -65,15 +68,8 @@ def exclusive_folder(folder: str | os.PathLike[str], command: str) -> Iterator[P
         finally:
             _HELD[key] -= 1
         return
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    fd = _acquire(path, folder)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise FolderInUseError(
-                f"{folder} is in use by {_holder(fd)}; wait for it to finish or choose another "
-                "folder (nothing was changed)"
-            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
         _HELD[key] = 1
@@ -82,6 +78,32 @@ def exclusive_folder(folder: str | os.PathLike[str], command: str) -> Iterator[P
         finally:
             del _HELD[key]
             with contextlib.suppress(OSError):
-                os.ftruncate(fd, 0)  # the lock dies with the fd; the text should not outlive it
+                path.unlink()  # still locked: nobody else holds this file now
     finally:
         os.close(fd)  # releases the flock
+
+
+def _acquire(path: Path, folder: Path) -> int:
+    """An open descriptor of `path` holding its exclusive flock (FolderInUseError if another
+    process holds it)."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            os.close(fd)
+            raise FolderInUseError(
+                f"{folder} is in use by {holder}; wait for it to finish or choose another "
+                "folder (nothing was changed)"
+            ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)  # its holder removed it after we opened it: lock the file there now

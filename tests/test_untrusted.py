@@ -710,6 +710,7 @@ def test_a_lock_left_by_a_killed_process_never_blocks(synth_world: Path, tmp_pat
     assert (out / ".mf360.lock").exists()  # the file stays; the kernel dropped the lock
     code, output, escaped = run_cli(_convert_args(synth_world, out))
     assert code == 0 and not escaped, output
+    assert not (out / ".mf360.lock").exists()  # removed by the run that took it over
 
 
 def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
@@ -737,6 +738,7 @@ def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
     assert "Traceback" not in second.stderr + err1
     code, output, _ = run_cli(["inspect", out, "--verify"])
     assert code == 0, output
+    assert not (out / ".mf360.lock").exists()  # a finished folder holds only its outputs
 
 
 # -- no traceback anywhere ---------------------------------------------------------------------
