@@ -26,7 +26,6 @@ from mf360.cameras.registry import (
     unregister_camera,
 )
 from mf360.kitti360.calibration import CalibrationError, load_calibration, read_pinhole_cameras
-from mf360.projection.spherical import SphericalProjection
 from mf360.shards.record import column_to_numpy, read_specs
 
 FIXTURE = Path(__file__).parent / "data" / "fisheye_matching_sha256.json"
@@ -220,9 +219,21 @@ def _bilinear(image: np.ndarray, u: float, v: float) -> np.ndarray:
     )
 
 
-def test_real_pair_panorama_samples_each_pixels_own_point(
+def _remap_reference(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, C) bilinear colours at (N, 2) pixel coordinates and how far `cv2.remap` may be from them:
+    OpenCV moves a coordinate onto a 1/32-pixel grid, so by up to 1/32 of the four neighbours'
+    spread along each axis, plus a level of rounding."""
+    want = np.array([_bilinear(image, u, v) for u, v in uv])
+    x0, y0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    taps = np.stack([image[y0 + dy, x0 + dx] for dy in (0, 1) for dx in (0, 1)])
+    return want, 1.0 + (taps.max(axis=0) - taps.min(axis=0)) / 16
+
+
+def test_real_pair_panorama_looks_every_pixel_up_at_the_assumed_depth(
     real_dir: Path, real_tree: Path, tmp_path: Path
 ) -> None:
+    """Every panorama pixel, with a LiDAR point or without, takes the colour at the pinhole
+    projection of the point 10 m along its centre ray: calibration only, never the scan's point."""
     manifest, table = _convert(real_tree, tmp_path / "pano", "panorama")
     specs = read_specs(table.schema)
     camera = column_to_numpy(table["camera"], specs["camera"])[0]
@@ -230,41 +241,30 @@ def test_real_pair_panorama_samples_each_pixels_own_point(
     assert json.loads(table["image_files"][0].as_py()) == {
         "image_00": f"data_2d_raw/{SEQUENCE}/image_00/data_rect/{FRAME:010d}.png"
     }
-    points = np.fromfile(real_dir / "samples" / "velodyne_0000003000.bin", np.float32).reshape(
-        -1, 4
-    )
-    pano = SphericalProjection(width=1024).project(points)
     image = cv2.imread(str(real_dir / "samples" / "image_00_0000003000.png"))[:, :, ::-1]
     image = image.astype(np.float64)
-    rows, cols = np.nonzero(pano.valid)
-    winners = points[pano.index[rows, cols], :3].astype(np.float64)
-    uv, z = _readme_projection(real_dir, winners)
-    seen = (z > 0) & in_image(uv, 1408, 376)
-    # A pixel with a point is valid exactly where its own point projects into the image.
-    np.testing.assert_array_equal(camera_valid[rows, cols], seen)
-    assert seen.sum() > 10_000
-    for i in np.flatnonzero(seen):
-        want = _bilinear(image, uv[i, 0], uv[i, 1])
-        got = camera[rows[i], cols[i]].astype(np.float64)
-        assert np.all(np.abs(got - want) <= 0.5 + 1e-6), (rows[i], cols[i], got, want)
-    assert np.all(camera[~camera_valid] == 0)
-    # An empty pixel is looked up along its centre ray at the assumed depth (10 m).
-    er, ec = np.nonzero(~pano.valid)
+    er, ec = np.mgrid[0:64, 0:1024].reshape(2, -1)
     yaw = ((ec + 0.5) / 1024 * 2 - 1) * math.pi
     pitch = np.radians(FOV_DOWN + (1 - (er + 0.5) / 64) * (FOV_UP - FOV_DOWN))
     ray = np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1)
-    uv_e, z_e = _readme_projection(real_dir, ray * 10.0)
-    seen_e = (z_e > 0) & in_image(uv_e, 1408, 376)
-    np.testing.assert_array_equal(camera_valid[er, ec], seen_e)
-    for i in np.flatnonzero(seen_e)[::7]:
-        want = _bilinear(image, uv_e[i, 0], uv_e[i, 1])
-        assert np.all(np.abs(camera[er[i], ec[i]] - want) <= 0.5 + 1e-6)
+    uv, z = _readme_projection(real_dir, ray * 10.0)
+    seen = (z > 0) & in_image(uv, 1408, 376)
+    np.testing.assert_array_equal(camera_valid[er, ec], seen)
+    assert 10_000 < seen.sum() < 14_000
+    # Away from the image border (where OpenCV blends in its constant border), the bilinear colour.
+    inner = np.flatnonzero(seen & (uv[:, 0] >= 0) & (uv[:, 0] <= 1406) & (uv[:, 1] <= 374))
+    inner = inner[:: max(1, inner.size // 2000)]
+    want, tolerance = _remap_reference(image, uv[inner])
+    got = camera[er[inner], ec[inner]].astype(np.float64)
+    assert np.all(np.abs(got - want) <= tolerance + 1e-6)
+    assert np.mean(np.abs(got - want) <= 1.0 + 1e-6) > 0.95
+    assert np.all(camera[~camera_valid] == 0)
     # The forward camera covers part of the circle, around the forward column W/2: recorded.
     info = manifest["cameras"]
-    assert info["names"] == ["image_00"] and info["panorama_lookup"] == "points"
+    assert info["names"] == ["image_00"] and info["panorama_lookup"] == "assumed_depth"
     ((start, stop),) = info["panorama_columns_seen"]
     assert start < 512 < stop and 0.2 < info["panorama_column_fraction_seen"] < 0.35
-    assert not camera_valid[:, :start].any() and not camera_valid[:, stop + 8 :].any()
+    assert not camera_valid[:, :start].any() and not camera_valid[:, stop:].any()
 
 
 def test_real_pair_crop_box_is_the_band_of_the_pinhole(real_dir: Path, calib, real_tree, tmp_path):

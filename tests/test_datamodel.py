@@ -514,7 +514,7 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
         rect = np.eye(4)
         rect[:3, :3] = intr.rect
         model = MirroredPinhole(intr.projection[:, :3], intr.width, intr.height)
-        return RigCamera(9, "toy_mirror", model, rect @ calib.velo_to_cam(0), None, True)
+        return RigCamera(9, "toy_mirror", model, rect @ calib.velo_to_cam(0), None)
 
     register_camera(CameraSpec("toy_mirror", "mirrored-pinhole", "data_rect", build, "toy"))
     try:

@@ -457,12 +457,12 @@ def _write_calib(tmp_path: Path) -> Path:
     return path
 
 
-def test_convert_detects_semantickitti_and_samples_image_2_at_each_point(
+def test_convert_detects_semantickitti_and_samples_image_2_at_the_assumed_depth(
     semantickitti_dir: Path, tmp_path: Path
 ) -> None:
     import pyarrow.parquet as pq
     from click.testing import CliRunner
-    from test_cameras import _bilinear  # the bilinear reference of the perspective tests
+    from test_cameras import _remap_reference  # the bilinear reference of the perspective tests
 
     from mf360.cli import main
     from mf360.shards.record import column_to_numpy, read_specs
@@ -488,29 +488,28 @@ def test_convert_detects_semantickitti_and_samples_image_2_at_each_point(
     camera = column_to_numpy(table["camera"], specs["camera"])[0].astype(np.float64)
     camera_valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[0].astype(bool)
 
-    points = read_scan(semantickitti_dir / "000000.bin")
-    winners, _ = _brute_force_winners(points, 64, 512, 3.0, -25.0)
-    pixels = np.flatnonzero(winners >= 0)
-    xyz = points[winners[pixels], :3].astype(np.float64)
+    # Every pixel is looked up 10 m along its centre ray (calibration only, never the scan) ...
+    er, ec = np.mgrid[0:64, 0:512].reshape(2, -1)
+    yaw = ((ec + 0.5) / 512 * 2 - 1) * np.pi
+    pitch = np.radians(-25.0 + (1 - (er + 0.5) / 64) * 28.0)
+    xyz = 10.0 * np.stack(
+        [np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)], 1
+    )
     homog = np.array(P2).reshape(3, 4) @ read_calib(_write_calib(tmp_path)).velo_to_cam0
     proj = homog @ np.column_stack([xyz, np.ones(len(xyz))]).T
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (proj[:2] / proj[2]).T
     col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
     seen = (proj[2] > 0) & (col >= 0) & (col < 1241) & (row >= 0) & (row < 376)
-    # A pixel with a point is valid exactly where its own point projects into image_2 ...
-    np.testing.assert_array_equal(camera_valid.ravel()[pixels], seen)
+    # ... valid exactly where that point projects into image_2 ...
+    np.testing.assert_array_equal(camera_valid.ravel(), seen)
     assert seen.sum() > 1000
     image = _gradient_image(1241, 376).astype(np.float64)
-    flat = camera.reshape(-1, 3)
-    for i in np.flatnonzero(seen)[::5]:
-        # ... and takes the bilinear colour there.
-        want = _bilinear(image, uv[i, 0], uv[i, 1])
-        assert np.all(np.abs(flat[pixels[i]] - want) <= 0.5 + 1e-6), (
-            pixels[i],
-            flat[pixels[i]],
-            want,
-        )
+    inner = np.flatnonzero(seen & (uv[:, 0] >= 0) & (uv[:, 0] <= 1239) & (uv[:, 1] <= 374))
+    # ... and takes the bilinear colour there.
+    want, tolerance = _remap_reference(image, uv[inner][::5])
+    got = camera.reshape(-1, 3)[inner][::5]
+    assert np.all(np.abs(got - want) <= tolerance + 1e-6)
     assert not camera[~camera_valid].any()
 
 

@@ -284,7 +284,7 @@ class ToySource:
         from mf360.cameras.pinhole import PinholeCamera
 
         model = PinholeCamera("cam", TOY_K, 160, 60)
-        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None, True) for n in names)
+        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None) for n in names)
 
     def has_labels(self, sequences) -> bool:
         return False
@@ -381,21 +381,27 @@ def test_recipe_add_a_dataset_source(toy_source, tmp_path: Path) -> None:
         range_m = column_to_numpy(table["range_m"], specs["range_m"])[row]
         valid = column_to_numpy(table["camera_valid"], specs["camera_valid"])[row].astype(bool)
         camera = column_to_numpy(table["camera"], specs["camera"])[row]
-        winner, want = _winners(scan, 16, 256)
+        _, want = _winners(scan, 16, 256)
         np.testing.assert_array_equal(range_m, want)
-        # A pixel with a point sees the camera exactly where its nearest point projects into it.
-        has = winner >= 0
-        cam = (
-            scan[winner[has], :3].astype(np.float64) @ TOY_VELO_TO_CAM[:3, :3].T
-            + TOY_VELO_TO_CAM[:3, 3]
-        )
+        # A pixel sees the camera exactly where the point 10 m along its centre ray projects into
+        # it (calibration only: the scan's own points are never looked up).
+        rows, cols = np.mgrid[0:16, 0:256]
+        yaw = ((cols + 0.5) / 256 * 2 - 1) * np.pi
+        pitch = np.radians(-25.0 + (1 - (rows + 0.5) / 16) * 28.0)
+        ray = np.stack([np.cos(pitch) * np.cos(-yaw), np.cos(pitch) * np.sin(-yaw), np.sin(pitch)])
+        cam = 10.0 * ray.reshape(3, -1).T @ TOY_VELO_TO_CAM[:3, :3].T + TOY_VELO_TO_CAM[:3, 3]
         uv = cam @ TOY_K.T
-        u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
         seen = (cam[:, 2] > 0) & (np.floor(u + 0.5) >= 0) & (np.floor(u + 0.5) < 160)
         seen &= (np.floor(v + 0.5) >= 0) & (np.floor(v + 0.5) < 60)
-        np.testing.assert_array_equal(valid[has], seen)
+        np.testing.assert_array_equal(valid.ravel(), seen)
         assert seen.sum() > 50
-        assert np.all(camera[valid] == TOY_COLOUR) and not camera[~valid].any()
+        # Inside the image the colour is the image's; on its last half pixel OpenCV blends in its
+        # constant (0) border.
+        inner = (seen & (u >= 0) & (u <= 159) & (v >= 0) & (v <= 59)).reshape(16, 256)
+        assert inner.sum() > 50 and np.all(camera[inner] == TOY_COLOUR)
+        assert not camera[~valid].any()
 
     # The same source without its camera: LiDAR-only shards, the same range channel.
     lidar_only = tmp_path / "lidar"

@@ -5,7 +5,10 @@ world with the default options, in both camera modes (and the forward perspectiv
 `image_00` in both modes), so a redesign of the data model can prove it keeps them
 (tests/test_datamodel.py regenerates the world and the conversions and compares).
 
-It was written with the code of commit 8cddba9 (schema version 1), before the channel registry:
+It was first written with the code of commit 8cddba9 (schema version 1), before the channel
+registry. Rewritten for issue 20, because the perspective panorama no longer looks pixels up at
+their own LiDAR point (the camera was built from the scan: `image_00_panorama` camera columns
+changed, nothing else did; `label` digests added on the way):
 
     PYTHONPATH=. python tools/make_convert_digests.py tests/data/convert_digests_v1.json
 

@@ -72,8 +72,6 @@ class RigCamera:
         azimuth_sector_rad: crop mode: the panorama yaw interval [lo, hi] this camera is cropped
             for, where it shares the circle with others (the two fish-eyes split it in halves);
             None: the camera's whole image (a forward perspective camera).
-        sample_at_points: panorama mode: look a pixel that holds a LiDAR point up at that point
-            (exact alignment whatever the parallax); False: always at the assumed depth.
     """
 
     id: int
@@ -81,7 +79,6 @@ class RigCamera:
     model: CameraModel
     velo_to_cam: np.ndarray
     azimuth_sector_rad: tuple[float, float] | None = None
-    sample_at_points: bool = False
 
     @property
     def image_size(self) -> tuple[int, int]:

@@ -5,15 +5,15 @@ Two modes (`mf360 convert --camera-mode crop|panorama`), written once against `R
 
 - `panorama` (`PanoramaRemap`): every panorama pixel's ray, taken to a point at a fixed assumed
   depth, is projected into every camera; the image of the camera that sees the ray closest to its
-  optical axis is resampled (bilinear) onto the panorama grid. `apply` uses only calibration.
-  `apply_at_points` (used for cameras with `sample_at_points`, the perspective ones) looks a pixel
-  that holds a LiDAR point up at *that point* instead, so LiDAR and camera align exactly whatever
-  the parallax; empty pixels keep the assumed depth.
+  optical axis is resampled (bilinear) onto the panorama grid.
 - `crop` (`CropPlan`): for each camera a pixel box of its image, resized to (H, W / n) and placed side
   by side in the order of the cameras. A camera that shares the circle with others
   (`azimuth_sector_rad`, the fish-eyes) is cropped to the box of the LiDAR's vertical-FOV band over
   its sector (`sector_box`); a camera that sees only part of the circle (a forward perspective
   camera) to the box of its pixels whose rays fall in the band (`band_box`).
+
+Both are built from calibration only and are the same for every frame: the camera tensor and its
+validity never depend on the scan (the model's target). tests/test_camera_leak.py proves it.
 
 Panorama geometry (DESIGN.md, as `mf360.projection.spherical.SphericalProjection`): Velodyne frame
 x forward, y left, z up; `yaw = -atan2(y, x)`, `col = floor(0.5 (1 + yaw / pi) W)`,
@@ -31,7 +31,7 @@ import numpy as np
 from mf360.cameras.crop import CropPlan, PixelBox, band_box, blank_invalid, sector_box
 from mf360.cameras.geometry import ASSUMED_DEPTH_M, as_rig, panorama_rays
 from mf360.cameras.model import RigCamera
-from mf360.cameras.panorama import PanoramaRemap, bilinear, column_runs, seen_columns
+from mf360.cameras.panorama import PanoramaRemap, column_runs, seen_columns
 
 if TYPE_CHECKING:
     from mf360.kitti360.calibration import Calibration
@@ -47,7 +47,6 @@ __all__ = [
     "apply_named",
     "as_rig",
     "band_box",
-    "bilinear",
     "blank_invalid",
     "build_matcher",
     "column_runs",
@@ -77,31 +76,20 @@ class CameraMatcher(Protocol):
 
 
 def apply_named(
-    matcher: PanoramaRemap | CropPlan,
-    images: Mapping[str, np.ndarray],
-    points_velo: np.ndarray | None = None,
-    has_point: np.ndarray | None = None,
+    matcher: PanoramaRemap | CropPlan, images: Mapping[str, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """`matcher.apply` (or `apply_at_points` when points are given) with images keyed by camera name.
+    """`matcher.apply` with images keyed by camera name.
 
     Args:
         matcher: a built matcher.
         images: camera name -> (H_img, W_img, 3) uint8 RGB image, for every camera of the matcher.
-        points_velo, has_point: panorama mode only: the winning point of every pixel and where there
-            is one (see `PanoramaRemap.apply_at_points`).
     Raises:
         ValueError: an image of a matcher camera is missing.
     """
     missing = [cam.name for cam in matcher.cameras if cam.name not in images]
     if missing:
         raise ValueError(f"no image for camera(s) {', '.join(missing)}")
-    ordered = [images[cam.name] for cam in matcher.cameras]
-    if points_velo is None:
-        return matcher.apply(*ordered)
-    if not isinstance(matcher, PanoramaRemap):
-        raise ValueError("a lookup at the points needs the panorama mode")
-    assert has_point is not None
-    return matcher.apply_at_points(ordered, points_velo, has_point)
+    return matcher.apply(*(images[cam.name] for cam in matcher.cameras))
 
 
 def build_matcher(

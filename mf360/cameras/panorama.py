@@ -2,8 +2,10 @@
 
 Every panorama pixel's ray, taken to a point at a fixed assumed depth, is projected into every
 camera; the image of the camera that sees the ray closest to its optical axis is resampled
-(bilinear) onto the panorama grid. `apply` uses only calibration; `apply_at_points` (for cameras with
-`sample_at_points`, the perspective ones) looks a pixel that holds a LiDAR point up at that point.
+(bilinear) onto the panorama grid. The remap is built from calibration only and is the same for
+every frame: nothing the model sees through it depends on the scan it must reconstruct (a lookup
+at each pixel's own LiDAR point would hand the model that point's range; docs/cameras.md gives the
+parallax error the fixed depth costs instead).
 """
 
 from __future__ import annotations
@@ -147,7 +149,7 @@ class PanoramaRemap:
 
     def source_rows(self) -> dict[str, int]:
         """Camera name -> R: `apply` reads rows [0, R) of that image only (bilinear taps reach
-        floor(v) + 1). `apply_at_points` may read any row."""
+        floor(v) + 1)."""
         rows = {}
         for cam in self.cameras:
             h, w = self.image_sizes[cam.id]
@@ -156,57 +158,6 @@ class PanoramaRemap:
             top = int(np.floor(v[inside].max())) + 2 if inside.any() else 1
             rows[cam.name] = min(h, max(1, top))
         return rows
-
-    def apply_at_points(
-        self, images: Sequence[np.ndarray], points_velo: np.ndarray, has_point: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Resample the images, looking a pixel that holds a LiDAR point up at that point.
-
-        A panorama pixel with a point takes, at scale 1, the bilinear colour at the camera's
-        projection of exactly that point; at a larger scale each of its output pixels is looked up
-        along its own ray at the point's range. Empty pixels use the assumed depth, as `apply`.
-        The camera is chosen per pixel as in `build` (smallest angle off the optical axis).
-
-        Bilinear: `floor(sum of the four neighbours' weighted values + 0.5)` for uint8 images, the
-        neighbours' indices clamped to the image (so a projection on the last half pixel reads the
-        edge pixel); computed in float64.
-
-        Args:
-            images: one (H_img, W_img, C) image per camera, in `cameras` order (uint8 or float).
-            points_velo: (H, W, 3) float Velodyne-frame point per panorama pixel (the winning point).
-            has_point: (H, W) bool, True where the panorama pixel holds a point.
-
-        Returns:
-            camera: (height, width, C) same dtype as the images, 0 where not valid;
-            valid: (height, width) bool.
-        """
-        checked = self._images(images)
-        s = self.scale
-        h, w = self.height // s, self.width // s
-        points_velo = np.asarray(points_velo, dtype=np.float64)
-        has_point = np.asarray(has_point, dtype=bool)
-        if points_velo.shape != (h, w, 3) or has_point.shape != (h, w):
-            raise ValueError(
-                f"points_velo must be ({h}, {w}, 3) and has_point ({h}, {w}), got "
-                f"{points_velo.shape} and {has_point.shape}"
-            )
-        assert self.rays is not None and self.ego_masks is not None
-        has = np.repeat(np.repeat(has_point, s, axis=0), s, axis=1)
-        if s == 1:
-            targets = np.where(has[..., None], points_velo, self.rays * self.assumed_depth_m)
-        else:
-            range_m = np.linalg.norm(points_velo, axis=-1)
-            depth = np.repeat(np.repeat(range_m, s, axis=0), s, axis=1)
-            targets = self.rays * np.where(has, depth, self.assumed_depth_m)[..., None]
-        uv, camera, valid = _choose(self.cameras, targets.reshape(-1, 3), self.ego_masks)
-        channels = checked[0].shape[2]
-        out = np.zeros((self.height * self.width, channels), dtype=checked[0].dtype)
-        for cam, image in zip(self.cameras, checked, strict=True):
-            use = camera == cam.id
-            out[use] = bilinear(image, uv[cam.id][use])
-        return out.reshape(self.height, self.width, channels), valid.reshape(
-            self.height, self.width
-        )
 
     def _images(self, images: Sequence[np.ndarray]) -> list[np.ndarray]:
         if len(images) != len(self.cameras):
@@ -238,33 +189,6 @@ def _choose(
     ids = np.array([cam.id for cam in rig])
     camera = np.where(valid, ids[best], -1).astype(np.int8)
     return uv, camera, valid
-
-
-def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(H, W, C) image sampled at (N, 2) float pixel coordinates -> (N, C) of the image's dtype.
-
-    Float64 weights of the four neighbours, indices clamped to the image; uint8 results are
-    rounded half up (`floor(x + 0.5)`) and clipped to [0, 255].
-    """
-    h, w = image.shape[:2]
-    u, v = uv[:, 0], uv[:, 1]
-    x0 = np.floor(u)
-    y0 = np.floor(v)
-    fx, fy = (u - x0)[:, None], (v - y0)[:, None]
-    x0i = np.clip(x0.astype(np.int64), 0, w - 1)
-    y0i = np.clip(y0.astype(np.int64), 0, h - 1)
-    x1i = np.clip(x0.astype(np.int64) + 1, 0, w - 1)
-    y1i = np.clip(y0.astype(np.int64) + 1, 0, h - 1)
-    img = image.astype(np.float64, copy=False)
-    value = (
-        img[y0i, x0i] * (1 - fx) * (1 - fy)
-        + img[y0i, x1i] * fx * (1 - fy)
-        + img[y1i, x0i] * (1 - fx) * fy
-        + img[y1i, x1i] * fx * fy
-    )
-    if image.dtype == np.uint8:
-        return np.clip(np.floor(value + 0.5), 0, 255).astype(np.uint8)
-    return value.astype(image.dtype)
 
 
 def seen_columns(matcher: PanoramaRemap) -> np.ndarray:

@@ -101,7 +101,6 @@ def _fisheye(k: int) -> Callable[[Calibration], RigCamera]:
             model=MEICamera(calib.fisheye[k]),
             velo_to_cam=calib.velo_to_cam(k),
             azimuth_sector_rad=sector,
-            sample_at_points=False,
         )
 
     return build
@@ -121,7 +120,6 @@ def _perspective(k: int) -> Callable[[Calibration], RigCamera]:
             model=PinholeCamera.from_rectified(intr),
             velo_to_cam=rect @ calib.velo_to_cam(k),
             azimuth_sector_rad=None,
-            sample_at_points=True,
         )
 
     return build

@@ -164,7 +164,6 @@ def image_2_camera(
         model=PinholeCamera(CAMERA, matrix.copy(), int(width), int(height)),
         velo_to_cam=shift @ velo_to_cam0,
         azimuth_sector_rad=None,
-        sample_at_points=True,
     )
 
 

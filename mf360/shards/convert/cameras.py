@@ -26,14 +26,12 @@ class CameraSet:
 
     Attributes:
         cameras: the placed cameras, in `--cameras` order.
-        matcher: the camera matcher of the chosen mode.
-        at_points: panorama mode with a camera that looks pixels up at their own point.
+        matcher: the camera matcher of the chosen mode (calibration only, the same for every frame).
         source_rows: camera name -> rows of its image the matcher reads (None = all).
     """
 
     cameras: tuple[RigCamera, ...]
     matcher: PanoramaRemap | CropPlan
-    at_points: bool
     source_rows: dict[str, int | None]
 
     @classmethod
@@ -41,7 +39,7 @@ class CameraSet:
         cls, config: ConvertConfig, cameras: tuple[RigCamera, ...], kind: Callable[[str], str]
     ) -> CameraSet:
         """Build the matcher of `config.camera_mode` for `cameras` (raises ValueError if impossible)."""
-        from mf360.cameras.modes import PanoramaRemap, build_matcher
+        from mf360.cameras.modes import build_matcher
 
         matcher = build_matcher(
             config.camera_mode,  # type: ignore[arg-type]
@@ -54,15 +52,9 @@ class CameraSet:
             ego_masks=load_ego_masks(config.ego_mask_dir, cameras, kind),
             assumed_depth_m=config.assumed_depth_m,
         )
-        # Panorama mode looks pixels with a point up at that point when a camera asks for it
-        # (the perspective cameras); the fish-eyes alone keep the calibration-only remap.
-        at_points = isinstance(matcher, PanoramaRemap) and any(
-            cam.sample_at_points for cam in cameras
-        )
-        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py); a lookup
-        # at the points themselves may read any row.
-        rows = {} if at_points else matcher.source_rows()
-        return cls(cameras, matcher, at_points, {cam.name: rows.get(cam.name) for cam in cameras})
+        # Decoding stops below the last image row the matcher reads (mf360/_imageio.py).
+        rows = matcher.source_rows()
+        return cls(cameras, matcher, {cam.name: rows.get(cam.name) for cam in cameras})
 
     def read_image(self, path: Path, cam: RigCamera) -> np.ndarray:
         """The (H_img, W_img, 3) uint8 RGB image of `cam` (FrameError: unreadable or wrong size)."""
@@ -79,22 +71,18 @@ class CameraSet:
             )
         return image
 
-    def match(
-        self, images: Mapping[str, Path], points: np.ndarray, index: np.ndarray, valid: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The frame's camera tensor and its validity from its image files.
+    def match(self, images: Mapping[str, Path]) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's camera tensor and its validity, from its image files and the calibration.
+
+        The scan is deliberately not an argument: a camera input looked up at the scan's points
+        would carry the ranges the model must reconstruct (tests/test_camera_leak.py).
 
         Args:
             images: camera name -> image file of this frame.
-            points: (N, 3) float32 scan points (the lookup at the points needs them).
-            index: (H, W) int32 winning point per pixel, -1 where empty.
-            valid: (H, W) bool pixels with a point.
         """
         from mf360.cameras.modes import apply_named
 
         read = {cam.name: self.read_image(images[cam.name], cam) for cam in self.cameras}
-        if self.at_points:
-            return apply_named(self.matcher, read, points[np.maximum(index, 0), :3], valid)
         return apply_named(self.matcher, read)
 
     def coverage(self, config: ConvertConfig, kind: Callable[[str], str]) -> dict[str, Any]:
@@ -118,7 +106,8 @@ class CameraSet:
             "names": [cam.name for cam in self.cameras],
             "kinds": [kind(cam.name) for cam in self.cameras],
             "mode": config.camera_mode,
-            "panorama_lookup": "points" if self.at_points else "assumed_depth",
+            # Kept for readers of older manifests, whose perspective cameras said "points".
+            "panorama_lookup": "assumed_depth",
             "assumed_depth_m": config.assumed_depth_m,
             "panorama_columns_seen": column_runs(columns),
             "panorama_column_fraction_seen": float(columns.mean()),

@@ -137,7 +137,7 @@ class FrameConverter:
             tensors = self._gather(ref, scan, pano)
             if self.camera_sets:
                 cameras = self.camera_sets[self.source.calibration_group(ref)]
-                camera, camera_valid = cameras.match(ref.images, points, pano.index, pano.valid)
+                camera, camera_valid = cameras.match(ref.images)
                 tensors.update(camera=camera, camera_valid=camera_valid.astype(np.uint8))
         except (FrameSkip, FrameError) as err:
             return Skip(ref.sequence, ref.frame, str(err))
