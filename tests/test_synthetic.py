@@ -216,14 +216,83 @@ def test_lidar_points_land_on_the_same_surface_in_both_fisheyes(world: Path) -> 
             assert np.mean(shuffled == p["point_surface"][unocc]) < 0.5
 
 
-def test_intensity_and_image_grey_value_are_strongly_correlated(world: Path) -> None:
-    # Measured: Pearson r 0.69 to 0.81 per image (debug world, seed 0).
-    for seq, name in _frames(world):
-        for k in (2, 3):
-            p = _project(world, seq, name, k)
-            keep = p["unoccluded"] & (p["pixel_surface"] == p["point_surface"])
-            r = np.corrcoef(p["grey"][keep], p["intensity"][keep])[0, 1]
-            assert r > 0.6, f"{seq} {name} image_0{k}: r = {r:.3f}"
+def _corr_tool():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import camera_lidar_corr
+
+    return camera_lidar_corr
+
+
+def test_spearman_is_the_rank_correlation_with_average_ranks() -> None:
+    corr = _corr_tool()
+    # Ranks with ties (textbook): 10, 20, 20, 30 -> 1, 2.5, 2.5, 4.
+    np.testing.assert_array_equal(corr.ranks(np.array([20, 10, 30, 20])), [2.5, 1, 4, 2.5])
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert corr.spearman(x, x**3) == pytest.approx(1.0)
+    assert corr.spearman(x, -np.exp(x)) == pytest.approx(-1.0)
+    # 1 - 6 sum d^2 / (n (n^2 - 1)) without ties: d = (0, 2, -1, -1, 0) -> 1 - 36 / 120 = 0.7.
+    assert corr.spearman(x, np.array([1.0, 4.0, 2.0, 3.0, 5.0])) == pytest.approx(0.7)
+
+
+def test_camera_luminance_and_lidar_intensity_barely_correlate_as_on_real_data(
+    world: Path, real_dir: Path
+) -> None:
+    """Camera albedo and LiDAR reflectivity are separate material properties: the rank correlation
+    of luminance and intensity at projected points is in the real range (|rho| <= 0.3), where one
+    albedo driving both sensors gave +0.6 to +0.8. The real image_00 pair itself is checked too."""
+    corr = _corr_tool()
+    real = corr.real_pairs(real_dir)["image_00"]
+    assert len(real.luminance) > 20_000
+    assert abs(corr.spearman(real.luminance, real.intensity)) <= 0.3
+    for name, frames in corr.world_pairs(world, FRAMES).items():
+        pooled = corr.pooled(frames)
+        assert len(pooled.luminance) > 50_000, name
+        rho = corr.spearman(pooled.luminance, pooled.intensity)
+        assert abs(rho) <= 0.3, (name, rho)
+
+
+def test_reflectivity_is_drawn_apart_from_the_albedo() -> None:
+    """Over many scenes' materials the two properties are independent (|rho| small); the camera's
+    colours still differ between objects; retro-reflectors stay bright for both sensors."""
+    from mf360.synthetic.scene import build_scene
+    from mf360.synthetic.texture import RETRO_REFLECTIVITY
+
+    corr = _corr_tool()
+    albedo, refl, cars = [], [], []
+    for seq in range(6):
+        scene = build_scene(0, seq, 4.0)
+        m = scene.materials
+        albedo.append(m.albedo)
+        refl.append(m.reflectivity)
+        cars.append(m.rgb[m.albedo > 0.5])
+    albedo_all, refl_all = np.concatenate(albedo), np.concatenate(refl)
+    assert len(albedo_all) > 300
+    assert abs(corr.spearman(albedo_all, refl_all)) < 0.2
+    assert np.all((refl_all >= 0) & (refl_all <= 1))
+    assert (
+        np.ptp(albedo_all) > 0.6
+        and np.unique(np.round(np.concatenate(cars), 2), axis=0).shape[0] > 5
+    )
+    retro = refl_all >= RETRO_REFLECTIVITY[0]
+    assert retro.any() and np.all(albedo_all[retro] > 0.7)
+
+
+def test_the_atmosphere_is_a_clear_days() -> None:
+    """No range cue stronger than a clear day: a black and a white surface keep about 99 % of
+    their contrast at the LiDAR's 80 m and more than 2 % (the visibility threshold) at 20 km."""
+    from mf360.synthetic.render import aerial_perspective
+
+    surfaces = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+
+    def contrast(distance_m: float) -> float:
+        seen = aerial_perspective(surfaces, np.full(2, distance_m))
+        return float(np.mean(seen[1] - seen[0]))
+
+    assert contrast(0.0) == pytest.approx(1.0)
+    assert contrast(80.0) > 0.985
+    assert contrast(20_000.0) > 0.02
 
 
 def test_scan_has_no_points_on_sky_or_ego_and_covers_many_object_kinds(world: Path) -> None:
@@ -317,7 +386,7 @@ def test_bollard_band_reads_brighter_than_its_dark_body(street) -> None:
             continue
         keep = scene.static.surface == sid
         tri_mat = scene.static.material[keep]
-        bright = tri_mat[np.argmax(mats.albedo[tri_mat])]
+        bright = tri_mat[np.argmax(mats.reflectivity[tri_mat])]
         z = scene.static.vertices[keep][tri_mat == bright][..., 2]
         mine = scan.surface == sid
         in_band = (pts[mine, 2] > z.min() + 0.02) & (pts[mine, 2] < z.max() - 0.02)
@@ -495,9 +564,9 @@ DIGESTS = Path(__file__).parent / "data" / "synth_digests_v1.json"
 
 
 def test_bytes_match_the_world_recorded_before_labels_existed(tmp_path: Path) -> None:
-    """tests/data/synth_digests_v1.json (tools/synth_digests.py, recorded before the label files
-    were added): every file it lists is written again with the same bytes; the only new files are
-    the per-point label files."""
+    """tests/data/synth_digests_v1.json (tools/synth_digests.py; first recorded before the label
+    files were added, recorded again for generator version 3): every file it lists is written
+    again with the same bytes; a file it does not list can only be a per-point label file."""
     import cv2
 
     record = json.loads(DIGESTS.read_text())

@@ -8,7 +8,9 @@ world with the default options, in both camera modes (and the forward perspectiv
 It was first written with the code of commit 8cddba9 (schema version 1), before the channel
 registry. Rewritten for issue 20, because the perspective panorama no longer looks pixels up at
 their own LiDAR point (the camera was built from the scan: `image_00_panorama` camera columns
-changed, nothing else did; `label` digests added on the way):
+changed, nothing else did; `label` digests added on the way), and again for synthetic generator
+version 3 (the LiDAR's reflectivity apart from the camera's albedo, a clear-day atmosphere: every
+scan and image of the world changed):
 
     PYTHONPATH=. python tools/make_convert_digests.py tests/data/convert_digests_v1.json
 

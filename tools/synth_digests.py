@@ -9,6 +9,9 @@ their decoded pixels (`pixels_sha256`), which any OpenCV gives alike; `opencv` r
 the file digests were made with.
 
     python tools/synth_digests.py tests/data/synth_digests_v1.json
+
+Recorded again for generator version 3 (issue 20): the LiDAR reads a reflectivity drawn apart from
+the camera's albedo, and the haze is a clear day's, so scans and images changed on purpose.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ counter-clockwise (towards +y, the left) to 360 deg. Rays without a return are s
 
 Returns: none for the sky, the ego car's body, or beyond 80 m from the laser; weak echoes (dark
 surfaces, grazing angles, long range) are lost at random; 1 cm range noise. Intensity follows the
-albedo and the incidence angle, with noise, quantised to 1/256 as in the real data.
+reflectivity (905 nm, not the camera's albedo) and the incidence angle, with noise, quantised to 1/256 as in the real data.
 """
 
 from __future__ import annotations
@@ -116,7 +116,7 @@ class LidarReturns:
 
 def lidar_returns(
     t_m: np.ndarray,
-    albedo: np.ndarray,
+    reflectivity: np.ndarray,
     cos_incidence: np.ndarray,
     blocked: np.ndarray,
     rng: np.random.Generator,
@@ -126,7 +126,7 @@ def lidar_returns(
 
     Args:
         t_m: (N,) float64 true distance to the first hit (inf: sky).
-        albedo: (N,) float64 albedo at the hit (ignored on misses).
+        reflectivity: (N,) float64 LiDAR reflectivity at the hit (ignored on misses).
         cos_incidence: (N,) float64 |cos| of the angle between ray and surface normal.
         blocked: (N,) bool, the ray hits the ego car first.
         rng: this frame's generator (noise, drop-outs).
@@ -135,7 +135,7 @@ def lidar_returns(
     """
     n = t_m.shape[0]
     noise = rng.standard_normal((2, n))
-    echo = albedo * (0.6 + 0.4 * cos_incidence)
+    echo = reflectivity * (0.6 + 0.4 * cos_incidence)
     # The returned power falls with the incidence cosine and, past 20 m, with range squared; weak
     # echoes are lost at random (grazing asphalt far away, dark glass, black paint) and the weakest
     # kept ones read intensity 0, like the real scanner's.
@@ -143,7 +143,7 @@ def lidar_returns(
     # about 20 % of its points closer than 5 m, against 4-5 % at 5-20 m).
     with np.errstate(invalid="ignore"):
         near = np.minimum(1.0, (t_m / NEAR_FIELD_M) ** 2)
-        signal = albedo * cos_incidence * near / np.maximum(1.0, (t_m / 20.0) ** 2)
+        signal = reflectivity * cos_incidence * near / np.maximum(1.0, (t_m / 20.0) ** 2)
     u = rng.random((2, n))
     lost = (u[0] < np.exp(-signal / 0.012)) | (u[1] < 0.008)
     if extra_loss is not None:

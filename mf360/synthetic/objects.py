@@ -13,7 +13,13 @@ import math
 import numpy as np
 
 from mf360.synthetic.mesh import Mesh, box, cylinder, rotation_x, sphere
-from mf360.synthetic.texture import FACADE, FOLIAGE, PLAIN, MaterialBuilder
+from mf360.synthetic.texture import FACADE, FOLIAGE, PLAIN, RETRO_REFLECTIVITY, MaterialBuilder
+
+# LiDAR reflectivity ranges (905 nm), drawn apart from the camera albedo (mf360/synthetic/texture.py).
+CAR_PAINT_REFLECTIVITY = (0.05, 0.45)  # any colour: clear coat over the paint, specular
+CLOTH_REFLECTIVITY = (0.1, 0.7)
+SKIN_REFLECTIVITY = (0.3, 0.45)
+LEAF_REFLECTIVITY = (0.35, 0.6)  # chlorophyll absorbs visible light, not the near infrared
 
 _CAR_COLOURS: tuple[tuple[tuple[float, float, float], float, float], ...] = (
     # (rgb, albedo, weight): white, silver, grey, black, dark blue, red, blue, beige, green
@@ -45,8 +51,8 @@ class SceneBuilder:
     an object's part whose class is not its kind's, e.g. a sign's post (`pole`).
     """
 
-    def __init__(self) -> None:
-        self.materials = MaterialBuilder()
+    def __init__(self, reflectivity_rng: np.random.Generator | None = None) -> None:
+        self.materials = MaterialBuilder(reflectivity_rng)
         self.kinds: list[str] = ["sky", "ego"]
         self.static: list[Mesh] = []
         self.movers: list[Mesh] = []
@@ -77,7 +83,9 @@ def car(b: SceneBuilder, rng: np.random.Generator, glass: int, tyre: int, plate:
     roof = body_top + rng.uniform(0.42, 0.6)
     weights = np.array([c[2] for c in _CAR_COLOURS])
     rgb, albedo, _ = _CAR_COLOURS[rng.choice(len(_CAR_COLOURS), p=weights / weights.sum())]
-    paint = b.materials.add(PLAIN, albedo * rng.uniform(0.9, 1.1), rgb)
+    paint = b.materials.add(
+        PLAIN, albedo * rng.uniform(0.9, 1.1), rgb, reflectivity=CAR_PAINT_REFLECTIVITY
+    )
     sid = b.new_surface("car")
     hl, hw = 0.5 * length, 0.5 * width
     cabin_back = -hl + rng.uniform(0.5, 1.0)
@@ -110,10 +118,15 @@ def pedestrian(b: SceneBuilder, rng: np.random.Generator) -> Mesh:
     sid = b.new_surface("pedestrian")
     shade = rng.uniform(0.2, 1.0)
     coat = b.materials.add(
-        PLAIN, rng.uniform(0.05, 0.6), (shade, rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0))
+        PLAIN,
+        rng.uniform(0.05, 0.6),
+        (shade, rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0)),
+        reflectivity=CLOTH_REFLECTIVITY,
     )
-    trousers = b.materials.add(PLAIN, rng.uniform(0.05, 0.3), (0.4, 0.4, 0.5))
-    skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6))
+    trousers = b.materials.add(
+        PLAIN, rng.uniform(0.05, 0.3), (0.4, 0.4, 0.5), reflectivity=CLOTH_REFLECTIVITY
+    )
+    skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6), reflectivity=SKIN_REFLECTIVITY)
     r = rng.uniform(0.17, 0.23)
     return Mesh.concat([
         cylinder(0.8 * r, 0.0, 0.45 * height, sid, trousers, segments=8),
@@ -126,7 +139,10 @@ def tree(b: SceneBuilder, rng: np.random.Generator, bark: int) -> Mesh:
     """A tree in its own frame: trunk and a crown of one to three spheres."""
     sid = b.new_surface("tree")
     leaves = b.materials.add(
-        FOLIAGE, rng.uniform(0.18, 0.32), (0.35 + rng.uniform(0, 0.15), 0.6, 0.25)
+        FOLIAGE,
+        rng.uniform(0.18, 0.32),
+        (0.35 + rng.uniform(0, 0.15), 0.6, 0.25),
+        reflectivity=LEAF_REFLECTIVITY,
     )
     trunk_h = rng.uniform(2.0, 3.5)
     crown_r = rng.uniform(1.6, 3.2)
@@ -167,6 +183,7 @@ def sign(b: SceneBuilder, rng: np.random.Generator, metal: int) -> Mesh:
         PLAIN,
         rng.uniform(0.75, 0.9),
         [(1.0, 1.0, 1.0), (1.0, 0.9, 0.3), (0.9, 0.95, 1.0)][int(rng.integers(3))],
+        reflectivity=RETRO_REFLECTIVITY,
     )
     h = rng.uniform(2.2, 2.8)
     size = rng.uniform(0.5, 0.8)
@@ -217,9 +234,12 @@ def cyclist(b: SceneBuilder, rng: np.random.Generator, tyre: int) -> Mesh:
         PLAIN, rng.uniform(0.1, 0.7), (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.5)
     )
     coat = b.materials.add(
-        PLAIN, rng.uniform(0.05, 0.8), (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.6)
+        PLAIN,
+        rng.uniform(0.05, 0.8),
+        (rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), 0.6),
+        reflectivity=CLOTH_REFLECTIVITY,
     )
-    skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6))
+    skin = b.materials.add(PLAIN, 0.4, (0.95, 0.75, 0.6), reflectivity=SKIN_REFLECTIVITY)
     b.mark_part(sid, frame, "bicycle")
     b.mark_part(sid, tyre, "bicycle")
     wheel = cylinder(0.34, -0.02, 0.02, sid, tyre, segments=12).transformed(
@@ -257,6 +277,6 @@ def building(
     )
     params = (x0, y_face, floor_h, ground_h, win_w, rng.uniform(1.2, 1.7), spacing, top - 0.8,
               rng.uniform(0.05, 0.12), rng.uniform(0.1, 0.22), float(rng.random() < 0.45))  # fmt: skip
-    mat = b.materials.add(FACADE, rng.uniform(0.3, 0.7), colour, params)
+    mat = b.materials.add(FACADE, rng.uniform(0.3, 0.7), colour, params, reflectivity=(0.2, 0.65))
     y_near, y_far = side * y_face, side * (y_face + depth)
     return box((x0, min(y_near, y_far), 0.0), (x1, max(y_near, y_far), top), sid, mat)

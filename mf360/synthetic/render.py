@@ -20,12 +20,22 @@ from mf360.synthetic.mesh import Mesh, dot, rotate
 from mf360.synthetic.raycast import cast_rays
 from mf360.synthetic.scene import EGO, SKY, Scene
 from mf360.synthetic.semantics import point_classes
-from mf360.synthetic.texture import shade_albedo
+from mf360.synthetic.texture import shade_albedo, shade_reflectivity
 
 # Surface id of pixels without a ray (past the fold-back angle) in the debug surface image.
 NO_RAY = -1
-HAZE_M = 600.0  # distance at which the aerial haze reaches 1 - 1/e
+# Aerial perspective of a clear day: meteorological visibility 30 km (Koschmieder: contrast falls to
+# 2 % at 3.912 extinction lengths), so an object at the LiDAR's 80 m keeps 98.96 % of its contrast.
+# A thicker haze would tell a model the range of every pixel, which no real clear-day camera does.
+VISIBILITY_M = 30_000.0
+HAZE_M = VISIBILITY_M / 3.912  # extinction length: the haze reaches 1 - 1/e
 HAZE_RGB = np.array([0.78, 0.85, 0.95])
+
+
+def aerial_perspective(linear: np.ndarray, t_m: np.ndarray) -> np.ndarray:
+    """(N, 3) linear RGB of surfaces seen through `t_m` (N,) metres of clear air."""
+    haze = 1.0 - np.exp(-t_m / HAZE_M)
+    return linear * (1.0 - haze)[:, None] + haze[:, None] * HAZE_RGB
 
 
 @dataclass(frozen=True)
@@ -72,20 +82,21 @@ def render_scan(scene: Scene, t_s: float, rng: np.random.Generator, threads: int
     hits = cast_rays(mesh, origin, dirs, offsets=offsets, threads=threads)
     n = dirs.shape[0]
     t_m = np.full(n, np.inf)
-    albedo = np.zeros(n)
+    reflectivity = np.zeros(n)
     cos_inc = np.zeros(n)
     surface = np.zeros(n, dtype=np.int32)
     classes = np.zeros(n, dtype=np.uint8)  # unlabeled where nothing is hit
     ray = hits.ray
     points_street = origin + offsets[ray] + dirs[ray] * hits.t_m[:, None]
-    albedo[ray], _ = shade_albedo(
+    # The LiDAR reads the surfaces' reflectivity at 905 nm, not the camera's albedo.
+    reflectivity[ray] = shade_reflectivity(
         scene.materials, scene.markings, hits.material, points_street, hits.normal
     )
     t_m[ray] = hits.t_m
     cos_inc[ray] = np.abs(dot(hits.normal, dirs[ray]))
     surface[ray] = hits.surface
     classes[ray] = point_classes(scene.classes, hits.surface, hits.material, points_street[:, 1])
-    ret = lidar_returns(t_m, albedo, cos_inc, surface == EGO, rng, beam_extra_loss())
+    ret = lidar_returns(t_m, reflectivity, cos_inc, surface == EGO, rng, beam_extra_loss())
     points = np.empty((ret.range_m.shape[0], 4), dtype=np.float32)
     points[:, :3] = origins_velo[ret.keep] + dirs_velo[ret.keep] * ret.range_m[:, None]
     points[:, 3] = ret.intensity
@@ -127,10 +138,7 @@ def render_view(
     t = hits.t_m
     points = origin + dirs[hits.ray] * t[:, None]
     albedo, rgb = shade_albedo(scene.materials, scene.markings, hits.material, points, hits.normal)
-    haze = 1.0 - np.exp(-t / HAZE_M)
-    linear[sel] = (albedo * lambert(hits.normal, sun) * (1.0 - haze))[:, None] * rgb + haze[
-        :, None
-    ] * HAZE_RGB
+    linear[sel] = aerial_perspective((albedo * lambert(hits.normal, sun))[:, None] * rgb, t)
     surface[sel] = hits.surface
     depth[sel] = t
     linear[view.world[sky]] = sky_colour(dirs[sky], sun)

@@ -16,10 +16,18 @@ import numpy as np
 
 from mf360.synthetic.ego import EgoMotion
 from mf360.synthetic.mesh import Mesh, box, rotation_z
-from mf360.synthetic.objects import SceneBuilder
+from mf360.synthetic.objects import LEAF_REFLECTIVITY, SceneBuilder
 from mf360.synthetic.semantics import SceneClasses, class_index, surface_classes
 from mf360.synthetic.street import Street, add_cyclists, add_roadside, add_traffic
-from mf360.synthetic.texture import FOLIAGE, GROUND, PLAIN, MaterialTable, RoadMarkings
+from mf360.synthetic.texture import (
+    FOLIAGE,
+    GLASS,
+    GROUND,
+    PLAIN,
+    RETRO_REFLECTIVITY,
+    MaterialTable,
+    RoadMarkings,
+)
 
 # Reserved surface ids.
 SKY = 0  # no hit
@@ -104,7 +112,8 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
         duration_s: how long the ego drives (sets the street's length).
     """
     rng = np.random.default_rng([seed, sequence, 0])
-    b = SceneBuilder()
+    # The LiDAR reflectivities have their own generator: drawn apart from the camera's albedos.
+    b = SceneBuilder(np.random.default_rng([seed, sequence, 905]))
     street = _cross_section(b, rng)
     ego = _ego_motion(street)
     travel = max(ego.position(duration_s)[0], 1.0)
@@ -112,7 +121,9 @@ def build_scene(seed: int, sequence: int, duration_s: float) -> Scene:
     markings = _road_markings(street, x_lo, x_hi)
     _add_ground(b, x_lo, x_hi)
     shared = _shared_materials(b, rng)
-    hedge_mat = b.materials.add(FOLIAGE, rng.uniform(0.18, 0.28), (0.35, 0.6, 0.25))
+    hedge_mat = b.materials.add(
+        FOLIAGE, rng.uniform(0.18, 0.28), (0.35, 0.6, 0.25), reflectivity=LEAF_REFLECTIVITY
+    )
     street = dataclasses.replace(street, x_lo=x_lo, x_hi=x_hi, shared=shared, hedge_mat=hedge_mat)
     for side in (1.0, -1.0):
         add_roadside(street, side)
@@ -163,6 +174,10 @@ def _road_markings(s: Street, x_lo: float, x_hi: float) -> RoadMarkings:
         marking_albedo=rng.uniform(0.7, 0.85),
         verge_albedo=rng.uniform(0.2, 0.3),
         seed=int(rng.integers(2**31)),
+        asphalt_reflectivity=s.b.materials.reflectivity((0.15, 0.3)),
+        marking_reflectivity=s.b.materials.reflectivity(RETRO_REFLECTIVITY),
+        verge_reflectivity=s.b.materials.reflectivity((0.4, 0.6)),
+        kerb_reflectivity=s.b.materials.reflectivity((0.25, 0.5)),
     )
 
 
@@ -188,14 +203,20 @@ def _add_ground(b: SceneBuilder, x_lo: float, x_hi: float) -> None:
 def _shared_materials(b: SceneBuilder, rng: np.random.Generator) -> dict[str, int]:
     mats = b.materials
     return {
-        "glass": mats.add(PLAIN, 0.05, (0.5, 0.6, 0.7)),
-        "tyre": mats.add(PLAIN, 0.04, (0.5, 0.5, 0.5)),
-        "plate": mats.add(PLAIN, 0.9, (1.0, 1.0, 0.95)),
-        "metal": mats.add(PLAIN, rng.uniform(0.3, 0.45), (0.7, 0.72, 0.75)),
-        "bark": mats.add(PLAIN, rng.uniform(0.12, 0.2), (0.5, 0.38, 0.28)),
+        "glass": mats.add(GLASS, 0.05, (0.5, 0.6, 0.7)),  # reflectivity per point
+        "tyre": mats.add(PLAIN, 0.04, (0.5, 0.5, 0.5), reflectivity=(0.03, 0.1)),
+        "plate": mats.add(PLAIN, 0.9, (1.0, 1.0, 0.95), reflectivity=RETRO_REFLECTIVITY),
+        "metal": mats.add(
+            PLAIN, rng.uniform(0.3, 0.45), (0.7, 0.72, 0.75), reflectivity=(0.2, 0.5)
+        ),
+        "bark": mats.add(
+            PLAIN, rng.uniform(0.12, 0.2), (0.5, 0.38, 0.28), reflectivity=(0.25, 0.45)
+        ),
         # Bollards: black body (weak echoes, often intensity 0), retro-reflective white band.
-        "bollard": mats.add(PLAIN, rng.uniform(0.04, 0.08), (0.5, 0.5, 0.5)),
-        "band": mats.add(PLAIN, 0.9, (1.0, 1.0, 1.0)),
+        "bollard": mats.add(
+            PLAIN, rng.uniform(0.04, 0.08), (0.5, 0.5, 0.5), reflectivity=(0.03, 0.08)
+        ),
+        "band": mats.add(PLAIN, 0.9, (1.0, 1.0, 1.0), reflectivity=RETRO_REFLECTIVITY),
     }
 
 

@@ -60,7 +60,9 @@ def add_sidewalk(s: Street, side: float) -> None:
     b, rng, road_half = s.b, s.rng, s.road_half
     swalk_sid = b.new_surface("sidewalk")
     tile_colour = [(0.8, 0.78, 0.75), (0.85, 0.6, 0.5), (0.7, 0.72, 0.75)][int(rng.integers(3))]
-    swalk_mat = b.materials.add(SIDEWALK, rng.uniform(0.3, 0.45), tile_colour, (road_half, 0.16))
+    swalk_mat = b.materials.add(
+        SIDEWALK, rng.uniform(0.3, 0.45), tile_colour, (road_half, 0.16), reflectivity=(0.2, 0.45)
+    )
     y0, y1 = side * road_half, side * (road_half + s.sidewalk_w)
     b.add_static(
         box((s.x_lo, min(y0, y1), 0.0), (s.x_hi, max(y0, y1), s.kerb_h), swalk_sid, swalk_mat)

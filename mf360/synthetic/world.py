@@ -38,7 +38,8 @@ from mf360.synthetic.timing import (
     timestamps_text,
 )
 
-GENERATOR_VERSION = 2
+# 3: LiDAR reflectivity apart from the camera albedo, a clear-day atmosphere (issue 20).
+GENERATOR_VERSION = 3
 MARKER = "synthetic.json"
 LAYOUTS = {layout.name: layout for layout in (Kitti360Layout(), SemanticKittiLayout())}
 OWNED = (*dict.fromkeys(n for layout in LAYOUTS.values() for n in layout.owned), "debug", MARKER)
