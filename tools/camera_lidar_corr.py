@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 
 from mf360.cameras.model import RigCamera
-from mf360.cameras.registry import camera_spec, rig_cameras
-from mf360.kitti360.calibration import load_calibration
-from mf360.kitti360.scan import read_scan
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.cameras import camera_spec, rig_cameras
+from mf360.datasets.scan import read_scan
 
 LUMA = np.array([0.299, 0.587, 0.114])
 REPO = Path(__file__).resolve().parents[1]

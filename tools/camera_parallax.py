@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.cameras.registry import rig_cameras
-from mf360.kitti360.calibration import load_calibration
-from mf360.kitti360.scan import read_scan
+from mf360.datasets.kitti360.calibration import load_calibration
+from mf360.datasets.kitti360.cameras import rig_cameras
+from mf360.datasets.scan import read_scan
 from mf360.projection.spherical import SphericalProjection
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,8 +12,9 @@ import numpy as np
 from mf360.shards.convert.config import ConvertConfig, ConvertError
 
 if TYPE_CHECKING:
+    from mf360.cameras.crop import CropPlan
     from mf360.cameras.model import RigCamera
-    from mf360.cameras.modes import CropPlan, PanoramaRemap
+    from mf360.cameras.panorama import PanoramaRemap
 
 
 class FrameError(ValueError):
@@ -87,7 +88,7 @@ class CameraSet:
 
     def coverage(self, config: ConvertConfig, kind: Callable[[str], str]) -> dict[str, Any]:
         """The panorama columns the cameras see (at the assumed depth), for the manifest."""
-        from mf360.cameras.modes import PanoramaRemap, column_runs, seen_columns
+        from mf360.cameras.panorama import PanoramaRemap, column_runs, seen_columns
 
         remap = (
             self.matcher
@@ -130,7 +131,7 @@ def load_ego_masks(
     import cv2
 
     if kind is None:
-        from mf360.cameras.registry import camera_spec
+        from mf360.datasets.kitti360.cameras import camera_spec
 
         def kind(name: str) -> str:
             return camera_spec(name).kind
