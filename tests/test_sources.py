@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from toy_dataset.source import TOY_COLOUR, TOY_K, TOY_VELO_TO_CAM, ToySource
 
 from mf360.datasets import open_source
 from mf360.datasets.base import FrameRef, FrameSkip, FrameSource, SourceError
@@ -220,85 +221,7 @@ def labels_of(scan: Path) -> Path:
     return scan.parent.parent / "labels" / f"{scan.stem}.label"
 
 
-# -- the recipe: a toy dataset source added in the test (docs/architecture.md) ---------------------
-
-TOY_K = np.array([[60.0, 0.0, 80.0], [0.0, 60.0, 30.0], [0.0, 0.0, 1.0]])  # 160 x 60 pinhole
-# Velodyne (x forward, y left, z up) -> camera (x right, y down, z forward), 0.2 m above the LiDAR.
-TOY_VELO_TO_CAM = np.array(
-    [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.2], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
-TOY_COLOUR = (10, 200, 30)
-
-
-class ToySource:
-    """A made-up dataset: `ROOT/toy.txt`, scans `ROOT/<seq>/NNNN.npy` ((N, 4) float32), images
-    `ROOT/<seq>/cam/NNNN.png`; sequence `a` is train, every other one test."""
-
-    name = "toy"
-    default_split = "official"
-    default_cameras = ("cam",)
-    class_map = None
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-
-    def sequences(self) -> list[str]:
-        return sorted(p.name for p in self.root.iterdir() if p.is_dir())
-
-    def sequence_name(self, text: str) -> str:
-        return text
-
-    def cameras(self) -> tuple[str, ...]:
-        return ("cam",)
-
-    def camera_kind(self, name: str) -> str:
-        return "pinhole"
-
-    def frames(self, sequence: str, cameras):
-        from mf360.datasets.base import SequenceListing, UnpairedFrame
-
-        frames, unpaired = [], []
-        for scan in sorted((self.root / sequence).glob("*.npy")):
-            frame = int(scan.stem)
-            images = {c: self.root / sequence / c / f"{scan.stem}.png" for c in cameras}
-            missing = [c for c, p in images.items() if not p.is_file()]
-            if missing:
-                unpaired.append(UnpairedFrame(sequence, frame, f"{scan}: no image for {missing}"))
-                continue
-            frames.append(FrameRef(sequence, frame, scan, images, frame * 100_000_000, None, 4))
-        return SequenceListing(sequence, tuple(frames), tuple(unpaired))
-
-    def official_split(self, sequence: str) -> str:
-        return "train" if sequence == "a" else "test"
-
-    def missing_timestamp(self, ref: FrameRef) -> None:
-        return None
-
-    def calibration_group(self, ref: FrameRef) -> str:
-        return ""
-
-    def calibration_path(self, group: str) -> Path:
-        return self.root / "toy.txt"
-
-    def rig_cameras(self, names, group: str):
-        from mf360.cameras.model import RigCamera
-        from mf360.cameras.pinhole import PinholeCamera
-
-        model = PinholeCamera("cam", TOY_K, 160, 60)
-        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None, True) for n in names)
-
-    def has_labels(self, sequences) -> bool:
-        return False
-
-    def read_scan(self, ref: FrameRef) -> tuple[np.ndarray, np.ndarray]:
-        try:
-            scan = np.load(ref.scan_path).astype(np.float32)
-        except (OSError, ValueError) as err:
-            raise FrameSkip(f"{ref.scan_path}: not a toy scan ({err})") from None
-        return scan[:, :3], scan[:, 3]
-
-    def read_point_attrs(self, ref: FrameRef, num_points: int) -> dict[str, np.ndarray]:
-        return {}
+# -- the recipe: a toy dataset, one folder (tests/toy_dataset/) plus one registry line --------------
 
 
 def _toy_root(root: Path) -> Path:
@@ -331,15 +254,8 @@ def _toy_root(root: Path) -> Path:
 def toy_source():
     from mf360.datasets import SourceSpec, register_source, unregister_source
 
-    spec = register_source(
-        SourceSpec(
-            "toy",
-            lambda root, check: ToySource(root),
-            lambda root: (root / "toy.txt").is_file(),
-            "toy (toy.txt)",
-        )
-    )
-    yield spec
+    # The one registry line (a built-in dataset has it in mf360/datasets/__init__.py).
+    yield register_source(SourceSpec.of_module("toy", "toy_dataset.source", "toy (toy.txt)"))
     unregister_source("toy")
 
 
