@@ -116,7 +116,7 @@ def main() -> None:
 
 
 def write_outputs(out: Path, batch, pred, pixel, point, class_map, seed, args) -> None:
-    from mf360.cli.project import write_png
+    from mf360._io import write_png
     from mf360.finetune import write_seg_eval
     from mf360.viz.figures import Elevation
     from mf360.viz.segmentation import confusion_image, segmentation_figure

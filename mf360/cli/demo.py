@@ -235,8 +235,8 @@ def _finetune_stage(
 def result_table(report: dict) -> str:
     """The demo's table from `eval.json`: every input and baseline on the two headline metrics
     (mean ± std over mask seeds), then the camera-benefit lines."""
-    from mf360.cli.evaluate import benefit_lines, summary_table
     from mf360.train.eval.report import EvalReport
+    from mf360.train.eval.tables import benefit_lines, summary_table
 
     rep = EvalReport.from_json(report)
     head = (

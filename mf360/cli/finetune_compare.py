@@ -12,8 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mf360.cli.finetune import SCRATCH
-
 
 @dataclass(frozen=True)
 class ComparisonPlan:
@@ -61,6 +59,8 @@ def compare_inits(
     Returns:
         {name: {seed: seg_eval.json contents}}.
     """
+    from mf360.finetune.run import SCRATCH
+
     results: dict[str, dict[int, dict[str, Any]]] = {}
     total = len(inits) * len(plan.seeds)
     done = 0

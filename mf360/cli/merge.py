@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.options import OutPath, deprecation_note, out_option, staged_out, upload_out
+from mf360.cli.conventions import OutPath, deprecation_note, out_option, staged_out, upload_out
 
 
 @click.command()

@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import was_given
+from mf360.cli.conventions import was_given
 
 OPTIONS_SECTION = "options"
 

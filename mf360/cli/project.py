@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mf360._io import atomic_path
+from mf360._io import atomic_path, write_png
 from mf360.channels import continuous, panorama_fields
 
 # What a scan alone gives: the channels the projection computes (mf360/channels.py).
@@ -25,18 +25,6 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
             info.compress_type = zipfile.ZIP_DEFLATED
             with archive.open(info, "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.ascontiguousarray(array), allow_pickle=False)
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
-    import cv2
-
-    with atomic_path(path) as tmp:
-        # An explicit zlib level: OpenCV's default writes these panoramas about 4x larger.
-        if not cv2.imwrite(
-            str(tmp), np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6]
-        ):
-            raise click.ClickException(f"{path}: cv2 could not write the PNG")
 
 
 @click.command()

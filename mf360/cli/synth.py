@@ -8,13 +8,8 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.options import (
-    legacy_out_argument,
-    out_option,
-    quiet_option,
-    renamed_option,
-    resolve_out,
-)
+from mf360.cli.conventions import legacy_out_argument, out_option, renamed_option, resolve_out
+from mf360.cli.options import quiet_option
 
 
 @click.command(context_settings={"show_default": True})

@@ -11,7 +11,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.options import was_given
+from mf360.cli.conventions import was_given
 
 # Command-line parameter -> TrainConfig field, where the names differ.
 _FIELD_OF = {"compile_": "compile"}

@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mf360.cli.project import write_png
+from mf360._io import write_png
 
 
 def read_metrics_csv(path: Path) -> dict[str, np.ndarray]:

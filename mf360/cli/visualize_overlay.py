@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
+from mf360._io import write_png
 from mf360.cli.inputs import parse_frame_key
-from mf360.cli.project import write_png
 
 
 def draw_overlays(

@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from mf360._io import write_png
 from mf360.cli.inputs import frame_row, split_frames, warn_if_incomplete
-from mf360.cli.project import write_png
 
 if TYPE_CHECKING:
     from mf360.viz.frames import ShardFrame
