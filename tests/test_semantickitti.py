@@ -420,7 +420,7 @@ def test_source_lists_the_official_split_and_skips_bad_label_files(tmp_path: Pat
 
 
 def test_image_2_from_calib_is_the_p2_tr_projection(tmp_path: Path) -> None:
-    from mf360.datasets.semantickitti.source import image_2_camera
+    from mf360.datasets.semantickitti.cameras import image_2_camera
 
     calib = read_calib(_write_calib(tmp_path))
     cam = image_2_camera(calib.projections["P2"], calib.velo_to_cam0, 1241, 376)

@@ -1,13 +1,13 @@
 """The classes of labelled shards: training-id names and colours, as the manifest records them.
 
 (The full class table of a source, with its raw -> training map, is the converter's
-`mf360.datasets.ClassTable`; a conversion writes its names and colours into the manifest, and
+`mf360.datasets.base.ClassTable`; a conversion writes its names and colours into the manifest, and
 fine-tuning and evaluation need only those.)
 
 A conversion with labels records its classes in the manifest (`classes`: `{"names": [...],
 "colors_rgb": [[r, g, b], ...]}`, index = training id, 0 = unlabelled / ignore). Shards of a
 SemanticKITTI root converted before that was recorded fall back to the official SemanticKITTI
-table (`mf360.datasets.semantickitti.load_class_map`), recognised by the scan paths
+table (`mf360.datasets.semantickitti.labels.load_class_map`), recognised by the scan paths
 (`sequences/NN/velodyne/...`). Without either, the table cannot be known and reading stops.
 """
 

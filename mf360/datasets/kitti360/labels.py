@@ -5,7 +5,7 @@ layout with one label file per scan (written by the synthetic world, read when p
 `data_3d_raw/<seq>/velodyne_points/labels/NNNNNNNNNN.label`, one little-endian uint32 per point of
 the scan of the same name, in the scan's order, lower 16 bits the KITTI-360 semantic id
 (kitti360Scripts `labels.py` `id`: road 7, building 11, car 26, ...), upper 16 the instance id:
-the SemanticKITTI format, so it is read by the same function (`mf360.datasets.semantickitti.read_labels`).
+the SemanticKITTI format, so it is read by the same function (`mf360.datasets.scan.read_labels`).
 
 Training ids: the 19 Cityscapes classes of the table's `trainId` (0..18) become 1..19 and
 `trainId` 255 (and every id the table does not know) becomes 0 = ignore. The table is

@@ -1,8 +1,8 @@
 """KITTI-360 as a `FrameSource`: scans, the fish-eye and perspective cameras, mf360's label files.
 
-Wraps `mf360.datasets.kitti360` (layout, calibration, scan reader) and the camera registry
-(`mf360.datasets.kitti360.cameras`: each camera's model, calibration and image folder). One calibration
-serves the whole root. Per-point labels are mf360's extension of the layout
+Wraps the rest of this folder (`layout`, `calibration`) and its camera table (`cameras`: each
+camera's model, calibration and image folder); scans are read by `mf360.datasets.scan`. One
+calibration serves the whole root. Per-point labels are mf360's extension of the layout
 (`velodyne_points/labels/NNNNNNNNNN.label`, see `mf360.datasets.kitti360.labels`), mapped to the
 training ids of `mf360/data/kitti360_labels.json`.
 """

@@ -1,10 +1,10 @@
 """SemanticKITTI as a `FrameSource`: scans, official labels and split, the `image_2` camera.
 
-Wraps `mf360.datasets.semantickitti` (layout, label files, official class map and split, `calib.txt`).
+Wraps the rest of this folder (layout, official class map and split, `calib.txt`); scans and
+label files are read by `mf360.datasets.scan`.
 Each sequence is its own calibration group: its `calib.txt` places `image_2`, a rectified pinhole
-camera (`mf360.cameras.pinhole`), with `K = P2[:, :3]` and the Velodyne -> camera-2 transform
-`translate(K^-1 P2[:, 3]) @ Tr`, so that `K @ (that transform) @ x = P2 @ Tr @ x` exactly (the
-projection of `calib.txt`). Its image size is read from the sequence's first image.
+camera (`cameras.py`, SemanticKITTI's camera table); its image size is read from the sequence's
+first image.
 Timestamps are `times.txt` (seconds since the sequence's first frame) in ns; frames of a sequence
 without `times.txt` keep -1 and are converted all the same.
 """
@@ -27,13 +27,11 @@ from mf360.datasets.base import (
     UnpairedFrame,
 )
 from mf360.datasets.scan import read_label_attrs, read_scan_file
+from mf360.datasets.semantickitti.cameras import CAMERA, image_2_camera
 
 if TYPE_CHECKING:
     from mf360.cameras.model import RigCamera
     from mf360.datasets.semantickitti.layout import SemanticKittiRoot
-
-CAMERA = "image_2"  # the left colour camera, the one SemanticKITTI's image-based work uses
-CAMERA_ID = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,32 +138,6 @@ class SemanticKittiSource:
     def read_point_attrs(self, ref: FrameRef, num_points: int) -> dict[str, np.ndarray]:
         """{"label": (N,) uint8 training ids of the official learning map}; {} without labels."""
         return read_label_attrs(ref, num_points, self.class_map)
-
-
-def image_2_camera(
-    projection: np.ndarray, velo_to_cam0: np.ndarray, width: int, height: int
-) -> RigCamera:
-    """The placed `image_2` camera of a `calib.txt`.
-
-    Args:
-        projection: (3, 4) `P2`, rectified camera 0 -> pixels of camera 2.
-        velo_to_cam0: (4, 4) `Tr`, Velodyne -> camera 0.
-        width, height: image size in pixels.
-    """
-    from mf360.cameras.model import RigCamera
-    from mf360.cameras.pinhole import PinholeCamera
-
-    matrix = np.asarray(projection, dtype=np.float64)[:, :3]
-    shift = np.eye(4)
-    shift[:3, 3] = np.linalg.solve(matrix, np.asarray(projection, dtype=np.float64)[:, 3])
-    return RigCamera(
-        id=CAMERA_ID,
-        name=CAMERA,
-        model=PinholeCamera(CAMERA, matrix.copy(), int(width), int(height)),
-        velo_to_cam=shift @ velo_to_cam0,
-        azimuth_sector_rad=None,
-        sample_at_points=True,
-    )
 
 
 def is_root(root: Path) -> bool:
