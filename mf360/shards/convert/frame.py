@@ -135,7 +135,6 @@ class FrameConverter:
                 raise FrameError(f"{ref.scan_path}: the scan is empty")
             scan = np.concatenate([points, intensity[:, None]], axis=1, dtype=np.float32)
             scan, beyond = drop_beyond_range(scan, self.config.max_range_m)
-            points = scan[:, :3]
             pano = self.projection.project(scan)
             if not pano.valid.any():
                 raise FrameError(
