@@ -7,7 +7,7 @@ beyond the sensor's maximum range (the Velodyne HDL-64E of KITTI, KITTI-360 and 
 exceeds it and says how many. A dropped point keeps its place in the scan (its x, y, z become
 NaN, which the projection drops): point indices, per-point labels and ring order stay aligned.
 
-One pass over the points without allocating (a numba loop, ~5 ns a point) finds that nothing
+One pass over the points without allocating (a numba loop) finds that nothing
 is to be dropped, the common case; only a scan with such points pays for a mask and a copy.
 """
 
