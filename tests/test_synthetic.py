@@ -612,3 +612,75 @@ def test_cli_writes_a_world_and_reports_bad_options(tmp_path: Path) -> None:
     result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--image-size", "5000"])
     assert result.exit_code != 0 and "--image-size" in result.output
     shutil.rmtree(tmp_path / "w")
+
+
+def _brute_force_hits(verts: np.ndarray, starts: np.ndarray, dirs: np.ndarray) -> tuple:
+    """Every ray against every triangle (Möller-Trumbore, numpy): the reference of the BVH."""
+    e1, e2 = verts[:, 1] - verts[:, 0], verts[:, 2] - verts[:, 0]  # [T, 3]
+    p = np.cross(dirs[:, None, :], e2[None])  # [N, T, 3]
+    det = np.einsum("tk,ntk->nt", e1, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        s = starts[:, None, :] - verts[None, :, 0]
+        u = np.einsum("ntk,ntk->nt", s, p) * inv
+        q = np.cross(s, e1[None])
+        v = np.einsum("nk,ntk->nt", dirs, q) * inv
+        t = np.einsum("tk,ntk->nt", e2, q) * inv
+    ok = (np.abs(det) > 1e-12) & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0)
+    t = np.where(ok, t, np.inf)
+    tri = np.where(np.isfinite(t.min(axis=1)), t.argmin(axis=1), -1)
+    return tri, t.min(axis=1)
+
+
+def test_bvh_caster_finds_the_brute_force_hits_and_agrees_with_embree() -> None:
+    # The numba BVH replaces Embree where open3d is missing (a GPU machine): the same closest
+    # triangle, distance and barycentric coordinates, on boxes, a sphere, thin poles and the
+    # kind of 1 km ground strip the street has.
+    from mf360.synthetic import raycast
+    from mf360.synthetic.bvh import closest_hits
+    from mf360.synthetic.mesh import Mesh, box, cylinder, sphere
+
+    rng = np.random.default_rng(5)
+    parts = [box((-500, -8, -0.1), (500, 8, 0.0), 2, 0)]
+    for i in range(40):
+        lo = np.array([rng.uniform(-60, 60), rng.uniform(-15, 15), 0.0])
+        parts.append(box(lo, lo + rng.uniform(0.2, 6, 3), 3 + i, 1))
+    ball = sphere(1.5, 50, 2)
+    parts.append(ball.transformed(np.eye(3), np.array([4.0, 3.0, 2.0])))
+    pole = cylinder(0.05, 0.0, 4.0, 51, 3)
+    parts.append(pole.transformed(np.eye(3), np.array([-3.0, -2.0, 0.0])))
+    mesh = Mesh.concat(parts)
+    origin = np.array([0.0, 0.0, 1.7])
+    dirs = rng.normal(size=(3000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    offsets = rng.uniform(-0.2, 0.2, size=(3000, 3))
+    local = mesh.vertices - origin
+
+    tri, t_m, uv = closest_hits(local, offsets, dirs, threads=2)
+    ref_tri, ref_t = _brute_force_hits(local, offsets, dirs)
+    assert (tri >= 0).sum() > 1000 and (tri < 0).sum() > 500  # hits and misses both tested
+    np.testing.assert_array_equal(tri, ref_tri)
+    np.testing.assert_allclose(t_m, ref_t, rtol=1e-12)  # einsum sums in another order
+    hit = tri >= 0
+    corners = local[tri[hit]]
+    point = (
+        (1 - uv[hit, 0:1] - uv[hit, 1:2]) * corners[:, 0]
+        + uv[hit, 0:1] * corners[:, 1]
+        + uv[hit, 1:2] * corners[:, 2]
+    )
+    np.testing.assert_allclose(point, offsets[hit] + dirs[hit] * t_m[hit, None], atol=1e-9)
+
+    before = raycast.BACKEND
+    try:
+        raycast.BACKEND = "bvh"
+        ours = raycast.cast_rays(mesh, origin, dirs, offsets=offsets)
+        raycast.BACKEND = "embree"
+        embree = raycast.cast_rays(mesh, origin, dirs, offsets=offsets)
+    finally:
+        raycast.BACKEND = before
+    np.testing.assert_array_equal(ours.ray, embree.ray)
+    same = ours.triangle == embree.triangle
+    assert same.mean() > 0.999  # a ray through a shared edge may take either triangle
+    np.testing.assert_allclose(ours.t_m[same], embree.t_m[same], rtol=0, atol=1e-9)
+    # Curved surfaces interpolate normals with Embree's float32 (u, v) there, float64 here.
+    np.testing.assert_allclose(ours.normal[same], embree.normal[same], atol=1e-4)

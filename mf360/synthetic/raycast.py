@@ -2,16 +2,22 @@
 
 Embree finds which triangle each ray hits; the hit distance is then recomputed in float64 from that
 triangle's plane, so the stored geometry does not depend on Embree's float32 arithmetic (or on
-the SIMD width it picked on this CPU), and points lie on the surfaces they belong to.
+the SIMD width it picked on this CPU), and points lie on the surfaces they belong to. Without
+open3d the triangle is found by `mf360.synthetic.bvh` (numba) instead; `BACKEND` says which.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from mf360.synthetic.mesh import Mesh, dot
+
+# Which caster finds the hit triangles: "auto" (Embree when open3d imports, else the numba BVH),
+# "embree" or "bvh". Read at every call.
+BACKEND = os.environ.get("MF360_RAYCAST", "auto")
 
 
 @dataclass(frozen=True)
@@ -63,28 +69,17 @@ def cast_rays(
     Returns:
         The closest hit of every ray that hits.
     """
-    import open3d as o3d  # heavy: imported only where rays are cast
-
     directions = np.asarray(directions, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
     n = directions.shape[0]
     if len(mesh) == 0 or n == 0:
         return _misses(n)
-    # Embree works in float32: cast relative to the origin to keep precision far from (0, 0).
+    # Cast relative to the origin to keep precision far from (0, 0) (Embree works in float32).
     local = mesh.vertices - origin  # [T, 3, 3]
-    verts = local.reshape(-1, 3).astype(np.float32)
-    faces = np.arange(verts.shape[0], dtype=np.uint32).reshape(-1, 3)
-    scene = o3d.t.geometry.RaycastingScene(nthreads=threads)
-    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(faces))
-    rays = np.zeros((n, 6), dtype=np.float32)
-    if offsets is not None:
-        rays[:, :3] = offsets
-    rays[:, 3:] = directions
-    result = scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
-    prim = result["primitive_ids"].numpy()
-    t32 = result["t_hit"].numpy()
-    idx = np.flatnonzero(np.isfinite(t32) & (prim != np.iinfo(np.uint32).max))
-    tri = prim[idx].astype(np.int64)
+    starts = np.zeros((n, 3)) if offsets is None else np.asarray(offsets, dtype=np.float64)
+    prim, t_first, uvs = _find_triangles(local, starts, directions, threads)
+    idx = np.flatnonzero(prim >= 0)
+    tri = prim[idx]
     d = directions[idx]
     # Triangle planes n . p = c in origin-relative float64 coordinates; t recomputed from them
     # (grazing rays keep Embree's value).
@@ -95,12 +90,12 @@ def cast_rays(
     safe = np.abs(denom) > 1e-9 * np.sqrt(dot(pn_hit, pn_hit))
     num = pc[tri] if offsets is None else pc[tri] - dot(pn_hit, offsets[idx])
     t_plane = num / np.where(safe, denom, 1.0)
-    t = np.where(safe & (t_plane > 0), t_plane, t32[idx].astype(np.float64))
+    t = np.where(safe & (t_plane > 0), t_plane, t_first[idx])
     # Normals: flat triangles (boxes, the ground) use their corner normal, curved ones interpolate.
     nrm = mesh.normals[tri, 0]
     curved = np.flatnonzero(~_is_flat(mesh)[tri])
     if curved.size:
-        uv = result["primitive_uvs"].numpy()[idx[curved]].astype(np.float64)
+        uv = uvs[idx[curved]]
         nv = mesh.normals[tri[curved]]  # [C, 3, 3]
         w0 = 1.0 - uv[:, 0] - uv[:, 1]
         nc = w0[:, None] * nv[:, 0] + uv[:, 0:1] * nv[:, 1] + uv[:, 1:2] * nv[:, 2]
@@ -115,6 +110,47 @@ def cast_rays(
         normal=nrm,
         surface=mesh.surface[tri],
         material=mesh.material[tri],
+    )
+
+
+def _find_triangles(
+    local: np.ndarray, starts: np.ndarray, directions: np.ndarray, threads: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) int64 hit triangle (-1: none), (N,) float64 distance, (N, 2) float64 barycentric uv.
+
+    Args:
+        local: (T, 3, 3) float64 triangles relative to the rays' reference origin.
+        starts: (N, 3) float64 ray origins in that frame; directions: (N, 3) unit.
+    """
+    if BACKEND not in ("auto", "embree", "bvh"):
+        raise ValueError(f"MF360_RAYCAST must be auto, embree or bvh, got {BACKEND!r}")
+    o3d = None
+    if BACKEND != "bvh":
+        try:
+            import open3d as o3d  # heavy: imported only where rays are cast
+        except ImportError:
+            if BACKEND == "embree":
+                raise
+    if o3d is None:
+        from mf360.synthetic.bvh import closest_hits
+
+        return closest_hits(local, starts, directions, threads)
+    n = directions.shape[0]
+    verts = local.reshape(-1, 3).astype(np.float32)
+    faces = np.arange(verts.shape[0], dtype=np.uint32).reshape(-1, 3)
+    scene = o3d.t.geometry.RaycastingScene(nthreads=threads)
+    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(faces))
+    rays = np.zeros((n, 6), dtype=np.float32)
+    rays[:, :3] = starts
+    rays[:, 3:] = directions
+    result = scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
+    prim = result["primitive_ids"].numpy()
+    t32 = result["t_hit"].numpy()
+    hit = np.isfinite(t32) & (prim != np.iinfo(np.uint32).max)
+    return (
+        np.where(hit, prim.astype(np.int64), -1),
+        t32.astype(np.float64),
+        result["primitive_uvs"].numpy().astype(np.float64),
     )
 
 
