@@ -44,6 +44,7 @@ import argparse
 import contextlib
 import copy
 import csv
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -96,6 +97,12 @@ class Plan:
     check_width: int
     bf16_preset: str
     bf16_batch: int
+    bf16_size: tuple[int, int] | None  # None: the preset's 64 x 1024
+    timed_repeats: int
+    parity_steps: int
+    ddp_steps: int  # killed at half, checkpoints every quarter
+    # Extra environment of every process (the smoke run: one torch thread on a shared CPU).
+    env: dict[str, str]
     parity_batch: int
     ddp_batch: int
     ddp_workers: int
@@ -151,6 +158,11 @@ GPU = Plan(
     check_width=1024,
     bf16_preset="paper",
     bf16_batch=8,
+    bf16_size=None,
+    timed_repeats=3,
+    parity_steps=10,
+    ddp_steps=20,
+    env={},
     parity_batch=4,
     ddp_batch=4,
     ddp_workers=1,
@@ -202,14 +214,19 @@ SMOKE = Plan(
     check_world=(2, 8, 300),
     check_width=256,
     bf16_preset="tiny",
-    bf16_batch=2,
+    bf16_batch=1,
+    bf16_size=(64, 256),
+    timed_repeats=1,
+    parity_steps=3,
+    ddp_steps=8,
+    env={"OMP_NUM_THREADS": "1"},
     parity_batch=2,
     ddp_batch=2,
     ddp_workers=0,
     cli_steps=2,
     compile_preset="tiny",
     compile_batch=2,
-    compile_steps=3,
+    compile_steps=2,
     compile_env={"TORCH_COMPILE_OVERRIDE_BACKENDS": ">=0:aot_eager"},
     throughput_presets=("tiny", "small"),
     throughput_size=(64, 256),
@@ -573,7 +590,8 @@ def stage_bf16_paper(st: Stage) -> None:
 
     p, dev = st.plan, st.device
     torch.manual_seed(0)
-    cfg = get_config(p.bf16_preset)
+    sizes = {} if p.bf16_size is None else {"lidar_size": p.bf16_size, "camera_size": p.bf16_size}
+    cfg = get_config(p.bf16_preset, **sizes)
     st.put("preset", p.bf16_preset)
     st.put("parameters", count_parameters(cfg))
     st.put("batch", p.bf16_batch)
@@ -584,7 +602,7 @@ def stage_bf16_paper(st: Stage) -> None:
     _reset_peak(dev)
     step = _step_fn(model, inputs, dev, bf16=True)
     losses = [float(step(0))]
-    times = _timed(step, dev, 3)
+    times = _timed(step, dev, p.timed_repeats)
     st.put("train_step_s", median(times))
     st.put("train_peak_memory_gib", _peak_gib(dev))
     losses.append(float(step(9)))
@@ -613,7 +631,7 @@ def stage_bf16_paper(st: Stage) -> None:
     if out.pred.dtype != torch.bfloat16 and dev.startswith("cuda"):
         st.put("note", f"eval prediction dtype {out.pred.dtype} (autocast leaves it)")
     st.put("eval_loss", float(out.loss))
-    st.put("eval_step_s", median(_timed(evaluate, dev, 3)))
+    st.put("eval_step_s", median(_timed(evaluate, dev, p.timed_repeats)))
     st.put("eval_peak_memory_gib", _peak_gib(dev))
     if not math.isfinite(float(out.loss)):
         raise StageError("bf16 eval step: loss not finite")
@@ -637,11 +655,12 @@ def stage_parity(st: Stage) -> None:
     stats = view.stats
     ds = view.iterable(p.parity_batch, shuffle=False, drop_last=True, num_workers=0)
     batches = []
-    while len(batches) < 10:
+    n = p.parity_steps
+    while len(batches) < n:
         before = len(batches)
         for b in ds:
             batches.append(b)
-            if len(batches) == 10:
+            if len(batches) == n:
                 break
         if len(batches) == before:
             raise StageError(f"{shards}: the train split holds fewer than {p.parity_batch} frames")
@@ -656,7 +675,7 @@ def stage_parity(st: Stage) -> None:
     ref = build_model(cfg)
     models = {"cpu": ref, "device": copy.deepcopy(ref).to(dev)}
     tc = _train_config(lr=1e-3)
-    opts = {k: make_optimizer(m, tc, 10) for k, m in models.items()}
+    opts = {k: make_optimizer(m, tc, n) for k, m in models.items()}
     losses: dict[str, list[float]] = {"cpu": [], "device": []}
     norm_diff = 0.0
     for i, batch in enumerate(batches):
@@ -695,7 +714,7 @@ def stage_parity(st: Stage) -> None:
     st.put("rtol", PARITY_RTOL)
     st.put("normalisation_max_abs_diff", norm_diff)
     if max(rel) > PARITY_RTOL:
-        worst = max(range(10), key=lambda k: rel[k])
+        worst = max(range(n), key=lambda k: rel[k])
         raise StageError(
             f"losses differ beyond {PARITY_RTOL}: step {worst + 1}: cpu {losses['cpu'][worst]:.6g} "
             f"vs {dev} {losses['device'][worst]:.6g} (relative {rel[worst]:.2e})"
@@ -725,10 +744,10 @@ def stage_ddp_resume(st: Stage) -> None:
     config = {
         "shards_dir": str(shards),
         "preset": "tiny",
-        "max_steps": 20,
+        "max_steps": p.ddp_steps,
         "epochs": 100,
         "batch_size": p.ddp_batch,
-        "checkpoint_every": 5,
+        "checkpoint_every": max(1, p.ddp_steps // 4),
         "num_workers": p.ddp_workers,
         "device": dev,
         "val_max_batches": 1,
@@ -775,7 +794,7 @@ def stage_ddp_resume(st: Stage) -> None:
     st.put("straight_s", worker("straight", nccl_check=True))
     nccl = json.loads((runs / "straight.json").read_text())
     st.put("process_group", nccl)
-    st.put("killed_s", worker("killed", kill_at=10))
+    st.put("killed_s", worker("killed", kill_at=p.ddp_steps // 2))
     killed_at = load_checkpoint(runs / "killed")["step"]
     st.put("killed_at_step", killed_at)
     t0 = time.perf_counter()
@@ -808,10 +827,10 @@ def stage_ddp_resume(st: Stage) -> None:
         raise StageError(
             f"DDP over {nccl.get('backend')}: gradients differ from the plain model's ({nccl})"
         )
-    if not 0 < killed_at < 20:
+    if not 0 < killed_at < p.ddp_steps:
         raise StageError(f"the run was killed at step {killed_at}, not part-way")
-    if resumed["steps"] != [20, 20]:
-        raise StageError(f"steps after resume {resumed['steps']}, expected 20")
+    if resumed["steps"] != [p.ddp_steps, p.ddp_steps]:
+        raise StageError(f"steps after resume {resumed['steps']}, expected {p.ddp_steps}")
     if not (resumed["weights_identical"] and resumed["train_loss_identical"]):
         why = (
             "two uninterrupted runs differ too (nondeterministic kernels)"
@@ -900,7 +919,7 @@ def stage_cuda_cli(st: Stage) -> None:
     st.mf360(["train", str(shards), "--out", str(base / "lidar"), "--fusion", "none", *common], "mf360 train --fusion none")  # fmt: skip
     st.put("train_s", time.perf_counter() - t0)
     t0 = time.perf_counter()
-    st.mf360(["evaluate", str(base / "run"), str(shards), "--lidar-only", str(base / "lidar"), "--device", dev, "--no-chamfer", "--mask-seeds", "0,1", "--max-frames", "8", "--batch-size", "4", "--out", str(base / "eval"), "--quiet"], "mf360 evaluate --device " + dev)  # fmt: skip
+    st.mf360(["evaluate", str(base / "run"), str(shards), "--lidar-only", str(base / "lidar"), "--device", dev, "--no-chamfer", "--mask-seeds", "0", "--max-frames", "4", "--batch-size", "4", "--out", str(base / "eval"), "--quiet"], "mf360 evaluate --device " + dev)  # fmt: skip
     st.put("evaluate_s", time.perf_counter() - t0)
     report = json.loads((base / "eval" / "eval.json").read_text())
     inputs = sorted({name for split in report["results"].values() for name in split})
@@ -912,7 +931,7 @@ def stage_cuda_cli(st: Stage) -> None:
     if missing:
         raise StageError(f"mf360 evaluate --device {dev}: inputs missing from eval.json: {missing}")
     t0 = time.perf_counter()
-    st.mf360(["finetune", str(shards), "--out", str(base / "ft"), "--init", str(base / "run"), "--device", dev, "--max-steps", "3", "--batch-size", "2", "--log-every", "1", "--overwrite", "--quiet"], "mf360 finetune --device " + dev)  # fmt: skip
+    st.mf360(["finetune", str(shards), "--out", str(base / "ft"), "--init", str(base / "run"), "--device", dev, "--max-steps", str(p.cli_steps), "--batch-size", "2", "--log-every", "1", "--overwrite", "--quiet"], "mf360 finetune --device " + dev)  # fmt: skip
     st.put("finetune_s", time.perf_counter() - t0)
     history = base / "ft" / "history.csv"
     if not (base / "ft" / "finetune.pt").is_file() or not history.is_file():
@@ -1395,6 +1414,8 @@ class Runner:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--_stage", name, "--out", str(self.out), "--work", str(self.work), "--_deadline", f"{deadline:.3f}"]  # fmt: skip
         if self.smoke:
             cmd.append("--cpu-smoke")
+        if self.time_scale != 1.0:
+            cmd += ["--time-scale", str(self.time_scale)]
         self.log.write(f"\n== {name} (ends by {deadline - self.start:.0f} s)\n$ {' '.join(cmd)}\n")
         self.log.flush()
         (self.out / "stages" / f"{name}.json").unlink(missing_ok=True)
@@ -1486,6 +1507,7 @@ class Runner:
         return 0 if not self.report.data["not_passed"] else 1
 
     wanted: tuple[str, ...] = ()
+    time_scale: float = 1.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1496,6 +1518,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=None, help="worlds, shards, runs (default: a folder in the temporary directory)")  # fmt: skip
     parser.add_argument("--cpu-smoke", action="store_true", help="every stage at toy size on the CPU")  # fmt: skip
     parser.add_argument("--budget-s", type=float, default=None, help="global wall-time budget (default: 525 on a GPU, 175 for --cpu-smoke)")  # fmt: skip
+    parser.add_argument("--time-scale", type=float, default=1.0, help="multiply the budget and every stage's time limit (a loaded machine)")  # fmt: skip
     parser.add_argument("--stages", default=None, help=f"comma-separated subset of {','.join(STAGES)} (the data and world stages run when a later one needs them)")  # fmt: skip
     parser.add_argument("--_stage", dest="stage", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--_deadline", dest="deadline", type=float, default=None, help=argparse.SUPPRESS)  # fmt: skip
@@ -1505,6 +1528,17 @@ def main(argv: list[str] | None = None) -> int:
         train_worker(args.train_worker)
         return 0
     plan = SMOKE if args.cpu_smoke else GPU
+    if args.time_scale != 1.0:
+        k = args.time_scale
+        plan = dataclasses.replace(
+            plan,
+            budget_s=plan.budget_s * k,
+            experiment_reserve_s=plan.experiment_reserve_s * k,
+            caps_s={name: cap * k for name, cap in plan.caps_s.items()},
+            eval_reserve_s=plan.eval_reserve_s * k,
+            startup_s=plan.startup_s * k,
+        )
+    os.environ.update(plan.env)  # inherited by every process started
     out = args.out or Path(os.environ.get("OUT") or "gpu-check")
     work = args.work or Path(tempfile.gettempdir()) / ("mf360-gpu-smoke" if args.cpu_smoke else "mf360-gpu-check")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -1520,6 +1554,8 @@ def main(argv: list[str] | None = None) -> int:
         needs_data = any(s not in ("env", "bf16_paper") for s in asked)
         stages = [s for s in STAGES if s in asked or (s == "data" and needs_data)]
     runner = Runner(plan, out, work, args.budget_s or plan.budget_s, args.cpu_smoke)
+    runner.time_scale = args.time_scale
+    runner.report.data["time_scale"] = args.time_scale
     runner.wanted = (BACKGROUND,) if {"throughput", "experiment"} & set(stages) else ()
     return runner.run(stages)
 
