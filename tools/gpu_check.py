@@ -25,14 +25,15 @@ Stages, in order (the world for the experiment is synthesised in the background 
   data        a small synthetic world converted at 64 x 1024: the shards the checks train on
   bf16_paper  one bf16-autocast AdamW train step and one eval step of `paper`, time and peak memory
   parity      the tiny preset's first 10 fp32 losses on CPU and on the device, same masks and data
+  throughput  tiny / small / paper at 64 x 1024: the largest batch that fits (doubling), samples/s,
+              model FLOP/s (FlopCounterMode) as a fraction of the card's bf16 dense peak (MFU)
   ddp_resume  torchrun --nproc-per-node 1: an NCCL (gloo on CPU) process group and DDP step; 20
               steps killed at step 10 and resumed by `mf360 train --resume`, against an
               uninterrupted run (and a second one, which tells kernel nondeterminism apart)
   cuda_cli    `mf360 train`, `mf360 evaluate` and `mf360 finetune` with --device cuda
+  loader      the training loop on real 64 x 1024 shards against the bare step on tensors in
+              memory, per preset: does the loader keep up
   compile     `mf360 train --compile` against eager: compile time, step time, losses
-  throughput  tiny / small / paper at 64 x 1024: the largest batch that fits (doubling), samples/s,
-              model FLOP/s (FlopCounterMode) as a fraction of the card's bf16 dense peak (MFU);
-              the training loop on real shards against synthetic tensors (does the loader keep up)
   experiment  the demo's protocol at GPU scale: fusion and LiDAR-only models of a preset larger
               than tiny, several training seeds, `mf360 evaluate` with every control and
               baseline, the demo's table per seed and mean ± std over training seeds
@@ -70,13 +71,14 @@ STAGES = (
     "data",
     "bf16_paper",
     "parity",
+    "throughput",
     "ddp_resume",
     "cuda_cli",
+    "loader",
     "compile",
-    "throughput",
     "experiment",
 )
-# `world` runs in the background (started after `data`); `throughput` and `experiment` wait for it.
+# `world` runs in the background (started after `data`); `loader` and `experiment` wait for it.
 BACKGROUND = "world"
 STATUSES = ("pass", "fail", "timeout", "skipped")
 # The parity check's tolerance: |loss_device - loss_cpu| / loss_cpu at each of the 10 steps,
@@ -119,6 +121,7 @@ class Plan:
     batch_max: int
     search_cap_s: float  # per preset, for the batch search
     loader_workers: int
+    loader_batch: int
     loader_steps: int
     # the experiment's world and run
     world: tuple[int, int, int]
@@ -152,7 +155,8 @@ GPU = Plan(
         "ddp_resume": 150,
         "cuda_cli": 100,
         "compile": 150,
-        "throughput": 150,
+        "throughput": 120,
+        "loader": 90,
     },
     check_world=(2, 24, 400),
     check_width=1024,
@@ -177,6 +181,7 @@ GPU = Plan(
     batch_max=1024,
     search_cap_s=25.0,
     loader_workers=8,
+    loader_batch=32,
     loader_steps=40,
     world=(32, 30, 400),
     world_test_sequences=2,
@@ -210,6 +215,7 @@ SMOKE = Plan(
         "cuda_cli": 60,
         "compile": 60,
         "throughput": 40,
+        "loader": 40,
     },
     check_world=(2, 8, 300),
     check_width=256,
@@ -234,6 +240,7 @@ SMOKE = Plan(
     batch_max=4,
     search_cap_s=6.0,
     loader_workers=0,
+    loader_batch=2,
     loader_steps=4,
     world=(3, 6, 300),
     world_test_sequences=1,
@@ -545,10 +552,13 @@ def _synth_convert(
     shards: dict[int, Path],
     test_sequences: int,
     val_fraction: float,
+    spare_cores: int = 0,
 ) -> None:
-    """`mf360 synth` + `mf360 convert` (panorama camera mode, index stored) on every core."""
+    """`mf360 synth` + `mf360 convert` (panorama camera mode, index stored) on the machine's
+    cores but `spare_cores` (left to the GPU stages running meanwhile)."""
     sequences, frames, image = world
-    cores = str(os.cpu_count() or 1)
+    cores = str(max(1, (os.cpu_count() or 1) - spare_cores))
+    st.put("workers", int(cores))
     t0 = time.perf_counter()
     if not (root / "synthetic.json").is_file():
         st.mf360(["synth", "--out", str(root), "--num-sequences", str(sequences), "--frames", str(frames), "--image-size", str(image), "--seed", "0", "--test-sequences", str(test_sequences), "--workers", cores, "--overwrite", "--quiet"])  # fmt: skip
@@ -580,7 +590,8 @@ def stage_world(st: Stage) -> None:
     shards = {p.width: st.work / f"shards_{p.width}"}
     if p.loader_width and p.loader_width != p.width:
         shards[p.loader_width] = st.work / f"shards_{p.loader_width}"
-    _synth_convert(st, p.world, st.work / "world", shards, p.world_test_sequences, 0.15)
+    spare = 2 if (os.cpu_count() or 1) > 4 else 0
+    _synth_convert(st, p.world, st.work / "world", shards, p.world_test_sequences, 0.15, spare)
 
 
 def stage_bf16_paper(st: Stage) -> None:
@@ -884,15 +895,19 @@ def train_worker(spec_json: str) -> None:
             out.loss.backward()
             module = model.module if hasattr(model, "module") else model
             grads.append([q.grad for q in module.parameters() if q.grad is not None])
-        # World size 1: the all-reduced mean gradient is the rank's own, bit for bit.
-        equal = len(grads[0]) == len(grads[1]) and all(
-            torch.equal(a, b) for a, b in zip(grads[0], grads[1], strict=True)
-        )
+        # World size 1: the all-reduced mean gradient is the rank's own (bit for bit unless a
+        # backward kernel is nondeterministic, hence the tolerance beside the exact flag).
+        pairs = list(zip(grads[0], grads[1], strict=True))
+        identical = len(grads[0]) == len(grads[1]) and all(torch.equal(a, b) for a, b in pairs)
+        diff = max(float((a - b).abs().max()) for a, b in pairs)
+        scale = max(float(a.abs().max()) for a, _ in pairs)
         result = {
             "backend": dist.get_backend(),
             "world_size": dist.get_world_size(),
             "all_reduce_ok": bool(torch.all(t == float(ctx.world_size * (ctx.world_size + 1) / 2))),
-            "grads_equal": bool(equal),
+            "grads_identical": bool(identical),
+            "grads_max_abs_diff": diff,
+            "grads_equal": bool(identical or diff <= 1e-5 * scale),
         }
         dist.destroy_process_group()
         Path(spec["result"]).write_text(json.dumps(result))
@@ -1029,8 +1044,10 @@ def stage_throughput(st: Stage) -> None:
         }
         results[preset] = entry
         batch, t_start = p.batch_start, time.perf_counter()
+        step = None
         while batch <= p.batch_max:
             try:
+                step = None  # the previous batch's optimiser state and inputs go first
                 _reset_peak(dev)
                 step = _step_fn(model, _random_inputs(cfg, batch, dev), dev, bf16=True)
                 step(0)
@@ -1042,7 +1059,7 @@ def stage_throughput(st: Stage) -> None:
                 if not _is_oom(err):
                     raise
                 entry["oom_at_batch"] = batch
-                del step
+                step = None  # frees the failed batch's optimiser state and inputs
                 break
             finally:
                 model.zero_grad(set_to_none=True)
@@ -1065,61 +1082,111 @@ def stage_throughput(st: Stage) -> None:
         if best is not None:
             entry["best_samples_per_s"] = best["samples_per_s"]
             entry["best_mfu"] = best["mfu"]
-        del model
+        step = fwd_bwd = model = None  # the closures hold the model and its optimiser
         if cuda:
             torch.cuda.empty_cache()
         st.put("presets", results)
-    _loader_check(st, results)
 
 
-def _loader_check(st: Stage, results: dict[str, Any]) -> None:
-    """The training loop on real shards (the loader, normalisation on the device) vs synthetic."""
-    from mf360.train import train
+def _epochs_for(steps: int, train_frames: int, batch: int, workers: int) -> int:
+    """Epochs enough for `steps` (each loader stream drops its last partial batch)."""
+    per_epoch = max(1, train_frames // batch - max(workers, 1))
+    return -(-steps // per_epoch) + 1
+
+
+def stage_loader(st: Stage) -> None:
+    """The training loop on real shards (loader, normalisation on the device) vs synthetic tensors.
+
+    Per preset, at the same batch: the bare bf16 step on random tensors in memory, then
+    `mf360.train.train` on the world's shards with `loader_workers` loader processes. The loop's
+    rate is read per logging interval (every 5 steps); the median interval is the steady state
+    (an epoch start respawns the loader processes, which the session rate includes).
+    """
+    import torch
+
+    from mf360.model import build_model, get_config
+    from mf360.train import StepLog, TrainHooks, train
 
     p, dev = st.plan, st.device
     width = p.loader_width or p.width
     shards = st.work / f"shards_{width}"
     if not (shards / "manifest.json").is_file():
-        st.put("loader", {"skipped": f"{shards}: the world stage did not write these shards"})
-        raise StageError(f"{shards}: no shards for the loader check (world stage)")
-    loader: dict[str, Any] = {"shards": str(shards), "workers": p.loader_workers}
+        raise StageError(
+            f"{shards}: no shards for the loader check (the world stage did not finish)"
+        )
+    manifest = json.loads((shards / "manifest.json").read_text())
+    train_frames = int(manifest["splits"]["train"]["frames"])
+    fits = {}
+    tp = st.out / "stages" / "throughput.json"
+    if tp.is_file():
+        fits = {
+            k: v.get("fits_batch") for k, v in json.loads(tp.read_text()).get("presets", {}).items()
+        }
+    st.put("shards", str(shards))
+    st.put("train_frames", train_frames)
+    st.put("workers", p.loader_workers)
+    results: dict[str, Any] = {}
     slow = []
+
+    class Intervals(TrainHooks):
+        def __init__(self) -> None:
+            self.logs: list[StepLog] = []
+
+        def on_step(self, log: StepLog) -> None:
+            self.logs.append(log)
+
     for preset in p.throughput_presets:
-        entry = results.get(preset, {})
-        if "fits_batch" not in entry or st.left_s() < 20:
+        if st.left_s() < 20:
+            results[preset] = {"skipped": "no time left"}
             continue
-        batch = min(entry["fits_batch"], 64)
-        synthetic = entry["batches"].get(str(batch), {}).get("samples_per_s")
-        cfg = _train_config(
+        batch = min(p.loader_batch, fits.get(preset) or p.loader_batch)
+        manifest_sizes = manifest["tensors"]
+        size = tuple(manifest_sizes["range_m"]["shape"])
+        cam = tuple(manifest_sizes["camera"]["shape"][:2])
+        torch.manual_seed(0)
+        cfg = get_config(preset, lidar_size=size, camera_size=cam)
+        model = build_model(cfg).to(dev).train()
+        # bf16 autocast where the loop uses it (CUDA only, `TrainConfig.amp`).
+        step = _step_fn(model, _random_inputs(cfg, batch, dev), dev, bf16=dev.startswith("cuda"))
+        step(0)
+        synthetic = batch / median(_timed(step, dev, max(3, p.timed_repeats)))
+        del model, step
+        if dev.startswith("cuda"):
+            torch.cuda.empty_cache()
+        hooks = Intervals()
+        cfg_run = _train_config(
             shards_dir=str(shards),
             out_dir=str(st.work / "loader" / preset),
             preset=preset,
             batch_size=batch,
             max_steps=p.loader_steps,
-            epochs=1000,
+            epochs=_epochs_for(p.loader_steps, train_frames, batch, p.loader_workers),
             num_workers=p.loader_workers,
             val_split=None,
             device=dev,
             overwrite=True,
-            log_every=p.loader_steps,
+            log_every=max(1, min(5, p.loader_steps // 2)),
         )
-        result = train(cfg)
+        result = train(cfg_run, hooks=hooks)
+        steady = median([log.samples_per_s for log in hooks.logs[1:]] or [result.samples_per_s])
         row = {
             "batch": batch,
-            "real_samples_per_s": result.samples_per_s,
             "synthetic_samples_per_s": synthetic,
+            "real_samples_per_s": result.samples_per_s,
+            "real_steady_samples_per_s": steady,
             "data_wait_frac": result.data_wait_frac,
-        }
-        if synthetic:
-            row["real_vs_synthetic"] = result.samples_per_s / synthetic
-            # Keeps up: within 10 % of the bare step (the loop's own work included).
-            row["keeps_up"] = bool(result.samples_per_s >= 0.9 * synthetic)
-            if not row["keeps_up"]:
-                slow.append(preset)
-        loader[preset] = row
-        st.put("loader", loader)
-    loader["slow_presets"] = slow
-    st.put("loader", loader)
+            "steady_data_wait_frac": median([log.data_wait_frac for log in hooks.logs[1:]] or [result.data_wait_frac]),
+            "real_vs_synthetic": result.samples_per_s / synthetic,
+            "steady_vs_synthetic": steady / synthetic,
+            # Keeps up: the steady loop within 10 % of the bare step (its own work included).
+            "keeps_up": bool(steady >= 0.9 * synthetic),
+        }  # fmt: skip
+        if not row["keeps_up"]:
+            slow.append(preset)
+        results[preset] = row
+        st.put("presets", results)
+    st.put("presets", results)
+    st.put("slow_presets", slow)
 
 
 # ---- experiment -----------------------------------------------------------------------------
@@ -1129,9 +1196,7 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
     """The demo's `DemoPlan` at GPU scale: its synth / convert / train / evaluate arguments."""
     from mf360.cli.demo import DemoPlan
 
-    # Each loader stream drops its last partial batch: at most one batch per worker lost.
-    per_epoch = max(1, train_frames // p.batch_size - max(p.train_workers, 1))
-    epochs = -(-steps // per_epoch) + 1
+    epochs = _epochs_for(steps, train_frames, p.batch_size, p.train_workers)
 
     sequences, frames, image = p.world
     return DemoPlan(
@@ -1345,6 +1410,7 @@ STAGE_FUNCTIONS = {
     "cuda_cli": stage_cuda_cli,
     "compile": stage_compile,
     "throughput": stage_throughput,
+    "loader": stage_loader,
     "experiment": stage_experiment,
 }
 
@@ -1353,6 +1419,9 @@ def run_stage_child(name: str, plan: Plan, out: Path, work: Path, deadline: floa
     """Run one stage in this process; its figures go to OUT/stages/NAME.json. Exit status 0: pass."""
     st = Stage(name, plan, out, work, deadline)
     st.flush()
+    # Tests simulate a hung stage: MF360_GPU_CHECK_HANG=<stage> sleeps there past any timeout.
+    if os.environ.get("MF360_GPU_CHECK_HANG") == name:
+        time.sleep(3600)
     try:
         STAGE_FUNCTIONS[name](st)
     except StageError as err:
@@ -1483,7 +1552,7 @@ class Runner:
         self.say(f"gpu_check ({self.report.data['mode']}): {', '.join(stages)}; budget {self.deadline - self.start:.0f} s; out {self.out}, work {self.work}")  # fmt: skip
         try:
             for name in stages:
-                if name in ("throughput", "experiment"):
+                if name in ("loader", "experiment"):
                     self.wait_background()
                 self.run_stage(name)
                 if name == "data" and BACKGROUND in self.wanted:
@@ -1551,12 +1620,12 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [s for s in asked if s not in STAGES]
         if unknown:
             parser.error(f"--stages: unknown {unknown}; known: {', '.join(STAGES)}")
-        needs_data = any(s not in ("env", "bf16_paper") for s in asked)
+        needs_data = any(s not in ("env", "bf16_paper", "throughput") for s in asked)
         stages = [s for s in STAGES if s in asked or (s == "data" and needs_data)]
     runner = Runner(plan, out, work, args.budget_s or plan.budget_s, args.cpu_smoke)
     runner.time_scale = args.time_scale
     runner.report.data["time_scale"] = args.time_scale
-    runner.wanted = (BACKGROUND,) if {"throughput", "experiment"} & set(stages) else ()
+    runner.wanted = (BACKGROUND,) if {"loader", "experiment"} & set(stages) else ()
     return runner.run(stages)
 
 
