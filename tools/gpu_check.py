@@ -29,11 +29,12 @@ Stages, in order (the world for the experiment is synthesised in the background 
               model FLOP/s (FlopCounterMode) as a fraction of the card's bf16 dense peak (MFU)
   ddp_resume  torchrun --nproc-per-node 1: an NCCL (gloo on CPU) process group and DDP step; 20
               steps killed at step 10 and resumed by `mf360 train --resume`, against an
-              uninterrupted run (and a second one, which tells kernel nondeterminism apart)
+              uninterrupted run (and, if they differ, a second one, which tells kernel
+              nondeterminism apart)
   cuda_cli    `mf360 train`, `mf360 evaluate` and `mf360 finetune` with --device cuda
+  compile     `mf360 train --compile` against eager: compile time, step time, losses
   loader      the training loop on real 64 x 1024 shards against the bare step on tensors in
               memory, per preset: does the loader keep up
-  compile     `mf360 train --compile` against eager: compile time, step time, losses
   experiment  the demo's protocol at GPU scale: fusion and LiDAR-only models of a preset larger
               than tiny, several training seeds, `mf360 evaluate` with every control and
               baseline, the demo's table per seed and mean ± std over training seeds
@@ -74,8 +75,8 @@ STAGES = (
     "throughput",
     "ddp_resume",
     "cuda_cli",
-    "loader",
     "compile",
+    "loader",
     "experiment",
 )
 # `world` runs in the background (started after `data`); `loader` and `experiment` wait for it.
@@ -154,9 +155,9 @@ GPU = Plan(
         "parity": 60,
         "ddp_resume": 150,
         "cuda_cli": 100,
-        "compile": 150,
-        "throughput": 120,
-        "loader": 90,
+        "compile": 120,
+        "throughput": 100,
+        "loader": 60,
     },
     check_world=(2, 24, 400),
     check_width=1024,
@@ -178,11 +179,11 @@ GPU = Plan(
     throughput_presets=("tiny", "small", "paper"),
     throughput_size=(64, 1024),
     batch_start=8,
-    batch_max=1024,
-    search_cap_s=25.0,
+    batch_max=256,
+    search_cap_s=15.0,
     loader_workers=8,
     loader_batch=32,
-    loader_steps=40,
+    loader_steps=30,
     world=(32, 30, 400),
     world_test_sequences=2,
     width=256,
@@ -516,10 +517,10 @@ def stage_env(st: Stage) -> None:
         try:
             module = importlib.import_module(name)
             optional[name] = getattr(module, "__version__", "present")
-        except ImportError:
+        except Exception:  # ImportError, or a library that fails to load
             optional[name] = None
     st.put("modules", optional)
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
+    with contextlib.suppress(Exception):  # the GPU machine's copy may not be a git checkout
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10
         ).stdout.strip()
@@ -815,9 +816,7 @@ def stage_ddp_resume(st: Stage) -> None:
         "torchrun mf360 train --resume",
     )  # fmt: skip
     st.put("resume_s", time.perf_counter() - t0)
-    st.put("repeat_s", worker("repeat"))
-
-    states = {k: load_checkpoint(runs / k) for k in ("straight", "killed", "repeat")}
+    states = {k: load_checkpoint(runs / k) for k in ("straight", "killed")}
 
     def compare(a: dict, b: dict) -> dict[str, Any]:
         ma, mb = a["model"], b["model"]
@@ -831,9 +830,13 @@ def stage_ddp_resume(st: Stage) -> None:
         }  # fmt: skip
 
     resumed = compare(states["killed"], states["straight"])
-    repeat = compare(states["repeat"], states["straight"])
     st.put("resumed_vs_straight", resumed)
-    st.put("repeat_vs_straight", repeat)
+    repeat: dict[str, Any] = {}
+    if not (resumed["weights_identical"] and resumed["train_loss_identical"]):
+        # Which is at fault: the resume, or kernels that differ from run to run?
+        st.put("repeat_s", worker("repeat"))
+        repeat = compare(load_checkpoint(runs / "repeat"), states["straight"])
+        st.put("repeat_vs_straight", repeat)
     if not nccl.get("grads_equal"):
         raise StageError(
             f"DDP over {nccl.get('backend')}: gradients differ from the plain model's ({nccl})"
@@ -845,7 +848,7 @@ def stage_ddp_resume(st: Stage) -> None:
     if not (resumed["weights_identical"] and resumed["train_loss_identical"]):
         why = (
             "two uninterrupted runs differ too (nondeterministic kernels)"
-            if not repeat["weights_identical"]
+            if not repeat.get("weights_identical")
             else "two uninterrupted runs are identical, so the resume is at fault"
         )
         raise StageError(
@@ -1209,7 +1212,8 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
         preset=p.preset,
         lr=p.lr,
         warmup_steps=p.warmup_steps,
-        # The demo's locality bias; later options win over the plan's `--device cpu`.
+        # The demo's locality bias; later options win over the plan's `--device cpu`. No
+        # validation per epoch: `mf360 evaluate` scores val and test at the end.
         train_extra=(
             "--fusion-locality",
             "1.0",
@@ -1219,8 +1223,8 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
             str(steps),
             "--workers",
             str(p.train_workers),
-            "--val-max-batches",
-            "4",
+            "--val-split",
+            "",
             "--no-tensorboard",
             "--quiet",
         ),
@@ -1245,34 +1249,43 @@ def stage_experiment(st: Stage) -> None:
     out = st.out / "experiment"
     out.mkdir(parents=True, exist_ok=True)
 
-    # A pilot of the fusion model (the slower one) measures the step rate; the budget then
-    # fixes one step count for every model and seed.
+    # A pilot of the fusion model (the slower one) over two epochs measures the step time and,
+    # from its wall time, what each epoch end costs (the checkpoint: 127 MB for `small`); the
+    # budget then fixes one step count for every model and seed.
     train_frames = int(manifest["splits"]["train"]["frames"])
-    pilot = _experiment_plan(p, p.pilot_steps, splits, train_frames)
+    per_epoch = max(1, train_frames // p.batch_size - max(p.train_workers, 1))
+    pilot_steps = max(p.pilot_steps, 2 * per_epoch) if p.device != "cpu" else p.pilot_steps
+    pilot = _experiment_plan(p, pilot_steps, splits, train_frames)
     t0 = time.perf_counter()
-    st.mf360([*pilot.train_args(shards, runs / "pilot", "token"), "--val-split", ""], "pilot run")
+    st.mf360(pilot.train_args(shards, runs / "pilot", "token"), "pilot run")
     pilot_wall = time.perf_counter() - t0
     rows = _steps_csv(runs / "pilot")
     rates = [r["samples_per_s"] for r in rows[1:]] or [rows[-1]["samples_per_s"]]
-    pilot_sps = median(rates)
+    step_s = p.batch_size / median(rates)
+    with open(runs / "pilot" / "metrics.csv", newline="") as fh:
+        epoch_ends = max(1, len(list(csv.DictReader(fh))))
+    epoch_end_s = max(0.0, (pilot_wall - p.startup_s - pilot_steps * step_s) / epoch_ends)
     n_runs = 2 * len(p.seeds)
-    train_s = st.left_s() - p.eval_reserve_s - 10.0
+    evals = len(p.seeds)
+    train_s = st.left_s() - p.eval_reserve_s * evals / 2 - 10.0
     per_run_s = train_s / n_runs - p.startup_s
-    steps = int(max(p.min_steps, min(p.max_steps, per_run_s * pilot_sps / p.batch_size)))
-    st.put("pilot", {"steps": p.pilot_steps, "wall_s": pilot_wall, "samples_per_s": pilot_sps})
+    steps = int(per_run_s / (step_s + epoch_end_s / per_epoch))
+    steps = max(p.min_steps, min(p.max_steps, steps))
+    st.put("pilot", {"steps": pilot_steps, "wall_s": pilot_wall, "step_s": step_s, "epoch_end_s": epoch_end_s, "steps_per_epoch": per_epoch})  # fmt: skip
     st.put("steps", steps)
     st.put("samples_per_run", steps * p.batch_size)
+    st.put("planned_run_s", p.startup_s + steps * (step_s + epoch_end_s / per_epoch))
     plan = _experiment_plan(p, steps, splits, train_frames)
     st.put("plan", {k: v for k, v in asdict(plan).items() if k != "finetune"})
 
+    # Seed by seed, trained and evaluated: a timeout keeps the seeds that were done.
     trained: dict[str, Any] = {}
+    reports = {}
     for seed in p.seeds:
         for kind in ("token", "none"):
             run = runs / f"{'fusion' if kind == 'token' else 'lidar'}-seed{seed}"
             t0 = time.perf_counter()
-            st.mf360(
-                [*plan.train_args(shards, run, kind), "--seed", str(seed)], f"train {run.name}"
-            )
+            st.mf360([*plan.train_args(shards, run, kind), "--seed", str(seed)], f"train {run.name}")  # fmt: skip
             with open(run / "metrics.csv", newline="") as fh:
                 metrics = list(csv.DictReader(fh))
             trained[run.name] = {
@@ -1280,12 +1293,9 @@ def stage_experiment(st: Stage) -> None:
                 "final": metrics[-1] if metrics else None,
             }
             st.put("runs", trained)
-    reports = {}
-    for seed in p.seeds:
         fusion, lidar = runs / f"fusion-seed{seed}", runs / f"lidar-seed{seed}"
-        args = plan.evaluate_args(fusion, lidar, shards)
         t0 = time.perf_counter()
-        st.mf360([*args, "--device", p.device, "--quiet"], f"evaluate seed {seed}")
+        st.mf360([*plan.evaluate_args(fusion, lidar, shards), "--device", p.device, "--quiet"], f"evaluate seed {seed}")  # fmt: skip
         trained[fusion.name]["evaluate_s"] = time.perf_counter() - t0
         report = json.loads((fusion / "eval.json").read_text())
         reports[seed] = report
@@ -1294,15 +1304,15 @@ def stage_experiment(st: Stage) -> None:
         (out / f"table-seed{seed}.md").write_text(table + "\n")
         print(table, flush=True)
         st.put("runs", trained)
-    summary = training_seed_summary(
-        {s: EvalReport.from_json(r).results for s, r in reports.items()}
-    )
-    st.put("results", summary)
-    text = summary_markdown(summary, p)
-    (out / "table.md").write_text(text + "\n")
+        summary = training_seed_summary(
+            {s: EvalReport.from_json(r).results for s, r in reports.items()}
+        )
+        st.put("results", summary)
+        text = summary_markdown(summary, p)
+        (out / "table.md").write_text(text + "\n")
+        st.put("table_md", text)
+        st.put("headline", headline(summary))
     print(text, flush=True)
-    st.put("table_md", text)
-    st.put("headline", headline(summary))
 
 
 def training_seed_summary(per_seed: dict[int, dict]) -> dict[str, Any]:
@@ -1552,6 +1562,12 @@ class Runner:
         self.say(f"gpu_check ({self.report.data['mode']}): {', '.join(stages)}; budget {self.deadline - self.start:.0f} s; out {self.out}, work {self.work}")  # fmt: skip
         try:
             for name in stages:
+                env = self.report.data["stages"].get("env", {})
+                if not self.smoke and env and env["status"] != "pass":
+                    # No CUDA device (or no torch): every later stage would fail the same way.
+                    reason = f"the env stage did not pass: {env.get('error')}"
+                    self.report.stage(name, {"status": "skipped", "reason": reason})
+                    continue
                 if name in ("loader", "experiment"):
                     self.wait_background()
                 self.run_stage(name)
