@@ -78,7 +78,7 @@ def _convert(world: Path, out: Path, **options: Any) -> Manifest:
 
 
 def _scan(world: Path, sequence: str, frame: int) -> np.ndarray:
-    from mf360.kitti360.scan import read_scan
+    from mf360.datasets.scan import read_scan
 
     return read_scan(
         world / "data_3d_raw" / sequence / "velodyne_points" / "data" / f"{frame:010d}.bin"
@@ -118,7 +118,7 @@ def test_registry_declares_every_channel_once() -> None:
     assert not any(CHANNELS[n].model_input for n in ("label", "index"))
     assert CHANNELS["range_m"].axis_label == "range [m]"
     assert CHANNELS["intensity"].axis_label == "intensity"
-    from mf360.train.eval_scores import METRICS
+    from mf360.train.eval.scores import METRICS
 
     # The evaluation's per-channel metrics are named from the registry, as before it.
     maes = [CHANNELS[n].masked_mae_metric for n in LIDAR_INPUT]
@@ -269,7 +269,7 @@ def _as_version_1(src: Path, dst: Path) -> Path:
     """A copy of a conversion whose shard says schema 1 (and whose manifest lists that shard)."""
     import pyarrow.parquet as pq
 
-    from mf360.shards.integrity import describe_shard
+    from mf360.shards.verified_shard import describe_shard
 
     shutil.copytree(src, dst)
     (path,) = sorted(dst.glob("train/*.parquet"))
@@ -499,7 +499,7 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
     import pyarrow.parquet as pq
 
     from mf360.cameras.model import RigCamera
-    from mf360.cameras.registry import CameraSpec, register_camera, unregister_camera
+    from mf360.datasets.kitti360.cameras import CameraSpec, register_camera, unregister_camera
 
     # The toy camera sees what image_00 sees, mirrored: its images are image_00's flipped.
     world = tmp_path / "world"
