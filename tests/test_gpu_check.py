@@ -157,7 +157,7 @@ def test_cpu_smoke_runs_every_stage_without_open3d_and_isal(tmp_path: Path) -> N
     assert ddp["resumed_vs_straight"]["weights_identical"] is True
     assert ddp["process_group"] == {**ddp["process_group"], "backend": "gloo", "grads_equal": True}
     # Every evaluation input scored, by the CLI and by the experiment.
-    from mf360.train.evaluate import INPUTS
+    from mf360.train.eval.inputs import INPUTS
 
     assert set(stages["cuda_cli"]["evaluate_inputs"]) == set(INPUTS)
     results = stages["experiment"]["results"]

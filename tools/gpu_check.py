@@ -174,7 +174,7 @@ GPU = Plan(
     cli_steps=6,
     compile_preset="small",
     compile_batch=8,
-    compile_steps=10,
+    compile_steps=8,
     compile_env={},
     throughput_presets=("tiny", "small", "paper"),
     throughput_size=(64, 1024),
@@ -232,8 +232,8 @@ SMOKE = Plan(
     ddp_workers=0,
     cli_steps=2,
     compile_preset="tiny",
-    compile_batch=2,
-    compile_steps=2,
+    compile_batch=1,
+    compile_steps=3,
     compile_env={"TORCH_COMPILE_OVERRIDE_BACKENDS": ">=0:aot_eager"},
     throughput_presets=("tiny", "small"),
     throughput_size=(64, 256),
@@ -943,7 +943,7 @@ def stage_cuda_cli(st: Stage) -> None:
     inputs = sorted({name for split in report["results"].values() for name in split})
     st.put("evaluate_inputs", inputs)
     st.put("evaluate_results", report["results"])
-    from mf360.train.evaluate import INPUTS
+    from mf360.train.eval.inputs import INPUTS
 
     missing = [n for n in INPUTS if n not in inputs]
     if missing:
@@ -967,34 +967,63 @@ def _steps_csv(run: Path) -> list[dict[str, float]]:
 
 
 def stage_compile(st: Stage) -> None:
+    """`torch.compile` as `mf360 train --compile` applies it, timed in this process, then the flag.
+
+    In this process: the bf16 training step of `compile_preset` at 64 x 1024 on tensors in memory,
+    eager and compiled from the same weights, inputs and masks: the compiled first step (the
+    compilation) and later steps against eager, and their losses. Then `mf360 train --compile`
+    on the check shards, end to end (its kernels mostly come from inductor's cache by then).
+    """
+    import torch
+
+    from mf360.model import build_model, get_config
+
     p, dev = st.plan, st.device
     shards = st.check_shards()
-    figures = {}
     st.put("backend_override", p.compile_env.get("TORCH_COMPILE_OVERRIDE_BACKENDS"))
-    for name, extra in (("eager", []), ("compiled", ["--compile"])):
-        run = st.work / "compile" / name
-        env = p.compile_env if extra else None
-        t0 = time.perf_counter()
-        st.mf360(["train", str(shards), "--out", str(run), "--preset", p.compile_preset, "--max-steps", str(p.compile_steps), "--batch-size", str(p.compile_batch), "--device", dev, "--val-split", "", "--log-every", "1", "--workers", "1", "--overwrite", "--quiet", "--no-tensorboard", *extra], f"mf360 train {' '.join(extra) or '(eager)'}", env=env)  # fmt: skip
-        rows = _steps_csv(run)
-        step_s = [p.compile_batch / r["samples_per_s"] for r in rows]
-        figures[name] = {
-            "wall_s": time.perf_counter() - t0,
-            "first_step_s": step_s[0],
-            "step_s": median(step_s[1:]) if len(step_s) > 1 else None,
-            "losses": [r["train_loss"] for r in rows],
-        }
-        st.put(name, figures[name])
     st.put("preset", p.compile_preset)
     st.put("batch", p.compile_batch)
-    compile_s = figures["compiled"]["first_step_s"] - figures["eager"]["first_step_s"]
-    st.put("compile_s", compile_s)
+    size = p.throughput_size
+    torch.manual_seed(0)
+    cfg = get_config(p.compile_preset, lidar_size=size, camera_size=size)
+    eager_model = build_model(cfg).to(dev).train()
+    compiled_model = torch.compile(copy.deepcopy(eager_model))
+    inputs = _random_inputs(cfg, p.compile_batch, dev)
+    bf16 = dev.startswith("cuda")
+    figures: dict[str, Any] = {}
+    for name, model in (("eager", eager_model), ("compiled", compiled_model)):
+        step = _step_fn(model, inputs, dev, bf16=bf16)
+        t0 = time.perf_counter()
+        losses = [float(step(0))]
+        _synchronize(dev)
+        first = time.perf_counter() - t0
+        times = []
+        for i in range(1, p.compile_steps):
+            t0 = time.perf_counter()
+            losses.append(float(step(i)))
+            _synchronize(dev)
+            times.append(time.perf_counter() - t0)
+        figures[name] = {
+            "first_step_s": first,
+            "step_s": median(times) if times else None,
+            "losses": losses,
+        }
+        st.put(name, figures[name])
+    st.put("compile_s", figures["compiled"]["first_step_s"] - figures["eager"]["first_step_s"])
     if figures["eager"]["step_s"] and figures["compiled"]["step_s"]:
         st.put("speedup", figures["eager"]["step_s"] / figures["compiled"]["step_s"])
     a, b = figures["eager"]["losses"], figures["compiled"]["losses"]
     rel = max(abs(x - y) / abs(x) for x, y in zip(a, b, strict=True))
     st.put("losses_max_rel_diff", rel)
-    # bf16 autocast on CUDA, and the compiled graph fuses and reorders: agreement to a few %.
+
+    run = st.work / "compile" / "cli"
+    t0 = time.perf_counter()
+    st.mf360(["train", str(shards), "--out", str(run), "--preset", p.compile_preset, "--max-steps", "3", "--batch-size", str(p.compile_batch), "--device", dev, "--val-split", "", "--log-every", "1", "--workers", "0", "--compile", "--overwrite", "--quiet", "--no-tensorboard"], "mf360 train --compile", env=p.compile_env)  # fmt: skip
+    rows = _steps_csv(run)
+    st.put("cli", {"wall_s": time.perf_counter() - t0, "losses": [r["train_loss"] for r in rows]})
+    if not rows or not all(math.isfinite(r["train_loss"]) for r in rows):
+        raise StageError(f"mf360 train --compile: losses {[r['train_loss'] for r in rows]}")
+    # The same arithmetic, fused and reordered (bf16 on CUDA): agreement to a few %.
     if not all(math.isfinite(x) for x in b) or rel > 0.05:
         raise StageError(f"compiled losses {b} vs eager {a}: relative difference {rel:.3g} > 0.05")
 
@@ -1236,7 +1265,7 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
 
 def stage_experiment(st: Stage) -> None:
     from mf360.cli.demo import result_table
-    from mf360.train.evaluate import EvalReport
+    from mf360.train import EvalReport
 
     p = st.plan
     shards = st.work / f"shards_{p.width}"
@@ -1325,7 +1354,7 @@ def training_seed_summary(per_seed: dict[int, dict]) -> dict[str, Any]:
         {"training_seeds": [...], "mean": r[split][input][metric], "std": ...,
         "per_training_seed": r[split][input][metric] -> [one value per seed]}.
     """
-    from mf360.train.eval_report import mean_std
+    from mf360.train.eval.report import mean_std
 
     seeds = sorted(per_seed)
     first = per_seed[seeds[0]]
@@ -1365,7 +1394,7 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
                 strict=True,
             )
         ]
-        from mf360.train.eval_report import mean_std
+        from mf360.train.eval.report import mean_std
 
         d_mean, d_std = mean_std(diff)
         out[split] = {
@@ -1386,7 +1415,7 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def summary_markdown(summary: dict[str, Any], p: Plan) -> str:
-    from mf360.train.evaluate import INPUTS
+    from mf360.train.eval.inputs import INPUTS
 
     metrics = (("ms_ssim_masked", "MS-SSIM, masked px (higher better)"), ("range_mae_masked_m", "range MAE, masked px [m]"))  # fmt: skip
     splits = list(summary["mean"])
@@ -1429,6 +1458,8 @@ def run_stage_child(name: str, plan: Plan, out: Path, work: Path, deadline: floa
     """Run one stage in this process; its figures go to OUT/stages/NAME.json. Exit status 0: pass."""
     st = Stage(name, plan, out, work, deadline)
     st.flush()
+    if name == "compile":
+        os.environ.update(plan.compile_env)  # read when torch._dynamo is imported
     # Tests simulate a hung stage: MF360_GPU_CHECK_HANG=<stage> sleeps there past any timeout.
     if os.environ.get("MF360_GPU_CHECK_HANG") == name:
         time.sleep(3600)
