@@ -140,7 +140,6 @@ class Plan:
     min_steps: int
     max_steps: int
     eval_reserve_s: float  # the evaluations' share of the experiment's time
-    startup_s: float  # a training process's start-up, added per run when sizing the steps
 
 
 GPU = Plan(
@@ -192,14 +191,13 @@ GPU = Plan(
     batch_size=32,
     lr=1e-3,
     warmup_steps=100,
-    train_workers=4,
+    train_workers=6,
     seeds=(0, 1),
     mask_seeds="0,1,2",
     pilot_steps=30,
     min_steps=200,
     max_steps=20000,
     eval_reserve_s=60.0,
-    startup_s=12.0,
 )
 
 SMOKE = Plan(
@@ -258,7 +256,6 @@ SMOKE = Plan(
     min_steps=3,
     max_steps=3,
     eval_reserve_s=15.0,
-    startup_s=5.0,
 )
 
 
@@ -1285,25 +1282,29 @@ def stage_experiment(st: Stage) -> None:
     per_epoch = max(1, train_frames // p.batch_size - max(p.train_workers, 1))
     pilot_steps = max(p.pilot_steps, 2 * per_epoch) if p.device != "cpu" else p.pilot_steps
     pilot = _experiment_plan(p, pilot_steps, splits, train_frames)
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     st.mf360(pilot.train_args(shards, runs / "pilot", "token"), "pilot run")
     pilot_wall = time.perf_counter() - t0
+    # The run writes config.json once set up, just before its first step: the start-up cost.
+    startup_s = min(
+        pilot_wall, max(0.0, (runs / "pilot" / "config.json").stat().st_mtime - started)
+    )
     rows = _steps_csv(runs / "pilot")
     rates = [r["samples_per_s"] for r in rows[1:]] or [rows[-1]["samples_per_s"]]
     step_s = p.batch_size / median(rates)
     with open(runs / "pilot" / "metrics.csv", newline="") as fh:
         epoch_ends = max(1, len(list(csv.DictReader(fh))))
-    epoch_end_s = max(0.0, (pilot_wall - p.startup_s - pilot_steps * step_s) / epoch_ends)
+    epoch_end_s = max(0.0, (pilot_wall - startup_s - pilot_steps * step_s) / epoch_ends)
     n_runs = 2 * len(p.seeds)
     evals = len(p.seeds)
     train_s = st.left_s() - p.eval_reserve_s * evals / 2 - 10.0
-    per_run_s = train_s / n_runs - p.startup_s
+    per_run_s = train_s / n_runs - startup_s
     steps = int(per_run_s / (step_s + epoch_end_s / per_epoch))
     steps = max(p.min_steps, min(p.max_steps, steps))
-    st.put("pilot", {"steps": pilot_steps, "wall_s": pilot_wall, "step_s": step_s, "epoch_end_s": epoch_end_s, "steps_per_epoch": per_epoch})  # fmt: skip
+    st.put("pilot", {"steps": pilot_steps, "wall_s": pilot_wall, "startup_s": startup_s, "step_s": step_s, "epoch_end_s": epoch_end_s, "steps_per_epoch": per_epoch})  # fmt: skip
     st.put("steps", steps)
     st.put("samples_per_run", steps * p.batch_size)
-    st.put("planned_run_s", p.startup_s + steps * (step_s + epoch_end_s / per_epoch))
+    st.put("planned_run_s", startup_s + steps * (step_s + epoch_end_s / per_epoch))
     plan = _experiment_plan(p, steps, splits, train_frames)
     st.put("plan", {k: v for k, v in asdict(plan).items() if k != "finetune"})
 
@@ -1652,7 +1653,6 @@ def main(argv: list[str] | None = None) -> int:
             experiment_reserve_s=plan.experiment_reserve_s * k,
             caps_s={name: cap * k for name, cap in plan.caps_s.items()},
             eval_reserve_s=plan.eval_reserve_s * k,
-            startup_s=plan.startup_s * k,
         )
     os.environ.update(plan.env)  # inherited by every process started
     out = args.out or Path(os.environ.get("OUT") or "gpu-check")
