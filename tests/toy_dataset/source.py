@@ -72,7 +72,7 @@ class ToySource:
         from mf360.cameras.pinhole import PinholeCamera
 
         model = PinholeCamera("cam", TOY_K, 160, 60)
-        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None, True) for n in names)
+        return tuple(RigCamera(7, n, model, TOY_VELO_TO_CAM, None) for n in names)
 
     def has_labels(self, sequences) -> bool:
         return False
