@@ -630,15 +630,18 @@ def test_a_perspective_camera_gets_physical_bounds(synth_world: Path, tmp_path: 
 # -- one writer per output folder ------------------------------------------------------------------
 
 
-def _holder(folder: Path, command: str = "convert") -> Any:
-    """A process holding `folder`'s lock until killed (it prints its pid when it holds it)."""
+def _holder(folder: Path, command: str = "convert", fork: bool = False) -> Any:
+    """A process holding `folder`'s lock until killed (it prints "held" when it holds it);
+    with `fork`, it first forks a child that sleeps on (as a DataLoader worker would)."""
     import subprocess
     import sys
 
     code = (
-        "import sys, time\n"
+        "import os, sys, time\n"
         "from mf360._lock import exclusive_folder\n"
         f"with exclusive_folder({str(folder)!r}, {command!r}):\n"
+        f"    if {fork!r} and os.fork() == 0:\n"
+        "        time.sleep(600)\n"
         "    print('held', flush=True)\n"
         "    time.sleep(600)\n"
     )
@@ -704,13 +707,26 @@ def test_a_lock_left_by_a_killed_process_never_blocks(synth_world: Path, tmp_pat
     import signal
 
     out = tmp_path / "out"
-    holder = _holder(out)
+    holder = _holder(out, fork=True)  # its forked child outlives it: the lock must not
+    children = [
+        int(p.parent.name) for p in Path("/proc").glob("[0-9]*/stat") if _ppid(p) == holder.pid
+    ]
     holder.send_signal(signal.SIGKILL)
     holder.wait()
+    assert children and all(Path(f"/proc/{c}").exists() for c in children)
     assert (out / ".mf360.lock").exists()  # the file stays; the kernel dropped the lock
     code, output, escaped = run_cli(_convert_args(synth_world, out))
     assert code == 0 and not escaped, output
     assert not (out / ".mf360.lock").exists()  # removed by the run that took it over
+    for child in children:
+        os.kill(child, signal.SIGKILL)
+
+
+def _ppid(stat: Path) -> int:
+    try:
+        return int(stat.read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
 
 
 def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
@@ -896,3 +912,16 @@ def test_a_manifest_that_is_a_device_or_fifo_is_refused_at_once(tmp_path: Path) 
         for name, kind in (("zero", "a character device"), ("fifo", "a FIFO")):
             code, output, escaped = run_cli(["inspect", tmp_path / name])
             _one_line_error(code, output, escaped, f"manifest.json: the manifest is {kind}")
+
+
+def test_a_restart_right_after_the_holder_is_killed_waits_for_its_exit(tmp_path: Path) -> None:
+    import signal
+
+    from mf360._lock import exclusive_folder
+
+    out = tmp_path / "out"
+    holder = _holder(out)
+    holder.send_signal(signal.SIGKILL)  # no wait: the kernel may not have torn it down yet
+    with exclusive_folder(out, "train"):
+        assert (out / ".mf360.lock").read_text().split() == [str(os.getpid()), "train"]
+    holder.wait()
