@@ -32,6 +32,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "finetune",
         "Fine-tune a LiDAR segmentation network from a checkpoint's encoder or from scratch.",
     ),
+    "finetune-compare": (
+        "finetune_compare",
+        "What pre-training is worth: linear probe and fine-tuning over label fractions and seeds.",
+    ),
     "evaluate-seg": (
         "evaluate_seg",
         "Segmentation scores: per-class IoU and mIoU (pixels and points), confusion, panels.",

@@ -1,117 +1,185 @@
-"""The pre-training comparison of `mf360 demo`: fine-tune from several inits on one budget, score each.
+"""`mf360 finetune-compare SHARDS --init scratch --init RUN ... --out DIR`: what the pre-training is worth.
 
-`compare_inits` runs `mf360 finetune` and `mf360 evaluate-seg` for every (init, seed) of a
-`ComparisonPlan`; `comparison_report` prints the mIoU tables with the budget beside them.
+Linear probe and fine-tuning with layer-wise lr decay, over label fractions, seeds and inits, the
+lr chosen per init on val, scored on the test split (`mf360.finetune.compare`, docs/finetune.md).
+Writes DIR/finetune_compare.json, DIR/finetune_compare.md, DIR/label_efficiency.png and one
+result file per run under DIR/runs/ (a rerun skips the runs already done).
 """
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from mf360.cli.finetune import SCRATCH
+import click
+
+from mf360.cli.options import PRESET, ExistingPath, device_option, out_option, quiet_option
 
 
-@dataclass(frozen=True)
-class ComparisonPlan:
-    """One budget for every init: the same label subset, steps, batch, lr; seeds vary the rest.
+def _floats(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        out = ()
+    if not out or any(not v > 0 for v in out):
+        raise click.BadParameter(f"{value!r}: give comma-separated numbers > 0", ctx, param)
+    return out
 
-    Attributes:
-        label_fraction, label_seed: the labelled training frames (one subset for all runs).
-        seeds: `--seed` of the runs (head init, scratch encoder init, data order).
-        max_steps, batch_size, lr, warmup_steps: the schedule, for every init.
-        preset: the encoder size of the scratch runs (the pre-trained runs' preset).
-        eval_split: the split scored.
-        extra: further `mf360 finetune` arguments.
+
+def _fractions(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
+    out = _floats(ctx, param, value)
+    if any(v > 1 for v in out):
+        raise click.BadParameter(f"{value!r}: label fractions must be in (0, 1]", ctx, param)
+    return out
+
+
+def _ints(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        out = ()
+    if not out or len(set(out)) != len(out):
+        raise click.BadParameter(f"{value!r}: give distinct comma-separated integers", ctx, param)
+    return out
+
+
+def _protocols(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
+    from mf360.finetune.compare import PROTOCOLS
+
+    out = tuple(v.strip() for v in value.split(",") if v.strip())
+    if not out or any(p not in PROTOCOLS for p in out) or len(set(out)) != len(out):
+        raise click.BadParameter(f"{value!r}: choose from {', '.join(PROTOCOLS)}", ctx, param)
+    return out
+
+
+def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple:
+    from mf360.finetune.compare import SCRATCH, name_inits
+
+    pairs = []
+    for item in value:
+        name, _, source = item.rpartition("=") if "=" in item else ("", "", item)
+        if source != SCRATCH and not Path(source).exists():
+            raise click.BadParameter(
+                f"{source!r}: no such checkpoint or run folder (or pass 'scratch')", ctx, param
+            )
+        pairs.append((name or None, source if source == SCRATCH else str(Path(source).absolute())))
+    try:
+        return name_inits(pairs)
+    except ValueError as err:
+        raise click.BadParameter(str(err), ctx, param) from None
+
+
+@click.command(context_settings={"show_default": True})
+@click.argument("shards_dir", type=ExistingPath(file_okay=False))
+@out_option("Folder for finetune_compare.json / .md, label_efficiency.png, runs/.", required=True)
+@click.option(
+    "--init",
+    "inits",
+    multiple=True,
+    required=True,
+    callback=_inits,
+    help="An encoder: 'scratch' or a `mf360 train` checkpoint / RUN_DIR, optionally NAME=PATH; "
+    "repeat for each.",
+)
+@click.option(
+    "--protocols", default="linear,finetune", callback=_protocols, help="linear, finetune."
+)
+@click.option(
+    "--label-fractions",
+    default="0.01,0.1,1.0",
+    callback=_fractions,
+    help="Of the labelled train frames.",
+)
+@click.option("--seeds", default="0,1,2", callback=_ints, help="Run seeds; the first picks the lr.")
+@click.option(
+    "--label-seed", default=0, help="Seed of the label-fraction subsets (one for all runs)."
+)
+@click.option("--preset", type=PRESET, default="tiny", help="Encoder size of the scratch init.")
+@click.option(
+    "--linear-steps", type=click.IntRange(min=1), default=300, help="Linear probe: steps per run."
+)
+@click.option(
+    "--linear-batch-size",
+    type=click.IntRange(min=1),
+    default=8,
+    help="Linear probe: frames per step.",
+)
+@click.option(
+    "--linear-lrs", default="1e-3,1e-2,1e-1", callback=_floats, help="Linear probe: lr grid."
+)
+@click.option(
+    "--finetune-steps", type=click.IntRange(min=1), default=300, help="Fine-tuning: steps per run."
+)
+@click.option(
+    "--finetune-batch-size",
+    type=click.IntRange(min=1),
+    default=4,
+    help="Fine-tuning: frames per step.",
+)
+@click.option("--finetune-lrs", default="1e-3,3e-3", callback=_floats, help="Fine-tuning: lr grid.")
+@click.option(
+    "--layer-decay",
+    type=click.FloatRange(0, 1, min_open=True),
+    default=0.75,
+    help="Fine-tuning: lr factor per block.",
+)
+@click.option(
+    "--warmup-steps", type=click.IntRange(min=0), default=10, help="Fine-tuning: linear warm-up."
+)
+@click.option("--train-split", default="train", help="Split to train on.")
+@click.option("--val-split", default="val", help="Split that picks the lr.")
+@click.option("--test-split", default="test", help="Split that is scored (whole held-out streets).")
+@click.option(
+    "--root",
+    type=click.Path(path_type=Path, file_okay=False, exists=True),
+    default=None,
+    help="Source root the shards were converted from: point-level scores too.",
+)
+@click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=1,
+    help="torch CPU threads (fixed: results repeat to every digit).",
+)
+@device_option("cpu: bit-reproducible; auto: CUDA when available.")
+@click.option(
+    "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
+)
+@quiet_option()
+def command(**params: object) -> None:  # fmt: skip
+    """Judge pre-trained encoders against scratch on the labelled shards in SHARDS_DIR.
+
+    \b
+    Examples:
+      mf360 finetune-compare shards/ --init scratch --init run-lidar/ --init run/ --out cmp/
+      mf360 finetune-compare shards/ --init scratch --init MF360=run/ --protocols linear \\
+          --label-fractions 0.1 --seeds 0 --out cmp/
     """
+    from mf360.finetune.compare import CompareConfig, ProtocolBudget, run_comparison
+    from mf360.train.distributed import DistContext, resolve_device
 
-    label_fraction: float = 0.1
-    label_seed: int = 0
-    seeds: tuple[int, ...] = (0, 1, 2)
-    max_steps: int = 200
-    batch_size: int = 4
-    lr: float = 3e-3
-    warmup_steps: int = 10
-    preset: str = "tiny"
-    eval_split: str = "test"
-    extra: tuple[str, ...] = ()
-
-
-def compare_inits(
-    shards_dir: Path,
-    inits: dict[str, str],
-    out_dir: Path,
-    plan: ComparisonPlan,
-    run: Callable[[str, list[str]], Any],
-    root: Path | None = None,
-) -> dict[str, dict[int, dict[str, Any]]]:
-    """Fine-tune from every init with every seed and score each run on `plan.eval_split`.
-
-    Args:
-        shards_dir: labelled shards.
-        inits: {name: `--init` value} (a checkpoint / RUN_DIR or "scratch").
-        out_dir: runs go to OUT/<name>-seed<S>/ (the name in lower case, spaces as dashes, so
-            the printed commands can be pasted), their scores to .../eval_<split>/.
-        plan: the shared budget.
-        run: `run(title, argv)` runs one mf360 command (e.g. the demo's in-process runner).
-        root: source root for point-level scores (None: pixel level only).
-    Returns:
-        {name: {seed: seg_eval.json contents}}.
-    """
-    results: dict[str, dict[int, dict[str, Any]]] = {}
-    total = len(inits) * len(plan.seeds)
-    done = 0
-    for name, init in inits.items():
-        results[name] = {}
-        for seed in plan.seeds:
-            done += 1
-            run_dir = out_dir / f"{_slug(name)}-seed{seed}"
-            args = ["finetune", str(shards_dir), "--out", str(run_dir), "--init", init,
-                    "--label-fraction", str(plan.label_fraction), "--label-seed", str(plan.label_seed),
-                    "--seed", str(seed), "--max-steps", str(plan.max_steps), "--epochs", "1000000",
-                    "--batch-size", str(plan.batch_size), "--lr", str(plan.lr),
-                    "--warmup-steps", str(plan.warmup_steps), "--overwrite", "--quiet", *plan.extra]  # fmt: skip
-            if init == SCRATCH:
-                args += ["--preset", plan.preset]
-            run(f"fine-tune {done}/{total}: {name}, seed {seed}", args)
-            eval_dir = run_dir / f"eval_{plan.eval_split}"
-            eval_args = ["evaluate-seg", str(run_dir), str(shards_dir), "--out", str(eval_dir),
-                         "--split", plan.eval_split, "--panels", "1" if seed == plan.seeds[0] else "0",
-                         "--quiet"]  # fmt: skip
-            if root is not None:
-                eval_args += ["--root", str(root)]
-            run(f"score {done}/{total}: {name}, seed {seed}", eval_args)
-            results[name][seed] = json.loads((eval_dir / "seg_eval.json").read_text())
-    return results
-
-
-def _slug(name: str) -> str:
-    return "-".join(name.lower().split())
-
-
-def comparison_report(results: dict[str, dict[int, dict[str, Any]]], plan: ComparisonPlan) -> str:
-    """The mIoU tables (pixel, and point when scored) of `compare_inits`, with the budget."""
-    from mf360.finetune.report import comparison_table
-
-    def scores(level: str) -> dict[str, dict[int, float]]:
-        return {
-            name: {
-                s: float("nan") if r[level]["miou"] is None else float(r[level]["miou"])
-                for s, r in per_seed.items()
-            }
-            for name, per_seed in results.items()
-        }
-
-    head = (
-        f"fine-tuned on {plan.label_fraction:.0%} of the labelled train frames (label seed "
-        f"{plan.label_seed}), {plan.max_steps} steps of {plan.batch_size} frames, lr {plan.lr}, "
-        f"same budget for every init; {plan.eval_split} split, seeds {', '.join(map(str, plan.seeds))} "
-        "(mean ± sample std)"
+    p = params
+    try:
+        device = str(resolve_device(str(p["device"]), DistContext()))
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+    linear = ProtocolBudget(
+        p["linear_steps"], p["linear_batch_size"], p["linear_lrs"], weight_decay=0.0
+    )  # type: ignore[arg-type]
+    tune = ProtocolBudget(
+        p["finetune_steps"], p["finetune_batch_size"], p["finetune_lrs"],  # type: ignore[arg-type]
+        warmup_steps=p["warmup_steps"], layer_decay=p["layer_decay"],  # type: ignore[arg-type]
+    )  # fmt: skip
+    config = CompareConfig(
+        p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
+        p["seeds"], p["label_seed"], linear, tune, str(p["preset"]), str(p["train_split"]),  # type: ignore[arg-type]
+        str(p["val_split"]), str(p["test_split"]), p["root"], p["threads"], device,  # type: ignore[arg-type]
+        bool(p["allow_incomplete"]),
+    )  # fmt: skip
+    result = run_comparison(config, None if p["quiet"] else click.echo)
+    if not p["quiet"]:
+        click.echo("\n" + result.table + "\n")
+    click.echo(
+        f"{result.runs_done} run(s) done, {result.runs_reused} reused, "
+        f"{result.report['meta']['seconds']:.0f} s; wrote {result.json_path}, {result.table_path}, "
+        f"{result.plot_path}"
     )
-    parts = [head, "", comparison_table(scores("pixel"), "pixel mIoU")]
-    if all("point" in r for per_seed in results.values() for r in per_seed.values()):
-        parts += ["", comparison_table(scores("point"), "point mIoU")]
-    return "\n".join(parts)
