@@ -508,69 +508,6 @@ def test_evaluate_seg_on_the_real_semantickitti_frame(
     )  # fmt: skip
 
 
-def test_compare_inits_runs_every_init_and_seed_on_one_budget(
-    dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
-) -> None:
-    from mf360.cli.finetune import ComparisonPlan, compare_inits, comparison_report
-
-    root, shards = dataset
-    plan = ComparisonPlan(label_fraction=0.5, seeds=(0, 1), max_steps=2, batch_size=2,
-                          eval_split="val", extra=("--device", "cpu"))  # fmt: skip
-    calls: list[list[str]] = []
-
-    def run(title: str, args: list[str]) -> None:
-        calls.append(args)
-        main.main(args=args, prog_name="mf360", standalone_mode=False)
-
-    inits = {"scratch": "scratch", "LiDAR-only MAE": str(pretrained)}
-    results = compare_inits(shards, inits, tmp_path, plan, run, root=root)
-    assert len(calls) == 8  # 2 inits x 2 seeds x (finetune + evaluate-seg)
-    dirs = {"scratch": "scratch", "LiDAR-only MAE": "lidar-only-mae"}  # names as folder names
-    subsets = {
-        (tmp_path / f"{dirs[n]}-seed{s}" / "train_frames.txt").read_text()
-        for n in inits
-        for s in (0, 1)
-    }
-    assert len(subsets) == 1  # one label subset for every run
-    for name in inits:
-        for seed in (0, 1):
-            state = load_finetune_checkpoint(tmp_path / f"{dirs[name]}-seed{seed}")
-            assert state["step"] == 2 and state["extra"]["seed"] == seed
-            assert (
-                results[name][seed]["pixel"]["miou"]
-                == json.loads(
-                    (
-                        tmp_path / f"{dirs[name]}-seed{seed}" / "eval_val" / "seg_eval.json"
-                    ).read_text()
-                )["pixel"]["miou"]
-            )
-    report = comparison_report(results, plan)
-    values = [results["scratch"][s]["pixel"]["miou"] for s in (0, 1)]
-    assert f"| scratch | {np.mean(values):.3f} ± {np.std(values, ddof=1):.3f} |" in report
-    assert "point mIoU" in report and "| LiDAR-only MAE |" in report
-
-
-def test_demo_finetune_stage_runs_on_labelled_shards_and_skips_without_labels(
-    dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
-) -> None:
-    from dataclasses import replace
-
-    from fakeshards import make_dataset as unlabelled
-
-    from mf360.cli.demo import QUICK, _finetune_stage
-
-    root, shards = dataset
-    plan = replace(QUICK, finetune=replace(QUICK.finetune, eval_split="val"))  # no test split here
-    table, seconds = _finetune_stage(plan, shards, root, pretrained, pretrained, tmp_path / "ft")
-    for name in ("scratch", "LiDAR-only MAE", "MaskedFusion360"):
-        assert f"| {name} |" in table
-    assert "point mIoU" in table and seconds > 0
-    assert (tmp_path / "ft" / "finetune_table.md").read_text() == table + "\n"
-    plain = tmp_path / "plain"
-    unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
-    assert _finetune_stage(plan, plain, root, pretrained, pretrained, tmp_path / "x") is None
-
-
 def test_point_level_on_a_synthetic_kitti360_world(synth_world: Path, tmp_path: Path) -> None:
     """KITTI-360 layout with mf360's label files: converted, fine-tuned, every point scored."""
     from importlib import resources

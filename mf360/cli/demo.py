@@ -16,11 +16,19 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.finetune import ComparisonPlan
 from mf360.cli.options import quiet_option, threads_option
+from mf360.finetune.compare import ComparePlan, ProtocolBudget
 
-# 10 % of the labelled train frames, 300 steps of 4 frames, 3 seeds, scored on the test split.
-FINETUNE_FULL = ComparisonPlan(max_steps=300, extra=("--device", "cpu"))
+# The reduced `mf360 finetune-compare` of the demo: linear probe and fine-tuning (layer decay
+# 0.75) at 10 % of the labelled train frames, 3 seeds, lr picked on val, scored on the test split;
+# sized to about 4 minutes on an idle 2-core machine (docs/finetune.md).
+FINETUNE_FULL = ComparePlan(
+    label_fractions=(0.1,),
+    linear=ProtocolBudget(steps=100, batch_size=8, lr_grid=(1e-2, 1e-1), weight_decay=0.0),
+    finetune=ProtocolBudget(
+        steps=150, batch_size=4, lr_grid=(1e-3, 3e-3), warmup_steps=10, layer_decay=0.75
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -59,7 +67,7 @@ class DemoPlan:
     mask_seeds: tuple[int, ...] = (0, 1, 2)
     eval_splits: tuple[str, ...] = ("val", "test")
     chamfer: bool = True
-    finetune: ComparisonPlan = FINETUNE_FULL
+    finetune: ComparePlan = FINETUNE_FULL
 
     def synth_args(self, world: Path, workers: int) -> list[str]:
         return ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
@@ -101,7 +109,13 @@ QUICK = DemoPlan(
     train_extra=("--fusion-locality", "1.0"),
     eval_splits=("test",),
     chamfer=False,
-    finetune=ComparisonPlan(seeds=(0,), max_steps=3, batch_size=1, extra=("--device", "cpu")),
+    finetune=ComparePlan(
+        label_fractions=(0.1,),
+        seeds=(0,),
+        linear=ProtocolBudget(steps=2, batch_size=1, lr_grid=(1e-2,), weight_decay=0.0),
+        finetune=ProtocolBudget(steps=2, batch_size=1, lr_grid=(3e-3,), layer_decay=0.75),
+        val_split=None,
+    ),
 )
 
 STAGES = 6
@@ -194,17 +208,27 @@ def command(
         click.echo("\nsegmentation after fine-tuning:\n" + finetune_table[0])
 
 
+def compare_args(
+    plan: ComparePlan, shards: Path, out: Path, inits: dict[str, str], root: Path | None
+) -> list[str]:
+    """The `mf360 finetune-compare` command line of the demo's fine-tuning stage."""
+    lin, ft = plan.linear, plan.finetune
+    args = ["finetune-compare", str(shards), "--out", str(out)]
+    for name, source in inits.items():
+        args += ["--init", source if source == "scratch" else f"{name}={source}"]
+    args += ["--protocols", ",".join(plan.protocols), "--label-fractions", ",".join(map(str, plan.label_fractions)), "--seeds", ",".join(map(str, plan.seeds)), "--label-seed", str(plan.label_seed), "--preset", plan.preset, "--linear-steps", str(lin.steps), "--linear-batch-size", str(lin.batch_size), "--linear-lrs", ",".join(map(str, lin.lr_grid)), "--finetune-steps", str(ft.steps), "--finetune-batch-size", str(ft.batch_size), "--finetune-lrs", ",".join(map(str, ft.lr_grid)), "--layer-decay", str(ft.layer_decay), "--warmup-steps", str(ft.warmup_steps), "--test-split", plan.test_split, "--threads", str(plan.threads), "--device", "cpu"]  # fmt: skip
+    args += ["--val-split", plan.val_split or ""]
+    return args + (["--root", str(root)] if root is not None else [])
+
+
 def _finetune_stage(
     plan: DemoPlan, shards: Path, world: Path, run: Path, lidar_run: Path, out: Path
 ) -> tuple[str, float] | None:
-    """Fine-tune from scratch, the LiDAR-only MAE and MaskedFusion360 on the labelled train frames.
+    """`mf360 finetune-compare` of scratch, the LiDAR-only MAE and MaskedFusion360 (`plan.finetune`).
 
-    Returns the mIoU table and the stage's seconds, or None (with a note) when the shards hold
-    no `label` column.
+    Returns the markdown table and the stage's seconds, or None (with a note) when the shards
+    hold no `label` column.
     """
-    from mf360._io import write_text_atomic
-    from mf360.cli.finetune import compare_inits, comparison_report
-
     tensors = json.loads((shards / "manifest.json").read_text()).get("tensors", {})
     if "label" not in tensors:
         click.secho(
@@ -213,23 +237,13 @@ def _finetune_stage(
             bold=True,
         )
         return None
-    start = time.perf_counter()
-    inits = {
-        "scratch": "scratch",
-        "LiDAR-only MAE": str(lidar_run),
-        "MaskedFusion360": str(run),
-    }
-    results = compare_inits(
-        shards,
-        inits,
-        out,
-        plan.finetune,
-        _run,
-        root=world if "index" in tensors else None,
+    inits = {"scratch": "scratch", "LiDAR-only MAE": str(lidar_run), "MaskedFusion360": str(run)}
+    root = world if "index" in tensors else None
+    seconds = _run(
+        "fine-tuning: linear probe and fine-tuning from scratch / LiDAR-only MAE / MaskedFusion360",
+        [*compare_args(plan.finetune, shards, out, inits, root), "--quiet"],
     )
-    table = comparison_report(results, plan.finetune)
-    write_text_atomic(out / "finetune_table.md", table + "\n")
-    return table, time.perf_counter() - start
+    return (out / "finetune_compare.md").read_text().rstrip("\n"), seconds
 
 
 def result_table(report: dict) -> str:

@@ -413,13 +413,3 @@ def _finetune(
         write_text_atomic(out_dir / "history.csv", _history_csv(result.history))
         last = result.history[-1]["loss"] if result.history else float("nan")
         click.echo(f"step {result.step}: loss {last:.4f}; wrote {result.checkpoint}")
-
-
-def __getattr__(name: str) -> Any:
-    # The pre-training comparison of `mf360 demo` lives in `mf360.cli.finetune_compare` (which
-    # imports SCRATCH from here); its names stay importable from this module.
-    if name in ("ComparisonPlan", "compare_inits", "comparison_report"):
-        from mf360.cli import finetune_compare
-
-        return getattr(finetune_compare, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -56,7 +56,9 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
 
     pairs = []
     for item in value:
-        name, _, source = item.rpartition("=") if "=" in item else ("", "", item)
+        name, source = ("", item)
+        if "=" in item and not Path(item).exists():  # NAME=PATH (a path may hold "=" itself)
+            name, source = item.split("=", 1)
         if source != SCRATCH and not Path(source).exists():
             raise click.BadParameter(
                 f"{source!r}: no such checkpoint or run folder (or pass 'scratch')", ctx, param
@@ -126,7 +128,9 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     "--warmup-steps", type=click.IntRange(min=0), default=10, help="Fine-tuning: linear warm-up."
 )
 @click.option("--train-split", default="train", help="Split to train on.")
-@click.option("--val-split", default="val", help="Split that picks the lr.")
+@click.option(
+    "--val-split", default="val", help="Split that picks the lr ('': none, one lr per grid)."
+)
 @click.option("--test-split", default="test", help="Split that is scored (whole held-out streets).")
 @click.option(
     "--root",
@@ -172,7 +176,7 @@ def command(**params: object) -> None:  # fmt: skip
     config = CompareConfig(
         p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
         p["seeds"], p["label_seed"], linear, tune, str(p["preset"]), str(p["train_split"]),  # type: ignore[arg-type]
-        str(p["val_split"]), str(p["test_split"]), p["root"], p["threads"], device,  # type: ignore[arg-type]
+        str(p["val_split"]) or None, str(p["test_split"]), p["root"], p["threads"], device,  # type: ignore[arg-type]
         bool(p["allow_incomplete"]),
     )  # fmt: skip
     result = run_comparison(config, None if p["quiet"] else click.echo)

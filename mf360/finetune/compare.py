@@ -330,9 +330,10 @@ class _Splits:
             self.point_note = "the shards were projected with ring rows"
         self._points: dict[int, tuple[np.ndarray, np.ndarray]] | None = None
 
-    def present(self) -> list[LabelledSplit]:
-        """The splits in use: train, val (if any), test."""
-        return [s for s in (self.train, self.val, self.test) if s is not None]
+    def present(self) -> dict[str, LabelledSplit]:
+        """The splits in use by role: train, val (if any), test (two roles may share a split)."""
+        roles = {"train": self.train, "val": self.val, "test": self.test}
+        return {role: s for role, s in roles.items() if s is not None}
 
     def test_points(self) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
         """Test row -> ((N,) pixel of each point, (N,) point labels), read and checked once."""
@@ -411,6 +412,19 @@ def _score(
     return scores_from_confusion(conf), scorer.scores() if scorer is not None else None
 
 
+def _file_sha256(source: str) -> str | None:
+    """SHA-256 of a checkpoint's bytes (None for scratch)."""
+    if source == SCRATCH:
+        return None
+    from mf360.train.checkpoint import resolve_checkpoint
+
+    digest = hashlib.sha256()
+    with open(resolve_checkpoint(source), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def _digest(keys: Sequence[str]) -> str:
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()
 
@@ -423,6 +437,9 @@ class _Comparison:
         self.done = self.reused = 0
         self._features: dict[tuple[str, int], dict[str, Any]] = {}
         self._encoders: dict[tuple[str, int], Any] = {}
+        # A result file is reused only for the same checkpoint bytes (a retrained RUN_DIR is not
+        # the same init).
+        self._source_sha = {i.name: _file_sha256(i.source) for i in config.inits}
 
     # -- one run ---------------------------------------------------------------------------
 
@@ -435,6 +452,7 @@ class _Comparison:
             "label_fraction": fraction,
             "init": init.name,
             "source": init.source,
+            "source_sha256": self._source_sha[init.name],
             "preset": cfg.preset if init.source == SCRATCH else None,
             "seed": seed,
             "lr": lr,
@@ -620,9 +638,10 @@ class _Comparison:
                     "train": cfg.train_split,
                     "val": cfg.val_split,
                     "test": cfg.test_split,
-                    "frames": {s.split: len(s) for s in sp.present()},
+                    "frames": {role: len(s) for role, s in sp.present().items()},
                     "sequences": {
-                        s.split: sorted({r.sequence for r in s.rows}) for s in sp.present()
+                        role: sorted({r.sequence for r in s.rows})
+                        for role, s in sp.present().items()
                     },
                 },
                 "inits": {i.name: i.source for i in cfg.inits},
@@ -663,7 +682,7 @@ def comparison_markdown(report: dict[str, Any]) -> str:
     meta = report["meta"]
     lines = [
         f"Test split `{meta['splits']['test']}` ({meta['splits']['frames']['test']} frames, "
-        f"sequences {', '.join(meta['splits']['sequences'][meta['splits']['test']])}); "
+        f"sequences {', '.join(meta['splits']['sequences']['test'])}); "
         + (
             f"lr chosen on `{meta['splits']['val']}`"
             if meta["splits"]["val"]
