@@ -12,7 +12,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mf360.shards.integrity import describe_shard
 from mf360.shards.record import (
     DEFAULT_TENSOR_ENCODING,
     FrameRecord,
@@ -21,6 +20,7 @@ from mf360.shards.record import (
     schema,
     to_table,
 )
+from mf360.shards.verified_shard import describe_shard
 
 # Chosen by tools/bench_shards.py (docs/benchmarks.md): zstd level 3 keeps most of the gain of higher
 # levels at a fraction of the write time; tensors skip dictionary encoding and min/max statistics,
@@ -30,6 +30,20 @@ from mf360.shards.record import (
 # streams compress to nothing.
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 3
+# Every writer option whose default shapes the bytes is pinned, so a new pyarrow cannot change the
+# shards (same inputs, same bytes) or push them off the loader's fast path: pyarrow 27 switched the
+# default data pages to v2, which `mf360.shards.pages` decodes too, but the golden digests and
+# every shard written so far are v1.
+PINNED_WRITER_OPTIONS: dict[str, Any] = {
+    "version": "2.6",  # the file format (logical types); not the data page version
+    "data_page_version": "1.0",
+    "data_page_size": 1 << 20,
+    "write_batch_size": 1024,
+    "dictionary_pagesize_limit": 1 << 20,
+    "use_compliant_nested_type": True,
+    "store_schema": True,
+    "write_page_index": False,
+}
 
 
 @dataclass(frozen=True)
@@ -41,7 +55,7 @@ class ShardInfo:
     row_groups: int
     bytes: int
     sha256: str
-    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.integrity)
+    digests: dict[str, Any]  # per-row-group and footer digests (mf360.shards.verified_shard)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -95,6 +109,7 @@ class ShardWriter:
             use_dictionary=[f.name for f in self.schema if f.name not in specs],
             write_statistics=[f.name for f in self.schema if f.name not in specs],
             write_page_checksum=True,
+            **PINNED_WRITER_OPTIONS,
             column_encoding={
                 leaf_path(name, spec, encoding): "BYTE_STREAM_SPLIT"
                 for name, spec in specs.items()
