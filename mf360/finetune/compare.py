@@ -214,13 +214,15 @@ class RunResult:
         val_pixel_miou: pixel mIoU on the val split (None without one).
         test: `SegScores.to_dict()` of the test split's pixels ("pixel") and points ("point",
             None when not scored).
-        seconds: wall time of the run (not part of the comparison's numbers).
+        seconds, cpu_seconds: wall and CPU time of the run (not part of the comparison's numbers;
+            on a loaded machine the CPU time is the better guess of an idle run's wall time).
     """
 
     key: dict[str, Any]
     val_pixel_miou: float | None
     test: dict[str, Any]
     seconds: float
+    cpu_seconds: float | None = None
 
 
 @dataclass
@@ -481,10 +483,14 @@ class _Comparison:
             if stored.get("key") == key:
                 self.reused += 1
                 return RunResult(
-                    stored["key"], stored["val_pixel_miou"], stored["test"], stored["seconds"]
+                    stored["key"],
+                    stored["val_pixel_miou"],
+                    stored["test"],
+                    stored["seconds"],
+                    stored.get("cpu_seconds"),
                 )
             self.say(f"{path}: made with other settings, run again")
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         if protocol == "linear":
             val, test, test_points = self._linear(fraction, init, seed, lr)
         else:
@@ -498,6 +504,7 @@ class _Comparison:
                 "point": test_points.to_dict(names) if test_points is not None else None,
             },
             time.perf_counter() - start,
+            time.process_time() - cpu_start,
         )
         write_text_atomic(path, json.dumps(asdict(result), indent=1) + "\n")
         self.done += 1
