@@ -45,11 +45,11 @@ from mf360.finetune.init import InitResult, from_checkpoint, from_scratch
 from mf360.finetune.loop import FinetuneConfig, finetune
 from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
 from mf360.finetune.probe import ProbeConfig, encode_frames, predict_tokens, train_probe
+from mf360.finetune.run import SCRATCH
 from mf360.finetune.subset import FrameSubset, choose_frames
 from mf360.labels.gather import point_pixels
 from mf360.shards.normalize import NormStats, normalize_lidar
 
-SCRATCH = "scratch"
 PROTOCOLS = ("linear", "finetune")
 JSON_NAME = "finetune_compare.json"
 TABLE_NAME = "finetune_compare.md"
@@ -760,7 +760,8 @@ def run_comparison(
         CompareError, LabelledDataError, CheckpointError: unusable shards, splits or inits
             (names the file).
     """
-    from mf360.viz.label_efficiency import label_efficiency_figure, png_bytes
+    from mf360._io import write_png
+    from mf360.viz.label_efficiency import label_efficiency_figure
 
     say = say or (lambda line: None)
     threads = torch.get_num_threads()
@@ -776,9 +777,7 @@ def run_comparison(
     json_path, table_path, plot_path = out / JSON_NAME, out / TABLE_NAME, out / PLOT_NAME
     write_text_atomic(json_path, json.dumps(report, indent=1) + "\n")
     write_text_atomic(table_path, table + "\n")
-    from mf360._io import write_bytes_atomic
-
-    write_bytes_atomic(plot_path, png_bytes(label_efficiency_figure(report)))
+    write_png(plot_path, label_efficiency_figure(report))
     return CompareResult(
         report, table, json_path, table_path, plot_path, comparison.done, comparison.reused
     )

@@ -59,13 +59,3 @@ def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
 
 def _num(value: float | None, default: float = float("nan")) -> float:
     return default if value is None else float(value)
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    """PNG bytes of an (H, W, 3) uint8 RGB image."""
-    import cv2
-
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
-    if not ok:
-        raise ValueError("cv2 could not encode the PNG")
-    return data.tobytes()
