@@ -12,7 +12,8 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.options import PRESET, ExistingPath, device_option, out_option, quiet_option
+from mf360.cli.conventions import out_option
+from mf360.cli.options import PRESET, ExistingPath, device_option, quiet_option
 
 
 def _floats(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
