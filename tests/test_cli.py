@@ -469,7 +469,7 @@ def test_merge_config_layers_and_rules() -> None:
 
 # -- one output convention, consistent names, --quiet, inspect --json -------------------------
 
-WRITERS = ["synth", "project", "convert", "merge", "train", "finetune", "evaluate", "evaluate-seg", "visualize", "export-points", "demo"]  # fmt: skip
+WRITERS = ["synth", "project", "convert", "merge", "train", "finetune", "finetune-compare", "evaluate", "evaluate-seg", "visualize", "export-points", "demo"]  # fmt: skip
 
 
 def _params(name: str) -> dict[str, click.Parameter]:
