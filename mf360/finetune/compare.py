@@ -736,7 +736,11 @@ def comparison_markdown(report: dict[str, Any]) -> str:
         chosen = report["lr_selection"][protocol]
         lines += [
             "",
-            f"{protocol}: base lr chosen on val from {budget['lr_grid']}: "
+            (
+                f"{protocol}: base lr chosen on val from {budget['lr_grid']}: "
+                if meta["splits"]["val"]
+                else f"{protocol}: one lr, no val split: "
+            )
             + "; ".join(
                 f"{float(f):.0%}: " + ", ".join(f"{i} {chosen[f][i]['chosen']:g}" for i in inits)
                 for f in fractions
