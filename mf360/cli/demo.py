@@ -21,7 +21,7 @@ from mf360.finetune.compare import ComparePlan, ProtocolBudget
 
 # The reduced `mf360 finetune-compare` of the demo: linear probe and fine-tuning (layer decay
 # 0.75) at 10 % of the labelled train frames, 3 seeds, lr picked on val, scored on the test split;
-# sized to about 4 CPU minutes (docs/finetune.md has the estimate).
+# 198 CPU s, 300 s wall measured (docs/finetune.md).
 FINETUNE_FULL = ComparePlan(
     label_fractions=(0.1,),
     linear=ProtocolBudget(steps=100, batch_size=8, lr_grid=(1e-2, 1e-1), weight_decay=0.0),
