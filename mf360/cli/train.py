@@ -80,6 +80,27 @@ from mf360.cli.train_progress import ProgressHooks
     default=0.0,
     help="token fusion: bias the cross-attention to the camera tokens at the query's place (Gaussian sigma in patches; for --camera-mode panorama shards; 0: off).",
 )
+@click.option(
+    "--loss",
+    type=click.Choice(["mse", "l1", "huber"]),
+    default="mse",
+    help="Reconstruction loss over masked valid pixels, normalised units (mse: the paper's).",
+)
+@click.option(
+    "--decoder-base",
+    type=click.Choice(["none", "interp"]),
+    default="none",
+    help="interp: the decoder corrects the row interpolation of the visible pixels (none: the paper's).",
+)
+@click.option(
+    "--pixel-head-depth",
+    type=click.IntRange(min=0),
+    default=0,
+    help="3 x 3 convolutions of a per-pixel correction head after the decoder (0: none, the paper's).",
+)
+@click.option(
+    "--pixel-head-width", type=click.IntRange(min=1), default=32, help="Channels of that head."
+)
 @click.option("--epochs", default=57, help="Passes over the train split (paper: 57).")
 @click.option(
     "--max-steps",

@@ -7,6 +7,17 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 FusionKind = Literal["token", "cls", "none"]
+DecoderBase = Literal["none", "interp"]
+LossKind = Literal["mse", "l1", "huber"]
+
+
+# Options added after checkpoints were first written; at these values they change nothing.
+OPTION_DEFAULTS: dict[str, Any] = {
+    "loss": "mse",
+    "decoder_base": "none",
+    "pixel_head_depth": 0,
+    "pixel_head_width": 32,
+}
 
 
 @dataclass(frozen=True)
@@ -43,6 +54,15 @@ class ModelConfig:
             / heads (the fusion's: ``fusion_dim`` / heads).
         mask_ratio: default fraction of LiDAR patches masked.
         norm_pix_loss: regress per-patch, per-channel normalised targets (MAE option).
+        loss: "mse" (the paper's), "l1" or "huber" over the valid pixels of masked patches, in
+            normalised units (`mf360.model.refine.reconstruction_loss`).
+        decoder_base: "none" (the paper's: the decoder predicts the patches) or "interp" (it
+            predicts a correction of the row interpolation between visible valid pixels, which
+            is also embedded into the decoder tokens; `mf360.model.refine`).
+        pixel_head_depth: 3 x 3 convolutions of a per-pixel correction head after the decoder
+            (`mf360.model.refine.PixelHead`); 0 = none (the paper's). A fusion model whose camera
+            image has the panorama's size feeds it the camera pixels too.
+        pixel_head_width: hidden channels of that head.
     """
 
     lidar_size: tuple[int, int] = (64, 1024)
@@ -68,6 +88,10 @@ class ModelConfig:
     mlp_ratio: float = 4.0
     mask_ratio: float = 0.5
     norm_pix_loss: bool = False
+    loss: LossKind = "mse"
+    decoder_base: DecoderBase = "none"
+    pixel_head_depth: int = 0
+    pixel_head_width: int = 32
     encoder_mlp_dim: int | None = None
     camera_mlp_dim: int | None = None
     fusion_mlp_dim: int | None = None
@@ -124,6 +148,18 @@ class ModelConfig:
             problems.append(f"mlp_ratio={self.mlp_ratio} must be positive")
         if not 0.0 <= self.mask_ratio < 1.0:
             problems.append(f"mask_ratio={self.mask_ratio} must be in [0, 1)")
+        if self.loss not in ("mse", "l1", "huber"):
+            problems.append(f"loss={self.loss!r} is not one of 'mse', 'l1', 'huber'")
+        if self.decoder_base not in ("none", "interp"):
+            problems.append(f"decoder_base={self.decoder_base!r} is not one of 'none', 'interp'")
+        if self.norm_pix_loss and (self.decoder_base != "none" or self.pixel_head_depth):
+            # Both work on panorama values; per-patch normalised targets have none.
+            problems.append("norm_pix_loss needs decoder_base='none' and pixel_head_depth=0")
+        if self.pixel_head_depth < 0 or self.pixel_head_width < 1:
+            problems.append(
+                f"pixel_head_depth={self.pixel_head_depth} must be >= 0 and "
+                f"pixel_head_width={self.pixel_head_width} >= 1"
+            )
         if self.fusion_locality_patches < 0:
             problems.append(f"fusion_locality_patches={self.fusion_locality_patches} must be >= 0")
         if problems:
@@ -145,6 +181,15 @@ class ModelConfig:
         return dim if head_dim is None else heads * head_dim
 
     @property
+    def pixel_head_sees_camera(self) -> bool:
+        """The pixel head takes the camera pixels: a fusion model with a pixel-aligned camera."""
+        return (
+            self.pixel_head_depth > 0
+            and self.fusion != "none"
+            and self.camera_size == self.lidar_size
+        )
+
+    @property
     def lidar_grid(self) -> tuple[int, int]:
         """(rows, cols) of the LiDAR patch grid, e.g. (8, 128) for 64 x 1024 and 8 x 8 patches."""
         return (self.lidar_size[0] // self.patch_size, self.lidar_size[1] // self.patch_size)
@@ -164,11 +209,13 @@ class ModelConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples become lists); unset (None) ``*_mlp_dim`` / ``*_head_dim``
-        are left out, so configs saved before those fields existed compare equal."""
+        and the decoder options at their defaults (`OPTION_DEFAULTS`) are left out, so configs
+        saved before those fields existed compare equal."""
         return {
             k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(self).items()
             if not (v is None and (k.endswith("_mlp_dim") or k.endswith("_head_dim")))
+            and not (k in OPTION_DEFAULTS and v == OPTION_DEFAULTS[k])
         }
 
     @classmethod

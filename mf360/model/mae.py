@@ -8,7 +8,11 @@ Steps, named as in facebookresearch/mae's ``models_mae.py``::
     camera (N, C_cam, H_cam, W_cam) ──ViT──► (N, L_cam, D_cam)                     forward_camera
     latent ──linear──► (N, 1 + L_vis, D_dec) ──re-insert mask tokens, + sin-cos──► (N, 1 + L, D_dec)
           ──fusion(camera)──► decoder blocks ──norm, linear──► pred (N, L, p*p*C)  forward_decoder
-    loss = MSE over masked patches and valid pixels                                forward_loss
+    loss = MSE (or L1 / Huber) over masked patches and valid pixels                forward_loss
+
+Options beyond the paper (`mf360.model.refine`): the decoder may predict a correction of the row
+interpolation of the visible pixels (``decoder_base="interp"``), and a pixel-level convolution head
+may correct the reconstruction (``pixel_head_depth``).
 
 L = (H / p) * (W / p) patches on a (H / p, W / p) grid, row-major.
 """
@@ -31,6 +35,12 @@ from mf360.model.patches import (
     random_masking,
     reconstruct,
     unpatchify,
+)
+from mf360.model.refine import (
+    PixelHead,
+    interp_prior,
+    masked_pixels,
+    reconstruction_loss,
 )
 from mf360.model.vit import (
     LAYER_NORM_EPS,
@@ -114,9 +124,24 @@ class MaskedFusion360(nn.Module):
         self.decoder_pred = nn.Linear(cfg.decoder_dim, p * p * c)
         self.num_patches = num_patches
 
+        # Decoder options (mf360.model.refine), off in every published preset.
+        self.decoder_prior_embed: nn.Linear | None = None
+        if cfg.decoder_base == "interp":
+            self.decoder_prior_embed = nn.Linear(p * p * c, cfg.decoder_dim)
+        self.pixel_head: PixelHead | None = None
+        if cfg.pixel_head_depth > 0:
+            in_chans = 2 * c + 2 + (cfg.camera_channels if cfg.pixel_head_sees_camera else 0)
+            self.pixel_head = PixelHead(in_chans, c, cfg.pixel_head_width, cfg.pixel_head_depth)
+
         self.apply(init_weights)
         nn.init.normal_(self.cls_token, std=0.02)
         nn.init.normal_(self.mask_token, std=0.02)
+        if cfg.decoder_base == "interp":
+            # A correction of the prior: the untrained model reconstructs exactly the prior.
+            nn.init.zeros_(self.decoder_pred.weight)
+            nn.init.zeros_(self.decoder_pred.bias)
+        if self.pixel_head is not None:
+            self.pixel_head.reset_last()
 
     def _pos_embed(self, dim: int) -> Tensor:
         """(1, 1 + L, dim): zeros for the class token, then the grid's sin-cos positions."""
@@ -237,7 +262,11 @@ class MaskedFusion360(nn.Module):
     # -- decoder -------------------------------------------------------------------------------
 
     def forward_decoder(
-        self, latent: Tensor, ids_restore: Tensor, camera_tokens: Tensor | None
+        self,
+        latent: Tensor,
+        ids_restore: Tensor,
+        camera_tokens: Tensor | None,
+        prior: Tensor | None = None,
     ) -> Tensor:
         """Re-insert mask tokens, fuse camera tokens, decode every patch.
 
@@ -246,15 +275,25 @@ class MaskedFusion360(nn.Module):
             ids_restore: (N, L) from :meth:`random_masking`.
             camera_tokens: (N, L_cam, D_cam) from :meth:`forward_camera`; ignored (may be
                 ``None``) with ``fusion="none"``.
+            prior: (N, L, p*p*C) patchified prior (``decoder_base="interp"``: the row
+                interpolation of the visible pixels); embedded into the tokens and added to the
+                prediction. Needed exactly when the config has a decoder base.
 
         Returns:
             pred (N, L, p*p*C).
         """
+        if (prior is None) != (self.decoder_prior_embed is None):
+            raise ValueError(
+                f"decoder_base={self.config.decoder_base!r} "
+                + ("needs a prior" if prior is None else "takes no prior")
+            )
         x = self.decoder_embed(latent)  # [N, 1 + L_vis, D_dec]
         n, length = ids_restore.shape
         mask_tokens = self.mask_token.to(x.dtype).expand(n, length + 1 - x.shape[1], -1)
         x_ = torch.cat([x[:, 1:], mask_tokens], dim=1)  # [N, L, D_dec], shuffled order
         x_ = torch.gather(x_, 1, ids_restore[..., None].expand(-1, -1, x.shape[2]))
+        if prior is not None:
+            x_ = x_ + self.decoder_prior_embed(prior.to(x_.dtype))
         x = torch.cat([x[:, :1], x_], dim=1) + self.decoder_pos_embed  # [N, 1 + L, D_dec]
 
         if self.fusion is not None:
@@ -263,8 +302,39 @@ class MaskedFusion360(nn.Module):
             x = self.fusion(x, camera_tokens)
         for blk in self.decoder_blocks:
             x = blk(x)
-        x = self.decoder_pred(self.decoder_norm(x))  # [N, 1 + L, p*p*C]
-        return x[:, 1:]
+        x = self.decoder_pred(self.decoder_norm(x))[:, 1:]  # [N, L, p*p*C]
+        return x if prior is None else x + prior.to(x.dtype)
+
+    def forward_pixel_head(
+        self,
+        lidar: Tensor,
+        pred: Tensor,
+        masked: Tensor,
+        valid: Tensor,
+        prior: Tensor,
+        camera: Tensor | None,
+    ) -> Tensor:
+        """The pixel head's correction of the reconstruction (``pixel_head_depth > 0``).
+
+        Args:
+            lidar: (N, C, H, W) normalised input; pred: (N, L, p*p*C) decoder output;
+            masked: (N, 1, H, W) bool pixels of masked patches; valid: (N, 1, H, W) bool;
+            prior: (N, C, H, W) the interpolation of the visible pixels;
+            camera: (N, C_cam, H, W) normalised pixel-aligned camera image, used when
+                ``config.pixel_head_sees_camera`` (None there: zeros, no camera information).
+
+        Returns:
+            pred (N, L, p*p*C): the reconstruction plus the correction, patchified.
+        """
+        recon = torch.where(masked, self.unpatchify(pred), lidar)  # [N, C, H, W]
+        maps = [recon, prior.to(recon.dtype), masked.to(recon.dtype)]
+        maps.append((valid & ~masked).to(recon.dtype))  # the pixels the model saw
+        if self.config.pixel_head_sees_camera:
+            n, _, height, width = lidar.shape
+            if camera is None:
+                camera = recon.new_zeros(n, self.config.camera_channels, height, width)
+            maps.append(camera.to(recon.dtype))
+        return self.patchify(recon + self.pixel_head(torch.cat(maps, dim=1)))
 
     # -- loss ----------------------------------------------------------------------------------
 
@@ -301,8 +371,14 @@ class MaskedFusion360(nn.Module):
         if self.config.norm_pix_loss:
             target = self._normalise_patches(target, weight, c)
         weight = weight * mask.to(torch.float32)[..., None]  # only masked patches count
-        err = (pred.float() - target) ** 2 * weight
-        return err.sum() / weight.sum().clamp(min=1.0)
+        return reconstruction_loss(pred, target, weight, self.config.loss)
+
+    @staticmethod
+    def _valid_map(lidar: Tensor, valid: Tensor | None) -> Tensor:
+        """(N, 1, H, W) bool validity (all True for None)."""
+        if valid is None:
+            return torch.ones_like(lidar[:, :1], dtype=torch.bool)
+        return (valid[:, None] if valid.ndim == 3 else valid).to(torch.bool)
 
     @staticmethod
     def _normalise_patches(target: Tensor, weight: Tensor, channels: int) -> Tensor:
@@ -362,7 +438,16 @@ class MaskedFusion360(nn.Module):
             if camera.shape[0] != lidar.shape[0]:
                 raise ValueError(f"camera batch {camera.shape[0]} != lidar batch {lidar.shape[0]}")
             camera_tokens = self.forward_camera(camera)
-        pred = self.forward_decoder(latent, ids_restore, camera_tokens)
+        prior_img = masked = None
+        if self.decoder_prior_embed is not None or self.pixel_head is not None:
+            valid = self._valid_map(lidar, valid)
+            masked = masked_pixels(mask, self.grid_size, self.config.patch_size)
+            prior_img = interp_prior(lidar, masked, valid)  # [N, C, H, W]
+        prior = None if self.decoder_prior_embed is None else self.patchify(prior_img)
+        pred = self.forward_decoder(latent, ids_restore, camera_tokens, prior)
+        if self.pixel_head is not None:
+            cam = None if zero_camera_tokens else camera
+            pred = self.forward_pixel_head(lidar, pred, masked, valid, prior_img, cam)
         loss = self.forward_loss(lidar, pred, mask, valid)
         return MAEOutput(loss=loss, pred=pred, mask=mask, noise=noise)
 

@@ -40,6 +40,11 @@ class TrainConfig:
         norm_pix_loss: regress per-patch normalised targets (MAE option).
         mask_ratio: fraction of LiDAR patches masked.
         fusion_locality_patches: `ModelConfig.fusion_locality_patches` (0: off).
+        loss: `ModelConfig.loss` ("mse", the paper's; "l1"; "huber").
+        decoder_base: `ModelConfig.decoder_base` ("none", the paper's; "interp": correct the
+            row interpolation of the visible pixels).
+        pixel_head_depth, pixel_head_width: `ModelConfig.pixel_head_depth` / `_width` (0: no
+            pixel head, the paper's).
         epochs: passes over the train split (paper: 57).
         max_steps: stop after this many optimiser steps in total (smoke runs); the cosine schedule
             then anneals over min(epochs x steps per epoch, max_steps).
@@ -74,6 +79,10 @@ class TrainConfig:
     norm_pix_loss: bool = False
     mask_ratio: float = 0.5
     fusion_locality_patches: float = 0.0
+    loss: str = "mse"
+    decoder_base: str = "none"
+    pixel_head_depth: int = 0
+    pixel_head_width: int = 32
     epochs: int = 57
     max_steps: int | None = None
     batch_size: int = 8
@@ -135,6 +144,12 @@ class TrainConfig:
             out["fusion"] = self.fusion
         if self.fusion_locality_patches > 0:
             out["fusion_locality_patches"] = self.fusion_locality_patches
+        # Set only when not the paper's, so a run's model config stays what it was before.
+        for key, paper in (("loss", "mse"), ("decoder_base", "none"), ("pixel_head_depth", 0)):
+            if getattr(self, key) != paper:
+                out[key] = getattr(self, key)
+        if self.pixel_head_depth:
+            out["pixel_head_width"] = self.pixel_head_width
         return out
 
     def to_dict(self) -> dict[str, Any]:

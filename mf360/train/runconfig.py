@@ -32,9 +32,16 @@ RUN_CONFIG_NAME = "config.json"
 
 # TrainConfig fields that choose the network on top of the data's sizes; with `init_from` they
 # default to the starting checkpoint's (mask_ratio and norm_pix_loss shape the loss, not the net).
-ARCHITECTURE_KEYS = ("preset", "fusion", "fusion_locality_patches")
+ARCHITECTURE_KEYS = (
+    "preset",
+    "fusion",
+    "fusion_locality_patches",
+    "decoder_base",
+    "pixel_head_depth",
+    "pixel_head_width",
+)
 # ModelConfig fields a run may set differently from the weights it starts from.
-LOSS_ONLY_MODEL_KEYS = ("mask_ratio", "norm_pix_loss")
+LOSS_ONLY_MODEL_KEYS = ("mask_ratio", "norm_pix_loss", "loss")
 
 
 class RunConfigError(ValueError):
@@ -90,7 +97,9 @@ class ResumeRules:
 
 
 TRAIN_RESUME_RULES = ResumeRules(
-    fixed=tuple(dict.fromkeys((*ARCHITECTURE_KEYS, "norm_pix_loss", *RESUME_KEYS, "betas"))),
+    fixed=tuple(
+        dict.fromkeys((*ARCHITECTURE_KEYS, "norm_pix_loss", "loss", *RESUME_KEYS, "betas"))
+    ),
     length=LENGTH_KEYS,
 )
 

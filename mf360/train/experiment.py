@@ -1,0 +1,326 @@
+"""The protocol that can tell whether the camera helps: split by street, several training seeds.
+
+One experiment (`run_experiment`):
+
+1. ``mf360 synth``: a world of whole streets (one per sequence);
+2. ``mf360 convert --split sequences``: train, val and test are disjoint sets of streets
+   (`ExperimentPlan.train_streets` / `val_streets` / `test_streets`), so no scored frame has a
+   training frame 0.1 s away;
+3. per variant (`Variant`: extra ``mf360 train`` options) and training seed: a fusion model and a
+   LiDAR-only model (``--fusion none``) trained with the same settings and seed;
+4. ``mf360 evaluate`` of each pair on the same masks (every mask seed), and `combine_reports`:
+   the mean over training seeds of the per-run means over mask seeds, with the spread over
+   training seeds, into one eval.json per variant (``results[split][input][metric]``,
+   ``std``, ``training_seeds``, ``per_training_seed[split][input][metric]``, ``headline``).
+
+The headline compares the fusion model's own camera with the LiDAR-only model (both against the
+interpolation baseline); ``camera`` vs ``camera_shuffled`` is reported as ``reliance`` (how much
+the model leans on its camera), not as a benefit. Settings are chosen on val; test is scored
+once per setting and only read in the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mf360.train.eval_report import mean_std
+
+RunCommand = Callable[[str, list[str]], float]
+"""(stage title, mf360 arguments) -> seconds; runs one mf360 command."""
+
+HEADLINE_METRIC = "range_mae_masked_m"
+# The goal of issue 20: fusion at most this fraction of the LiDAR-only error, the gap beyond
+# this many standard deviations over training seeds, both models below interpolation.
+GOAL_RATIO = 0.9
+GOAL_SIGMAS = 2.0
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One setting of both models.
+
+    Attributes:
+        name: folder and table name.
+        train_args: ``mf360 train`` options for both models (on top of the plan's).
+        note: what the variant changes, for the table.
+    """
+
+    name: str
+    train_args: tuple[str, ...] = ()
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """Every setting of an experiment except the variants.
+
+    Attributes:
+        sequences, test_sequences, frames, image_size, world_seed: ``mf360 synth``.
+        width, camera_mode: ``mf360 convert``.
+        train_streets, val_streets, test_streets: KITTI-360 sequence numbers of each split.
+        preset, epochs, max_steps, batch_size, lr, warmup_steps, mask_ratio, train_extra:
+            ``mf360 train``, both models.
+        training_seeds: one fusion and one LiDAR-only run per seed.
+        mask_seeds: ``mf360 evaluate --mask-seeds``.
+        eval_splits: the splits scored.
+        chamfer: also the Chamfer distance (costly on CPU).
+    """
+
+    sequences: int = 11
+    test_sequences: int = 2
+    frames: int = 22
+    image_size: int = 400
+    world_seed: int = 0
+    width: int = 256
+    camera_mode: str = "panorama"
+    train_streets: tuple[int, ...] = (0, 2, 3, 4, 5)
+    val_streets: tuple[int, ...] = (6, 7)
+    test_streets: tuple[int, ...] = (8, 9, 10, 18)
+    preset: str = "tiny"
+    epochs: int = 30
+    max_steps: int | None = None
+    batch_size: int = 8
+    lr: float = 2e-3
+    warmup_steps: int = 20
+    mask_ratio: float = 0.5
+    train_extra: tuple[str, ...] = ()
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    mask_seeds: tuple[int, ...] = (0, 1, 2)
+    eval_splits: tuple[str, ...] = ("val", "test")
+    chamfer: bool = False
+    threads: int | None = None
+    quiet: bool = False
+    extra_eval: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        sets = [set(self.train_streets), set(self.val_streets), set(self.test_streets)]
+        if (sets[0] & sets[1]) or (sets[0] & sets[2]) or (sets[1] & sets[2]):
+            raise ValueError(
+                "train, val and test streets must be disjoint, got "
+                f"{self.train_streets} / {self.val_streets} / {self.test_streets}"
+            )
+        if not self.training_seeds:
+            raise ValueError("an experiment needs at least one training seed")
+
+    def _common(self) -> list[str]:
+        out = ["--threads", str(self.threads)] if self.threads else []
+        return out + (["--quiet"] if self.quiet else [])
+
+    def synth_args(self, world: Path, workers: int) -> list[str]:
+        args = ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--test-sequences", str(self.test_sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", str(self.world_seed), "--workers", str(workers)]  # fmt: skip
+        if (world / "synthetic.json").exists():
+            args.append("--resume")
+        return args + (["--quiet"] if self.quiet else [])
+
+    def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
+        def streets(s: tuple[int, ...]) -> str:
+            return ",".join(str(v) for v in s)
+
+        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--split", "sequences", "--train", streets(self.train_streets), "--val", streets(self.val_streets), "--test", streets(self.test_streets), "--store-index", *(["--quiet"] if self.quiet else [])]  # fmt: skip
+
+    def train_args(
+        self, shards: Path, run: Path, fusion: str, seed: int, variant: Variant
+    ) -> list[str]:
+        steps = [] if self.max_steps is None else ["--max-steps", str(self.max_steps)]
+        return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), *steps, "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--seed", str(seed), "--overwrite", "--device", "cpu", "--no-tensorboard", *self.train_extra, *variant.train_args, *self._common()]  # fmt: skip
+
+    def evaluate_args(self, run: Path, lidar_run: Path, shards: Path, out: Path) -> list[str]:
+        seeds = ",".join(str(s) for s in self.mask_seeds)
+        splits = [a for s in self.eval_splits for a in ("--split", s)]
+        chamfer = "--chamfer" if self.chamfer else "--no-chamfer"
+        return ["evaluate", str(run / "checkpoint.pt"), str(shards), "--lidar-only", str(lidar_run / "checkpoint.pt"), "--mask-seeds", seeds, "--device", "cpu", chamfer, "--out", str(out), *splits, *self.extra_eval, *self._common()]  # fmt: skip
+
+
+def seed_dirs(out: Path, variant: Variant, seed: int) -> tuple[Path, Path, Path]:
+    """(fusion RUN_DIR, LiDAR-only RUN_DIR, evaluation folder) of one variant and seed."""
+    base = out / variant.name / f"seed-{seed}"
+    return base / "fusion", base / "lidar-only", base / "eval"
+
+
+def prepare_data(plan: ExperimentPlan, out: Path, run: RunCommand, workers: int) -> Path:
+    """Synthesise the world and convert it by street; returns the shards folder."""
+    world, shards = out / "world", out / "shards"
+    run("synthetic world (one street per sequence)", plan.synth_args(world, workers))
+    run("convert, split by street", plan.convert_args(world, shards, workers))
+    return shards
+
+
+def run_variant(
+    plan: ExperimentPlan, variant: Variant, shards: Path, out: Path, run: RunCommand
+) -> dict[str, Any]:
+    """Train and evaluate both models of `variant` for every training seed; write and return
+    the combined eval.json (`combine_reports`) in ``out / variant.name``."""
+    from mf360._io import write_text_atomic
+
+    reports, times = [], {"train_fusion_s": 0.0, "train_lidar_only_s": 0.0, "evaluate_s": 0.0}
+    for seed in plan.training_seeds:
+        fusion_dir, lidar_dir, eval_dir = seed_dirs(out, variant, seed)
+        tag = f"{variant.name}, training seed {seed}"
+        times["train_fusion_s"] += run(
+            f"train the fusion model ({tag})",
+            plan.train_args(shards, fusion_dir, "token", seed, variant),
+        )
+        times["train_lidar_only_s"] += run(
+            f"train the LiDAR-only model ({tag}, same settings)",
+            plan.train_args(shards, lidar_dir, "none", seed, variant),
+        )
+        times["evaluate_s"] += run(
+            f"evaluate ({tag}): camera, controls, LiDAR-only, baselines",
+            plan.evaluate_args(fusion_dir, lidar_dir, shards, eval_dir),
+        )
+        reports.append(json.loads((eval_dir / "eval.json").read_text()))
+    combined = combine_reports(reports, plan.training_seeds)
+    combined["variant"] = {"name": variant.name, "train_args": list(variant.train_args)}
+    combined["times_s"] = times
+    target = out / variant.name / "eval.json"
+    write_text_atomic(target, json.dumps(combined, indent=1, allow_nan=False) + "\n")
+    return combined
+
+
+def combine_reports(reports: Sequence[dict[str, Any]], training_seeds: Sequence[int]) -> dict:
+    """One report over training seeds from one `mf360 evaluate` eval.json per seed.
+
+    Args:
+        reports: eval.json contents, one per training seed, in `training_seeds` order; each holds
+            ``results[split][input][metric]`` (its mean over mask seeds).
+        training_seeds: the seeds.
+
+    Returns:
+        ``results[split][input][metric]``: mean over training seeds; ``std``: sample std over
+        training seeds; ``per_training_seed[split][input][metric]``: one value per seed;
+        ``mask_seed_std``: the mean over training seeds of each run's std over mask seeds;
+        ``training_seeds``, ``mask_seeds``; ``headline`` and ``reliance`` (`compare`).
+    """
+    if len(reports) != len(training_seeds):
+        raise ValueError(f"{len(reports)} reports for {len(training_seeds)} training seeds")
+    per: dict[str, dict[str, dict[str, list[float]]]] = {}
+    mask_std: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for rep in reports:
+        for split, inputs in rep["results"].items():
+            for name, metrics in inputs.items():
+                for metric, value in metrics.items():
+                    cell = per.setdefault(split, {}).setdefault(name, {})
+                    cell.setdefault(metric, []).append(math.nan if value is None else value)
+                    sd = rep.get("std", {}).get(split, {}).get(name, {}).get(metric)
+                    cell2 = mask_std.setdefault(split, {}).setdefault(name, {})
+                    cell2.setdefault(metric, []).append(math.nan if sd is None else sd)
+
+    def reduce(tree: dict, k: int | None) -> dict:
+        return {
+            s: {
+                i: {m: (mean_std(v)[0] if k is None else mean_std(v)[k]) for m, v in ms.items()}
+                for i, ms in inputs.items()
+            }
+            for s, inputs in tree.items()
+        }
+
+    out = {
+        "training_seeds": list(training_seeds),
+        "mask_seeds": reports[0].get("mask_seeds", []),
+        "results": reduce(per, 0),
+        "std": reduce(per, 1),
+        "mask_seed_std": reduce(mask_std, None),
+        "per_training_seed": per,
+        "headline": compare(per, "camera", "lidar_only"),
+        "against_interp": compare(per, "camera", "interp_baseline")
+        + compare(per, "lidar_only", "interp_baseline"),
+        "reliance": compare(per, "camera", "camera_shuffled"),
+    }
+    return _clean(out)
+
+
+def compare(
+    per: dict[str, dict[str, dict[str, list[float]]]],
+    a: str,
+    b: str,
+    metric: str = HEADLINE_METRIC,
+) -> list[dict[str, Any]]:
+    """Per split: input `a` vs `b` on `metric`, the per-training-seed difference a - b as mean ±
+    std, the ratio of the means, and whether the gap exceeds `GOAL_SIGMAS` stds."""
+    rows = []
+    for split, inputs in per.items():
+        if a not in inputs or b not in inputs:
+            continue
+        va, vb = inputs[a][metric], inputs[b][metric]
+        diff_mean, diff_std = mean_std([x - y for x, y in zip(va, vb, strict=True)])
+        ma, mb = mean_std(va)[0], mean_std(vb)[0]
+        rows.append(
+            {
+                "split": split,
+                "metric": metric,
+                "input": a,
+                "other": b,
+                "input_mean": ma,
+                "other_mean": mb,
+                "ratio": ma / mb if mb else math.nan,
+                "diff_mean": diff_mean,
+                "diff_std": diff_std,
+                "beyond_2_std": abs(diff_mean) > GOAL_SIGMAS * diff_std,
+            }
+        )
+    return rows
+
+
+def goal_check(report: dict[str, Any], split: str = "test") -> dict[str, bool]:
+    """The Done-when of issue 20 on `split` of a combined report."""
+    res = report["results"].get(split, {})
+    head = next((r for r in report["headline"] if r["split"] == split), None)
+    ok = {"fusion <= 0.9 x LiDAR-only": False, "gap > 2 std": False}
+    ok["fusion below interp"] = False
+    ok["LiDAR-only below interp"] = False
+    if head is None or "interp_baseline" not in res:
+        return ok
+    interp = res["interp_baseline"][HEADLINE_METRIC]
+    ok["fusion <= 0.9 x LiDAR-only"] = head["ratio"] <= GOAL_RATIO
+    ok["gap > 2 std"] = head["diff_mean"] < 0 and head["beyond_2_std"]
+    ok["fusion below interp"] = res["camera"][HEADLINE_METRIC] < interp
+    ok["LiDAR-only below interp"] = res["lidar_only"][HEADLINE_METRIC] < interp
+    return ok
+
+
+def pm(mean: float, std: float, digits: int = 3) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def ablation_table(reports: dict[str, dict[str, Any]], notes: dict[str, str]) -> str:
+    """Markdown: one row per variant, masked range MAE in metres on val and test (mean ± std over
+    training seeds) of the fusion model, the LiDAR-only model and interpolation, the fusion /
+    LiDAR-only ratio and the reliance (another frame's camera)."""
+    m = HEADLINE_METRIC
+    head = ["variant", "what it changes"]
+    for split in ("val", "test"):
+        head += [f"{split}: fusion", f"{split}: LiDAR-only", f"{split}: interp", f"{split}: fusion / LiDAR-only", f"{split}: shuffled camera"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for name, rep in reports.items():
+        cells = [f"`{name}`", notes.get(name, "")]
+        for split in ("val", "test"):
+            res, std = rep["results"].get(split), rep["std"].get(split)
+            if res is None:
+                cells += ["n/a"] * 5
+                continue
+            row = next((r for r in rep["headline"] if r["split"] == split), None)
+            for inp in ("camera", "lidar_only", "interp_baseline"):
+                cells.append(pm(res[inp][m], std[inp][m]) if inp in res else "n/a")
+            cells.append(
+                "n/a"
+                if row is None
+                else f"{row['ratio']:.3f} ({pm(row['diff_mean'], row['diff_std'])} m)"
+            )
+            cells.append(pm(res["camera_shuffled"][m], std["camera_shuffled"][m]) if "camera_shuffled" in res else "n/a")  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    return value

@@ -1,0 +1,172 @@
+"""The ablation of issue 20: every lever tried, each as a variant of the street-split protocol.
+
+    python tools/ablate.py OUT [--variants paper,interp_l1,...] [--seeds 0,1,2] [--epochs 30]
+
+Synthesises the world and converts it by street once (`mf360.train.experiment`), then for each
+variant and training seed trains a fusion model and a LiDAR-only model with the same settings,
+evaluates them on val and test (mask seeds 0, 1, 2), and writes OUT/<variant>/eval.json (means
+and stds over training seeds) and OUT/ablation.md (the table in docs/benchmarks.md, with the
+command and its time). A variant whose eval.json exists is not trained again (delete it to rerun);
+the world and the shards are kept when complete. Every step is an `mf360` command, printed before
+it runs, so each figure can be reproduced by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from mf360.train.experiment import (
+    ExperimentPlan,
+    Variant,
+    ablation_table,
+    goal_check,
+    prepare_data,
+    run_variant,
+)
+
+# Every lever of issue 20 that was tried. Both models of a variant get the same options; the
+# fusion model also gets the plan's --fusion-locality (a no-op for --fusion none).
+VARIANTS = {
+    v.name: v
+    for v in (
+        Variant("paper", (), "the published objective: MSE on patches (normalised units)"),
+        Variant("l1", ("--loss", "l1"), "L1 instead of MSE"),
+        Variant("interp", ("--decoder-base", "interp"), "MSE, decoder corrects interpolation"),
+        Variant(
+            "interp_l1",
+            ("--decoder-base", "interp", "--loss", "l1"),
+            "L1, decoder corrects interpolation",
+        ),
+        Variant(
+            "interp_huber",
+            ("--decoder-base", "interp", "--loss", "huber"),
+            "Huber (delta 0.1 std), decoder corrects interpolation",
+        ),
+        Variant(
+            "interp_l1_pixel",
+            (
+                "--decoder-base",
+                "interp",
+                "--loss",
+                "l1",
+                "--pixel-head-depth",
+                "2",
+                "--pixel-head-width",
+                "16",
+            ),
+            "interp_l1 + 2-conv pixel head (16 ch; fusion: sees the camera pixels)",
+        ),
+        Variant(
+            "interp_l1_lr1e-3",
+            ("--decoder-base", "interp", "--loss", "l1", "--lr", "1e-3"),
+            "interp_l1 at lr 1e-3",
+        ),
+        Variant(
+            "interp_l1_small",
+            ("--decoder-base", "interp", "--loss", "l1", "--preset", "small"),
+            "interp_l1 with the small preset (256 wide, 4 blocks)",
+        ),
+    )
+}
+DEFAULT_VARIANTS = ("paper", "interp_l1")
+
+
+def run_command(stage: str, args: list[str]) -> float:
+    """Run `mf360 ARGS` in this process, echoing it; exit with one line on failure."""
+    import click
+
+    from mf360.cli import main
+
+    print(f"\n== {stage}\n$ mf360 {' '.join(args)}", flush=True)
+    start = time.perf_counter()
+    try:
+        main(args, standalone_mode=False)
+    except click.ClickException as err:
+        sys.exit(f"ablate: `mf360 {args[0]}`: {err.format_message()}")
+    except SystemExit as err:
+        if err.code:
+            sys.exit(f"ablate: `mf360 {args[0]}` failed with exit code {err.code}")
+    return time.perf_counter() - start
+
+
+def seeds(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not a comma-separated list of integers: {text!r}"
+        ) from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("out", type=Path, help="folder for the world, shards, runs and the table")
+    parser.add_argument(
+        "--variants",
+        default=",".join(DEFAULT_VARIANTS),
+        help=f"comma-separated, of: {', '.join(VARIANTS)}",
+    )
+    parser.add_argument("--seeds", type=seeds, default=(0, 1, 2), help="training seeds")
+    parser.add_argument("--epochs", type=int, default=ExperimentPlan.epochs)
+    parser.add_argument("--frames", type=int, default=ExperimentPlan.frames)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
+    if not args.seeds:
+        parser.error("--seeds needs at least one seed")
+    plan = ExperimentPlan(
+        frames=args.frames,
+        epochs=args.epochs,
+        training_seeds=args.seeds,
+        threads=args.threads,
+        quiet=args.quiet,
+        train_extra=("--fusion-locality", "1.0"),
+    )
+    start = time.perf_counter()
+    shards = prepare_data(plan, args.out, run_command, args.workers)
+    reports = {}
+    for name in names:
+        done = args.out / name / "eval.json"
+        if done.exists():
+            print(f"ablate: {name}: kept {done}", flush=True)
+            reports[name] = json.loads(done.read_text())
+            continue
+        reports[name] = run_variant(plan, VARIANTS[name], shards, args.out, run_command)
+    elapsed = time.perf_counter() - start
+    table = ablation_table(reports, {n: VARIANTS[n].note for n in names})
+    goals = {n: goal_check(r) for n, r in reports.items()}
+    text = [
+        f"`python tools/ablate.py {' '.join(argv if argv is not None else sys.argv[1:])}`: "
+        f"{elapsed:.0f} s wall in this call (variants kept from earlier calls not counted).",
+        "",
+        f"Streets: train {plan.train_streets}, val {plan.val_streets}, test {plan.test_streets}; "
+        f"training seeds {', '.join(map(str, plan.training_seeds))}, mask seeds "
+        f"{', '.join(map(str, plan.mask_seeds))}. Masked range MAE [m], mean ± std over training "
+        "seeds (each the mean over mask seeds).",
+        "",
+        table,
+        "",
+        "Goal of issue 20 on test (fusion <= 0.9 x LiDAR-only, gap > 2 std, both below interp):",
+        "",
+        *[
+            f"- `{n}`: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in g.items())
+            for n, g in goals.items()
+        ],
+    ]
+    (args.out / "ablation.md").write_text("\n".join(text) + "\n", encoding="utf-8")
+    print("\n" + "\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
