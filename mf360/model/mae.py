@@ -37,10 +37,13 @@ from mf360.model.patches import (
     unpatchify,
 )
 from mf360.model.refine import (
+    GUIDANCE_CHANNELS,
+    Neighbours,
     PixelHead,
-    interp_prior,
+    guidance_maps,
     masked_pixels,
     reconstruction_loss,
+    row_neighbours,
 )
 from mf360.model.vit import (
     LAYER_NORM_EPS,
@@ -130,7 +133,7 @@ class MaskedFusion360(nn.Module):
             self.decoder_prior_embed = nn.Linear(p * p * c, cfg.decoder_dim)
         self.pixel_head: PixelHead | None = None
         if cfg.pixel_head_depth > 0:
-            in_chans = 2 * c + 2 + (cfg.camera_channels if cfg.pixel_head_sees_camera else 0)
+            in_chans = 4 * c + 4 + (GUIDANCE_CHANNELS if cfg.pixel_head_sees_camera else 0)
             self.pixel_head = PixelHead(in_chans, c, cfg.pixel_head_width, cfg.pixel_head_depth)
 
         self.apply(init_weights)
@@ -311,30 +314,38 @@ class MaskedFusion360(nn.Module):
         pred: Tensor,
         masked: Tensor,
         valid: Tensor,
-        prior: Tensor,
+        nb: Neighbours,
         camera: Tensor | None,
     ) -> Tensor:
         """The pixel head's correction of the reconstruction (``pixel_head_depth > 0``).
 
+        Its input maps: the reconstruction, the interpolation, the left and right source values
+        (C channels each), the two source distances / patch size, the masked and the source
+        pixels, and with a pixel-aligned camera its `guidance_maps`.
+
         Args:
             lidar: (N, C, H, W) normalised input; pred: (N, L, p*p*C) decoder output;
             masked: (N, 1, H, W) bool pixels of masked patches; valid: (N, 1, H, W) bool;
-            prior: (N, C, H, W) the interpolation of the visible pixels;
+            nb: the row interpolation's sources (`mf360.model.refine.row_neighbours`);
             camera: (N, C_cam, H, W) normalised pixel-aligned camera image, used when
                 ``config.pixel_head_sees_camera`` (None there: zeros, no camera information).
 
         Returns:
-            pred (N, L, p*p*C): the reconstruction plus the correction, patchified.
+            pred (N, L, p*p*C): the corrected reconstruction, patchified.
         """
         recon = torch.where(masked, self.unpatchify(pred), lidar)  # [N, C, H, W]
-        maps = [recon, prior.to(recon.dtype), masked.to(recon.dtype)]
-        maps.append((valid & ~masked).to(recon.dtype))  # the pixels the model saw
+        scale = float(self.config.patch_size)
+        dtype = recon.dtype
+        prior = nb.interpolation(lidar.detach(), masked)
+        maps = [recon, prior.to(dtype), nb.value_left.to(dtype), nb.value_right.to(dtype)]
+        maps += [(nb.dist_left / scale).to(dtype), (nb.dist_right / scale).to(dtype)]
+        maps += [masked.to(dtype), (valid & ~masked).to(dtype)]  # the pixels the model saw
         if self.config.pixel_head_sees_camera:
-            n, _, height, width = lidar.shape
             if camera is None:
+                n, _, height, width = lidar.shape
                 camera = recon.new_zeros(n, self.config.camera_channels, height, width)
-            maps.append(camera.to(recon.dtype))
-        return self.patchify(recon + self.pixel_head(torch.cat(maps, dim=1)))
+            maps.append(guidance_maps(camera.to(dtype), nb))
+        return self.patchify(self.pixel_head(recon, torch.cat(maps, dim=1), nb))
 
     # -- loss ----------------------------------------------------------------------------------
 
@@ -438,16 +449,18 @@ class MaskedFusion360(nn.Module):
             if camera.shape[0] != lidar.shape[0]:
                 raise ValueError(f"camera batch {camera.shape[0]} != lidar batch {lidar.shape[0]}")
             camera_tokens = self.forward_camera(camera)
-        prior_img = masked = None
+        nb = masked = None
+        prior = None  # [N, L, p*p*C]
         if self.decoder_prior_embed is not None or self.pixel_head is not None:
             valid = self._valid_map(lidar, valid)
             masked = masked_pixels(mask, self.grid_size, self.config.patch_size)
-            prior_img = interp_prior(lidar, masked, valid)  # [N, C, H, W]
-        prior = None if self.decoder_prior_embed is None else self.patchify(prior_img)
+            nb = row_neighbours(lidar, masked, valid)
+            if self.decoder_prior_embed is not None:
+                prior = self.patchify(nb.interpolation(lidar.detach(), masked))
         pred = self.forward_decoder(latent, ids_restore, camera_tokens, prior)
         if self.pixel_head is not None:
             cam = None if zero_camera_tokens else camera
-            pred = self.forward_pixel_head(lidar, pred, masked, valid, prior_img, cam)
+            pred = self.forward_pixel_head(lidar, pred, masked, valid, nb, cam)
         loss = self.forward_loss(lidar, pred, mask, valid)
         return MAEOutput(loss=loss, pred=pred, mask=mask, noise=noise)
 

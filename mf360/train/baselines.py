@@ -44,6 +44,28 @@ def _nearest_sources(source: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Te
     return left % width, right % width, cols - left, right - cols, has
 
 
+def row_neighbours(
+    lidar: Tensor, masked: Tensor, valid: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The nearest visible valid pixel left and right of every pixel in its row (wrap-around).
+
+    What `interp_baseline` blends; `mf360.model.refine` gives them to a pixel head.
+
+    Args:
+        lidar: (N, C, H, W); masked, valid: (N, 1, H, W) bool.
+
+    Returns:
+        left, right: (N, 1, H, W) long source columns; value_left, value_right: (N, C, H, W)
+        float32 values there; dist_left, dist_right: (N, 1, H, W) long circular distances
+        (meaningless in rows without a source); has: (N, 1, H, 1) bool, the row has a source.
+    """
+    x = lidar.float()
+    left, right, dl, dr, has = _nearest_sources(valid & ~masked)
+    vl = torch.gather(x, -1, left.expand_as(x))
+    vr = torch.gather(x, -1, right.expand_as(x))
+    return left, right, vl, vr, dl, dr, has
+
+
 def copy_baseline(lidar: Tensor, masked: Tensor, valid: Tensor) -> Tensor:
     """Masked pixels copy the nearest visible valid pixel of their row.
 
