@@ -417,9 +417,14 @@ def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
 
     root = build_real_tree(real_dir, tmp_path / "kitti360", frames=(FRAME, FRAME + 1))
     out = tmp_path / "out"
-    argv = [str(root), str(out), "--test-frames=1", "--epochs=1", "--max-steps=1"]
+    argv = [str(root), str(out), "--test-frames=1", "--gap-frames=0", "--steps=1", "--seeds=0"]
     argv += ["--batch-size=1", "--width=256", "--height=32", "--workers=1", "--mask-seeds=0"]
     argv += ["--device=cpu", "--threads=1"]
+    # Training on the frames it tests on is refused unless asked for (--smoke).
+    with pytest.raises(SystemExit, match="--smoke"):
+        real_pairs.main([*argv, "--test-frames=2"])
+    with pytest.raises(SystemExit, match="--smoke"):
+        real_pairs.main([*argv, "--gap-frames=1"])
     assert real_pairs.main(argv) == 0
     train = json.loads((out / "shards-train" / "manifest.json").read_text())
     test = json.loads((out / "shards-test" / "manifest.json").read_text())
@@ -429,11 +434,15 @@ def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
     report = (out / "report.md").read_text()
     assert "lidar_only" in report and "camera_columns" in report and "SMOKE" not in report
     for scope in ("panorama", "camera_columns"):
-        results = json.loads((out / f"eval-{scope}" / "eval.json").read_text())
+        results = json.loads((out / "seed-0" / f"eval-{scope}" / "eval.json").read_text())
         assert {"camera", "lidar_only"} <= set(results["results"]["test"])
+        combined = json.loads((out / f"eval-{scope}.json").read_text())
+        assert combined["training_seeds"] == [0]
+        camera = combined["per_training_seed"]["test"]["camera"]["range_mae_masked_m"]
+        assert camera == [results["results"]["test"]["camera"]["range_mae_masked_m"]]
 
     # The restriction: all columns = none; columns C and not-C split the scored pixels and errors.
-    model, state = load_model(out / "run-fusion" / "checkpoint.pt", torch.device("cpu"))
+    model, state = load_model(out / "seed-0" / "run-fusion" / "checkpoint.pt", torch.device("cpu"))
     stats = NormStats.from_dict(state["stats"])
     cols = camera_columns(test)
     assert 0 < cols.sum() < 256

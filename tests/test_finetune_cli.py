@@ -557,10 +557,10 @@ def test_demo_finetune_stage_runs_on_labelled_shards_and_skips_without_labels(
 
     from fakeshards import make_dataset as unlabelled
 
-    from mf360.cli.demo import QUICK, _finetune_stage
+    from mf360.cli.demo import FINETUNE_QUICK, _finetune_stage
 
     root, shards = dataset
-    plan = replace(QUICK, finetune=replace(QUICK.finetune, eval_split="val"))  # no test split here
+    plan = replace(FINETUNE_QUICK, eval_split="val")  # no test split here
     table, seconds = _finetune_stage(plan, shards, root, pretrained, pretrained, tmp_path / "ft")
     for name in ("scratch", "LiDAR-only MAE", "MaskedFusion360"):
         assert f"| {name} |" in table

@@ -55,11 +55,11 @@ VARIANTS = {
                 "--loss",
                 "l1",
                 "--pixel-head-depth",
-                "2",
+                "3",
                 "--pixel-head-width",
                 "16",
             ),
-            "interp_l1 + 2-conv pixel head (16 ch; fusion: sees the camera pixels)",
+            "interp_l1 + guided pixel head (3 convs, 16 ch; fusion: camera guidance)",
         ),
         Variant(
             "interp_l1_lr1e-3",

@@ -1,9 +1,11 @@
-"""`mf360 demo`: the whole MaskedFusion360 experiment on the embedded synthetic world.
+"""`mf360 demo`: the street-split experiment of issue 20 on the embedded synthetic world.
 
-Synthesise a world, convert it, train the fusion model and a LiDAR-only model (`fusion="none"`)
-with the same settings, evaluate both with every camera control and no-model baseline over three
-mask seeds, draw the pictures, and print one table (mean ± std over mask seeds) with the camera
-benefit. Every setting lives in a `DemoPlan` (`FULL`, `QUICK`).
+Synthesise a world of whole streets, convert it with train, val and test on different streets,
+train a fusion model and a LiDAR-only model (`fusion="none"`) with the same settings for each
+training seed, evaluate every pair with every camera control and no-model baseline on the same
+masks, combine the seeds (mean ± std over training seeds, `mf360.train.experiment`), draw the
+pictures (fusion vs LiDAR-only vs interpolation, training curves), fine-tune a segmentation head
+briefly, and print one table. Every setting lives in an `ExperimentPlan` (`FULL`, `QUICK`).
 """
 
 from __future__ import annotations
@@ -11,98 +13,52 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import click
 
 from mf360.cli.finetune import ComparisonPlan
 from mf360.cli.options import quiet_option, threads_option
+from mf360.train.experiment import ExperimentPlan, Variant
 
-# 10 % of the labelled train frames, 300 steps of 4 frames, 3 seeds, scored on the test split.
-FINETUNE_FULL = ComparisonPlan(max_steps=300, extra=("--device", "cpu"))
-
-
-@dataclass(frozen=True)
-class DemoPlan:
-    """Every setting of one demo run, in one place; both models train with the same ones.
-
-    Attributes:
-        sequences, frames, image_size: the synthetic world (`mf360 synth`).
-        width, camera_mode, val_fraction: the shards (`mf360 convert`).
-        preset, fusion: the fusion model; the LiDAR-only model is the same preset with
-            `fusion="none"`.
-        epochs, batch_size, lr, warmup_steps, mask_ratio: training (`mf360 train`), both models.
-        train_extra: further `mf360 train` arguments, both models.
-        mask_seeds: evaluation mask seeds (`mf360 evaluate --mask-seeds`).
-        eval_splits: the splits evaluated (the train split is the largest and the least telling;
-            leaving it out keeps the evaluation of 8 inputs x 3 seeds within the budget).
-        chamfer: also compute the Chamfer distance in the evaluation (open3d, per frame and input).
-        finetune: the segmentation stage (scratch / LiDAR-only / fusion encoder, one budget);
-            it runs when the shards hold a `label` column.
-    """
-
-    sequences: int
-    frames: int
-    image_size: int
-    width: int
-    epochs: int
-    batch_size: int
-    camera_mode: str = "panorama"
-    val_fraction: float = 0.15
-    preset: str = "tiny"
-    fusion: str = "token"
-    lr: float = 2e-3
-    warmup_steps: int = 20
-    mask_ratio: float = 0.5
-    train_extra: tuple[str, ...] = ()
-    mask_seeds: tuple[int, ...] = (0, 1, 2)
-    eval_splits: tuple[str, ...] = ("val", "test")
-    chamfer: bool = True
-    finetune: ComparisonPlan = FINETUNE_FULL
-
-    def synth_args(self, world: Path, workers: int) -> list[str]:
-        return ["synth", "--out", str(world), "--num-sequences", str(self.sequences), "--frames", str(self.frames), "--image-size", str(self.image_size), "--seed", "0", "--workers", str(workers)]  # fmt: skip
-
-    def convert_args(self, world: Path, shards: Path, workers: int) -> list[str]:
-        return ["convert", str(world), "--out", str(shards), "--width", str(self.width), "--camera-mode", self.camera_mode, "--workers", str(workers), "--val-fraction", str(self.val_fraction), "--store-index"]  # fmt: skip
-
-    def train_args(self, shards: Path, run: Path, fusion: str) -> list[str]:
-        return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--overwrite", "--device", "cpu", *self.train_extra]  # fmt: skip
-
-    def evaluate_args(self, run: Path, lidar_run: Path, shards: Path) -> list[str]:
-        seeds = ",".join(str(s) for s in self.mask_seeds)
-        splits = [a for s in self.eval_splits for a in ("--split", s)]
-        chamfer = "--chamfer" if self.chamfer else "--no-chamfer"
-        return ["evaluate", str(run / "checkpoint.pt"), str(shards), "--lidar-only", str(lidar_run / "checkpoint.pt"), "--mask-seeds", seeds, "--device", "cpu", chamfer, *splits]  # fmt: skip
-
-
-# Many short streets (9 train / val, 1 test), 64 x 256 panoramas, the pixel-aligned `panorama`
-# camera mode and the token fusion's locality bias: on two CPU cores this is what lets the tiny
-# model learn to use the camera within minutes (measurements in docs/benchmarks.md).
-FULL = DemoPlan(
-    sequences=10,
-    frames=22,
-    image_size=400,
-    width=256,
-    epochs=30,
-    batch_size=8,
-    train_extra=("--fusion-locality", "1.0"),
+# The model of the experiment (chosen on val, tools/ablate.py, docs/benchmarks.md): the decoder
+# corrects the row interpolation of the visible pixels, trained with L1, with a pixel head that a
+# pixel-aligned camera guides. The LiDAR-only model gets the same options.
+MODEL = Variant(
+    "runs",
+    (
+        "--decoder-base",
+        "interp",
+        "--loss",
+        "l1",
+        "--pixel-head-depth",
+        "3",
+        "--pixel-head-width",
+        "16",
+    ),
+    "interp_l1_pixel",
 )
-# The quick world has no val split; one split and no Chamfer distance (the costliest metric on
-# CPU, tested elsewhere) keep the CI smoke run short.
-QUICK = DemoPlan(
-    sequences=2,
-    frames=12,
+# 11 streets (5 train, 2 val, 4 test), 64 x 256 panoramas, the pixel-aligned `panorama` camera
+# mode and the token fusion's locality bias, 3 training seeds: fits 15 minutes on two cores.
+FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0"), epochs=20)
+# 10 % of the labelled train frames, one seed, 100 steps of 4 frames per init: about 3 minutes.
+FINETUNE_FULL = ComparisonPlan(seeds=(0,), max_steps=100, extra=("--device", "cpu"))
+# One street per split, 6 frames each, one training seed, 2 epochs: a smoke run (CI).
+QUICK = ExperimentPlan(
+    sequences=3,
+    test_sequences=1,
+    frames=6,
     image_size=350,
-    width=512,
+    train_streets=(0,),
+    val_streets=(2,),
+    test_streets=(8,),
     epochs=2,
-    batch_size=4,
+    batch_size=2,
     train_extra=("--fusion-locality", "1.0"),
+    training_seeds=(0,),
     eval_splits=("test",),
-    chamfer=False,
-    finetune=ComparisonPlan(seeds=(0,), max_steps=3, batch_size=1, extra=("--device", "cpu")),
 )
+FINETUNE_QUICK = ComparisonPlan(seeds=(0,), max_steps=3, batch_size=1, extra=("--device", "cpu"))
 
 STAGES = 6
 
@@ -128,7 +84,7 @@ def _run(stage: str, args: list[str]) -> float:
 @click.option(
     "--quick",
     is_flag=True,
-    help="A smaller world and a shorter training (for CI; too short to learn anything).",
+    help="A smaller world, one training seed and a short training (for CI; too short to learn anything).",
 )
 @click.option(
     "--workers",
@@ -141,61 +97,117 @@ def _run(stage: str, args: list[str]) -> float:
 def command(
     out_dir: Path | None, quick: bool, workers: int, threads: int | None, quiet: bool
 ) -> None:
-    """Synthesise a world, convert it, train a fusion and a LiDAR-only model, evaluate, draw.
+    """Synthesise streets, split them, train fusion and LiDAR-only models per seed, evaluate, draw.
 
     Every stage can be rerun on its own with the command it prints. Rerunning the demo keeps the
-    world and the shards when they are complete and trains afresh.
+    world and the shards when they are complete and trains afresh. `python tools/ablate.py`
+    runs the same protocol for the variants of docs/benchmarks.md.
 
     \b
     Examples:
       mf360 demo
       mf360 demo --quick --out /tmp/demo --quiet
     """
-    plan = QUICK if quick else FULL
+    import dataclasses
+
+    from mf360.train.experiment import result_table, run_variant
+
+    plan = dataclasses.replace(QUICK if quick else FULL, threads=threads, quiet=quiet)
     out_dir = out_dir or Path("demo-quick" if quick else "demo")
-    world, shards, run, lidar_run, png = (
-        out_dir / "world",
-        out_dir / "shards",
-        out_dir / "run",
-        out_dir / "run-lidar-only",
-        out_dir / "png",
-    )
+    shards, png = out_dir / "shards", out_dir / "png"
     times: dict[str, float] = {}
-    # Passed on to every stage that has them.
-    thread_args = ["--threads", str(threads)] if threads else []
-    quiet_args = ["--quiet"] if quiet else []
-    synth_args = plan.synth_args(world, workers)
-    if (world / "synthetic.json").exists():
-        synth_args.append("--resume")
     n = STAGES
-    times["synth"] = _run(f"1/{n} synthetic KITTI-360 world", [*synth_args, *quiet_args])
-    times["convert"] = _run(f"2/{n} convert to Parquet shards", [*plan.convert_args(world, shards, workers), *quiet_args])  # fmt: skip
-    times["train"] = _run(f"3/{n} train MaskedFusion360 ({plan.preset}, fusion {plan.fusion})", [*plan.train_args(shards, run, plan.fusion), *thread_args, *quiet_args])  # fmt: skip
-    times["train_lidar_only"] = _run(f"4/{n} train the LiDAR-only model ({plan.preset}, fusion none, same settings)", [*plan.train_args(shards, lidar_run, "none"), *thread_args, *quiet_args])  # fmt: skip
-    times["evaluate"] = _run(f"5/{n} evaluate: camera, controls, LiDAR-only, baselines", [*plan.evaluate_args(run, lidar_run, shards), *thread_args, *quiet_args])  # fmt: skip
-    checkpoint = run / "checkpoint.pt"
+    stage_of = iter([f"1/{n} synthetic KITTI-360 world, one street per sequence", f"2/{n} convert to Parquet shards, split by street"])  # fmt: skip
+
+    def data_stage(title: str, args: list[str]) -> float:
+        times[args[0]] = _run(next(stage_of), args)
+        return times[args[0]]
+
+    from mf360.train.experiment import prepare_data
+
+    prepare_data(plan, out_dir, data_stage, workers)
     start = time.perf_counter()
-    _run(f"6/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "2", "--checkpoint", str(checkpoint), *thread_args, *quiet_args])  # fmt: skip
-    _run(f"6/{n} pictures", ["visualize", "--metrics", str(run / "metrics.csv"), "--out", str(png), *quiet_args])  # fmt: skip
-    times["visualize"] = time.perf_counter() - start
-    finetune_table = _finetune_stage(plan, shards, world, run, lidar_run, out_dir / "finetune")
+
+    def model_stage(title: str, args: list[str]) -> float:
+        return _run(f"{3 if args[0] == 'train' else 4}/{n} {title}", args)
+
+    report = run_variant(plan, MODEL, shards, out_dir, model_stage)
+    times["train + evaluate"] = time.perf_counter() - start
+    (out_dir / "eval.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+    start = time.perf_counter()
+    click.secho(f"\n== 5/{n} pictures: fusion vs LiDAR-only vs interpolation, training curves", bold=True)  # fmt: skip
+    written = draw_pictures(out_dir, shards, png, plan, report, count=2)
+    _run(f"5/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "1", *(["--quiet"] if quiet else [])])  # fmt: skip
+    times["pictures"] = time.perf_counter() - start
+    fusion0, lidar0, _ = _seed_dirs(out_dir, plan)
+    finetune = FINETUNE_QUICK if quick else FINETUNE_FULL
+    finetune_table = _finetune_stage(finetune, shards, out_dir / "world", fusion0, lidar0, out_dir / "finetune")  # fmt: skip
     if finetune_table is not None:
         times["finetune"] = finetune_table[1]
 
     click.secho("\n== done", bold=True)
     click.echo("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()))
-    click.echo(f"table (CSV / JSON):  {run / 'eval.csv'}  {run / 'eval.json'}")
-    click.echo(f"training curves:     {run / 'metrics.csv'}  {lidar_run / 'metrics.csv'}")
-    click.echo(f"pictures:            {png}/  ({len(list(png.glob('*.png')))} PNG files)")
-    eval_json = run / "eval.json"
-    if eval_json.exists():
-        click.echo("\n" + result_table(json.loads(eval_json.read_text())))
+    click.echo(f"table (JSON, over training seeds): {out_dir / 'eval.json'}")
+    click.echo(f"per training seed:   {out_dir / MODEL.name}/seed-*/{{fusion,lidar-only,eval}}/")
+    click.echo(f"pictures:            {png}/  ({len(list(png.glob('*.png')))} PNG files: {', '.join(p.name for p in written)}, ...)")  # fmt: skip
+    click.echo("\n" + result_table(report))
     if finetune_table is not None:
         click.echo("\nsegmentation after fine-tuning:\n" + finetune_table[0])
 
 
+def _seed_dirs(out_dir: Path, plan: ExperimentPlan) -> tuple[Path, Path, Path]:
+    from mf360.train.experiment import seed_dirs
+
+    return seed_dirs(out_dir, MODEL, plan.training_seeds[0])
+
+
+def draw_pictures(
+    out_dir: Path,
+    shards: Path,
+    png: Path,
+    plan: ExperimentPlan,
+    report: dict,
+    count: int,
+) -> list[Path]:
+    """The first training seed's models on `count` test frames (mask seed 0) and both models'
+    training curves beside the paper's; returns the PNGs written."""
+    from mf360.cli.project import write_png
+    from mf360.cli.visualize_metrics import read_metrics_csv
+    from mf360.shards.manifest import load_manifest, split_rows
+    from mf360.shards.normalize import NormStats
+    from mf360.train.evaluate import load_model
+    from mf360.viz.compare import compare_frames, comparison_curves, comparison_figure
+    from mf360.viz.frames import read_frames, spread_indices
+
+    fusion_dir, lidar_dir, _ = _seed_dirs(out_dir, plan)
+    fusion, state = load_model(fusion_dir / "checkpoint.pt", "cpu")
+    lidar_only, _ = load_model(lidar_dir / "checkpoint.pt", "cpu")
+    stats = NormStats.from_dict(state["stats"])
+    manifest = load_manifest(shards)
+    split = "test"
+    frames = read_frames(shards, manifest, split, spread_indices(split_rows(shards, manifest, split), count))  # fmt: skip
+    models = {"fusion (own camera)": fusion, "LiDAR-only": lidar_only}
+    written = []
+    seed = plan.training_seeds[0]
+    note = f"training seed {seed} of both models ({fusion_dir}, {lidar_dir}); mask seed 0, as mf360 evaluate scores it"  # fmt: skip
+    for frame, comp in zip(frames, compare_frames(models, stats, frames, seed=0), strict=True):
+        path = png / f"{frame.stem}_compare_range_m.png"
+        write_png(path, comparison_figure(frame, comp, note=note).image)
+        written.append(path)
+    interp = report["results"].get("val", {}).get("interp_baseline", {}).get("range_mae_masked_m")
+    runs = {
+        "fusion": read_metrics_csv(fusion_dir / "metrics.csv"),
+        "LiDAR-only": read_metrics_csv(lidar_dir / "metrics.csv"),
+    }
+    image = comparison_curves(runs, interp, title=f"training seed {seed}: {fusion_dir.parent}")
+    path = png / "training_curves.png"
+    write_png(path, image)
+    written.append(path)
+    return written
+
+
 def _finetune_stage(
-    plan: DemoPlan, shards: Path, world: Path, run: Path, lidar_run: Path, out: Path
+    plan: ComparisonPlan, shards: Path, world: Path, run: Path, lidar_run: Path, out: Path
 ) -> tuple[str, float] | None:
     """Fine-tune from scratch, the LiDAR-only MAE and MaskedFusion360 on the labelled train frames.
 
@@ -223,25 +235,17 @@ def _finetune_stage(
         shards,
         inits,
         out,
-        plan.finetune,
-        _run,
+        plan,
+        _stage(f"6/{STAGES} fine-tuning"),
         root=world if "index" in tensors else None,
     )
-    table = comparison_report(results, plan.finetune)
+    table = comparison_report(results, plan)
     write_text_atomic(out / "finetune_table.md", table + "\n")
     return table, time.perf_counter() - start
 
 
-def result_table(report: dict) -> str:
-    """The demo's table from `eval.json`: every input and baseline on the two headline metrics
-    (mean ± std over mask seeds), then the camera-benefit lines."""
-    from mf360.cli.evaluate import benefit_lines, summary_table
-    from mf360.train.evaluate import EvalReport
+def _stage(prefix: str):
+    def run(title: str, args: list[str]) -> float:
+        return _run(f"{prefix}: {title}", args)
 
-    rep = EvalReport.from_json(report)
-    head = (
-        f"fusion {rep.fusion!r} ({rep.preset}) vs LiDAR-only, mask seeds "
-        f"{', '.join(map(str, rep.seeds))} (mean ± std); metrics over masked valid pixels"
-    )
-    lines = benefit_lines(rep)
-    return "\n".join([head, "", summary_table(rep), "", "camera benefit:", *lines])
+    return run

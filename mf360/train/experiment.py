@@ -324,3 +324,51 @@ def _clean(value: Any) -> Any:
     if isinstance(value, list):
         return [_clean(v) for v in value]
     return value
+
+
+def result_table(report: dict[str, Any]) -> str:
+    """The experiment's printed result: every input and baseline per split (masked range MAE and
+    MS-SSIM, mean ± std over training seeds), then the headline, interpolation and reliance."""
+    from mf360.train.eval_inputs import INPUTS
+
+    seeds = ", ".join(map(str, report["training_seeds"]))
+    lines = [
+        f"mean ± std over training seeds {seeds} (each the mean over mask seeds "
+        f"{', '.join(map(str, report['mask_seeds']))}); metrics over masked valid pixels",
+        "",
+    ]
+    splits = list(report["results"])
+    metrics = (("range_mae_masked_m", "range MAE [m]"), ("ms_ssim_masked", "MS-SSIM"))
+    lines.append("| input | " + " | ".join(f"{s}: {label}" for s in splits for _, label in metrics) + " |")  # fmt: skip
+    lines.append("|---" + "|---:" * (len(splits) * len(metrics)) + "|")
+    for name in INPUTS:
+        if not any(name in report["results"][s] for s in splits):
+            continue
+        cells = []
+        for s in splits:
+            for m, _ in metrics:
+                r, sd = report["results"][s].get(name), report["std"][s].get(name)
+                cells.append("" if r is None or r.get(m) is None else pm(r[m], sd[m] or 0.0))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "headline, fusion model (own camera) vs LiDAR-only model, range MAE:"]
+    for r in report["headline"]:
+        lines.append(
+            f"  {r['split']:>5}: {r['input_mean']:.3f} vs {r['other_mean']:.3f} m, ratio "
+            f"{r['ratio']:.3f}, difference {pm(r['diff_mean'], r['diff_std'])} m over training "
+            f"seeds ({'beyond' if r['beyond_2_std'] else 'within'} 2 std)"
+        )
+    lines += ["", "against interpolation (interp_baseline), range MAE:"]
+    for r in report["against_interp"]:
+        lines.append(
+            f"  {r['split']:>5}: {r['input']:<10} {r['input_mean']:.3f} vs {r['other_mean']:.3f} m "
+            f"(ratio {r['ratio']:.3f})"
+        )
+    lines += ["", "reliance (own camera vs another frame's; how much the model leans on it):"]
+    for r in report["reliance"]:
+        lines.append(
+            f"  {r['split']:>5}: {r['input_mean']:.3f} vs {r['other_mean']:.3f} m (ratio {r['ratio']:.3f})"
+        )
+    if "test" in report["results"]:
+        goals = goal_check(report)
+        lines += ["", "goal on test: " + ", ".join(f"{k}: {'yes' if v else 'NO'}" for k, v in goals.items())]  # fmt: skip
+    return "\n".join(lines)
