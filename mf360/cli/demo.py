@@ -17,7 +17,7 @@ from pathlib import Path
 
 import click
 
-from mf360.cli.finetune import ComparisonPlan
+from mf360.cli.finetune_compare import ComparisonPlan
 from mf360.cli.options import quiet_option, threads_option
 from mf360.train.experiment import ExperimentPlan, Variant
 
@@ -175,7 +175,7 @@ def draw_pictures(
     from mf360.cli.visualize_metrics import read_metrics_csv
     from mf360.shards.manifest import load_manifest, split_rows
     from mf360.shards.normalize import NormStats
-    from mf360.train.evaluate import load_model
+    from mf360.train.eval.evaluate import load_model
     from mf360.viz.compare import compare_frames, comparison_curves, comparison_figure
     from mf360.viz.frames import read_frames, spread_indices
 
@@ -215,7 +215,7 @@ def _finetune_stage(
     no `label` column.
     """
     from mf360._io import write_text_atomic
-    from mf360.cli.finetune import compare_inits, comparison_report
+    from mf360.cli.finetune_compare import compare_inits, comparison_report
 
     tensors = json.loads((shards / "manifest.json").read_text()).get("tensors", {})
     if "label" not in tensors:

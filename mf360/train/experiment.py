@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mf360.train.eval_report import mean_std
+from mf360.train.eval.report import mean_std
 
 RunCommand = Callable[[str, list[str]], float]
 """(stage title, mf360 arguments) -> seconds; runs one mf360 command."""
@@ -329,7 +329,7 @@ def _clean(value: Any) -> Any:
 def result_table(report: dict[str, Any]) -> str:
     """The experiment's printed result: every input and baseline per split (masked range MAE and
     MS-SSIM, mean ± std over training seeds), then the headline, interpolation and reliance."""
-    from mf360.train.eval_inputs import INPUTS
+    from mf360.train.eval.inputs import INPUTS
 
     seeds = ", ".join(map(str, report["training_seeds"]))
     lines = [

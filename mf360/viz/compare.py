@@ -61,7 +61,7 @@ def compare_frames(
 
     from mf360.shards.normalize import denormalize_lidar, normalize_camera, normalize_lidar
     from mf360.train.baselines import interp_baseline
-    from mf360.train.evaluate import model_reconstruction, sample_noise
+    from mf360.train.eval.passes import model_reconstruction, sample_noise
     from mf360.train.metrics import mask_to_pixels
 
     if not frames:
