@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mf360.model.rows import row_neighbours as sources
+
 DecoderBase = Literal["none", "interp"]
 LossKind = Literal["mse", "l1", "huber"]
 HUBER_DELTA = 0.1  # normalised units: about 1 m of range for a 10 m range std
@@ -50,7 +52,7 @@ def _pad_wrap(x: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class Neighbours:
-    """What the row interpolation blends, per pixel (`mf360.train.baselines.row_neighbours`).
+    """What the row interpolation blends, per pixel (`mf360.model.rows.row_neighbours`).
 
     Attributes:
         left, right: (N, 1, H, W) long columns of the nearest visible valid pixel of the row.
@@ -85,8 +87,6 @@ class Neighbours:
 
 def row_neighbours(lidar: Tensor, masked: Tensor, valid: Tensor) -> Neighbours:
     """The left / right sources of every pixel and the interpolation's weights (no gradient)."""
-    from mf360.train.baselines import row_neighbours as sources
-
     with torch.no_grad():
         left, right, vl, vr, dl, dr, has = sources(lidar.detach(), masked, valid)
         dl, dr = dl.to(vl.dtype), dr.to(vl.dtype)
