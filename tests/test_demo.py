@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -25,20 +26,33 @@ def test_demo_quick_end_to_end(tmp_path: Path) -> None:
     for stage in range(1, 7):
         assert f"== {stage}/6" in result.stdout
     assert "fusion none" in result.stdout  # the LiDAR-only model trained with the same settings
-    # The table: every input and baseline, per split, over three mask seeds.
-    with open(out / "run" / "eval.csv") as fh:
+    # Split by street: train, val and test hold different sequences.
+    options = json.loads((out / "shards" / "manifest.json").read_text())["options"]
+    assert options["split"] == "sequences"
+    streets = [set(options[f"{s}_sequences"]) for s in ("train", "val", "test")]
+    assert all(streets) and not (streets[0] & streets[1] or streets[0] & streets[2])
+    # One training seed's table: every input and baseline on the test split, three mask seeds.
+    with open(out / "runs" / "seed-0" / "eval" / "eval.csv") as fh:
         rows = [r for r in csv.DictReader(fh) if r["metric"] == "ms_ssim_masked"]
     assert {r["input"] for r in rows} == set(INPUTS)
     assert {r["split"] for r in rows} == {"test"}
     for row in rows:
         assert 0.0 < float(row["value"]) <= 1.0 and row["seeds"] == "3", row
-    table = result.stdout[result.stdout.index("camera benefit:") - 3000 :]
+    # The combined report: means over training seeds (one here) and one value per seed.
+    report = json.loads((out / "eval.json").read_text())
+    seed0 = json.loads((out / "runs" / "seed-0" / "eval" / "eval.json").read_text())
+    assert report["training_seeds"] == [0]
+    for name in INPUTS:
+        per = report["per_training_seed"]["test"][name]["range_mae_masked_m"]
+        assert per == [seed0["results"]["test"][name]["range_mae_masked_m"]]
+        assert report["results"]["test"][name]["range_mae_masked_m"] == per[0]
+    table = result.stdout[result.stdout.index("headline") - 3000 :]
     for name in INPUTS:
         assert f"| {name} |" in table
-    assert "camera_shuffled" in table.split("camera benefit:")[1]
-    assert "lidar_only" in table.split("camera benefit:")[1]
+    assert "camera_shuffled" not in table.split("reliance")[0].split("headline")[1]
+    assert "reliance" in table and "against interpolation" in table
     pngs = sorted((out / "png").glob("*.png"))
-    assert any("recon" in p.name for p in pngs) and any("overview" in p.name for p in pngs)
+    assert any("compare" in p.name for p in pngs) and any("overview" in p.name for p in pngs)
     assert (out / "png" / "training_curves.png") in pngs
     for png in pngs:
         image = cv2.imread(str(png))

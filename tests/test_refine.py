@@ -162,6 +162,7 @@ def test_config_options_validated_and_left_out_at_defaults() -> None:
         dict(loss="l2"),
         dict(decoder_base="mean"),
         dict(pixel_head_depth=-1),
+        dict(pixel_head_kernel=4),
         dict(norm_pix_loss=True, decoder_base="interp"),
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):

@@ -62,6 +62,22 @@ VARIANTS = {
             "interp_l1 + guided pixel head (3 convs, 16 ch; fusion: camera guidance)",
         ),
         Variant(
+            "interp_l1_pixel_k7",
+            (
+                "--decoder-base",
+                "interp",
+                "--loss",
+                "l1",
+                "--pixel-head-depth",
+                "3",
+                "--pixel-head-width",
+                "16",
+                "--pixel-head-kernel",
+                "7",
+            ),
+            "interp_l1_pixel with a 3 x 7 first convolution (tolerates a camera a few px off)",
+        ),
+        Variant(
             "interp_l1_lr1e-3",
             ("--decoder-base", "interp", "--loss", "l1", "--lr", "1e-3"),
             "interp_l1 at lr 1e-3",

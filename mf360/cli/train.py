@@ -93,6 +93,12 @@ from mf360.cli.train_progress import ProgressHooks
 @click.option(
     "--pixel-head-width", type=click.IntRange(min=1), default=32, help="Channels of that head."
 )
+@click.option(
+    "--pixel-head-kernel",
+    type=click.IntRange(min=1),
+    default=3,
+    help="Width of the head's first convolution (odd; 3 rows high).",
+)
 @click.option("--epochs", default=57, help="Passes over the train split (paper: 57).")
 @click.option(
     "--max-steps",

@@ -17,6 +17,7 @@ OPTION_DEFAULTS: dict[str, Any] = {
     "decoder_base": "none",
     "pixel_head_depth": 0,
     "pixel_head_width": 32,
+    "pixel_head_kernel": 3,
 }
 
 
@@ -63,6 +64,8 @@ class ModelConfig:
             (`mf360.model.refine.PixelHead`); 0 = none (the paper's). A fusion model whose camera
             image has the panorama's size feeds it the camera pixels too.
         pixel_head_width: hidden channels of that head.
+        pixel_head_kernel: width in pixels of its first convolution (3 rows high, odd), wider to
+            tolerate a camera that is off by a few columns (parallax of a resampled fish-eye).
     """
 
     lidar_size: tuple[int, int] = (64, 1024)
@@ -92,6 +95,7 @@ class ModelConfig:
     decoder_base: DecoderBase = "none"
     pixel_head_depth: int = 0
     pixel_head_width: int = 32
+    pixel_head_kernel: int = 3
     encoder_mlp_dim: int | None = None
     camera_mlp_dim: int | None = None
     fusion_mlp_dim: int | None = None
@@ -155,6 +159,8 @@ class ModelConfig:
         if self.norm_pix_loss and (self.decoder_base != "none" or self.pixel_head_depth):
             # Both work on panorama values; per-patch normalised targets have none.
             problems.append("norm_pix_loss needs decoder_base='none' and pixel_head_depth=0")
+        if self.pixel_head_kernel < 1 or self.pixel_head_kernel % 2 == 0:
+            problems.append(f"pixel_head_kernel={self.pixel_head_kernel} must be odd and >= 1")
         if self.pixel_head_depth < 0 or self.pixel_head_width < 1:
             problems.append(
                 f"pixel_head_depth={self.pixel_head_depth} must be >= 0 and "

@@ -134,7 +134,9 @@ class MaskedFusion360(nn.Module):
         self.pixel_head: PixelHead | None = None
         if cfg.pixel_head_depth > 0:
             in_chans = 4 * c + 4 + (GUIDANCE_CHANNELS if cfg.pixel_head_sees_camera else 0)
-            self.pixel_head = PixelHead(in_chans, c, cfg.pixel_head_width, cfg.pixel_head_depth)
+            self.pixel_head = PixelHead(
+                in_chans, c, cfg.pixel_head_width, cfg.pixel_head_depth, cfg.pixel_head_kernel
+            )
 
         self.apply(init_weights)
         nn.init.normal_(self.cls_token, std=0.02)

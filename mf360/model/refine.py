@@ -45,9 +45,9 @@ def masked_pixels(mask: Tensor, grid: tuple[int, int], patch_size: int) -> Tenso
     return m.repeat_interleave(patch_size, dim=2).repeat_interleave(patch_size, dim=3)
 
 
-def _pad_wrap(x: Tensor) -> Tensor:
-    """Pad by one pixel: columns wrap around the panorama, rows with zeros."""
-    return F.pad(F.pad(x, (1, 1, 0, 0), mode="circular"), (0, 0, 1, 1))
+def _pad_wrap(x: Tensor, cols: int = 1) -> Tensor:
+    """Pad by one row (zeros) and `cols` columns (wrapping around the panorama)."""
+    return F.pad(F.pad(x, (cols, cols, 0, 0), mode="circular"), (0, 0, 1, 1))
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ GUIDANCE_CHANNELS = 11
 class PixelHead(nn.Module):
     """Per-pixel correction of a reconstruction, guided by the row interpolation's sources.
 
-    One 3 x 3 convolution (columns wrap around), then 1 x 1 convolutions (GELU between them),
+    One 3 x `kernel` convolution (columns wrap around), then 1 x 1 convolutions (GELU between them),
     giving per pixel a residual (C channels) and a logit that moves the blend between the left
     and the right source value away from the interpolation's weight: with a camera, a pixel that
     looks like its left source can take the left value (a depth edge), where interpolation draws
@@ -121,15 +121,18 @@ class PixelHead(nn.Module):
         in_chans: input channels (see `MaskedFusion360.forward_pixel_head`).
         out_chans: panorama channels C.
         width: hidden channels.
+        kernel: width of the first convolution (odd).
         depth: number of convolutions (>= 1); the last is zero-initialised (`reset_last`), so
             the head starts by adding nothing to its input reconstruction.
     """
 
-    def __init__(self, in_chans: int, out_chans: int, width: int, depth: int):
+    def __init__(self, in_chans: int, out_chans: int, width: int, depth: int, kernel: int = 3):
         super().__init__()
         dims = [in_chans] + [width] * (depth - 1) + [out_chans + 1]
+        self.pad_cols = kernel // 2
         self.convs = nn.ModuleList(
-            nn.Conv2d(a, b, 3 if k == 0 else 1) for k, (a, b) in enumerate(itertools.pairwise(dims))
+            nn.Conv2d(a, b, (3, kernel) if k == 0 else 1)
+            for k, (a, b) in enumerate(itertools.pairwise(dims))
         )
         self.reset_last()
 
@@ -142,7 +145,7 @@ class PixelHead(nn.Module):
         """recon (N, C, H, W), maps (N, in_chans, H, W) -> the corrected (N, C, H, W)."""
         x = maps
         for k, conv in enumerate(self.convs):
-            x = conv(_pad_wrap(x) if k == 0 else x)
+            x = conv(_pad_wrap(x, self.pad_cols) if k == 0 else x)
             if k < len(self.convs) - 1:
                 x = F.gelu(x)
         residual, logit = x[:, :-1], x[:, -1:]

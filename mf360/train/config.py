@@ -43,7 +43,7 @@ class TrainConfig:
         loss: `ModelConfig.loss` ("mse", the paper's; "l1"; "huber").
         decoder_base: `ModelConfig.decoder_base` ("none", the paper's; "interp": correct the
             row interpolation of the visible pixels).
-        pixel_head_depth, pixel_head_width: `ModelConfig.pixel_head_depth` / `_width` (0: no
+        pixel_head_depth, pixel_head_width, pixel_head_kernel: `ModelConfig.pixel_head_*` (0: no
             pixel head, the paper's).
         epochs: passes over the train split (paper: 57).
         max_steps: stop after this many optimiser steps in total (smoke runs); the cosine schedule
@@ -83,6 +83,7 @@ class TrainConfig:
     decoder_base: str = "none"
     pixel_head_depth: int = 0
     pixel_head_width: int = 32
+    pixel_head_kernel: int = 3
     epochs: int = 57
     max_steps: int | None = None
     batch_size: int = 8
@@ -150,6 +151,8 @@ class TrainConfig:
                 out[key] = getattr(self, key)
         if self.pixel_head_depth:
             out["pixel_head_width"] = self.pixel_head_width
+            if self.pixel_head_kernel != 3:
+                out["pixel_head_kernel"] = self.pixel_head_kernel
         return out
 
     def to_dict(self) -> dict[str, Any]:

@@ -39,6 +39,7 @@ ARCHITECTURE_KEYS = (
     "decoder_base",
     "pixel_head_depth",
     "pixel_head_width",
+    "pixel_head_kernel",
 )
 # ModelConfig fields a run may set differently from the weights it starts from.
 LOSS_ONLY_MODEL_KEYS = ("mask_ratio", "norm_pix_loss", "loss")
