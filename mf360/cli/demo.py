@@ -117,10 +117,13 @@ def command(
     shards, png = out_dir / "shards", out_dir / "png"
     times: dict[str, float] = {}
     n = STAGES
-    stage_of = iter([f"1/{n} synthetic KITTI-360 world, one street per sequence", f"2/{n} convert to Parquet shards, split by street"])  # fmt: skip
+    data_titles = {
+        "synth": f"1/{n} synthetic KITTI-360 world, one street per sequence",
+        "convert": f"2/{n} convert to Parquet shards, split by street",
+    }
 
     def data_stage(title: str, args: list[str]) -> float:
-        times[args[0]] = _run(next(stage_of), args)
+        times[args[0]] = _run(data_titles[args[0]], args)
         return times[args[0]]
 
     from mf360.train.experiment import prepare_data

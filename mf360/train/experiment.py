@@ -143,11 +143,23 @@ def seed_dirs(out: Path, variant: Variant, seed: int) -> tuple[Path, Path, Path]
 
 
 def prepare_data(plan: ExperimentPlan, out: Path, run: RunCommand, workers: int) -> Path:
-    """Synthesise the world and convert it by street; returns the shards folder."""
+    """Synthesise the world (unless a complete one is there) and convert it by street (intact
+    shards of the same plan are kept); returns the shards folder."""
     world, shards = out / "world", out / "shards"
-    run("synthetic world (one street per sequence)", plan.synth_args(world, workers))
+    if _complete_world(world):
+        # Kept as it is (also one written by another generator version, on purpose).
+        print(f"experiment: keeping the complete synthetic world in {world}", flush=True)
+    else:
+        run("synthetic world (one street per sequence)", plan.synth_args(world, workers))
     run("convert, split by street", plan.convert_args(world, shards, workers))
     return shards
+
+
+def _complete_world(world: Path) -> bool:
+    try:
+        return bool(json.loads((world / "synthetic.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
 
 
 def run_variant(
