@@ -282,14 +282,16 @@ def goal_check(report: dict[str, Any], split: str = "test") -> dict[str, bool]:
     """The Done-when of issue 20 on `split` of a combined report."""
     res = report["results"].get(split, {})
     head = next((r for r in report["headline"] if r["split"] == split), None)
-    ok = {"fusion <= 0.9 x LiDAR-only": False, "gap > 2 std": False}
+    ok = {"3+ training seeds": len(report["training_seeds"]) >= 3}
+    ok["fusion <= 0.9 x LiDAR-only"] = False
+    ok["gap > 2 std"] = False
     ok["fusion below interp"] = False
     ok["LiDAR-only below interp"] = False
     if head is None or "interp_baseline" not in res:
         return ok
     interp = res["interp_baseline"][HEADLINE_METRIC]
     ok["fusion <= 0.9 x LiDAR-only"] = head["ratio"] <= GOAL_RATIO
-    ok["gap > 2 std"] = head["diff_mean"] < 0 and head["beyond_2_std"]
+    ok["gap > 2 std"] = head["diff_mean"] < 0 and head["beyond_2_std"] and ok["3+ training seeds"]
     ok["fusion below interp"] = res["camera"][HEADLINE_METRIC] < interp
     ok["LiDAR-only below interp"] = res["lidar_only"][HEADLINE_METRIC] < interp
     return ok

@@ -1,0 +1,83 @@
+"""The street-split protocol's bookkeeping: combining evaluations over training seeds."""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+import pytest
+
+from mf360.train.experiment import (
+    ExperimentPlan,
+    Variant,
+    ablation_table,
+    combine_reports,
+    goal_check,
+    result_table,
+)
+
+M = "range_mae_masked_m"
+
+
+def fake_report(camera: float, lidar: float, interp: float, shuffled: float) -> dict:
+    """An `mf360 evaluate` eval.json with one split and the inputs the experiment reads."""
+    values = {
+        "camera": camera,
+        "camera_shuffled": shuffled,
+        "lidar_only": lidar,
+        "interp_baseline": interp,
+    }
+    return {
+        "mask_seeds": [0, 1, 2],
+        "results": {"test": {k: {M: v, "ms_ssim_masked": 0.5} for k, v in values.items()}},
+        "std": {"test": {k: {M: 0.01, "ms_ssim_masked": 0.0} for k in values}},
+    }
+
+
+def test_combine_reports_means_stds_and_per_seed_order() -> None:
+    cams, lids = [1.0, 1.2, 1.1], [1.5, 1.4, 1.6]
+    reports = [fake_report(c, li, 2.0, 3.0) for c, li in zip(cams, lids, strict=True)]
+    out = combine_reports(reports, [4, 5, 6])
+    assert out["training_seeds"] == [4, 5, 6] and out["mask_seeds"] == [0, 1, 2]
+    assert out["per_training_seed"]["test"]["camera"][M] == cams
+    assert out["results"]["test"]["camera"][M] == pytest.approx(statistics.mean(cams))
+    assert out["std"]["test"]["lidar_only"][M] == pytest.approx(statistics.stdev(lids))
+    assert out["mask_seed_std"]["test"]["camera"][M] == pytest.approx(0.01)
+    (head,) = out["headline"]
+    diffs = [c - li for c, li in zip(cams, lids, strict=True)]
+    assert head["input"] == "camera" and head["other"] == "lidar_only"
+    assert head["diff_mean"] == pytest.approx(statistics.mean(diffs))
+    assert head["diff_std"] == pytest.approx(statistics.stdev(diffs))
+    assert head["ratio"] == pytest.approx(statistics.mean(cams) / statistics.mean(lids))
+    assert head["beyond_2_std"] == (abs(statistics.mean(diffs)) > 2 * statistics.stdev(diffs))
+    assert [r["other"] for r in out["reliance"]] == ["camera_shuffled"]
+    with pytest.raises(ValueError, match="3 training seeds"):
+        combine_reports(reports[:2], [4, 5, 6])
+
+
+def test_goal_check_needs_every_condition_and_three_seeds() -> None:
+    # A gap of 0.5 m with a spread of 0.01: beyond 2 std, 0.67 x LiDAR-only, both below interp.
+    good = combine_reports([fake_report(c, 1.5, 2.0, 3.0) for c in (0.99, 1.0, 1.01)], [0, 1, 2])
+    assert all(goal_check(good).values())
+    close = combine_reports([fake_report(c, 1.05, 2.0, 3.0) for c in (0.9, 1.0, 1.1)], [0, 1, 2])
+    checks = goal_check(close)
+    assert not checks["fusion <= 0.9 x LiDAR-only"] and not checks["gap > 2 std"]
+    above = combine_reports([fake_report(2.1, 2.5, 2.0, 3.0) for _ in range(3)], [0, 1, 2])
+    assert not goal_check(above)["fusion below interp"]
+    one = combine_reports([fake_report(1.0, 1.5, 2.0, 3.0)], [0])
+    assert not goal_check(one)["gap > 2 std"] and not goal_check(one)["3+ training seeds"]
+    text = result_table(good)
+    assert "| camera |" in text and "reliance" in text and "goal on test" in text
+    assert "`v`" in ablation_table({"v": good}, {"v": "note"})
+
+
+def test_plan_splits_by_street_and_refuses_overlaps(tmp_path: Path) -> None:
+    plan = ExperimentPlan()
+    args = plan.convert_args(tmp_path / "w", tmp_path / "s", 1)
+    assert args[args.index("--split") + 1] == "sequences"
+    assert len(plan.test_streets) >= 3
+    assert args[args.index("--test") + 1] == "8,9,10,18"
+    run = plan.train_args(tmp_path / "s", tmp_path / "r", "none", 7, Variant("v", ("--loss", "l1")))
+    assert run[run.index("--seed") + 1] == "7" and run[-2:] == ["--loss", "l1"]
+    with pytest.raises(ValueError, match="disjoint"):
+        ExperimentPlan(val_streets=(0, 6))
