@@ -14,14 +14,15 @@ it runs, so each figure can be reproduced by hand.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 from pathlib import Path
 
+from mf360.cli.demo import FULL
 from mf360.train.experiment import (
-    ExperimentPlan,
     Variant,
     ablation_table,
     goal_check,
@@ -89,7 +90,7 @@ VARIANTS = {
         ),
     )
 }
-DEFAULT_VARIANTS = ("paper", "interp_l1")
+DEFAULT_VARIANTS = ("paper", "interp_l1", "interp_l1_pixel")
 
 
 def run_command(stage: str, args: list[str]) -> float:
@@ -128,8 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated, of: {', '.join(VARIANTS)}",
     )
     parser.add_argument("--seeds", type=seeds, default=(0, 1, 2), help="training seeds")
-    parser.add_argument("--epochs", type=int, default=ExperimentPlan.epochs)
-    parser.add_argument("--frames", type=int, default=ExperimentPlan.frames)
+    parser.add_argument("--epochs", type=int, default=FULL.epochs)
+    parser.add_argument("--frames", type=int, default=FULL.frames)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -140,13 +141,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
     if not args.seeds:
         parser.error("--seeds needs at least one seed")
-    plan = ExperimentPlan(
+    # The demo's plan (mf360/cli/demo.py `FULL`) with the variant's options.
+    plan = dataclasses.replace(
+        FULL,
         frames=args.frames,
         epochs=args.epochs,
         training_seeds=args.seeds,
         threads=args.threads,
         quiet=args.quiet,
-        train_extra=("--fusion-locality", "1.0"),
     )
     start = time.perf_counter()
     shards = prepare_data(plan, args.out, run_command, args.workers)

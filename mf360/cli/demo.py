@@ -38,9 +38,10 @@ MODEL = Variant(
     ),
     "interp_l1_pixel",
 )
-# 11 streets (5 train, 2 val, 4 test), 64 x 256 panoramas, the pixel-aligned `panorama` camera
-# mode and the token fusion's locality bias, 3 training seeds: fits 15 minutes on two cores.
-FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0"), epochs=15)
+# 11 streets x 22 frames (5 train, 2 val, 4 test), 64 x 256 panoramas, the pixel-aligned
+# `panorama` camera mode and the token fusion's locality bias; 3 training seeds of 8 epochs
+# (104 steps of 8 frames) per model, validated on 16 val frames per epoch (the curves).
+FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0", "--val-max-batches", "2"), epochs=8)
 # 10 % of the labelled train frames, one seed, 100 steps of 4 frames per init: about 3 minutes.
 FINETUNE_FULL = ComparisonPlan(seeds=(0,), max_steps=100, extra=("--device", "cpu"))
 # One street per split, 6 frames each, one training seed, 2 epochs: a smoke run (CI).
