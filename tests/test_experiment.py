@@ -66,6 +66,7 @@ def test_goal_check_needs_every_condition_and_three_seeds() -> None:
     assert not goal_check(above)["fusion below interp"]
     one = combine_reports([fake_report(1.0, 1.5, 2.0, 3.0)], [0])
     assert not goal_check(one)["gap > 2 std"] and not goal_check(one)["3+ training seeds"]
+    assert not one["headline"][0]["beyond_2_std"]  # no spread over one seed
     text = result_table(good)
     assert "| camera |" in text and "reliance" in text and "goal on test" in text
     assert "`v`" in ablation_table({"v": good}, {"v": "note"})

@@ -203,7 +203,8 @@ def draw_pictures(
         "fusion": read_metrics_csv(fusion_dir / "metrics.csv"),
         "LiDAR-only": read_metrics_csv(lidar_dir / "metrics.csv"),
     }
-    image = comparison_curves(runs, interp, title=f"training seed {seed}: {fusion_dir.parent}")
+    title = f"training seed {seed}: {fusion_dir.parent} (validation: {plan.val_frames_note})"
+    image = comparison_curves(runs, ["fusion"], interp, title=title)
     path = png / "training_curves.png"
     write_png(path, image)
     written.append(path)

@@ -107,6 +107,15 @@ class ExperimentPlan:
         if not self.training_seeds:
             raise ValueError("an experiment needs at least one training seed")
 
+    @property
+    def val_frames_note(self) -> str:
+        """How much of val the per-epoch validation of the training curves scores."""
+        extra = list(self.train_extra)
+        if "--val-max-batches" in extra:
+            batches = int(extra[extra.index("--val-max-batches") + 1])
+            return f"at most {batches * self.batch_size} frames per epoch"
+        return "every val frame"
+
     def _common(self) -> list[str]:
         out = ["--threads", str(self.threads)] if self.threads else []
         return out + (["--quiet"] if self.quiet else [])
@@ -272,7 +281,8 @@ def compare(
                 "ratio": ma / mb if mb else math.nan,
                 "diff_mean": diff_mean,
                 "diff_std": diff_std,
-                "beyond_2_std": abs(diff_mean) > GOAL_SIGMAS * diff_std,
+                # One training seed has no spread: nothing is beyond it.
+                "beyond_2_std": len(va) > 1 and abs(diff_mean) > GOAL_SIGMAS * diff_std,
             }
         )
     return rows
@@ -369,7 +379,7 @@ def result_table(report: dict[str, Any]) -> str:
         lines.append(
             f"  {r['split']:>5}: {r['input_mean']:.3f} vs {r['other_mean']:.3f} m, ratio "
             f"{r['ratio']:.3f}, difference {pm(r['diff_mean'], r['diff_std'])} m over training "
-            f"seeds ({'beyond' if r['beyond_2_std'] else 'within'} 2 std)"
+            f"seeds ({'beyond' if r['beyond_2_std'] else 'not beyond'} 2 std)"
         )
     lines += ["", "against interpolation (interp_baseline), range MAE:"]
     for r in report["against_interp"]:

@@ -184,13 +184,14 @@ def comparison_figure(
 
 def comparison_curves(
     runs: Mapping[str, Mapping[str, np.ndarray]],
+    with_camera: Sequence[str],
     interp_val_mae_m: float | None = None,
     title: str = "",
 ) -> np.ndarray:
     """Left: validation masked range MAE per epoch of each run (label -> metrics.csv columns,
     `val_range_mae_m`), with the interpolation baseline's as a line. Right: the paper's curve,
     validation MS-SSIM with the camera and with zeros (`ssim_full_input`, `ssim_no_cam`) of the
-    runs that have a camera.
+    runs in `with_camera`, and the MS-SSIM of the others (LiDAR-only: no camera input).
 
     Returns:
         (H, W, 3) uint8 RGB.
@@ -202,15 +203,15 @@ def comparison_curves(
         ep, mae = np.asarray(cols["epoch"], float), np.asarray(cols["val_range_mae_m"], float)
         ok = np.isfinite(ep) & np.isfinite(mae)
         left.plot(ep[ok], mae[ok], color=color, linewidth=1.5, label=label)
-        with_cam = np.asarray(cols.get("ssim_full_input", np.full_like(ep, np.nan)), float)
-        if np.isfinite(with_cam).any():
+        ssim = np.asarray(cols.get("ssim_full_input", np.full_like(ep, np.nan)), float)
+        if label in with_camera:
             no_cam = np.asarray(cols["ssim_no_cam"], float)
-            right.plot(ep, with_cam, color=color, linewidth=1.5, label=f"{label}: with camera")
+            right.plot(ep, ssim, color=color, linewidth=1.5, label=f"{label}: with camera")
             right.plot(ep, no_cam, color=color, linewidth=1.5, linestyle="--",
                        label=f"{label}: camera input zeros (the paper's 'without')")  # fmt: skip
         else:
-            right.plot(ep, np.asarray(cols["ssim_full_input"], float), color=color,
-                       linewidth=1.5, linestyle=":", label=f"{label} (no camera)")  # fmt: skip
+            right.plot(ep, ssim, color=color, linewidth=1.5, linestyle=":",
+                       label=f"{label} (no camera input)")  # fmt: skip
     if interp_val_mae_m is not None:
         left.axhline(interp_val_mae_m, color="#7f7f7f", linestyle="--", linewidth=1.2,
                      label=f"interpolation baseline ({interp_val_mae_m:.2f} m)")  # fmt: skip
