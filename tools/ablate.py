@@ -168,9 +168,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{elapsed:.0f} s wall in this call (variants kept from earlier calls not counted).",
         "",
         f"Streets: train {plan.train_streets}, val {plan.val_streets}, test {plan.test_streets}; "
-        f"training seeds {', '.join(map(str, plan.training_seeds))}, mask seeds "
-        f"{', '.join(map(str, plan.mask_seeds))}. Masked range MAE [m], mean ± std over training "
-        "seeds (each the mean over mask seeds).",
+        f"mask seeds {', '.join(map(str, plan.mask_seeds))}. Masked range MAE [m], mean ± std "
+        "over each variant's training seeds (each the mean over mask seeds; ± 0.000 with one "
+        "seed: no spread measured). Fusion / LiDAR-only: the ratio of the means (the per-seed "
+        "difference, mean ± std).",
         "",
         table,
         "",

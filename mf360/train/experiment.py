@@ -316,12 +316,12 @@ def ablation_table(reports: dict[str, dict[str, Any]], notes: dict[str, str]) ->
     training seeds) of the fusion model, the LiDAR-only model and interpolation, the fusion /
     LiDAR-only ratio and the reliance (another frame's camera)."""
     m = HEADLINE_METRIC
-    head = ["variant", "what it changes"]
+    head = ["variant", "what it changes", "training seeds"]
     for split in ("val", "test"):
         head += [f"{split}: fusion", f"{split}: LiDAR-only", f"{split}: interp", f"{split}: fusion / LiDAR-only", f"{split}: shuffled camera"]  # fmt: skip
-    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|---|" + "---:|" * (len(head) - 3)]
     for name, rep in reports.items():
-        cells = [f"`{name}`", notes.get(name, "")]
+        cells = [f"`{name}`", notes.get(name, ""), ", ".join(map(str, rep["training_seeds"]))]
         for split in ("val", "test"):
             res, std = rep["results"].get(split), rep["std"].get(split)
             if res is None:
