@@ -134,6 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--pictures",
+        metavar="VARIANT",
+        default=None,
+        help="also draw the demo's pictures of this variant's first training seed (OUT/VARIANT/png)",
+    )
     args = parser.parse_args(argv)
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
     unknown = [n for n in names if n not in VARIANTS]
@@ -183,6 +189,21 @@ def main(argv: list[str] | None = None) -> int:
         ],
     ]
     (args.out / "ablation.md").write_text("\n".join(text) + "\n", encoding="utf-8")
+    if args.pictures:
+        from mf360.cli.demo import draw_pictures
+        from mf360.train.experiment import seed_dirs
+
+        if args.pictures not in reports:
+            parser.error(f"--pictures {args.pictures}: not among --variants")
+        fusion_dir, lidar_dir, _ = seed_dirs(
+            args.out, VARIANTS[args.pictures], plan.training_seeds[0]
+        )
+        png = args.out / args.pictures / "png"
+        report = reports[args.pictures]
+        for path in draw_pictures(
+            shards, png, fusion_dir, lidar_dir, report, 2, plan.val_frames_note
+        ):
+            print(f"ablate: wrote {path}")
     print("\n" + "\n".join(text))
     return 0
 

@@ -140,10 +140,10 @@ def command(
     (out_dir / "eval.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     start = time.perf_counter()
     click.secho(f"\n== 5/{n} pictures: fusion vs LiDAR-only vs interpolation, training curves", bold=True)  # fmt: skip
-    written = draw_pictures(out_dir, shards, png, plan, report, count=2)
+    fusion0, lidar0, _ = _seed_dirs(out_dir, plan)
+    written = draw_pictures(shards, png, fusion0, lidar0, report, 2, plan.val_frames_note)
     _run(f"5/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "1", *(["--quiet"] if quiet else [])])  # fmt: skip
     times["pictures"] = time.perf_counter() - start
-    fusion0, lidar0, _ = _seed_dirs(out_dir, plan)
     finetune = FINETUNE_QUICK if quick else FINETUNE_FULL
     finetune_table = _finetune_stage(finetune, shards, out_dir / "world", fusion0, lidar0, out_dir / "finetune")  # fmt: skip
     if finetune_table is not None:
@@ -166,15 +166,16 @@ def _seed_dirs(out_dir: Path, plan: ExperimentPlan) -> tuple[Path, Path, Path]:
 
 
 def draw_pictures(
-    out_dir: Path,
     shards: Path,
     png: Path,
-    plan: ExperimentPlan,
+    fusion_dir: Path,
+    lidar_dir: Path,
     report: dict,
     count: int,
+    val_note: str = "",
 ) -> list[Path]:
-    """The first training seed's models on `count` test frames (mask seed 0) and both models'
-    training curves beside the paper's; returns the PNGs written."""
+    """Both models of one training seed (their RUN_DIRs) on `count` test frames (mask seed 0),
+    and their training curves beside the paper's; returns the PNGs written."""
     from mf360.cli.project import write_png
     from mf360.cli.visualize_metrics import read_metrics_csv
     from mf360.shards.manifest import load_manifest, split_rows
@@ -183,7 +184,6 @@ def draw_pictures(
     from mf360.viz.compare import compare_frames, comparison_curves, comparison_figure
     from mf360.viz.frames import read_frames, spread_indices
 
-    fusion_dir, lidar_dir, _ = _seed_dirs(out_dir, plan)
     fusion, state = load_model(fusion_dir / "checkpoint.pt", "cpu")
     lidar_only, _ = load_model(lidar_dir / "checkpoint.pt", "cpu")
     stats = NormStats.from_dict(state["stats"])
@@ -192,8 +192,7 @@ def draw_pictures(
     frames = read_frames(shards, manifest, split, spread_indices(split_rows(shards, manifest, split), count))  # fmt: skip
     models = {"fusion (own camera)": fusion, "LiDAR-only": lidar_only}
     written = []
-    seed = plan.training_seeds[0]
-    note = f"training seed {seed} of both models ({fusion_dir}, {lidar_dir}); mask seed 0, as mf360 evaluate scores it"  # fmt: skip
+    note = f"both models: {fusion_dir}, {lidar_dir}; mask seed 0, as mf360 evaluate scores it"
     for frame, comp in zip(frames, compare_frames(models, stats, frames, seed=0), strict=True):
         path = png / f"{frame.stem}_compare_range_m.png"
         write_png(path, comparison_figure(frame, comp, note=note).image)
@@ -203,10 +202,9 @@ def draw_pictures(
         "fusion": read_metrics_csv(fusion_dir / "metrics.csv"),
         "LiDAR-only": read_metrics_csv(lidar_dir / "metrics.csv"),
     }
-    title = f"training seed {seed}: {fusion_dir.parent} (validation: {plan.val_frames_note})"
-    image = comparison_curves(runs, ["fusion"], interp, title=title)
+    title = f"{fusion_dir.parent}" + (f" (validation: {val_note})" if val_note else "")
     path = png / "training_curves.png"
-    write_png(path, image)
+    write_png(path, comparison_curves(runs, ["fusion"], interp, title=title))
     written.append(path)
     return written
 

@@ -214,7 +214,7 @@ def comparison_curves(
                        label=f"{label} (no camera input)")  # fmt: skip
     if interp_val_mae_m is not None:
         left.axhline(interp_val_mae_m, color="#7f7f7f", linestyle="--", linewidth=1.2,
-                     label=f"interpolation baseline ({interp_val_mae_m:.2f} m)")  # fmt: skip
+                     label=f"interpolation baseline, all val frames ({interp_val_mae_m:.2f} m)")  # fmt: skip
     left.set_title("validation range MAE, masked pixels (lower is better)", fontsize=FONT_SIZE + 1)
     left.set_ylabel("range MAE [m]")
     right.set_title("the paper's curve: validation MS-SSIM, masked pixels", fontsize=FONT_SIZE + 1)
