@@ -217,14 +217,83 @@ def test_lidar_points_land_on_the_same_surface_in_both_fisheyes(world: Path) -> 
             assert np.mean(shuffled == p["point_surface"][unocc]) < 0.5
 
 
-def test_intensity_and_image_grey_value_are_strongly_correlated(world: Path) -> None:
-    # Measured: Pearson r 0.69 to 0.81 per image (debug world, seed 0).
-    for seq, name in _frames(world):
-        for k in (2, 3):
-            p = _project(world, seq, name, k)
-            keep = p["unoccluded"] & (p["pixel_surface"] == p["point_surface"])
-            r = np.corrcoef(p["grey"][keep], p["intensity"][keep])[0, 1]
-            assert r > 0.6, f"{seq} {name} image_0{k}: r = {r:.3f}"
+def _corr_tool():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import camera_lidar_corr
+
+    return camera_lidar_corr
+
+
+def test_spearman_is_the_rank_correlation_with_average_ranks() -> None:
+    corr = _corr_tool()
+    # Ranks with ties (textbook): 10, 20, 20, 30 -> 1, 2.5, 2.5, 4.
+    np.testing.assert_array_equal(corr.ranks(np.array([20, 10, 30, 20])), [2.5, 1, 4, 2.5])
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert corr.spearman(x, x**3) == pytest.approx(1.0)
+    assert corr.spearman(x, -np.exp(x)) == pytest.approx(-1.0)
+    # 1 - 6 sum d^2 / (n (n^2 - 1)) without ties: d = (0, 2, -1, -1, 0) -> 1 - 36 / 120 = 0.7.
+    assert corr.spearman(x, np.array([1.0, 4.0, 2.0, 3.0, 5.0])) == pytest.approx(0.7)
+
+
+def test_camera_luminance_and_lidar_intensity_barely_correlate_as_on_real_data(
+    world: Path, real_dir: Path
+) -> None:
+    """Camera albedo and LiDAR reflectivity are separate material properties: the rank correlation
+    of luminance and intensity at projected points is in the real range (|rho| <= 0.3), where one
+    albedo driving both sensors gave +0.6 to +0.8. The real image_00 pair itself is checked too."""
+    corr = _corr_tool()
+    real = corr.real_pairs(real_dir)["image_00"]
+    assert len(real.luminance) > 20_000
+    assert abs(corr.spearman(real.luminance, real.intensity)) <= 0.3
+    for name, frames in corr.world_pairs(world, FRAMES).items():
+        pooled = corr.pooled(frames)
+        assert len(pooled.luminance) > 50_000, name
+        rho = corr.spearman(pooled.luminance, pooled.intensity)
+        assert abs(rho) <= 0.3, (name, rho)
+
+
+def test_reflectivity_is_drawn_apart_from_the_albedo() -> None:
+    """Over many scenes' materials the two properties are independent (|rho| small); the camera's
+    colours still differ between objects; retro-reflectors stay bright for both sensors."""
+    from mf360.synthetic.scene import build_scene
+    from mf360.synthetic.texture import RETRO_REFLECTIVITY
+
+    corr = _corr_tool()
+    albedo, refl, cars = [], [], []
+    for seq in range(6):
+        scene = build_scene(0, seq, 4.0)
+        m = scene.materials
+        albedo.append(m.albedo)
+        refl.append(m.reflectivity)
+        cars.append(m.rgb[m.albedo > 0.5])
+    albedo_all, refl_all = np.concatenate(albedo), np.concatenate(refl)
+    assert len(albedo_all) > 300
+    assert abs(corr.spearman(albedo_all, refl_all)) < 0.2
+    assert np.all((refl_all >= 0) & (refl_all <= 1))
+    assert (
+        np.ptp(albedo_all) > 0.6
+        and np.unique(np.round(np.concatenate(cars), 2), axis=0).shape[0] > 5
+    )
+    retro = refl_all >= RETRO_REFLECTIVITY[0]
+    assert retro.any() and np.all(albedo_all[retro] > 0.7)
+
+
+def test_the_atmosphere_is_a_clear_days() -> None:
+    """No range cue stronger than a clear day: a black and a white surface keep about 99 % of
+    their contrast at the LiDAR's 80 m and more than 2 % (the visibility threshold) at 20 km."""
+    from mf360.synthetic.render import aerial_perspective
+
+    surfaces = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+
+    def contrast(distance_m: float) -> float:
+        seen = aerial_perspective(surfaces, np.full(2, distance_m))
+        return float(np.mean(seen[1] - seen[0]))
+
+    assert contrast(0.0) == pytest.approx(1.0)
+    assert contrast(80.0) > 0.985
+    assert contrast(20_000.0) > 0.02
 
 
 def test_scan_has_no_points_on_sky_or_ego_and_covers_many_object_kinds(world: Path) -> None:
@@ -318,7 +387,7 @@ def test_bollard_band_reads_brighter_than_its_dark_body(street) -> None:
             continue
         keep = scene.static.surface == sid
         tri_mat = scene.static.material[keep]
-        bright = tri_mat[np.argmax(mats.albedo[tri_mat])]
+        bright = tri_mat[np.argmax(mats.reflectivity[tri_mat])]
         z = scene.static.vertices[keep][tri_mat == bright][..., 2]
         mine = scan.surface == sid
         in_band = (pts[mine, 2] > z.min() + 0.02) & (pts[mine, 2] < z.max() - 0.02)
@@ -496,9 +565,9 @@ DIGESTS = Path(__file__).parent / "data" / "synth_digests_v1.json"
 
 
 def test_bytes_match_the_world_recorded_before_labels_existed(tmp_path: Path) -> None:
-    """tests/data/synth_digests_v1.json (tools/synth_digests.py, recorded before the label files
-    were added): every file it lists is written again with the same bytes; the only new files are
-    the per-point label files."""
+    """tests/data/synth_digests_v1.json (tools/synth_digests.py; first recorded before the label
+    files were added, recorded again for generator version 3): every file it lists is written
+    again with the same bytes; a file it does not list can only be a per-point label file."""
     import cv2
 
     record = json.loads(DIGESTS.read_text())
@@ -613,3 +682,75 @@ def test_cli_writes_a_world_and_reports_bad_options(tmp_path: Path) -> None:
     result = runner.invoke(main, ["synth", "--out", str(tmp_path / "x"), "--image-size", "5000"])
     assert result.exit_code != 0 and "--image-size" in result.output
     shutil.rmtree(tmp_path / "w")
+
+
+def _brute_force_hits(verts: np.ndarray, starts: np.ndarray, dirs: np.ndarray) -> tuple:
+    """Every ray against every triangle (Möller-Trumbore, numpy): the reference of the BVH."""
+    e1, e2 = verts[:, 1] - verts[:, 0], verts[:, 2] - verts[:, 0]  # [T, 3]
+    p = np.cross(dirs[:, None, :], e2[None])  # [N, T, 3]
+    det = np.einsum("tk,ntk->nt", e1, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        s = starts[:, None, :] - verts[None, :, 0]
+        u = np.einsum("ntk,ntk->nt", s, p) * inv
+        q = np.cross(s, e1[None])
+        v = np.einsum("nk,ntk->nt", dirs, q) * inv
+        t = np.einsum("tk,ntk->nt", e2, q) * inv
+    ok = (np.abs(det) > 1e-12) & (u >= 0) & (u <= 1) & (v >= 0) & (u + v <= 1) & (t > 0)
+    t = np.where(ok, t, np.inf)
+    tri = np.where(np.isfinite(t.min(axis=1)), t.argmin(axis=1), -1)
+    return tri, t.min(axis=1)
+
+
+def test_bvh_caster_finds_the_brute_force_hits_and_agrees_with_embree() -> None:
+    # The numba BVH replaces Embree where open3d is missing (a GPU machine): the same closest
+    # triangle, distance and barycentric coordinates, on boxes, a sphere, thin poles and the
+    # kind of 1 km ground strip the street has.
+    from mf360.synthetic import raycast
+    from mf360.synthetic.bvh import closest_hits
+    from mf360.synthetic.mesh import Mesh, box, cylinder, sphere
+
+    rng = np.random.default_rng(5)
+    parts = [box((-500, -8, -0.1), (500, 8, 0.0), 2, 0)]
+    for i in range(40):
+        lo = np.array([rng.uniform(-60, 60), rng.uniform(-15, 15), 0.0])
+        parts.append(box(lo, lo + rng.uniform(0.2, 6, 3), 3 + i, 1))
+    ball = sphere(1.5, 50, 2)
+    parts.append(ball.transformed(np.eye(3), np.array([4.0, 3.0, 2.0])))
+    pole = cylinder(0.05, 0.0, 4.0, 51, 3)
+    parts.append(pole.transformed(np.eye(3), np.array([-3.0, -2.0, 0.0])))
+    mesh = Mesh.concat(parts)
+    origin = np.array([0.0, 0.0, 1.7])
+    dirs = rng.normal(size=(3000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    offsets = rng.uniform(-0.2, 0.2, size=(3000, 3))
+    local = mesh.vertices - origin
+
+    tri, t_m, uv = closest_hits(local, offsets, dirs, threads=2)
+    ref_tri, ref_t = _brute_force_hits(local, offsets, dirs)
+    assert (tri >= 0).sum() > 1000 and (tri < 0).sum() > 500  # hits and misses both tested
+    np.testing.assert_array_equal(tri, ref_tri)
+    np.testing.assert_allclose(t_m, ref_t, rtol=1e-12)  # einsum sums in another order
+    hit = tri >= 0
+    corners = local[tri[hit]]
+    point = (
+        (1 - uv[hit, 0:1] - uv[hit, 1:2]) * corners[:, 0]
+        + uv[hit, 0:1] * corners[:, 1]
+        + uv[hit, 1:2] * corners[:, 2]
+    )
+    np.testing.assert_allclose(point, offsets[hit] + dirs[hit] * t_m[hit, None], atol=1e-9)
+
+    before = raycast.BACKEND
+    try:
+        raycast.BACKEND = "bvh"
+        ours = raycast.cast_rays(mesh, origin, dirs, offsets=offsets)
+        raycast.BACKEND = "embree"
+        embree = raycast.cast_rays(mesh, origin, dirs, offsets=offsets)
+    finally:
+        raycast.BACKEND = before
+    np.testing.assert_array_equal(ours.ray, embree.ray)
+    same = ours.triangle == embree.triangle
+    assert same.mean() > 0.999  # a ray through a shared edge may take either triangle
+    np.testing.assert_allclose(ours.t_m[same], embree.t_m[same], rtol=0, atol=1e-9)
+    # Curved surfaces interpolate normals with Embree's float32 (u, v) there, float64 here.
+    np.testing.assert_allclose(ours.normal[same], embree.normal[same], atol=1e-4)

@@ -176,7 +176,7 @@ def draw_pictures(
 ) -> list[Path]:
     """Both models of one training seed (their RUN_DIRs) on `count` test frames (mask seed 0),
     and their training curves beside the paper's; returns the PNGs written."""
-    from mf360.cli.project import write_png
+    from mf360._io import write_png
     from mf360.cli.visualize_metrics import read_metrics_csv
     from mf360.shards.manifest import load_manifest, split_rows
     from mf360.shards.normalize import NormStats

@@ -13,17 +13,11 @@ copies them into one (rows, *shape) array:
   writer's choice for uint8 leaves) stream 0 is the array and the three zero streams cost zstd
   almost nothing.
 
-<<<<<<< HEAD
 v2 data pages (pyarrow 27's default; mf360's writer pins v1) store the levels uncompressed before
 the values, their byte lengths in the page header, and may leave a page's values uncompressed; they
 take the same path. Anything else (dictionary pages, other codecs or encodings, a page with nulls)
 returns None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
-matched (`mf360.shards.integrity`); page CRC-32s are checked on request.
-=======
-Anything else (dictionary pages, v2 pages, other codecs or encodings, a page with nulls) returns
-None and the caller decodes with Arrow. The bytes are trusted only after the shard's digests
 matched (`mf360.shards.verified_shard`); page CRC-32s are checked on request.
->>>>>>> redesign
 """
 
 from __future__ import annotations
