@@ -355,9 +355,30 @@ def run_process(
     return output
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every process below `pid` (from /proc), whatever session it started."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            children.setdefault(parent, []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        out += kids
+        todo += kids
+    return out
+
+
 def kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL `proc`'s process group and every descendant: torchrun starts its workers in
+    sessions of their own, which a group kill alone leaves running (and holding RUN_DIR's lock)."""
+    below = _descendants(proc.pid)
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
+    for pid in below:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
     proc.wait()
 
 
@@ -1222,13 +1243,13 @@ def stage_loader(st: Stage) -> None:
 
 
 def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames: int) -> Any:
-    """The demo's `DemoPlan` at GPU scale: its synth / convert / train / evaluate arguments."""
-    from mf360.cli.demo import DemoPlan
+    """The demo's `ExperimentPlan` at GPU scale: its train / evaluate arguments."""
+    from mf360.train.experiment import ExperimentPlan
 
     epochs = _epochs_for(steps, train_frames, p.batch_size, p.train_workers)
 
     sequences, frames, image = p.world
-    return DemoPlan(
+    return ExperimentPlan(
         sequences=sequences,
         frames=frames,
         image_size=image,
@@ -1261,8 +1282,9 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
 
 
 def stage_experiment(st: Stage) -> None:
-    from mf360.cli.demo import result_table
+    from mf360.cli.demo import MODEL  # the demo's model: both models get its options
     from mf360.train import EvalReport
+    from mf360.train.experiment import combine_reports, result_table
 
     p = st.plan
     shards = st.work / f"shards_{p.width}"
@@ -1283,7 +1305,7 @@ def stage_experiment(st: Stage) -> None:
     pilot_steps = max(p.pilot_steps, 2 * per_epoch) if p.device != "cpu" else p.pilot_steps
     pilot = _experiment_plan(p, pilot_steps, splits, train_frames)
     t0, started = time.perf_counter(), time.time()
-    st.mf360(pilot.train_args(shards, runs / "pilot", "token"), "pilot run")
+    st.mf360(pilot.train_args(shards, runs / "pilot", "token", 0, MODEL), "pilot run")
     pilot_wall = time.perf_counter() - t0
     # The run writes config.json once set up, just before its first step: the start-up cost.
     startup_s = min(
@@ -1315,7 +1337,7 @@ def stage_experiment(st: Stage) -> None:
         for kind in ("token", "none"):
             run = runs / f"{'fusion' if kind == 'token' else 'lidar'}-seed{seed}"
             t0 = time.perf_counter()
-            st.mf360([*plan.train_args(shards, run, kind), "--seed", str(seed)], f"train {run.name}")  # fmt: skip
+            st.mf360(plan.train_args(shards, run, kind, seed, MODEL), f"train {run.name}")
             with open(run / "metrics.csv", newline="") as fh:
                 metrics = list(csv.DictReader(fh))
             trained[run.name] = {
@@ -1325,12 +1347,12 @@ def stage_experiment(st: Stage) -> None:
             st.put("runs", trained)
         fusion, lidar = runs / f"fusion-seed{seed}", runs / f"lidar-seed{seed}"
         t0 = time.perf_counter()
-        st.mf360([*plan.evaluate_args(fusion, lidar, shards), "--device", p.device, "--quiet"], f"evaluate seed {seed}")  # fmt: skip
+        st.mf360([*plan.evaluate_args(fusion, lidar, shards, fusion), "--device", p.device, "--quiet"], f"evaluate seed {seed}")  # fmt: skip
         trained[fusion.name]["evaluate_s"] = time.perf_counter() - t0
         report = json.loads((fusion / "eval.json").read_text())
         reports[seed] = report
         (out / f"eval-seed{seed}.json").write_text(json.dumps(report, indent=1))
-        table = result_table(report)
+        table = result_table(combine_reports([report], [seed]))
         (out / f"table-seed{seed}.md").write_text(table + "\n")
         print(table, flush=True)
         st.put("runs", trained)
