@@ -321,7 +321,9 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
     from mf360.cli.demo import FINETUNE_QUICK, _finetune_stage
 
     root, shards = dataset
-    table, seconds = _finetune_stage(FINETUNE_QUICK, shards, root, pretrained, pretrained, tmp_path / "ft")
+    table, seconds = _finetune_stage(
+        FINETUNE_QUICK, shards, root, pretrained, pretrained, tmp_path / "ft"
+    )
     for name in ("scratch", "LiDAR-only MAE", "MaskedFusion360"):
         assert f"| {name} |" in table
     assert "point mIoU" in table and "**linear**" in table and seconds > 0
@@ -330,4 +332,6 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
     assert report["meta"]["splits"]["val"] is None  # the quick world has no val split
     plain = tmp_path / "plain"
     unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
-    assert _finetune_stage(FINETUNE_QUICK, plain, root, pretrained, pretrained, tmp_path / "x") is None
+    assert (
+        _finetune_stage(FINETUNE_QUICK, plain, root, pretrained, pretrained, tmp_path / "x") is None
+    )
