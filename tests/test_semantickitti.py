@@ -241,6 +241,39 @@ def test_calib(tmp_path: Path) -> None:
         read_calib(path)
 
 
+@pytest.mark.parametrize(
+    ("index", "value", "message"),
+    [
+        (0, 1e300, r"calib\.txt:3: P2: focal length fx = 1e\+300 px is outside"),
+        (5, -718.856, r"calib\.txt:3: P2: focal length fy = -718\.856 px is outside"),
+        (2, 1e9, r"calib\.txt:3: P2: principal point cx = 1e\+09 px is outside"),
+        (3, 718.856 * 50, r"calib\.txt:3: P2: a baseline beyond 10 m"),
+        (10, 0.0, r"calib\.txt:3: P2: the last row does not start 0 0 1"),
+    ],
+)
+def test_calib_values_have_physical_bounds(
+    tmp_path: Path, index: int, value: float, message: str
+) -> None:
+    """Finite numbers that no camera has are refused with the file, line and key."""
+    path = tmp_path / "calib.txt"
+    lines = _calib_text().splitlines()
+    numbers = list(P2)
+    numbers[index] = value
+    lines[2] = "P2: " + " ".join(f"{v:.12e}" for v in numbers)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(CalibrationError, match=message):
+        read_calib(path)
+    far = list(TR)
+    far[3] = 1e6  # Tr's x translation: a million metres
+    path.write_text(
+        _calib_text().replace(
+            _calib_text().splitlines()[4], "Tr: " + " ".join(f"{v:.12e}" for v in far)
+        )
+    )
+    with pytest.raises(CalibrationError, match=r"calib\.txt:5: Tr: a translation beyond 10 m"):
+        read_calib(path)
+
+
 # -- detection -----------------------------------------------------------------------------------
 
 

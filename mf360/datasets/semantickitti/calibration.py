@@ -14,10 +14,18 @@ from pathlib import Path
 
 import numpy as np
 
-from mf360.datasets.calib_text import CalibrationError, read_keyed_lines
-from mf360.datasets.kitti360.calibration import parse_numbers, rigid_transform
+from mf360.cameras.limits import MAX_IMAGE_SIDE, pinhole_problem
+from mf360.datasets.calib_text import (
+    CalibrationError,
+    parse_numbers,
+    read_keyed_lines,
+    rigid_transform,
+)
 
 PROJECTION_KEYS = ("P0", "P1", "P2", "P3")
+# The largest translation a `calib.txt` may hold: a stereo baseline (`P[:, 3] / fx`; KITTI 0.54 m)
+# or the Velodyne -> camera offset of `Tr` (0.3 m). A rig is a car, not a street.
+MAX_OFFSET_M = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,8 +63,32 @@ def read_calib(path: str | Path) -> OdometryCalibration:
         text, lineno = entries[key]
         values[key] = (parse_numbers(path, lineno, text, 12), lineno)
     tr, tr_line = values.pop("Tr")
+    for key, (numbers, lineno) in values.items():
+        problem = _projection_problem(numbers.reshape(3, 4))
+        if problem:
+            raise CalibrationError(f"{path}:{lineno}: {key}: {problem}")
+    if not np.abs(tr.reshape(3, 4)[:, 3]).max() <= MAX_OFFSET_M:
+        raise CalibrationError(
+            f"{path}:{tr_line}: Tr: a translation beyond {MAX_OFFSET_M:g} m is no rig"
+        )
     return OdometryCalibration(
         projections={k: v.reshape(3, 4) for k, (v, _) in values.items()},
         velo_to_cam0=rigid_transform(path, tr_line, tr),
         source=path,
     )
+
+
+def _projection_problem(p: np.ndarray) -> str | None:
+    """Why a rectified (3, 4) projection `[[fx, 0, cx, tx], [0, fy, cy, ty], [0, 0, 1, tz]]` is no
+    camera, or None. The image size is not in `calib.txt`, so the largest image mf360 accepts
+    bounds the focal length and principal point (the image itself is checked when read)."""
+    if not np.allclose(p[2, :3], [0.0, 0.0, 1.0], atol=1e-3):  # p[2, 3]: a depth offset in m
+        return "the last row does not start 0 0 1 (not a rectified projection)"
+    side = MAX_IMAGE_SIDE
+    problem = pinhole_problem((p[0, 0], p[1, 1]), (p[0, 2], p[1, 2]), side, side)
+    if problem:
+        return problem
+    offsets = (p[0, 3] / p[0, 0], p[1, 3] / p[1, 1], p[2, 3])
+    if not all(abs(o) <= MAX_OFFSET_M for o in offsets):
+        return f"a baseline beyond {MAX_OFFSET_M:g} m is no stereo rig"
+    return None
