@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from mf360.cli.demo import FULL
+from mf360.cli.demo import FULL, MODEL
 from mf360.train.experiment import (
     Variant,
     ablation_table,
@@ -48,34 +48,15 @@ VARIANTS = {
             ("--decoder-base", "interp", "--loss", "huber"),
             "Huber (delta 0.1 std), decoder corrects interpolation",
         ),
+        # The demo's model (its options in one place: mf360.cli.demo.MODEL).
         Variant(
             "interp_l1_pixel",
-            (
-                "--decoder-base",
-                "interp",
-                "--loss",
-                "l1",
-                "--pixel-head-depth",
-                "3",
-                "--pixel-head-width",
-                "16",
-            ),
+            MODEL.train_args,
             "interp_l1 + guided pixel head (3 convs, 16 ch; fusion: camera guidance)",
         ),
         Variant(
             "interp_l1_pixel_k7",
-            (
-                "--decoder-base",
-                "interp",
-                "--loss",
-                "l1",
-                "--pixel-head-depth",
-                "3",
-                "--pixel-head-width",
-                "16",
-                "--pixel-head-kernel",
-                "7",
-            ),
+            (*MODEL.train_args, "--pixel-head-kernel", "7"),
             "interp_l1_pixel with a 3 x 7 first convolution (tolerates a camera a few px off)",
         ),
         Variant(
