@@ -1,10 +1,12 @@
-"""Process helpers shared by the tests: a free localhost port and a two-rank DDP launch."""
+"""Process helpers shared by the tests: a free localhost port, a two-rank DDP launch, the
+children of a process."""
 
 from __future__ import annotations
 
 import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 
@@ -32,3 +34,16 @@ def run_ranks(worker: Callable[..., Any], args: tuple[Any, ...], nprocs: int = 2
         for proc in context.processes:
             if proc.is_alive():
                 proc.kill()
+
+
+def child_pids(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out

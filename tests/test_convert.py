@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
+from procs import child_pids
 
 from mf360.cli import main
 from mf360.shards.convert import ConvertConfig, ConvertError, driver, run_conversion, val_draw
@@ -459,27 +460,15 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
     assert manifest["complete"] and sum(i["frames"] for i in manifest["splits"].values()) == 160
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
 def _pool_workers(pid: int) -> list[int]:
     """Worker processes of a `convert --workers N` process: the children of its forkserver."""
-    for child in _children(pid):
+    for child in child_pids(pid):
         try:
             cmdline = (Path("/proc") / str(child) / "cmdline").read_bytes()
         except OSError:
             continue
         if b"forkserver" in cmdline:
-            return _children(child)
+            return child_pids(child)
     return []
 
 

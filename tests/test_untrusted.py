@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import child_pids
 
 from mf360.shards.manifest import ManifestError, load_manifest
 from mf360.shards.paths import UnsafePathError, member_problem, resolve_member
@@ -840,20 +841,9 @@ def test_synth_ends_within_seconds_when_a_worker_dies(tmp_path: Path) -> None:
     import sys
     import time
 
-    def children(pid: int) -> list[int]:
-        out = []
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(stat.parent.name))
-        return out
-
     def workers(pid: int) -> list[int]:
         found = []
-        for child in children(pid):
+        for child in child_pids(pid):
             try:
                 cmdline = (Path("/proc") / str(child) / "cmdline").read_bytes()
             except OSError:
