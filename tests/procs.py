@@ -3,11 +3,17 @@ children of a process."""
 
 from __future__ import annotations
 
+import faulthandler
+import json
+import os
 import socket
-import time
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+TESTS = Path(__file__).resolve().parent
 
 
 def free_port() -> int:
@@ -17,23 +23,52 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_ranks(worker: Callable[..., Any], args: tuple[Any, ...], nprocs: int = 2) -> None:
-    """Run `worker(rank, *args)` in `nprocs` processes and wait (at most 300 s) for all of them.
+def run_ranks(
+    worker: Callable[..., Any], args: tuple[Any, ...], nprocs: int = 2, timeout_s: float = 300
+) -> None:
+    """Run `worker(rank, *args)` in `nprocs` processes and wait (at most `timeout_s`) for all.
 
-    fork: the children inherit the imported modules (spawn would re-import torch in each, tens of
-    seconds on 2 cores); the workers set one torch thread before any work, as DataLoader workers do.
+    The ranks fork from a fresh interpreter, not from pytest: by this point in the suite the pytest
+    process has run numba, open3d and torch thread pools, and a fork while one of their threads
+    holds a lock leaves a child that waits forever (it happened once in CI). A fresh interpreter
+    imports only the test module, so fork is safe and cheap. A rank that hangs prints every
+    thread's stack (faulthandler) before it is stopped, and that stack is in the failure message.
+    `args` must be JSON values (ports, paths as str).
     """
+    launch = [
+        sys.executable, "-c", "import procs; procs._launch_ranks()",
+        worker.__module__, worker.__qualname__, str(nprocs), str(timeout_s - 20), json.dumps(args),
+    ]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), *sys.path])}
+    try:
+        done = subprocess.run(
+            launch, env=env, capture_output=True, text=True, timeout=timeout_s, check=False
+        )
+    except subprocess.TimeoutExpired as e:
+        raise AssertionError(f"DDP workers did not finish in {timeout_s} s:\n{e.stderr}") from e
+    assert done.returncode == 0, (
+        f"DDP workers failed (exit {done.returncode}):\n{done.stderr[-6000:]}"
+    )
+
+
+def _launch_ranks() -> None:
+    """The fresh interpreter of `run_ranks`: fork the ranks and join them."""
+    import importlib
+
     import torch.multiprocessing as mp
 
-    context = mp.start_processes(worker, args=args, nprocs=nprocs, join=False, start_method="fork")
-    deadline = time.monotonic() + 300
-    try:
-        while not context.join(timeout=1):
-            assert time.monotonic() < deadline, "DDP workers did not finish"
-    finally:
-        for proc in context.processes:
-            if proc.is_alive():
-                proc.kill()
+    module, qualname, nprocs, hang_s, args = sys.argv[1:]
+    worker = getattr(importlib.import_module(module), qualname)
+    mp.start_processes(
+        _rank, args=(worker, float(hang_s), *json.loads(args)), nprocs=int(nprocs),
+        start_method="fork",
+    )  # fmt: skip
+
+
+def _rank(rank: int, worker: Callable[..., Any], hang_s: float, *args: Any) -> None:
+    faulthandler.dump_traceback_later(hang_s, exit=True)  # a hang ends with its stacks on stderr
+    worker(rank, *args)
+    faulthandler.cancel_dump_traceback_later()
 
 
 def child_pids(pid: int) -> list[int]:

@@ -60,6 +60,11 @@ VARIANTS = {
             "interp_l1_pixel with a 3 x 7 first convolution (tolerates a camera a few px off)",
         ),
         Variant(
+            "interp_l1_pixel_m75",
+            (*MODEL.train_args, "--mask-ratio", "0.75"),
+            "interp_l1_pixel with 75 % of the patches masked (MAE's ratio; scored on its masks)",
+        ),
+        Variant(
             "interp_l1_lr1e-3",
             ("--decoder-base", "interp", "--loss", "l1", "--lr", "1e-3"),
             "interp_l1 at lr 1e-3",
