@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from fakeshards import make_dataset
+from helpers.fakeshards import make_dataset
 from torch.utils.data import DataLoader
 
 import mf360

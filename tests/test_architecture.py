@@ -188,3 +188,21 @@ def test_no_cli_file_is_over_200_lines() -> None:
         for path in sorted((PACKAGE / "cli").glob("*.py"))
     }
     assert {name for name, n in lengths.items() if n > 200} == CLI_OVER_LIMIT, lengths
+
+
+# Folders of tests/ that are not a package folder: shared test code, fixtures' files, tools/.
+TEST_SUPPORT = {"helpers", "data", "tools", "__pycache__"}
+
+
+def test_the_test_folders_mirror_the_package() -> None:
+    """tests/<x>/ holds the tests of mf360/<x>/, so a module's tests are found by its path; only
+    whole-package tests sit in tests/ itself, and no test file hides among the helpers."""
+    tests = PACKAGE.parent / "tests"
+    folders = {p.name for p in tests.iterdir() if p.is_dir()} - TEST_SUPPORT
+    packages = {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()}
+    assert folders <= packages, f"test folders without a package folder: {folders - packages}"
+    assert not list((tests / "helpers").rglob("test_*.py"))
+    for folder in folders:
+        assert list((tests / folder).glob("test_*.py")), f"tests/{folder}/ holds no tests"
+    # The whole-package tests (import graph, registries, untrusted input, API ...) stay few.
+    assert len(list(tests.glob("test_*.py"))) <= 10

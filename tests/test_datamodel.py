@@ -332,7 +332,7 @@ def test_version_1_shards_and_manifests_ask_to_reconvert(
 def test_lidar_only_shards_stream_without_camera_and_train_only_a_lidar_only_model(
     tmp_path: Path,
 ) -> None:
-    from fakeshards import make_dataset
+    from helpers.fakeshards import make_dataset
 
     from mf360.shards.dataset import ShardDataset
     from mf360.shards.normalize import NormStats
@@ -543,7 +543,7 @@ def test_recipe_add_a_camera_converts_like_the_camera_it_mirrors(
 def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
     import torch
     from click.testing import CliRunner
-    from fakeshards import make_dataset
+    from helpers.fakeshards import make_dataset
 
     from mf360.cli import main
     from mf360.train.checkpoint import state_digest
@@ -568,7 +568,7 @@ def test_version_1_checkpoints_ask_to_reconvert(tmp_path: Path) -> None:
 
 def test_inspect_and_pictures_of_lidar_only_shards(tmp_path: Path) -> None:
     from click.testing import CliRunner
-    from fakeshards import make_dataset
+    from helpers.fakeshards import make_dataset
 
     from mf360.cli import main
 

@@ -1,6 +1,6 @@
 """Nothing corrupt gets through: verified shards and checkpoints, clear errors, no tracebacks.
 
-The cases live in tests/faultcases.py; `python tools/fault_report.py` prints the same runs as the
+The cases live in tests/helpers/faultcases.py; `python tools/fault_report.py` prints the same runs as the
 tables of docs/reliability.md.
 """
 
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import faultcases
 
 from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion
 from mf360.shards.dataset import DataError, ShardDataset
@@ -29,7 +30,6 @@ from mf360.train.checkpoint import (
 )
 from mf360.train.config import TrainConfig
 from mf360.train.loop import NonFiniteError, train
-from tests import faultcases
 from tests.conftest import copy_world
 
 SEQ_TRAIN = "2013_05_28_drive_0000_sync"

@@ -15,11 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from procs import child_pids
+from helpers.faultcases import run_cli, small_dataset
+from helpers.procs import child_pids
 
 from mf360.shards.manifest import ManifestError, load_manifest
 from mf360.shards.paths import UnsafePathError, member_problem, resolve_member
-from tests.faultcases import run_cli, small_dataset
 
 SHARD = "train/shard-00000.parquet"
 
@@ -664,7 +664,7 @@ def test_a_second_writer_is_refused_at_once_by_every_command(
 ) -> None:
     import time
 
-    from tests.segshards import make_dataset as make_labelled
+    from helpers.segshards import make_dataset as make_labelled
 
     _, seg = make_labelled(tmp_path / "seg", {"train": 4, "val": 2}, width=128, camera_size=None)
     out = tmp_path / "out"
@@ -764,7 +764,7 @@ def test_two_converts_into_one_folder_one_runs_the_other_is_refused(
 @pytest.fixture(scope="module")
 def run_dir(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 1-step training run on `data` (checkpoint.pt, config.json)."""
-    from tests.faultcases import small_checkpoint
+    from helpers.faultcases import small_checkpoint
 
     return small_checkpoint(data, tmp_path_factory.mktemp("run") / "run").parent
 

@@ -2,7 +2,7 @@
 
 Seeded single-byte flips in the shards of a small dataset, read through `ShardDataset` with
 verification (the default) and without (`verify=False`, what readers did before digests and page
-checksums); then every bad-input case of tests/faultcases.py through the CLI, in-process.
+checksums); then every bad-input case of tests/helpers/faultcases.py through the CLI, in-process.
 
     python tools/fault_report.py [--flips 200] [--seed 0]
 """
@@ -25,9 +25,10 @@ def main() -> None:
     parser.add_argument("--flips", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    sys.path.insert(0, str(REPO))
+    sys.path[:0] = [str(REPO), str(REPO / "tests")]
+    from helpers import faultcases
+
     from mf360.synthetic.world import SynthConfig, generate_world
-    from tests import faultcases
 
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mf360-faults-") as tmp:

@@ -2,7 +2,7 @@
 
 The fixture pins the synthetic world's bytes (scans, images, poses, timestamps, calibration,
 debug arrays) so that a change meant to add something (e.g. label files) can be shown not to
-change anything that was there. `tests/test_synthetic.py` regenerates the same world and compares.
+change anything that was there. `tests/synthetic/test_synthetic.py` regenerates the same world and compares.
 
 PNG bytes depend on the libpng / zlib that OpenCV was built with, so PNGs also get the digest of
 their decoded pixels (`pixels_sha256`), which any OpenCV gives alike; `opencv` records the version

@@ -13,7 +13,7 @@ Two modes (`mf360 convert --camera-mode crop|panorama`), written once against `R
   camera) to the box of its pixels whose rays fall in the band (`band_box`).
 
 Both are built from calibration only and are the same for every frame: the camera tensor and its
-validity never depend on the scan (the model's target). tests/test_camera_leak.py proves it.
+validity never depend on the scan (the model's target). tests/cameras/test_camera_leak.py proves it.
 
 Panorama geometry (DESIGN.md, as `mf360.projection.spherical.SphericalProjection`): Velodyne frame
 x forward, y left, z up; `yaw = -atan2(y, x)`, `col = floor(0.5 (1 + yaw / pi) W)`,

@@ -5,7 +5,7 @@ same batches for the same epoch every time (a seeded order), so a resumed run sk
 of the epoch it already trained on. The network has no randomness in training (no masking, no
 dropout); model, optimiser, scheduler, step and data position are in the checkpoint, written
 atomically. A run interrupted after a checkpoint and resumed ends with the same weights as one
-that was not (tests/test_finetune.py).
+that was not (tests/finetune/test_finetune.py).
 
 DDP: with a `DistContext` of several processes the network is wrapped in
 DistributedDataParallel (gloo on CPU, NCCL on CUDA, `mf360.train.distributed`); `batches(epoch)`

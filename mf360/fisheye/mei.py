@@ -168,7 +168,7 @@ class MEICamera:
         Undistortion is Newton's method (radial first, on r_u, then, with `tangential`, a 2-D Newton
         refinement with the analytic Jacobian), bounded to 30 steps with an early stop; the lift to
         the sphere is then closed-form. The re-projection error over the valid image of both real
-        cameras is below 1e-12 px (tests/test_fisheye.py asserts 1e-6 px; docs/fisheye.md).
+        cameras is below 1e-12 px (tests/fisheye/test_fisheye.py asserts 1e-6 px; docs/fisheye.md).
 
         Args:
             uv: (N, 2) float pixel coordinates (the module's pixel convention).

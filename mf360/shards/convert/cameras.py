@@ -75,7 +75,7 @@ class CameraSet:
         """The frame's camera tensor and its validity, from its image files and the calibration.
 
         The scan is deliberately not an argument: a camera input looked up at the scan's points
-        would carry the ranges the model must reconstruct (tests/test_camera_leak.py).
+        would carry the ranges the model must reconstruct (tests/cameras/test_camera_leak.py).
 
         Args:
             images: camera name -> image file of this frame.

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toy_dataset.source import TOY_COLOUR, TOY_K, TOY_VELO_TO_CAM, ToySource
+from helpers.toy_dataset.source import TOY_COLOUR, TOY_K, TOY_VELO_TO_CAM, ToySource
 
 from mf360.datasets import open_source
 from mf360.datasets.base import FrameRef, FrameSkip, FrameSource, SourceError
@@ -221,7 +221,7 @@ def labels_of(scan: Path) -> Path:
     return scan.parent.parent / "labels" / f"{scan.stem}.label"
 
 
-# -- the recipe: a toy dataset, one folder (tests/toy_dataset/) plus one registry line --------------
+# -- the recipe: a toy dataset, one folder (tests/helpers/toy_dataset/) plus one registry line --------------
 
 
 def _toy_root(root: Path) -> Path:
@@ -255,7 +255,9 @@ def toy_source():
     from mf360.datasets import SourceSpec, register_source, unregister_source
 
     # The one registry line (a built-in dataset has it in mf360/datasets/__init__.py).
-    yield register_source(SourceSpec.of_module("toy", "toy_dataset.source", "toy (toy.txt)"))
+    yield register_source(
+        SourceSpec.of_module("toy", "helpers.toy_dataset.source", "toy (toy.txt)")
+    )
     unregister_source("toy")
 
 

@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from click.testing import CliRunner
 
+from helpers.fakeshards import make_dataset
 from mf360.cli import main
 from mf360.shards.dataset import DataError, ShardDataset
-from tests.fakeshards import make_dataset
 
 SEQ = "2013_05_28_drive_0000_sync"
 

@@ -13,14 +13,14 @@ import click
 import pytest
 import torch
 from click.testing import CliRunner, Result
-from fakeshards import make_dataset
+from helpers.fakeshards import make_dataset
 
 from mf360.cli import COMMANDS, main
 from mf360.model.presets import PRESETS
 from mf360.shards.convert import ConvertConfig, ConvertOptionError
 
 SEQ = "2013_05_28_drive_{:04d}_sync"
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 def _usage_error(result: Result) -> str:

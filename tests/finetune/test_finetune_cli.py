@@ -1,4 +1,4 @@
-"""`mf360 finetune` and `mf360 evaluate-seg` end to end on labelled synthetic shards (tests/segshards.py)."""
+"""`mf360 finetune` and `mf360 evaluate-seg` end to end on labelled synthetic shards (tests/helpers/segshards.py)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from click.testing import CliRunner, Result
-from procs import free_port, run_ranks
-from segshards import convert, make_dataset
+from helpers.procs import free_port, run_ranks
+from helpers.segshards import convert, make_dataset
 
 from mf360.cli import main
 from mf360.datasets.semantickitti.labels import load_class_map
@@ -405,7 +405,7 @@ def test_class_weights_from_the_training_pixels(dataset: tuple[Path, Path], tmp_
 
 
 def test_user_errors_are_one_line(dataset: tuple[Path, Path], tmp_path: Path) -> None:
-    from fakeshards import make_dataset as unlabelled
+    from helpers.fakeshards import make_dataset as unlabelled
 
     shards = dataset[1]
     plain = tmp_path / "plain"

@@ -20,7 +20,7 @@ import pytest
 from mf360.channels import CHANNELS
 from mf360.shards.record import column_to_numpy, read_specs
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _convert_cli(world: Path, out: Path, *extra: str) -> Path:

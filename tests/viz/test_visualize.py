@@ -559,7 +559,7 @@ def test_fisheye_docs_api_block_runs_on_the_real_sample(
 ) -> None:
     import re
 
-    text = (Path(__file__).resolve().parents[1] / "docs" / "fisheye.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "fisheye.md").read_text()
     block = re.search(r"## API\n.*?```python\n(.*?)```", text, re.S).group(1)
     monkeypatch.chdir(real_dir)
     scope: dict = {}
@@ -576,7 +576,7 @@ def test_fisheye_docs_api_block_runs_on_the_real_sample(
 def test_few_epochs_get_per_step_curves(tmp_path: Path) -> None:
     import csv
 
-    from fakeshards import make_dataset
+    from helpers.fakeshards import make_dataset
 
     from mf360.viz.curves import training_curves
 

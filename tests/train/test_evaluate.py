@@ -14,7 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
-from fakeshards import make_dataset
+from helpers.fakeshards import make_dataset
 
 from mf360.cli import main
 from mf360.model import MAEOutput, patchify

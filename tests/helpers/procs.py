@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-TESTS = Path(__file__).resolve().parent
+TESTS = Path(__file__).resolve().parents[1]  # tests/, where `helpers` is a package
 
 
 def free_port() -> int:
@@ -36,7 +36,7 @@ def run_ranks(
     `args` must be JSON values (ports, paths as str).
     """
     launch = [
-        sys.executable, "-c", "import procs; procs._launch_ranks()",
+        sys.executable, "-c", "from helpers import procs; procs._launch_ranks()",
         worker.__module__, worker.__qualname__, str(nprocs), str(timeout_s - 20), json.dumps(args),
     ]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), *sys.path])}

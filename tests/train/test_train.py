@@ -17,8 +17,8 @@ from typing import Any
 import pytest
 import torch
 from click.testing import CliRunner
-from fakeshards import make_dataset
-from procs import free_port, run_ranks
+from helpers.fakeshards import make_dataset
+from helpers.procs import free_port, run_ranks
 
 from mf360.cli import main
 from mf360.train.checkpoint import CheckpointError, load_checkpoint
@@ -26,7 +26,7 @@ from mf360.train.config import TrainConfig
 from mf360.train.distributed import DistContext
 from mf360.train.loop import TrainError, TrainHooks, lr_factor, train
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STEPS_PER_EPOCH = 8  # 16 train rows, batch 2
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
-from procs import child_pids
+from helpers.procs import child_pids
 
 from mf360.cli import main
 from mf360.shards.convert import ConvertConfig, ConvertError, driver, run_conversion, val_draw

@@ -220,7 +220,7 @@ def test_lidar_points_land_on_the_same_surface_in_both_fisheyes(world: Path) -> 
 def _corr_tool():
     import sys
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
     import camera_lidar_corr
 
     return camera_lidar_corr
@@ -561,7 +561,7 @@ def test_bytes_do_not_depend_on_workers_and_change_with_the_seed(tmp_path: Path)
     assert all(a[k] == c[k] for k in a if k.startswith("calibration"))
 
 
-DIGESTS = Path(__file__).parent / "data" / "synth_digests_v1.json"
+DIGESTS = Path(__file__).resolve().parents[1] / "data" / "synth_digests_v1.json"
 
 
 def test_bytes_match_the_world_recorded_before_labels_existed(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from realpair import FRAME, SEQUENCE, build_real_tree
+from helpers.realpair import FRAME, SEQUENCE, build_real_tree
 
 from mf360.cameras.crop import CropPlan, band_box
 from mf360.cameras.model import RigCamera, in_image
@@ -32,7 +32,7 @@ from mf360.datasets.kitti360.cameras import (
 )
 from mf360.shards.record import column_to_numpy, read_specs
 
-FIXTURE = Path(__file__).parent / "data" / "fisheye_matching_sha256.json"
+FIXTURE = Path(__file__).resolve().parents[1] / "data" / "fisheye_matching_sha256.json"
 FOV_UP, FOV_DOWN = 3.0, -25.0
 
 
@@ -78,7 +78,7 @@ def test_default_fisheye_conversion_gives_the_tensor_bytes_of_the_previous_code(
 ) -> None:
     """tests/data/fisheye_conversion_sha256.json: the tensors of this one-frame conversion (the real
     scan, the real image_02 as both fish-eyes, default options) made by the code of commit e0e2dfc."""
-    from realpair import build_fisheye_tree
+    from helpers.realpair import build_fisheye_tree
 
     from mf360.shards.convert import ConvertConfig, run_conversion
 
@@ -412,7 +412,7 @@ def test_real_pairs_tool_end_to_end(real_dir: Path, tmp_path: Path) -> None:
 
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
     import real_pairs
 
     from mf360.shards.dataset import ShardDataset

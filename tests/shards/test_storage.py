@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from procs import free_port
+from helpers.procs import free_port
 
 from mf360.cli import main
 from mf360.shards import fs as shard_fs

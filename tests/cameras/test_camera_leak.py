@@ -141,7 +141,7 @@ def test_synthetic_camera_columns_ignore_the_ranges(
 def test_real_image_00_camera_columns_ignore_the_ranges(
     real_dir: Path, tmp_path: Path, mode: str
 ) -> None:
-    from realpair import build_real_tree
+    from helpers.realpair import build_real_tree
 
     root = build_real_tree(real_dir, tmp_path / "kitti360")
     _assert_camera_ignores_ranges(root, tmp_path, cameras=("image_00",), camera_mode=mode)
@@ -151,7 +151,7 @@ def test_real_image_00_camera_columns_ignore_the_ranges(
 def test_real_fisheye_camera_columns_ignore_the_ranges(
     real_dir: Path, tmp_path: Path, mode: str
 ) -> None:
-    from realpair import build_fisheye_tree
+    from helpers.realpair import build_fisheye_tree
 
     root = build_fisheye_tree(real_dir, tmp_path / "kitti360")
     _assert_camera_ignores_ranges(root, tmp_path, camera_mode=mode)

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from fakeshards import make_dataset
+from helpers.fakeshards import make_dataset
 from torch.utils.data import DataLoader
 
 from mf360.shards.dataset import DataError, ShardDataset, shuffle_buffer_order

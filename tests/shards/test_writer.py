@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from helpers.fakeshards import make_frame
 
 from mf360.shards.record import FrameRecord, column_to_numpy, read_specs, tensor_specs
 from mf360.shards.writer import ShardWriter
-from tests.fakeshards import make_frame
 
 H, W, CAM = 16, 64, (16, 64)
 

@@ -1,6 +1,6 @@
 """`mf360 finetune-compare` and `mf360.finetune.compare`: protocols, lr selection, determinism, resume.
 
-Toy labelled shards (tests/segshards.py) with train, val and test splits in separate sequences;
+Toy labelled shards (tests/helpers/segshards.py) with train, val and test splits in separate sequences;
 a LiDAR-only MAE pre-trained for a few steps on them; runs of a few steps. What is checked
 against an independent path: the reported test scores against `mf360 evaluate-seg` on the saved
 fine-tuned network, the linear probe's folded network against its stored-token predictions, the
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner, Result
-from segshards import make_dataset
+from helpers.segshards import make_dataset
 
 from mf360.cli import main
 from mf360.finetune.compare import (
@@ -316,7 +316,7 @@ def test_semantickitti_real_frame_smoke(semantickitti_dir: Path, tmp_path: Path)
 def test_demo_stage_runs_the_comparison_and_skips_without_labels(
     dataset: tuple[Path, Path], pretrained: Path, tmp_path: Path
 ) -> None:
-    from fakeshards import make_dataset as unlabelled
+    from helpers.fakeshards import make_dataset as unlabelled
 
     from mf360.cli.demo import FINETUNE_QUICK, _finetune_stage
 
