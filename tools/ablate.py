@@ -23,6 +23,7 @@ from pathlib import Path
 
 from mf360.cli.demo import FULL, MODEL
 from mf360.train.experiment import (
+    ExperimentError,
     Variant,
     ablation_table,
     goal_check,
@@ -118,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int, default=FULL.epochs)
     parser.add_argument("--frames", type=int, default=FULL.frames)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="trainings at once, each its own process (same bytes)"
+    )
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument(
@@ -140,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         epochs=args.epochs,
         training_seeds=args.seeds,
         threads=args.threads,
+        jobs=args.jobs,
         quiet=args.quiet,
     )
     start = time.perf_counter()
@@ -151,7 +156,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"ablate: {name}: kept {done}", flush=True)
             reports[name] = json.loads(done.read_text())
             continue
-        reports[name] = run_variant(plan, VARIANTS[name], shards, args.out, run_command)
+        try:
+            reports[name] = run_variant(plan, VARIANTS[name], shards, args.out, run_command)
+        except ExperimentError as err:
+            sys.exit(f"ablate: {err}")
     elapsed = time.perf_counter() - start
     table = ablation_table(reports, {n: VARIANTS[n].note for n in names})
     goals = {n: goal_check(r) for n, r in reports.items()}

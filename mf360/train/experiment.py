@@ -69,6 +69,10 @@ class ExperimentPlan:
         mask_seeds: ``mf360 evaluate --mask-seeds``.
         eval_splits: the splits scored.
         chamfer: also the Chamfer distance (costly on CPU).
+        threads: torch threads per run (None: torch's default, or 1 when ``jobs`` > 1).
+        jobs: trainings at once, each in its own process (`run_variant`). Every run has a fixed
+            thread count, so its bytes do not depend on ``jobs``; on 2 cores, 2 jobs of 1 thread
+            take about half the wall time of one job.
     """
 
     sequences: int = 11
@@ -94,6 +98,7 @@ class ExperimentPlan:
     eval_splits: tuple[str, ...] = ("val", "test")
     chamfer: bool = False
     threads: int | None = None
+    jobs: int = 1
     quiet: bool = False
     extra_eval: tuple[str, ...] = field(default_factory=tuple)
 
@@ -106,6 +111,8 @@ class ExperimentPlan:
             )
         if not self.training_seeds:
             raise ValueError("an experiment needs at least one training seed")
+        if self.jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {self.jobs}")
 
     @property
     def val_frames_note(self) -> str:
@@ -117,7 +124,8 @@ class ExperimentPlan:
         return "every val frame"
 
     def _common(self) -> list[str]:
-        out = ["--threads", str(self.threads)] if self.threads else []
+        threads = self.threads or (1 if self.jobs > 1 else None)
+        out = ["--threads", str(threads)] if threads else []
         return out + (["--quiet"] if self.quiet else [])
 
     def synth_args(self, world: Path, workers: int) -> list[str]:
@@ -175,23 +183,44 @@ def run_variant(
     plan: ExperimentPlan, variant: Variant, shards: Path, out: Path, run: RunCommand
 ) -> dict[str, Any]:
     """Train and evaluate both models of `variant` for every training seed; write and return
-    the combined eval.json (`combine_reports`) in ``out / variant.name``."""
+    the combined eval.json (`combine_reports`) in ``out / variant.name``.
+
+    With ``plan.jobs`` > 1 the trainings run `plan.jobs` at a time as ``python -m mf360``
+    processes (`run_parallel`, each logging to ``seed-S/fusion.log`` / ``lidar-only.log``); the evaluations then run one
+    after another through `run`.
+
+    Raises:
+        ExperimentError: a training process failed (`plan.jobs` > 1).
+    """
     from mf360._io import write_text_atomic
 
-    reports, times = [], {"train_fusion_s": 0.0, "train_lidar_only_s": 0.0, "evaluate_s": 0.0}
+    times = {"train_fusion_s": 0.0, "train_lidar_only_s": 0.0, "evaluate_s": 0.0}
+    trainings = []
     for seed in plan.training_seeds:
-        fusion_dir, lidar_dir, eval_dir = seed_dirs(out, variant, seed)
+        fusion_dir, lidar_dir, _ = seed_dirs(out, variant, seed)
         tag = f"{variant.name}, training seed {seed}"
-        times["train_fusion_s"] += run(
-            f"train the fusion model ({tag})",
-            plan.train_args(shards, fusion_dir, "token", seed, variant),
-        )
-        times["train_lidar_only_s"] += run(
-            f"train the LiDAR-only model ({tag}, same settings)",
-            plan.train_args(shards, lidar_dir, "none", seed, variant),
-        )
+        trainings += [
+            ("train_fusion_s", f"train the fusion model ({tag})",
+             plan.train_args(shards, fusion_dir, "token", seed, variant), fusion_dir),
+            ("train_lidar_only_s", f"train the LiDAR-only model ({tag}, same settings)",
+             plan.train_args(shards, lidar_dir, "none", seed, variant), lidar_dir),
+        ]  # fmt: skip
+    if plan.jobs > 1:
+        jobs = [
+            (title, args, folder.with_name(folder.name + ".log"))
+            for _, title, args, folder in trainings
+        ]
+        for (key, *_), seconds in zip(trainings, run_parallel(jobs, plan.jobs), strict=True):
+            times[key] += seconds
+    reports = []
+    for i, seed in enumerate(plan.training_seeds):
+        fusion_dir, lidar_dir, eval_dir = seed_dirs(out, variant, seed)
+        if plan.jobs == 1:
+            for key, title, args, _ in trainings[2 * i : 2 * i + 2]:
+                times[key] += run(title, args)
         times["evaluate_s"] += run(
-            f"evaluate ({tag}): camera, controls, LiDAR-only, baselines",
+            f"evaluate ({variant.name}, training seed {seed}): camera, controls, LiDAR-only, "
+            "baselines",
             plan.evaluate_args(fusion_dir, lidar_dir, shards, eval_dir),
         )
         reports.append(json.loads((eval_dir / "eval.json").read_text()))
@@ -201,6 +230,46 @@ def run_variant(
     target = out / variant.name / "eval.json"
     write_text_atomic(target, json.dumps(combined, indent=1, allow_nan=False) + "\n")
     return combined
+
+
+class ExperimentError(RuntimeError):
+    """A command of the experiment failed; the message names it and its log."""
+
+
+def run_parallel(jobs: Sequence[tuple[str, list[str], Path]], at_once: int) -> list[float]:
+    """Run ``python -m mf360 ARGS`` for every (title, args, log) job, `at_once` at a time, each
+    writing its output to its log file; returns the seconds of each job, in order.
+
+    Raises:
+        ExperimentError: a job exited non-zero (the others finish first); the message names its
+            log and quotes its last line.
+    """
+    import subprocess
+    import sys
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(job: tuple[str, list[str], Path]) -> tuple[float, int]:
+        title, args, log = job
+        log.parent.mkdir(parents=True, exist_ok=True)
+        print(f"\n== {title} (output: {log})\n$ mf360 {' '.join(args)}", flush=True)
+        start = time.perf_counter()
+        with open(log, "w", encoding="utf-8") as out:
+            code = subprocess.call([sys.executable, "-m", "mf360", *args], stdout=out, stderr=out)
+        seconds = time.perf_counter() - start
+        print(f"-- done in {seconds:.0f} s: {title}" + (f" (exit {code})" if code else ""), flush=True)  # fmt: skip
+        return seconds, code
+
+    with ThreadPoolExecutor(at_once) as pool:
+        done = list(pool.map(one, jobs))
+    for (title, args, log), (_, code) in zip(jobs, done, strict=True):
+        if code:
+            lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+            raise ExperimentError(
+                f"`mf360 {args[0]}` failed (exit {code}): {title}; log {log}"
+                + (f": {lines[-1]}" if lines else "")
+            )
+    return [seconds for seconds, _ in done]
 
 
 def combine_reports(reports: Sequence[dict[str, Any]], training_seeds: Sequence[int]) -> dict:

@@ -8,12 +8,14 @@ from pathlib import Path
 import pytest
 
 from mf360.train.experiment import (
+    ExperimentError,
     ExperimentPlan,
     Variant,
     ablation_table,
     combine_reports,
     goal_check,
     result_table,
+    run_parallel,
 )
 
 M = "range_mae_masked_m"
@@ -82,3 +84,53 @@ def test_plan_splits_by_street_and_refuses_overlaps(tmp_path: Path) -> None:
     assert run[run.index("--seed") + 1] == "7" and run[-2:] == ["--loss", "l1"]
     with pytest.raises(ValueError, match="disjoint"):
         ExperimentPlan(val_streets=(0, 6))
+
+
+def test_parallel_trainings_write_the_bytes_of_one_in_process_run(tmp_path: Path) -> None:
+    """`jobs` > 1 only changes when a run happens: two `mf360 train` processes side by side end
+    with the weights of the same command run in this process, and each writes its own log."""
+    import torch
+    from click.testing import CliRunner
+    from helpers.fakeshards import make_dataset
+
+    from mf360.cli import main
+
+    make_dataset(
+        tmp_path / "data", {"train": 8, "val": 2}, height=16, width=64, camera_size=(16, 64)
+    )
+    plan = ExperimentPlan(preset="tiny", epochs=1, max_steps=3, batch_size=2, jobs=2)
+    args = {
+        # No validation: MS-SSIM needs taller panoramas than this tiny dataset's.
+        name: plan.train_args(
+            tmp_path / "data", tmp_path / name, fusion, 5, Variant("v", ("--val-split", ""))
+        )
+        for name, fusion in (("token", "token"), ("none", "none"))
+    }
+    assert args["token"][-2:] == ["--threads", "1"]  # 1 thread per job unless asked otherwise
+    jobs = [(name, a, tmp_path / f"{name}.log") for name, a in args.items()]
+    seconds = run_parallel(jobs, 2)
+    assert len(seconds) == 2 and all(s > 0 for s in seconds)
+    assert all((tmp_path / f"{name}.log").stat().st_size > 0 for name in args)
+    reference = [*args["token"][:3], str(tmp_path / "ref"), *args["token"][4:]]
+    threads = torch.get_num_threads()
+    try:
+        result = CliRunner().invoke(main, reference)
+    finally:
+        torch.set_num_threads(threads)
+    assert result.exit_code == 0, result.output
+
+    def weights(run: Path) -> dict:
+        return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+
+    a, b = weights(tmp_path / "token"), weights(tmp_path / "ref")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_failed_parallel_job_is_one_error_naming_its_log(tmp_path: Path) -> None:
+    jobs = [("fine", ["inspect", "--help"], tmp_path / "a.log"),
+            ("broken", ["inspect", str(tmp_path / "missing")], tmp_path / "b.log")]  # fmt: skip
+    with pytest.raises(
+        ExperimentError, match=r"`mf360 inspect` failed \(exit [12]\): broken; log .*b\.log"
+    ):
+        run_parallel(jobs, 2)
+    assert "Usage" in (tmp_path / "a.log").read_text()  # the other job still ran
