@@ -185,9 +185,10 @@ def run_variant(
     """Train and evaluate both models of `variant` for every training seed; write and return
     the combined eval.json (`combine_reports`) in ``out / variant.name``.
 
-    With ``plan.jobs`` > 1 the trainings run `plan.jobs` at a time as ``python -m mf360``
-    processes (`run_parallel`, each logging to ``seed-S/fusion.log`` / ``lidar-only.log``); the evaluations then run one
-    after another through `run`.
+    With ``plan.jobs`` > 1 the commands run `plan.jobs` at a time as ``python -m mf360``
+    processes (`run_parallel`, each logging to ``seed-S/fusion.log``, ``lidar-only.log``,
+    ``eval.log``): first every training, then every evaluation; otherwise one after another
+    through `run`, in this process.
 
     Raises:
         ExperimentError: a training process failed (`plan.jobs` > 1).
@@ -205,25 +206,28 @@ def run_variant(
             ("train_lidar_only_s", f"train the LiDAR-only model ({tag}, same settings)",
              plan.train_args(shards, lidar_dir, "none", seed, variant), lidar_dir),
         ]  # fmt: skip
-    if plan.jobs > 1:
-        jobs = [
-            (title, args, folder.with_name(folder.name + ".log"))
-            for _, title, args, folder in trainings
-        ]
-        for (key, *_), seconds in zip(trainings, run_parallel(jobs, plan.jobs), strict=True):
-            times[key] += seconds
-    reports = []
-    for i, seed in enumerate(plan.training_seeds):
+    evaluations = []
+    for seed in plan.training_seeds:
         fusion_dir, lidar_dir, eval_dir = seed_dirs(out, variant, seed)
-        if plan.jobs == 1:
-            for key, title, args, _ in trainings[2 * i : 2 * i + 2]:
-                times[key] += run(title, args)
-        times["evaluate_s"] += run(
+        evaluations.append((
+            "evaluate_s",
             f"evaluate ({variant.name}, training seed {seed}): camera, controls, LiDAR-only, "
             "baselines",
             plan.evaluate_args(fusion_dir, lidar_dir, shards, eval_dir),
-        )
-        reports.append(json.loads((eval_dir / "eval.json").read_text()))
+            eval_dir,
+        ))  # fmt: skip
+    if plan.jobs > 1:
+        # Two rounds: every training, then every evaluation (each needs its seed's two models).
+        for stage in (trainings, evaluations):
+            jobs = [(title, args, folder.with_name(folder.name + ".log")) for _, title, args, folder in stage]  # fmt: skip
+            for (key, *_), seconds in zip(stage, run_parallel(jobs, plan.jobs), strict=True):
+                times[key] += seconds
+    else:
+        for i, (key, title, args, _) in enumerate(evaluations):
+            for train_key, train_title, train_args, _ in trainings[2 * i : 2 * i + 2]:
+                times[train_key] += run(train_title, train_args)
+            times[key] += run(title, args)
+    reports = [json.loads((folder / "eval.json").read_text()) for *_, folder in evaluations]
     combined = combine_reports(reports, plan.training_seeds)
     combined["variant"] = {"name": variant.name, "train_args": list(variant.train_args)}
     combined["times_s"] = times
