@@ -260,7 +260,7 @@ def test_cli_defaults_are_train_config_defaults() -> None:
     # The CLI fills only what was given; TrainConfig's defaults do the rest, so they must agree.
     import dataclasses
 
-    from mf360.cli.train_config import _FIELD_OF, _field_value
+    from mf360.cli.train_layers import _FIELD_OF, _field_value
     from mf360.train.config import TrainConfig
 
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
@@ -449,22 +449,23 @@ def test_old_option_spelling_works_with_a_deprecation_note(shards: Path, tmp_pat
 
 
 def test_merge_config_layers_and_rules() -> None:
-    from mf360.train.config import TrainConfig
-    from mf360.train.runconfig import ResumeConflictError, merge_config
+    from mf360.train.config import TRAIN_RESUME_RULES, TrainConfig
+    from mf360.train.option_layers import ResumeConflictError, merge_config
 
+    rules = TRAIN_RESUME_RULES
     stored = {"shards_dir": "a", "out_dir": "r", "seed": 1, "epochs": 2, "resume": False, "device": "cuda"}  # fmt: skip
-    merged = merge_config(TrainConfig, {"epochs": 3, "device": "cpu", "resume": True}, {"log_every": 5}, stored)  # fmt: skip
+    merged = merge_config(TrainConfig, {"epochs": 3, "device": "cpu", "resume": True}, {"log_every": 5}, stored, rules)  # fmt: skip
     assert merged.values == {"shards_dir": "a", "out_dir": "r", "seed": 1, "epochs": 3, "device": "cpu", "resume": True, "log_every": 5}  # fmt: skip
     assert [(c.key, c.stored, c.given) for c in merged.length_changes] == [("epochs", 2, 3)]
     with pytest.raises(ResumeConflictError) as err:
-        merge_config(TrainConfig, {"seed": 2}, {"betas": [0.9, 0.99]}, {**stored, "betas": [0.9, 0.95]})  # fmt: skip
+        merge_config(TrainConfig, {"seed": 2}, {"betas": [0.9, 0.99]}, {**stored, "betas": [0.9, 0.95]}, rules)  # fmt: skip
     assert [(c.key, c.given) for c in err.value.conflicts] == [
         ("betas", [0.9, 0.99]),
         ("seed", 2),
     ]  # field order
     assert err.value.sources["betas"] == "file"
     # Not resuming: nothing to conflict with.
-    assert merge_config(TrainConfig, {"seed": 2}, {"seed": 3}).values == {"seed": 2}
+    assert merge_config(TrainConfig, {"seed": 2}, {"seed": 3}, None, rules).values == {"seed": 2}
 
 
 # -- one output convention, consistent names, --quiet, inspect --json -------------------------
@@ -666,7 +667,7 @@ def test_resume_names_a_stored_dataset_that_is_gone(
 
 def test_run_config_rules_serve_the_finetune_config_too() -> None:
     from mf360.finetune.loop import RESUME_KEYS, FinetuneConfig
-    from mf360.train.runconfig import (
+    from mf360.train.option_layers import (
         ResumeConflictError,
         ResumeRules,
         RunConfigError,

@@ -16,9 +16,7 @@ import click
 
 from mf360.cli.finetune_options import finetune_options
 from mf360.cli.option_layers import layer_params, read_options, stored_options
-from mf360.cli.options import (
-    apply_threads,
-)
+from mf360.cli.options import apply_threads
 
 
 @click.command(context_settings={"show_default": True})
@@ -41,19 +39,20 @@ def command(**params: Any) -> None:
       mf360 finetune --out ft/ --resume
       torchrun --nproc-per-node 4 -m mf360 finetune sk_shards/ --out ft/ --init pretrain/
     """
+    from mf360.finetune.run import FINETUNE_RESUME_RULES
+
     ctx = click.get_current_context()
     params = _layered(ctx, params)
-    _finetune(**params, run_options=stored_options(ctx, params))
-
-
-# Options a resumed run may change: where and how it runs and logs, not what it computes.
-_RESUME_FREE = ("out_dir", "device", "threads", "checkpoint_every", "log_every", "quiet")
+    _finetune(**params, run_options=stored_options(ctx, params, FINETUNE_RESUME_RULES.actions))
 
 
 def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
     """The options after --resume's stored run and --config FILE (mf360.cli.option_layers)."""
+    from mf360.finetune.run import FINETUNE_RESUME_RULES, SCRATCH
+    from mf360.train.option_layers import run_config_path
+
     out_dir: Path = params["out_dir"]
-    stored, stored_path = None, out_dir / "config.json"
+    stored, stored_path = None, run_config_path(out_dir)
     if params["resume"] and params["overwrite"]:
         raise click.UsageError("--resume and --overwrite exclude each other")
     if params["resume"] and stored_path.is_file():
@@ -70,7 +69,7 @@ def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
         config_file=params["config_file"],
         stored=stored,
         stored_path=stored_path,
-        free=_RESUME_FREE,
+        rules=FINETUNE_RESUME_RULES,
     )
     if params["shards_dir"] is None:
         raise click.UsageError(
@@ -80,8 +79,6 @@ def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
         raise click.UsageError(
             "Missing option '--init' (or a --config FILE / --resume run that names it)."
         )
-    from mf360.finetune.run import SCRATCH
-
     if params["init"] != SCRATCH:
         params["init"] = str(Path(params["init"]).absolute())
     return params

@@ -12,7 +12,7 @@ from mf360.cli.inputs import split_frames, warn_if_incomplete
 from mf360.cli.options import (
     apply_threads,
 )
-from mf360.cli.train_config import run_values
+from mf360.cli.train_layers import run_values
 from mf360.cli.train_options import train_options
 from mf360.cli.train_progress import ProgressHooks
 
@@ -66,7 +66,7 @@ def command(
     except (TypeError, ValueError) as err:
         # Name the files the options came from: a bad value in a resumed run's config.json or
         # in --config FILE is a usage error naming that file (docs/cli.md).
-        from mf360.train.runconfig import run_config_path
+        from mf360.train.option_layers import run_config_path
 
         files = [
             *([str(run_config_path(out_dir))] if params.get("resume") else []),

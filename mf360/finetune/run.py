@@ -19,6 +19,7 @@ from typing import Any
 
 from mf360._lock import exclusive_folder
 from mf360.finetune.loop import FinetuneError, FinetuneResult
+from mf360.train.option_layers import ResumeRules, field_names
 
 SCRATCH = "scratch"  # `--init scratch`: no pre-trained encoder
 
@@ -63,6 +64,21 @@ class FinetuneRun:
     resume: bool = False
     overwrite: bool = False
     allow_incomplete: bool = False
+
+
+# Options a resumed run may change: where and how it runs and logs, not what it computes.
+RESUME_FREE = ("out_dir", "device", "threads", "checkpoint_every", "log_every", "quiet")
+# What a resumed `mf360 finetune` may change, by option name (RUN_DIR/config.json's "options"):
+# every option of the run but the free ones is fixed; --config FILE is an action, like --resume.
+FINETUNE_RESUME_RULES = ResumeRules(
+    fixed=tuple(
+        name
+        for name in field_names(FinetuneRun)
+        if name not in (*RESUME_FREE, "resume", "overwrite")
+    ),
+    actions=("resume", "overwrite", "config_file"),
+    paths=("shards_dir", "init"),
+)
 
 
 def train_frames_digest(keys: list[str]) -> str:

@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from mf360.train.option_layers import ResumeRules
+
 DeviceKind = Literal["auto", "cpu", "cuda", "mps"]
 
 # Options that fix the data stream and the masks: a resumed run must use the same values, or it
@@ -26,6 +28,24 @@ RESUME_KEYS = STREAM_KEYS + SCHEDULE_KEYS
 # How long the run goes: a resumed run may change these (extend a finished run, stop earlier);
 # the cosine is then re-planned over the new total from the step reached (docs/cli.md).
 LENGTH_KEYS = ("epochs", "max_steps")
+# TrainConfig fields that choose the network on top of the data's sizes; with `init_from` they
+# default to the starting checkpoint's (mask_ratio and norm_pix_loss shape the loss, not the net).
+ARCHITECTURE_KEYS = (
+    "preset",
+    "fusion",
+    "fusion_locality_patches",
+    "decoder_base",
+    "pixel_head_depth",
+    "pixel_head_width",
+    "pixel_head_kernel",
+)
+# What a resumed `mf360 train` may change (mf360.train.option_layers).
+TRAIN_RESUME_RULES = ResumeRules(
+    fixed=tuple(
+        dict.fromkeys((*ARCHITECTURE_KEYS, "norm_pix_loss", "loss", *RESUME_KEYS, "betas"))
+    ),
+    length=LENGTH_KEYS,
+)
 
 
 @dataclass(frozen=True)

@@ -141,7 +141,7 @@ class _Run(RunState):
             )
         self.model = MaskedFusion360(self.model_config).to(self.device)
         if cfg.init_from and state is None:
-            from mf360.train.runconfig import load_init_weights
+            from mf360.train.init_weights import load_init_weights
 
             load_init_weights(self.model, cfg.init_from, self.model_config.to_dict())
         self.train_ds, self.val_ds = make_datasets(cfg, self.manifest, self.ctx)

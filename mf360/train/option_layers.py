@@ -1,17 +1,20 @@
-"""A run's options read back from JSON: `--config FILE`, `--resume`'s RUN_DIR/config.json, `--init-from`.
+"""A run's options from layers: defaults < a resumed run < `--config FILE` < the command line.
 
-A run's options come in layers, each later one winning where it sets a field:
+`mf360 train` and `mf360 finetune` both take their options this way (the click side, which
+options the user gave and the messages in option names, is mf360/cli/option_layers.py):
 
-1. the config dataclass's defaults (`TrainConfig`, or `FinetuneConfig` later);
-2. on resume, the stored run: the `train` section of RUN_DIR/config.json;
-3. a config file (`--config FILE`): a run's config.json or a flat JSON object of fields;
+1. the defaults (`TrainConfig`'s fields; `mf360 finetune`'s click defaults);
+2. on resume, the stored run: a section of RUN_DIR/config.json (`train` for `mf360 train`,
+   `options` for `mf360 finetune`);
+3. a config file (`--config FILE`): a run's config.json or a flat JSON object of the same keys;
 4. the options given on the command line.
 
-On resume, layers 3 and 4 are checked against layer 2 with `ResumeRules`: a field that fixes
-what the run computes (model, data stream, optimiser, schedule shape) may not change; a field that
-sets how long it goes (`epochs`, `max_steps`) may, and is reported; everything else (device,
-validation, logging, where the data lives) changes freely. The library works in the dataclass's
-field names; the CLI maps them to option names in its messages.
+Each later layer wins where it sets a key. On resume, layers 3 and 4 are checked against layer 2
+with `ResumeRules`: a key that fixes what the run computes (model, data stream, optimiser,
+schedule shape) may not change; a key that sets how long it goes (`epochs`, `max_steps`) may, and
+is reported; everything else (device, validation, logging, where the data lives) changes freely.
+The library works in the keys of the stored sections; the CLI maps them to option names in its
+messages.
 """
 
 from __future__ import annotations
@@ -26,23 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mf360.train.config import LENGTH_KEYS, RESUME_KEYS
-
 RUN_CONFIG_NAME = "config.json"
-
-# TrainConfig fields that choose the network on top of the data's sizes; with `init_from` they
-# default to the starting checkpoint's (mask_ratio and norm_pix_loss shape the loss, not the net).
-ARCHITECTURE_KEYS = (
-    "preset",
-    "fusion",
-    "fusion_locality_patches",
-    "decoder_base",
-    "pixel_head_depth",
-    "pixel_head_width",
-    "pixel_head_kernel",
-)
-# ModelConfig fields a run may set differently from the weights it starts from.
-LOSS_ONLY_MODEL_KEYS = ("mask_ratio", "norm_pix_loss", "loss")
 
 
 class RunConfigError(ValueError):
@@ -81,28 +68,23 @@ class ResumeConflictError(RunConfigError):
 
 @dataclass(frozen=True)
 class ResumeRules:
-    """What a resumed run may change, by field of its config dataclass.
+    """What a resumed run may change, by key of its stored options.
 
     Attributes:
-        fixed: fields that fix what the run computes; changing one is a `ResumeConflictError`.
-        length: fields that set how long the run goes; they may change (the schedule is
+        fixed: keys that fix what the run computes; changing one is a `ResumeConflictError`.
+        length: keys that set how long the run goes; they may change (the schedule is
             re-planned over the new length), and `MergedConfig.length_changes` lists them.
-        actions: fields that say what to do with RUN_DIR (resume, overwrite); never taken from
+        actions: keys that say what to do with RUN_DIR (resume, overwrite); never taken from
             the stored run or from a config file.
-        Every other field may change freely on resume.
+        paths: keys that hold a path: a relative one given now is the stored absolute one
+            when it resolves to it (stored runs hold absolute paths).
+        Every other key may change freely on resume.
     """
 
     fixed: tuple[str, ...]
     length: tuple[str, ...] = ()
     actions: tuple[str, ...] = ("resume", "overwrite")
-
-
-TRAIN_RESUME_RULES = ResumeRules(
-    fixed=tuple(
-        dict.fromkeys((*ARCHITECTURE_KEYS, "norm_pix_loss", "loss", *RESUME_KEYS, "betas"))
-    ),
-    length=LENGTH_KEYS,
-)
+    paths: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -121,7 +103,10 @@ class MergedConfig:
 
 
 def json_form(value: Any) -> Any:
-    """`value` as JSON holds it (tuples become lists), so stored and given values compare."""
+    """`value` as JSON holds it (tuples become lists, paths absolute strings), so stored and
+    given values compare."""
+    if isinstance(value, Path):
+        return str(value.absolute())
     if isinstance(value, (tuple, list)):
         return [json_form(v) for v in value]
     return value
@@ -198,16 +183,26 @@ def _type_text(hint: Any) -> str:
 
 
 def read_config_file(
-    path: str | Path, cls: type, section: str = "train", *, drop_actions: Sequence[str] = ()
-) -> dict[str, Any]:
-    """The fields a config JSON sets: a run's config.json (its `section`) or a flat object.
+    path: str | Path,
+    cls: type | None,
+    section: str = "train",
+    *,
+    drop_actions: Sequence[str] = (),
+    what: str = "config file",
+    run_only: bool = False,
+) -> dict[str, Any] | None:
+    """The options a config JSON sets: a run's config.json (its `section`) or a flat object.
 
     Args:
         path: the JSON file.
-        cls: the config dataclass the fields belong to.
-        section: the key of a run's config.json that holds the fields ("train").
-        drop_actions: fields left out (`ResumeRules.actions`: what to do with RUN_DIR is said on
+        cls: the config dataclass the keys are fields of (checked: names and JSON types), or
+            None to leave the keys to the caller (`mf360 finetune` checks them with click).
+        section: the key of a run's config.json that holds the options ("train", "options").
+        drop_actions: keys left out (`ResumeRules.actions`: what to do with RUN_DIR is said on
             the command line, not by the file that describes a run).
+        what: the file's kind in messages ("config file", "run config").
+        run_only: the file must be a run's config.json: None when it has no `section` (a run
+            written by an older version).
 
     Raises:
         RunConfigError: unreadable JSON, not an object, an unknown key or a wrongly typed value.
@@ -216,18 +211,20 @@ def read_config_file(
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise RunConfigError(f"{path}: no such config file") from None
+        raise RunConfigError(f"{path}: no such {what}") from None
     except (OSError, UnicodeDecodeError) as err:
-        raise RunConfigError(f"{path}: unreadable config file: {err}") from None
+        raise RunConfigError(f"{path}: unreadable {what}: {err}") from None
     except json.JSONDecodeError as err:
         raise RunConfigError(
             f"{path}: not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})"
         ) from None
     if isinstance(data, dict) and isinstance(data.get(section), dict):
         data = data[section]  # a run's config.json: the run's options are its `section`
+    elif run_only:
+        return None
     if not isinstance(data, dict):
-        raise RunConfigError(f"{path}: a config file holds a JSON object of options")
-    values = check_fields(cls, data, path)
+        raise RunConfigError(f"{path}: a {what} holds a JSON object of options")
+    values = check_fields(cls, data, path) if cls is not None else dict(data)
     return {k: v for k, v in values.items() if k not in drop_actions}
 
 
@@ -237,28 +234,31 @@ def run_config_path(run_dir: str | Path) -> Path:
 
 
 def merge_config(
-    cls: type,
+    cls: type | None,
     given: Mapping[str, Any],
-    file_values: Mapping[str, Any] | None = None,
-    stored: Mapping[str, Any] | None = None,
-    rules: ResumeRules = TRAIN_RESUME_RULES,
+    file_values: Mapping[str, Any] | None,
+    stored: Mapping[str, Any] | None,
+    rules: ResumeRules,
     run_config: str | Path = RUN_CONFIG_NAME,
 ) -> MergedConfig:
     """Merge a run's layers (module docstring); on resume, check what may change.
 
     Args:
-        cls: the config dataclass.
-        given: fields set on the command line (field names, dataclass values).
-        file_values: fields of `--config FILE` (`read_config_file`), or None.
-        stored: the stored run's fields (`read_config_file(run_config)`) when resuming, else None.
+        cls: the config dataclass, whose field types `given` is checked against and whose
+            field order lists the conflicts; None: `given` was checked already (by click) and
+            conflicts are listed in the order the file and the command line name them.
+        given: keys set on the command line (field names, dataclass values).
+        file_values: keys of `--config FILE` (`read_config_file`), or None.
+        stored: the stored run's keys (`read_config_file(run_config)`) when resuming, else None.
         rules: what a resumed run may change.
         run_config: the stored run's file, for messages.
 
     Raises:
-        ResumeConflictError: on resume, a `rules.fixed` field given with another value (all such
-            fields are listed).
+        ResumeConflictError: on resume, a `rules.fixed` key given with another value (all such
+            keys are listed).
     """
-    check_fields(cls, {k: json_form(v) for k, v in given.items()}, "the command line")
+    if cls is not None:
+        check_fields(cls, {k: json_form(v) for k, v in given.items()}, "the command line")
     values: dict[str, Any] = {}
     sources: dict[str, str] = {}
     layers = [("run", stored or {}), ("file", file_values or {}), ("option", given)]
@@ -270,10 +270,13 @@ def merge_config(
             sources[key] = name
     conflicts, length = [], []
     if stored is not None:
-        for key in field_names(cls):
+        order = (
+            field_names(cls) if cls is not None else dict.fromkeys([*(file_values or {}), *given])
+        )
+        for key in order:
             if sources.get(key) in ("file", "option") and key in stored:
                 before, now = json_form(stored[key]), json_form(values[key])
-                if before == now:
+                if before == now or (key in rules.paths and _same_path(now, before)):
                     continue
                 if key in rules.fixed:
                     conflicts.append(Conflict(key, before, now))
@@ -284,57 +287,5 @@ def merge_config(
     return MergedConfig(values, sources, length)
 
 
-# -- starting from existing weights ----------------------------------------------------------
-
-
-def init_options(path: str | Path) -> dict[str, Any]:
-    """The architecture options (`ARCHITECTURE_KEYS`) of the run that wrote checkpoint `path`.
-
-    A new run that starts from these weights takes them as defaults, so `--init-from RUN_DIR`
-    alone builds the same network. Loads (and verifies) the checkpoint.
-    """
-    from mf360.train.checkpoint import load_checkpoint
-
-    stored = load_checkpoint(path)["train_config"]
-    return {k: stored[k] for k in ARCHITECTURE_KEYS if k in stored}
-
-
-def architecture_diff(stored: Mapping[str, Any], mine: Mapping[str, Any]) -> list[str]:
-    """`key (stored vs mine)` for each ModelConfig field that differs, loss-only fields aside."""
-    keys = sorted((set(stored) | set(mine)) - set(LOSS_ONLY_MODEL_KEYS))
-    return [
-        f"{k} ({json_form(stored.get(k))} there, {json_form(mine.get(k))} here)"
-        for k in keys
-        if json_form(stored.get(k)) != json_form(mine.get(k))
-    ]
-
-
-def load_init_weights(
-    model: Any, path: str | Path, model_config: Mapping[str, Any]
-) -> dict[str, Any]:
-    """Load checkpoint `path`'s model weights into `model` (only the weights: no optimiser state).
-
-    Args:
-        model: a `MaskedFusion360` built from `model_config`.
-        path: a `mf360 train` checkpoint or the RUN_DIR holding one.
-        model_config: `model`'s `ModelConfig.to_dict()`.
-
-    Returns:
-        The loaded checkpoint state.
-
-    Raises:
-        CheckpointError: not a readable checkpoint, or its network differs from `model`'s (each
-            differing field named, with both values).
-    """
-    from mf360.train.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
-
-    path = resolve_checkpoint(path)
-    state = load_checkpoint(path)
-    diff = architecture_diff(state["model_config"], model_config)
-    if diff:
-        raise CheckpointError(
-            f"{path}: cannot start from these weights: the checkpoint's network differs from this "
-            f"run's in {', '.join(diff)} (it was trained with preset {state['preset']!r})"
-        )
-    model.load_state_dict(state["model"])
-    return state
+def _same_path(now: Any, before: Any) -> bool:
+    return isinstance(now, str) and str(Path(now).absolute()) == before

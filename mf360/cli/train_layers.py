@@ -1,7 +1,8 @@
 """`mf360 train`'s run options: the command line, --config FILE and a resumed run, merged.
 
-The layers and their rules live in mf360.train.runconfig; here they meet click: option names in
-messages, the usage errors (exit 2) and the notes on stderr.
+The layers and their rules live in mf360.train.option_layers, their click side (which options
+were given, files read as usage errors) in mf360.cli.option_layers; here they meet `mf360 train`:
+its option names in messages, the default RUN_DIR, `--init-from`, the notes on stderr.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.conventions import was_given
+from mf360.cli.option_layers import given_options, option_label, read_layer
 
 # Command-line parameter -> TrainConfig field, where the names differ.
 _FIELD_OF = {"compile_": "compile"}
@@ -41,8 +42,7 @@ def _option_names(command: click.Command) -> dict[str, str]:
     for param in command.params:
         if param.name is None or param.name.startswith("_old_"):
             continue
-        label = param.opts[0] if isinstance(param, click.Option) else param.human_readable_name
-        names[_FIELD_OF.get(param.name, param.name)] = label
+        names[_FIELD_OF.get(param.name, param.name)] = option_label(param)
     return names
 
 
@@ -65,20 +65,18 @@ def _conflict_message(err: Any, options: dict[str, str], config_file: Path | Non
 
 
 def run_values(params: dict[str, Any], config_file: Path | None) -> tuple[dict[str, Any], Path]:
-    """The run's TrainConfig fields from its layers (mf360.train.runconfig), and RUN_DIR.
+    """The run's TrainConfig fields from its layers (mf360.train.option_layers), and RUN_DIR.
 
     Usage errors (exit 2) for a bad --config file, a resumed run asked to change what it
     computes, a SHARDS_DIR that is missing or gone; notes on stderr for length changes.
     """
     from mf360.train.checkpoint import CheckpointError
-    from mf360.train.config import TrainConfig
-    from mf360.train.runconfig import (
-        TRAIN_RESUME_RULES,
+    from mf360.train.config import TRAIN_RESUME_RULES, TrainConfig
+    from mf360.train.init_weights import init_options
+    from mf360.train.option_layers import (
         ResumeConflictError,
         RunConfigError,
-        init_options,
         merge_config,
-        read_config_file,
         run_config_path,
     )
 
@@ -86,20 +84,22 @@ def run_values(params: dict[str, Any], config_file: Path | None) -> tuple[dict[s
     options = _option_names(click_ctx.command)
     given = {
         _FIELD_OF.get(name, name): _field_value(name, value)
-        for name, value in params.items()
-        if was_given(click_ctx, name)
+        for name, value in given_options(click_ctx, params).items()
     }
     for key in ("shards_dir", "init_from"):
         if key in given:  # stored absolute, so the run's config.json works from anywhere
             given[key] = str(Path(given[key]).absolute())
-    try:
-        file_values = (
-            read_config_file(config_file, TrainConfig, drop_actions=TRAIN_RESUME_RULES.actions)
-            if config_file
-            else None
+    file_values = (
+        read_layer(
+            config_file,
+            TrainConfig,
+            "train",
+            hint="'--config'",
+            drop_actions=TRAIN_RESUME_RULES.actions,
         )
-    except RunConfigError as err:
-        raise click.BadParameter(str(err), param_hint="'--config'") from None
+        if config_file
+        else None
+    )
     out_text = given.get("out_dir") or (file_values or {}).get("out_dir")
     if out_text is None:
         click.echo(
@@ -119,11 +119,8 @@ def run_values(params: dict[str, Any], config_file: Path | None) -> tuple[dict[s
                 "--init-from starts a new run and --resume continues one; give one of them"
             )
         stored_path = run_config_path(out_dir)
-        if stored_path.is_file():
-            try:
-                stored = read_config_file(stored_path, TrainConfig)
-            except RunConfigError as err:  # a bad config file: a usage error, as for --config
-                raise click.BadParameter(str(err), param_hint="'--resume'") from None
+        if stored_path.is_file():  # a bad config file: a usage error, as for --config
+            stored = read_layer(stored_path, TrainConfig, "train", hint="'--resume'")
         elif (out_dir / "checkpoint.pt").is_file():
             click.echo(
                 f"WARNING: {stored_path} is missing, so the run's options are not read back: "
