@@ -39,6 +39,7 @@ LAYERS = (
     "viz",
     "finetune",
     "api",
+    "demo",
     "cli",
     "__main__",
 )
@@ -177,14 +178,10 @@ def test_cameras_know_no_dataset(graph: dict[str, set[str]], package: str) -> No
     assert {layer(m) for m in seen} <= {"__init__", "_io", "cameras", "fisheye", "channels"}
 
 
-# demo.py is being changed on another branch (issue 20); it is thinned after that lands.
-CLI_OVER_LIMIT = {"demo.py"}
-
-
 def test_no_cli_file_is_over_200_lines() -> None:
     """`cli/` only parses options and calls one library function per command."""
     lengths = {
         path.name: len(path.read_text(encoding="utf-8").splitlines())
         for path in sorted((PACKAGE / "cli").glob("*.py"))
     }
-    assert {name for name, n in lengths.items() if n > 200} == CLI_OVER_LIMIT, lengths
+    assert {name for name, n in lengths.items() if n > 200} == set(), lengths

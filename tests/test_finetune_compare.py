@@ -318,11 +318,12 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
 ) -> None:
     from fakeshards import make_dataset as unlabelled
 
-    from mf360.cli.demo import FINETUNE_QUICK, _finetune_stage
+    from mf360.cli.demo import heading, run_stage
+    from mf360.demo import FINETUNE_QUICK, finetune_stage
 
     root, shards = dataset
-    table, seconds = _finetune_stage(
-        FINETUNE_QUICK, shards, root, pretrained, pretrained, tmp_path / "ft"
+    table, seconds = finetune_stage(
+        FINETUNE_QUICK, shards, root, pretrained, pretrained, tmp_path / "ft", run_stage, heading
     )
     for name in ("scratch", "LiDAR-only MAE", "MaskedFusion360"):
         assert f"| {name} |" in table
@@ -333,5 +334,8 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
     plain = tmp_path / "plain"
     unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
     assert (
-        _finetune_stage(FINETUNE_QUICK, plain, root, pretrained, pretrained, tmp_path / "x") is None
+        finetune_stage(
+            FINETUNE_QUICK, plain, root, pretrained, pretrained, tmp_path / "x", run_stage, heading
+        )
+        is None
     )

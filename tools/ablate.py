@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from mf360.cli.demo import FULL, MODEL
+from mf360.demo import FULL, MODEL
 from mf360.train.experiment import (
     Variant,
     ablation_table,
@@ -48,7 +48,7 @@ VARIANTS = {
             ("--decoder-base", "interp", "--loss", "huber"),
             "Huber (delta 0.1 std), decoder corrects interpolation",
         ),
-        # The demo's model (its options in one place: mf360.cli.demo.MODEL).
+        # The demo's model (its options in one place: mf360.demo.MODEL).
         Variant(
             "interp_l1_pixel",
             MODEL.train_args,
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
     if not args.seeds:
         parser.error("--seeds needs at least one seed")
-    # The demo's plan (mf360/cli/demo.py `FULL`) with the variant's options.
+    # The demo's plan (mf360/demo.py `FULL`) with the variant's options.
     plan = dataclasses.replace(
         FULL,
         frames=args.frames,
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     (args.out / "ablation.md").write_text("\n".join(text) + "\n", encoding="utf-8")
     if args.pictures:
-        from mf360.cli.demo import draw_pictures
+        from mf360.demo import draw_pictures
         from mf360.train.experiment import seed_dirs
 
         if args.pictures not in reports:

@@ -1282,7 +1282,7 @@ def _experiment_plan(p: Plan, steps: int, splits: tuple[str, ...], train_frames:
 
 
 def stage_experiment(st: Stage) -> None:
-    from mf360.cli.demo import MODEL  # the demo's model: both models get its options
+    from mf360.demo import MODEL  # the demo's model: both models get its options
     from mf360.train import EvalReport
     from mf360.train.experiment import combine_reports, result_table
 

@@ -8,7 +8,10 @@ one-epoch run shows a curve, not a lone dot.
 
 from __future__ import annotations
 
+import csv
+import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,6 +34,38 @@ LOSS_SERIES = (
 
 # Up to this many epoch rows, the per-step train loss is drawn beside the per-epoch points.
 FEW_EPOCHS = 5
+
+
+class MetricsCsvError(ValueError):
+    """A metrics CSV that cannot be drawn; the message names the file."""
+
+
+def read_metrics_csv(path: Path) -> dict[str, np.ndarray]:
+    """A metrics CSV -> column -> float array (blank or non-numeric cells are NaN).
+
+    Raises:
+        MetricsCsvError: unreadable, no rows, or no `epoch` column (the file named).
+    """
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as err:
+        raise MetricsCsvError(f"{path}: cannot read the metrics: {err}") from None
+    if not rows:
+        raise MetricsCsvError(f"{path}: no rows (has a training epoch finished yet?)")
+    if "epoch" not in rows[0]:
+        raise MetricsCsvError(
+            f"{path}: no 'epoch' column (header: {', '.join(rows[0])}); expected a metrics.csv of "
+            "`mf360 train` or the paper's epoch, ssim_full_input, ssim_no_cam"
+        )
+
+    def number(text: str | None) -> float:
+        try:
+            return float(text) if text not in (None, "") else math.nan
+        except ValueError:
+            return math.nan
+
+    return {k: np.array([number(r.get(k)) for r in rows]) for k in rows[0] if k is not None}
 
 
 def training_curves(
