@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 from click.testing import CliRunner, Result
-from fakeshards import make_dataset
+from helpers.fakeshards import make_dataset
 
 from mf360.cli import main
 
