@@ -21,7 +21,8 @@ import torch
 from click.testing import CliRunner
 
 from mf360.cli import main
-from mf360.shards.dataset import DataError, ShardDataset
+from mf360.shards.dataset import ShardDataset
+from mf360.shards.reader import DataError
 from tests.fakeshards import make_dataset
 
 SEQ = "2013_05_28_drive_0000_sync"

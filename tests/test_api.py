@@ -19,8 +19,9 @@ from fakeshards import make_dataset
 from torch.utils.data import DataLoader
 
 import mf360
-from mf360.shards.dataset import DataError, ShardDataset
+from mf360.shards.dataset import ShardDataset
 from mf360.shards.manifest import read_manifest, shard_paths
+from mf360.shards.reader import DataError
 from mf360.shards.record import LIDAR_CHANNELS, column_to_numpy, read_specs
 
 REPO = Path(__file__).resolve().parents[1]

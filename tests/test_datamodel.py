@@ -291,7 +291,8 @@ def test_version_1_shards_and_manifests_ask_to_reconvert(
     from click.testing import CliRunner
 
     from mf360.cli import main
-    from mf360.shards.dataset import DataError, ShardDataset
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.reader import DataError
     from mf360.shards.view import FrameView
 
     shard = _as_version_1(index_conversion, tmp_path / "v1shard")

@@ -13,7 +13,7 @@ import torch
 from fakeshards import make_dataset
 from torch.utils.data import DataLoader
 
-from mf360.shards.dataset import DataError, ShardDataset, shuffle_buffer_order
+from mf360.shards.dataset import ShardDataset
 from mf360.shards.manifest import read_manifest
 from mf360.shards.normalize import (
     NormStats,
@@ -22,6 +22,8 @@ from mf360.shards.normalize import (
     normalize_camera,
     normalize_lidar,
 )
+from mf360.shards.reader import DataError
+from mf360.shards.sampling import shuffle_buffer_order
 
 ROWS = {"train": 44, "val": 6}  # 44 = 2 full shards + 12 rows: 11 row groups of 4
 

@@ -17,9 +17,10 @@ import pytest
 import torch
 
 from mf360.shards.convert import ConvertConfig, ConvertError, run_conversion
-from mf360.shards.dataset import DataError, ShardDataset
+from mf360.shards.dataset import ShardDataset
 from mf360.shards.manifest import check_complete, read_manifest
 from mf360.shards.merge import MergeError, merge_datasets
+from mf360.shards.reader import DataError
 from mf360.train.checkpoint import (
     CHECKPOINT_NAME,
     PREVIOUS_NAME,

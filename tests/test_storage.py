@@ -189,7 +189,8 @@ def test_streaming_by_byte_ranges_reads_what_staging_reads(
     s3_env: str, synth_world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """`remote="stream"`: the same frames and batches as the local conversion, no shard copied."""
-    from mf360.shards.dataset import DataError, ShardDataset
+    from mf360.shards.dataset import ShardDataset
+    from mf360.shards.reader import DataError
 
     url = f"{s3_env}/streamed"
     local = tmp_path / "local"

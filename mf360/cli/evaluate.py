@@ -107,8 +107,8 @@ def command(
     """
     from tqdm import tqdm
 
-    from mf360.shards.dataset import DataError
     from mf360.shards.manifest import ManifestError
+    from mf360.shards.reader import DataError
     from mf360.train.checkpoint import CheckpointError, resolve_checkpoint
     from mf360.train.distributed import DistContext, resolve_device
     from mf360.train.eval.evaluate import evaluate_checkpoint

@@ -42,8 +42,8 @@ def command(
       mf360 train shards/ --out ft/ --init-from run/ --epochs 5
       torchrun --nproc-per-node 4 -m mf360 train shards/ --out run/ --batch-size 32
     """
-    from mf360.shards.dataset import DataError
     from mf360.shards.manifest import ManifestError
+    from mf360.shards.reader import DataError
     from mf360.train.checkpoint import CheckpointError
     from mf360.train.config import TrainConfig
     from mf360.train.distributed import DistContext

@@ -1,31 +1,28 @@
 """Batches for the fine-tuning loop, in a seeded order per epoch: from memory or from labelled shards.
 
 `EpochBatches` batches frames held in memory. `LabelledSplit` reads the LiDAR channels, the
-`label` column and (when present) the `index` column of converted shards on demand, and
+`label` column and (when present) the `index` column of converted shards on demand through the
+one shard reader (`mf360.shards.reader.SplitReader`: labels are just other columns), and
 `ShardBatches` cuts chosen frames of it into the same batches for the same epoch, split over DDP
-ranks; its batches (`LazyBatch`) are read only when used, so a resumed run skips an epoch's first
-batches without reading them.
+ranks by the reader's one split (`mf360.shards.reader.deal`); its batches (`LazyBatch`) are read
+only when used, so a resumed run skips an epoch's first batches without reading them.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import torch
 from torch import Tensor
 
-from mf360.shards.dataset import RowGroup, open_manifest
 from mf360.shards.manifest import Manifest
 from mf360.shards.normalize import NormStats, normalize_lidar
-from mf360.shards.record import column_to_numpy
-from mf360.shards.verified_shard import IntegrityError, VerifiedShard
-from mf360.shards.view import FrameView
+from mf360.shards.reader import DataError, SplitReader, deal, open_manifest
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -90,39 +87,43 @@ class LabelledDataError(ValueError):
     """Shards that cannot give labelled frames as asked; names the folder or file."""
 
 
+@contextmanager
+def _labelled_errors() -> Iterator[None]:
+    try:
+        yield
+    except DataError as err:
+        raise LabelledDataError(str(err)) from None
+
+
 @dataclass(frozen=True)
 class FrameRow:
-    """Where one frame of a split lives.
+    """The keys of one frame of a split (`LabelledSplit.rows[i]` is sample id i).
 
     Attributes:
         key: "sequence:frame", unique in the split (the label fraction ranks these).
         sequence, frame: the frame's keys; scan_file: its scan relative to the source root.
-        shard, group, row: shard number in the split, row group in the shard, row in the group.
     """
 
     key: str
     sequence: str
     frame: int
     scan_file: str
-    shard: int
-    group: int
-    row: int
 
 
 class LabelledSplit:
     """One split of converted shards that hold a `label` column, read frame by frame on demand.
 
-    Reads the LiDAR channels, `label` and (when the shards hold it) `index` of the rows asked for,
-    one row group at a time, each row group checked against the manifest's digests
-    (`mf360.shards.verified_shard`). Decoded frames are kept in memory up to `cache_bytes`, so a
-    label-fraction subset is read from disk once.
+    Reads the LiDAR channels, `label` and (when the shards hold it) `index` of the rows asked for
+    through the one shard reader (`mf360.shards.reader.SplitReader`), each row group checked
+    against the manifest's digests. Decoded row groups are kept in the reader's cache up to
+    `cache_bytes`, so a label-fraction subset is read from disk about once.
 
     Args:
         root: dataset folder (manifest.json + shards).
         split: split name.
         manifest: the parsed manifest, if already read.
         allow_incomplete: read the shards of an interrupted conversion.
-        cache_bytes: decoded frames kept in memory (about 0.85 MB per 64 x 1024 frame).
+        cache_bytes: decoded row groups kept in memory (about 0.85 MB per 64 x 1024 frame).
     Raises:
         LabelledDataError: no `label` column, an unknown split, a damaged or missing shard.
     """
@@ -156,42 +157,29 @@ class LabelledSplit:
             [INDEX_COLUMN] if self.has_index else []
         )
         try:  # sizes, footers and columns of every shard against the manifest, as open_dataset
-            self._view = FrameView(
-                self.root, split, manifest=self.manifest, allow_incomplete=allow_incomplete
+            self.reader = SplitReader(
+                self.root,
+                split,
+                manifest=self.manifest,
+                allow_incomplete=allow_incomplete,
+                cache_bytes=cache_bytes,
             )
         except ValueError as err:
             raise LabelledDataError(str(err)) from None
-        self.paths = self._view.paths
-        self.rows = self._scan_keys(self._view.row_groups)
-        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
-        self._cache_limit = max(int(cache_bytes) // max(self._frame_bytes(), 1), 0)
+        self.paths = self.reader.paths
+        self.rows = self._scan_keys()
 
-    def _open(self, shard: int) -> VerifiedShard:
-        try:
-            return self._view.open_shard(shard)
-        except IntegrityError as err:
-            raise LabelledDataError(str(err)) from None
-
-    def _scan_keys(self, groups: Sequence[RowGroup]) -> list[FrameRow]:
+    def _scan_keys(self) -> list[FrameRow]:
         rows: list[FrameRow] = []
-        by_shard: dict[int, list[int]] = {}
-        for g in groups:
-            by_shard.setdefault(g.shard, []).append(g.index)
-        for shard, indices in sorted(by_shard.items()):
-            with self._open(shard) as opened:
-                for group in indices:
-                    table = opened.file.read_row_group(group, columns=list(_KEY_COLUMNS))
-                    for row, (seq, frame, scan) in enumerate(
-                        zip(*(table.column(c).to_pylist() for c in _KEY_COLUMNS), strict=True)
-                    ):
-                        rows.append(FrameRow(f"{seq}:{frame}", seq, frame, scan, shard, group, row))
+        with _labelled_errors():
+            for g in range(len(self.reader.row_groups)):
+                keys = self.reader.peek_group(g, _KEY_COLUMNS)
+                for seq, frame, scan in zip(*(keys[c].tolist() for c in _KEY_COLUMNS), strict=True):
+                    rows.append(FrameRow(f"{seq}:{frame}", seq, frame, scan))
         keys = [r.key for r in rows]
         if len(set(keys)) != len(keys):
             raise LabelledDataError(f"{self.root}: split {self.split!r} holds a frame twice")
         return rows
-
-    def _frame_bytes(self) -> int:
-        return sum(self.specs[n].nbytes for n in self._names)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -199,34 +187,12 @@ class LabelledSplit:
     def read_column(self, name: str, rows: Sequence[int]) -> np.ndarray:
         """(len(rows), H, W) values of one tensor column, not cached (e.g. labels for statistics).
 
-        Reads only that column's pages: the footer is checked, the row-group digests (which
-        cover every column) are not, so counting labels does not read the whole dataset. Frames
-        trained or scored on are read through `load`, which checks them.
+        Reads only that column's pages (`SplitReader.peek_group`): the footer is checked, the
+        row-group digests (which cover every column) are not, so counting labels does not read
+        the whole dataset. Frames trained or scored on are read through `load`, which checks them.
         """
-        out = np.empty((len(rows), *self.specs[name].shape), dtype=self.specs[name].dtype)
-        by_shard: dict[int, list[tuple[list[int], int, list[int]]]] = {}
-        for positions, shard, group, in_group in self._groups(rows):
-            by_shard.setdefault(shard, []).append((positions, group, in_group))
-        for shard, groups in by_shard.items():
-            with self._open(shard) as opened:
-                for positions, group, in_group in groups:
-                    try:
-                        table = opened.file.read_row_group(group, columns=[name])
-                    except (OSError, pa.ArrowException) as err:
-                        raise LabelledDataError(f"{self.paths[shard]}: {err}") from None
-                    column = column_to_numpy(table.column(name), self.specs[name])
-                    out[positions] = column[in_group]
-        return out
-
-    def _groups(self, rows: Sequence[int]) -> list[tuple[list[int], int, int, list[int]]]:
-        """(positions in `rows`, shard, row group, rows in the group) per row group touched."""
-        by_group: dict[tuple[int, int], tuple[list[int], list[int]]] = {}
-        for pos, r in enumerate(rows):
-            info = self.rows[r]
-            positions, in_group = by_group.setdefault((info.shard, info.group), ([], []))
-            positions.append(pos)
-            in_group.append(info.row)
-        return [(p, s, g, i) for (s, g), (p, i) in sorted(by_group.items())]
+        with _labelled_errors():
+            return self.reader.read_rows(rows, [name], checked=False)[name]
 
     def load(self, rows: Sequence[int]) -> dict[str, np.ndarray]:
         """Frames `rows` (indices into `self.rows`) in that order.
@@ -235,29 +201,17 @@ class LabelledSplit:
             "lidar" (B, C, H, W) float32 in physical units (`lidar_channels`), "label" (B, H, W) uint8 (the shard's
             dtype), and "index" (B, H, W) int32 when the shards hold it.
         """
-        todo = [r for r in dict.fromkeys(rows) if r not in self._cache]
-        names = self._names
-        loaded: dict[int, dict[str, np.ndarray]] = {}
-        for positions, shard, group, in_group in self._groups(todo):
-            with self._open(shard) as opened:
-                try:
-                    _, tensors = opened.read_frames(group, {n: self.specs[n] for n in names})
-                except IntegrityError as err:
-                    raise LabelledDataError(str(err)) from None
-            columns = {n: tensors[n][in_group] for n in names}
-            for j, pos in enumerate(positions):
-                frame = {
-                    "lidar": np.stack([columns[n][j] for n in self.lidar_channels]),
-                    LABEL_COLUMN: columns[LABEL_COLUMN][j].copy(),
-                }
-                if self.has_index:
-                    frame[INDEX_COLUMN] = columns[INDEX_COLUMN][j].copy()
-                loaded[todo[pos]] = frame
-        frames = [self._cache.get(r) or loaded[r] for r in rows]
-        for r, frame in loaded.items():
-            if len(self._cache) < self._cache_limit:
-                self._cache[r] = frame
-        return {k: np.stack([f[k] for f in frames]) for k in frames[0]} if frames else {}
+        if not len(rows):
+            return {}
+        with _labelled_errors():
+            columns = self.reader.read_rows(rows, self._names)
+        out = {
+            "lidar": np.stack([columns[n] for n in self.lidar_channels], axis=1),
+            LABEL_COLUMN: columns[LABEL_COLUMN],
+        }
+        if self.has_index:
+            out[INDEX_COLUMN] = columns[INDEX_COLUMN]
+        return out
 
 
 class LazyBatch(Mapping[str, Tensor]):
@@ -350,8 +304,7 @@ class ShardBatches:
         """Batches this rank yields per epoch."""
         if self.drop_last:
             return len(self.rows) // (self.batch_size * self.world_size)
-        mine = len(self.rows[self.rank :: self.world_size])
-        return -(-mine // self.batch_size)
+        return -(-len(self._mine(len(self.rows), 1)) // self.batch_size)
 
     def order(self, epoch: int) -> list[int]:
         """Rows of `epoch` in training order (all ranks)."""
@@ -361,13 +314,18 @@ class ShardBatches:
         perm = np.random.default_rng(int(state)).permutation(len(self.rows))
         return [self.rows[i] for i in perm]
 
+    def _mine(self, count: int, size: int) -> list[int]:
+        """This rank's share of `count` items of `size` rows each, dealt in order (round-robin)."""
+        return deal(np.full(count, size), np.arange(count), self.world_size)[self.rank]
+
     def __call__(self, epoch: int) -> list[LazyBatch]:
         order = self.order(epoch)
-        b, world = self.batch_size, self.world_size
-        if self.drop_last:
-            chunks = [order[s : s + b] for s in range(0, self.batches_in_epoch() * b * world, b)]
-            mine = chunks[self.rank :: world]
-        else:
-            own = order[self.rank :: world]
+        b = self.batch_size
+        if self.drop_last:  # whole batches to the ranks: each takes the same number of steps
+            stop = self.batches_in_epoch() * b * self.world_size
+            chunks = [order[s : s + b] for s in range(0, stop, b)]
+            mine = [chunks[i] for i in self._mine(len(chunks), b)]
+        else:  # frames to the ranks, then batches
+            own = [order[i] for i in self._mine(len(order), 1)]
             mine = [own[s : s + b] for s in range(0, len(own), b)]
         return [LazyBatch(self.data, chunk, self.stats) for chunk in mine]

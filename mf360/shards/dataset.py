@@ -5,7 +5,8 @@ the Parquet row group:
 
 - Per epoch, the split's row groups are permuted by `default_rng([seed, epoch])` (the same in every
   process) and dealt to S = world_size x max(num_workers, 1) streams, each to the stream with the
-  fewest rows so far, so every row group is read by exactly one DataLoader worker of one rank.
+  fewest rows so far (`mf360.shards.reader.deal`, the one DDP split), so every row group is read
+  by exactly one DataLoader worker of one rank.
 - A stream reads its row groups in that order through a bounded shuffle buffer of `shuffle_buffer`
   rows (`default_rng([seed, epoch, stream])`) and cuts the result into batches. With `drop_last`
   every stream yields the same number of batches, the minimum over streams, so every DDP rank
@@ -15,9 +16,10 @@ the Parquet row group:
   workers and skips ids without reading row groups that hold only skipped rows.
 
 The whole stream is a pure function of (seed, epoch, world_size, num_workers, batch_size,
-shuffle_buffer) and the shards. Tensor columns are decoded from the Parquet data pages into numpy
-without Python per-row work (`VerifiedShard.read_frames`), copied once into a slot pool (the
-shuffle buffer) and gathered once into each batch.
+shuffle_buffer) and the shards. The row groups are read through the one shard reader
+(`mf360.shards.reader.SplitReader`: digests checked, tensor columns decoded from the Parquet data
+pages into numpy without Python per-row work), copied once into a slot pool (the shuffle buffer)
+and gathered once into each batch.
 """
 
 from __future__ import annotations
@@ -31,25 +33,19 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from mf360 import _malloc
-from mf360.shards.fs import localize
 from mf360.shards.manifest import Manifest
-from mf360.shards.reading import (  # noqa: F401 (re-exported: the loader's public names)
-    KEY_COLUMNS,
-    BatchLayout,
-    DataError,
-    RowGroup,
-    open_manifest,
-    scan_row_groups,
-)
+from mf360.shards.reader import BatchLayout, Columns, DataError, SplitReader, deal
 from mf360.shards.record import TensorSpec
-from mf360.shards.sampling import assign_row_groups, shuffle_buffer_order
-from mf360.shards.verified_shard import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.sampling import shuffle_buffer_order
 
 
 class _SlotPool:
-    """Preallocated rows for loaded samples; grows by doubling when full (bounded by the buffer)."""
+    """The shuffle buffer: preallocated rows for loaded samples, addressed by sample id; grows by
+    doubling when full (bounded by the buffer)."""
 
-    def __init__(self, specs: dict[str, TensorSpec], layout: BatchLayout, capacity: int) -> None:
+    def __init__(
+        self, specs: dict[str, TensorSpec], layout: BatchLayout, capacity: int, samples: int
+    ) -> None:
         self.specs = specs
         self.layout = layout
         self.capacity = 0
@@ -57,6 +53,7 @@ class _SlotPool:
         self.frames = np.zeros(0, dtype=np.int64)
         self.sequences: list[str] = []
         self.free: list[int] = []
+        self.slot_of_id = np.full(samples, -1, dtype=np.int64)
         self._grow(max(capacity, 1))
 
     def _grow(self, capacity: int) -> None:
@@ -76,14 +73,42 @@ class _SlotPool:
         self.free = list(range(capacity - 1, self.capacity - 1, -1)) + self.free
         self.capacity = capacity
 
-    def take(self, count: int) -> np.ndarray:
+    def _take(self, count: int) -> np.ndarray:
         if count > len(self.free):
             self._grow(max(2 * self.capacity, self.capacity + count))
         slots = [self.free.pop() for _ in range(count)]
         return np.asarray(slots, dtype=np.int64)
 
-    def release(self, slots: np.ndarray) -> None:
+    def put(self, ids: np.ndarray, keep: np.ndarray, columns: Columns) -> None:
+        """Copy rows `keep` (bool, one per row) of a decoded row group whose rows are sample ids `ids`."""
+        slots = self._take(int(keep.sum()))
+        rows = slice(None) if keep.all() else np.flatnonzero(keep)
+        for c, name in enumerate(self.layout.lidar):
+            self.arrays["lidar"][slots, c] = columns[name][rows]
+        for name in self.layout.others:
+            self.arrays[name][slots] = columns[name][rows]
+        self.frames[slots] = columns["frame"][rows]
+        sequences = columns["sequence"]
+        for slot, row in zip(slots.tolist(), np.flatnonzero(keep).tolist(), strict=True):
+            self.sequences[slot] = sequences[row]
+        self.slot_of_id[ids[keep]] = slots
+
+    def batch(self, ids: np.ndarray) -> dict[str, Any]:
+        """The batch of sample ids `ids` (all put before); their slots are free after."""
+        slots = self.slot_of_id[ids]
+        out = {
+            # Fancy indexing copies: the batch owns its memory and the slots can be reused.
+            name: torch.from_numpy(self.arrays[name][slots])
+            for name in ("lidar", *self.layout.others)
+        }
+        out |= {
+            "sample_id": torch.from_numpy(ids.astype(np.int64)),
+            "frame": torch.from_numpy(self.frames[slots]),
+            "sequence": [self.sequences[s] for s in slots.tolist()],
+        }
+        self.slot_of_id[ids] = -1
         self.free.extend(reversed(slots.tolist()))
+        return out
 
 
 class ShardDataset(IterableDataset):
@@ -156,17 +181,24 @@ class ShardDataset(IterableDataset):
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
         if shuffle_buffer < 0 or num_workers < 0:
             raise ValueError("shuffle_buffer and num_workers must be >= 0")
-        # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
-        self.root = localize(root, (split,), remote)
-        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
+        # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py). A stream opens a
+        # shard at its first row group and releases it after its last (`_decode`).
+        self.reader = SplitReader(
+            root,
+            split,
+            manifest=manifest,
+            allow_incomplete=allow_incomplete,
+            verify=verify,
+            page_checksums=page_checksums,
+            remote=remote,
+            open_shards=None,
+        )
+        self.root = self.reader.root
+        self.manifest = self.reader.manifest
         self.split = split
-        self.verify = verify
-        self.page_checksums = page_checksums
-        self._hint = fix_hint(self.root, self.manifest)
         self.specs = self.manifest.specs
-        self.layout = BatchLayout.of(self.manifest)
-        self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split, verify)
-        self._entries = self.manifest.entries(split)
+        self.layout = self.reader.layout
+        self.paths, self.row_groups = self.reader.paths, self.reader.row_groups
         self.batch_size = batch_size
         self.seed = seed
         self.shuffle = shuffle
@@ -208,7 +240,7 @@ class ShardDataset(IterableDataset):
             order = np.random.default_rng([self.seed, epoch]).permutation(count)
         else:
             order = np.arange(count)
-        return assign_row_groups(self._rows, order, self.world_size * self.streams_per_rank)
+        return deal(self._rows, order, self.world_size * self.streams_per_rank)
 
     def _stream_ids(self, epoch: int, stream: int, groups: list[int]) -> np.ndarray:
         blocks = [self.row_groups[g].first_id + np.arange(self.row_groups[g].rows) for g in groups]
@@ -282,87 +314,54 @@ class ShardDataset(IterableDataset):
         yield from self._decode(groups, batches[skip:])
 
     def _decode(self, groups: list[int], batches: list[np.ndarray]) -> Iterator[dict[str, Any]]:
+        """Read `groups` in order, each just before the first batch that needs one of its rows."""
         if not batches:
             return
-        total = self.num_samples
-        needed = np.zeros(total, dtype=bool)
-        needed[np.concatenate(batches)] = True
+        needed, last_read = self._read_plan(groups, batches)
         position = np.full(len(self.row_groups), -1, dtype=np.int64)
         position[np.asarray(groups, dtype=np.int64)] = np.arange(len(groups))
-        slot_of_id = np.full(total, -1, dtype=np.int64)
-        layout = self.layout
-        pool = _SlotPool(
-            self.specs, layout, self.shuffle_buffer + self.batch_size + int(self._rows.max())
-        )
-        # A shard is open from its first row group read by this stream to its last (then unmapped),
-        # and a read row group's pages leave the process: memory does not grow with the shards.
+        capacity = self.shuffle_buffer + self.batch_size + int(self._rows.max())
+        pool = _SlotPool(self.specs, self.layout, capacity, self.num_samples)
+        next_pos = 0
+        try:
+            for yielded, batch in enumerate(batches, start=1):
+                last = int(position[self._group_of_id[batch]].max())
+                for pos in range(next_pos, last + 1):
+                    self._load(pool, groups[pos], needed)
+                    shard = self.row_groups[groups[pos]].shard
+                    if last_read.get(shard) == pos:
+                        self.reader.release(shard)  # its last row group in this stream
+                next_pos = max(next_pos, last + 1)
+                out = pool.batch(batch)
+                if _malloc.TRIM_EVERY and yielded % _malloc.TRIM_EVERY == 0:
+                    _malloc.trim()  # the heap the batches and their consumers share (mf360/_malloc.py)
+                yield out
+        finally:
+            self.reader.close()
+
+    def _read_plan(
+        self, groups: list[int], batches: list[np.ndarray]
+    ) -> tuple[np.ndarray, dict[int, int]]:
+        """(num_samples,) bool, True for the ids the batches hold; shard -> position in `groups` of
+        its last row group that holds one (a shard is open from its first such row group to it,
+        then unmapped: memory does not grow with the shards)."""
+        needed = np.zeros(self.num_samples, dtype=bool)
+        needed[np.concatenate(batches)] = True
         last_read: dict[int, int] = {}
         for pos, g in enumerate(groups):
             group = self.row_groups[g]
             if needed[group.first_id : group.first_id + group.rows].any():
                 last_read[group.shard] = pos
-        files: dict[int, VerifiedShard] = {}
-        specs = {name: self.specs[name] for name in layout.columns}
-        next_pos = yielded = 0
-        try:
-            for batch in batches:
-                last = int(position[self._group_of_id[batch]].max())
-                while next_pos <= last:
-                    group = self.row_groups[groups[next_pos]]
-                    pos = next_pos
-                    next_pos += 1
-                    ids = group.first_id + np.arange(group.rows)
-                    keep = needed[ids]
-                    if not keep.any():
-                        continue  # only skipped or dropped rows: never read
-                    try:
-                        if group.shard not in files:
-                            files[group.shard] = VerifiedShard(
-                                self.paths[group.shard],
-                                self._entries[group.shard],
-                                self._hint,
-                                self.verify,
-                                self.page_checksums,
-                            )
-                        table, tensors = files[group.shard].read_frames(
-                            group.index, specs, KEY_COLUMNS, use_threads=self.use_threads
-                        )
-                    except IntegrityError as err:
-                        raise DataError(str(err)) from None
-                    slots = pool.take(int(keep.sum()))
-                    rows = slice(None) if keep.all() else np.flatnonzero(keep)
-                    for c, name in enumerate(layout.lidar):
-                        pool.arrays["lidar"][slots, c] = tensors[name][rows]
-                    for name in layout.others:
-                        pool.arrays[name][slots] = tensors[name][rows]
-                    pool.frames[slots] = table.column("frame").to_numpy()[rows]
-                    sequences = table.column("sequence").to_pylist()
-                    for slot, row in zip(
-                        slots.tolist(), np.flatnonzero(keep).tolist(), strict=True
-                    ):
-                        pool.sequences[slot] = sequences[row]
-                    slot_of_id[ids[keep]] = slots
-                    del table, tensors
-                    if last_read[group.shard] == pos:
-                        files.pop(group.shard).close()
-                slots = slot_of_id[batch]
-                out = {
-                    # Fancy indexing copies: the batch owns its memory and the slots can be reused.
-                    name: torch.from_numpy(pool.arrays[name][slots])
-                    for name in ("lidar", *layout.others)
-                }
-                out |= {
-                    "sample_id": torch.from_numpy(batch.astype(np.int64)),
-                    "frame": torch.from_numpy(pool.frames[slots]),
-                    "sequence": [pool.sequences[s] for s in slots.tolist()],
-                }
-                slot_of_id[batch] = -1
-                pool.release(slots)
-                yielded += 1
-                if _malloc.TRIM_EVERY and yielded % _malloc.TRIM_EVERY == 0:
-                    _malloc.trim()  # the heap the batches and their consumers share (mf360/_malloc.py)
-                yield out
-        finally:
-            for opened in files.values():
-                opened.close()
-            files.clear()
+        return needed, last_read
+
+    def _load(self, pool: _SlotPool, g: int, needed: np.ndarray) -> None:
+        """Row group `g`'s needed rows into the pool; one holding only skipped or dropped rows is
+        never read."""
+        group = self.row_groups[g]
+        ids = group.first_id + np.arange(group.rows)
+        keep = needed[ids]
+        if keep.any():
+            columns = self.reader.read_group(
+                g, self.layout.columns, use_threads=self.use_threads, cache=False
+            )
+            pool.put(ids, keep, columns)

@@ -1,32 +1,13 @@
-"""The order of an epoch's samples, before any I/O: row groups dealt to streams, shuffle buffers.
+"""The order in which a stream's shuffle buffer emits samples, before any I/O.
 
-Pure functions of their arguments (the rng included); `mf360.shards.dataset` drives them per
-epoch and stream (the module docstring there describes the whole stream).
+A pure function of its arguments (the rng included), driven per epoch and stream by
+`mf360.shards.dataset` (whose docstring describes the whole stream) after
+`mf360.shards.reader.deal` has dealt the row groups to the streams.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def assign_row_groups(rows: np.ndarray, order: np.ndarray, streams: int) -> list[list[int]]:
-    """Deal row groups, taken in `order`, each to the stream with the fewest rows (ties: lowest).
-
-    Args:
-        rows: (G,) rows per row group.
-        order: (G,) permutation of row-group indices.
-        streams: number of streams S.
-
-    Returns:
-        S lists of row-group indices, each in reading order.
-    """
-    load = np.zeros(streams, dtype=np.int64)
-    out: list[list[int]] = [[] for _ in range(streams)]
-    for g in order.tolist():
-        s = int(np.argmin(load))
-        out[s].append(g)
-        load[s] += rows[g]
-    return out
 
 
 def shuffle_buffer_order(

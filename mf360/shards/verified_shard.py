@@ -269,10 +269,17 @@ class VerifiedShard:
         return self.file.metadata.num_row_groups
 
     def read_row_group(
-        self, index: int, columns: list[str] | None = None, use_threads: bool = False
+        self,
+        index: int,
+        columns: list[str] | None = None,
+        use_threads: bool = False,
+        check_digest: bool = True,
     ) -> pa.Table:
-        """Decode row group `index` after checking its digest; its pages leave the process after."""
-        start, stop = self._check_group(index)
+        """Decode row group `index` after checking its digest; its pages leave the process after.
+
+        With `check_digest` off only the footer (checked on open) vouches for the pages read,
+        so a few columns cost only their pages (`SplitReader.peek_group`)."""
+        start, stop = self._check_group(index, check_digest)
         table = self._arrow_group(index, columns, use_threads)
         self._release(start, stop)
         return table
@@ -331,15 +338,16 @@ class VerifiedShard:
             self._leaf_index = {k: v[0] for k, v in by_top.items() if len(v) == 1}
         return self._leaf_index
 
-    def _check_group(self, index: int) -> tuple[int, int]:
-        """Check row group `index` against the manifest's digest; its byte range."""
+    def _check_group(self, index: int, check_digest: bool = True) -> tuple[int, int]:
+        """Check row group `index` against the manifest's digest (a remote shard's bytes fetched
+        first); its byte range."""
         digests = self.entry.get("digests")
         ends = digests["row_group_ends"] if digests else None
         start = (ends[index - 1] if index else 0) if ends else 0
         stop = ends[index] if ends else 0
         if self.verify and ends is not None and index < len(ends):
             self._fetch(start, stop)
-        if self.verify and digests is not None:
+        if self.verify and check_digest and digests is not None:
             if index >= len(ends):
                 raise self._error(f"row group {index} is not in the manifest")
             try:

@@ -6,9 +6,10 @@ dict of numpy arrays, usable as is with ``torch.utils.data.DataLoader(view, batc
 streaming loader (`mf360.shards.dataset.ShardDataset`, rows numbered in manifest shard order);
 ``view.iterable(batch_size)`` builds that loader for the same split.
 
-Every row group is checked against the manifest's digests before it is decoded
-(`mf360.shards.verified_shard.VerifiedShard`), as in the streaming loader. A read decodes a whole row
-group; the last one decoded is kept, so reading frames in order costs one decode per row group.
+It reads through the one shard reader (`mf360.shards.reader.SplitReader`), as the streaming loader
+does: every row group is checked against the manifest's digests before it is decoded. A read
+decodes a whole row group; decoded row groups are kept up to `cache_bytes` (at least the last
+one), so reading frames in order costs one decode per row group.
 """
 
 from __future__ import annotations
@@ -20,14 +21,7 @@ import numpy as np
 
 from mf360.shards.fs import localize
 from mf360.shards.manifest import Manifest
-from mf360.shards.reading import (
-    KEY_COLUMNS,
-    BatchLayout,
-    DataError,
-    open_manifest,
-    scan_row_groups,
-)
-from mf360.shards.verified_shard import IntegrityError, VerifiedShard, fix_hint
+from mf360.shards.reader import KEY_COLUMNS, DataError, SplitReader, open_manifest
 
 
 class FrameView:
@@ -53,6 +47,7 @@ class FrameView:
         allow_incomplete: read the shards of an interrupted conversion (off: DataError).
         remote: for a dataset URL, "stage" or "stream" (`ShardDataset`; None:
             ``$MF360_REMOTE_READ``, else "stage").
+        cache_bytes: decoded row groups kept in memory (0: the last one read).
 
     Raises:
         DataError: unknown split, incomplete conversion, missing, damaged or foreign shard
@@ -68,26 +63,27 @@ class FrameView:
         manifest: Manifest | dict[str, Any] | None = None,
         allow_incomplete: bool = False,
         remote: str | None = None,
+        cache_bytes: int = 0,
     ) -> None:
         # A URL: staged locally, or streamed by byte ranges (mf360/shards/fs.py).
-        self.root = localize(root, (split,), remote)
-        self.manifest = open_manifest(self.root, manifest, allow_incomplete)
-        known = sorted(self.manifest.get("splits", {}))
+        root = localize(root, (split,), remote)
+        manifest = open_manifest(root, manifest, allow_incomplete)
+        known = sorted(manifest.get("splits", {}))
         if split not in known:
-            raise DataError(f"{self.root}: no split {split!r}; the manifest has {known}")
-        self.split = split
-        self.specs = self.manifest.specs
-        self.layout = BatchLayout.of(self.manifest)
-        self.paths, self.row_groups = scan_row_groups(self.root, self.manifest, split)
-        self._entries = self.manifest.entries(split)
-        self._hint = fix_hint(self.root, self.manifest)
-        self._first_ids = np.array([g.first_id for g in self.row_groups], dtype=np.int64)
-        self._length = sum(g.rows for g in self.row_groups)
-        self._open: tuple[int, VerifiedShard] | None = None
-        self._cached: tuple[int, dict[str, Any]] | None = None
+            raise DataError(f"{root}: no split {split!r}; the manifest has {known}")
+        self.reader = SplitReader(
+            root,
+            split,
+            manifest=manifest,
+            allow_incomplete=allow_incomplete,
+            cache_bytes=cache_bytes,
+        )
+        self.root, self.split, self.manifest = self.reader.root, split, self.reader.manifest
+        self.specs, self.layout = self.reader.specs, self.reader.layout
+        self.paths, self.row_groups = self.reader.paths, self.reader.row_groups
 
     def __len__(self) -> int:
-        return self._length
+        return len(self.reader)
 
     @property
     def stats(self) -> Any:
@@ -99,47 +95,20 @@ class FrameView:
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
             raise TypeError(f"frame index must be an int, got {type(index).__name__}")
-        i = int(index) + (self._length if index < 0 else 0)
-        if not 0 <= i < self._length:
-            raise IndexError(f"frame {index} out of range for {self._length} frames")
-        g = int(np.searchsorted(self._first_ids, i, side="right")) - 1
-        columns = self._row_group(g)
-        row = i - self.row_groups[g].first_id
-        # Copies: the frame owns its memory (the cached row group is replaced later).
+        length = len(self.reader)
+        i = int(index) + (length if index < 0 else 0)
+        if not 0 <= i < length:
+            raise IndexError(f"frame {index} out of range for {length} frames")
+        (g,), (row,) = self.reader.locate([i])
+        columns = self.reader.read_group(int(g), self.layout.columns, KEY_COLUMNS)
+        # Copies: the frame owns its memory (the cached row group is dropped later).
         out = {"lidar": np.stack([columns[name][row] for name in self.layout.lidar])}
         out |= {name: columns[name][row].copy() for name in self.layout.others}
         return out | {
             "sample_id": i,
             "frame": int(columns["frame"][row]),
-            "sequence": columns["sequence"][row],
+            "sequence": str(columns["sequence"][row]),
         }
-
-    def _row_group(self, g: int) -> dict[str, Any]:
-        if self._cached is not None and self._cached[0] == g:
-            return self._cached[1]
-        group = self.row_groups[g]
-        try:
-            if self._open is None or self._open[0] != group.shard:
-                self.close()
-                self._open = (group.shard, self.open_shard(group.shard))
-            specs = {name: self.specs[name] for name in self.layout.columns}
-            table, tensors = self._open[1].read_frames(group.index, specs, KEY_COLUMNS)
-        except IntegrityError as err:
-            raise DataError(str(err)) from None
-        columns: dict[str, Any] = dict(tensors)
-        columns["frame"] = table.column("frame").to_numpy()
-        columns["sequence"] = table.column("sequence").to_pylist()
-        self._cached = (g, columns)
-        return columns
-
-    def open_shard(self, shard: int) -> VerifiedShard:
-        """Shard `shard` of the split (index into ``self.paths``), mapped and checked against the
-        manifest's digests; the caller closes it.
-
-        Raises:
-            IntegrityError: the file is missing, damaged or foreign (names it and the fix).
-        """
-        return VerifiedShard(self.paths[shard], self._entries[shard], self._hint)
 
     def iterable(self, batch_size: int, **options: Any) -> Any:
         """The streaming loader of this split: `ShardDataset` (batches, for ``DataLoader(ds, batch_size=None)``).
@@ -154,18 +123,8 @@ class FrameView:
         return ShardDataset(self.root, self.split, batch_size, manifest=self.manifest, **options)
 
     def close(self) -> None:
-        """Unmap the open shard and drop the cached row group (reading again reopens)."""
-        self._cached = None
-        if self._open is not None:
-            self._open[1].close()
-            self._open = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        # DataLoader workers get a copy without the open map; each opens its own.
-        state = self.__dict__.copy()
-        state["_open"] = None
-        state["_cached"] = None
-        return state
+        """Unmap the open shard and drop the cached row groups (reading again reopens)."""
+        self.reader.close()
 
     def __enter__(self) -> FrameView:
         return self
@@ -174,4 +133,4 @@ class FrameView:
         self.close()
 
     def __repr__(self) -> str:
-        return f"FrameView({str(self.root)!r}, split={self.split!r}, frames={self._length})"
+        return f"FrameView({str(self.root)!r}, split={self.split!r}, frames={len(self)})"

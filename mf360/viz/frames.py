@@ -2,7 +2,8 @@
 
 Frames are addressed like the streaming loader and `mf360 evaluate` address them: `index` is the
 row of the split counted over its shards in manifest order, so index I here is sample id I there
-(and gets the same evaluation mask).
+(and gets the same evaluation mask). They are read through the one shard reader
+(`mf360.shards.reader.SplitReader`), digests checked.
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from mf360.channels import CHANNELS, model_inputs
-from mf360.shards.manifest import as_manifest, shard_paths, split_rows
-from mf360.shards.record import CAMERA_COLUMNS, column_to_numpy, read_specs
+from mf360.shards.manifest import split_rows
+from mf360.shards.reader import KEY_COLUMNS, SplitReader
+from mf360.shards.record import CAMERA_COLUMNS
 
 _KEYS = ("sequence", "frame", "timestamp_ns")
 
@@ -92,12 +94,13 @@ def read_frames(
 ) -> list[ShardFrame]:
     """Read rows `indices` of `split`, each from the one row group that holds it.
 
+    The caller decides about an incomplete conversion (the CLI warns); its shards are read as
+    they are.
+
     Raises:
         ManifestError: no such split; IndexError: an index outside the split (the message says
-            how many rows it has); IntegrityError: a missing, damaged or foreign shard.
+            how many rows it has); DataError: a missing, damaged or foreign shard.
     """
-    from mf360.shards.verified_shard import VerifiedShard, fix_hint
-
     size = split_rows(shards_dir, manifest, split)
     bad = [i for i in indices if not 0 <= i < size]
     if bad and size == 0:
@@ -106,65 +109,30 @@ def read_frames(
         raise IndexError(
             f"{shards_dir}: split {split!r} has {size} frames (indices 0..{size - 1}), asked for {bad}"
         )
-    manifest = as_manifest(manifest)
-    paths = shard_paths(shards_dir, manifest, split)
-    entries = manifest.entries(split)
-    starts = np.cumsum([0] + [e.rows for e in entries])
-    tensors = list(manifest.specs)
-    hint = fix_hint(shards_dir, manifest)
-    out = []
-    files: dict[int, Any] = {}
-    try:
-        for index in indices:
-            shard = int(np.searchsorted(starts, index, side="right") - 1)
-            row = index - int(starts[shard])
-            if shard not in files:
-                files[shard] = VerifiedShard(paths[shard], entries[shard], hint)
-            pf = files[shard].file
-            specs = read_specs(pf.schema_arrow)
-            group, first = 0, 0
-            while first + pf.metadata.row_group(group).num_rows <= row:
-                first += pf.metadata.row_group(group).num_rows
-                group += 1
-            table = (
-                files[shard].read_row_group(group, columns=[*_KEYS, *tensors]).slice(row - first, 1)
-            )
-            arrays = {
-                name: column_to_numpy(table.column(name), specs[name])[0].copy() for name in tensors
-            }
-            out.append(
-                ShardFrame(
-                    split=split,
-                    index=index,
-                    sequence=str(table.column("sequence")[0].as_py()),
-                    frame=int(table.column("frame")[0].as_py()),
-                    timestamp_ns=int(table.column("timestamp_ns")[0].as_py()),
-                    tensors=arrays,
-                )
-            )
-    finally:
-        for opened in files.values():
-            opened.close()
-    return out
+    with SplitReader(shards_dir, split, manifest=manifest, allow_incomplete=True) as reader:
+        tensors = list(reader.specs)
+        columns = reader.read_rows(indices, tensors, _KEYS)
+    return [
+        ShardFrame(
+            split=split,
+            index=index,
+            sequence=str(columns["sequence"][j]),
+            frame=int(columns["frame"][j]),
+            timestamp_ns=int(columns["timestamp_ns"][j]),
+            tensors={name: columns[name][j] for name in tensors},
+        )
+        for j, index in enumerate(indices)
+    ]
 
 
 def find_frame(
     shards_dir: str | Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
 ) -> int | None:
     """The row index of (`sequence`, `frame`) in `split`, or None (decodes only the key columns)."""
-    from mf360.shards.verified_shard import VerifiedShard, fix_hint
-
-    hint = fix_hint(shards_dir, manifest)
-    entries = as_manifest(manifest).entries(split)
-    first = 0
-    for path, entry in zip(shard_paths(shards_dir, manifest, split), entries, strict=True):
-        with VerifiedShard(path, entry, hint) as shard:
-            for g in range(shard.num_row_groups):
-                keys = shard.read_row_group(g, columns=["sequence", "frame"])
-                seqs = keys.column("sequence").to_numpy(zero_copy_only=False)
-                frames = keys.column("frame").to_numpy()
-                hit = np.flatnonzero((seqs == sequence) & (frames == frame))
-                if hit.size:
-                    return first + int(hit[0])
-                first += keys.num_rows
+    with SplitReader(shards_dir, split, manifest=manifest, allow_incomplete=True) as reader:
+        for g, group in enumerate(reader.row_groups):
+            keys = reader.read_group(g, (), KEY_COLUMNS, cache=False)
+            hit = np.flatnonzero((keys["sequence"] == sequence) & (keys["frame"] == frame))
+            if hit.size:
+                return group.first_id + int(hit[0])
     return None
