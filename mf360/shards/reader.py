@@ -183,16 +183,27 @@ def deal(sizes: np.ndarray, order: Sequence[int] | np.ndarray, parts: int) -> li
 Columns = dict[str, np.ndarray]
 
 
+@dataclass(frozen=True)
+class _Cached:
+    """Decoded rows of one row group: `rows` (sorted rows within the group), each column's values
+    at them (the whole group after `read_group`, the rows asked so far after `read_rows`)."""
+
+    rows: np.ndarray
+    columns: Columns
+    nbytes: int
+
+
 class SplitReader:
     """One split of converted shards: any columns of any rows, read through the manifest's digests.
 
     Opening checks every shard's size, footer digest, schema and row count against the manifest
     (`scan_row_groups`; no data read). `read_group` decodes one row group after checking its
     digest (`VerifiedShard.read_frames`); `read_rows` gathers chosen rows of chosen columns from
-    the row groups that hold them. Decoded row groups are kept in one cache of `cache_bytes`
-    (least recently used out first; the newest stays even when larger, so reading the rows of
-    one row group in turn decodes it once). Shards stay mapped between reads, at most
-    `open_shards` at once (None: until `release` or `close`).
+    the row groups that hold them. One cache of `cache_bytes` keeps decoded row groups: whole
+    after `read_group` (reading the frames of a row group in turn decodes it once), only the rows
+    asked for after `read_rows` (a sparse subset of frames costs its own memory, not its row
+    groups'); least recently used out first, the newest entry stays even when larger. Shards stay
+    mapped between reads, at most `open_shards` at once (None: until `release` or `close`).
 
     Args:
         root: dataset folder (manifest.json + shards), or a dataset URL (`mf360.shards.fs`).
@@ -202,7 +213,7 @@ class SplitReader:
         verify: check the digests (off only to measure their cost: tools/bench_loader.py).
         page_checksums: also verify the Parquet page CRC-32s (`mf360.shards.verified_shard`).
         remote: for a dataset URL, "stage" or "stream" (`mf360.shards.fs.localize`).
-        cache_bytes: decoded row groups kept in memory (0: only the last one read).
+        cache_bytes: decoded rows kept in memory (0: only those of the last row group read).
         open_shards: shards kept mapped at once (None: no bound).
 
     Raises:
@@ -241,7 +252,7 @@ class SplitReader:
         self._first_ids = np.array([g.first_id for g in self.row_groups], dtype=np.int64)
         self._rows = sum(g.rows for g in self.row_groups)
         self._open: dict[int, VerifiedShard] = {}  # least recently used first
-        self._cache: OrderedDict[tuple[Any, ...], tuple[Columns, int]] = OrderedDict()
+        self._cache: OrderedDict[tuple[Any, ...], _Cached] = OrderedDict()  # least recent first
         self._cached_bytes = 0
 
     def __len__(self) -> int:
@@ -315,9 +326,18 @@ class SplitReader:
             cached.
         """
         key = (g, tuple(tensors), tuple(keys))
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key][0]
+        every = np.arange(self.row_groups[g].rows)
+        hit = self._lookup(key, every)
+        if hit is not None:
+            return hit.columns
+        columns = self._decode(g, tensors, keys, use_threads)
+        if cache:
+            self._remember(key, every, columns)
+        return columns
+
+    def _decode(
+        self, g: int, tensors: Sequence[str], keys: Sequence[str], use_threads: bool = False
+    ) -> Columns:
         group = self.row_groups[g]
         specs = {name: self.specs[name] for name in tensors}
         try:
@@ -328,8 +348,6 @@ class SplitReader:
             raise DataError(str(err)) from None
         for name in keys:
             columns[name] = table.column(name).to_numpy()
-        if cache:
-            self._remember(key, columns)
         return columns
 
     def peek_group(self, g: int, columns: Sequence[str]) -> Columns:
@@ -363,8 +381,8 @@ class SplitReader:
     ) -> Columns:
         """Rows `ids` (sample ids; any order, repeats allowed) of the `tensors` and `keys` columns.
 
-        Each row group involved is read once, in file order (`read_group`, cached; with
-        `checked` off `peek_group`, not cached).
+        Each row group involved is read once, in file order, unless the cache holds the rows asked
+        of it (checked as `read_group`; with `checked` off as `peek_group`, not cached).
 
         Returns:
             Each column as a (len(ids), ...) array, rows in the order of `ids`.
@@ -384,24 +402,50 @@ class SplitReader:
         }
         for g in np.unique(groups).tolist():
             at = np.flatnonzero(groups == g)
+            want = rows[at]
             if checked:
-                columns = self.read_group(g, tensors, keys)
+                entry = self._rows_of(g, want, tensors, keys)
+                columns, where = entry.columns, np.searchsorted(entry.rows, want)
             else:
-                columns = self.peek_group(g, (*tensors, *keys))
+                columns, where = self.peek_group(g, (*tensors, *keys)), want
             for name in (*tensors, *keys):
                 column = columns[name]
                 if name not in out:
                     out[name] = np.empty((len(ids), *column.shape[1:]), dtype=column.dtype)
-                out[name][at] = column[rows[at]]
+                out[name][at] = column[where]
         return out
 
-    def _remember(self, key: tuple[Any, ...], columns: Columns) -> None:
-        size = sum(a.nbytes for a in columns.values())
-        self._cache[key] = (columns, size)
-        self._cached_bytes += size
+    def _rows_of(
+        self, g: int, want: np.ndarray, tensors: Sequence[str], keys: Sequence[str]
+    ) -> _Cached:
+        """The cache entry of row group `g` holding rows `want`, decoded and added if missing."""
+        key = (g, tuple(tensors), tuple(keys))
+        hit = self._lookup(key, want)
+        if hit is not None:
+            return hit
+        columns = self._decode(g, tensors, keys)
+        old = self._cache.get(key)
+        kept = np.union1d(want, old.rows) if old is not None else np.unique(want)
+        return self._remember(key, kept, {name: c[kept] for name, c in columns.items()})
+
+    def _lookup(self, key: tuple[Any, ...], rows: np.ndarray) -> _Cached | None:
+        entry = self._cache.get(key)
+        if entry is None or not np.isin(rows, entry.rows).all():
+            return None
+        self._cache.move_to_end(key)
+        return entry
+
+    def _remember(self, key: tuple[Any, ...], rows: np.ndarray, columns: Columns) -> _Cached:
+        old = self._cache.pop(key, None)
+        if old is not None:
+            self._cached_bytes -= old.nbytes
+        entry = _Cached(rows, columns, sum(a.nbytes for a in columns.values()))
+        self._cache[key] = entry
+        self._cached_bytes += entry.nbytes
         while self._cached_bytes > self.cache_bytes and len(self._cache) > 1:
-            _, (_, dropped) = self._cache.popitem(last=False)
-            self._cached_bytes -= dropped
+            _, dropped = self._cache.popitem(last=False)
+            self._cached_bytes -= dropped.nbytes
+        return entry
 
     def __getstate__(self) -> dict[str, Any]:
         # DataLoader workers get a copy without maps or cache; each opens its own.
