@@ -20,10 +20,10 @@ import numpy as np
 import torch
 from click.testing import CliRunner
 
+from helpers.fakeshards import make_dataset
 from mf360.cli import main
 from mf360.shards.dataset import ShardDataset
 from mf360.shards.reader import DataError
-from tests.fakeshards import make_dataset
 
 SEQ = "2013_05_28_drive_0000_sync"
 

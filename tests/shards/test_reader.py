@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from fakeshards import make_dataset
-from segshards import make_dataset as make_labelled
+from helpers.fakeshards import make_dataset
+from helpers.segshards import make_dataset as make_labelled
 
 from mf360.shards.dataset import ShardDataset
 from mf360.shards.reader import DataError, SplitReader, deal
