@@ -22,7 +22,8 @@ from click.testing import CliRunner
 
 from helpers.fakeshards import make_dataset
 from mf360.cli import main
-from mf360.shards.dataset import DataError, ShardDataset
+from mf360.shards.dataset import ShardDataset
+from mf360.shards.reader import DataError
 
 SEQ = "2013_05_28_drive_0000_sync"
 
