@@ -24,7 +24,9 @@ from mf360.train.experiment import ExperimentPlan, RunCommand, Variant
 
 # The model of the experiment (chosen on val, tools/ablate.py, docs/benchmarks.md): the decoder
 # corrects the row interpolation of the visible pixels, trained with L1, with a pixel head that a
-# pixel-aligned camera guides. The LiDAR-only model gets the same options.
+# pixel-aligned camera guides; 75 % of the patches masked (MAE's ratio: with half the patches
+# visible, interpolation leaves the camera little to add). The LiDAR-only model gets the same
+# options.
 MODEL = Variant(
     "runs",
     (
@@ -36,13 +38,16 @@ MODEL = Variant(
         "3",
         "--pixel-head-width",
         "16",
+        "--mask-ratio",
+        "0.75",
     ),
-    "interp_l1_pixel",
+    "interp_l1_pixel_m75",
 )
 # 11 streets x 22 frames (5 train, 2 val, 4 test), 64 x 256 panoramas, the pixel-aligned
-# `panorama` camera mode and the token fusion's locality bias; 3 training seeds of 8 epochs
-# (104 steps of 8 frames) per model, validated on 16 val frames per epoch (the curves).
-FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0", "--val-max-batches", "2"), epochs=8)
+# `panorama` camera mode and the token fusion's locality bias; 3 training seeds per model,
+# validated on 16 val frames per epoch (the curves). 32 epochs (416 steps of 8 frames) to fit the
+# demo's 15 minutes; the experiment of docs/benchmarks.md trains 64 (`tools/ablate.py --epochs 64`).
+FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0", "--val-max-batches", "2"), epochs=32)
 # The reduced `mf360 finetune-compare` of the demo: linear probe and fine-tuning (layer decay
 # 0.75) at 10 % of the labelled train frames, 3 seeds, lr picked on val, scored on the test split;
 # 198 CPU s, 300 s wall measured (docs/finetune.md).

@@ -33,6 +33,8 @@ from mf360.train.experiment import (
 
 # Every lever of issue 20 that was tried. Both models of a variant get the same options; the
 # fusion model also gets the plan's --fusion-locality (a no-op for --fusion none).
+# The guided pixel head on the interpolation-correcting L1 decoder.
+PIXEL = ("--decoder-base", "interp", "--loss", "l1", "--pixel-head-depth", "3", "--pixel-head-width", "16")  # fmt: skip
 VARIANTS = {
     v.name: v
     for v in (
@@ -49,20 +51,20 @@ VARIANTS = {
             ("--decoder-base", "interp", "--loss", "huber"),
             "Huber (delta 0.1 std), decoder corrects interpolation",
         ),
-        # The demo's model (its options in one place: mf360.demo.MODEL).
         Variant(
             "interp_l1_pixel",
-            MODEL.train_args,
+            PIXEL,
             "interp_l1 + guided pixel head (3 convs, 16 ch; fusion: camera guidance)",
         ),
         Variant(
             "interp_l1_pixel_k7",
-            (*MODEL.train_args, "--pixel-head-kernel", "7"),
+            (*PIXEL, "--pixel-head-kernel", "7"),
             "interp_l1_pixel with a 3 x 7 first convolution (tolerates a camera a few px off)",
         ),
+        # The demo's model (its options in one place: mf360.demo.MODEL).
         Variant(
             "interp_l1_pixel_m75",
-            (*MODEL.train_args, "--mask-ratio", "0.75"),
+            MODEL.train_args,
             "interp_l1_pixel with 75 % of the patches masked (MAE's ratio; scored on its masks)",
         ),
         Variant(
@@ -77,7 +79,7 @@ VARIANTS = {
         ),
     )
 }
-DEFAULT_VARIANTS = ("paper", "interp_l1", "interp_l1_pixel")
+DEFAULT_VARIANTS = ("paper", "interp_l1", "interp_l1_pixel", "interp_l1_pixel_m75")
 
 
 def run_command(stage: str, args: list[str]) -> float:

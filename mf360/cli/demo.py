@@ -47,7 +47,7 @@ def heading(text: str) -> None:
     "--workers",
     default=os.cpu_count() or 1,
     show_default="all cores",
-    help="Processes for synth and convert.",
+    help="Processes for synth and convert, and trainings at once.",
 )
 @threads_option()
 @quiet_option()
@@ -68,15 +68,19 @@ def command(
     import dataclasses
 
     from mf360.demo import FINETUNE_FULL, FINETUNE_QUICK, FULL, MODEL, QUICK, run_demo
-    from mf360.train.experiment import result_table
+    from mf360.train.experiment import ExperimentError, result_table
     from mf360.viz.curves import MetricsCsvError
 
-    plan = dataclasses.replace(QUICK if quick else FULL, threads=threads, quiet=quiet)
+    # The trainings and evaluations run `workers` at a time, one torch thread each (the bytes do
+    # not depend on it: every run has a fixed thread count).
+    plan = dataclasses.replace(
+        QUICK if quick else FULL, threads=threads, jobs=max(1, workers), quiet=quiet
+    )
     out_dir = out_dir or Path("demo-quick" if quick else "demo")
     finetune = FINETUNE_QUICK if quick else FINETUNE_FULL
     try:
         done = run_demo(plan, finetune, out_dir, workers, run_stage, heading)
-    except MetricsCsvError as err:
+    except (MetricsCsvError, ExperimentError) as err:
         raise click.ClickException(str(err)) from None
     png = out_dir / "png"
     heading("done")
