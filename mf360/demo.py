@@ -137,10 +137,10 @@ def run_demo(
     prepare_data(plan, out_dir, data_stage, workers)
     start = time.perf_counter()
 
-    def model_stage(title: str, args: list[str]) -> float:
-        return run(f"{3 if args[0] == 'train' else 4}/{n} {title}", args)
+    def stage_title(title: str, args: list[str]) -> str:
+        return f"{3 if args[0] == 'train' else 4}/{n} {title}"
 
-    report = run_variant(plan, MODEL, shards, out_dir, model_stage)
+    report = run_variant(plan, MODEL, shards, out_dir, run, stage_title)
     times["train + evaluate"] = time.perf_counter() - start
     (out_dir / "eval.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     start = time.perf_counter()

@@ -180,7 +180,12 @@ def _complete_world(world: Path) -> bool:
 
 
 def run_variant(
-    plan: ExperimentPlan, variant: Variant, shards: Path, out: Path, run: RunCommand
+    plan: ExperimentPlan,
+    variant: Variant,
+    shards: Path,
+    out: Path,
+    run: RunCommand,
+    label: Callable[[str, list[str]], str] | None = None,
 ) -> dict[str, Any]:
     """Train and evaluate both models of `variant` for every training seed; write and return
     the combined eval.json (`combine_reports`) in ``out / variant.name``.
@@ -188,7 +193,8 @@ def run_variant(
     With ``plan.jobs`` > 1 the commands run `plan.jobs` at a time as ``python -m mf360``
     processes (`run_parallel`, each logging to ``seed-S/fusion.log``, ``lidar-only.log``,
     ``eval.log``): first every training, then every evaluation; otherwise one after another
-    through `run`, in this process.
+    through `run`, in this process. `label(title, args)`: the title shown for a command (the
+    demo numbers its stages).
 
     Raises:
         ExperimentError: a training process failed (`plan.jobs` > 1).
@@ -216,6 +222,9 @@ def run_variant(
             plan.evaluate_args(fusion_dir, lidar_dir, shards, eval_dir),
             eval_dir,
         ))  # fmt: skip
+    if label is not None:
+        trainings = [(k, label(t, a), a, f) for k, t, a, f in trainings]
+        evaluations = [(k, label(t, a), a, f) for k, t, a, f in evaluations]
     if plan.jobs > 1:
         # Two rounds: every training, then every evaluation (each needs its seed's two models).
         for stage in (trainings, evaluations):
