@@ -155,7 +155,7 @@ def command(
         for bar in bars:
             bar.close()
     upload_out(out_dir, out_url)
-    from mf360.cli.inspect import summary_table
+    from mf360.shards.summary import summary_table
 
     click.echo(summary_table(result.manifest, out_url or out_dir))
     if result.skipped:

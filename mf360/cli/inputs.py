@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -53,26 +52,3 @@ def parse_frame_key(value: str) -> tuple[str, int]:
             f"{seq!r} is not a KITTI-360 sequence (2013_05_28_drive_XXXX_sync)"
         )
     return name, int(frame)
-
-
-def frame_not_found(
-    shards_dir: Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
-) -> str:
-    """Why `SEQ:FRAME` is not in `split`, naming the split that holds it if another does."""
-    from mf360.viz.frames import find_frame
-
-    for other in manifest["splits"]:
-        if other != split and find_frame(shards_dir, manifest, other, sequence, frame) is not None:
-            return f"{shards_dir}: {sequence}:{frame:010d} is in split {other!r}, not {split!r}: add --split {other}"
-    return f"{shards_dir}: {sequence}:{frame:010d} is in no split (skipped by the conversion, or not converted)"
-
-
-def frame_row(shards_dir: Path, manifest: Mapping[str, Any], split: str, key: str) -> int:
-    """The row of `split` that holds the frame `key` (`SEQ:FRAME`); a one-line error when none does."""
-    from mf360.viz.frames import find_frame
-
-    sequence, frame = parse_frame_key(key)
-    row = find_frame(shards_dir, manifest, split, sequence, frame)
-    if row is None:
-        raise click.ClickException(frame_not_found(shards_dir, manifest, split, sequence, frame))
-    return row

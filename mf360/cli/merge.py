@@ -23,10 +23,10 @@ def command(parts: tuple[Path | str, ...], out_dir: Path | str | None) -> None:
       mf360 convert /data/KITTI-360 --out part-b/ --sequences 5,6,7,9,10,8,18
       mf360 merge part-a/ part-b/ --out shards/
     """
-    from mf360.cli.inspect import summary_table
     from mf360.shards.fs import RemoteError, localize
     from mf360.shards.manifest import ManifestError
     from mf360.shards.merge import MergeError, merge_datasets
+    from mf360.shards.summary import summary_table
 
     if out_dir is None:
         # The form of the last release: `mf360 merge OUT_DIR PART...`.

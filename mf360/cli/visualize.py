@@ -1,7 +1,8 @@
 """`mf360 visualize`: PNG panoramas, reconstructions, calibration overlays and training curves.
 
-The command checks the options; each mode lives in its own module: visualize_shards (SHARDS_DIR),
-visualize_overlay (--overlay), visualize_metrics (--metrics).
+The command checks the options; each mode lives in its own module: visualize_shards (SHARDS_DIR,
+drawn by `mf360.viz.shard_pngs`), visualize_overlay (--overlay, `mf360.viz.overlay`),
+visualize_metrics (--metrics).
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ from mf360.cli.options import (
     threads_option,
 )
 from mf360.cli.visualize_metrics import draw_curves
-from mf360.cli.visualize_overlay import draw_overlays
-from mf360.cli.visualize_shards import draw_shards
+from mf360.cli.visualize_overlay import overlay_mode
+from mf360.cli.visualize_shards import shards_mode
 
 
 @click.command(context_settings={"show_default": True})
@@ -162,13 +163,13 @@ def command(
     if metrics is not None:
         draw_curves(metrics, out_dir, written)
     if source is not None and overlay:
-        draw_overlays(source, frame_key, cameras, out_dir, written)
+        written += overlay_mode(source, frame_key, cameras, out_dir)
     elif source is not None:
         if not source.is_dir():
             raise click.UsageError(
                 f"{source}: SOURCE must be a folder (SHARDS_DIR or KITTI360_ROOT)"
             )
-        draw_shards(
+        written += shards_mode(
             source,
             out_dir,
             split,
@@ -179,7 +180,6 @@ def command(
             seed,
             device,
             row_scale,
-            written,
             allow_incomplete,
             quiet,
         )

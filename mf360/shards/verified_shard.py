@@ -425,6 +425,27 @@ def verify_shard_bytes(path: str | os.PathLike[str], entry: dict[str, Any], hint
             shard.read_row_group(g)
 
 
+def verify_dataset(manifest: Mapping[str, Any], out_dir: Path) -> list[str]:
+    """`mf360 inspect --verify`: every shard of every split through `verify_shard_bytes`.
+
+    Returns:
+        One line per damaged shard (the `IntegrityError` message), in manifest order; [] when
+        every byte matches.
+    """
+    from mf360.shards.manifest import shard_paths
+
+    hint = fix_hint(out_dir, dict(manifest))
+    problems = []
+    for split in manifest["splits"]:
+        entries = manifest["splits"][split]["shards"]
+        for path, entry in zip(shard_paths(out_dir, manifest, split), entries, strict=True):
+            try:
+                verify_shard_bytes(path, entry, hint)
+            except IntegrityError as err:
+                problems.append(str(err))
+    return problems
+
+
 def _parses(path: Path) -> bool:
     try:
         pq.read_metadata(path)

@@ -23,6 +23,10 @@ from mf360.shards.record import CAMERA_COLUMNS
 _KEYS = ("sequence", "frame", "timestamp_ns")
 
 
+class FrameError(ValueError):
+    """A frame asked for is not in the split; the message names the dataset and where to look."""
+
+
 @dataclass(frozen=True, eq=False)
 class ShardFrame:
     """One converted frame.
@@ -136,3 +140,25 @@ def find_frame(
             if hit.size:
                 return group.first_id + int(hit[0])
     return None
+
+
+def frame_row(
+    shards_dir: str | Path, manifest: Mapping[str, Any], split: str, sequence: str, frame: int
+) -> int:
+    """The row of `split` that holds (`sequence`, `frame`).
+
+    Raises:
+        FrameError: no row does; the message names the split that holds the frame if another
+            does, else says it is in none.
+    """
+    row = find_frame(shards_dir, manifest, split, sequence, frame)
+    if row is not None:
+        return row
+    for other in manifest["splits"]:
+        if other != split and find_frame(shards_dir, manifest, other, sequence, frame) is not None:
+            raise FrameError(
+                f"{shards_dir}: {sequence}:{frame:010d} is in split {other!r}, not {split!r}: add --split {other}"
+            )
+    raise FrameError(
+        f"{shards_dir}: {sequence}:{frame:010d} is in no split (skipped by the conversion, or not converted)"
+    )

@@ -4,11 +4,14 @@ The points go through exactly what `mf360 convert` uses: the registry's `RigCame
 (`mf360.datasets.kitti360.cameras`), i.e. its Velodyne -> camera transform and its model's `project`
 (the MEI fish-eye, or the rectified pinhole `P_rect @ R_rect @ velo_to_cam`). If the calibration
 (or the camera model) were wrong, poles, façades, hedges and the kerb would not sit on their points.
+`draw_overlays` draws a frame of a KITTI-360 root into its camera images (`mf360 visualize --overlay`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -144,3 +147,66 @@ def overlay_figure(
     panel = Panel(drawn, title=title, colorbar=ColorBar(*limits, "range [m]", cmap))
     how = "points coloured by range, the nearest drawn on top"
     return compose([panel], caption=f"{caption}\n{how}" if caption else how)
+
+
+def draw_overlays(
+    root: Path, sequence: str, frame: int, cameras: Sequence[str], out_dir: Path
+) -> list[Path]:
+    """Draw the scan of one frame of a KITTI-360 root into the image of each of `cameras`.
+
+    Args:
+        root: a KITTI-360 root; `sequence` its sequence folder name, `frame` the frame id.
+        cameras: camera names of the registry (`mf360.datasets.kitti360.cameras`), e.g. image_02.
+        out_dir: where OUT/SEQ_FRAME_overlay_<camera>.png go.
+
+    Returns:
+        The PNGs written, one per camera.
+
+    Raises:
+        SourceError: the root, its calibration, the scan or an image cannot be used, or the
+            frame has no scan and image of every camera (the message says why).
+    """
+    import cv2
+
+    from mf360._io import write_png
+    from mf360.datasets.base import SourceError
+    from mf360.datasets.kitti360.calibration import load_calibration
+    from mf360.datasets.kitti360.cameras import camera_spec, rig_cameras
+    from mf360.datasets.kitti360.layout import open_root
+    from mf360.datasets.scan import read_scan
+
+    dataset = open_root(root)
+    rig = rig_cameras(load_calibration(dataset.calibration_dir), cameras)
+    pairing = dataset.pair_frames(sequence, {c: camera_spec(c).folder for c in cameras})
+    ref = next((f for f in pairing.frames if f.frame == frame), None)
+    if ref is None:
+        why = next((u.reason for u in pairing.unpaired if u.frame == frame), None)
+        detail = why or (
+            f"the sequence has {len(pairing.frames)} paired frames"
+            + (
+                f" ({pairing.frames[0].frame}..{pairing.frames[-1].frame})"
+                if pairing.frames
+                else ""
+            )
+        )
+        raise SourceError(f"{root}: no frame {sequence}:{frame:010d}: {detail}")
+    points = read_scan(ref.scan_path)
+    written = []
+    for cam in rig:
+        path = ref.images[cam.name]
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SourceError(f"{path}: cannot decode the image")
+        if bgr.shape[:2] != cam.image_size:
+            h, w = cam.image_size
+            raise SourceError(
+                f"{path}: image is {bgr.shape[1]}x{bgr.shape[0]}, the calibration of {cam.name} "
+                f"says {w}x{h}"
+            )
+        fp = camera_points(points, cam)
+        caption = f"{sequence} : frame {frame:010d}   scan {ref.scan_path.name} into {path.name}"
+        figure = overlay_figure(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), fp, caption=caption)
+        png = out_dir / f"{sequence}_{frame:010d}_overlay_{cam.name}.png"
+        write_png(png, figure.image)
+        written.append(png)
+    return written

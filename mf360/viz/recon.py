@@ -10,8 +10,9 @@ in `mf360 evaluate` with the same `--seed`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,57 @@ class Reconstruction:
     ms_ssim: dict[str, float]
     range_mae_m: dict[str, float]
     raw: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class CheckpointModel:
+    """A checkpoint's network, checked against the dataset whose frames it will reconstruct.
+
+    Attributes:
+        path: the checkpoint file (a RUN_DIR's checkpoint.pt).
+        model: the `MaskedFusion360`, in eval mode on `device`.
+        stats: the `NormStats` it was trained with.
+        device: its torch device.
+        preset, step: the model preset and the training step of the checkpoint.
+    """
+
+    path: Path
+    model: Any
+    stats: Any
+    device: Any
+    preset: str
+    step: int
+
+
+def load_checkpoint_model(
+    checkpoint: str | Path, manifest: Mapping[str, Any], device: str = "auto"
+) -> CheckpointModel:
+    """Load a checkpoint (a file or a RUN_DIR) to reconstruct frames of the dataset of `manifest`.
+
+    Args:
+        device: "auto" | "cpu" | "cuda" | "mps" (`mf360.train.distributed.resolve_device`).
+
+    Raises:
+        CheckpointError: missing or unreadable, trained on other data (schema, channels,
+            shapes), weights that do not fit its config, or a device torch does not see.
+    """
+    from mf360.shards.normalize import NormStats
+    from mf360.train.checkpoint import CheckpointError, check_data, resolve_checkpoint
+    from mf360.train.distributed import DistContext, resolve_device
+    from mf360.train.eval.evaluate import load_model
+
+    path = resolve_checkpoint(checkpoint)
+    try:
+        dev = resolve_device(device, DistContext())
+        model, state = load_model(path, dev)
+        check_data(state, manifest, path)
+    except CheckpointError:
+        raise
+    except (ValueError, RuntimeError) as err:  # torch's own, e.g. weights of another shape
+        raise CheckpointError(str(err)) from None
+    return CheckpointModel(
+        path, model, NormStats.from_dict(state["stats"]), dev, state["preset"], state["step"]
+    )
 
 
 def reconstruct_frames(

@@ -614,9 +614,9 @@ def test_inspect_json_matches_the_files(shards: Path) -> None:
     assert summary["tensors"]["range_m"]["shape"] == [64, 128]
     assert summary["options"]["width"] == 128
     # Strict JSON: a NaN statistic (an empty split's) is printed as null.
-    from mf360.cli.inspect import _finite
+    from mf360.shards.summary import finite_json
 
-    assert _finite({"a": [float("nan"), 1.0, {"b": float("inf")}]}) == {
+    assert finite_json({"a": [float("nan"), 1.0, {"b": float("inf")}]}) == {
         "a": [None, 1.0, {"b": None}]
     }
 
