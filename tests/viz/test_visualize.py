@@ -163,6 +163,15 @@ def test_read_frames_finds_rows_across_shards_and_row_groups(shards: Path) -> No
     assert find_frame(shards, manifest, "test", SEQ_TRAIN, 0) is None
     with pytest.raises(IndexError, match=f"has {table.num_rows} frames"):
         read_frames(shards, manifest, "test", [table.num_rows])
+    # A frame key: its row, else which split holds it (the CLI's one-line error).
+    from mf360.viz.frames import FrameError, frame_row
+
+    f = frames[0]
+    assert frame_row(shards, manifest, "test", f.sequence, f.frame) == f.index
+    with pytest.raises(FrameError, match=r"is in split 'test', not 'train': add --split test$"):
+        frame_row(shards, manifest, "train", f.sequence, f.frame)
+    with pytest.raises(FrameError, match=r"0000999999 is in no split \(skipped by the conversion"):
+        frame_row(shards, manifest, "test", f.sequence, 999999)
     assert spread_indices(10, 4) == [0, 3, 6, 9]
     assert spread_indices(3, 8) == [0, 1, 2]
 
@@ -521,6 +530,14 @@ def test_export_points_original_panorama(shards: Path, tmp_path: Path) -> None:
     np.testing.assert_array_equal(
         np.rint(rgb * 255).astype(np.uint8), viridis(range_m[rows, cols], lo, hi)
     )
+    # The library call behind the command says what it wrote.
+    from mf360.viz.point_export import export_points
+
+    done = export_points(shards, tmp_path / "again.ply", "test", index=3)
+    frame_id = table.column("frame")[3].as_py()
+    assert (done.key, done.index, done.points) == (f"{SEQ_TEST}:{frame_id:010d}", 3, rows.size)
+    np.testing.assert_allclose(done.limits, (lo, hi), rtol=1e-6)
+    assert (tmp_path / "again.ply").read_bytes() == out.read_bytes()
 
 
 def test_export_points_reconstruction(
