@@ -1,5 +1,5 @@
 """Converted shards: writing (`convert/`, `writer`), verified reading (`verified_shard`), streaming
-(`dataset`) and random access (`view`), the manifest and normalisation.
+(`dataset`) and random access (`view`), the manifest, its summary (`summary`) and normalisation.
 
 Import the submodules; this file imports none of them (`import mf360.shards` loads neither torch
 nor pyarrow).
