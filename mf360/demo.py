@@ -12,6 +12,7 @@ the caller runs (`mf360/cli/demo.py` runs them in-process), so each can be rerun
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -149,7 +150,7 @@ def run_demo(
     written = draw_pictures(shards, png, fusion0, lidar0, report, 2, plan.val_frames_note)
     run(f"5/{n} pictures", ["visualize", str(shards), "--out", str(png), "--split", "test", "--count", "1", *(["--quiet"] if plan.quiet else [])])  # fmt: skip
     times["pictures"] = time.perf_counter() - start
-    stage = finetune_stage(finetune_plan, shards, out_dir / "world", fusion0, lidar0, out_dir / "finetune", run, heading)  # fmt: skip
+    stage = finetune_stage(finetune_plan, shards, out_dir / "world", fusion0, lidar0, out_dir / "finetune", run, heading, plan.jobs)  # fmt: skip
     if stage is not None:
         times["finetune"] = stage[1]
     return DemoResult(report, times, written, stage[0] if stage is not None else None)
@@ -221,9 +222,12 @@ def finetune_stage(
     out: Path,
     run: RunCommand,
     heading: Callable[[str], None],
+    jobs: int = 1,
 ) -> tuple[str, float] | None:
     """`mf360 finetune-compare` of scratch, the LiDAR-only MAE and MaskedFusion360 (`plan`).
 
+    With `jobs` > 1 each protocol is its own ``mf360 finetune-compare`` process, side by side,
+    in ``out / PROTOCOL`` (`run_parallel`; the runs are the same, each has its own folder).
     Returns the markdown table and the stage's seconds, or None (with a `heading` that says
     why) when the shards hold no `label` column.
     """
@@ -240,8 +244,22 @@ def finetune_stage(
         "MaskedFusion360": str(run_dir),
     }
     root = world if "index" in tensors else None
-    seconds = run(
-        f"6/{STAGES} fine-tuning: linear probe and fine-tuning from scratch / LiDAR-only MAE / MaskedFusion360",
-        [*compare_args(plan, shards, out, inits, root), "--quiet"],
-    )
-    return (out / "finetune_compare.md").read_text().rstrip("\n"), seconds
+    title = f"6/{STAGES} fine-tuning: linear probe and fine-tuning from scratch / LiDAR-only MAE / MaskedFusion360"  # fmt: skip
+    if jobs > 1 and len(plan.protocols) > 1:
+        from mf360.train.experiment import run_parallel
+
+        outs = [out / protocol for protocol in plan.protocols]
+        commands = [
+            (f"{title} ({protocol})",
+             [*compare_args(dataclasses.replace(plan, protocols=(protocol,)), shards, folder, inits, root), "--quiet"],
+             folder.with_name(folder.name + ".log"))
+            for protocol, folder in zip(plan.protocols, outs, strict=True)
+        ]  # fmt: skip
+        start = time.perf_counter()
+        run_parallel(commands, jobs)
+        seconds = time.perf_counter() - start
+    else:
+        outs = [out]
+        seconds = run(title, [*compare_args(plan, shards, out, inits, root), "--quiet"])
+    tables = [(folder / "finetune_compare.md").read_text().rstrip("\n") for folder in outs]
+    return "\n\n".join(tables), seconds

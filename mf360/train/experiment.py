@@ -192,7 +192,7 @@ def run_variant(
 
     With ``plan.jobs`` > 1 the commands run `plan.jobs` at a time as ``python -m mf360``
     processes (`run_parallel`, each logging to ``seed-S/fusion.log``, ``lidar-only.log``,
-    ``eval.log``): first every training, then every evaluation; otherwise one after another
+    ``eval.log``), each evaluation as soon as its two trainings end; otherwise one after another
     through `run`, in this process. `label(title, args)`: the title shown for a command (the
     demo numbers its stages).
 
@@ -226,11 +226,14 @@ def run_variant(
         trainings = [(k, label(t, a), a, f) for k, t, a, f in trainings]
         evaluations = [(k, label(t, a), a, f) for k, t, a, f in evaluations]
     if plan.jobs > 1:
-        # Two rounds: every training, then every evaluation (each needs its seed's two models).
-        for stage in (trainings, evaluations):
-            jobs = [(title, args, folder.with_name(folder.name + ".log")) for _, title, args, folder in stage]  # fmt: skip
-            for (key, *_), seconds in zip(stage, run_parallel(jobs, plan.jobs), strict=True):
-                times[key] += seconds
+        # Each seed's evaluation right after its two trainings: it starts as soon as they end.
+        order = [
+            job for i, e in enumerate(evaluations) for job in (*trainings[2 * i : 2 * i + 2], e)
+        ]
+        after = [[3 * (i // 3), 3 * (i // 3) + 1] if i % 3 == 2 else [] for i in range(len(order))]
+        jobs = [(title, args, folder.with_name(folder.name + ".log")) for _, title, args, folder in order]  # fmt: skip
+        for (key, *_), seconds in zip(order, run_parallel(jobs, plan.jobs, after), strict=True):
+            times[key] += seconds
     else:
         for i, (key, title, args, _) in enumerate(evaluations):
             for train_key, train_title, train_args, _ in trainings[2 * i : 2 * i + 2]:
@@ -249,40 +252,80 @@ class ExperimentError(RuntimeError):
     """A command of the experiment failed; the message names it and its log."""
 
 
-def run_parallel(jobs: Sequence[tuple[str, list[str], Path]], at_once: int) -> list[float]:
+def run_parallel(
+    jobs: Sequence[tuple[str, list[str], Path]],
+    at_once: int,
+    after: Sequence[Sequence[int]] | None = None,
+) -> list[float]:
     """Run ``python -m mf360 ARGS`` for every (title, args, log) job, `at_once` at a time, each
     writing its output to its log file; returns the seconds of each job, in order.
 
+    `after[i]`: the jobs that must have finished before job i starts. A free slot takes the
+    first job in list order whose jobs before it are done, so an evaluation listed right after
+    its trainings starts as soon as they end, ahead of later trainings. A job after a failed one
+    is not run.
+
     Raises:
-        ExperimentError: a job exited non-zero (the others finish first); the message names its
-            log and quotes its last line.
+        ExperimentError: a job exited non-zero (the running ones finish first); the message names
+            its log and quotes its last line.
     """
     import subprocess
     import sys
+    import threading
     import time
-    from concurrent.futures import ThreadPoolExecutor
 
-    def one(job: tuple[str, list[str], Path]) -> tuple[float, int]:
-        title, args, log = job
-        log.parent.mkdir(parents=True, exist_ok=True)
-        print(f"\n== {title} (output: {log})\n$ mf360 {' '.join(args)}", flush=True)
-        start = time.perf_counter()
-        with open(log, "w", encoding="utf-8") as out:
-            code = subprocess.call([sys.executable, "-m", "mf360", *args], stdout=out, stderr=out)
-        seconds = time.perf_counter() - start
-        print(f"-- done in {seconds:.0f} s: {title}" + (f" (exit {code})" if code else ""), flush=True)  # fmt: skip
-        return seconds, code
+    needs = [set(a) for a in after] if after is not None else [set() for _ in jobs]
+    seconds: list[float] = [0.0] * len(jobs)
+    codes: list[int | None] = [None] * len(jobs)
+    started = [False] * len(jobs)
+    changed = threading.Condition()
 
-    with ThreadPoolExecutor(at_once) as pool:
-        done = list(pool.map(one, jobs))
-    for (title, args, log), (_, code) in zip(jobs, done, strict=True):
+    def next_job() -> int | None:
+        """The first job whose jobs before it ended well; None when none is left to start."""
+        with changed:
+            while True:
+                waiting = False
+                for i, done_first in enumerate(needs):
+                    if started[i]:
+                        continue
+                    if any(codes[j] for j in done_first):  # after a failure: never runs
+                        started[i] = True
+                        continue
+                    if all(codes[j] == 0 for j in done_first):
+                        started[i] = True
+                        return i
+                    waiting = True
+                if not waiting:
+                    return None
+                changed.wait()
+
+    def worker() -> None:
+        while (i := next_job()) is not None:
+            title, args, log = jobs[i]
+            log.parent.mkdir(parents=True, exist_ok=True)
+            print(f"\n== {title} (output: {log})\n$ mf360 {' '.join(args)}", flush=True)
+            start = time.perf_counter()
+            with open(log, "w", encoding="utf-8") as out:
+                code = subprocess.call([sys.executable, "-m", "mf360", *args], stdout=out, stderr=out)  # fmt: skip
+            seconds[i] = time.perf_counter() - start
+            print(f"-- done in {seconds[i]:.0f} s: {title}" + (f" (exit {code})" if code else ""), flush=True)  # fmt: skip
+            with changed:
+                codes[i] = code
+                changed.notify_all()
+
+    threads = [threading.Thread(target=worker) for _ in range(max(1, at_once))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for (title, args, log), code in zip(jobs, codes, strict=True):
         if code:
             lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
             raise ExperimentError(
                 f"`mf360 {args[0]}` failed (exit {code}): {title}; log {log}"
                 + (f": {lines[-1]}" if lines else "")
             )
-    return [seconds for seconds, _ in done]
+    return seconds
 
 
 def combine_reports(reports: Sequence[dict[str, Any]], training_seeds: Sequence[int]) -> dict:

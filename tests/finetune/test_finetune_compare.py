@@ -331,6 +331,15 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
     report = json.loads((tmp_path / "ft" / "finetune_compare.json").read_text())
     assert list(report["results"]["finetune"]) == ["0.1"]
     assert report["meta"]["splits"]["val"] is None  # the quick world has no val split
+    # Side by side (one process per protocol, each in its own folder): the same scores.
+    _, parallel_s = finetune_stage(
+        FINETUNE_QUICK, shards, root, pretrained, pretrained, tmp_path / "par", run_stage,
+        heading, jobs=2,
+    )  # fmt: skip
+    assert parallel_s > 0
+    for protocol in ("linear", "finetune"):
+        alone = json.loads((tmp_path / "par" / protocol / "finetune_compare.json").read_text())
+        assert alone["results"][protocol] == report["results"][protocol]
     plain = tmp_path / "plain"
     unlabelled(plain, {"train": 4}, width=64, camera_size=(16, 64), rows_per_shard=4)
     assert (

@@ -134,3 +134,15 @@ def test_a_failed_parallel_job_is_one_error_naming_its_log(tmp_path: Path) -> No
     ):
         run_parallel(jobs, 2)
     assert "Usage" in (tmp_path / "a.log").read_text()  # the other job still ran
+
+
+def test_a_job_after_a_failed_one_never_runs_and_the_others_do(tmp_path: Path) -> None:
+    jobs = [("broken", ["inspect", str(tmp_path / "missing")], tmp_path / "a.log"),
+            ("needs broken", ["inspect", "--help"], tmp_path / "b.log"),
+            ("free", ["inspect", "--help"], tmp_path / "c.log"),
+            ("needs free", ["inspect", "--help"], tmp_path / "d.log")]  # fmt: skip
+    with pytest.raises(ExperimentError, match="broken; log"):
+        run_parallel(jobs, 2, after=[[], [0], [], [2]])
+    assert not (tmp_path / "b.log").exists()
+    assert (tmp_path / "d.log").stat().st_mtime >= (tmp_path / "c.log").stat().st_mtime
+    assert "Usage" in (tmp_path / "d.log").read_text()
