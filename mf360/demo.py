@@ -50,13 +50,15 @@ MODEL = Variant(
 # demo's 15 minutes; the experiment of docs/benchmarks.md trains 64 (`tools/ablate.py --epochs 64`).
 FULL = ExperimentPlan(train_extra=("--fusion-locality", "1.0", "--val-max-batches", "2"), epochs=32)
 # The reduced `mf360 finetune-compare` of the demo: linear probe and fine-tuning (layer decay
-# 0.75) at 10 % of the labelled train frames, 3 seeds, lr picked on val, scored on the test split;
-# 198 CPU s, 300 s wall measured (docs/finetune.md).
+# 0.75) at 10 % of the labelled train frames, 3 seeds, lr picked on val, scored on the test split.
+# The two protocols run side by side; 60 fine-tuning steps make them take about as long (100
+# probe steps 74 s, 100 fine-tuning steps 203 s on the idle 2-core machine), which the demo's 15
+# minutes need (docs/finetune.md).
 FINETUNE_FULL = ComparePlan(
     label_fractions=(0.1,),
     linear=ProtocolBudget(steps=100, batch_size=8, lr_grid=(1e-2, 1e-1), weight_decay=0.0),
     finetune=ProtocolBudget(
-        steps=100, batch_size=4, lr_grid=(1e-3, 3e-3), warmup_steps=10, layer_decay=0.75
+        steps=60, batch_size=4, lr_grid=(1e-3, 3e-3), warmup_steps=10, layer_decay=0.75
     ),
 )
 # One street per split, 6 frames each, one training seed, 2 epochs: a smoke run (CI).
