@@ -7,9 +7,8 @@ from typing import Any
 
 import click
 
-# RUN_DIR/steps.csv: one row per progress report (every --log-every steps), for per-step curves
-# (`mf360 visualize --metrics RUN_DIR`). epoch is fractional: epochs done + batches / batches per epoch.
-STEP_LOG_NAME = "steps.csv"
+# RUN_DIR/steps.csv (`mf360.viz.curves.STEP_LOG_NAME`): epoch is fractional, epochs done +
+# batches / batches per epoch.
 STEP_COLUMNS = ("step", "epoch", "train_loss", "lr", "samples_per_s")
 
 TENSORBOARD_ABSENT = (
@@ -46,6 +45,8 @@ class ProgressHooks:
         if info["start_step"] >= info["total_steps"]:
             self.nothing_left = (info["total_steps"], info["start_step"])
             return
+        from mf360.viz.curves import STEP_LOG_NAME
+
         self.step_log = open_step_log(self.out_dir / STEP_LOG_NAME, info["start_step"])
         if not self.quiet:
             click.echo(

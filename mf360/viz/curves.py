@@ -175,3 +175,32 @@ def _plot(
 def _last(epoch: np.ndarray, values: np.ndarray) -> tuple[float, float] | None:
     ok = np.flatnonzero(np.isfinite(epoch) & np.isfinite(values))
     return (float(epoch[ok[-1]]), float(values[ok[-1]])) if ok.size else None
+
+
+# RUN_DIR/steps.csv: one row per progress report of `mf360 train` (every --log-every steps), for
+# per-step curves beside the per-epoch metrics.csv.
+STEP_LOG_NAME = "steps.csv"
+
+
+def draw_run_curves(metrics: Path, out_dir: Path) -> Path:
+    """OUT/training_curves.png from `metrics` (a metrics.csv or its RUN_DIR, with its steps.csv
+    when that holds rows); returns the PNG's path.
+
+    Raises:
+        MetricsCsvError: a CSV that cannot be read (names the file).
+        ValueError: columns the curves cannot be drawn from (message starts with the file).
+    """
+    from mf360._io import write_png
+
+    path = metrics / "metrics.csv" if metrics.is_dir() else metrics
+    step_log = path.parent / STEP_LOG_NAME
+    columns = read_metrics_csv(path)
+    logged = step_log.is_file() and len(step_log.read_text(encoding="utf-8").splitlines()) > 1
+    steps = read_metrics_csv(step_log) if logged else None
+    try:
+        image = training_curves(columns, title=str(path), steps=steps)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+    png = out_dir / "training_curves.png"
+    write_png(png, image)
+    return png
