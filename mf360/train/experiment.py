@@ -70,7 +70,8 @@ class ExperimentPlan:
         eval_splits: the splits scored.
         chamfer: also the Chamfer distance (costly on CPU).
         threads: torch threads per run (None: torch's default, or 1 when ``jobs`` > 1).
-        jobs: trainings at once, each in its own process (`run_variant`). Every run has a fixed
+        jobs: commands (trainings, evaluations) at once, each in its own process (`run_variant`).
+            Every run has a fixed
             thread count, so its bytes do not depend on ``jobs``; on 2 cores, 2 jobs of 1 thread
             take about half the wall time of one job.
     """
@@ -197,7 +198,7 @@ def run_variant(
     demo numbers its stages).
 
     Raises:
-        ExperimentError: a training process failed (`plan.jobs` > 1).
+        ExperimentError: a command's process failed (`plan.jobs` > 1).
     """
     from mf360._io import write_text_atomic
 
@@ -279,11 +280,12 @@ def run_parallel(
     codes: list[int | None] = [None] * len(jobs)
     started = [False] * len(jobs)
     changed = threading.Condition()
+    stopped = False  # Ctrl-C (or any error) in this thread: start nothing more
 
     def next_job() -> int | None:
         """The first job whose jobs before it ended well; None when none is left to start."""
         with changed:
-            while True:
+            while not stopped:
                 waiting = False
                 for i, done_first in enumerate(needs):
                     if started[i]:
@@ -298,6 +300,7 @@ def run_parallel(
                 if not waiting:
                     return None
                 changed.wait()
+            return None
 
     def worker() -> None:
         while (i := next_job()) is not None:
@@ -316,8 +319,17 @@ def run_parallel(
     threads = [threading.Thread(target=worker) for _ in range(max(1, at_once))]
     for thread in threads:
         thread.start()
-    for thread in threads:
-        thread.join()
+    try:
+        for thread in threads:
+            thread.join()
+    except BaseException:
+        # The running commands got the terminal's SIGINT too and end; none may start after them.
+        with changed:
+            stopped = True
+            changed.notify_all()
+        for thread in threads:
+            thread.join()
+        raise
     for (title, args, log), code in zip(jobs, codes, strict=True):
         if code:
             lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
