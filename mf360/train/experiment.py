@@ -145,7 +145,19 @@ class ExperimentPlan:
         self, shards: Path, run: Path, fusion: str, seed: int, variant: Variant
     ) -> list[str]:
         steps = [] if self.max_steps is None else ["--max-steps", str(self.max_steps)]
-        return ["train", str(shards), "--out", str(run), "--preset", self.preset, "--fusion", fusion, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), *steps, "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), "--seed", str(seed), "--overwrite", "--device", "cpu", "--no-tensorboard", *self.train_extra, *variant.train_args, *self._common()]  # fmt: skip
+        plan = ["--preset", self.preset, "--mask-ratio", str(self.mask_ratio), "--epochs", str(self.epochs), *steps, "--batch-size", str(self.batch_size), "--lr", str(self.lr), "--warmup-steps", str(self.warmup_steps), *self.train_extra]  # fmt: skip
+        # A variant's option replaces the plan's (click would take the last one anyway; the
+        # printed command then shows each option once).
+        given = {a for a in variant.train_args if a.startswith("--")}
+        kept, i = [], 0
+        while i < len(plan):  # an option and its values up to the next option
+            j = i + 1
+            while j < len(plan) and not plan[j].startswith("--"):
+                j += 1
+            if plan[i] not in given:
+                kept += plan[i:j]
+            i = j
+        return ["train", str(shards), "--out", str(run), "--fusion", fusion, *kept, "--seed", str(seed), "--overwrite", "--device", "cpu", "--no-tensorboard", *variant.train_args, *self._common()]  # fmt: skip
 
     def evaluate_args(self, run: Path, lidar_run: Path, shards: Path, out: Path) -> list[str]:
         seeds = ",".join(str(s) for s in self.mask_seeds)

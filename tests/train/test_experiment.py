@@ -146,3 +146,15 @@ def test_a_job_after_a_failed_one_never_runs_and_the_others_do(tmp_path: Path) -
     assert not (tmp_path / "b.log").exists()
     assert (tmp_path / "d.log").stat().st_mtime >= (tmp_path / "c.log").stat().st_mtime
     assert "Usage" in (tmp_path / "d.log").read_text()
+
+
+def test_a_variant_option_replaces_the_plans_so_each_option_is_printed_once(tmp_path: Path) -> None:
+    plan = ExperimentPlan(train_extra=("--fusion-locality", "1.0", "--val-max-batches", "2"))
+    args = plan.train_args(tmp_path, tmp_path / "r", "token", 0, Variant("v", ("--mask-ratio", "0.75", "--val-max-batches", "3")))  # fmt: skip
+    names = [a for a in args if a.startswith("--")]
+    assert len(names) == len(set(names)), args
+    assert args[args.index("--mask-ratio") + 1] == "0.75"
+    assert args[args.index("--val-max-batches") + 1] == "3"
+    assert args[args.index("--fusion-locality") + 1] == "1.0"  # the plan's other options stay
+    plain = plan.train_args(tmp_path, tmp_path / "r", "none", 0, Variant("p"))
+    assert plain[plain.index("--mask-ratio") + 1] == "0.5"
