@@ -14,7 +14,7 @@ from typing import Any
 
 import click
 
-from mf360.cli.finetune_options import finetune_options
+from mf360.cli.finetune_options import finetune_options, init_source
 from mf360.cli.option_layers import layer_params, read_options, stored_options
 from mf360.cli.options import apply_threads
 
@@ -48,7 +48,7 @@ def command(**params: Any) -> None:
 
 def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
     """The options after --resume's stored run and --config FILE (mf360.cli.option_layers)."""
-    from mf360.finetune.run import FINETUNE_RESUME_RULES, SCRATCH
+    from mf360.finetune.run import FINETUNE_RESUME_RULES
     from mf360.train.option_layers import run_config_path
 
     out_dir: Path = params["out_dir"]
@@ -79,8 +79,10 @@ def _layered(ctx: click.Context, params: dict[str, Any]) -> dict[str, Any]:
         raise click.UsageError(
             "Missing option '--init' (or a --config FILE / --resume run that names it)."
         )
-    if params["init"] != SCRATCH:
-        params["init"] = str(Path(params["init"]).absolute())
+    try:
+        params["init"] = init_source(params["init"])
+    except ValueError as err:  # a stored or --config init that no longer exists
+        raise click.UsageError(f"--init: {err}") from None
     return params
 
 
@@ -101,7 +103,9 @@ def _finetune(
 
     run = FinetuneRun(**options)
     if run.init != SCRATCH and run.preset is not None:
-        raise click.UsageError("--preset is for --init scratch; a checkpoint brings its own size")
+        raise click.UsageError(
+            "--preset is for --init scratch; a checkpoint (or scratch:RUN) brings its own size"
+        )
     apply_threads(threads)
     try:
         ctx = DistContext.from_env(os.environ)

@@ -53,18 +53,18 @@ def _protocols(ctx: click.Context, param: click.Parameter, value: str) -> tuple[
 
 
 def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple:
-    from mf360.finetune.compare import SCRATCH, name_inits
+    from mf360.cli.finetune_options import init_source
+    from mf360.finetune.compare import name_inits
 
     pairs = []
     for item in value:
         name, source = ("", item)
         if "=" in item and not Path(item).exists():  # NAME=PATH (a path may hold "=" itself)
             name, source = item.split("=", 1)
-        if source != SCRATCH and not Path(source).exists():
-            raise click.BadParameter(
-                f"{source!r}: no such checkpoint or run folder (or pass 'scratch')", ctx, param
-            )
-        pairs.append((name or None, source if source == SCRATCH else str(Path(source).absolute())))
+        try:
+            pairs.append((name or None, init_source(source)))
+        except ValueError as err:
+            raise click.BadParameter(str(err), ctx, param) from None
     try:
         return name_inits(pairs)
     except ValueError as err:
@@ -80,8 +80,8 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     multiple=True,
     required=True,
     callback=_inits,
-    help="An encoder: 'scratch' or a `mf360 train` checkpoint / RUN_DIR, optionally NAME=PATH; "
-    "repeat for each.",
+    help="A backbone: 'scratch' (random, --preset), 'scratch:RUN' (random, RUN's architecture) "
+    "or a `mf360 train` checkpoint / RUN_DIR, optionally NAME=...; repeat for each.",
 )
 @click.option(
     "--protocols", default="linear,finetune", callback=_protocols, help="linear, finetune."
@@ -97,6 +97,13 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     "--label-seed", default=0, help="Seed of the label-fraction subsets (one for all runs)."
 )
 @click.option("--preset", type=PRESET, default="tiny", help="Encoder size of the scratch init.")
+@click.option(
+    "--backbone",
+    type=click.Choice(["encoder", "fused"]),
+    default="encoder",
+    help="What is probed and fine-tuned: the LiDAR encoder, or the whole network up to the "
+    "decoder norm, camera and fusion included (fused: the shards need the camera columns).",
+)
 @click.option(
     "--linear-steps", type=click.IntRange(min=1), default=300, help="Linear probe: steps per run."
 )
@@ -158,6 +165,8 @@ def command(**params: object) -> None:  # fmt: skip
       mf360 finetune-compare shards/ --init scratch --init run-lidar/ --init run/ --out cmp/
       mf360 finetune-compare shards/ --init scratch --init MF360=run/ --protocols linear \\
           --label-fractions 0.1 --seeds 0 --out cmp/
+      mf360 finetune-compare shards/ --backbone fused --init scratch:run/ \\
+          --init run-lidar/ --init run/ --out cmp-fused/
     """
     from mf360.finetune.compare import CompareConfig, ProtocolBudget, run_comparison
     from mf360.train.distributed import DistContext, resolve_device
@@ -176,9 +185,11 @@ def command(**params: object) -> None:  # fmt: skip
     )  # fmt: skip
     config = CompareConfig(
         p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
-        p["seeds"], p["label_seed"], linear, tune, str(p["preset"]), str(p["train_split"]),  # type: ignore[arg-type]
-        str(p["val_split"]) or None, str(p["test_split"]), p["root"], p["threads"], device,  # type: ignore[arg-type]
-        bool(p["allow_incomplete"]),
+        p["seeds"], p["label_seed"], linear, tune, str(p["preset"]),  # type: ignore[arg-type]
+        backbone=str(p["backbone"]), train_split=str(p["train_split"]),
+        val_split=str(p["val_split"]) or None, test_split=str(p["test_split"]),
+        root=p["root"], threads=p["threads"], device=device,  # type: ignore[arg-type]
+        allow_incomplete=bool(p["allow_incomplete"]),
     )  # fmt: skip
     result = run_comparison(config, None if p["quiet"] else click.echo)
     if not p["quiet"]:

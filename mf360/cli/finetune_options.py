@@ -18,13 +18,27 @@ from mf360.cli.options import (
 )
 
 
-def _check_init(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
-    from mf360.finetune.run import SCRATCH
+def init_source(value: str) -> str:
+    """An `--init` value with its path made absolute: "scratch", "scratch:RUN" or a checkpoint /
+    RUN_DIR. Raises ValueError (the message names the path) when the path does not exist."""
+    from mf360.finetune.init import SCRATCH, scratch_architecture
 
-    if value is not None and value != SCRATCH and not Path(value).exists():
-        raise click.BadParameter(
-            f"{value!r}: no such checkpoint or run folder (or pass 'scratch')", ctx=ctx, param=param
-        )
+    if value == SCRATCH:
+        return value
+    like = scratch_architecture(value)
+    path = Path(value if like is None else like)
+    if not path.exists():
+        raise ValueError(f"{str(path)!r}: no such checkpoint or run folder (or pass 'scratch')")
+    return str(path.absolute()) if like is None else f"{SCRATCH}:{path.absolute()}"
+
+
+def _check_init(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    if value is None:
+        return value
+    try:
+        init_source(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err), ctx=ctx, param=param) from None
     return value
 
 
@@ -58,8 +72,9 @@ _OPTIONS: tuple[Callable[..., Any], ...] = (
         "--init",
         "init",
         callback=_check_init,
-        help="A `mf360 train` checkpoint or RUN_DIR (fusion or LiDAR-only), or 'scratch' (required, "
-        "unless --config or --resume gives it).",
+        help="A `mf360 train` checkpoint or RUN_DIR (fusion or LiDAR-only), 'scratch' (--preset) or "
+        "'scratch:RUN' (random weights of RUN's architecture); required, unless --config or "
+        "--resume gives it.",
     ),
     click.option(
         "--task", type=click.Choice(["segment"]), default="segment", help="Downstream task."
@@ -75,6 +90,13 @@ _OPTIONS: tuple[Callable[..., Any], ...] = (
         type=click.Choice(["conv", "linear"]),
         default="conv",
         help="conv: light upsampling decoder; linear: per-token linear probe.",
+    ),
+    click.option(
+        "--backbone",
+        type=click.Choice(["encoder", "fused"]),
+        default="encoder",
+        help="encoder: the LiDAR encoder; fused: the whole network up to the decoder norm, camera "
+        "and fusion included (the shards need the camera columns).",
     ),
     click.option(
         "--epochs", type=click.IntRange(min=1), default=10, help="Passes over the frames."

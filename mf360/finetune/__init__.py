@@ -1,4 +1,4 @@
-"""Segmentation fine-tuning of a MaskedFusion360 LiDAR encoder: network, loss, loop, scores."""
+"""Segmentation fine-tuning of a MaskedFusion360 backbone (its LiDAR encoder or all of it): network, loss, loop, scores."""
 
 from mf360.finetune.data import (
     EpochBatches,
@@ -6,7 +6,7 @@ from mf360.finetune.data import (
     LabelledSplit,
     ShardBatches,
 )
-from mf360.finetune.encoder import LidarEncoder, encoder_state
+from mf360.finetune.encoder import FusedBackbone, LidarEncoder, encoder_state
 from mf360.finetune.evaluate import (
     PointScorer,
     evaluate_pixels,
@@ -20,7 +20,7 @@ from mf360.finetune.head import (
     parameter_count,
     predict,
 )
-from mf360.finetune.init import InitResult, from_checkpoint, from_scratch
+from mf360.finetune.init import SCRATCH, InitResult, from_checkpoint, from_scratch, from_source
 from mf360.finetune.loop import (
     FinetuneConfig,
     FinetuneError,
@@ -37,12 +37,14 @@ from mf360.finetune.report import seg_report, seg_table, write_seg_eval
 from mf360.finetune.subset import FrameSubset, choose_frames, class_counts
 
 __all__ = [
+    "SCRATCH",
     "EpochBatches",
     "FinetuneConfig",
     "FinetuneError",
     "FinetuneHooks",
     "FinetuneResult",
     "FrameSubset",
+    "FusedBackbone",
     "InitResult",
     "LabelledDataError",
     "LabelledSplit",
@@ -61,6 +63,7 @@ __all__ = [
     "finetune",
     "from_checkpoint",
     "from_scratch",
+    "from_source",
     "layer_id",
     "load_finetune_checkpoint",
     "load_segmentation_net",

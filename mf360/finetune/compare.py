@@ -8,6 +8,11 @@ The MAE literature's protocol (docs/finetune.md, "Judging the pre-training"):
 - **finetune**: the whole network (encoder + the light conv head) trained with layer-wise lr
   decay (`FinetuneConfig.layer_decay`, BEiT / MAE fine-tuning).
 
+The backbone (`CompareConfig.backbone`) is the LiDAR encoder ("encoder") or the whole pre-trained
+network up to its decoder norm, camera and fusion included ("fused", `encoder.FusedBackbone`). A
+scratch init is random weights of the `preset`, or, as `scratch:RUN`, of RUN's architecture (what
+a fused backbone needs: the camera encoder and fusion of the run it is compared with).
+
 Every (protocol, label fraction, init) gets the same budget (`ProtocolBudget`: steps, batch,
 warm-up, weight decay), and its base lr is chosen from the protocol's grid by the pixel mIoU on
 the validation split with the first seed (never the test split); the other seeds then run at the
@@ -40,21 +45,31 @@ from torch import Tensor
 
 from mf360._io import write_text_atomic
 from mf360.finetune.data import LabelledSplit, ShardBatches
+from mf360.finetune.encoder import BACKBONES
 from mf360.finetune.evaluate import PointScorer, check_index, predict_batches
-from mf360.finetune.init import InitResult, from_checkpoint, from_scratch
+from mf360.finetune.init import (
+    SCRATCH,
+    InitResult,
+    from_source,
+    is_scratch,
+    scratch_architecture,
+)
 from mf360.finetune.loop import FinetuneConfig, finetune
 from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
 from mf360.finetune.probe import ProbeConfig, encode_frames, predict_tokens, train_probe
-from mf360.finetune.run import SCRATCH
 from mf360.finetune.subset import FrameSubset, choose_frames
 from mf360.labels.gather import point_pixels
-from mf360.shards.normalize import NormStats, normalize_lidar
+from mf360.shards.normalize import NormStats
 
 PROTOCOLS = ("linear", "finetune")
 JSON_NAME = "finetune_compare.json"
 TABLE_NAME = "finetune_compare.md"
 PLOT_NAME = "label_efficiency.png"
 _EVAL_BATCH = 8
+BACKBONE_TEXT = {
+    "encoder": "the LiDAR encoder (`encoder`)",
+    "fused": "the whole network up to the decoder norm, camera and fusion included (`fused`)",
+}
 
 
 class CompareError(ValueError):
@@ -63,7 +78,8 @@ class CompareError(ValueError):
 
 @dataclass(frozen=True)
 class InitSpec:
-    """An encoder to judge: a display name and "scratch" or a `mf360 train` checkpoint / RUN_DIR."""
+    """A backbone to judge: a display name and "scratch", "scratch:RUN" (random weights of RUN's
+    architecture) or a `mf360 train` checkpoint / RUN_DIR."""
 
     name: str
     source: str
@@ -119,6 +135,8 @@ class CompareConfig:
         label_seed: the seed of the label-fraction subsets (the same frames for every run).
         linear, finetune: the protocols' budgets.
         preset: the encoder size of the scratch init.
+        backbone: "encoder" (the LiDAR encoder) or "fused" (the whole MAE up to the decoder norm,
+            fed the camera image; `mf360.finetune.encoder`).
         train_split, val_split, test_split: where to train, to choose the lr, to score; without a
             val split (None) every lr grid must hold one lr.
         root: the source root the shards were converted from (point-level scores), or None.
@@ -137,6 +155,7 @@ class CompareConfig:
     linear: ProtocolBudget = LINEAR
     finetune: ProtocolBudget = FINETUNE
     preset: str = "tiny"
+    backbone: str = "encoder"
     train_split: str = "train"
     val_split: str | None = "val"
     test_split: str = "test"
@@ -166,6 +185,10 @@ class CompareConfig:
             problems.append("choosing the lr from a grid needs a val split")
         if self.threads < 1:
             problems.append(f"threads must be >= 1, got {self.threads}")
+        if self.backbone not in BACKBONES:
+            problems.append(
+                f"backbone must be one of {', '.join(BACKBONES)}, got {self.backbone!r}"
+            )
         if problems:
             raise CompareError("; ".join(problems))
 
@@ -187,6 +210,7 @@ class ComparePlan:
     linear: ProtocolBudget = LINEAR
     finetune: ProtocolBudget = FINETUNE
     preset: str = "tiny"
+    backbone: str = "encoder"
     train_split: str = "train"
     val_split: str | None = "val"
     test_split: str = "test"
@@ -242,8 +266,9 @@ class CompareResult:
 def name_inits(pairs: Sequence[tuple[str | None, str]]) -> tuple[InitSpec, ...]:
     """`InitSpec`s from (name or None, source) pairs; a missing name comes from the source.
 
-    "scratch" is named "scratch"; a checkpoint by what it pre-trained: "LiDAR-only MAE"
-    (`fusion="none"`) or "MaskedFusion360"; a name taken twice gets its folder in brackets.
+    "scratch" and "scratch:RUN" are named "scratch"; a checkpoint by what it pre-trained:
+    "LiDAR-only MAE" (`fusion="none"`) or "MaskedFusion360"; a name taken twice gets its
+    folder in brackets.
 
     Raises:
         CheckpointError: a source that is no readable `mf360 train` checkpoint.
@@ -253,7 +278,10 @@ def name_inits(pairs: Sequence[tuple[str | None, str]]) -> tuple[InitSpec, ...]:
 
     named = []
     for name, source in pairs:
-        if name is None and source != SCRATCH:
+        like = scratch_architecture(source)
+        if name is None and like is not None:
+            named.append((SCRATCH, resolve_checkpoint(like).parent.name, source))
+        elif name is None and source != SCRATCH:
             path = resolve_checkpoint(source)
             fusion = load_checkpoint(path)["model_config"].get("fusion")
             base = "LiDAR-only MAE" if fusion == "none" else "MaskedFusion360"
@@ -360,34 +388,53 @@ class _Splits:
 def _build(
     config: CompareConfig, splits: _Splits, init: InitSpec, head: str, seed: int
 ) -> tuple[InitResult, NormStats]:
-    """The network of one run (head and scratch encoder seeded by `seed`) and its input statistics."""
+    """The network of one run (head and scratch backbone seeded by `seed`) and its input statistics."""
     from mf360.model import get_config
 
-    train = splits.train
-    if init.source == SCRATCH:
-        model = get_config(
-            config.preset, lidar_size=train.shape, lidar_channels=len(train.lidar_channels)
-        )
-        built = from_scratch(model, splits.num_classes, head=head, seed=seed)  # type: ignore[arg-type]
+    train, backbone = splits.train, config.backbone
+    built = from_source(
+        init.source, splits.num_classes,
+        lambda: get_config(config.preset, lidar_size=train.shape, lidar_channels=len(train.lidar_channels)),
+        head=head, seed=seed, backbone=backbone,  # type: ignore[arg-type]
+    )  # fmt: skip
+    size = tuple(built.net.config.encoder.lidar_size)
+    if is_scratch(init.source):
+        if built.net.needs_camera and init.source == SCRATCH:
+            raise CompareError(
+                "a fused backbone with a camera needs its architecture from a run: "
+                "pass --init scratch:RUN (RUN: the fusion run it is compared with)"
+            )
+        _check_size(config, train, init, size, train.lidar_channels)
         return built, NormStats.from_manifest(train.manifest)
-    built = from_checkpoint(init.source, splits.num_classes, head=head, seed=seed)  # type: ignore[arg-type]
     if built.stats is None:
         raise CompareError(f"{init.source}: the checkpoint holds no normalisation statistics")
     stats = NormStats.from_dict(built.stats)
-    size = tuple(built.net.config.encoder.lidar_size)
-    if size != train.shape or tuple(stats.lidar_channels) != tuple(train.lidar_channels):
-        raise CompareError(
-            f"{init.source}: pre-trained on {size[0]} x {size[1]} panoramas of "
-            f"{', '.join(stats.lidar_channels)}; {config.shards_dir} holds {train.shape[0]} x "
-            f"{train.shape[1]} of {', '.join(train.lidar_channels)}"
-        )
+    _check_size(config, train, init, size, stats.lidar_channels)
+    if built.net.needs_camera and not stats.has_camera:
+        raise CompareError(f"{init.source}: the checkpoint holds no camera statistics")
     return built, stats
 
 
-def _loader(data: LabelledSplit, stats: NormStats) -> Callable[[Sequence[int]], Tensor]:
-    def load(rows: Sequence[int]) -> Tensor:
-        lidar, _ = normalize_lidar(torch.from_numpy(data.load(list(rows))["lidar"]), stats)
-        return lidar
+def _check_size(
+    config: CompareConfig,
+    train: LabelledSplit,
+    init: InitSpec,
+    size: tuple[int, ...],
+    channels: Sequence[str],
+) -> None:
+    if size != train.shape or tuple(channels) != tuple(train.lidar_channels):
+        raise CompareError(
+            f"{init.source}: built for {size[0]} x {size[1]} panoramas of "
+            f"{', '.join(channels)}; {config.shards_dir} holds {train.shape[0]} x "
+            f"{train.shape[1]} of {', '.join(train.lidar_channels)}"
+        )
+
+
+def _loader(
+    data: LabelledSplit, stats: NormStats, camera: bool
+) -> Callable[[Sequence[int]], dict[str, Tensor]]:
+    def load(rows: Sequence[int]) -> dict[str, Tensor]:
+        return data.inputs(list(rows), stats, camera)
 
     return load
 
@@ -415,13 +462,13 @@ def _score(
 
 
 def _file_sha256(source: str) -> str | None:
-    """SHA-256 of a checkpoint's bytes (None for scratch)."""
+    """SHA-256 of a checkpoint's bytes (None for scratch; scratch:RUN: RUN's, its architecture)."""
     if source == SCRATCH:
         return None
     from mf360.train.checkpoint import resolve_checkpoint
 
     digest = hashlib.sha256()
-    with open(resolve_checkpoint(source), "rb") as f:
+    with open(resolve_checkpoint(scratch_architecture(source) or source), "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
@@ -456,6 +503,7 @@ class _Comparison:
             "source": init.source,
             "source_sha256": self._source_sha[init.name],
             "preset": cfg.preset if init.source == SCRATCH else None,
+            "backbone": cfg.backbone,
             "seed": seed,
             "lr": lr,
             "budget": asdict(cfg.budget(protocol)),
@@ -512,7 +560,7 @@ class _Comparison:
 
     def _features_of(self, init: InitSpec, seed: int) -> dict[str, Tensor]:
         """Tokens of the frozen encoder for the train rows in use, all val and all test frames."""
-        encoder_seed = seed if init.source == SCRATCH else 0  # a checkpoint's encoder is seedless
+        encoder_seed = seed if is_scratch(init.source) else 0  # a checkpoint's is seedless
         cache_key = (init.name, encoder_seed)
         if cache_key not in self._features:
             if not any(k[0] == init.name for k in self._features):
@@ -520,17 +568,17 @@ class _Comparison:
                 self._encoders.clear()
             built, stats = _build(self.config, self.splits, init, "linear", encoder_seed)
             encoder = built.net.encoder.to(self.device)
-            sp = self.splits
+            sp, cam = self.splits, built.net.needs_camera
             train_rows = sorted({r for s in sp.subsets.values() for r in s.rows})
             self._encoders[cache_key] = encoder
             self._features[cache_key] = {
                 "encoder_seed": encoder_seed,
                 "train_rows": torch.tensor(train_rows),
-                "train": encode_frames(encoder, _loader(sp.train, stats), train_rows),
+                "train": encode_frames(encoder, _loader(sp.train, stats, cam), train_rows),
                 "val": None
                 if sp.val is None
-                else encode_frames(encoder, _loader(sp.val, stats), range(len(sp.val))),
-                "test": encode_frames(encoder, _loader(sp.test, stats), range(len(sp.test))),
+                else encode_frames(encoder, _loader(sp.val, stats, cam), range(len(sp.val))),
+                "test": encode_frames(encoder, _loader(sp.test, stats, cam), range(len(sp.test))),
             }
         return self._features[cache_key]
 
@@ -565,8 +613,9 @@ class _Comparison:
         sp, budget = self.splits, self.config.finetune
         built, stats = _build(self.config, sp, init, "conv", seed)
         net = built.net.to(self.device)
-        rows = sp.subsets[fraction].rows
-        batches = ShardBatches(sp.train, rows, min(budget.batch_size, len(rows)), stats, seed=seed)
+        rows, cam = sp.subsets[fraction].rows, net.needs_camera
+        batch = min(budget.batch_size, len(rows))
+        batches = ShardBatches(sp.train, rows, batch, stats, seed=seed, camera=cam)
         config = FinetuneConfig(
             str(run_dir), total_steps=budget.steps, lr=lr, min_lr=min(1e-6, lr),
             weight_decay=budget.weight_decay, warmup_steps=budget.warmup_steps,
@@ -584,8 +633,9 @@ class _Comparison:
 
         def preds(data: LabelledSplit) -> Tensor:
             ordered = ShardBatches(
-                data, range(len(data)), _EVAL_BATCH, stats, shuffle=False, drop_last=False
-            )
+                data, range(len(data)), _EVAL_BATCH, stats, shuffle=False, drop_last=False,
+                camera=cam,
+            )  # fmt: skip
             return torch.cat([p for _, p in predict_batches(net, ordered(0))])
 
         val = None if sp.val is None else _score(sp.val, preds(sp.val), sp.num_classes)[0]
@@ -653,9 +703,10 @@ class _Comparison:
                 },
                 "inits": {i.name: i.source for i in cfg.inits},
                 "preset_scratch": cfg.preset,
+                "backbone": cfg.backbone,
                 "protocols": list(cfg.protocols),
                 "budgets": {p: asdict(cfg.budget(p)) for p in cfg.protocols},
-                "heads": {"linear": "linear (per token, frozen encoder)", "finetune": "conv"},
+                "heads": {"linear": "linear (per token, frozen backbone)", "finetune": "conv"},
                 "label_fractions": [fraction_key(f) for f in cfg.label_fractions],
                 "label_seed": cfg.label_seed,
                 "labelled_frames": {fraction_key(f): len(s.rows) for f, s in sp.subsets.items()},
@@ -687,7 +738,9 @@ def comparison_markdown(report: dict[str, Any]) -> str:
     The best mean of each column is bold; the chosen lr of each cell follows in a second table.
     """
     meta = report["meta"]
+    backbone = meta.get("backbone", "encoder")
     lines = [
+        f"Backbone: {BACKBONE_TEXT.get(backbone, backbone)}. "
         f"Test split `{meta['splits']['test']}` ({meta['splits']['frames']['test']} frames, "
         f"sequences {', '.join(meta['splits']['sequences']['test'])}); "
         + (

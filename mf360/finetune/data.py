@@ -1,7 +1,8 @@
 """Batches for the fine-tuning loop, in a seeded order per epoch: from memory or from labelled shards.
 
 `EpochBatches` batches frames held in memory. `LabelledSplit` reads the LiDAR channels, the
-`label` column and (when present) the `index` column of converted shards on demand through the
+`label` column, (when present) the `index` column and, for a backbone that fuses the camera, the
+camera columns of converted shards on demand through the
 one shard reader (`mf360.shards.reader.SplitReader`: labels are just other columns), and
 `ShardBatches` cuts chosen frames of it into the same batches for the same epoch, split over DDP
 ranks by the reader's one split (`mf360.shards.reader.deal`); its batches (`LazyBatch`) are read
@@ -21,8 +22,9 @@ import torch
 from torch import Tensor
 
 from mf360.shards.manifest import Manifest
-from mf360.shards.normalize import NormStats, normalize_lidar
+from mf360.shards.normalize import NormStats, normalize_camera, normalize_lidar
 from mf360.shards.reader import DataError, SplitReader, deal, open_manifest
+from mf360.shards.record import CAMERA_COLUMNS
 
 BATCH_KEYS = ("lidar", "valid", "label")
 
@@ -152,6 +154,7 @@ class LabelledSplit:
                 "(SemanticKITTI, or a KITTI-360 tree with label files) to fine-tune on it"
             )
         self.has_index = INDEX_COLUMN in self.specs
+        self.has_camera = all(c in self.specs for c in CAMERA_COLUMNS)
         self.shape = tuple(self.specs[self.lidar_channels[0]].shape)
         self._names = [*self.lidar_channels, LABEL_COLUMN] + (
             [INDEX_COLUMN] if self.has_index else []
@@ -194,24 +197,60 @@ class LabelledSplit:
         with _labelled_errors():
             return self.reader.read_rows(rows, [name], checked=False)[name]
 
-    def load(self, rows: Sequence[int]) -> dict[str, np.ndarray]:
+    def load(self, rows: Sequence[int], camera: bool = False) -> dict[str, np.ndarray]:
         """Frames `rows` (indices into `self.rows`) in that order.
 
+        Args:
+            rows: the frames.
+            camera: read the camera columns too (`LabelledDataError` when the shards hold none).
+
         Returns:
-            "lidar" (B, C, H, W) float32 in physical units (`lidar_channels`), "label" (B, H, W) uint8 (the shard's
-            dtype), and "index" (B, H, W) int32 when the shards hold it.
+            "lidar" (B, C, H, W) float32 in physical units (`lidar_channels`), "label" (B, H, W)
+            uint8 (the shard's dtype), "index" (B, H, W) int32 when the shards hold it, and with
+            `camera` "camera" (B, Hc, Wc, 3) uint8 and "camera_valid" (B, Hc, Wc) as stored.
         """
         if not len(rows):
             return {}
+        names = self._names
+        if camera:
+            self.require_camera()
+            names = [*names, *CAMERA_COLUMNS]
         with _labelled_errors():
-            columns = self.reader.read_rows(rows, self._names)
+            columns = self.reader.read_rows(rows, names)
         out = {
             "lidar": np.stack([columns[n] for n in self.lidar_channels], axis=1),
             LABEL_COLUMN: columns[LABEL_COLUMN],
         }
         if self.has_index:
             out[INDEX_COLUMN] = columns[INDEX_COLUMN]
+        if camera:
+            out.update({c: columns[c] for c in CAMERA_COLUMNS})
         return out
+
+    def require_camera(self) -> None:
+        """Raises `LabelledDataError` (naming the folder) when the shards hold no camera image."""
+        if not self.has_camera:
+            raise LabelledDataError(
+                f"{self.root}: the shards hold no camera image (converted with --cameras none?); "
+                "a backbone that fuses the camera needs one"
+            )
+
+    def inputs(
+        self, rows: Sequence[int], stats: NormStats, camera: bool = False
+    ) -> dict[str, Tensor]:
+        """The network inputs of frames `rows`: "lidar" (B, C, H, W) and "valid" (B, H, W)
+        normalised by `stats`, and with `camera` the (B, 3, Hc, Wc) normalised "camera"."""
+        raw = self.load(rows, camera)
+        return _inputs(raw, stats, camera)
+
+
+def _inputs(raw: Mapping[str, np.ndarray], stats: NormStats, camera: bool) -> dict[str, Tensor]:
+    lidar, valid = normalize_lidar(torch.from_numpy(raw["lidar"]), stats)
+    out = {"lidar": lidar, "valid": valid[:, 0]}
+    if camera:
+        cam_valid = torch.from_numpy(np.asarray(raw["camera_valid"]))
+        out["camera"] = normalize_camera(torch.from_numpy(raw["camera"]), cam_valid, stats)
+    return out
 
 
 class LazyBatch(Mapping[str, Tensor]):
@@ -219,23 +258,25 @@ class LazyBatch(Mapping[str, Tensor]):
 
     A resumed run skips the batches of the epoch it already trained on without reading them.
     Keys: "lidar" (B, C, H, W) float32 normalised, "valid" (B, H, W) bool, "label" (B, H, W)
-    int64, "rows" (B,) int64 indices into `LabelledSplit.rows`, and "index" (B, H, W) int32 when
-    the shards hold it.
+    int64, "rows" (B,) int64 indices into `LabelledSplit.rows`, "index" (B, H, W) int32 when
+    the shards hold it, and with `camera` "camera" (B, 3, Hc, Wc) float32 normalised.
     """
 
-    def __init__(self, data: LabelledSplit, rows: list[int], stats: NormStats) -> None:
-        self.data, self.row_ids, self.stats = data, rows, stats
+    def __init__(
+        self, data: LabelledSplit, rows: list[int], stats: NormStats, camera: bool = False
+    ) -> None:
+        self.data, self.row_ids, self.stats, self.camera = data, rows, stats, camera
         self._tensors: dict[str, Tensor] | None = None
         names = ["lidar", "valid", LABEL_COLUMN, "rows"]
         self._names = names + ([INDEX_COLUMN] if data.has_index else [])
+        if camera:
+            self._names.append("camera")
 
     def _load(self) -> dict[str, Tensor]:
         if self._tensors is None:
-            raw = self.data.load(self.row_ids)
-            lidar, valid = normalize_lidar(torch.from_numpy(raw["lidar"]), self.stats)
+            raw = self.data.load(self.row_ids, self.camera)
             self._tensors = {
-                "lidar": lidar,
-                "valid": valid[:, 0],
+                **_inputs(raw, self.stats, self.camera),
                 LABEL_COLUMN: torch.from_numpy(raw[LABEL_COLUMN].astype(np.int64)),
                 "rows": torch.tensor(self.row_ids, dtype=torch.int64),
             }
@@ -272,6 +313,7 @@ class ShardBatches:
         seed: the order's seed.
         shuffle, drop_last: see above.
         rank, world_size: this process's DDP rank and the number of ranks.
+        camera: the batches hold the normalised camera image (a backbone that fuses it).
     """
 
     def __init__(
@@ -285,9 +327,13 @@ class ShardBatches:
         drop_last: bool = True,
         rank: int = 0,
         world_size: int = 1,
+        camera: bool = False,
     ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if camera:
+            data.require_camera()
+        self.camera = camera
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
         self.data, self.rows, self.batch_size, self.stats = data, list(rows), batch_size, stats
@@ -328,4 +374,4 @@ class ShardBatches:
         else:  # frames to the ranks, then batches
             own = [order[i] for i in self._mine(len(order), 1)]
             mine = [own[s : s + b] for s in range(0, len(own), b)]
-        return [LazyBatch(self.data, chunk, self.stats) for chunk in mine]
+        return [LazyBatch(self.data, chunk, self.stats, self.camera) for chunk in mine]

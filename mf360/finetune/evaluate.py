@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mf360.finetune.head import SegmentationNet, predict
+from mf360.finetune.head import SegmentationNet, batch_camera, predict
 from mf360.finetune.metrics import SegScores, confusion_matrix, scores_from_confusion
 from mf360.labels.gather import IGNORE, carry_to_points, point_pixels
 from mf360.projection.spherical import SphericalProjection
@@ -36,7 +36,8 @@ def predict_batches(
     net.eval()
     try:
         for batch in batches:
-            logits = net(batch["lidar"].to(device), batch["valid"].to(device))
+            camera = batch_camera(batch, net, device)
+            logits = net(batch["lidar"].to(device), batch["valid"].to(device), camera)
             yield batch, predict(logits).cpu()
     finally:
         net.train(was_training)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -26,29 +27,33 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mf360.finetune.encoder import LidarEncoder
+from mf360.finetune.encoder import BACKBONES, Backbone
 from mf360.model.mae import ModelConfig, unpatchify
 
 HeadKind = Literal["linear", "conv"]
+BackboneKind = Literal["encoder", "fused"]
 _STEM_CHANNELS = 16
 
 
 @dataclass(frozen=True)
 class SegNetConfig:
-    """A segmentation network: the MAE encoder's config plus the head.
+    """A segmentation network: the MAE's config, which part of it is the backbone, and the head.
 
     Attributes:
-        encoder: the MaskedFusion360 config the encoder comes from (only its LiDAR-encoder fields
-            matter).
+        encoder: the MaskedFusion360 config the backbone comes from (with the "encoder" backbone
+            only its LiDAR-encoder fields matter).
         num_classes: K logits, class 0 = ignore included (20 for SemanticKITTI).
         head: "linear" or "conv".
         head_width: channels of the conv head's first stage.
+        backbone: "encoder" (the LiDAR encoder, `LidarEncoder`) or "fused" (the whole MAE up to
+            the decoder norm, camera included, `FusedBackbone`).
     """
 
     encoder: ModelConfig
     num_classes: int
     head: HeadKind = "conv"
     head_width: int = 64
+    backbone: BackboneKind = "encoder"
 
     def __post_init__(self) -> None:
         if isinstance(self.encoder, dict):
@@ -57,6 +62,8 @@ class SegNetConfig:
             raise ValueError(f"num_classes={self.num_classes} must be >= 2 (ignore + one class)")
         if self.head not in ("linear", "conv"):
             raise ValueError(f"head={self.head!r} is not one of 'linear', 'conv'")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone={self.backbone!r} is not one of {', '.join(BACKBONES)}")
         p = self.encoder.patch_size
         if self.head == "conv" and (p & (p - 1) or self.head_width < 1):
             raise ValueError(f"the conv head needs a power-of-two patch size, got {p}")
@@ -140,7 +147,7 @@ class ConvHead(nn.Module):
 
 
 class SegmentationNet(nn.Module):
-    """LiDAR encoder of a MaskedFusion360 + a segmentation head: panorama -> per-pixel logits.
+    """A MaskedFusion360 backbone + a segmentation head: panorama [+ camera] -> per-pixel logits.
 
     Args:
         config: encoder and head sizes.
@@ -150,15 +157,15 @@ class SegmentationNet(nn.Module):
         super().__init__()
         self.config = config
         enc = config.encoder
-        self.encoder = LidarEncoder(enc)
+        self.encoder: Backbone = BACKBONES[config.backbone](enc)
         grid = self.encoder.grid_size
         if config.head == "linear":
             self.head: nn.Module = LinearHead(
-                enc.encoder_dim, enc.patch_size, config.num_classes, grid
+                self.encoder.dim, enc.patch_size, config.num_classes, grid
             )
         else:
             self.head = ConvHead(
-                enc.encoder_dim,
+                self.encoder.dim,
                 enc.patch_size,
                 enc.lidar_channels,
                 config.num_classes,
@@ -172,18 +179,38 @@ class SegmentationNet(nn.Module):
         self.encoder.requires_grad_(False)
         self.encoder_frozen = True
 
-    def forward(self, lidar: Tensor, valid: Tensor | None = None) -> Tensor:
-        """(N, C, H, W) normalised panorama, (N, H, W) or (N, 1, H, W) bool -> (N, K, H, W) logits."""
+    @property
+    def needs_camera(self) -> bool:
+        """Whether `forward` needs the camera image (a fused backbone of a fusion model)."""
+        return self.encoder.needs_camera
+
+    def forward(
+        self, lidar: Tensor, valid: Tensor | None = None, camera: Tensor | None = None
+    ) -> Tensor:
+        """(N, C, H, W) normalised panorama, (N, H, W) or (N, 1, H, W) bool, and with a camera
+        backbone the (N, 3, Hc, Wc) normalised camera image -> (N, K, H, W) logits."""
         if valid is None:
             valid = torch.ones_like(lidar[:, :1], dtype=torch.bool)
         elif valid.ndim == 3:
             valid = valid[:, None]
         if self.encoder_frozen:
             with torch.no_grad():
-                tokens = self.encoder(lidar)
+                tokens = self.encoder(lidar, camera)
         else:
-            tokens = self.encoder(lidar)
+            tokens = self.encoder(lidar, camera)
         return self.head(tokens, lidar, valid)
+
+
+def batch_camera(
+    batch: Mapping[str, Tensor], net: nn.Module, device: torch.device
+) -> Tensor | None:
+    """A batch's camera image on `device` when `net` (or the one DDP wraps) fuses one, else None."""
+    net = getattr(net, "module", net)
+    if not net.needs_camera:
+        return None
+    if "camera" not in batch:
+        raise ValueError("this network fuses the camera: its batches need a 'camera' image")
+    return batch["camera"].to(device, non_blocking=True)
 
 
 def predict(logits: Tensor) -> Tensor:

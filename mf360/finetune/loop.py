@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mf360._lock import exclusive_folder
-from mf360.finetune.head import SegmentationNet, SegNetConfig
+from mf360.finetune.head import SegmentationNet, SegNetConfig, batch_camera
 from mf360.finetune.optim import param_groups
 from mf360.labels.gather import IGNORE
 from mf360.train.checkpoint import CheckpointError, save_checkpoint
@@ -312,8 +312,9 @@ class _Run:
         lidar = batch["lidar"].to(self.device, non_blocking=True)
         valid = batch["valid"].to(self.device, non_blocking=True)
         label = batch["label"].to(self.device, non_blocking=True)
+        camera = batch_camera(batch, self.net, self.device)
         self.net.train()
-        loss = segmentation_loss(self.runner(lidar, valid), label, self.weights)
+        loss = segmentation_loss(self.runner(lidar, valid, camera), label, self.weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.grad_clip is not None:

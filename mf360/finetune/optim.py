@@ -1,7 +1,8 @@
 """AdamW parameter groups for fine-tuning: layer-wise lr decay (BEiT / MAE fine-tuning), no decay on norms.
 
-Layer ids: the patch embedding and class token 0, encoder block i is i + 1, the encoder's final
-norm and the head `depth + 1`. A parameter of layer j trains at `lr * layer_decay ** (depth + 1 - j)`:
+Layer ids come from the backbone (`LidarEncoder.layer_id`: the patch embedding and class token 0,
+encoder block i is i + 1, the encoder's final norm `depth + 1`; `FusedBackbone.layer_id` counts on
+through the fusion and the decoder); the head is `depth + 1`. A parameter of layer j trains at `lr * layer_decay ** (depth + 1 - j)`:
 the head at the full lr, the last block at `lr * layer_decay`, the patch embedding at
 `lr * layer_decay ** (depth + 1)`. `layer_decay = 1` gives every parameter the same lr. Biases,
 norms and the class token get no weight decay. Frozen parameters (`requires_grad` False) are left
@@ -17,13 +18,11 @@ from torch import nn
 from mf360.finetune.head import SegmentationNet
 
 
-def layer_id(name: str, depth: int) -> int:
+def layer_id(net: SegmentationNet, name: str) -> int:
     """Layer id of a `SegmentationNet` parameter name (see the module docstring)."""
-    if name.startswith(("encoder.patch_embed.", "encoder.cls_token")):
-        return 0
-    if name.startswith("encoder.blocks."):
-        return int(name.split(".")[2]) + 1
-    return depth + 1  # encoder.norm and the head
+    if name.startswith("encoder."):
+        return net.encoder.layer_id(name.removeprefix("encoder."))
+    return net.encoder.depth + 1  # the head
 
 
 def param_groups(
@@ -37,7 +36,7 @@ def param_groups(
     for name, param in net.named_parameters():
         if not param.requires_grad:
             continue
-        layer = layer_id(name, depth)
+        layer = layer_id(net, name)
         no_decay = param.ndim <= 1 or name.endswith("_token")
         group = groups.get((layer, no_decay))
         if group is None:

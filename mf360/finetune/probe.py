@@ -14,14 +14,14 @@ predicts from the stored tokens directly, as the comparison does.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from mf360.finetune.encoder import LidarEncoder
+from mf360.finetune.encoder import Backbone
 from mf360.finetune.head import LinearHead, SegmentationNet, SegNetConfig, predict
 from mf360.finetune.loop import segmentation_loss
 from mf360.model.mae import unpatchify
@@ -33,16 +33,17 @@ _MIN_STD = 1e-6
 
 @torch.no_grad()
 def encode_frames(
-    encoder: LidarEncoder,
-    load: Callable[[Sequence[int]], Tensor],
+    encoder: Backbone,
+    load: Callable[[Sequence[int]], Mapping[str, Tensor]],
     rows: Sequence[int],
     batch_size: int = 16,
 ) -> Tensor:
-    """(len(rows), L, D) float32 tokens of the frozen encoder, in the order of `rows`, on CPU.
+    """(len(rows), L, D) float32 tokens of the frozen backbone, in the order of `rows`, on CPU.
 
     Args:
-        encoder: the encoder (its device is used; eval mode, no gradients).
-        load: rows -> (B, C, H, W) normalised panoramas.
+        encoder: the backbone (its device is used; eval mode, no gradients).
+        load: rows -> {"lidar": (B, C, H, W) normalised panoramas, and for a backbone that fuses
+            the camera "camera": (B, 3, Hc, Wc) normalised images}.
         rows: the frames to encode.
         batch_size: frames per forward pass.
     """
@@ -52,11 +53,15 @@ def encode_frames(
     out = []
     try:
         for s in range(0, len(rows), batch_size):
-            out.append(encoder(load(rows[s : s + batch_size]).to(device)).float().cpu())
+            inputs = load(rows[s : s + batch_size])
+            camera = inputs.get("camera") if encoder.needs_camera else None
+            tokens = encoder(
+                inputs["lidar"].to(device), None if camera is None else camera.to(device)
+            )
+            out.append(tokens.float().cpu())
     finally:
         encoder.train(was_training)
-    dim = encoder.config.encoder_dim
-    return torch.cat(out) if out else torch.zeros(0, encoder.patch_embed.num_patches, dim)
+    return torch.cat(out) if out else torch.zeros(0, encoder.patch_embed.num_patches, encoder.dim)
 
 
 @dataclass(frozen=True)
@@ -100,12 +105,13 @@ class ProbeHead(torch.nn.Module):
             self.head.grid_size,
         )
 
-    def to_segmentation_net(self, encoder: LidarEncoder, num_classes: int) -> SegmentationNet:
-        """The encoder and this head as one `SegmentationNet` (head "linear"), standardisation folded in.
+    def to_segmentation_net(self, encoder: Backbone, num_classes: int) -> SegmentationNet:
+        """The backbone and this head as one `SegmentationNet` (head "linear"), standardisation folded in.
 
         `W x' + b` with `x' = (x - m) / s` equals `(W / s) x + (b - (W / s) m)`.
         """
-        net = SegmentationNet(SegNetConfig(encoder.config, num_classes, "linear"))
+        config = SegNetConfig(encoder.config, num_classes, "linear", backbone=encoder.kind)
+        net = SegmentationNet(config)
         net.encoder.load_state_dict(encoder.state_dict())
         with torch.no_grad():
             weight = self.head.proj.weight / self.std[None, :]

@@ -18,10 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from mf360._lock import exclusive_folder
+from mf360.finetune.init import SCRATCH  # noqa: F401  (`--init scratch`, named here for the CLI)
 from mf360.finetune.loop import FinetuneError, FinetuneResult
 from mf360.train.option_layers import ResumeRules, field_names
-
-SCRATCH = "scratch"  # `--init scratch`: no pre-trained encoder
 
 
 class FinetuneOptionError(ValueError):
@@ -33,8 +32,11 @@ class FinetuneRun:
     """Every option of a fine-tuning run, as `mf360 finetune` names them (docs/finetune.md).
 
     Attributes:
-        init: a `mf360 train` checkpoint or run folder, or `SCRATCH`.
+        init: a `mf360 train` checkpoint or run folder, `SCRATCH`, or "scratch:RUN" (random
+            weights of RUN's architecture).
         preset: the encoder size of a scratch run (None: tiny).
+        backbone: "encoder" (the LiDAR encoder) or "fused" (the whole MAE up to the decoder norm,
+            camera and fusion included; `mf360.finetune.encoder`).
         class_weights: a mode of `mf360.finetune.classweights.MODES` or one weight per class.
         label_seed: the seed of the label subset (None: `seed`).
     """
@@ -45,6 +47,7 @@ class FinetuneRun:
     task: str = "segment"
     preset: str | None = None
     head: str = "conv"
+    backbone: str = "encoder"
     epochs: int = 10
     max_steps: int | None = None
     batch_size: int = 8
@@ -118,7 +121,7 @@ def run_finetune(
     """
     from mf360.finetune.classweights import class_weights as weights_from_counts
     from mf360.finetune.data import LabelledSplit, ShardBatches
-    from mf360.finetune.init import from_checkpoint, from_scratch
+    from mf360.finetune.init import from_source, is_scratch
     from mf360.finetune.loop import (
         FinetuneConfig,
         FinetuneHooks,
@@ -138,6 +141,7 @@ def run_finetune(
         task,
         preset,
         head,
+        backbone,
         epochs,
         max_steps,
         batch_size,
@@ -164,6 +168,7 @@ def run_finetune(
         run.task,
         run.preset,
         run.head,
+        run.backbone,
         run.epochs,
         run.max_steps,
         run.batch_size,
@@ -188,15 +193,20 @@ def run_finetune(
     data = LabelledSplit(shards_dir, train_split, manifest, allow_incomplete)
     classes = class_table(data.manifest, [r.scan_file for r in data.rows])
     k = classes.num_classes
-    if init == SCRATCH:
+
+    def preset_config() -> Any:
         config = get_config(
             preset or "tiny", lidar_size=data.shape, lidar_channels=len(data.lidar_channels)
         )
-        built = from_scratch(config, k, head=head, seed=seed)
+        if backbone == "fused":  # a scratch fused backbone of a preset has no camera to fuse
+            config = get_config(config, fusion="none")
+        return config
+
+    built = from_source(init, k, preset_config, head=head, seed=seed, backbone=backbone)  # type: ignore[arg-type]
+    if is_scratch(init):
         stats = NormStats.from_manifest(data.manifest)
         stats_from = f"{shards_dir} (scratch: the fine-tuning shards' own statistics)"
     else:
-        built = from_checkpoint(init, k, head=head, seed=seed)
         if built.stats is None:
             raise FinetuneError(f"{init}: the checkpoint holds no normalisation statistics")
         stats = NormStats.from_dict(built.stats)
@@ -224,9 +234,12 @@ def run_finetune(
     else:
         weights = weights_from_counts(subset.pixel_counts, class_weights)
 
+    if built.net.needs_camera and not stats.has_camera:
+        raise FinetuneError(f"{init}: the checkpoint holds no camera statistics")
     batches = ShardBatches(
-        data, chosen, batch_size, stats, seed=seed, rank=ctx.rank, world_size=ctx.world_size
-    )
+        data, chosen, batch_size, stats, seed=seed, rank=ctx.rank, world_size=ctx.world_size,
+        camera=built.net.needs_camera,
+    )  # fmt: skip
     per_epoch = batches.batches_in_epoch()
     total = per_epoch * epochs if max_steps is None else min(per_epoch * epochs, max_steps)
     try:

@@ -141,8 +141,9 @@ def run_seg_eval(
 
     net = net.to(torch_device)
     batches = ShardBatches(
-        data, range(len(data)), batch_size, stats, shuffle=False, drop_last=False
-    )
+        data, range(len(data)), batch_size, stats, shuffle=False, drop_last=False,
+        camera=net.needs_camera,
+    )  # fmt: skip
     result = evaluate_shards(
         net,
         batches(0),

@@ -292,6 +292,22 @@ class MaskedFusion360(nn.Module):
                 f"decoder_base={self.config.decoder_base!r} "
                 + ("needs a prior" if prior is None else "takes no prior")
             )
+        x = self.decode_tokens(latent, ids_restore, camera_tokens, prior)
+        x = self.decoder_pred(x)[:, 1:]  # [N, L, p*p*C]
+        return x if prior is None else x + prior.to(x.dtype)
+
+    def decode_tokens(
+        self,
+        latent: Tensor,
+        ids_restore: Tensor,
+        camera_tokens: Tensor | None,
+        prior: Tensor | None = None,
+    ) -> Tensor:
+        """The decoder up to its final norm: (N, 1 + L, D_dec) tokens, class token first, patch order.
+
+        The steps of :meth:`forward_decoder` (which predicts the patches from these tokens); the
+        arguments are its arguments.
+        """
         x = self.decoder_embed(latent)  # [N, 1 + L_vis, D_dec]
         n, length = ids_restore.shape
         mask_tokens = self.mask_token.to(x.dtype).expand(n, length + 1 - x.shape[1], -1)
@@ -307,8 +323,41 @@ class MaskedFusion360(nn.Module):
             x = self.fusion(x, camera_tokens)
         for blk in self.decoder_blocks:
             x = blk(x)
-        x = self.decoder_pred(self.decoder_norm(x))[:, 1:]  # [N, L, p*p*C]
-        return x if prior is None else x + prior.to(x.dtype)
+        return self.decoder_norm(x)
+
+    def forward_fused(
+        self, lidar: Tensor, valid: Tensor | None = None, camera: Tensor | None = None
+    ) -> Tensor:
+        """(N, L, D_dec) fused tokens of every patch, nothing masked, in patch order.
+
+        The whole network up to the decoder's final norm: the LiDAR encoder on every patch, the
+        fusion with the camera tokens (when the model has a camera) and the decoder blocks. The
+        LiDAR encoder alone never sees the camera (:meth:`forward_features`); these tokens are
+        where a fusion pre-training puts what it learnt from the camera, so they are the
+        features a downstream task reads (`mf360.finetune.encoder.FusedBackbone`).
+
+        Args:
+            lidar: (N, C, H, W) float normalised panorama.
+            valid: (N, 1, H, W) or (N, H, W) bool, or ``None``; as in :meth:`forward_features`.
+            camera: (N, C_cam, H_cam, W_cam) normalised camera image; needed exactly when the
+                model has a camera encoder.
+        """
+        if valid is not None:
+            lidar = lidar * (valid if valid.dim() == 4 else valid[:, None]).to(lidar.dtype)
+        n, length = lidar.shape[0], self.num_patches
+        # Increasing noise keeps every patch at its place (ids_restore is the identity).
+        order = torch.arange(length, device=lidar.device, dtype=torch.float32).expand(n, length)
+        latent, _, ids_restore, _ = self.forward_encoder(lidar, 0.0, order)
+        camera_tokens = None
+        if self.fusion is not None:
+            if camera is None:
+                raise ValueError(f"fusion={self.config.fusion!r} needs a camera image")
+            if camera.shape[0] != n:
+                raise ValueError(f"camera batch {camera.shape[0]} != lidar batch {n}")
+            camera_tokens = self.forward_camera(camera)
+        # With nothing masked, the row interpolation of the visible pixels is the input itself.
+        prior = None if self.decoder_prior_embed is None else self.patchify(lidar)
+        return self.decode_tokens(latent, ids_restore, camera_tokens, prior)[:, 1:]
 
     def forward_pixel_head(
         self,

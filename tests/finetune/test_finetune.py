@@ -15,6 +15,7 @@ from mf360.finetune import (
     FinetuneConfig,
     FinetuneError,
     FinetuneHooks,
+    FusedBackbone,
     LidarEncoder,
     PointScorer,
     SegmentationNet,
@@ -24,6 +25,7 @@ from mf360.finetune import (
     finetune,
     from_checkpoint,
     from_scratch,
+    from_source,
     load_segmentation_net,
     param_groups,
     predict,
@@ -137,6 +139,97 @@ def test_init_from_checkpoint_takes_the_encoder_only(tmp_path: Path) -> None:
         for name, value in result.net.head.state_dict().items():
             assert torch.equal(value, scratch.net.head.state_dict()[name]), name
         assert scratch.source == "scratch" and scratch.stats is None
+
+
+def _checkpoint(tmp_path: Path, mae: MaskedFusion360, name: str) -> Path:
+    """A training checkpoint of `mae` with every key the loader requires."""
+    state: dict = dict.fromkeys(REQUIRED_KEYS)
+    state.update(
+        format=CHECKPOINT_FORMAT,
+        checkpoint_version=CHECKPOINT_VERSION,
+        schema_version=SCHEMA_VERSION,
+        preset="test",
+        model_config=mae.config.to_dict(),
+        model=mae.state_dict(),
+        step=7,
+        stats={"marker": 1.5},
+    )
+    return save_checkpoint(tmp_path / f"{name}.pt", state)
+
+
+@pytest.mark.parametrize("fusion", ["token", "none"])
+def test_fused_backbone_is_the_mae_up_to_its_decoder_norm(fusion: str, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    mae = MaskedFusion360(_config(fusion=fusion, decoder_base="interp")).eval()
+    result = from_checkpoint(
+        _checkpoint(tmp_path, mae, fusion), num_classes=K, seed=0, backbone="fused"
+    )
+    net = result.net.eval()
+    backbone = net.encoder
+    assert isinstance(backbone, FusedBackbone) and net.needs_camera == (fusion != "none")
+    # Every weight but the reconstruction outputs came from the checkpoint.
+    mae_state = mae.state_dict()
+    loaded = {k.removeprefix("mae."): v for k, v in backbone.state_dict().items()}
+    assert set(mae_state) - set(loaded) == {"decoder_pred.weight", "decoder_pred.bias"}
+    assert all(torch.equal(v, mae_state[k]) for k, v in loaded.items())
+    lidar, camera = torch.randn(2, 3, *SIZE), torch.randn(2, 3, *SIZE)
+    cam = camera if fusion != "none" else None
+    with torch.no_grad():
+        assert torch.equal(backbone(lidar, cam), mae.forward_fused(lidar, camera=cam))
+    # The network trains end to end: every parameter gets a gradient (DDP needs that).
+    net.train()
+    label = torch.randint(1, K, (2, *SIZE))
+    segmentation_loss(net(lidar, None, cam), label).backward()
+    assert all(p.grad is not None for p in net.parameters())
+    if fusion != "none":
+        with pytest.raises(ValueError, match="camera"):
+            net(lidar)
+
+
+def test_fused_layer_decay_follows_the_data_path() -> None:
+    """tiny: encoder and camera depth 2, decoder depth 2: layers 0 (patch embeddings) .. 6
+    (decoder norm and head), each a factor 0.5 from the next."""
+    net = SegmentationNet(SegNetConfig(_config(), K, "conv", backbone="fused"))
+    assert net.encoder.depth == 5
+    groups = param_groups(net, lr=1.0, weight_decay=0.05, layer_decay=0.5)
+    lr_of = {id(p): g["lr"] for g in groups for p in g["params"]}
+    named = dict(net.named_parameters())
+    expected = {
+        "encoder.mae.patch_embed.proj.weight": 2**-6,
+        "encoder.mae.camera_encoder.patch_embed.proj.weight": 2**-6,
+        "encoder.mae.blocks.0.attn.qkv.weight": 2**-5,
+        "encoder.mae.camera_encoder.blocks.0.attn.qkv.weight": 2**-5,
+        "encoder.mae.blocks.1.attn.qkv.weight": 2**-4,
+        "encoder.mae.norm.weight": 2**-4,
+        "encoder.mae.camera_encoder.norm.weight": 2**-4,
+        "encoder.mae.decoder_embed.weight": 2**-3,
+        "encoder.mae.fusion.blocks.0.attn.q.weight": 2**-3,
+        "encoder.mae.decoder_blocks.0.attn.qkv.weight": 2**-2,
+        "encoder.mae.decoder_blocks.1.attn.qkv.weight": 2**-1,
+        "encoder.mae.decoder_norm.weight": 1.0,
+        "head.classify.weight": 1.0,
+    }
+    for name, lr in expected.items():
+        assert lr_of[id(named[name])] == lr, name
+    assert sum(len(g["params"]) for g in groups) == len(named)
+
+
+def test_scratch_of_a_runs_architecture_is_random(tmp_path: Path) -> None:
+    torch.manual_seed(5)  # not the seed the scratch network is drawn with
+    mae = MaskedFusion360(_config(fusion="token", decoder_depth=1))
+    path = _checkpoint(tmp_path, mae, "run")
+    built = from_source(f"scratch:{path}", K, lambda: _config(), seed=0, backbone="fused")
+    assert built.net.config.encoder == mae.config and built.stats is None
+    assert "architecture" in built.source
+    weight = built.net.encoder.mae.decoder_embed.weight
+    assert not torch.equal(weight, mae.decoder_embed.weight)
+    # "scratch" takes the preset; a checkpoint its weights.
+    assert (
+        from_source("scratch", K, lambda: _config(), backbone="fused").net.config.encoder
+        == _config()
+    )
+    loaded = from_source(str(path), K, lambda: _config(), backbone="fused").net.encoder.mae
+    assert torch.equal(loaded.decoder_embed.weight, mae.decoder_embed.weight)
 
 
 # -- heads and loss --------------------------------------------------------------------------------

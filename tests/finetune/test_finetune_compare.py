@@ -22,6 +22,7 @@ from click.testing import CliRunner, Result
 from helpers.segshards import make_dataset
 
 from mf360.cli import main
+from mf360.finetune import load_segmentation_net
 from mf360.finetune.compare import (
     CompareConfig,
     CompareError,
@@ -221,7 +222,9 @@ def test_linear_probe_network_equals_its_token_predictions(
     lidar, valid = normalize_lidar(torch.from_numpy(raw["lidar"]), stats)
     encoder = built.net.encoder
     before = {k: v.clone() for k, v in encoder.state_dict().items()}
-    tokens = encode_frames(encoder, lambda rows: lidar[list(rows)], range(len(data)), batch_size=3)
+    tokens = encode_frames(
+        encoder, lambda rows: {"lidar": lidar[list(rows)]}, range(len(data)), batch_size=3
+    )
     labels = torch.from_numpy(raw["label"].astype(np.int64))
     head = train_probe(tokens, labels, ProbeConfig(5, 4, 1e-2), 20, 8, encoder.grid_size)
     assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in before.items())  # frozen
@@ -348,3 +351,75 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
         )
         is None
     )
+
+
+def test_fused_backbone_compares_whole_networks_and_evaluate_seg_agrees(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """`--backbone fused`: the fusion run's whole network (camera encoder, fusion, decoder) against
+    random weights of its architecture (`scratch:RUN`); the saved fine-tuned network, camera
+    included, scores the same under `mf360 evaluate-seg`; plain `scratch` is refused."""
+    root, shards = make_dataset(tmp_path_factory.mktemp("cam"), SPLITS, width=128)
+    run = tmp_path_factory.mktemp("fusion")
+    result = _invoke(
+        "train", str(shards), "--out", str(run), "--fusion", "token", "--epochs", "1",
+        "--batch-size", "2", "--device", "cpu", "--num-workers", "0", "--val-split", "",
+        "--no-tensorboard", "--lr", "1e-3", "--threads", "1", "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    out = tmp_path_factory.mktemp("cmp")
+    result = _invoke(
+        "finetune-compare", str(shards), "--backbone", "fused", "--init", f"scratch:{run}",
+        "--init", f"MF360={run}", "--label-fractions", "1.0", "--seeds", "0",
+        "--linear-steps", "3", "--linear-lrs", "1e-2", "--finetune-steps", "2",
+        "--finetune-lrs", "1e-3", "--finetune-batch-size", "2", "--root", str(root),
+        "--out", str(out), "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "finetune_compare.json").read_text())
+    assert report["meta"]["backbone"] == "fused"
+    assert report["meta"]["inits"] == {"scratch": f"scratch:{run}", "MF360": str(run)}
+    assert "Backbone: the whole network" in (out / "finetune_compare.md").read_text()
+    keys = [json.loads(p.read_text())["key"] for p in (out / "runs").rglob("*.json")]
+    assert len(keys) == 4 and all(k["backbone"] == "fused" for k in keys)
+    net, _ = load_segmentation_net(out / "runs/finetune/1/mf360/seed0-lr0.001")
+    assert net.config.backbone == "fused" and net.needs_camera
+    evaluated = tmp_path_factory.mktemp("eval")
+    result = _invoke(
+        "evaluate-seg", str(out / "runs/finetune/1/mf360/seed0-lr0.001"), str(shards),
+        "--out", str(evaluated), "--split", "test", "--root", str(root), "--panels", "0",
+        "--device", "cpu", "--threads", "1", "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    independent = json.loads((evaluated / "seg_eval.json").read_text())
+    cell = report["results"]["finetune"]["1"]["MF360"]
+    assert cell["per_seed"]["0"] == pytest.approx(independent["pixel"]["miou"], abs=1e-12)
+    with pytest.raises(CompareError, match="scratch:RUN"):
+        run_comparison(
+            CompareConfig(
+                shards,
+                tmp_path_factory.mktemp("x"),
+                (InitSpec("scratch", "scratch"),),
+                label_fractions=(1.0,),
+                seeds=(0,),
+                linear=LINEAR,
+                finetune=TUNE,
+                backbone="fused",
+                protocols=("finetune",),
+            )
+        )
+    # `mf360 finetune` takes the same backbones and inits.
+    tuned = tmp_path_factory.mktemp("tuned")
+    result = _invoke(
+        "finetune", str(shards), "--out", str(tuned), "--init", f"scratch:{run}", "--backbone",
+        "fused", "--max-steps", "2", "--batch-size", "2", "--device", "cpu", "--threads", "1",
+        "--quiet",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    net, _ = load_segmentation_net(tuned / "finetune.pt")
+    assert net.config.backbone == "fused" and net.needs_camera
+    from mf360.model import ModelConfig
+    from mf360.train.checkpoint import load_checkpoint, resolve_checkpoint
+
+    stored = load_checkpoint(resolve_checkpoint(run))["model_config"]
+    assert net.config.encoder == ModelConfig.from_dict(stored)  # the run's architecture

@@ -546,3 +546,41 @@ def test_grid_locality_bias_matches_brute_force_and_steers_the_fusion() -> None:
     assert small_model(fusion="token").fusion.attn_bias is None
     with pytest.raises(ValueError, match="fusion_locality_patches"):
         ModelConfig(fusion_locality_patches=-1.0)
+
+
+@pytest.mark.parametrize(
+    ("fusion", "decoder_base"), [("token", "none"), ("token", "interp"), ("none", "interp")]
+)
+def test_fused_tokens_are_the_unmasked_decoder_of_forward(fusion: str, decoder_base: str) -> None:
+    """`forward_fused` is the decoder of `forward` with nothing masked, in patch order: the
+    prediction `forward` makes from an all-zero mask (its own masking, shuffle and unshuffle) is
+    `decoder_pred` of the fused tokens, plus the input itself as the interp prior."""
+    model = small_model(fusion=fusion, decoder_base=decoder_base)
+    lidar, valid, camera = small_batch(model.config)
+    lidar = lidar * valid  # forward reads every pixel; forward_fused zeroes the invalid ones
+    out = model(lidar, valid, camera if fusion != "none" else None, mask=torch.zeros(2, 16))
+    tokens = model.forward_fused(lidar, valid, camera if fusion != "none" else None)
+    assert tokens.shape == (2, 16, model.config.decoder_dim)
+    pred = model.decoder_pred(tokens)
+    if decoder_base == "interp":
+        pred = pred + model.patchify(lidar)
+    torch.testing.assert_close(pred, out.pred, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_tokens_carry_the_camera_patch_by_patch() -> None:
+    model = small_model(fusion="token")
+    lidar, valid, camera = small_batch(model.config)
+    camera.requires_grad_(True)
+    tokens = model.forward_fused(lidar, valid, camera)
+    # A token's plain sum is 0 after a fresh LayerNorm: read it through fixed random weights.
+    weight = torch.randn(tokens.shape[-1], generator=torch.Generator().manual_seed(1))
+    for b in range(2):
+        for idx in range(16):
+            (grad,) = torch.autograd.grad(tokens[b, idx] @ weight, camera, retain_graph=True)
+            assert grad[b].abs().sum() > 0 and grad[1 - b].abs().sum() == 0
+    with pytest.raises(ValueError, match="needs a camera"):
+        model.forward_fused(lidar, valid)
+    # The LiDAR encoder alone never sees the camera (what the "encoder" backbone fine-tunes).
+    lidar_tokens = model.forward_features(lidar, valid, camera).lidar_tokens
+    (grad,) = torch.autograd.grad((lidar_tokens @ weight).sum(), camera, allow_unused=True)
+    assert grad is None
