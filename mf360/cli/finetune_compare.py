@@ -135,6 +135,12 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
 @click.option(
     "--warmup-steps", type=click.IntRange(min=0), default=10, help="Fine-tuning: linear warm-up."
 )
+@click.option(
+    "--finetune-head-steps",
+    type=click.IntRange(min=0),
+    default=0,
+    help="Fine-tuning: the first steps train the head only, the backbone frozen (LP-FT).",
+)
 @click.option("--train-split", default="train", help="Split to train on.")
 @click.option(
     "--val-split", default="val", help="Split that picks the lr ('': none, one lr per grid)."
@@ -176,13 +182,20 @@ def command(**params: object) -> None:  # fmt: skip
         device = str(resolve_device(str(p["device"]), DistContext()))
     except ValueError as err:
         raise click.UsageError(str(err)) from None
-    linear = ProtocolBudget(
-        p["linear_steps"], p["linear_batch_size"], p["linear_lrs"], weight_decay=0.0
-    )  # type: ignore[arg-type]
-    tune = ProtocolBudget(
-        p["finetune_steps"], p["finetune_batch_size"], p["finetune_lrs"],  # type: ignore[arg-type]
-        warmup_steps=p["warmup_steps"], layer_decay=p["layer_decay"],  # type: ignore[arg-type]
-    )  # fmt: skip
+    try:
+        linear = ProtocolBudget(
+            p["linear_steps"], p["linear_batch_size"], p["linear_lrs"], weight_decay=0.0
+        )  # type: ignore[arg-type]
+        tune = ProtocolBudget(
+            p["finetune_steps"], p["finetune_batch_size"], p["finetune_lrs"],  # type: ignore[arg-type]
+            warmup_steps=p["warmup_steps"], layer_decay=p["layer_decay"],  # type: ignore[arg-type]
+            head_steps=p["finetune_head_steps"],  # type: ignore[arg-type]
+        )  # fmt: skip
+    except ValueError as err:
+        raise click.UsageError(
+            f"--finetune-head-steps {p['finetune_head_steps']} must be below --finetune-steps "
+            f"{p['finetune_steps']}"
+        ) from err
     config = CompareConfig(
         p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
         p["seeds"], p["label_seed"], linear, tune, str(p["preset"]),  # type: ignore[arg-type]

@@ -122,6 +122,12 @@ _OPTIONS: tuple[Callable[..., Any], ...] = (
         help="Layer-wise lr decay: block i trains at lr * d^(depth - i); 1 = off.",
     ),
     click.option(
+        "--head-steps",
+        type=click.IntRange(min=0),
+        default=0,
+        help="The first steps train the head only, the backbone frozen (LP-FT); 0 = off.",
+    ),
+    click.option(
         "--freeze-encoder", is_flag=True, help="Train the head only (linear / head probe)."
     ),
     click.option(

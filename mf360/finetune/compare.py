@@ -96,6 +96,7 @@ class ProtocolBudget:
         warmup_steps: linear warm-up before the cosine.
         weight_decay: AdamW weight decay.
         layer_decay: layer-wise lr decay (fine-tuning; 1 = off).
+        head_steps: fine-tuning: the first steps train the head only (LP-FT; 0 = off).
     """
 
     steps: int
@@ -104,9 +105,12 @@ class ProtocolBudget:
     warmup_steps: int = 0
     weight_decay: float = 0.05
     layer_decay: float = 1.0
+    head_steps: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "lr_grid", tuple(sorted(float(lr) for lr in self.lr_grid)))
+        if not 0 <= self.head_steps < self.steps:
+            raise ValueError(f"invalid ProtocolBudget: head_steps must be in [0, steps): {self}")
         if self.steps < 1 or self.batch_size < 1 or not self.lr_grid or min(self.lr_grid) <= 0:
             raise ValueError(f"invalid ProtocolBudget: {self}")
         if not 0 < self.layer_decay <= 1 or self.warmup_steps < 0 or self.weight_decay < 0:
@@ -474,6 +478,15 @@ def _file_sha256(source: str) -> str | None:
     return digest.hexdigest()
 
 
+def _budget_key(budget: ProtocolBudget) -> dict[str, Any]:
+    """The budget as a run key holds it; `head_steps` only when used, so the result files of runs
+    made before the option existed stay valid."""
+    out = asdict(budget)
+    if not out["head_steps"]:
+        del out["head_steps"]
+    return out
+
+
 def _digest(keys: Sequence[str]) -> str:
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()
 
@@ -506,7 +519,7 @@ class _Comparison:
             "backbone": cfg.backbone,
             "seed": seed,
             "lr": lr,
-            "budget": asdict(cfg.budget(protocol)),
+            "budget": _budget_key(cfg.budget(protocol)),
             "label_seed": cfg.label_seed,
             "train_frames_sha256": _digest(self.splits.subsets[fraction].keys),
             "threads": cfg.threads,
@@ -619,7 +632,8 @@ class _Comparison:
         config = FinetuneConfig(
             str(run_dir), total_steps=budget.steps, lr=lr, min_lr=min(1e-6, lr),
             weight_decay=budget.weight_decay, warmup_steps=budget.warmup_steps,
-            layer_decay=budget.layer_decay, log_every=budget.steps, overwrite=True,
+            layer_decay=budget.layer_decay, head_steps=budget.head_steps, log_every=budget.steps,
+            overwrite=True,
         )  # fmt: skip
         extra = {
             "stats": stats.to_dict(),
@@ -768,7 +782,13 @@ def comparison_markdown(report: dict[str, Any]) -> str:
             lines += [
                 "",
                 f"**{protocol}** ({budget['steps']} steps of {budget['batch_size']} frames, "
-                f"layer decay {budget['layer_decay']}), test {level} mIoU:",
+                f"layer decay {budget['layer_decay']}"
+                + (
+                    f", head only for the first {budget['head_steps']}"
+                    if budget.get("head_steps")
+                    else ""
+                )
+                + f"), test {level} mIoU:",
                 "",
                 "| init | " + " | ".join(f"{float(f):.0%} labels" for f in fractions) + " |",
                 "|---|" + "---:|" * len(fractions),

@@ -78,6 +78,9 @@ class FinetuneConfig:
         warmup_steps: linear warm-up before the cosine.
         layer_decay: layer-wise lr decay in (0, 1]; 1 = off.
         freeze_encoder: train the head only (linear / head probe).
+        head_steps: the first this many steps train the head only, the backbone frozen; the
+            backbone's warm-up and cosine start after them (LP-FT, Kumar et al., ICLR 2022:
+            gradients through a random head distort pre-trained features). 0 = off.
         grad_clip: max global gradient norm; None = no clipping.
         class_weights: (K,) cross-entropy weights; None = unweighted. Class 0 is ignored anyway.
         checkpoint_every: also checkpoint every this many steps (always at the end).
@@ -94,6 +97,7 @@ class FinetuneConfig:
     warmup_steps: int = 0
     layer_decay: float = 1.0
     freeze_encoder: bool = False
+    head_steps: int = 0
     grad_clip: float | None = 1.0
     class_weights: tuple[float, ...] | None = None
     checkpoint_every: int | None = None
@@ -114,6 +118,8 @@ class FinetuneConfig:
             problems.append(f"need lr > 0, 0 <= min_lr <= lr, warmup_steps >= 0 (lr={self.lr})")
         if not 0.0 < self.layer_decay <= 1.0:
             problems.append(f"layer_decay={self.layer_decay} must be in (0, 1]")
+        if not 0 <= self.head_steps < max(self.total_steps, 1):
+            problems.append(f"head_steps={self.head_steps} must be in [0, total_steps)")
         if self.resume and self.overwrite:
             problems.append("resume and overwrite exclude each other")
         if problems:
@@ -127,6 +133,10 @@ class FinetuneConfig:
         return out
 
 
+# A stored config written before a field existed holds that field's default.
+_CONFIG_DEFAULTS = {
+    f.name: f.default for f in dataclasses.fields(FinetuneConfig) if f.name in ("head_steps",)
+}
 # What a resumed run must not change: the schedule, the optimiser, the loss, the frozen part.
 RESUME_KEYS = tuple(
     f.name
@@ -244,8 +254,20 @@ class _Run:
             param_groups(self.net, cfg.lr, cfg.weight_decay, cfg.layer_decay), betas=cfg.betas
         )
         total, warmup, min_ratio = cfg.total_steps, cfg.warmup_steps, cfg.min_lr / cfg.lr
+        head, late = cfg.head_steps, total - cfg.head_steps
+
+        def head_factor(s: int) -> float:
+            return lr_factor(s, total, warmup, min_ratio)
+
+        def backbone_factor(s: int) -> float:  # its own schedule after the head-only steps
+            return 0.0 if s < head else lr_factor(s - head, late, warmup, min_ratio)
+
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: lr_factor(s, total, warmup, min_ratio)
+            self.optimizer,
+            [
+                backbone_factor if g["backbone"] else head_factor
+                for g in self.optimizer.param_groups
+            ],
         )
         self.weights = None
         if cfg.class_weights is not None:
@@ -261,12 +283,14 @@ class _Run:
                 self.net,
                 device_ids=[self.device.index] if self.device.type == "cuda" else None,
                 forward_sync_buffers=False,
+                find_unused_parameters=cfg.head_steps > 0,  # the backbone idles at first
             )
 
     def _restore(self, state: dict[str, Any]) -> None:
-        if state["net_config"] != self.net.config.to_dict():
+        # Through from_dict, so a field added since (with its default) does not count as a change.
+        if SegNetConfig.from_dict(state["net_config"]).to_dict() != self.net.config.to_dict():
             raise FinetuneError(f"{self.ckpt_path}: checkpoint of another network than this run's")
-        stored = state["finetune_config"]
+        stored = {**_CONFIG_DEFAULTS, **state["finetune_config"]}
         now = self.cfg.to_dict()
         diff = [
             f"{k}: {stored.get(k)!r} -> {now[k]!r}" for k in RESUME_KEYS if stored.get(k) != now[k]
@@ -314,6 +338,7 @@ class _Run:
         label = batch["label"].to(self.device, non_blocking=True)
         camera = batch_camera(batch, self.net, self.device)
         self.net.train()
+        self.net.encoder_frozen = self.cfg.freeze_encoder or self.step < self.cfg.head_steps
         loss = segmentation_loss(self.runner(lidar, valid, camera), label, self.weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

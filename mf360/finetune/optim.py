@@ -6,7 +6,8 @@ through the fusion and the decoder); the head is `depth + 1`. A parameter of lay
 the head at the full lr, the last block at `lr * layer_decay`, the patch embedding at
 `lr * layer_decay ** (depth + 1)`. `layer_decay = 1` gives every parameter the same lr. Biases,
 norms and the class token get no weight decay. Frozen parameters (`requires_grad` False) are left
-out, so AdamW never touches them.
+out, so AdamW never touches them. Head and backbone parameters are in separate groups (`"backbone"`),
+so a schedule can hold the backbone still while the head trains (`FinetuneConfig.head_steps`).
 """
 
 from __future__ import annotations
@@ -32,21 +33,24 @@ def param_groups(
     if not 0.0 < layer_decay <= 1.0:
         raise ValueError(f"layer_decay must be in (0, 1], got {layer_decay}")
     depth = net.encoder.depth
-    groups: dict[tuple[int, bool], dict[str, Any]] = {}
+    groups: dict[tuple[int, bool, bool], dict[str, Any]] = {}
     for name, param in net.named_parameters():
         if not param.requires_grad:
             continue
         layer = layer_id(net, name)
         no_decay = param.ndim <= 1 or name.endswith("_token")
-        group = groups.get((layer, no_decay))
+        backbone = name.startswith("encoder.")
+        key = (layer, not backbone, no_decay)
+        group = groups.get(key)
         if group is None:
             scale = layer_decay ** (depth + 1 - layer)
-            group = groups[(layer, no_decay)] = {
+            group = groups[key] = {
                 "params": [],
                 "weight_decay": 0.0 if no_decay else weight_decay,
                 "lr": lr * scale,
                 "lr_scale": scale,
                 "layer": layer,
+                "backbone": backbone,
             }
         group["params"].append(param)
     return [groups[k] for k in sorted(groups)]

@@ -56,6 +56,7 @@ class FinetuneRun:
     weight_decay: float = 0.05
     warmup_steps: int = 0
     layer_decay: float = 1.0
+    head_steps: int = 0
     freeze_encoder: bool = False
     label_fraction: float = 1.0
     label_seed: int | None = None
@@ -150,6 +151,7 @@ def run_finetune(
         weight_decay,
         warmup_steps,
         layer_decay,
+        head_steps,
         freeze_encoder,
         label_fraction,
         label_seed,
@@ -177,6 +179,7 @@ def run_finetune(
         run.weight_decay,
         run.warmup_steps,
         run.layer_decay,
+        run.head_steps,
         run.freeze_encoder,
         run.label_fraction,
         run.label_seed,
@@ -251,6 +254,7 @@ def run_finetune(
             weight_decay=weight_decay,
             warmup_steps=warmup_steps,
             layer_decay=layer_decay,
+            head_steps=head_steps,
             freeze_encoder=freeze_encoder,
             class_weights=weights,
             checkpoint_every=checkpoint_every,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -390,6 +391,42 @@ def test_freeze_encoder_really_freezes(tmp_path: Path) -> None:
     assert any(
         not torch.equal(v, encoder_before[k]) for k, v in result.net.encoder.state_dict().items()
     )
+
+
+def test_head_steps_hold_the_backbone_then_train_it(tmp_path: Path) -> None:
+    """LP-FT: for `head_steps` steps only the head moves (and the backbone's lr is 0); then the
+    backbone follows its own warm-up; a run stopped after the head phase and resumed ends with
+    the weights of one run straight through."""
+    init = from_scratch(_config(), K, seed=0)
+    before = {k: v.clone() for k, v in init.net.encoder.state_dict().items()}
+    head_before = {k: v.clone() for k, v in init.net.head.state_dict().items()}
+    cfg = FinetuneConfig(
+        str(tmp_path / "a"), total_steps=3, lr=1e-2, head_steps=2, checkpoint_every=1
+    )
+    with pytest.raises(ValueError, match="head_steps"):
+        FinetuneConfig(str(tmp_path / "x"), total_steps=2, head_steps=2)
+    with pytest.raises(KeyboardInterrupt):  # stopped after the head-only steps
+        finetune(init.net, _batches, cfg, hooks=_Interrupt(at=2))
+    assert all(torch.equal(v, before[k]) for k, v in init.net.encoder.state_dict().items())
+    assert any(not torch.equal(v, head_before[k]) for k, v in init.net.head.state_dict().items())
+    resumed = finetune(
+        from_scratch(_config(), K, seed=0).net, _batches, dataclasses.replace(cfg, resume=True)
+    )
+    assert any(not torch.equal(v, before[k]) for k, v in resumed.net.encoder.state_dict().items())
+    straight = finetune(
+        from_scratch(_config(), K, seed=0).net,
+        _batches,
+        dataclasses.replace(cfg, out_dir=str(tmp_path / "b")),
+    )
+    for k, v in straight.net.state_dict().items():
+        assert torch.equal(v, resumed.net.state_dict()[k]), k
+    # Without head steps the backbone moves from the first step.
+    moved = finetune(
+        from_scratch(_config(), K, seed=0).net,
+        _batches,
+        FinetuneConfig(str(tmp_path / "c"), total_steps=1, lr=1e-2, warmup_steps=0),
+    )
+    assert any(not torch.equal(v, before[k]) for k, v in moved.net.encoder.state_dict().items())
 
 
 def test_training_learns_the_toy_task(tmp_path: Path) -> None:
