@@ -209,7 +209,8 @@ def compare_args(
     lin, ft = plan.linear, plan.finetune
     args = ["finetune-compare", str(shards), "--out", str(out)]
     for name, source in inits.items():
-        args += ["--init", source if source == "scratch" else f"{name}={source}"]
+        args += ["--init", source if source.startswith("scratch") else f"{name}={source}"]
+    args += ["--backbone", plan.backbone, "--finetune-head-steps", str(ft.head_steps)]
     args += ["--protocols", ",".join(plan.protocols), "--label-fractions", ",".join(map(str, plan.label_fractions)), "--seeds", ",".join(map(str, plan.seeds)), "--label-seed", str(plan.label_seed), "--preset", plan.preset, "--linear-steps", str(lin.steps), "--linear-batch-size", str(lin.batch_size), "--linear-lrs", ",".join(map(str, lin.lr_grid)), "--finetune-steps", str(ft.steps), "--finetune-batch-size", str(ft.batch_size), "--finetune-lrs", ",".join(map(str, ft.lr_grid)), "--layer-decay", str(ft.layer_decay), "--warmup-steps", str(ft.warmup_steps), "--test-split", plan.test_split, "--threads", str(plan.threads), "--device", "cpu"]  # fmt: skip
     args += ["--val-split", plan.val_split or ""]
     return args + (["--root", str(root)] if root is not None else [])
@@ -241,7 +242,8 @@ def finetune_stage(
         )
         return None
     inits = {
-        "scratch": "scratch",
+        # A fused backbone's scratch init is random weights of the fusion run's architecture.
+        "scratch": "scratch" if plan.backbone == "encoder" else f"scratch:{run_dir}",
         "LiDAR-only MAE": str(lidar_run),
         "MaskedFusion360": str(run_dir),
     }
