@@ -13,34 +13,15 @@ from pathlib import Path
 import click
 
 from mf360.cli.conventions import out_option
-from mf360.cli.options import PRESET, ExistingPath, device_option, quiet_option
-
-
-def _floats(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        out = ()
-    if not out or any(not v > 0 for v in out):
-        raise click.BadParameter(f"{value!r}: give comma-separated numbers > 0", ctx, param)
-    return out
-
-
-def _fractions(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
-    out = _floats(ctx, param, value)
-    if any(v > 1 for v in out):
-        raise click.BadParameter(f"{value!r}: label fractions must be in (0, 1]", ctx, param)
-    return out
-
-
-def _ints(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, ...]:
-    try:
-        out = tuple(int(v) for v in value.split(",") if v.strip())
-    except ValueError:
-        out = ()
-    if not out or len(set(out)) != len(out):
-        raise click.BadParameter(f"{value!r}: give distinct comma-separated integers", ctx, param)
-    return out
+from mf360.cli.options import (
+    PRESET,
+    ExistingPath,
+    device_option,
+    distinct_ints,
+    positive_floats,
+    quiet_option,
+    unit_fractions,
+)
 
 
 def _protocols(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
@@ -89,10 +70,12 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
 @click.option(
     "--label-fractions",
     default="0.01,0.1,1.0",
-    callback=_fractions,
+    callback=unit_fractions,
     help="Of the labelled train frames.",
 )
-@click.option("--seeds", default="0,1,2", callback=_ints, help="Run seeds; the first picks the lr.")
+@click.option(
+    "--seeds", default="0,1,2", callback=distinct_ints, help="Run seeds; the first picks the lr."
+)
 @click.option(
     "--label-seed", default=0, help="Seed of the label-fraction subsets (one for all runs)."
 )
@@ -114,7 +97,10 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     help="Linear probe: frames per step.",
 )
 @click.option(
-    "--linear-lrs", default="1e-3,1e-2,1e-1", callback=_floats, help="Linear probe: lr grid."
+    "--linear-lrs",
+    default="1e-3,1e-2,1e-1",
+    callback=positive_floats,
+    help="Linear probe: lr grid.",
 )
 @click.option(
     "--finetune-steps", type=click.IntRange(min=1), default=300, help="Fine-tuning: steps per run."
@@ -125,7 +111,9 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     default=4,
     help="Fine-tuning: frames per step.",
 )
-@click.option("--finetune-lrs", default="1e-3,3e-3", callback=_floats, help="Fine-tuning: lr grid.")
+@click.option(
+    "--finetune-lrs", default="1e-3,3e-3", callback=positive_floats, help="Fine-tuning: lr grid."
+)
 @click.option(
     "--layer-decay",
     type=click.FloatRange(0, 1, min_open=True),
@@ -182,20 +170,16 @@ def command(**params: object) -> None:  # fmt: skip
         device = str(resolve_device(str(p["device"]), DistContext()))
     except ValueError as err:
         raise click.UsageError(str(err)) from None
-    try:
-        linear = ProtocolBudget(
-            p["linear_steps"], p["linear_batch_size"], p["linear_lrs"], weight_decay=0.0
-        )  # type: ignore[arg-type]
-        tune = ProtocolBudget(
-            p["finetune_steps"], p["finetune_batch_size"], p["finetune_lrs"],  # type: ignore[arg-type]
-            warmup_steps=p["warmup_steps"], layer_decay=p["layer_decay"],  # type: ignore[arg-type]
-            head_steps=p["finetune_head_steps"],  # type: ignore[arg-type]
-        )  # fmt: skip
-    except ValueError as err:
-        raise click.UsageError(
-            f"--finetune-head-steps {p['finetune_head_steps']} must be below --finetune-steps "
-            f"{p['finetune_steps']}"
-        ) from err
+    if p["finetune_head_steps"] >= p["finetune_steps"]:  # type: ignore[operator]
+        raise click.UsageError("--finetune-head-steps must be below --finetune-steps")
+    linear = ProtocolBudget(
+        p["linear_steps"], p["linear_batch_size"], p["linear_lrs"], weight_decay=0.0
+    )  # type: ignore[arg-type]
+    tune = ProtocolBudget(
+        p["finetune_steps"], p["finetune_batch_size"], p["finetune_lrs"],  # type: ignore[arg-type]
+        warmup_steps=p["warmup_steps"], layer_decay=p["layer_decay"],  # type: ignore[arg-type]
+        head_steps=p["finetune_head_steps"],  # type: ignore[arg-type]
+    )  # fmt: skip
     config = CompareConfig(
         p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
         p["seeds"], p["label_seed"], linear, tune, str(p["preset"]),  # type: ignore[arg-type]

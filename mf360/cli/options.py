@@ -144,3 +144,33 @@ class ExistingPath(click.Path):
         if not self.dir_okay and path.is_dir():
             self.fail(f"{value}: is a directory, not a file", param, ctx)
         return super().convert(value, param, ctx)
+
+
+def positive_floats(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
+    """Callback: a comma-separated list of numbers > 0 (e.g. a learning-rate grid)."""
+    try:
+        out = tuple(float(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        out = ()
+    if not out or any(not v > 0 for v in out):
+        raise click.BadParameter(f"{value!r}: give comma-separated numbers > 0", ctx, param)
+    return out
+
+
+def distinct_ints(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, ...]:
+    """Callback: a comma-separated list of distinct integers (e.g. seeds)."""
+    try:
+        out = tuple(int(v) for v in value.split(",") if v.strip())
+    except ValueError:
+        out = ()
+    if not out or len(set(out)) != len(out):
+        raise click.BadParameter(f"{value!r}: give distinct comma-separated integers", ctx, param)
+    return out
+
+
+def unit_fractions(ctx: click.Context, param: click.Parameter, value: str) -> tuple[float, ...]:
+    """Callback: a comma-separated list of fractions in (0, 1] (e.g. label fractions)."""
+    out = positive_floats(ctx, param, value)
+    if any(v > 1 for v in out):
+        raise click.BadParameter(f"{value!r}: fractions must be in (0, 1]", ctx, param)
+    return out

@@ -15,7 +15,9 @@ from mf360.viz.figures import FONT_SIZE, new_figure
 
 _COLORS = ("#7f7f7f", "#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#8c564b")
 _MARKERS = ("o", "s", "^", "D", "v", "P")
-_TITLES = {"linear": "linear probe (frozen encoder)", "finetune": "fine-tuning (layer decay)"}
+_TITLES = {"linear": "linear probe (frozen {part})", "finetune": "fine-tuning (layer decay)"}
+# What `meta.backbone` names, in a title.
+_PARTS = {"encoder": "LiDAR encoder", "fused": "whole network, camera fused"}
 
 
 def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
@@ -25,6 +27,7 @@ def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
     canvas, fig = new_figure(520 * len(protocols) + 40, 460)
     axes = fig.subplots(1, len(protocols), squeeze=False)[0]
     seeds = report["meta"]["seeds"]
+    part = _PARTS.get(report["meta"].get("backbone", "encoder"), "backbone")
     for ax, protocol in zip(axes, protocols, strict=True):
         by_fraction = results[protocol]
         fractions = sorted(by_fraction, key=float)
@@ -42,7 +45,7 @@ def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
         ax.minorticks_off()
         ax.set_xlabel("labelled train frames (fraction)", fontsize=FONT_SIZE)
         ax.set_ylabel("test pixel mIoU", fontsize=FONT_SIZE)
-        ax.set_title(_TITLES.get(protocol, protocol), fontsize=FONT_SIZE + 1)
+        ax.set_title(_TITLES.get(protocol, protocol).format(part=part), fontsize=FONT_SIZE + 1)
         ax.grid(True, alpha=0.3)
         ax.tick_params(labelsize=FONT_SIZE - 1)
         ax.legend(fontsize=FONT_SIZE - 1, loc="lower right")
