@@ -48,7 +48,7 @@ def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
         ax.set_title(_TITLES.get(protocol, protocol).format(part=part), fontsize=FONT_SIZE + 1)
         ax.grid(True, alpha=0.3)
         ax.tick_params(labelsize=FONT_SIZE - 1)
-        ax.legend(fontsize=FONT_SIZE - 1, loc="lower right")
+        ax.legend(fontsize=FONT_SIZE - 1, loc="upper left")  # the curves rise to the right
     meta = report["meta"]
     fig.suptitle(
         f"test split {meta['splits']['test']!r} ({meta['splits']['frames']['test']} frames), "
