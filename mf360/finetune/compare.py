@@ -110,7 +110,7 @@ class ProtocolBudget:
     def __post_init__(self) -> None:
         object.__setattr__(self, "lr_grid", tuple(sorted(float(lr) for lr in self.lr_grid)))
         if not 0 <= self.head_steps < self.steps:
-            raise ValueError(f"invalid ProtocolBudget: head_steps must be in [0, steps): {self}")
+            raise ValueError(f"head_steps ({self.head_steps}) must be in [0, steps={self.steps})")
         if self.steps < 1 or self.batch_size < 1 or not self.lr_grid or min(self.lr_grid) <= 0:
             raise ValueError(f"invalid ProtocolBudget: {self}")
         if not 0 < self.layer_decay <= 1 or self.warmup_steps < 0 or self.weight_decay < 0:
@@ -516,7 +516,8 @@ class _Comparison:
             "source": init.source,
             "source_sha256": self._source_sha[init.name],
             "preset": cfg.preset if init.source == SCRATCH else None,
-            "backbone": cfg.backbone,
+            # Only when not the default, so result files made before the option stay valid.
+            **({"backbone": cfg.backbone} if cfg.backbone != "encoder" else {}),
             "seed": seed,
             "lr": lr,
             "budget": _budget_key(cfg.budget(protocol)),
