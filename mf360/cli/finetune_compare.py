@@ -152,7 +152,7 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
 )
 @quiet_option()
 def command(**params: object) -> None:  # fmt: skip
-    """Judge pre-trained encoders against scratch on the labelled shards in SHARDS_DIR.
+    """Judge pre-trained backbones against scratch on the labelled shards in SHARDS_DIR.
 
     \b
     Examples:
