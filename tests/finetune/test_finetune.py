@@ -111,39 +111,9 @@ def test_encoder_rejects_another_size() -> None:
         LidarEncoder(_config()).load_mae_state({"decoder_embed.weight": torch.zeros(1)})
 
 
-def test_init_from_checkpoint_takes_the_encoder_only(tmp_path: Path) -> None:
-    for fusion in ("token", "none"):
-        torch.manual_seed(3)
-        mae = MaskedFusion360(_config(fusion=fusion))
-        # Every key a training checkpoint has (the loader refuses incomplete ones); only the
-        # model part and the statistics matter here.
-        state: dict = dict.fromkeys(REQUIRED_KEYS)
-        state.update(
-            format=CHECKPOINT_FORMAT,
-            checkpoint_version=CHECKPOINT_VERSION,
-            schema_version=SCHEMA_VERSION,
-            preset="test",
-            model_config=mae.config.to_dict(),
-            model=mae.state_dict(),
-            step=7,
-            stats={"marker": 1.5},
-        )
-        path = save_checkpoint(tmp_path / f"{fusion}.pt", state)
-        result = from_checkpoint(path, num_classes=K, seed=0)
-        mae_state = mae.state_dict()
-        for name, value in result.net.encoder.state_dict().items():
-            assert torch.equal(value, mae_state[name]), name
-        assert result.stats == {"marker": 1.5}
-        assert f"fusion={fusion}, step 7" in result.source
-        # The head starts the same as from scratch with the same seed (only the encoder differs).
-        scratch = from_scratch(_config(fusion=fusion), K, seed=0)
-        for name, value in result.net.head.state_dict().items():
-            assert torch.equal(value, scratch.net.head.state_dict()[name]), name
-        assert scratch.source == "scratch" and scratch.stats is None
-
-
 def _checkpoint(tmp_path: Path, mae: MaskedFusion360, name: str) -> Path:
-    """A training checkpoint of `mae` with every key the loader requires."""
+    """A training checkpoint of `mae` with every key the loader requires (it refuses incomplete
+    ones); only the model part and the statistics matter to these tests."""
     state: dict = dict.fromkeys(REQUIRED_KEYS)
     state.update(
         format=CHECKPOINT_FORMAT,
@@ -156,6 +126,23 @@ def _checkpoint(tmp_path: Path, mae: MaskedFusion360, name: str) -> Path:
         stats={"marker": 1.5},
     )
     return save_checkpoint(tmp_path / f"{name}.pt", state)
+
+
+def test_init_from_checkpoint_takes_the_encoder_only(tmp_path: Path) -> None:
+    for fusion in ("token", "none"):
+        torch.manual_seed(3)
+        mae = MaskedFusion360(_config(fusion=fusion))
+        result = from_checkpoint(_checkpoint(tmp_path, mae, fusion), num_classes=K, seed=0)
+        mae_state = mae.state_dict()
+        for name, value in result.net.encoder.state_dict().items():
+            assert torch.equal(value, mae_state[name]), name
+        assert result.stats == {"marker": 1.5}
+        assert f"fusion={fusion}, step 7" in result.source
+        # The head starts the same as from scratch with the same seed (only the encoder differs).
+        scratch = from_scratch(_config(fusion=fusion), K, seed=0)
+        for name, value in result.net.head.state_dict().items():
+            assert torch.equal(value, scratch.net.head.state_dict()[name]), name
+        assert scratch.source == "scratch" and scratch.stats is None
 
 
 @pytest.mark.parametrize("fusion", ["token", "none"])
