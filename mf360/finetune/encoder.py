@@ -121,7 +121,6 @@ class FusedBackbone(nn.Module):
         self.mae.pixel_head = None
         self.dim = config.decoder_dim
         self.grid_size = self.mae.grid_size
-        self.patch_embed = self.mae.patch_embed
         self.needs_camera = self.mae.camera_encoder is not None
         self._enc_depth = max(config.encoder_depth, config.camera_depth if self.needs_camera else 0)
 

@@ -61,7 +61,8 @@ def encode_frames(
             out.append(tokens.float().cpu())
     finally:
         encoder.train(was_training)
-    return torch.cat(out) if out else torch.zeros(0, encoder.patch_embed.num_patches, encoder.dim)
+    rows, cols = encoder.grid_size
+    return torch.cat(out) if out else torch.zeros(0, rows * cols, encoder.dim)
 
 
 @dataclass(frozen=True)

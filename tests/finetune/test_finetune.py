@@ -157,6 +157,7 @@ def test_fused_backbone_is_the_mae_up_to_its_decoder_norm(fusion: str, tmp_path:
     assert isinstance(backbone, FusedBackbone) and net.needs_camera == (fusion != "none")
     # Every weight but the reconstruction outputs came from the checkpoint.
     mae_state = mae.state_dict()
+    assert all(k.startswith("mae.") for k in backbone.state_dict())  # each weight stored once
     loaded = {k.removeprefix("mae."): v for k, v in backbone.state_dict().items()}
     assert set(mae_state) - set(loaded) == {"decoder_pred.weight", "decoder_pred.bias"}
     assert all(torch.equal(v, mae_state[k]) for k, v in loaded.items())
