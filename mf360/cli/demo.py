@@ -7,6 +7,7 @@ mf360 command runs in-process and the result is printed as one table.
 from __future__ import annotations
 
 import os
+import shlex
 import time
 from pathlib import Path
 
@@ -19,7 +20,7 @@ def run_stage(stage: str, args: list[str]) -> float:
     """Run one mf360 command in-process (same progress bars and errors as on the command line)."""
     from mf360.cli import main
 
-    heading(f"{stage}: mf360 {' '.join(args)}")
+    heading(f"{stage}: mf360 {shlex.join(args)}")  # quoted: the line can be pasted into a shell
     start = time.perf_counter()
     main.main(args=args, prog_name="mf360", standalone_mode=False)
     return time.perf_counter() - start

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -318,7 +319,8 @@ def run_parallel(
         while (i := next_job()) is not None:
             title, args, log = jobs[i]
             log.parent.mkdir(parents=True, exist_ok=True)
-            print(f"\n== {title} (output: {log})\n$ mf360 {' '.join(args)}", flush=True)
+            # Quoted, so the line can be pasted into a shell (init names hold spaces).
+            print(f"\n== {title} (output: {log})\n$ mf360 {shlex.join(args)}", flush=True)
             start = time.perf_counter()
             with open(log, "w", encoding="utf-8") as out:
                 code = subprocess.call([sys.executable, "-m", "mf360", *args], stdout=out, stderr=out)  # fmt: skip
