@@ -237,6 +237,8 @@ def run_finetune(
     else:
         weights = weights_from_counts(subset.pixel_counts, class_weights)
 
+    if built.net.needs_camera:
+        data.require_camera()  # the shards first: a scratch run's statistics are theirs
     if built.net.needs_camera and not stats.has_camera:
         raise FinetuneError(f"{init}: the checkpoint holds no camera statistics")
     batches = ShardBatches(

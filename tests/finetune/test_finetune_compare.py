@@ -354,7 +354,7 @@ def test_demo_stage_runs_the_comparison_and_skips_without_labels(
 
 
 def test_fused_backbone_compares_whole_networks_and_evaluate_seg_agrees(
-    tmp_path_factory: pytest.TempPathFactory,
+    tmp_path_factory: pytest.TempPathFactory, dataset: tuple[Path, Path]
 ) -> None:
     """`--backbone fused`: the fusion run's whole network (camera encoder, fusion, decoder) against
     random weights of its architecture (`scratch:RUN`); the saved fine-tuned network, camera
@@ -423,3 +423,13 @@ def test_fused_backbone_compares_whole_networks_and_evaluate_seg_agrees(
 
     stored = load_checkpoint(resolve_checkpoint(run))["model_config"]
     assert net.config.encoder == ModelConfig.from_dict(stored)  # the run's architecture
+    # Shards without a camera: one line naming the folder, for scratch:RUN as for RUN.
+    for init in (f"scratch:{run}", str(run)):
+        result = CliRunner().invoke(
+            main,
+            ["finetune", str(dataset[1]), "--out", str(tmp_path_factory.mktemp("nocam")),
+             "--init", init, "--backbone", "fused", "--max-steps", "2", "--batch-size", "2",
+             "--device", "cpu", "--quiet"],
+        )  # fmt: skip
+        assert result.exit_code == 1, result.output
+        assert f"{dataset[1]}: the shards hold no camera image" in result.output
