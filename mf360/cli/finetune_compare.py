@@ -73,8 +73,13 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     callback=unit_fractions,
     help="Of the labelled train frames.",
 )
+@click.option("--seeds", default="0,1,2", callback=distinct_ints, help="Run seeds.")
 @click.option(
-    "--seeds", default="0,1,2", callback=distinct_ints, help="Run seeds; the first picks the lr."
+    "--lr-selection",
+    type=click.Choice(["first-seed", "mean"]),
+    default="first-seed",
+    help="How val picks each cell's lr: the first seed's score (the other seeds run the chosen "
+    "lr only), or the mean over every seed (every seed runs the whole grid).",
 )
 @click.option(
     "--label-seed", default=0, help="Seed of the label-fraction subsets (one for all runs)."
@@ -182,7 +187,8 @@ def command(**params: object) -> None:  # fmt: skip
     )  # fmt: skip
     config = CompareConfig(
         p["shards_dir"], p["out_dir"], p["inits"], p["protocols"], p["label_fractions"],  # type: ignore[arg-type]
-        p["seeds"], p["label_seed"], linear, tune, str(p["preset"]),  # type: ignore[arg-type]
+        p["seeds"], p["label_seed"], linear, tune, str(p["lr_selection"]),  # type: ignore[arg-type]
+        str(p["preset"]),
         backbone=str(p["backbone"]), train_split=str(p["train_split"]),
         val_split=str(p["val_split"]) or None, test_split=str(p["test_split"]),
         root=p["root"], threads=p["threads"], device=device,  # type: ignore[arg-type]

@@ -15,8 +15,10 @@ a fused backbone needs: the camera encoder and fusion of the run it is compared 
 
 Every (protocol, label fraction, init) gets the same budget (`ProtocolBudget`: steps, batch,
 warm-up, weight decay), and its base lr is chosen from the protocol's grid by the pixel mIoU on
-the validation split with the first seed (never the test split); the other seeds then run at the
-chosen lr, and the chosen lr's first-seed run is reused. Label fractions are drawn by frame with
+the validation split (never the test split): by default with the first seed, the other seeds then
+running at the chosen lr and the chosen lr's first-seed run reused; or (`lr_selection="mean"`) by
+the mean over every seed, each seed running the whole grid, which costs len(grid) times the
+runs but does not let one seed's luck on val pick the lr. Label fractions are drawn by frame with
 one label seed (`subset.choose_frames`), so every init and seed trains on the same frames. The
 test split (whole streets the pre-training never saw, when the shards were converted with a
 street-wise split) is scored at pixel level and, with the source root and the `index` column, at
@@ -62,6 +64,11 @@ from mf360.labels.gather import point_pixels
 from mf360.shards.normalize import NormStats
 
 PROTOCOLS = ("linear", "finetune")
+# How the lr of a cell is chosen on val: the first seed's score, or the mean over every seed.
+LR_SELECTIONS = {
+    "first-seed": "pixel mIoU on the val split with the first seed",
+    "mean": "pixel mIoU on the val split, the mean over every seed",
+}
 JSON_NAME = "finetune_compare.json"
 TABLE_NAME = "finetune_compare.md"
 PLOT_NAME = "label_efficiency.png"
@@ -135,9 +142,11 @@ class CompareConfig:
         inits: the encoders (names unique).
         protocols: any of "linear", "finetune".
         label_fractions: fractions of the labelled train frames, each in (0, 1].
-        seeds: run seeds (head init, scratch encoder init, frame order); the first picks the lr.
+        seeds: run seeds (head init, scratch encoder init, frame order).
         label_seed: the seed of the label-fraction subsets (the same frames for every run).
         linear, finetune: the protocols' budgets.
+        lr_selection: "first-seed" (the first seed's val score picks the lr; the other seeds run
+            at it only) or "mean" (every seed runs the grid; the mean val score picks).
         preset: the encoder size of the scratch init.
         backbone: "encoder" (the LiDAR encoder) or "fused" (the whole MAE up to the decoder norm,
             fed the camera image; `mf360.finetune.encoder`).
@@ -158,6 +167,7 @@ class CompareConfig:
     label_seed: int = 0
     linear: ProtocolBudget = LINEAR
     finetune: ProtocolBudget = FINETUNE
+    lr_selection: str = "first-seed"
     preset: str = "tiny"
     backbone: str = "encoder"
     train_split: str = "train"
@@ -187,6 +197,10 @@ class CompareConfig:
             problems.append(f"seeds must be distinct, got {self.seeds}")
         if self.val_split is None and any(len(self.budget(p).lr_grid) > 1 for p in self.protocols):
             problems.append("choosing the lr from a grid needs a val split")
+        if self.lr_selection not in LR_SELECTIONS:
+            problems.append(
+                f"lr_selection must be one of {', '.join(LR_SELECTIONS)}, got {self.lr_selection!r}"
+            )
         if self.threads < 1:
             problems.append(f"threads must be >= 1, got {self.threads}")
         if self.backbone not in BACKBONES:
@@ -213,6 +227,7 @@ class ComparePlan:
     label_seed: int = 0
     linear: ProtocolBudget = LINEAR
     finetune: ProtocolBudget = FINETUNE
+    lr_selection: str = "first-seed"
     preset: str = "tiny"
     backbone: str = "encoder"
     train_split: str = "train"
@@ -662,19 +677,35 @@ class _Comparison:
     def cell(
         self, protocol: str, fraction: float, init: InitSpec
     ) -> tuple[dict[str, Any], dict[int, RunResult]]:
-        """Pick the lr on val with the first seed, run the other seeds at it."""
+        """Pick the lr on val (the first seed's score, or the mean over seeds), run the seeds at it."""
         cfg = self.config
         first = cfg.seeds[0]
         grid = cfg.budget(protocol).lr_grid
-        trials = {lr: self.run(protocol, fraction, init, first, lr) for lr in grid}
-        scores = [trials[lr].val_pixel_miou for lr in grid]
+        pickers = cfg.seeds if cfg.lr_selection == "mean" else (first,)
+        trials = {
+            (s, lr): self.run(protocol, fraction, init, s, lr) for s in pickers for lr in grid
+        }
+        per_seed = {lr: [trials[(s, lr)].val_pixel_miou for s in pickers] for lr in grid}
+        # A missing val score (no val frame of a class, or no val split) makes its lr's mean None.
+        scores = [
+            None if any(v is None for v in per_seed[lr]) else float(np.mean(per_seed[lr]))
+            for lr in grid
+        ]
         # The best val pixel mIoU; ties (and NaN) go to the smaller lr.
         ranked = [(-(s if s is not None else -math.inf), i) for i, s in enumerate(scores)]
         chosen = grid[min(ranked)[1]]
-        runs = {first: trials[chosen]}
-        for seed in cfg.seeds[1:]:
-            runs[seed] = self.run(protocol, fraction, init, seed, chosen)
-        selection = {"grid": list(grid), "val_pixel_miou": scores, "chosen": chosen, "seed": first}
+        runs = {
+            seed: trials[(seed, chosen)]
+            if (seed, chosen) in trials
+            else self.run(protocol, fraction, init, seed, chosen)
+            for seed in cfg.seeds
+        }
+        selection: dict[str, Any] = {"grid": list(grid), "val_pixel_miou": scores, "chosen": chosen}
+        if cfg.lr_selection == "mean":
+            selection["seeds"] = list(pickers)
+            selection["val_pixel_miou_per_seed"] = [per_seed[lr] for lr in grid]
+        else:
+            selection["seed"] = first
         return selection, runs
 
     def report(self, started: float) -> dict[str, Any]:
@@ -727,7 +758,7 @@ class _Comparison:
                 "labelled_frames": {fraction_key(f): len(s.rows) for f, s in sp.subsets.items()},
                 "labelled_train_frames": len(next(iter(sp.subsets.values())).labelled),
                 "seeds": list(cfg.seeds),
-                "lr_selection": "pixel mIoU on the val split with the first seed",
+                "lr_selection": LR_SELECTIONS[cfg.lr_selection],
                 "score": "mean / std (sample) / per_seed: test pixel mIoU; point: the same for points",
                 "point_level": "computed" if not sp.point_note else f"skipped: {sp.point_note}",
                 "classes": list(sp.classes.names),
@@ -811,7 +842,8 @@ def comparison_markdown(report: dict[str, Any]) -> str:
         lines += [
             "",
             (
-                f"{protocol}: base lr chosen on val from {budget['lr_grid']}: "
+                f"{protocol}: base lr chosen on val ({meta['lr_selection']}) from "
+                f"{budget['lr_grid']}: "
                 if meta["splits"]["val"]
                 else f"{protocol}: one lr, no val split: "
             )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -136,6 +137,42 @@ def test_lr_is_chosen_on_val_with_the_first_seed_and_reused(compared: tuple) -> 
     assert len(runs) == 2 * 2 * 2 * 3
 
 
+def test_lr_chosen_on_the_mean_over_seeds_runs_every_seed_on_the_grid(
+    dataset: tuple[Path, Path], pretrained: Path, compared: tuple, tmp_path: Path
+) -> None:
+    """`lr_selection="mean"`: each seed runs the whole grid, the best mean val score picks the
+    lr (recomputed here from the run files), and the first-seed runs already done are reused."""
+    first_config, first = compared
+    out = tmp_path / "mean"
+    shutil.copytree(first_config.out_dir / "runs", out / "runs")
+    result = run_comparison(_config(dataset, pretrained, out, lr_selection="mean"))
+    # 2 protocols x 2 fractions x 2 inits x 2 seeds x 2 lrs; the 24 runs of `compared` reused.
+    assert (result.runs_reused, result.runs_done) == (24, 8)
+    runs = _runs(out)
+    for protocol, by_fraction in result.report["lr_selection"].items():
+        grid = list(first_config.budget(protocol).lr_grid)
+        for fraction, by_init in by_fraction.items():
+            for init, sel in by_init.items():
+                slug = "scratch" if init == "scratch" else "lidar-only-mae"
+                val = {
+                    (s, lr): runs[f"{protocol}/{fraction}/{slug}/seed{s}-lr{lr:g}.json"][
+                        "val_pixel_miou"
+                    ]
+                    for s in (0, 1)
+                    for lr in grid
+                }
+                means = [(val[(0, lr)] + val[(1, lr)]) / 2 for lr in grid]
+                assert sel["seeds"] == [0, 1] and sel["val_pixel_miou"] == pytest.approx(means)
+                assert sel["chosen"] == grid[int(np.argmax(means))]
+                cell = result.report["results"][protocol][fraction][init]
+                for s in (0, 1):
+                    chosen = runs[f"{protocol}/{fraction}/{slug}/seed{s}-lr{sel['chosen']:g}.json"]
+                    assert cell["per_seed"][str(s)] == chosen["test"]["pixel"]["miou"]
+    assert result.report["meta"]["lr_selection"].endswith("the mean over every seed")
+    assert "the mean over every seed" in result.table
+    assert first["meta"]["lr_selection"].endswith("with the first seed")
+
+
 def test_same_frames_for_every_init_and_seed(compared: tuple, dataset: tuple[Path, Path]) -> None:
     """The label subset of each fraction: the keys of lowest sha256(label seed, key), hashed here."""
     config, _ = compared
@@ -247,6 +284,8 @@ def test_config_errors(dataset: tuple[Path, Path], pretrained: Path, tmp_path: P
         CompareConfig(tmp_path, tmp_path, (InitSpec("a", "scratch"), InitSpec("a", "scratch")))
     with pytest.raises(CompareError, match="needs a val split"):
         _config(dataset, pretrained, tmp_path, val_split=None)
+    with pytest.raises(CompareError, match="lr_selection must be one of first-seed, mean"):
+        _config(dataset, pretrained, tmp_path, lr_selection="best")
     assert summarize({0: 0.5}) == {"mean": 0.5, "std": None, "per_seed": {"0": 0.5}}
 
 
@@ -267,12 +306,19 @@ def test_cli_writes_the_three_files_and_names_bad_input_in_one_line(
     assert (out / "finetune_compare.md").is_file() and (out / "label_efficiency.png").is_file()
     again = CliRunner().invoke(main, args)
     assert "0 run(s) done, 4 reused" in again.output
+    mean = CliRunner().invoke(
+        main, [*args, "--lr-selection", "mean"]
+    )  # one seed, one lr: the same runs
+    assert "0 run(s) done, 4 reused" in mean.output, mean.output
+    report = json.loads((out / "finetune_compare.json").read_text())
+    assert report["meta"]["lr_selection"].endswith("the mean over every seed")
     bad = {
         "--label-fractions": ("1.5", 2),
         "--seeds": ("0,0", 2),
         "--protocols": ("linear,probe", 2),
         "--init": (str(tmp_path / "missing"), 2),
         "--test-split": ("nope", 1),
+        "--lr-selection": ("best", 2),
     }
     for option, (value, code) in bad.items():
         changed = [*args[:-1], option, value] if option != "--init" else [*args, "--init", value]
