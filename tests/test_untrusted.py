@@ -682,6 +682,10 @@ def test_a_second_writer_is_refused_at_once_by_every_command(
                       "--workers", "1", "--overwrite"],
             "finetune": ["finetune", seg, "--out", out, "--init", "scratch", "--batch-size", "2",
                          "--device", "cpu", "--quiet", "--overwrite"],
+            "finetune-compare": ["finetune-compare", seg, "--out", out, "--init", "scratch",
+                                 "--val-split", "", "--test-split", "train", "--seeds", "0",
+                                 "--label-fractions", "1", "--linear-lrs", "0.1",
+                                 "--finetune-lrs", "0.001", "--quiet"],
         }  # fmt: skip
         for name, args in commands.items():
             start = time.monotonic()

@@ -151,6 +151,12 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     default=1,
     help="torch CPU threads (fixed: results repeat to every digit).",
 )
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    default=1,
+    help="Runs at once, each in its own process with --threads threads (the same results).",
+)
 @device_option("cpu: bit-reproducible; auto: CUDA when available.")
 @click.option(
     "--allow-incomplete", is_flag=True, help="Use the shards of an interrupted conversion."
@@ -192,7 +198,7 @@ def command(**params: object) -> None:  # fmt: skip
         backbone=str(p["backbone"]), train_split=str(p["train_split"]),
         val_split=str(p["val_split"]) or None, test_split=str(p["test_split"]),
         root=p["root"], threads=p["threads"], device=device,  # type: ignore[arg-type]
-        allow_incomplete=bool(p["allow_incomplete"]),
+        allow_incomplete=bool(p["allow_incomplete"]), jobs=p["jobs"],  # type: ignore[arg-type]
     )  # fmt: skip
     result = run_comparison(config, None if p["quiet"] else click.echo)
     if not p["quiet"]:

@@ -35,8 +35,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import multiprocessing
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,7 @@ import torch
 from torch import Tensor
 
 from mf360._io import write_text_atomic
+from mf360._lock import exclusive_folder
 from mf360.finetune.data import LabelledSplit, ShardBatches
 from mf360.finetune.encoder import BACKBONES
 from mf360.finetune.evaluate import PointScorer, check_index, predict_batches
@@ -156,6 +159,8 @@ class CompareConfig:
         threads: torch threads during the comparison (fixed, so results repeat to every digit).
         device: torch device.
         allow_incomplete: read the shards of an interrupted conversion.
+        jobs: runs at once, each in its own process with `threads` torch threads (1 = in this
+            process); the results do not depend on it.
     """
 
     shards_dir: Path
@@ -177,6 +182,7 @@ class CompareConfig:
     threads: int = 1
     device: str = "cpu"
     allow_incomplete: bool = False
+    jobs: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "shards_dir", Path(self.shards_dir))
@@ -201,8 +207,8 @@ class CompareConfig:
             problems.append(
                 f"lr_selection must be one of {', '.join(LR_SELECTIONS)}, got {self.lr_selection!r}"
             )
-        if self.threads < 1:
-            problems.append(f"threads must be >= 1, got {self.threads}")
+        if self.threads < 1 or self.jobs < 1:
+            problems.append(f"threads and jobs must be >= 1, got {self.threads}, {self.jobs}")
         if self.backbone not in BACKBONES:
             problems.append(
                 f"backbone must be one of {', '.join(BACKBONES)}, got {self.backbone!r}"
@@ -511,7 +517,8 @@ class _Comparison:
         self.config, self.say = config, say
         self.splits = _Splits(config)
         self.device = torch.device(config.device)
-        self.done = self.reused = 0
+        self._ran: set[Path] = set()  # run files written by this comparison (here or in a worker)
+        self._read: set[Path] = set()  # run files read
         self._features: dict[tuple[str, int], dict[str, Any]] = {}
         self._encoders: dict[tuple[str, int], Any] = {}
         # A result file is reused only for the same checkpoint bytes (a retrained RUN_DIR is not
@@ -555,17 +562,11 @@ class _Comparison:
     ) -> RunResult:
         key = self.run_key(protocol, fraction, init, seed, lr)
         path = self.run_path(protocol, fraction, init, seed, lr)
+        stored = self._stored(path, key)
+        if stored is not None:
+            self._read.add(path)
+            return stored
         if path.is_file():
-            stored = json.loads(path.read_text())
-            if stored.get("key") == key:
-                self.reused += 1
-                return RunResult(
-                    stored["key"],
-                    stored["val_pixel_miou"],
-                    stored["test"],
-                    stored["seconds"],
-                    stored.get("cpu_seconds"),
-                )
             self.say(f"{path}: made with other settings, run again")
         start, cpu_start = time.perf_counter(), time.process_time()
         if protocol == "linear":
@@ -584,8 +585,34 @@ class _Comparison:
             time.process_time() - cpu_start,
         )
         write_text_atomic(path, json.dumps(asdict(result), indent=1) + "\n")
-        self.done += 1
+        self._ran.add(path)
         return result
+
+    @staticmethod
+    def _stored(path: Path, key: dict[str, Any]) -> RunResult | None:
+        """The result in `path` if it was made with the settings `key`."""
+        if not path.is_file():
+            return None
+        stored = json.loads(path.read_text())
+        if stored.get("key") != key:
+            return None
+        return RunResult(
+            stored["key"],
+            stored["val_pixel_miou"],
+            stored["test"],
+            stored["seconds"],
+            stored.get("cpu_seconds"),
+        )
+
+    @property
+    def done(self) -> int:
+        """Runs this comparison ran."""
+        return len(self._ran)
+
+    @property
+    def reused(self) -> int:
+        """Runs read from the result files of an earlier comparison."""
+        return len(self._read - self._ran)
 
     def _features_of(self, init: InitSpec, seed: int) -> dict[str, Tensor]:
         """Tokens of the frozen encoder for the train rows in use, all val and all test frames."""
@@ -674,14 +701,19 @@ class _Comparison:
 
     # -- the whole comparison ----------------------------------------------------------------
 
-    def cell(
-        self, protocol: str, fraction: float, init: InitSpec
-    ) -> tuple[dict[str, Any], dict[int, RunResult]]:
-        """Pick the lr on val (the first seed's score, or the mean over seeds), run the seeds at it."""
+    def _pickers(self) -> tuple[int, ...]:
+        """The seeds whose val scores pick the lr."""
         cfg = self.config
-        first = cfg.seeds[0]
+        return cfg.seeds if cfg.lr_selection == "mean" else cfg.seeds[:1]
+
+    def _choose(
+        self, protocol: str, fraction: float, init: InitSpec
+    ) -> tuple[dict[str, Any], dict[tuple[int, float], RunResult]]:
+        """The lr choice of a cell on val (the first seed's score, or the mean over seeds), and
+        the runs it was made from."""
+        cfg = self.config
         grid = cfg.budget(protocol).lr_grid
-        pickers = cfg.seeds if cfg.lr_selection == "mean" else (first,)
+        pickers = self._pickers()
         trials = {
             (s, lr): self.run(protocol, fraction, init, s, lr) for s in pickers for lr in grid
         }
@@ -694,19 +726,75 @@ class _Comparison:
         # The best val pixel mIoU; ties (and NaN) go to the smaller lr.
         ranked = [(-(s if s is not None else -math.inf), i) for i, s in enumerate(scores)]
         chosen = grid[min(ranked)[1]]
-        runs = {
-            seed: trials[(seed, chosen)]
-            if (seed, chosen) in trials
-            else self.run(protocol, fraction, init, seed, chosen)
-            for seed in cfg.seeds
-        }
         selection: dict[str, Any] = {"grid": list(grid), "val_pixel_miou": scores, "chosen": chosen}
         if cfg.lr_selection == "mean":
             selection["seeds"] = list(pickers)
             selection["val_pixel_miou_per_seed"] = [per_seed[lr] for lr in grid]
         else:
-            selection["seed"] = first
+            selection["seed"] = pickers[0]
+        return selection, trials
+
+    def cell(
+        self, protocol: str, fraction: float, init: InitSpec
+    ) -> tuple[dict[str, Any], dict[int, RunResult]]:
+        """Pick the lr on val, run the seeds at it."""
+        selection, trials = self._choose(protocol, fraction, init)
+        chosen = selection["chosen"]
+        runs = {
+            seed: trials.get((seed, chosen)) or self.run(protocol, fraction, init, seed, chosen)
+            for seed in self.config.seeds
+        }
         return selection, runs
+
+    def _cells(self) -> list[tuple[str, float, InitSpec]]:
+        cfg = self.config
+        # Grouped by init: a worker that runs one init after another keeps its probe tokens.
+        return [(p, f, i) for p in cfg.protocols for i in cfg.inits for f in cfg.label_fractions]
+
+    def run_in_workers(self) -> None:
+        """Run every run the report needs in `jobs` processes, so that `report` only reads them.
+
+        Two rounds: first the runs that pick the lrs (every cell's grid with the picking seeds),
+        then, with the lrs chosen, the other seeds at them. The work of a run does not depend on
+        the process it runs in, so the results are those of `jobs=1`.
+        """
+        cfg = self.config
+        grid = {p: cfg.budget(p).lr_grid for p in cfg.protocols}
+        picking = [
+            (p, f, i, s, lr) for p, f, i in self._cells() for s in self._pickers() for lr in grid[p]
+        ]
+        self._in_workers(picking)
+        rest = []
+        for p, f, i in self._cells():
+            chosen = self._choose(p, f, i)[0]["chosen"]
+            rest += [(p, f, i, s, chosen) for s in cfg.seeds if s not in self._pickers()]
+        self._in_workers(rest)
+
+    def _in_workers(self, specs: list[tuple[str, float, InitSpec, int, float]]) -> None:
+        todo = [s for s in specs if self._stored(self.run_path(*s), self.run_key(*s)) is None]
+        if not todo:
+            return
+        # spawn, not fork: a forked child would inherit torch's thread pool and this process's locks.
+        pool = ProcessPoolExecutor(
+            min(self.config.jobs, len(todo)),
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_start,
+            initargs=(self.config,),
+        )
+        try:
+            futures = {pool.submit(_worker_run, spec): spec for spec in todo}
+            for count, future in enumerate(as_completed(futures), 1):
+                result, (protocol, fraction, init, seed, lr) = future.result(), futures[future]
+                self._ran.add(self.run_path(protocol, fraction, init, seed, lr))
+                val = "n/a" if result.val_pixel_miou is None else f"{result.val_pixel_miou:.3f}"
+                self.say(
+                    f"  run {count}/{len(todo)}: {protocol}, {fraction_key(fraction)} of the "
+                    f"labels, {init.name}, seed {seed}, lr {lr:g}: val pixel mIoU {val}"
+                )
+        finally:
+            # On an error: the runs not started are dropped, the running ones finish (their
+            # files stay valid for a rerun).
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def report(self, started: float) -> dict[str, Any]:
         cfg, sp = self.config, self.splits
@@ -855,6 +943,20 @@ def comparison_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+_WORKER: _Comparison | None = None  # a worker process's comparison (`CompareConfig.jobs`)
+
+
+def _worker_start(config: CompareConfig) -> None:
+    global _WORKER
+    torch.set_num_threads(config.threads)
+    _WORKER = _Comparison(config, lambda line: None)
+
+
+def _worker_run(spec: tuple[str, float, InitSpec, int, float]) -> RunResult:
+    assert _WORKER is not None
+    return _WORKER.run(*spec)
+
+
 def run_comparison(
     config: CompareConfig, say: Callable[[str], None] | None = None
 ) -> CompareResult:
@@ -862,32 +964,39 @@ def run_comparison(
 
     Args:
         config: the comparison.
-        say: progress lines (one per finished cell); None = silent.
+        say: progress lines (one per finished cell, and with `jobs` one per finished run);
+            None = silent.
     Returns:
         The report and where it went: OUT/finetune_compare.json, OUT/finetune_compare.md and
         OUT/label_efficiency.png.
     Raises:
         CompareError, LabelledDataError, CheckpointError: unusable shards, splits or inits
             (names the file).
+        FolderInUseError: another process writes OUT.
     """
     from mf360._io import write_png
     from mf360.viz.label_efficiency import label_efficiency_figure
 
     say = say or (lambda line: None)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    started = time.perf_counter()
-    try:
-        comparison = _Comparison(config, say)
-        report = json.loads(json.dumps(comparison.report(started)))  # as the JSON file reads
-    finally:
-        torch.set_num_threads(threads)
     out = config.out_dir
-    table = comparison_markdown(report)
-    json_path, table_path, plot_path = out / JSON_NAME, out / TABLE_NAME, out / PLOT_NAME
-    write_text_atomic(json_path, json.dumps(report, indent=1) + "\n")
-    write_text_atomic(table_path, table + "\n")
-    write_png(plot_path, label_efficiency_figure(report))
+    # One writer per OUT (mf360._lock): two comparisons into one folder would run the same runs
+    # twice and overwrite each other's report; for more cores, `jobs`.
+    with exclusive_folder(out, "finetune-compare"):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(config.threads)
+        started = time.perf_counter()
+        try:
+            comparison = _Comparison(config, say)
+            if config.jobs > 1:
+                comparison.run_in_workers()
+            report = json.loads(json.dumps(comparison.report(started)))  # as the JSON file reads
+        finally:
+            torch.set_num_threads(threads)
+        table = comparison_markdown(report)
+        json_path, table_path, plot_path = out / JSON_NAME, out / TABLE_NAME, out / PLOT_NAME
+        write_text_atomic(json_path, json.dumps(report, indent=1) + "\n")
+        write_text_atomic(table_path, table + "\n")
+        write_png(plot_path, label_efficiency_figure(report))
     return CompareResult(
         report, table, json_path, table_path, plot_path, comparison.done, comparison.reused
     )

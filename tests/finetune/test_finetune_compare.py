@@ -223,6 +223,20 @@ def test_same_command_twice_gives_the_same_scores_to_every_digit(
     assert again.report["lr_selection"] == first["lr_selection"]
 
 
+def test_runs_in_worker_processes_give_the_same_report(
+    dataset: tuple[Path, Path], pretrained: Path, compared: tuple, tmp_path: Path
+) -> None:
+    """`jobs=2`: the lr-picking runs, then the other seeds, in two spawned processes; the report
+    (nothing reused) equals the one of the runs made in this process, digit for digit."""
+    _, first = compared
+    lines: list[str] = []
+    result = run_comparison(_config(dataset, pretrained, tmp_path / "jobs", jobs=2), lines.append)
+    assert (result.runs_done, result.runs_reused) == (24, 0)
+    assert result.report["results"] == first["results"]
+    assert result.report["lr_selection"] == first["lr_selection"]
+    assert sum(line.startswith("  run ") for line in lines) == 24  # one line per run
+
+
 def test_an_interrupted_comparison_resumes_and_skips_finished_runs(
     dataset: tuple[Path, Path], pretrained: Path, compared: tuple, tmp_path: Path
 ) -> None:
