@@ -11,7 +11,9 @@ prints, per protocol, test pixel mIoU as the mean ± sample std over the reports
 mean (each report's own mean over fine-tuning seeds), followed by the reports' means in order,
 and the gain of every init over `--baseline` in points, per report and its mean ± std. The
 reports must hold the same protocols, label fractions and inits (names); `--level point` reads
-the point mIoU instead.
+the point mIoU instead; `--plot PNG` draws the label-efficiency plot of the means, error bars one
+std over the reports (`mf360.viz.label_efficiency`). A report may hold several protocols, each
+with its own label fractions.
 """
 
 from __future__ import annotations
@@ -91,6 +93,20 @@ def tables(reports: list[dict], baseline: str | None, level: str) -> str:
     return "\n".join(lines)
 
 
+def summary_report(reports: list[dict], level: str) -> dict:
+    """A report of the same shape whose cells are the mean and std over `reports` of their means."""
+    results: dict = {}
+    for protocol, by_fraction in reports[0]["results"].items():
+        results[protocol] = {}
+        for fraction, by_init in by_fraction.items():
+            results[protocol][fraction] = {}
+            for init in by_init:
+                v = np.array([_mean(r, protocol, fraction, init, level) for r in reports])
+                std = float(v.std(ddof=1)) if len(v) > 1 else None
+                results[protocol][fraction][init] = {"mean": float(v.mean()), "std": std}
+    return {"meta": reports[0]["meta"], "results": results}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -98,8 +114,21 @@ def main() -> None:
     parser.add_argument("reports", nargs="+", type=Path, help="OUT folders or their JSON files")
     parser.add_argument("--baseline", default=None, help="init to subtract (e.g. scratch)")
     parser.add_argument("--level", choices=("pixel", "point"), default="pixel")
+    parser.add_argument("--plot", type=Path, default=None, help="write the label-efficiency PNG")
+    parser.add_argument(
+        "--spread", default=None, help="what the reports differ in, for the plot's title"
+    )
     args = parser.parse_args()
-    print(tables([_load(p) for p in args.reports], args.baseline, args.level))
+    if args.plot is not None and args.level != "pixel":
+        parser.error("--plot draws pixel mIoU; leave out --level point")
+    reports = [_load(p) for p in args.reports]
+    print(tables(reports, args.baseline, args.level))
+    if args.plot is not None:
+        from mf360._io import write_png
+        from mf360.viz.label_efficiency import label_efficiency_figure
+
+        spread = args.spread or f"{len(reports)} reports"
+        write_png(args.plot, label_efficiency_figure(summary_report(reports, args.level), spread))
 
 
 if __name__ == "__main__":

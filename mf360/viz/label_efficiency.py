@@ -20,8 +20,12 @@ _TITLES = {"linear": "linear probe (frozen {part})", "finetune": "fine-tuning (l
 _PARTS = {"encoder": "LiDAR encoder", "fused": "whole network, camera fused"}
 
 
-def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
-    """(H, W, 3) uint8 RGB plot of a `finetune_compare.json` report (see the module docstring)."""
+def label_efficiency_figure(report: dict[str, Any], spread: str | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB plot of a `finetune_compare.json` report (see the module docstring).
+
+    `spread`: what the error bars are over, for the title (default: the report's seeds); a
+    summary of several reports (`tools/compare_seeds.py --plot`) names its pre-training seeds.
+    """
     results = report["results"]
     protocols = list(results)
     canvas, fig = new_figure(520 * len(protocols) + 40, 460)
@@ -52,7 +56,7 @@ def label_efficiency_figure(report: dict[str, Any]) -> np.ndarray:
     meta = report["meta"]
     fig.suptitle(
         f"test split {meta['splits']['test']!r} ({meta['splits']['frames']['test']} frames), "
-        f"mean ± std over seeds {', '.join(map(str, seeds))}",
+        "mean ± std over " + (spread or f"seeds {', '.join(map(str, seeds))}"),
         fontsize=FONT_SIZE,
     )
     fig.tight_layout()

@@ -49,3 +49,34 @@ def test_reports_that_differ_are_refused_in_one_line(tmp_path: Path) -> None:
     assert done.stderr.strip() == "error: the reports differ in protocols, label fractions or inits"
     missing = _run(tmp_path / "nope")
     assert missing.returncode == 1 and missing.stderr.startswith(f"error: {tmp_path / 'nope'}")
+
+
+def test_plot_of_reports_with_their_own_protocols_and_fractions(tmp_path: Path) -> None:
+    import cv2
+
+    meta = {"seeds": [0, 1, 2], "backbone": "fused", "splits": {"test": "test", "frames": {"test": 4}}}  # fmt: skip
+    paths = []
+    for k, gain in enumerate((0.05, 0.01)):
+        report = _report({"scratch": 0.30, "MF360": 0.30 + gain})
+        report["results"]["linear"] = {
+            f: {"scratch": {"mean": 0.1, "std": 0.0, "per_seed": {}, "point": None}}
+            for f in ("0.01", "0.1", "1.0")
+        }
+        report["meta"] = meta
+        paths.append(tmp_path / f"s{k}.json")
+        paths[-1].write_text(json.dumps(report))
+    png = tmp_path / "plot.png"
+    done = _run(*paths, "--plot", png, "--spread", "pre-training seeds 0, 1")
+    assert done.returncode == 0, done.stderr
+    image = cv2.imread(str(png))
+    assert image is not None and image.shape[1] > image.shape[0]  # two panels side by side
+    # The summary the plot draws: mean and sample std over the reports' means.
+    sys.path.insert(0, str(TOOL.parent))
+    from compare_seeds import summary_report
+
+    cell = summary_report([json.loads(p.read_text()) for p in paths], "pixel")["results"]
+    assert abs(cell["finetune"]["0.1"]["MF360"]["mean"] - 0.33) < 1e-12
+    assert abs(cell["finetune"]["0.1"]["MF360"]["std"] - 0.02 * 2**0.5) < 1e-12
+    assert list(cell["linear"]) == ["0.01", "0.1", "1.0"]
+    point = _run(*paths, "--plot", png, "--level", "point")
+    assert point.returncode == 2 and "--plot draws pixel mIoU" in point.stderr
