@@ -12,6 +12,7 @@ from pathlib import Path
 
 import click
 
+from mf360.cli.compare_options import compare_inits, compare_protocols
 from mf360.cli.conventions import out_option
 from mf360.cli.options import (
     PRESET,
@@ -24,34 +25,6 @@ from mf360.cli.options import (
 )
 
 
-def _protocols(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
-    from mf360.finetune.compare import PROTOCOLS
-
-    out = tuple(v.strip() for v in value.split(",") if v.strip())
-    if not out or any(p not in PROTOCOLS for p in out) or len(set(out)) != len(out):
-        raise click.BadParameter(f"{value!r}: choose from {', '.join(PROTOCOLS)}", ctx, param)
-    return out
-
-
-def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -> tuple:
-    from mf360.cli.finetune_options import init_source
-    from mf360.finetune.compare import name_inits
-
-    pairs = []
-    for item in value:
-        name, source = ("", item)
-        if "=" in item and not Path(item).exists():  # NAME=PATH (a path may hold "=" itself)
-            name, source = item.split("=", 1)
-        try:
-            pairs.append((name or None, init_source(source)))
-        except ValueError as err:
-            raise click.BadParameter(str(err), ctx, param) from None
-    try:
-        return name_inits(pairs)
-    except ValueError as err:
-        raise click.BadParameter(str(err), ctx, param) from None
-
-
 @click.command(context_settings={"show_default": True})
 @click.argument("shards_dir", type=ExistingPath(file_okay=False))
 @out_option("Folder for finetune_compare.json / .md, label_efficiency.png, runs/.", required=True)
@@ -60,12 +33,12 @@ def _inits(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) -
     "inits",
     multiple=True,
     required=True,
-    callback=_inits,
+    callback=compare_inits,
     help="A backbone: 'scratch' (random, --preset), 'scratch:RUN' (random, RUN's architecture) "
     "or a `mf360 train` checkpoint / RUN_DIR, optionally NAME=...; repeat for each.",
 )
 @click.option(
-    "--protocols", default="linear,finetune", callback=_protocols, help="linear, finetune."
+    "--protocols", default="linear,finetune", callback=compare_protocols, help="linear, finetune."
 )
 @click.option(
     "--label-fractions",
