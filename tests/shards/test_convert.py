@@ -452,7 +452,13 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
                 f"convert --workers 2 did not stop within 20 s of Ctrl-C (after {shards_before} "
                 f"shards)\n{tree}\n{log.read_text()[-8000:]}"
             )
-        assert code != 0
+        # Exit 0 was seen once, in a CI run on a machine loaded by two trainings; the message
+        # keeps what a diagnosis needs should it come back.
+        assert code != 0, (
+            f"exit 0 after Ctrl-C at {shards_before} shards: "
+            f"{len(list(out.glob('*/shard-*.parquet')))} shards, manifest complete: "
+            f"{read_manifest(out)['complete']}\n{log.read_text()[-4000:]}"
+        )
         assert not read_manifest(out)["complete"]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
     assert "resuming" in result.stderr
