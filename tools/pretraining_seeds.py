@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 from mf360.demo import FULL
+from mf360.finetune.compare import init_slug
 from mf360.train.experiment import ExperimentError, run_parallel
 
 # Fine-tuning first: its runs are the long ones, so they start first.
@@ -98,7 +99,7 @@ def _link_scratch_runs(source: Path, target: Path) -> int:
     """Hard-link the scratch inits' run files of `source` into `target`; returns how many."""
     count = 0
     for init_dir in sorted((source / "runs").glob("*/*/*")):
-        if init_dir.name not in SCRATCH:
+        if init_dir.name not in {init_slug(name) for name in SCRATCH}:  # the folder names of runs/
             continue
         for file in init_dir.rglob("*"):
             if not file.is_file():

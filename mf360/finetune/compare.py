@@ -192,7 +192,7 @@ class CompareConfig:
         if (
             not names
             or len(set(names)) != len(names)
-            or len({_slug(n) for n in names}) != len(names)
+            or len({init_slug(n) for n in names}) != len(names)
         ):
             problems.append(f"inits need distinct names, got {names}")
         if not self.protocols or any(p not in PROTOCOLS for p in self.protocols):
@@ -326,7 +326,9 @@ def fraction_key(fraction: float) -> str:
     return format(float(fraction), "g")
 
 
-def _slug(name: str) -> str:
+def init_slug(name: str) -> str:
+    """The folder of an init's runs under DIR/runs/<protocol>/<fraction>/: "scratch-LiDAR-arch"
+    -> "scratch-lidar-arch"."""
     return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split()) or "init"
 
 
@@ -553,7 +555,7 @@ class _Comparison:
         self, protocol: str, fraction: float, init: InitSpec, seed: int, lr: float
     ) -> Path:
         return (
-            self.config.out_dir / "runs" / protocol / fraction_key(fraction) / _slug(init.name)
+            self.config.out_dir / "runs" / protocol / fraction_key(fraction) / init_slug(init.name)
             / f"seed{seed}-lr{_lr_key(lr)}.json"
         )  # fmt: skip
 

@@ -13,7 +13,7 @@ from pretraining_seeds import _link_scratch_runs, _merge, _trained
 
 def test_only_the_scratch_inits_runs_are_linked_and_nothing_is_overwritten(tmp_path: Path) -> None:
     src, dst = tmp_path / "cmp-scratch", tmp_path / "cmp-s1"
-    for init in ("scratch", "scratch-LiDAR-arch", "MF360"):
+    for init in ("scratch", "scratch-lidar-arch", "mf360"):  # as runs/ names the inits
         run = src / "runs" / "finetune" / "0.1" / init / "seed0-lr0.01"
         run.mkdir(parents=True)
         (run / "finetune.pt").write_bytes(init.encode())
@@ -23,9 +23,9 @@ def test_only_the_scratch_inits_runs_are_linked_and_nothing_is_overwritten(tmp_p
     kept.write_text("mine")
     assert _link_scratch_runs(src, dst) == 3  # 2 files of scratch-LiDAR-arch, 1 of scratch
     assert kept.read_text() == "mine"
-    linked = dst / "runs" / "finetune" / "0.1" / "scratch-LiDAR-arch" / "seed0-lr0.01.json"
+    linked = dst / "runs" / "finetune" / "0.1" / "scratch-lidar-arch" / "seed0-lr0.01.json"
     assert linked.stat().st_ino == (src / linked.relative_to(dst)).stat().st_ino  # a hard link
-    assert not (dst / "runs" / "finetune" / "0.1" / "MF360").exists()
+    assert not (dst / "runs" / "finetune" / "0.1" / "mf360").exists()
     assert _link_scratch_runs(src, dst) == 0  # a rerun links nothing twice
 
 
