@@ -332,7 +332,8 @@ def init_slug(name: str) -> str:
     return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split()) or "init"
 
 
-def _lr_key(lr: float) -> str:
+def lr_key(lr: float) -> str:
+    """The lr as a run file's name writes it (seed<S>-lr<KEY>.json): 0.01 -> "0.01"."""
     return format(float(lr), "g")
 
 
@@ -556,7 +557,7 @@ class _Comparison:
     ) -> Path:
         return (
             self.config.out_dir / "runs" / protocol / fraction_key(fraction) / init_slug(init.name)
-            / f"seed{seed}-lr{_lr_key(lr)}.json"
+            / f"seed{seed}-lr{lr_key(lr)}.json"
         )  # fmt: skip
 
     def run(
