@@ -17,7 +17,9 @@ any of these runs was scored):
 4. per pre-training seed S, OUT/cmp-sS-linear (1 %, 10 %, 100 % of the labels) and
    OUT/cmp-sS-finetune (1 %, 10 %), all four inits; the scratch runs are hard-linked in from step
    3 and reused by `finetune-compare` (same settings, same checkpoint hash);
-5. `tools/compare_seeds.py` over the seeds, per protocol, into OUT/summary.md.
+5. per seed, the two protocols' reports merged into OUT/cmp-sS.json, and `tools/compare_seeds.py`
+   over them: OUT/summary.md (pixel and point mIoU, gains over scratch) and
+   OUT/label_efficiency.png (error bars over the pre-training seeds).
 
 Every step is an `mf360` command, printed before it runs and logged to OUT/logs/; steps run
 `--at-once` at a time (one torch thread each). A step whose output is complete is kept
@@ -232,11 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for level in ("pixel", "point"):
         extra = ["--plot", str(out / "label_efficiency.png"), "--spread", spread] if level == "pixel" else []  # fmt: skip
-        table = subprocess.run(
+        done = subprocess.run(
             [*tool, "--baseline", "scratch", "--level", level, *extra],
-            check=True, capture_output=True, text=True,
-        ).stdout  # fmt: skip
-        parts += [f"## Test {level} mIoU", "", table]
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode:
+            sys.exit(f"pretraining_seeds: compare_seeds.py: {done.stderr.strip()}")
+        parts += [f"## Test {level} mIoU", "", done.stdout]
     (out / "summary.md").write_text("\n".join(parts), encoding="utf-8")
     print("\n".join(parts))
     return 0
