@@ -431,9 +431,13 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
     for shards_before in (1, 4, 8):
         log = tmp_path / f"convert-{shards_before}.log"
         with open(log, "w") as err:
+            # SIGINT at its default in the child: a test run started in the background by a
+            # shell without job control inherits SIGINT ignored, and so would the conversion
+            # (Python then installs no KeyboardInterrupt handler and the Ctrl-C is lost).
             proc = subprocess.Popen(
-                cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True, env=env
-            )
+                cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True, env=env,
+                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+            )  # fmt: skip
         deadline = time.time() + 120
         while time.time() < deadline and len(list(out.glob("*/shard-*.parquet"))) < shards_before:
             time.sleep(0.05)
@@ -452,12 +456,8 @@ def test_ctrl_c_with_workers_stops_promptly_and_resumes(real_dir: Path, tmp_path
                 f"convert --workers 2 did not stop within 20 s of Ctrl-C (after {shards_before} "
                 f"shards)\n{tree}\n{log.read_text()[-8000:]}"
             )
-        # Exit 0 was seen once, in a CI run on a machine loaded by two trainings; the message
-        # keeps what a diagnosis needs should it come back.
         assert code != 0, (
-            f"exit 0 after Ctrl-C at {shards_before} shards: "
-            f"{len(list(out.glob('*/shard-*.parquet')))} shards, manifest complete: "
-            f"{read_manifest(out)['complete']}\n{log.read_text()[-4000:]}"
+            f"exit 0 after Ctrl-C at {shards_before} shards\n{log.read_text()[-4000:]}"
         )
         assert not read_manifest(out)["complete"]
     result = subprocess.run(cmd, capture_output=True, text=True, check=True)
