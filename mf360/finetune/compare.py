@@ -570,7 +570,7 @@ class _Comparison:
             self._read.add(path)
             return stored
         if path.is_file():
-            self.say(f"{path}: made with other settings, run again")
+            self.say(f"{path}: not a result of these settings, run again")
         start, cpu_start = time.perf_counter(), time.process_time()
         if protocol == "linear":
             val, test, test_points = self._linear(fraction, init, seed, lr)
@@ -593,11 +593,15 @@ class _Comparison:
 
     @staticmethod
     def _stored(path: Path, key: dict[str, Any]) -> RunResult | None:
-        """The result in `path` if it was made with the settings `key`."""
+        """The result in `path` if it was made with the settings `key` (a file that is not
+        such a result, e.g. truncated or edited by hand, is not: the run is made again)."""
         if not path.is_file():
             return None
-        stored = json.loads(path.read_text())
-        if stored.get("key") != key:
+        try:
+            stored = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(stored, dict) or stored.get("key") != key:
             return None
         return RunResult(
             stored["key"],

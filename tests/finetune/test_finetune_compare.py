@@ -254,6 +254,12 @@ def test_an_interrupted_comparison_resumes_and_skips_finished_runs(
     stored["key"]["lr"] = 5.0
     victim.write_text(json.dumps(stored))
     assert run_comparison(_config(dataset, pretrained, out)).runs_done == 1
+    # Nor a truncated one (it is run again, no traceback).
+    victim.write_text(victim.read_text()[:40])
+    lines: list[str] = []
+    again = run_comparison(_config(dataset, pretrained, out), lines.append)
+    assert again.runs_done == 1 and again.report["results"] == first["results"]
+    assert f"{victim}: not a result of these settings, run again" in lines
 
 
 def test_linear_probe_network_equals_its_token_predictions(
